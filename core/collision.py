@@ -1,0 +1,78 @@
+"""CollisionWorld: the scene in python-fcl (broad phase + exact narrow phase) for exact clearance answers.
+
+The room's walls are six slabs just outside the flight volume, so a body touching a wall collides like any
+other obstacle. Used by the verifier; the sampler uses the analytic distances of ``core.scene``.
+"""
+
+from __future__ import annotations
+
+import fcl
+import numpy as np
+
+from core.scene import Box, Cylinder, Obstacle, Scene, Sphere
+from core.vehicle import Array
+
+_WALL_THICKNESS = 1.0
+
+
+def _fcl_object(ob: Obstacle) -> fcl.CollisionObject:
+    if isinstance(ob, Sphere):
+        return fcl.CollisionObject(fcl.Sphere(ob.radius), fcl.Transform(np.asarray(ob.center)))
+    if isinstance(ob, Box):
+        return fcl.CollisionObject(fcl.Box(*ob.size), fcl.Transform(ob.rotation, np.asarray(ob.center)))
+    if isinstance(ob, Cylinder):
+        zc = 0.5 * (ob.z_min + ob.z_max)
+        geom = fcl.Cylinder(ob.radius, ob.z_max - ob.z_min)  # FCL cylinders are centred, axis along z
+        return fcl.CollisionObject(geom, fcl.Transform(np.array([*ob.center_xy, zc])))
+    raise TypeError(f"unsupported obstacle {type(ob).__name__}")
+
+
+def _wall_objects(scene: Scene) -> list[fcl.CollisionObject]:
+    lo, hi = scene.room.lo_array, scene.room.hi_array
+    size, mid = hi - lo, 0.5 * (lo + hi)
+    t = _WALL_THICKNESS
+    walls = []
+    for axis in range(3):
+        ext = size + 2 * t
+        ext[axis] = t
+        for side, face in ((-1, lo[axis]), (1, hi[axis])):
+            c = mid.copy()
+            c[axis] = face + side * 0.5 * t
+            walls.append(fcl.CollisionObject(fcl.Box(*ext), fcl.Transform(c)))
+    return walls
+
+
+class CollisionWorld:
+    """Exact clearance of spheres against the scene (obstacles and walls) through FCL."""
+
+    def __init__(self, scene: Scene) -> None:
+        self._objects = [_fcl_object(ob) for ob in scene.obstacles] + _wall_objects(scene)
+        self._manager = fcl.DynamicAABBTreeCollisionManager()
+        self._manager.registerObjects(self._objects)
+        self._manager.setup()
+        self._request = fcl.DistanceRequest(enable_signed_distance=True)
+        self._probes: dict[float, fcl.CollisionObject] = {}
+
+    def _probe(self, radius: float) -> fcl.CollisionObject:
+        if radius not in self._probes:
+            self._probes[radius] = fcl.CollisionObject(fcl.Sphere(radius), fcl.Transform())
+        return self._probes[radius]
+
+    def sphere_clearance(self, centers: Array, radius: float) -> Array:
+        """Signed distance [m] from spheres of the given radius at centers (m, 3) to the scene; < 0 overlaps."""
+        probe = self._probe(float(radius))
+        out = np.empty(len(centers))
+        for i, c in enumerate(np.asarray(centers, dtype=float)):
+            probe.setTranslation(c)
+            data = fcl.DistanceData(request=self._request)
+            self._manager.distance(probe, data, fcl.defaultDistanceCallback)
+            out[i] = data.result.min_distance
+        return out
+
+    def collides(self, center: Array, radius: float) -> bool:
+        """Exact boolean collision test of one sphere against the scene."""
+        probe = self._probe(float(radius))
+        probe.setTranslation(np.asarray(center, dtype=float))
+        data = fcl.CollisionData(request=fcl.CollisionRequest())
+        self._manager.collide(probe, data, fcl.defaultCollisionCallback)
+        return bool(data.result.is_collision)

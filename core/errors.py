@@ -1,0 +1,71 @@
+"""Typed exceptions and machine-readable error codes.
+
+Every failure a caller can act on carries a code (stable, for machines), a message (for people) and the
+offending field as a dotted path into the request (``start.position``, ``scene.obstacles.2.radius``).
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class ErrorCode(StrEnum):
+    VALIDATION_ERROR = "validation_error"
+    INVALID_BOUNDS = "invalid_bounds"
+    INVALID_SCENE = "invalid_scene"
+    START_IN_COLLISION = "start_in_collision"
+    GOAL_IN_COLLISION = "goal_in_collision"
+    START_OUT_OF_BOUNDS = "start_out_of_bounds"
+    GOAL_OUT_OF_BOUNDS = "goal_out_of_bounds"
+    START_VIOLATES_BOUNDS = "start_violates_bounds"
+    BUDGET_TOO_LARGE = "budget_too_large"
+    NO_SOLUTION = "no_solution"
+    CANCELLED = "cancelled"
+    TIMEOUT = "timeout"
+    INTERNAL = "internal_error"
+
+
+class KinoptError(Exception):
+    """Base class of every error kinopt raises on purpose."""
+
+    code: ErrorCode = ErrorCode.INTERNAL
+
+    def __init__(self, message: str, field: str | None = None, code: ErrorCode | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.field = field
+        if code is not None:
+            self.code = code
+
+    def to_dict(self) -> dict[str, str | None]:
+        return {"code": str(self.code), "message": self.message, "field": self.field}
+
+    def __str__(self) -> str:
+        where = f" ({self.field})" if self.field else ""
+        return f"{self.code}: {self.message}{where}"
+
+
+class InvalidRequestError(KinoptError):
+    """The request cannot be planned as posed (maps to HTTP 422 and status ``invalid_request``)."""
+
+    code = ErrorCode.VALIDATION_ERROR
+
+
+class InvalidBoundsError(InvalidRequestError):
+    code = ErrorCode.INVALID_BOUNDS
+
+
+class InvalidSceneError(InvalidRequestError):
+    code = ErrorCode.INVALID_SCENE
+
+
+class PlanningStopped(KinoptError):
+    """A stage was stopped by its termination object (deadline or cancel) before it finished."""
+
+    code = ErrorCode.TIMEOUT
+
+
+class NoSolutionFound(KinoptError):
+    """The sampler found no feasible trajectory within its budget ("not found", not "infeasible")."""
+
+    code = ErrorCode.NO_SOLUTION

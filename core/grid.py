@@ -1,0 +1,171 @@
+"""OccupancyGrid: the room on a voxel grid, shortest paths for the inflated body, and the time lower bound.
+
+Occupancy is conservative: a voxel is blocked only if the whole voxel lies inside the body-inflated obstacles
+(clearance at its centre below ``R - half_diagonal``). The grid path (Dijkstra, 26-connected) is then pulled
+taut by shortcutting against the same conservative test sampled along each segment, which removes the grid's
+metric bias. Its length is an estimate from below of the shortest path the body's centre can fly; dividing by
+the speed bound and adding the time lost accelerating (and braking) gives :func:`min_time_1d`'s bound.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from itertools import product
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from core.problem import PlanningProblem
+from core.scene import Scene
+from core.vehicle import Array
+
+_OFFSETS = np.array([o for o in product((-1, 0, 1), repeat=3) if o > (0, 0, 0)])  # 13 of the 26 neighbours
+
+
+def min_time_1d(length_m: float, v0: float, v_final_max: float | None, v_max: float, a_max: float) -> float:
+    """Least time [s] to cover ``length_m`` along a path with |speed| <= v_max, |dspeed/dt| <= a_max, starting
+    at speed |v0| (best case: already heading along the path) and ending at speed <= v_final_max (None: free).
+    Exact for a straight line flown at full acceleration."""
+    L, a = max(length_m, 0.0), a_max
+    v0 = min(abs(v0), v_max)
+
+    def free_final(L: float) -> float:
+        vp = min(v_max, math.sqrt(v0 * v0 + 2 * a * L))
+        return (vp - v0) / a + (L - (vp * vp - v0 * v0) / (2 * a)) / v_max
+
+    if v_final_max is None or v_final_max >= v_max or math.sqrt(v0 * v0 + 2 * a * L) <= v_final_max:
+        return free_final(L)
+    vf = v_final_max
+    if v0 > vf and L < (v0 * v0 - vf * vf) / (2 * a):
+        return (v0 - vf) / a  # cannot brake within L: at least the braking time
+    vp = math.sqrt((2 * a * L + v0 * v0 + vf * vf) / 2)
+    if vp >= v_max:
+        cruise = L - (2 * v_max * v_max - v0 * v0 - vf * vf) / (2 * a)
+        return (v_max - v0) / a + (v_max - vf) / a + cruise / v_max
+    return (vp - v0) / a + (vp - vf) / a
+
+
+@dataclass(frozen=True)
+class LowerBound:
+    """time_s: lower bound on the flight time [s]; path_length_m: taut free path length used [m];
+    path: (k, 3) its vertices [m]; resolution_m: grid step."""
+
+    time_s: float
+    path_length_m: float
+    path: Array
+    resolution_m: float
+
+
+class OccupancyGrid:
+    """Voxel grid over the room with free/blocked cells for a body of radius ``inflate_m``.
+
+    Cell (i, j, k) has centre ``origin + (i, j, k) * resolution``; ``free``: (nx, ny, nz) bool.
+    """
+
+    def __init__(self, scene: Scene, inflate_m: float, resolution_m: float | None = None, max_cells: int = 60_000):
+        size = scene.room.size
+        if resolution_m is None:
+            resolution_m = max(0.05, float((np.prod(size) / max_cells) ** (1 / 3)))
+        self.scene = scene
+        self.inflate_m = inflate_m
+        self.resolution = resolution_m
+        self.shape = tuple(int(max(1, math.floor(s / resolution_m))) for s in size)
+        # Centre the lattice in the room.
+        self.origin = scene.room.lo_array + 0.5 * (size - (np.array(self.shape) - 1) * resolution_m)
+        self.half_diag = 0.5 * math.sqrt(3) * resolution_m
+        axes = [self.origin[d] + resolution_m * np.arange(self.shape[d]) for d in range(3)]
+        centers = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        self.centers = centers
+        self.free = scene.clearance(centers) >= self.threshold
+
+    @property
+    def threshold(self) -> float:
+        """Clearance below which a point is blocked for the conservative test [m]."""
+        return self.inflate_m - self.half_diag
+
+    def index_of(self, p: Array) -> tuple[int, int, int]:
+        ijk = np.rint((np.asarray(p) - self.origin) / self.resolution).astype(int)
+        ijk = np.clip(ijk, 0, np.array(self.shape) - 1)
+        return int(ijk[0]), int(ijk[1]), int(ijk[2])
+
+    def segment_free(self, a: Array, b: Array) -> Array:
+        """Conservative free test of segments a -> b. a, b: (m, 3) -> (m,) bool."""
+        a, b = np.atleast_2d(a), np.atleast_2d(b)
+        length = np.linalg.norm(b - a, axis=1).max(initial=0.0)
+        n = max(2, int(math.ceil(length / (0.25 * self.resolution))) + 1)
+        s = np.linspace(0.0, 1.0, n)[None, :, None]
+        pts = a[:, None, :] + s * (b - a)[:, None, :]
+        return np.all(self.scene.clearance(pts) >= self.threshold, axis=1)
+
+    def _graph(self) -> tuple[coo_matrix, Array]:
+        flat_free = self.free.reshape(-1)
+        ids = np.arange(flat_free.size).reshape(self.shape)
+        rows, cols, w = [], [], []
+        nx, ny, nz = self.shape
+        for off in _OFFSETS:
+            src = [slice(max(0, -o), n - max(0, o)) for o, n in zip(off, self.shape, strict=True)]
+            dst = [slice(max(0, o), n - max(0, -o)) for o, n in zip(off, self.shape, strict=True)]
+            both = self.free[tuple(src)] & self.free[tuple(dst)]
+            rows.append(ids[tuple(src)][both])
+            cols.append(ids[tuple(dst)][both])
+            w.append(np.full(int(both.sum()), self.resolution * float(np.linalg.norm(off))))
+        r, c, ww = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+        g = coo_matrix((ww, (r, c)), shape=(flat_free.size, flat_free.size))
+        return g, ids
+
+    def shortest_path(self, start: Array, goal: Array) -> Array | None:
+        """Taut free path (k, 3) from start to goal position, or None when the grid disconnects them."""
+        start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
+        if bool(self.segment_free(start[None], goal[None])[0]):
+            return np.stack([start, goal])
+        g, ids = self._graph()
+        s_id, g_id = ids[self.index_of(start)], ids[self.index_of(goal)]
+        flat_free = self.free.reshape(-1)
+        if not (flat_free[s_id] and flat_free[g_id]):
+            return None
+        dist, pred = dijkstra(g, directed=False, indices=int(s_id), return_predecessors=True)
+        if not np.isfinite(dist[g_id]):
+            return None
+        chain = [int(g_id)]
+        while chain[-1] != s_id:
+            chain.append(int(pred[chain[-1]]))
+        flat_centers = self.centers.reshape(-1, 3)
+        pts = np.vstack([start, flat_centers[chain[::-1]], goal])
+        return self._pull_taut(pts)
+
+    def _pull_taut(self, pts: Array) -> Array:
+        """Greedy shortcutting: from each vertex jump to the farthest later vertex in sight."""
+        out = [pts[0]]
+        i, n = 0, len(pts)
+        while i < n - 1:
+            later = pts[i + 1 :]
+            ok = self.segment_free(np.repeat(pts[i][None], len(later), axis=0), later)
+            # The next grid vertex is always reachable on the grid; fall back to it.
+            j = i + 1 + (int(np.flatnonzero(ok)[-1]) if ok.any() else 0)
+            out.append(pts[j])
+            i = j
+        return np.asarray(out)
+
+
+def path_length(path: Array) -> float:
+    return float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+
+
+def lower_bound(problem: PlanningProblem, grid: OccupancyGrid | None = None) -> LowerBound:
+    """Lower bound on the minimum flight time of ``problem`` (see the module docstring)."""
+    vehicle, goal = problem.vehicle, problem.goal
+    if grid is None:
+        grid = OccupancyGrid(problem.scene, vehicle.body.bounding_radius)
+    start = problem.start_array
+    straight = max(0.0, float(np.linalg.norm(goal.center_array - start[:3])) - goal.radius)
+    path = grid.shortest_path(start[:3], goal.center_array)
+    if path is None:
+        length, path = straight, np.stack([start[:3], goal.center_array])
+    else:
+        # Subtracting the radius is valid when the segment from the ball's edge to its centre is free.
+        length = max(straight, path_length(path) - goal.radius)
+    b = vehicle.bounds
+    t = min_time_1d(length, float(start[5]), goal.speed_max, b.speed_max, b.accel_max)
+    return LowerBound(time_s=t, path_length_m=length, path=path, resolution_m=grid.resolution)

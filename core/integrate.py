@@ -1,0 +1,37 @@
+"""Classic RK4: the reference integrator of the sampler, the verifier and the tests.
+
+Controls inside a step are given at its start, middle and end (``u0, um, u1``); a zero-order hold passes the
+same control three times, a linear hold passes the interpolated values. Both are integrated exactly as held.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.vehicle import Array, Vehicle
+
+
+def rk4_step(
+    vehicle: Vehicle, x: Array, u0: Array, um: Array, u1: Array, h: float | Array, sign: int = 0
+) -> Array:
+    """One RK4 step of length h [s]. x: (..., 6); controls (..., 3); returns (..., 6)."""
+    h = np.asarray(h, dtype=float)[..., None] if np.ndim(h) else h
+    k1 = vehicle.f(x, u0, sign)
+    k2 = vehicle.f(x + 0.5 * h * k1, um, sign)
+    k3 = vehicle.f(x + 0.5 * h * k2, um, sign)
+    k4 = vehicle.f(x + h * k3, u1, sign)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def rollout_constant(vehicle: Vehicle, x0: Array, u: Array, h: float, steps: int, sign: int = 0) -> Array:
+    """Propagate a batch of states under constant controls.
+
+    x0: (..., 6), u: (..., 3) broadcastable, h: step [s]. Returns (steps + 1, ..., 6) including x0.
+    """
+    x = np.broadcast_to(np.asarray(x0, dtype=float), np.broadcast_shapes(np.shape(x0), np.shape(u)[:-1] + (6,)))
+    out = np.empty((steps + 1,) + x.shape)
+    out[0] = x
+    for i in range(steps):
+        x = rk4_step(vehicle, x, u, u, u, h, sign)
+        out[i + 1] = x
+    return out

@@ -1,0 +1,125 @@
+"""The planning problem (what to solve), separate from the method (planners, OCP) and the answer (trajectory)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from core.errors import ErrorCode, InvalidRequestError
+from core.scene import Scene
+from core.vehicle import Array, Vehicle
+
+
+class Objective(StrEnum):
+    MIN_TIME = "min_time"
+    TIME_ENERGY = "time_energy"
+
+
+@dataclass(frozen=True)
+class GoalRegion:
+    """A ball of positions, with an optional bound on the final speed (``speed_max = 0`` means "land/hover").
+
+    center: (3,) [m]; radius [m]; speed_max [m/s] or None for a free final speed.
+    """
+
+    center: tuple[float, float, float]
+    radius: float
+    speed_max: float | None = None
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.center, dtype=float).reshape(-1)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise InvalidRequestError("must be 3 finite numbers", field="goal.position")
+        object.__setattr__(self, "center", tuple(float(v) for v in c))
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            raise InvalidRequestError("must be positive", field="goal.radius")
+        if self.speed_max is not None and not (math.isfinite(self.speed_max) and self.speed_max >= 0):
+            raise InvalidRequestError("must be >= 0", field="goal.speed_max")
+
+    @property
+    def center_array(self) -> Array:
+        return np.asarray(self.center)
+
+    def position_error(self, states: Array) -> Array:
+        """Distance outside the ball [m], 0 inside. states: (..., >=3) -> (...)."""
+        d = np.linalg.norm(np.asarray(states)[..., :3] - self.center_array, axis=-1)
+        return np.maximum(d - self.radius, 0.0)
+
+    def speed_error(self, states: Array) -> Array:
+        """Excess final speed [m/s], 0 when within the bound. states: (..., 6) -> (...)."""
+        states = np.asarray(states)
+        if self.speed_max is None:
+            return np.zeros(states.shape[:-1])
+        return np.maximum(np.abs(states[..., 5]) - self.speed_max, 0.0)
+
+    def contains(self, states: Array, tol: float = 0.0) -> Array:
+        """Boolean (...): inside the ball and within the speed bound."""
+        return (self.position_error(states) <= tol) & (self.speed_error(states) <= tol)
+
+
+@dataclass(frozen=True)
+class PlanningProblem:
+    """Scene, vehicle, start state (6,) and goal region; ``validate`` raises typed errors for bad requests."""
+
+    scene: Scene
+    start: tuple[float, float, float, float, float, float]
+    goal: GoalRegion
+    vehicle: Vehicle = field(default_factory=Vehicle)
+    objective: Objective = Objective.MIN_TIME
+
+    def __post_init__(self) -> None:
+        s = np.asarray(self.start, dtype=float).reshape(-1)
+        if s.shape != (6,) or not np.all(np.isfinite(s)):
+            raise InvalidRequestError("must be 6 finite numbers (px, py, pz, psi, theta, v)", field="start")
+        object.__setattr__(self, "start", tuple(float(v) for v in s))
+
+    @property
+    def start_array(self) -> Array:
+        return np.asarray(self.start)
+
+    def body_clearance(self, states: Array) -> Array:
+        """Signed clearance [m] of the body (all its spheres) to obstacles and walls. (..., 6) -> (...)."""
+        body = self.vehicle.body
+        centers = body.sphere_centers(states)  # (..., n, 3)
+        return np.min(self.scene.clearance(centers) - body.radii_array, axis=-1)
+
+    def validate(self) -> None:
+        """Reject requests that cannot be planned: start/goal outside the room or in collision, bad start state."""
+        room = self.scene.room
+        start = self.start_array
+        if np.any(start[:3] < room.lo_array) or np.any(start[:3] > room.hi_array):
+            raise InvalidRequestError("start position is outside the room", "start.position",
+                                      ErrorCode.START_OUT_OF_BOUNDS)
+        if self.body_clearance(start) < 0:
+            raise InvalidRequestError(
+                f"the body at the start overlaps an obstacle or wall (clearance "
+                f"{float(self.body_clearance(start)):.3f} m)", "start.position", ErrorCode.START_IN_COLLISION)
+        b = self.vehicle.bounds
+        if abs(start[4]) > b.theta_max:
+            raise InvalidRequestError(f"|theta| exceeds theta_max = {b.theta_max:.4f}", "start.theta",
+                                      ErrorCode.START_VIOLATES_BOUNDS)
+        if abs(start[5]) > b.speed_max:
+            raise InvalidRequestError(f"|v| exceeds speed_max = {b.speed_max:.4f}", "start.v",
+                                      ErrorCode.START_VIOLATES_BOUNDS)
+        g = self.goal.center_array
+        if np.any(g < room.lo_array) or np.any(g > room.hi_array):
+            raise InvalidRequestError("goal position is outside the room", "goal.position",
+                                      ErrorCode.GOAL_OUT_OF_BOUNDS)
+        # The goal is reachable only if some body position in the ball is free; test the centre, and
+        # otherwise a ring of points inside the ball, so that a large ball around an obstacle is accepted.
+        if not self._goal_has_free_point():
+            raise InvalidRequestError("no collision-free body position inside the goal ball", "goal.position",
+                                      ErrorCode.GOAL_IN_COLLISION)
+
+    def _goal_has_free_point(self) -> bool:
+        g, r = self.goal.center_array, self.goal.radius
+        rng = np.random.default_rng(0)
+        d = rng.normal(size=(512, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        pts = np.vstack([g, g + d * r * rng.uniform(0, 1, size=(512, 1)) ** (1 / 3)])
+        states = np.zeros((pts.shape[0], 6))
+        states[:, :3] = pts
+        return bool(np.any(self.body_clearance(states) >= 0))

@@ -1,0 +1,186 @@
+"""The world: an axis-aligned room and static obstacles, with exact vectorised signed distances.
+
+Obstacle types: :class:`Box` (axis-aligned, or rotated by roll-pitch-yaw), :class:`Sphere`, and
+:class:`Cylinder` (vertical axis, finite height). Signed distances are analytic (exact for these shapes) and
+vectorised over any number of points; the verifier uses FCL (``core.collision``) independently of them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.errors import InvalidSceneError
+from core.vehicle import Array
+
+
+def _vec(values: tuple[float, ...] | list[float] | Array, n: int, fieldname: str) -> tuple[float, ...]:
+    arr = np.asarray(values, dtype=float).reshape(-1)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise InvalidSceneError(f"must be {n} finite numbers", field=fieldname)
+    return tuple(float(v) for v in arr)
+
+
+def rotation_rpy(roll: float, pitch: float, yaw: float) -> Array:
+    """Rotation matrix (3, 3) ``Rz(yaw) Ry(pitch) Rx(roll)``: body-to-world, radians."""
+    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
+                              math.cos(yaw), math.sin(yaw))
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def _box_sdf(q: Array) -> Array:
+    """Signed distance to a box at the origin given q = |p| - half_extents, shape (..., k)."""
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+    inside = np.minimum(np.max(q, axis=-1), 0.0)
+    return outside + inside
+
+
+@dataclass(frozen=True)
+class Sphere:
+    center: tuple[float, float, float]
+    radius: float
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", _vec(self.center, 3, "center"))
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            raise InvalidSceneError("must be positive", field="radius")
+
+    def signed_distance(self, p: Array) -> Array:
+        """p: (..., 3) [m] -> (...) signed distance [m], negative inside."""
+        return np.linalg.norm(p - np.asarray(self.center), axis=-1) - self.radius
+
+    def aabb(self) -> tuple[Array, Array]:
+        c = np.asarray(self.center)
+        return c - self.radius, c + self.radius
+
+
+@dataclass(frozen=True)
+class Box:
+    """A box with centre [m], full size [m] and orientation ``rpy`` (roll, pitch, yaw) [rad]; zeros = axis-aligned."""
+
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", _vec(self.center, 3, "center"))
+        object.__setattr__(self, "size", _vec(self.size, 3, "size"))
+        object.__setattr__(self, "rpy", _vec(self.rpy, 3, "rpy"))
+        if min(self.size) <= 0:
+            raise InvalidSceneError("every side must be positive", field="size")
+
+    @property
+    def rotation(self) -> Array:
+        """(3, 3) body-to-world rotation."""
+        return rotation_rpy(*self.rpy)
+
+    @property
+    def half_extents(self) -> Array:
+        return 0.5 * np.asarray(self.size)
+
+    @property
+    def axis_aligned(self) -> bool:
+        return not any(self.rpy)
+
+    def signed_distance(self, p: Array) -> Array:
+        local = (np.asarray(p) - np.asarray(self.center)) @ self.rotation  # R^T (p - c), row vectors
+        return _box_sdf(np.abs(local) - self.half_extents)
+
+    def aabb(self) -> tuple[Array, Array]:
+        ext = np.abs(self.rotation) @ self.half_extents
+        c = np.asarray(self.center)
+        return c - ext, c + ext
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """A vertical cylinder: axis through ``center_xy`` [m], ``radius`` [m], from ``z_min`` to ``z_max`` [m]."""
+
+    center_xy: tuple[float, float]
+    radius: float
+    z_min: float
+    z_max: float
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center_xy", _vec(self.center_xy, 2, "center_xy"))
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            raise InvalidSceneError("must be positive", field="radius")
+        if not (math.isfinite(self.z_min) and math.isfinite(self.z_max) and self.z_max > self.z_min):
+            raise InvalidSceneError("z_max must exceed z_min", field="z_max")
+
+    def signed_distance(self, p: Array) -> Array:
+        p = np.asarray(p)
+        dr = np.linalg.norm(p[..., :2] - np.asarray(self.center_xy), axis=-1) - self.radius
+        zc, hz = 0.5 * (self.z_min + self.z_max), 0.5 * (self.z_max - self.z_min)
+        dz = np.abs(p[..., 2] - zc) - hz
+        return _box_sdf(np.stack([dr, dz], axis=-1))
+
+    def aabb(self) -> tuple[Array, Array]:
+        cx, cy = self.center_xy
+        r = self.radius
+        return np.array([cx - r, cy - r, self.z_min]), np.array([cx + r, cy + r, self.z_max])
+
+
+Obstacle = Box | Sphere | Cylinder
+
+
+@dataclass(frozen=True)
+class Room:
+    """The flight volume, an axis-aligned box from ``lo`` to ``hi`` [m]."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lo", _vec(self.lo, 3, "scene.room.min"))
+        object.__setattr__(self, "hi", _vec(self.hi, 3, "scene.room.max"))
+        if any(h <= lo for lo, h in zip(self.lo, self.hi, strict=True)):
+            raise InvalidSceneError("every component of max must exceed min", field="scene.room.max")
+
+    @property
+    def lo_array(self) -> Array:
+        return np.asarray(self.lo)
+
+    @property
+    def hi_array(self) -> Array:
+        return np.asarray(self.hi)
+
+    @property
+    def size(self) -> Array:
+        return self.hi_array - self.lo_array
+
+    def wall_distance(self, p: Array) -> Array:
+        """Signed distance to the walls, positive inside the room. p: (..., 3) -> (...)."""
+        p = np.asarray(p)
+        return np.minimum(np.min(p - self.lo_array, axis=-1), np.min(self.hi_array - p, axis=-1))
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Room and static obstacles."""
+
+    room: Room
+    obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
+
+    def obstacle_distance(self, p: Array) -> Array:
+        """Signed distance from points to the nearest obstacle (+inf when there are none). (..., 3) -> (...)."""
+        p = np.asarray(p, dtype=float)
+        d = np.full(p.shape[:-1], np.inf)
+        for ob in self.obstacles:
+            d = np.minimum(d, ob.signed_distance(p))
+        return d
+
+    def clearance(self, p: Array) -> Array:
+        """Signed distance to the nearest obstacle or wall [m]. (..., 3) -> (...)."""
+        return np.minimum(self.obstacle_distance(p), self.room.wall_distance(p))

@@ -1,0 +1,200 @@
+"""The vehicle: state, controls, bounds, body and the one definition of the dynamics.
+
+State ``x = (px, py, pz, psi, theta, v)`` [m, m, m, rad, rad, m/s]; control ``u = (omega, alpha, a)``
+[rad/s, rad/s, m/s^2]. ``f(x, u, s)`` with ``s = 0`` intact and ``s = +1 / -1`` after a motor is lost:
+
+    px' = v cos(psi) cos(theta)      py' = v sin(psi) cos(theta)      pz' = v sin(theta)
+    psi' = omega + s * eps_psi       theta' = alpha                   v' = a
+
+(The mini-project prints ``py' = v sin(psi) sin(theta)``: a typo; ``|p'| = |v|`` only holds with cos(theta).)
+
+:func:`derivative_terms` is written once against an abstract ``cos``/``sin`` so the same expression serves the
+NumPy sampler and verifier (:func:`dynamics`, vectorised over leading axes) and the CasADi OCP (``ocp.model``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from core.errors import InvalidBoundsError
+
+STATE_DIM = 6
+CONTROL_DIM = 3
+STATE_NAMES = ("px", "py", "pz", "psi", "theta", "v")
+CONTROL_NAMES = ("omega", "alpha", "a")
+
+Array = NDArray[np.float64]
+T = TypeVar("T")
+
+
+def derivative_terms(
+    x: Sequence[T],
+    u: Sequence[T],
+    sign: Any,
+    eps_psi: Any,
+    cos: Callable[[T], T],
+    sin: Callable[[T], T],
+) -> tuple[T, ...]:
+    """The six components of ``f(x, u, s)``, for any algebra that has ``cos``, ``sin``, ``*`` and ``+``."""
+    _px, _py, _pz, psi, theta, v = x[0], x[1], x[2], x[3], x[4], x[5]
+    omega, alpha, a = u[0], u[1], u[2]
+    ct = cos(theta)
+    return (
+        v * cos(psi) * ct,
+        v * sin(psi) * ct,
+        v * sin(theta),
+        omega + sign * eps_psi,
+        alpha,
+        a,
+    )
+
+
+def dynamics(x: Array, u: Array, sign: float = 0.0, eps_psi: float = 0.0) -> Array:
+    """``f(x, u, s)`` on NumPy arrays.
+
+    x: (..., 6) states, u: (..., 3) controls (broadcast against x). Returns (..., 6) time derivatives.
+    """
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    xs = [x[..., i] for i in range(STATE_DIM)]
+    us = [u[..., i] for i in range(CONTROL_DIM)]
+    terms = derivative_terms(xs, us, sign, eps_psi, np.cos, np.sin)
+    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    return np.stack([np.broadcast_to(t, shape) for t in terms], axis=-1)
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0.0):
+        raise InvalidBoundsError(f"must be a finite positive number, got {value!r}", field=f"vehicle.{name}")
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Symmetric bounds: ``|omega| <= omega_max`` [rad/s], ``|alpha| <= alpha_max`` [rad/s],
+    ``|a| <= accel_max`` [m/s^2], ``|theta| <= theta_max`` [rad], ``|v| <= speed_max`` [m/s]."""
+
+    omega_max: float = math.pi / 6
+    alpha_max: float = math.pi / 6
+    accel_max: float = 0.5
+    theta_max: float = math.pi / 3
+    speed_max: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("omega_max", "alpha_max", "accel_max", "theta_max", "speed_max"):
+            _check_positive(name, getattr(self, name))
+        if self.theta_max >= math.pi / 2:
+            # At |theta| = pi/2 the heading is undefined and cos(theta) changes sign: not this model.
+            raise InvalidBoundsError("must be below pi/2", field="vehicle.theta_max")
+
+    @property
+    def control_max(self) -> Array:
+        """(3,) control magnitudes (omega_max, alpha_max, accel_max)."""
+        return np.array([self.omega_max, self.alpha_max, self.accel_max])
+
+
+@dataclass(frozen=True)
+class BrokenMotor:
+    """A motor lost to a rope strike: speed bound scaled by ``kappa``, yaw drift ``sign * eps_psi`` [rad/s]."""
+
+    kappa: float = 0.6
+    eps_psi: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.kappa <= 1.0):
+            raise InvalidBoundsError("must be in (0, 1]", field="vehicle.broken.kappa")
+        if not (math.isfinite(self.eps_psi) and self.eps_psi >= 0.0):
+            raise InvalidBoundsError("must be finite and >= 0", field="vehicle.broken.eps_psi")
+
+
+@dataclass(frozen=True)
+class Body:
+    """The body as a union of spheres (CHOMP-style).
+
+    offsets: (n, 3) sphere centres in the body frame [m] (x forward along the heading, z up);
+    radii: (n,) [m]. The default is one sphere of radius 0.2 m at the origin.
+    """
+
+    offsets: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0),)
+    radii: tuple[float, ...] = (0.2,)
+
+    def __post_init__(self) -> None:
+        if len(self.offsets) != len(self.radii) or not self.radii:
+            raise InvalidBoundsError("offsets and radii must be non-empty and of equal length", field="vehicle.body")
+        for i, r in enumerate(self.radii):
+            if not (math.isfinite(r) and r > 0):
+                raise InvalidBoundsError("must be positive", field=f"vehicle.body.radii.{i}")
+
+    @property
+    def offsets_array(self) -> Array:
+        return np.asarray(self.offsets, dtype=float).reshape(-1, 3)
+
+    @property
+    def radii_array(self) -> Array:
+        return np.asarray(self.radii, dtype=float)
+
+    @property
+    def bounding_radius(self) -> float:
+        """Radius of a sphere about the origin that contains the whole body [m]."""
+        return float(np.max(np.linalg.norm(self.offsets_array, axis=1) + self.radii_array))
+
+    @property
+    def is_single_centered_sphere(self) -> bool:
+        return len(self.radii) == 1 and not np.any(self.offsets_array)
+
+    def sphere_centers(self, states: Array) -> Array:
+        """World centres of the body spheres. states: (..., 6) -> (..., n, 3) [m]."""
+        states = np.asarray(states, dtype=float)
+        pos = states[..., None, 0:3]
+        if self.is_single_centered_sphere:
+            return pos
+        psi, theta = states[..., 3], states[..., 4]
+        cp, sp, ct, st = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta)
+        # Body axes in the world: forward (heading and pitch), left (horizontal), up.
+        fwd = np.stack([cp * ct, sp * ct, st], axis=-1)
+        left = np.stack([-sp, cp, np.zeros_like(cp)], axis=-1)
+        up = np.cross(fwd, left)
+        off = self.offsets_array
+        return (
+            pos
+            + off[:, 0, None] * fwd[..., None, :]
+            + off[:, 1, None] * left[..., None, :]
+            + off[:, 2, None] * up[..., None, :]
+        )
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Bounds, body and broken-motor parameters: everything the planners need about the drone."""
+
+    bounds: Bounds = field(default_factory=Bounds)
+    body: Body = field(default_factory=Body)
+    broken: BrokenMotor = field(default_factory=BrokenMotor)
+
+    def speed_max(self, sign: int = 0) -> float:
+        """Speed bound [m/s] for the intact (sign 0) or broken (sign +-1) vehicle."""
+        return self.bounds.speed_max * (self.broken.kappa if sign else 1.0)
+
+    def eps_psi(self, sign: int = 0) -> float:
+        return self.broken.eps_psi if sign else 0.0
+
+    def f(self, x: Array, u: Array, sign: int = 0) -> Array:
+        """NumPy ``f(x, u, s)``: (..., 6), (..., 3) -> (..., 6)."""
+        return dynamics(x, u, float(sign), self.eps_psi(sign))
+
+    def state_violation(self, states: Array, sign: int = 0) -> Array:
+        """How far each state exceeds the pitch and speed bounds (0 when inside). (..., 6) -> (...)."""
+        states = np.asarray(states, dtype=float)
+        th = np.abs(states[..., 4]) - self.bounds.theta_max
+        sp = np.abs(states[..., 5]) - self.speed_max(sign)
+        return np.maximum(np.maximum(th, sp), 0.0)
+
+    def control_violation(self, controls: Array) -> Array:
+        """How far each control exceeds its bound (0 when inside). (..., 3) -> (...)."""
+        over = np.abs(np.asarray(controls, dtype=float)) - self.bounds.control_max
+        return np.maximum(np.max(over, axis=-1), 0.0)

@@ -1,0 +1,168 @@
+"""Verifier: re-fly the returned controls and check everything, independently of how they were planned.
+
+The controls are re-integrated from the start state with classic RK4 at a fine step (<= 10 ms, each control
+interval split evenly so every step lies inside one interval), exactly as held (zero-order or linear). On every
+fine sample: pitch and speed bounds, control bounds, clearance of every body sphere against every obstacle and
+wall through FCL; at the end: the goal region. The states the planner returned are compared with the re-flown
+ones, so a trajectory whose states do not follow from its controls is caught too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from core.collision import CollisionWorld
+from core.integrate import rk4_step
+from core.problem import GoalRegion, PlanningProblem
+from core.trajectory import ControlHold, Trajectory
+from core.vehicle import Array
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """What the verifier established about one trajectory.
+
+    min_clearance_m: smallest signed distance body-to-scene over the fine samples (FCL) [m];
+    max_bound_violation: largest excess over any state or control bound, in that bound's unit;
+    goal_error_m: distance of the final position outside the goal ball [m];
+    final_speed_error: excess of the final speed over the goal's bound [m/s];
+    max_state_deviation_m: largest distance between returned and re-flown positions at the knots [m].
+    """
+
+    passed: bool
+    collision_free: bool
+    min_clearance_m: float
+    min_clearance_time_s: float
+    max_bound_violation: float
+    goal_error_m: float
+    final_speed_error: float
+    max_state_deviation_m: float
+    step_s: float
+    samples: int
+    sign: int
+    reason: str
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class FlownTrajectory:
+    """The re-integration: times (m,) [s], states (m, 6), controls (m, 3) as applied, knot_index (n,)."""
+
+    times: Array
+    states: Array
+    controls: Array
+    knot_index: Array
+
+
+class Verifier:
+    """Checks trajectories of one problem. Tolerances are absolute, in the unit of each quantity."""
+
+    def __init__(
+        self,
+        problem: PlanningProblem,
+        step_s: float = 0.01,
+        bound_tol: float = 1e-6,
+        goal_tol: float = 1e-6,
+        deviation_tol_m: float = 0.02,
+        world: CollisionWorld | None = None,
+    ) -> None:
+        if not (0 < step_s <= 0.01):
+            raise ValueError("the verification step must be in (0, 0.01] s")
+        self.problem = problem
+        self.step_s = step_s
+        self.bound_tol = bound_tol
+        self.goal_tol = goal_tol
+        self.deviation_tol_m = deviation_tol_m
+        self.world = world if world is not None else CollisionWorld(problem.scene)
+
+    def fly(self, traj: Trajectory, start: Array | None = None) -> FlownTrajectory:
+        """Re-integrate traj's controls from ``start`` (default: the problem's start) at <= step_s."""
+        vehicle = self.problem.vehicle
+        x = np.asarray(self.problem.start if start is None else start, dtype=float).copy()
+        t_knots, u_knots = traj.times, traj.controls
+        times, states, controls, knots = [t_knots[0]], [x.copy()], [u_knots[0]], [0]
+        linear = traj.hold is ControlHold.LINEAR
+        for k in range(len(t_knots) - 1):
+            dt = t_knots[k + 1] - t_knots[k]
+            n = max(1, math.ceil(dt / self.step_s - 1e-9))
+            h = dt / n
+            ua, ub = u_knots[k], (u_knots[k + 1] if linear else u_knots[k])
+            for i in range(n):
+                s0, s1 = i / n, (i + 1) / n
+                u0 = ua + (ub - ua) * s0
+                um = ua + (ub - ua) * (0.5 * (s0 + s1))
+                u1 = ua + (ub - ua) * s1
+                x = rk4_step(vehicle, x, u0, um, u1, h, traj.sign)
+                times.append(t_knots[k] + (i + 1) * h)
+                states.append(x.copy())
+                controls.append(u1 if linear else ua)
+            knots.append(len(states) - 1)
+        return FlownTrajectory(np.asarray(times), np.asarray(states), np.asarray(controls), np.asarray(knots))
+
+    def verify(
+        self, traj: Trajectory, start: Array | None = None, goal: GoalRegion | None = None
+    ) -> Certificate:
+        """Re-fly and check traj; ``start``/``goal`` override the problem's (for contingency branches)."""
+        return self.check(traj, start, goal)[0]
+
+    def check(
+        self, traj: Trajectory, start: Array | None = None, goal: GoalRegion | None = None
+    ) -> tuple[Certificate, FlownTrajectory]:
+        """Like :meth:`verify`, also returning the re-flown trajectory."""
+        problem, vehicle = self.problem, self.problem.vehicle
+        goal = problem.goal if goal is None else goal
+        start_arr = problem.start_array if start is None else np.asarray(start, dtype=float)
+        flown = self.fly(traj, start_arr)
+        sign = traj.sign
+
+        state_viol = float(np.max(vehicle.state_violation(flown.states, sign)))
+        control_viol = float(np.max(vehicle.control_violation(traj.controls)))
+        max_viol = max(state_viol, control_viol)
+
+        body = vehicle.body
+        centers = body.sphere_centers(flown.states)  # (m, n, 3)
+        clear = np.full(len(flown.times), np.inf)
+        for j, r in enumerate(body.radii):
+            clear = np.minimum(clear, self.world.sphere_clearance(centers[:, j, :], r))
+        i_min = int(np.argmin(clear))
+        min_clear = float(clear[i_min])
+        collision_free = min_clear >= 0.0
+
+        final = flown.states[-1]
+        goal_err = float(goal.position_error(final))
+        speed_err = float(goal.speed_error(final))
+        deviation = float(np.max(np.linalg.norm(flown.states[flown.knot_index, :3] - traj.states[:, :3], axis=1)))
+
+        reasons = []
+        if not collision_free:
+            reasons.append(f"collision at t = {flown.times[i_min]:.3f} s (clearance {min_clear:.4f} m)")
+        if max_viol > self.bound_tol:
+            reasons.append(f"bound violated by {max_viol:.3g}")
+        if goal_err > self.goal_tol:
+            reasons.append(f"final position {goal_err:.4f} m outside the goal ball")
+        if speed_err > self.goal_tol:
+            reasons.append(f"final speed exceeds the goal bound by {speed_err:.4f} m/s")
+        if deviation > self.deviation_tol_m:
+            reasons.append(f"returned states deviate {deviation:.4f} m from the re-flown controls")
+        if np.linalg.norm(traj.states[0] - start_arr) > 1e-9:
+            reasons.append("trajectory does not begin at the start state")
+        cert = Certificate(
+            passed=not reasons,
+            collision_free=collision_free,
+            min_clearance_m=min_clear,
+            min_clearance_time_s=float(flown.times[i_min]),
+            max_bound_violation=max_viol,
+            goal_error_m=goal_err,
+            final_speed_error=speed_err,
+            max_state_deviation_m=deviation,
+            step_s=self.step_s,
+            samples=len(flown.times),
+            sign=sign,
+            reason="; ".join(reasons),
+        )
+        return cert, flown

@@ -1,0 +1,292 @@
+"""MinTimeOCP: free-final-time Hermite-Simpson direct collocation, solved with IPOPT.
+
+Transcription. ``N`` uniform intervals of length ``h = T / N``; states ``x_k`` and controls ``u_k`` at the
+``N + 1`` knots; controls are **piecewise linear** between knots (``u_mid = (u_k + u_k+1) / 2``), which is the
+hold the verifier re-integrates. Hermite-Simpson defects (separated form, midpoint eliminated)::
+
+    x_mid = (x_k + x_k+1) / 2 + h / 8 (f_k - f_k+1)
+    x_k+1 - x_k - h / 6 (f_k + 4 f(x_mid, u_mid) + f_k+1) = 0
+
+Constraints: start state fixed; positions inside the room shrunk by the body's bounding radius; pitch and
+speed bounds at knots and midpoints (backed off by ``bound_backoff`` relative, because the quadratic state
+between them may bulge slightly); control bounds at knots (linear interpolation keeps them in between);
+clearance of every body sphere to every obstacle at every knot and midpoint (``ocp.obstacles``, with a margin
+for the chord between samples); final position in the goal ball shrunk by ``goal_margin_m``; optional final
+speed bound.
+
+Objective: ``T`` (``min_time``) or ``sum (|u|/u_max + b) h`` (``time_energy``, Hsu et al.), plus
+``control_rate_weight * sum |(u_k+1 - u_k) / u_max|^2``, a small regularisation that stops controls from
+chattering on singular arcs (it shifts T by well under 1 ms per control switch).
+
+The NLP is built once per shape (intervals, obstacle counts, body, objective) and cached; scene data, goal,
+margins, bounds and the yaw bias enter as parameters or variable bounds.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from core.problem import Objective, PlanningProblem
+from core.termination import Termination
+from core.trajectory import ControlHold, Trajectory
+from core.vehicle import Array, Body
+from ocp.model import body_sphere_centers, f_casadi
+from ocp.obstacles import clearance_constraints, obstacle_counts, obstacle_parameters
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class OCPOptions:
+    """intervals: number of collocation intervals (None: from the seed duration, ``seconds_per_interval``);
+    clearance_margin_m: clearance demanded beyond the body [m]; goal_margin_m: goal ball shrink [m];
+    bound_backoff: relative tightening of pitch/speed bounds; control_rate_weight: regularisation weight;
+    energy_offset_b: Hsu's b in the time_energy cost; max_iter, tol: IPOPT settings."""
+
+    intervals: int | None = None
+    seconds_per_interval: float = 0.2
+    min_intervals: int = 20
+    max_intervals: int = 150
+    clearance_margin_m: float = 0.03
+    goal_margin_m: float = 0.01
+    bound_backoff: float = 1e-3
+    control_rate_weight: float = 1e-3
+    energy_offset_b: float = 1.0
+    max_iter: int = 1000
+    tol: float = 1e-6
+
+    def intervals_for(self, duration_s: float) -> int:
+        if self.intervals is not None:
+            return self.intervals
+        # Rounded up to a multiple of 10 so that similar requests share one cached NLP.
+        n = 10 * math.ceil(duration_s / self.seconds_per_interval / 10)
+        return int(min(self.max_intervals, max(self.min_intervals, n)))
+
+
+@dataclass(frozen=True)
+class OCPResult:
+    """trajectory: the solver's last iterate (linear control hold), success: IPOPT reported convergence;
+    constraint_violation: max violation of the NLP constraints and bounds at that iterate."""
+
+    trajectory: Trajectory
+    success: bool
+    solver_status: str
+    iterations: int
+    constraint_violation: float
+    solve_time_s: float
+    build_time_s: float
+    cached: bool
+    intervals: int
+    objective: float
+
+
+@dataclass(frozen=True)
+class _ShapeKey:
+    intervals: int
+    counts: tuple[int, int, int]
+    body: Body
+    objective: Objective
+
+
+@dataclass
+class _Built:
+    solver: Any
+    n_g_defect: int
+    n_g_mid: int
+    n_g_obs: int
+    n_p: int
+    build_time_s: float
+    iterations: list[int]
+
+
+_CACHE: dict[_ShapeKey, _Built] = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def clear_cache() -> None:
+    with _CACHE_LOCK:
+        _CACHE.clear()
+
+
+def _build(key: _ShapeKey) -> _Built:
+    t0 = time.perf_counter()
+    N, body = key.intervals, key.body
+    n_sph = len(body.radii)
+    n_obs = sum(key.counts)
+    T = ca.SX.sym("T")
+    X = ca.SX.sym("X", 6, N + 1)
+    U = ca.SX.sym("U", 3, N + 1)
+    goal_c = ca.SX.sym("goal_c", 3)
+    goal_r = ca.SX.sym("goal_r")
+    required = ca.SX.sym("required", n_sph)  # body sphere radius + margin, per sphere
+    yaw_bias = ca.SX.sym("yaw_bias")
+    umax = ca.SX.sym("umax", 3)
+    weights = ca.SX.sym("weights", 2)  # control-rate weight, energy offset b
+    obs = ca.SX.sym("obs", obstacle_parameters_size(key.counts))
+    P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs)
+
+    h = T / N
+    xk = ca.SX.sym("xk", 6)
+    uk = ca.SX.sym("uk", 3)
+    f = ca.Function("f", [xk, uk, yaw_bias], [f_casadi(xk, uk, yaw_bias)])
+    F = f.map(N + 1)(X, U, yaw_bias)  # (6, N+1)
+    Umid = 0.5 * (U[:, :-1] + U[:, 1:])
+    Xmid = 0.5 * (X[:, :-1] + X[:, 1:]) + (h / 8) * (F[:, :-1] - F[:, 1:])
+    Fmid = f.map(N)(Xmid, Umid, yaw_bias)
+    defects = X[:, 1:] - X[:, :-1] - (h / 6) * (F[:, :-1] + 4 * Fmid + F[:, 1:])
+
+    g_mid = ca.vertcat(ca.vec(Xmid[4, :]), ca.vec(Xmid[5, :]))  # pitch then speed at midpoints
+    g_obs = []
+    if n_obs:
+        for pts in (X[:, 1:], Xmid):
+            for k in range(N):
+                centers = body_sphere_centers(body, pts[:, k])
+                for j, c in enumerate(centers):
+                    g_obs.extend(clearance_constraints(c, obs, key.counts, required[j]))
+    dg = X[0:3, N] - goal_c
+    g_goal = ca.dot(dg, dg) - goal_r**2
+
+    dU = (U[:, 1:] - U[:, :-1]) / ca.repmat(umax, 1, N)
+    reg = weights[0] * ca.sumsqr(dU)
+    if key.objective is Objective.TIME_ENERGY:
+        un = U / ca.repmat(umax, 1, N + 1)
+        mag = ca.sqrt(ca.sum1(un * un) + 1e-8) + weights[1]  # (1, N+1)
+        J = h * (0.5 * mag[0] + ca.sum2(mag[1:N]) + 0.5 * mag[N]) + reg
+    else:
+        J = T + reg
+
+    w = ca.vertcat(T, ca.vec(X), ca.vec(U))
+    g = ca.vertcat(ca.vec(defects), g_mid, *g_obs, g_goal)
+    iterations: list[int] = []
+    solver = ca.nlpsol(
+        "min_time",
+        "ipopt",
+        {"x": w, "p": P, "f": J, "g": g},
+        {
+            "print_time": False,
+            "ipopt": {
+                "print_level": 0,
+                "sb": "yes",
+                "hessian_approximation": "exact",
+                "mu_strategy": "adaptive",
+                "linear_solver": "mumps",
+            },
+        },
+    )
+    built = _Built(solver, 6 * N, 2 * N, len(g_obs), int(P.shape[0]), time.perf_counter() - t0, iterations)
+    log.info("built min-time NLP: N=%d, %d vars, %d constraints in %.3f s", N, w.shape[0], g.shape[0],
+             built.build_time_s)
+    return built
+
+
+def obstacle_parameters_size(counts: tuple[int, int, int]) -> int:
+    from ocp.obstacles import BOX_PARAMS, CYLINDER_PARAMS, SPHERE_PARAMS
+
+    return counts[0] * SPHERE_PARAMS + counts[1] * BOX_PARAMS + counts[2] * CYLINDER_PARAMS
+
+
+def _get(key: _ShapeKey) -> tuple[_Built, bool]:
+    with _CACHE_LOCK:
+        if key in _CACHE:
+            return _CACHE[key], True
+    built = _build(key)
+    with _CACHE_LOCK:
+        _CACHE.setdefault(key, built)
+    return built, False
+
+
+class MinTimeOCP:
+    """Refines a feasible trajectory of ``problem`` to (locally) minimum time. ``sign`` selects the dynamics
+    (0 intact, +-1 broken motor with its speed bound and yaw bias)."""
+
+    def __init__(self, problem: PlanningProblem, options: OCPOptions | None = None, sign: int = 0) -> None:
+        self.problem = problem
+        self.options = options or OCPOptions()
+        self.sign = sign
+
+    def solve(self, warm: Trajectory, termination: Termination | None = None,
+              intervals: int | None = None) -> OCPResult:
+        """Solve warm-started from ``warm`` (any hold; sampled at the knots). ``warm.states[0]`` is the start."""
+        opt, problem, vehicle = self.options, self.problem, self.problem.vehicle
+        N = intervals if intervals is not None else opt.intervals_for(warm.duration)
+        key = _ShapeKey(N, obstacle_counts(problem.scene), vehicle.body, problem.objective)
+        built, cached = _get(key)
+
+        b = vehicle.bounds
+        vmax = vehicle.speed_max(self.sign) * (1 - opt.bound_backoff)
+        thmax = b.theta_max * (1 - opt.bound_backoff)
+        umax = b.control_max
+        room = problem.scene.room
+        r_body = vehicle.body.bounding_radius + opt.clearance_margin_m
+        lo_p, hi_p = room.lo_array + r_body, room.hi_array - r_body
+
+        x_lo = np.tile(np.array([*lo_p, -np.inf, -thmax, -vmax])[:, None], (1, N + 1))
+        x_hi = np.tile(np.array([*hi_p, np.inf, thmax, vmax])[:, None], (1, N + 1))
+        start = warm.states[0]
+        x_lo[:, 0] = x_hi[:, 0] = start
+        if problem.goal.speed_max is not None:
+            vf = min(problem.goal.speed_max, vmax)
+            x_lo[5, N], x_hi[5, N] = -vf, vf
+        u_lo = np.tile(-umax[:, None], (1, N + 1))
+        u_hi = np.tile(umax[:, None], (1, N + 1))
+        t_hi = max(10.0 * warm.duration, 1.0)
+        lbx = np.concatenate([[1e-3], x_lo.reshape(-1, order="F"), u_lo.reshape(-1, order="F")])
+        ubx = np.concatenate([[t_hi], x_hi.reshape(-1, order="F"), u_hi.reshape(-1, order="F")])
+
+        lbg = np.concatenate([np.zeros(built.n_g_defect), np.full(N, -thmax), np.full(N, -vmax),
+                              np.zeros(built.n_g_obs), [-np.inf]])
+        ubg = np.concatenate([np.zeros(built.n_g_defect), np.full(N, thmax), np.full(N, vmax),
+                              np.full(built.n_g_obs, np.inf), [0.0]])
+
+        goal_r = max(problem.goal.radius - opt.goal_margin_m, 0.5 * problem.goal.radius)
+        required = vehicle.body.radii_array + opt.clearance_margin_m
+        p = np.concatenate([problem.goal.center_array, [goal_r], required, [self.sign * vehicle.eps_psi(self.sign)],
+                            umax, [opt.control_rate_weight, opt.energy_offset_b],
+                            obstacle_parameters(problem.scene)])
+
+        # Warm start: the seed sampled at N + 1 uniform knots over its duration.
+        tk = np.linspace(0.0, warm.duration, N + 1)
+        x0 = warm.state_at(tk)
+        u0 = warm.control_at(tk)
+        x0[:, 0:3] = np.clip(x0[:, 0:3], lo_p, hi_p)
+        w0 = np.concatenate([[warm.duration], x0.T.reshape(-1, order="F"), np.clip(u0, -umax, umax).T.reshape(-1, order="F")])
+
+        ipopt_opts: dict[str, Any] = {"max_iter": opt.max_iter, "tol": opt.tol}
+        if termination is not None:
+            ipopt_opts["max_wall_time"] = max(termination.remaining(), 1e-3)
+        t0 = time.perf_counter()
+        sol = built.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=p)
+        solve_time = time.perf_counter() - t0
+        stats = built.solver.stats()
+        w = np.asarray(sol["x"]).reshape(-1)
+        g = np.asarray(sol["g"]).reshape(-1)
+        viol = float(max(np.max(np.maximum(lbg - g, 0), initial=0), np.max(np.maximum(g - ubg, 0), initial=0),
+                         np.max(np.maximum(lbx - w, 0)), np.max(np.maximum(w - ubx, 0))))
+        T = float(w[0])
+        X = w[1 : 1 + 6 * (N + 1)].reshape(N + 1, 6)
+        U = w[1 + 6 * (N + 1) :].reshape(N + 1, 3)
+        traj = Trajectory(np.linspace(0.0, T, N + 1), X, U, ControlHold.LINEAR, sign=self.sign)
+        status = str(stats.get("return_status", "unknown"))
+        success = bool(stats.get("success", False))
+        log.info("ocp: %s after %d iterations, T = %.3f s, violation %.2e, %.3f s", status,
+                 stats.get("iter_count", -1), T, viol, solve_time)
+        return OCPResult(
+            trajectory=traj,
+            success=success,
+            solver_status=status,
+            iterations=int(stats.get("iter_count", -1)),
+            constraint_violation=viol,
+            solve_time_s=solve_time,
+            build_time_s=0.0 if cached else built.build_time_s,
+            cached=cached,
+            intervals=N,
+            objective=float(sol["f"]),
+        )

@@ -1,0 +1,121 @@
+"""The HTTP service: FastAPI app; planning runs in a pool of worker processes, never on the event loop.
+
+Routes: ``POST /v1/plan`` (synchronous, budget capped by ``KINOPT_MAX_SYNC_BUDGET_S``), ``GET /healthz``,
+``GET /v1/version``. Errors are ``{"error": {"code", "message", "field"}}`` with HTTP 422 for bad input.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import multiprocessing
+from collections.abc import AsyncIterator
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import Body, FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from core.errors import ErrorCode
+from service import __version__
+from service.schemas import ErrorResponse, PlanRequestModel, PlanResponseModel
+from service.settings import Settings
+from service.worker import run_plan, warm_up
+
+log = logging.getLogger(__name__)
+
+_EXAMPLE_PATH = Path(__file__).resolve().parent.parent / "examples" / "lab.json"
+
+
+def _example() -> dict[str, Any]:
+    try:
+        return dict(json.loads(_EXAMPLE_PATH.read_text()))
+    except OSError:
+        return {
+            "scene": {"room": {"min": [0, 0, 0], "max": [10, 6, 3]}, "obstacles": []},
+            "start": {"position": [0.6, 0.6, 1.0]},
+            "goal": {"position": [9.4, 5.4, 1.5], "radius": 0.3},
+        }
+
+
+def _error(status: int, code: str, message: str, field: str | None, detail: Any = None) -> JSONResponse:
+    body: dict[str, Any] = {"error": {"code": code, "message": message, "field": field}}
+    if detail is not None:
+        body["detail"] = detail
+    return JSONResponse(status_code=status, content=jsonable_encoder(body))
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # spawn: workers must not inherit the event loop's threads and locks.
+        pool = ProcessPoolExecutor(
+            max_workers=settings.workers, mp_context=multiprocessing.get_context("spawn"), initializer=warm_up
+        )
+        app.state.pool = pool
+        log.info("kinopt %s: %d planning workers", __version__, settings.workers)
+        try:
+            yield
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+    app = FastAPI(
+        title="kinopt",
+        version=__version__,
+        description="Minimum-time, verified kinodynamic trajectories for a drone in a known lab.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        first = errors[0] if errors else {}
+        loc = [str(p) for p in first.get("loc", ()) if p != "body"]
+        field = ".".join(loc) or None
+        message = str(first.get("msg", "invalid request"))
+        return _error(422, str(ErrorCode.VALIDATION_ERROR), message, field, errors)
+
+    @app.get("/healthz", operation_id="healthz", tags=["meta"])
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/v1/version", operation_id="version", tags=["meta"])
+    async def version() -> dict[str, str]:
+        import casadi
+
+        return {"kinopt": __version__, "casadi": casadi.__version__}
+
+    @app.post(
+        "/v1/plan",
+        operation_id="plan",
+        tags=["planning"],
+        response_model=PlanResponseModel,
+        responses={422: {"model": ErrorResponse, "description": "invalid request (code and field given)"}},
+    )
+    async def plan(
+        request: PlanRequestModel = Body(..., openapi_examples={"lab": {"summary": "examples/lab.json",
+                                                                        "value": _example()}}),
+    ) -> Any:
+        if request.options.budget_s > settings.max_sync_budget_s:
+            return _error(422, str(ErrorCode.BUDGET_TOO_LARGE),
+                          f"synchronous plans are capped at {settings.max_sync_budget_s} s",
+                          "options.budget_s")
+        loop = asyncio.get_running_loop()
+        answer = await loop.run_in_executor(app.state.pool, run_plan, request.model_dump(mode="json"))
+        if "error" in answer:
+            e = answer["error"]
+            return _error(422, e["code"], e["message"], e["field"])
+        return JSONResponse(answer["ok"])
+
+    return app
+
+
+app = create_app()

@@ -1,0 +1,130 @@
+"""The ``kinopt`` command: ``plan`` a request file, ``serve`` the HTTP API, print the JSON ``schema``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from core.errors import KinoptError
+
+log = logging.getLogger("kinopt")
+
+
+def _summary(resp: dict) -> str:
+    st = resp["stages"]
+    lines = [
+        f"status        {resp['status']}" + (f"  ({resp['reason']})" if resp["reason"] else ""),
+    ]
+    if resp["duration_s"] is not None:
+        lines.append(f"duration      {resp['duration_s']:.3f} s")
+    lines.append(f"lower bound   {resp['lower_bound_s']:.3f} s")
+    if resp["gap"] is not None:
+        lines.append(f"gap           {100 * resp['gap']:.2f} %")
+    lines.append(f"stage times   lower bound {st['lower_bound']['time_s']:.3f} s, "
+                 f"seed {st['seed']['time_s']:.3f} s ({st['seed']['planner']}, {st['seed']['nodes']} nodes)"
+                 + (f", OCP build {st['ocp']['build_time_s']:.3f} s + solve {st['ocp']['solve_time_s']:.3f} s "
+                    f"({st['ocp']['status']}, {st['ocp']['iterations']} it)" if st["ocp"] else ""))
+    if resp["seed"] is not None and st["seed"]["duration_s"] is not None:
+        lines.append(f"seed duration {st['seed']['duration_s']:.3f} s")
+    c = resp["certificate"]
+    if c is not None:
+        lines.append(
+            f"verification  {'PASSED' if c['passed'] else 'FAILED'}: collision-free {c['collision_free']}, "
+            f"min clearance {c['min_clearance_m']:.3f} m, max bound violation {c['max_bound_violation']:.2e}, "
+            f"goal error {c['goal_error_m']:.2e} m, RK4 step {1000 * c['step_s']:.0f} ms ({c['samples']} samples)"
+        )
+    lines.append(f"total         {resp['total_time_s']:.3f} s")
+    return "\n".join(lines)
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from ocp.pipeline import plan
+    from service.schemas import PlanRequestModel, response_model, to_problem
+
+    try:
+        raw = json.loads(Path(args.request).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        sys.stderr.write(f"kinopt: cannot read {args.request}: {exc}\n")
+        return 2
+    if args.seed is not None:
+        raw.setdefault("options", {})["seed"] = args.seed
+    if args.budget is not None:
+        raw.setdefault("options", {})["budget_s"] = args.budget
+    try:
+        req = PlanRequestModel.model_validate(raw)
+        problem, options = to_problem(req)
+        result = plan(problem, options)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        sys.stderr.write(f"kinopt: invalid request: {'.'.join(map(str, err['loc']))}: {err['msg']}\n")
+        return 2
+    except KinoptError as exc:
+        sys.stderr.write(f"kinopt: {exc}\n")
+        return 2
+    resp = response_model(result).model_dump(mode="json")
+    sys.stdout.write(_summary(resp) + "\n")
+    if args.out:
+        Path(args.out).write_text(json.dumps(resp, indent=1))
+        sys.stdout.write(f"wrote {args.out}\n")
+    if args.plot:
+        from service.plot import plot_plan
+
+        title = f"{Path(args.request).name}: {resp['status']}"
+        if result.duration_s is not None:
+            title += f", {result.duration_s:.2f} s (bound {result.lower_bound.time_s:.2f} s)"
+        plot_plan(problem, result.trajectory, result.seed, args.plot, title)
+        sys.stdout.write(f"wrote {args.plot}\n")
+    return 0 if result.status.has_trajectory else 1
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import os
+
+    import uvicorn
+
+    if args.workers is not None:
+        os.environ["KINOPT_WORKERS"] = str(args.workers)
+    uvicorn.run("service.app:app", host=args.host, port=args.port, log_level="info")
+    return 0
+
+
+def _cmd_schema(args: argparse.Namespace) -> int:
+    from service.schemas import PlanRequestModel, SceneModel
+
+    model = SceneModel if args.which == "scene" else PlanRequestModel
+    sys.stdout.write(json.dumps(model.model_json_schema(), indent=2) + "\n")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="kinopt", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("plan", help="plan a request file (the body of POST /v1/plan)")
+    p.add_argument("request", help="JSON plan request, e.g. examples/lab.json")
+    p.add_argument("--seed", type=int, default=None, help="random seed (overrides options.seed)")
+    p.add_argument("--budget", type=float, default=None, help="time budget in seconds (overrides options.budget_s)")
+    p.add_argument("--out", default=None, help="write the answer as JSON here")
+    p.add_argument("--plot", default=None, help="write a PNG picture here")
+    p.set_defaults(func=_cmd_plan)
+    s = sub.add_parser("serve", help="run the HTTP service")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--workers", type=int, default=None, help="planning worker processes")
+    s.set_defaults(func=_cmd_serve)
+    c = sub.add_parser("schema", help="print the JSON Schema of a scene or a plan request")
+    c.add_argument("which", choices=["scene", "request"])
+    c.set_defaults(func=_cmd_schema)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,131 @@
+"""Pictures of a plan: 3-D view, top view, and speed / pitch / controls against time with their bounds.
+
+Kept apart from the algorithms (which never plot). Uses matplotlib's Agg backend: no display needed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Circle, Polygon  # noqa: E402
+
+from core.problem import PlanningProblem  # noqa: E402
+from core.scene import Box, Cylinder, Sphere  # noqa: E402
+from core.trajectory import Trajectory  # noqa: E402
+from core.verify import Verifier  # noqa: E402
+
+
+def _box_corners(box: Box) -> np.ndarray:
+    h = box.half_extents
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    return np.asarray(box.center) + (signs * h) @ box.rotation.T
+
+
+def _draw_scene_top(ax: plt.Axes, problem: PlanningProblem) -> None:
+    room = problem.scene.room
+    ax.add_patch(plt.Rectangle(room.lo[:2], *room.size[:2], fill=False, lw=1.5, ec="k"))
+    for ob in problem.scene.obstacles:
+        if isinstance(ob, Cylinder):
+            ax.add_patch(Circle(ob.center_xy, ob.radius, fc="0.6", ec="k"))
+        elif isinstance(ob, Sphere):
+            ax.add_patch(Circle(ob.center[:2], ob.radius, fc="0.75", ec="k"))
+        elif isinstance(ob, Box):
+            c = _box_corners(ob)[:, :2]
+            centre = c.mean(axis=0)
+            order = np.argsort(np.arctan2(c[:, 1] - centre[1], c[:, 0] - centre[0]))
+            from scipy.spatial import ConvexHull
+
+            hull = ConvexHull(c[order])
+            ax.add_patch(Polygon(c[order][hull.vertices], fc="0.5", ec="k", alpha=0.8))
+    g = problem.goal
+    ax.add_patch(Circle(g.center[:2], g.radius, fc="none", ec="g", lw=1.5, ls="--"))
+
+
+def _draw_scene_3d(ax: plt.Axes, problem: PlanningProblem) -> None:
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 18), np.linspace(0, np.pi, 10))
+    for ob in problem.scene.obstacles:
+        if isinstance(ob, Sphere):
+            c, r = np.asarray(ob.center), ob.radius
+            ax.plot_surface(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
+                            c[2] + r * np.cos(v), color="0.7", alpha=0.5, linewidth=0)
+        elif isinstance(ob, Cylinder):
+            th, z = np.meshgrid(np.linspace(0, 2 * np.pi, 18), np.array([ob.z_min, ob.z_max]))
+            ax.plot_surface(ob.center_xy[0] + ob.radius * np.cos(th), ob.center_xy[1] + ob.radius * np.sin(th), z,
+                            color="0.6", alpha=0.5, linewidth=0)
+        elif isinstance(ob, Box):
+            c = _box_corners(ob)
+            for i in range(8):
+                for j in range(i + 1, 8):
+                    if bin(i ^ j).count("1") == 1:
+                        ax.plot(*zip(c[i], c[j], strict=True), color="0.3", lw=0.8)
+    room = problem.scene.room
+    ax.set_xlim(room.lo[0], room.hi[0])
+    ax.set_ylim(room.lo[1], room.hi[1])
+    ax.set_zlim(room.lo[2], room.hi[2])
+    ax.set_box_aspect(tuple(room.size))
+
+
+def plot_plan(
+    problem: PlanningProblem,
+    trajectory: Trajectory | None,
+    seed: Trajectory | None,
+    path: str | Path,
+    title: str = "",
+) -> None:
+    """Write a PNG: 3-D and top views of the scene with the seed (dashed) and the trajectory (solid), and
+    speed, pitch and the three controls against time with their bounds."""
+    verifier = Verifier(problem)
+    fig = plt.figure(figsize=(15, 9))
+    grid = fig.add_gridspec(3, 4)
+    ax3 = fig.add_subplot(grid[0:2, 0:2], projection="3d")
+    axt = fig.add_subplot(grid[0:2, 2:4])
+    panels = [fig.add_subplot(grid[2, i]) for i in range(4)]
+    _draw_scene_3d(ax3, problem)
+    _draw_scene_top(axt, problem)
+    b = problem.vehicle.bounds
+    for traj, style, label in ((seed, "--", "seed"), (trajectory, "-", "trajectory")):
+        if traj is None:
+            continue
+        flown = verifier.fly(traj)
+        x = flown.states
+        color = "tab:orange" if label == "seed" else "tab:blue"
+        ax3.plot(x[:, 0], x[:, 1], x[:, 2], style, color=color, label=f"{label} ({traj.duration:.2f} s)")
+        axt.plot(x[:, 0], x[:, 1], style, color=color, label=f"{label} ({traj.duration:.2f} s)")
+        t = flown.times
+        panels[0].plot(t, x[:, 5], style, color=color)
+        panels[1].plot(t, np.degrees(x[:, 4]), style, color=color)
+        u = traj.control_at(t)
+        panels[2].plot(t, u[:, 0], style, color=color, label="omega" if label == "trajectory" else None)
+        panels[2].plot(t, u[:, 1], style, color="tab:green" if label == "trajectory" else "tab:olive",
+                       label="alpha" if label == "trajectory" else None)
+        panels[3].plot(t, u[:, 2], style, color=color)
+    s = problem.start_array
+    for ax in (axt,):
+        ax.plot(*s[:2], "ko")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.legend(loc="upper left", fontsize=8)
+    ax3.scatter(*s[:3], color="k")
+    ax3.scatter(*problem.goal.center, color="g")
+    for ax, bound, name in (
+        (panels[0], b.speed_max, "speed v [m/s]"),
+        (panels[1], np.degrees(b.theta_max), "pitch theta [deg]"),
+        (panels[2], max(b.omega_max, b.alpha_max), "omega, alpha [rad/s]"),
+        (panels[3], b.accel_max, "acceleration a [m/s^2]"),
+    ):
+        ax.axhline(bound, color="r", ls=":", lw=1)
+        ax.axhline(-bound, color="r", ls=":", lw=1)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("t [s]")
+    panels[2].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

@@ -1,0 +1,338 @@
+"""Pydantic models of the HTTP and file formats, and their conversion to the core types.
+
+Pydantic lives here only: requests are validated at the edge (HTTP body or JSON file) and turned into frozen
+core dataclasses; answers are turned back into these models. A plan request file (``examples/lab.json``) is
+exactly the body of ``POST /v1/plan``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from core.errors import InvalidRequestError, KinoptError
+from core.problem import GoalRegion, Objective, PlanningProblem
+from core.rrt import RRTOptions
+from core.scene import Box, Cylinder, Obstacle, Room, Scene, Sphere
+from core.status import PlanStatus
+from core.trajectory import Trajectory
+from core.vehicle import STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
+from core.verify import Certificate
+from ocp.min_time import OCPOptions
+from ocp.pipeline import PlannerKind, PlanOptions, PlanResult
+
+MAX_OBSTACLES = 500
+
+Vec3 = tuple[float, float, float]
+Vec2 = tuple[float, float]
+Positive = Annotated[float, Field(gt=0)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+# --- scene ---------------------------------------------------------------------------------------------------
+class RoomModel(_Model):
+    """The flight volume: an axis-aligned box [m]."""
+
+    min: Vec3
+    max: Vec3
+
+    @model_validator(mode="after")
+    def _ordered(self) -> RoomModel:
+        if any(hi <= lo for lo, hi in zip(self.min, self.max, strict=True)):
+            raise ValueError("room.max must exceed room.min in every component")
+        return self
+
+
+class BoxModel(_Model):
+    """A box: centre [m], full size [m], roll-pitch-yaw [rad] (omit for axis-aligned)."""
+
+    type: Literal["box"]
+    name: str = ""
+    center: Vec3
+    size: tuple[Positive, Positive, Positive]
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+
+
+class SphereModel(_Model):
+    type: Literal["sphere"]
+    name: str = ""
+    center: Vec3
+    radius: Positive
+
+
+class CylinderModel(_Model):
+    """A vertical cylinder from z_min to z_max [m]."""
+
+    type: Literal["cylinder"]
+    name: str = ""
+    center_xy: Vec2
+    radius: Positive
+    z_min: float
+    z_max: float
+
+    @model_validator(mode="after")
+    def _height(self) -> CylinderModel:
+        if self.z_max <= self.z_min:
+            raise ValueError("z_max must exceed z_min")
+        return self
+
+
+ObstacleModel = Annotated[BoxModel | SphereModel | CylinderModel, Field(discriminator="type")]
+
+
+class SceneModel(_Model):
+    """A room and its static obstacles."""
+
+    room: RoomModel
+    obstacles: list[ObstacleModel] = Field(default_factory=list, max_length=MAX_OBSTACLES)
+
+
+# --- vehicle -------------------------------------------------------------------------------------------------
+class BoundsModel(_Model):
+    """Symmetric bounds; defaults as DESIGN section 1."""
+
+    omega_max: Positive = math.pi / 6
+    alpha_max: Positive = math.pi / 6
+    accel_max: Positive = 0.5
+    theta_max: Annotated[float, Field(gt=0, lt=math.pi / 2)] = math.pi / 3
+    speed_max: Positive = 1.0
+
+
+class BodySphereModel(_Model):
+    offset: Vec3 = (0.0, 0.0, 0.0)
+    radius: Positive = 0.2
+
+
+class BrokenMotorModel(_Model):
+    kappa: Annotated[float, Field(gt=0, le=1)] = 0.6
+    eps_psi: Annotated[float, Field(ge=0)] = 0.2
+
+
+class VehicleModel(_Model):
+    bounds: BoundsModel = Field(default_factory=BoundsModel)
+    body: list[BodySphereModel] = Field(default_factory=lambda: [BodySphereModel()], min_length=1, max_length=16)
+    broken: BrokenMotorModel = Field(default_factory=BrokenMotorModel)
+
+
+# --- request -------------------------------------------------------------------------------------------------
+class StartModel(_Model):
+    """Start state: position [m], yaw [rad], pitch [rad], speed along the heading [m/s]."""
+
+    position: Vec3
+    yaw: float = 0.0
+    pitch: float = 0.0
+    speed: float = 0.0
+
+
+class GoalModel(_Model):
+    """Goal region: a ball of positions; ``speed_max`` bounds the final speed (0 = land/hover)."""
+
+    position: Vec3
+    radius: Positive = 0.3
+    speed_max: Annotated[float, Field(ge=0)] | None = None
+
+
+class OptionsModel(_Model):
+    planner: PlannerKind = PlannerKind.RRT
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
+    budget_s: Annotated[float, Field(gt=0, le=600)] = 10.0
+    refine: bool = True
+    ocp_intervals: Annotated[int, Field(ge=4, le=400)] | None = None
+    clearance_margin_m: Annotated[float, Field(ge=0, le=0.5)] = 0.03
+
+
+class PlanRequestModel(_Model):
+    scene: SceneModel
+    start: StartModel
+    goal: GoalModel
+    vehicle: VehicleModel = Field(default_factory=VehicleModel)
+    objective: Objective = Objective.MIN_TIME
+    options: OptionsModel = Field(default_factory=OptionsModel)
+
+
+# --- response ------------------------------------------------------------------------------------------------
+class TrajectoryModel(BaseModel):
+    """times (n,) [s]; states (n, 6) as state_names; controls (n, 3) as control_names, held as control_hold."""
+
+    times: list[float]
+    states: list[list[float]]
+    controls: list[list[float]]
+    control_hold: str
+    sign: int = 0
+    state_names: list[str] = list(STATE_NAMES)
+    control_names: list[str] = ["omega", "alpha", "a"]
+
+
+class CertificateModel(BaseModel):
+    passed: bool
+    collision_free: bool
+    min_clearance_m: float
+    min_clearance_time_s: float
+    max_bound_violation: float
+    goal_error_m: float
+    final_speed_error: float
+    max_state_deviation_m: float
+    step_s: float
+    samples: int
+    sign: int
+    reason: str
+
+
+class SeedStageModel(BaseModel):
+    planner: str
+    time_s: float
+    attempts: int
+    nodes: int
+    iterations: int
+    duration_s: float | None
+
+
+class OCPStageModel(BaseModel):
+    solver: str
+    status: str
+    success: bool
+    iterations: int
+    constraint_violation: float
+    build_time_s: float
+    solve_time_s: float
+    cached: bool
+    intervals: int
+    duration_s: float
+    verified: bool
+
+
+class LowerBoundStageModel(BaseModel):
+    time_s: float
+    lower_bound_s: float
+    path_length_m: float
+    resolution_m: float
+
+
+class StagesModel(BaseModel):
+    lower_bound: LowerBoundStageModel
+    seed: SeedStageModel
+    ocp: OCPStageModel | None
+
+
+class PlanResponseModel(BaseModel):
+    status: PlanStatus
+    reason: str
+    duration_s: float | None
+    lower_bound_s: float
+    gap: float | None
+    trajectory: TrajectoryModel | None
+    certificate: CertificateModel | None
+    seed: TrajectoryModel | None
+    seed_certificate: CertificateModel | None
+    stages: StagesModel
+    total_time_s: float
+
+
+class ErrorDetail(BaseModel):
+    code: str
+    message: str
+    field: str | None = None
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorDetail
+    detail: list[dict[str, Any]] | None = None
+
+
+# --- conversions ---------------------------------------------------------------------------------------------
+def _prefixed(exc: KinoptError, prefix: str) -> InvalidRequestError:
+    field = f"{prefix}.{exc.field}" if exc.field else prefix
+    return InvalidRequestError(exc.message, field=field, code=exc.code)
+
+
+def to_scene(model: SceneModel) -> Scene:
+    obstacles: list[Obstacle] = []
+    for i, ob in enumerate(model.obstacles):
+        try:
+            if isinstance(ob, BoxModel):
+                obstacles.append(Box(ob.center, ob.size, ob.rpy, ob.name))
+            elif isinstance(ob, SphereModel):
+                obstacles.append(Sphere(ob.center, ob.radius, ob.name))
+            else:
+                obstacles.append(Cylinder(ob.center_xy, ob.radius, ob.z_min, ob.z_max, ob.name))
+        except KinoptError as exc:
+            raise _prefixed(exc, f"scene.obstacles.{i}") from exc
+    return Scene(Room(model.room.min, model.room.max), tuple(obstacles))
+
+
+def to_vehicle(model: VehicleModel) -> Vehicle:
+    b = model.bounds
+    return Vehicle(
+        bounds=Bounds(b.omega_max, b.alpha_max, b.accel_max, b.theta_max, b.speed_max),
+        body=Body(tuple(s.offset for s in model.body), tuple(s.radius for s in model.body)),
+        broken=BrokenMotor(model.broken.kappa, model.broken.eps_psi),
+    )
+
+
+def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
+    """Core problem and options of a validated request (raises ``InvalidRequestError`` naming the field)."""
+    s = req.start
+    problem = PlanningProblem(
+        scene=to_scene(req.scene),
+        start=(*s.position, s.yaw, s.pitch, s.speed),
+        goal=GoalRegion(req.goal.position, req.goal.radius, req.goal.speed_max),
+        vehicle=to_vehicle(req.vehicle),
+        objective=req.objective,
+    )
+    o = req.options
+    options = PlanOptions(
+        planner=o.planner,
+        seed=o.seed,
+        budget_s=o.budget_s,
+        refine=o.refine,
+        rrt=RRTOptions(),
+        ocp=OCPOptions(intervals=o.ocp_intervals, clearance_margin_m=o.clearance_margin_m),
+    )
+    return problem, options
+
+
+def trajectory_model(traj: Trajectory | None) -> TrajectoryModel | None:
+    if traj is None:
+        return None
+    return TrajectoryModel(
+        times=traj.times.tolist(),
+        states=traj.states.tolist(),
+        controls=traj.controls.tolist(),
+        control_hold=str(traj.hold),
+        sign=traj.sign,
+    )
+
+
+def certificate_model(cert: Certificate | None) -> CertificateModel | None:
+    return None if cert is None else CertificateModel(**cert.to_dict())
+
+
+def response_model(result: PlanResult) -> PlanResponseModel:
+    ocp = result.ocp_stage
+    return PlanResponseModel(
+        status=result.status,
+        reason=result.reason,
+        duration_s=result.duration_s,
+        lower_bound_s=result.lower_bound.time_s,
+        gap=result.gap,
+        trajectory=trajectory_model(result.trajectory),
+        certificate=certificate_model(result.certificate),
+        seed=trajectory_model(result.seed),
+        seed_certificate=certificate_model(result.seed_certificate),
+        stages=StagesModel(
+            lower_bound=LowerBoundStageModel(
+                time_s=result.lower_bound_time_s,
+                lower_bound_s=result.lower_bound.time_s,
+                path_length_m=result.lower_bound.path_length_m,
+                resolution_m=result.lower_bound.resolution_m,
+            ),
+            seed=SeedStageModel(**vars(result.seed_stage)),
+            ocp=None if ocp is None else OCPStageModel(**vars(ocp)),
+        ),
+        total_time_s=result.total_time_s,
+    )
