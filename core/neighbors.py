@@ -25,9 +25,9 @@ from core.vehicle import Array
 class StateMetric:
     """Weights of the state metric: yaw [m/rad-chord], pitch [m/rad], speed [m per m/s]."""
 
-    w_psi: float = 0.5
-    w_theta: float = 0.3
-    w_v: float = 0.5
+    w_psi: float = 0.2
+    w_theta: float = 0.1
+    w_v: float = 0.2
 
     def embed(self, states: Array, position_only: bool = False) -> Array:
         """(..., 6) -> (..., 7) embedding (or (..., 3) positions with ``position_only``)."""

@@ -39,7 +39,7 @@ class RRTOptions:
     steps_min/steps_max: extension duration in steps; clearance_margin_m: extra clearance demanded of the seed
     on top of the body radius [m] (covers the gaps between checked samples); metric: nearest-neighbour metric."""
 
-    goal_bias: float = 0.2
+    goal_bias: float = 0.1
     k_controls: int = 16
     step_s: float = 0.1
     steps_min: int = 3

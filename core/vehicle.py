@@ -62,11 +62,13 @@ def dynamics(x: Array, u: Array, sign: float = 0.0, eps_psi: float = 0.0) -> Arr
     """
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    xs = [x[..., i] for i in range(STATE_DIM)]
-    us = [u[..., i] for i in range(CONTROL_DIM)]
-    terms = derivative_terms(xs, us, sign, eps_psi, np.cos, np.sin)
-    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-    return np.stack([np.broadcast_to(t, shape) for t in terms], axis=-1)
+    terms = derivative_terms(
+        [x[..., i] for i in range(STATE_DIM)], [u[..., i] for i in range(CONTROL_DIM)], sign, eps_psi, np.cos, np.sin
+    )
+    out = np.empty(np.broadcast_shapes(x.shape[:-1], u.shape[:-1]) + (STATE_DIM,))
+    for i, t in enumerate(terms):
+        out[..., i] = t  # assignment broadcasts; far cheaper than np.stack of broadcast views
+    return out
 
 
 def _check_positive(name: str, value: float) -> None:

@@ -1,0 +1,59 @@
+"""Shared fixtures and problem factories."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.problem import GoalRegion, PlanningProblem
+from core.scene import Box, Cylinder, Room, Scene, Sphere
+from core.trajectory import Trajectory
+from core.verify import Certificate, Verifier
+
+ROOT = Path(__file__).resolve().parent.parent
+LAB_JSON = ROOT / "examples" / "lab.json"
+
+
+def lab_request() -> dict:
+    return json.loads(LAB_JSON.read_text())
+
+
+def open_room_problem(distance: float = 6.0, radius: float = 0.3, speed_max: float | None = None) -> PlanningProblem:
+    """Empty 12 x 4 x 3 room; start at rest at (1, 2, 1.5) facing +x; goal ball ``distance`` ahead."""
+    scene = Scene(Room((0.0, 0.0, 0.0), (12.0, 4.0, 3.0)))
+    return PlanningProblem(
+        scene=scene,
+        start=(1.0, 2.0, 1.5, 0.0, 0.0, 0.0),
+        goal=GoalRegion((1.0 + distance, 2.0, 1.5), radius, speed_max),
+    )
+
+
+def cluttered_problem() -> PlanningProblem:
+    """A 8 x 5 x 3 room with one of each obstacle type between start and goal."""
+    scene = Scene(
+        Room((0.0, 0.0, 0.0), (8.0, 5.0, 3.0)),
+        (
+            Cylinder((3.0, 2.5), 0.4, 0.0, 3.0),
+            Box((5.0, 1.5, 1.5), (0.6, 1.6, 3.0), (0.0, 0.0, 0.4)),
+            Sphere((5.5, 3.6, 1.5), 0.5),
+        ),
+    )
+    return PlanningProblem(scene=scene, start=(0.7, 2.5, 1.5, 0.0, 0.0, 0.0), goal=GoalRegion((7.2, 2.5, 1.5), 0.3))
+
+
+def assert_verified(problem: PlanningProblem, traj: Trajectory, step_s: float = 0.01) -> Certificate:
+    """Every trajectory a test obtains must pass the independent verifier."""
+    cert = Verifier(problem, step_s=step_s).verify(traj)
+    assert cert.passed, cert.reason
+    assert cert.collision_free and cert.min_clearance_m >= 0.0
+    assert cert.max_bound_violation <= 1e-6
+    assert cert.goal_error_m <= 1e-6
+    return cert
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
