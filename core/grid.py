@@ -133,7 +133,40 @@ class OccupancyGrid:
             chain.append(int(pred[chain[-1]]))
         flat_centers = self.centers.reshape(-1, 3)
         pts = np.vstack([start, flat_centers[chain[::-1]], goal])
-        return self._pull_taut(pts)
+        pts = self._pull_taut(pts)
+        for _ in range(4):
+            pts = self._pull_taut(self._relax(self._subdivide(pts, 2.0 * self.resolution)))
+        return pts
+
+    @staticmethod
+    def _subdivide(pts: Array, max_len: float) -> Array:
+        out = [pts[0]]
+        for a, b in zip(pts[:-1], pts[1:], strict=True):
+            n = max(1, math.ceil(float(np.linalg.norm(b - a)) / max_len))
+            out.extend(a + (b - a) * (i / n) for i in range(1, n + 1))
+        return np.asarray(out)
+
+    def _relax(self, pts: Array, sweeps: int = 40) -> Array:
+        """Elastic-band relaxation: move interior vertices towards their neighbours' midpoint (red-black
+        sweeps) while both adjacent segments stay free. Only shortens; the ends stay fixed."""
+        pts = pts.copy()
+        for _ in range(sweeps):
+            before = path_length(pts)
+            for parity in (1, 2):
+                idx = np.arange(parity, len(pts) - 1, 2)
+                if idx.size == 0:
+                    continue
+                target = 0.5 * (pts[idx - 1] + pts[idx + 1])
+                cur = pts[idx].copy()
+                done = np.zeros(idx.size, dtype=bool)
+                for frac in (1.0, 0.5, 0.25, 0.125):
+                    cand = cur + frac * (target - cur)
+                    ok = ~done & self.segment_free(pts[idx - 1], cand) & self.segment_free(cand, pts[idx + 1])
+                    pts[idx[ok]] = cand[ok]
+                    done |= ok
+            if before - path_length(pts) < 1e-5:
+                break
+        return pts
 
     def _pull_taut(self, pts: Array) -> Array:
         """Greedy shortcutting: from each vertex jump to the farthest later vertex in sight."""

@@ -1,0 +1,49 @@
+import numpy as np
+import pytest
+
+from core.grid import OccupancyGrid, lower_bound, min_time_1d, path_length
+from core.problem import GoalRegion, PlanningProblem
+from core.scene import Box, Room, Scene
+from tests.conftest import open_room_problem
+
+
+@pytest.mark.parametrize(
+    "L, v0, vf, expected",
+    [
+        (5.0, 0.0, None, 6.0),  # accelerate 1 s over 1 m, cruise 4 m
+        (5.0, 0.0, 0.0, 7.0),  # and brake 1 s over 1 m
+        (0.5, 0.0, 0.0, 2.0),  # triangular: peak 0.5 m/s
+        (0.25, 0.0, None, 1.0),  # never reaches v_max: 0.25 = a t^2 / 2
+        (5.0, 1.0, None, 5.0),  # already at full speed
+        (0.5, 1.0, 0.0, 2.0),  # cannot brake within L: at least the braking time
+    ],
+)
+def test_min_time_1d_closed_forms(L, v0, vf, expected):
+    assert min_time_1d(L, v0, vf, 1.0, 0.5) == pytest.approx(expected)
+
+
+def test_lower_bound_open_room_is_the_straight_line():
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    lb = lower_bound(pb)
+    assert lb.path_length_m == pytest.approx(5.7)
+    assert lb.time_s == pytest.approx(6.7)
+
+
+def test_lower_bound_detours_around_a_wall():
+    # A wall across the room with a gap at y in [3.5, 5]: the path must go through the gap.
+    scene = Scene(Room((0, 0, 0), (10, 5, 3)), (Box((5.0, 1.75, 1.5), (0.4, 3.5, 3.0)),))
+    pb = PlanningProblem(scene, (1.0, 1.0, 1.5, 0, 0, 0), GoalRegion((9.0, 1.0, 1.5), 0.3))
+    lb = lower_bound(pb)
+    straight = 8.0 - 0.3
+    # Geodesic for the 0.2 m body: via the gap corner at (5, 3.5 + 0.2) roughly.
+    corner = np.array([5.0, 3.7])
+    geodesic = 2 * np.linalg.norm(corner - np.array([1.0, 1.0])) - 0.3
+    assert lb.path_length_m > straight + 1.0
+    assert lb.path_length_m <= geodesic + 1e-9  # a lower bound never exceeds the true geodesic
+    assert lb.path_length_m >= geodesic - 0.3  # and is tight to the grid resolution
+    grid = OccupancyGrid(scene, 0.2)
+    s = np.linspace(0, 1, 200)[None, :, None]
+    pts = lb.path[:-1, None, :] + s * (lb.path[1:] - lb.path[:-1])[:, None, :]
+    # The path keeps the conservative clearance (to the sampling of the segment checks).
+    assert np.min(scene.clearance(pts)) >= grid.threshold - 0.01
+    assert path_length(lb.path) == pytest.approx(lb.path_length_m + 0.3)

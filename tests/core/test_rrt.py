@@ -1,0 +1,54 @@
+import time
+
+import numpy as np
+import pytest
+
+from core.errors import PlanningStopped
+from core.problem import GoalRegion, PlanningProblem
+from core.rrt import RRTPlanner
+from core.termination import Termination
+from core.trajectory import ControlHold
+from tests.conftest import assert_verified, cluttered_problem, open_room_problem
+
+
+@pytest.mark.parametrize("make", [open_room_problem, cluttered_problem])
+def test_rrt_seed_passes_the_verifier(make):
+    pb = make()
+    res = RRTPlanner().solve(pb, Termination.after(20), np.random.default_rng(3))
+    assert res.trajectory.hold is ControlHold.ZERO_ORDER
+    assert res.nodes >= 2 and res.iterations >= 1
+    assert_verified(pb, res.trajectory)
+
+
+def test_rrt_is_reproducible_from_its_seed():
+    pb = cluttered_problem()
+    a = RRTPlanner().solve(pb, Termination.after(20), np.random.default_rng(7))
+    b = RRTPlanner().solve(pb, Termination.after(20), np.random.default_rng(7))
+    c = RRTPlanner().solve(pb, Termination.after(20), np.random.default_rng(8))
+    np.testing.assert_array_equal(a.trajectory.states, b.trajectory.states)
+    np.testing.assert_array_equal(a.trajectory.controls, b.trajectory.controls)
+    assert a.nodes == b.nodes
+    assert not np.array_equal(a.trajectory.states[-1], c.trajectory.states[-1])
+
+
+def test_rrt_brakes_exactly_for_a_landing_goal():
+    pb = open_room_problem(distance=5.0, radius=0.4, speed_max=0.0)
+    res = RRTPlanner().solve(pb, Termination.after(20), np.random.default_rng(0))
+    assert res.trajectory.states[-1, 5] == 0.0
+    assert_verified(pb, res.trajectory)
+
+
+def test_rrt_honours_its_deadline():
+    # Goal sealed inside a box shell: unreachable, so only the deadline ends the search.
+    from core.scene import Box, Room, Scene
+
+    walls = tuple(
+        Box(c, s)
+        for c, s in [((8, 2, 0.5), (2.0, 2.0, 0.2)), ((8, 2, 2.5), (2.0, 2.0, 0.2)), ((7.1, 2, 1.5), (0.2, 2.0, 2.2)),
+                     ((8.9, 2, 1.5), (0.2, 2.0, 2.2)), ((8, 1.1, 1.5), (2.0, 0.2, 2.2)), ((8, 2.9, 1.5), (2.0, 0.2, 2.2))]
+    )
+    pb = PlanningProblem(Scene(Room((0, 0, 0), (10, 4, 3)), walls), (1, 2, 1.5, 0, 0, 0), GoalRegion((8, 2, 1.5), 0.3))
+    t0 = time.monotonic()
+    with pytest.raises(PlanningStopped):
+        RRTPlanner().solve(pb, Termination.after(0.05), np.random.default_rng(0))
+    assert time.monotonic() - t0 < 0.1

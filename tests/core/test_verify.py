@@ -1,0 +1,61 @@
+import numpy as np
+import pytest
+
+from core.integrate import rollout_constant
+from core.problem import GoalRegion, PlanningProblem
+from core.scene import Cylinder, Room, Scene
+from core.trajectory import ControlHold, Trajectory
+from core.verify import Verifier
+from tests.conftest import open_room_problem
+
+
+def _straight(pb: PlanningProblem, accel_s: float, cruise_s: float, u_scale: float = 1.0) -> Trajectory:
+    """Accelerate at 0.5 m/s^2 for accel_s, then cruise: an analytic, feasible trajectory."""
+    veh = pb.vehicle
+    x0 = pb.start_array
+    u1 = np.array([0.0, 0.0, 0.5 * u_scale])
+    x1 = rollout_constant(veh, x0, u1, accel_s / 100, 100)[-1]
+    x2 = rollout_constant(veh, x1, np.zeros(3), cruise_s / 100, 100)[-1]
+    return Trajectory(np.array([0.0, accel_s, accel_s + cruise_s]), np.stack([x0, x1, x2]),
+                      np.stack([u1, np.zeros(3), np.zeros(3)]), ControlHold.ZERO_ORDER)
+
+
+def test_accepts_the_time_optimal_straight_line():
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    cert = Verifier(pb).verify(_straight(pb, 2.0, 4.75))  # reaches x = 1 + 1 + 4.75 = 6.75 >= 6.7
+    assert cert.passed, cert.reason
+    assert cert.samples == 676 and cert.step_s == 0.01
+    assert cert.min_clearance_m == pytest.approx(1.0 - 0.2, abs=1e-6)  # the wall behind the start at x = 0
+
+
+def test_rejects_goal_miss_bound_violation_and_collision():
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    short = Verifier(pb).verify(_straight(pb, 2.0, 4.0))
+    assert not short.passed and short.goal_error_m == pytest.approx(0.7, abs=1e-6)  # ends at x = 6, edge 6.7
+    too_hard = Verifier(pb).verify(_straight(pb, 1.0, 6.0, u_scale=2.0))
+    assert not too_hard.passed and too_hard.max_bound_violation == pytest.approx(0.5)
+    pillar = Scene(pb.scene.room, (Cylinder((4.0, 2.0), 0.3, 0.0, 3.0),))
+    blocked = PlanningProblem(pillar, pb.start, pb.goal)
+    hit = Verifier(blocked).verify(_straight(pb, 2.0, 4.75))
+    assert not hit.collision_free and not hit.passed
+    assert hit.min_clearance_m == pytest.approx(-0.5, abs=1e-3)  # centre passes through the pillar axis
+    assert "collision" in hit.reason
+
+
+def test_rejects_states_that_do_not_follow_from_the_controls():
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    good = _straight(pb, 2.0, 4.75)
+    states = good.states.copy()
+    states[1, 1] += 0.5  # claims a sidestep the controls never command
+    forged = Trajectory(good.times, states, good.controls, good.hold)
+    cert = Verifier(pb).verify(forged)
+    assert not cert.passed and cert.max_state_deviation_m == pytest.approx(0.5)
+
+
+def test_speed_bound_is_checked_on_the_fine_samples():
+    pb = PlanningProblem(Scene(Room((0, 0, 0), (20, 4, 3))), (1.0, 2.0, 1.5, 0, 0, 0),
+                         GoalRegion((15.0, 2.0, 1.5), 0.5))
+    traj = _straight(pb, 3.0, 8.0)  # accelerating 3 s reaches 1.5 m/s > 1
+    cert = Verifier(pb).verify(traj)
+    assert cert.max_bound_violation == pytest.approx(0.5, abs=1e-9)
+    assert not cert.passed

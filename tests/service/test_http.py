@@ -1,0 +1,297 @@
+"""The FastAPI app through TestClient: real planning in the worker pool, error envelope, codes and fields."""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Iterator
+from typing import Any
+
+import casadi
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service import __version__
+from service.app import create_app
+from service.schemas import PlanResponseModel
+from service.settings import Settings
+from tests.conftest import lab_request
+
+SYNC_CAP_S = 20.0
+
+
+@pytest.fixture(scope="module")
+def client() -> Iterator[TestClient]:
+    # One app (and one spawned worker) for the whole module: starting workers is slow.
+    # raise_server_exceptions=False: a server crash shows up as a 500 the tests can assert on.
+    app = create_app(Settings(workers=1, max_sync_budget_s=SYNC_CAP_S))
+    with TestClient(app, raise_server_exceptions=False) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def lab_answer(client: TestClient) -> dict[str, Any]:
+    r = client.post("/v1/plan", json=lab_request())
+    assert r.status_code == 200, r.text
+    return dict(r.json())
+
+
+def _lab() -> dict[str, Any]:
+    return copy.deepcopy(lab_request())
+
+
+def _error(client: TestClient, body: dict[str, Any]) -> dict[str, Any]:
+    r = client.post("/v1/plan", json=body)
+    assert r.status_code == 422, r.text
+    payload = r.json()
+    assert set(payload["error"]) == {"code", "message", "field"}
+    assert payload["error"]["message"]
+    return dict(payload["error"])
+
+
+# --- meta ----------------------------------------------------------------------------------------------------
+def test_healthz(client: TestClient) -> None:
+    r = client.get("/healthz")
+    assert r.status_code == 200
+    assert r.json() == {"status": "ok"}
+
+
+def test_version(client: TestClient) -> None:
+    r = client.get("/v1/version")
+    assert r.status_code == 200
+    assert r.json() == {"kinopt": __version__, "casadi": casadi.__version__}
+
+
+# --- planning ------------------------------------------------------------------------------------------------
+def test_plan_lab_is_optimal_and_verified(lab_answer: dict[str, Any]) -> None:
+    PlanResponseModel.model_validate(lab_answer)  # the answer has the documented shape
+    assert lab_answer["status"] == "optimal", lab_answer["reason"]
+    assert lab_answer["reason"] == ""
+    cert = lab_answer["certificate"]
+    assert cert["passed"] is True, cert["reason"]
+    assert cert["collision_free"] is True
+    assert cert["min_clearance_m"] >= 0.0
+    assert cert["max_bound_violation"] <= 1e-6
+    assert cert["goal_error_m"] <= 1e-6
+    assert 0.0 < cert["step_s"] <= 0.01
+    assert cert["samples"] >= lab_answer["duration_s"] / cert["step_s"]
+
+    duration, bound = lab_answer["duration_s"], lab_answer["lower_bound_s"]
+    assert bound > 0.0
+    assert duration >= bound
+    assert lab_answer["gap"] >= 0.0
+    assert lab_answer["gap"] == pytest.approx(duration / bound - 1.0, rel=1e-9)
+
+    stages = lab_answer["stages"]
+    assert stages["ocp"] is not None
+    assert stages["ocp"]["success"] is True
+    assert stages["ocp"]["verified"] is True
+    assert stages["ocp"]["duration_s"] == pytest.approx(duration)
+    assert stages["seed"]["duration_s"] >= duration  # the OCP never returns a slower trajectory
+    assert lab_answer["seed_certificate"]["passed"] is True
+
+
+def test_plan_lab_trajectory_shape(lab_answer: dict[str, Any]) -> None:
+    req = lab_request()
+    traj = lab_answer["trajectory"]
+    times = np.asarray(traj["times"])
+    states = np.asarray(traj["states"])
+    controls = np.asarray(traj["controls"])
+    n = times.shape[0]
+    assert n >= 2
+    assert times.shape == (n,)
+    assert states.shape == (n, 6)
+    assert controls.shape == (n, 3)
+    assert traj["control_hold"] == "linear"
+    assert traj["state_names"] == ["px", "py", "pz", "psi", "theta", "v"]
+    assert traj["control_names"] == ["omega", "alpha", "a"]
+
+    assert times[0] == 0.0
+    assert times[-1] == pytest.approx(lab_answer["duration_s"], abs=1e-9)
+    assert np.all(np.diff(times) > 0.0)
+
+    s = req["start"]
+    expected_start = [*s["position"], s["yaw"], s["pitch"], s["speed"]]
+    np.testing.assert_allclose(states[0], expected_start, atol=1e-9)
+
+    goal = req["goal"]
+    assert np.linalg.norm(states[-1, :3] - np.asarray(goal["position"])) <= goal["radius"] + 1e-6
+    # default bounds: speed <= 1 m/s, |pitch| <= pi/3
+    assert np.all(np.abs(states[:, 5]) <= 1.0 + 1e-6)
+    assert np.all(np.abs(states[:, 4]) <= math.pi / 3 + 1e-6)
+    assert np.all(np.isfinite(controls))
+
+
+# --- request validation (pydantic, in the event loop) -------------------------------------------------------
+def test_invalid_json_body(client: TestClient) -> None:
+    r = client.post("/v1/plan", content=b'{"scene": {not json', headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert r.json()["error"]["code"] == "validation_error"
+
+
+def test_non_utf8_body(client: TestClient) -> None:
+    r = client.post("/v1/plan", content=b"\xff\xfe\x00\x81garbage", headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert r.json()["error"]["code"] == "validation_error"
+
+
+def test_negative_obstacle_radius(client: TestClient) -> None:
+    body = _lab()
+    body["scene"]["obstacles"][0]["radius"] = -0.3  # pillar-a, a cylinder
+    err = _error(client, body)
+    assert err["code"] == "validation_error"
+    # pydantic puts the discriminator tag into the location: scene.obstacles.0.cylinder.radius
+    assert err["field"].startswith("scene.obstacles.0")
+    assert err["field"].endswith("radius")
+    assert err["field"] in ("scene.obstacles.0.radius", "scene.obstacles.0.cylinder.radius")
+
+
+def test_negative_sphere_radius_names_its_index(client: TestClient) -> None:
+    body = _lab()
+    body["scene"]["obstacles"][5]["radius"] = -1.0  # the lamp, a sphere
+    err = _error(client, body)
+    assert err["code"] == "validation_error"
+    assert err["field"].startswith("scene.obstacles.5")
+    assert err["field"].endswith("radius")
+
+
+def test_negative_speed_bound(client: TestClient) -> None:
+    body = _lab()
+    body["vehicle"] = {"bounds": {"speed_max": -1}}
+    err = _error(client, body)
+    assert err["code"] == "validation_error"
+    assert err["field"] == "vehicle.bounds.speed_max"
+
+
+def test_pitch_bound_at_or_above_half_pi(client: TestClient) -> None:
+    body = _lab()
+    body["vehicle"] = {"bounds": {"theta_max": 2.0}}
+    err = _error(client, body)
+    assert err["code"] == "validation_error"
+    assert err["field"] == "vehicle.bounds.theta_max"
+
+
+def test_unknown_field_rejected(client: TestClient) -> None:
+    body = _lab()
+    body["colour"] = "red"
+    err = _error(client, body)
+    assert err["code"] == "validation_error"
+    assert err["field"] == "colour"
+
+
+def test_unknown_nested_field_rejected(client: TestClient) -> None:
+    body = _lab()
+    body["start"]["velocity"] = 1.0
+    err = _error(client, body)
+    assert err["field"] == "start.velocity"
+
+
+def test_missing_goal(client: TestClient) -> None:
+    body = _lab()
+    del body["goal"]
+    err = _error(client, body)
+    assert err["code"] == "validation_error"
+    assert err["field"] == "goal"
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "1e999"])
+def test_non_finite_number_is_a_clean_422(client: TestClient, literal: str) -> None:
+    # Python's json accepts NaN / Infinity / overflowing literals; the schema forbids them. The answer must
+    # still be the JSON error envelope, not a 500 from echoing the non-finite input back.
+    raw = (
+        '{"scene": {"room": {"min": [0, 0, 0], "max": [10, 6, 3]}}, '
+        f'"start": {{"position": [{literal}, 0.6, 1.0]}}, "goal": {{"position": [9.4, 5.4, 1.5]}}}}'
+    )
+    r = client.post("/v1/plan", content=raw.encode(), headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "validation_error"
+    assert err["field"] == "start.position.0"
+
+
+# --- problem validation (core, in the worker) ---------------------------------------------------------------
+def test_start_in_collision(client: TestClient) -> None:
+    body = _lab()
+    body["start"]["position"] = [2.5, 2.0, 1.0]  # inside pillar-a
+    err = _error(client, body)
+    assert err["code"] == "start_in_collision"
+    assert err["field"] == "start.position"
+
+
+def test_start_touching_wall_is_in_collision(client: TestClient) -> None:
+    body = _lab()
+    body["start"]["position"] = [0.1, 3.0, 1.5]  # inside the room, but the 0.2 m body overlaps the wall
+    err = _error(client, body)
+    assert err["code"] == "start_in_collision"
+    assert err["field"] == "start.position"
+
+
+def test_goal_in_collision(client: TestClient) -> None:
+    body = _lab()
+    body["goal"]["position"] = [5.0, 1.5, 0.5]  # the workbench centre; ball of 0.3 m is deep inside
+    err = _error(client, body)
+    assert err["code"] == "goal_in_collision"
+    assert err["field"] == "goal.position"
+
+
+def test_start_out_of_bounds(client: TestClient) -> None:
+    body = _lab()
+    body["start"]["position"] = [-1.0, 3.0, 1.5]
+    err = _error(client, body)
+    assert err["code"] == "start_out_of_bounds"
+    assert err["field"] == "start.position"
+
+
+def test_goal_out_of_bounds(client: TestClient) -> None:
+    body = _lab()
+    body["goal"]["position"] = [5.0, 3.0, 3.5]  # above the ceiling
+    err = _error(client, body)
+    assert err["code"] == "goal_out_of_bounds"
+    assert err["field"] == "goal.position"
+
+
+@pytest.mark.parametrize(("key", "value", "field"), [("pitch", 1.3, "start.pitch"), ("speed", 2.0, "start.speed")])
+def test_start_violating_state_bounds_names_request_field(
+    client: TestClient, key: str, value: float, field: str
+) -> None:
+    # The field must be a dotted path into the request, whose start has "pitch" and "speed".
+    body = _lab()
+    body["start"][key] = value
+    err = _error(client, body)
+    assert err["code"] == "start_violates_bounds"
+    assert err["field"] == field
+
+
+def test_budget_above_sync_cap(client: TestClient) -> None:
+    body = _lab()
+    body["options"]["budget_s"] = SYNC_CAP_S + 5.0
+    err = _error(client, body)
+    assert err["code"] == "budget_too_large"
+    assert err["field"] == "options.budget_s"
+    assert str(SYNC_CAP_S) in err["message"]
+
+
+def test_budget_above_schema_limit(client: TestClient) -> None:
+    body = _lab()
+    body["options"]["budget_s"] = 601
+    err = _error(client, body)
+    assert err["code"] == "validation_error"
+    assert err["field"] == "options.budget_s"
+
+
+# --- OpenAPI -------------------------------------------------------------------------------------------------
+def test_openapi_document(client: TestClient) -> None:
+    r = client.get("/openapi.json")
+    assert r.status_code == 200
+    doc = r.json()
+    op = doc["paths"]["/v1/plan"]["post"]
+    assert op["operationId"] == "plan"
+    content = op["requestBody"]["content"]["application/json"]
+    assert content["schema"] == {"$ref": "#/components/schemas/PlanRequestModel"}
+    assert content["examples"]["lab"]["value"] == lab_request()
+    assert op["responses"]["422"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/ErrorResponse"
+    }
+    assert doc["paths"]["/healthz"]["get"]["operationId"] == "healthz"
+    assert doc["paths"]["/v1/version"]["get"]["operationId"] == "version"
