@@ -94,17 +94,56 @@ class _ShapeKey:
     counts: tuple[int, int, int]
     body: Body
     objective: Objective
+    max_iter: int
+    tol: float
+
+
+class _StopCallback(ca.Callback):  # type: ignore[misc]
+    """IPOPT's per-iteration callback: counts iterations and stops the solve when the current termination
+    object (deadline or cancel) says so. ``termination`` is swapped in for each solve."""
+
+    def __init__(self, nx: int, ng: int, npar: int) -> None:
+        ca.Callback.__init__(self)
+        self._shapes = {"x": (nx, 1), "f": (1, 1), "g": (ng, 1), "lam_x": (nx, 1), "lam_g": (ng, 1),
+                        "lam_p": (npar, 1)}
+        self.termination: Termination | None = None
+        self.iterations = 0
+        self.stopped = False
+        self.construct("kinopt_stop", {})
+
+    def get_n_in(self) -> int:
+        return int(ca.nlpsol_n_out())
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return str(ca.nlpsol_out(i))
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> Any:
+        return ca.Sparsity.dense(*self._shapes[str(ca.nlpsol_out(i))])
+
+    def eval(self, args: Any) -> list[int]:
+        self.iterations += 1
+        if self.termination is not None and self.termination.should_stop():
+            self.stopped = True
+            return [1]  # non-zero asks IPOPT to stop
+        return [0]
 
 
 @dataclass
 class _Built:
     solver: Any
+    callback: _StopCallback
     n_g_defect: int
     n_g_mid: int
     n_g_obs: int
     n_p: int
     build_time_s: float
-    iterations: list[int]
+    lock: threading.Lock
 
 
 _CACHE: dict[_ShapeKey, _Built] = {}
@@ -158,30 +197,35 @@ def _build(key: _ShapeKey) -> _Built:
     reg = weights[0] * ca.sumsqr(dU)
     if key.objective is Objective.TIME_ENERGY:
         un = U / ca.repmat(umax, 1, N + 1)
-        mag = ca.sqrt(ca.sum1(un * un) + 1e-8) + weights[1]  # (1, N+1)
+        # Smoothed |u| (a kink at u = 0 stalls IPOPT); the offset keeps it 0 at rest.
+        mag = ca.sqrt(ca.sum1(un * un) + 1e-3) - math.sqrt(1e-3) + weights[1]  # (1, N+1)
         J = h * (0.5 * mag[0] + ca.sum2(mag[1:N]) + 0.5 * mag[N]) + reg
     else:
         J = T + reg
 
     w = ca.vertcat(T, ca.vec(X), ca.vec(U))
     g = ca.vertcat(ca.vec(defects), g_mid, *g_obs, g_goal)
-    iterations: list[int] = []
+    callback = _StopCallback(int(w.shape[0]), int(g.shape[0]), int(P.shape[0]))
     solver = ca.nlpsol(
         "min_time",
         "ipopt",
         {"x": w, "p": P, "f": J, "g": g},
         {
             "print_time": False,
+            "iteration_callback": callback,
             "ipopt": {
                 "print_level": 0,
                 "sb": "yes",
                 "hessian_approximation": "exact",
                 "mu_strategy": "adaptive",
                 "linear_solver": "mumps",
+                "max_iter": key.max_iter,
+                "tol": key.tol,
             },
         },
     )
-    built = _Built(solver, 6 * N, 2 * N, len(g_obs), int(P.shape[0]), time.perf_counter() - t0, iterations)
+    built = _Built(solver, callback, 6 * N, 2 * N, len(g_obs), int(P.shape[0]), time.perf_counter() - t0,
+                   threading.Lock())
     log.info("built min-time NLP: N=%d, %d vars, %d constraints in %.3f s", N, w.shape[0], g.shape[0],
              built.build_time_s)
     return built
@@ -217,7 +261,7 @@ class MinTimeOCP:
         """Solve warm-started from ``warm`` (any hold; sampled at the knots). ``warm.states[0]`` is the start."""
         opt, problem, vehicle = self.options, self.problem, self.problem.vehicle
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
-        key = _ShapeKey(N, obstacle_counts(problem.scene), vehicle.body, problem.objective)
+        key = _ShapeKey(N, obstacle_counts(problem.scene), vehicle.body, problem.objective, opt.max_iter, opt.tol)
         built, cached = _get(key)
 
         b = vehicle.bounds
@@ -259,13 +303,16 @@ class MinTimeOCP:
         x0[:, 0:3] = np.clip(x0[:, 0:3], lo_p, hi_p)
         w0 = np.concatenate([[warm.duration], x0.T.reshape(-1, order="F"), np.clip(u0, -umax, umax).T.reshape(-1, order="F")])
 
-        ipopt_opts: dict[str, Any] = {"max_iter": opt.max_iter, "tol": opt.tol}
-        if termination is not None:
-            ipopt_opts["max_wall_time"] = max(termination.remaining(), 1e-3)
-        t0 = time.perf_counter()
-        sol = built.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=p)
-        solve_time = time.perf_counter() - t0
-        stats = built.solver.stats()
+        with built.lock:  # one solve at a time per cached solver (its callback carries this solve's state)
+            built.callback.termination = termination
+            built.callback.iterations = 0
+            built.callback.stopped = False
+            t0 = time.perf_counter()
+            sol = built.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=p)
+            solve_time = time.perf_counter() - t0
+            stats = built.solver.stats()
+            stopped = built.callback.stopped
+            built.callback.termination = None
         w = np.asarray(sol["x"]).reshape(-1)
         g = np.asarray(sol["g"]).reshape(-1)
         viol = float(max(np.max(np.maximum(lbg - g, 0), initial=0), np.max(np.maximum(g - ubg, 0), initial=0),
@@ -275,7 +322,9 @@ class MinTimeOCP:
         U = w[1 + 6 * (N + 1) :].reshape(N + 1, 3)
         traj = Trajectory(np.linspace(0.0, T, N + 1), X, U, ControlHold.LINEAR, sign=self.sign)
         status = str(stats.get("return_status", "unknown"))
-        success = bool(stats.get("success", False))
+        if stopped:
+            status = "Cancelled" if termination is not None and termination.cancelled else "Deadline_Reached"
+        success = bool(stats.get("success", False)) and not stopped
         log.info("ocp: %s after %d iterations, T = %.3f s, violation %.2e, %.3f s", status,
                  stats.get("iter_count", -1), T, viol, solve_time)
         return OCPResult(

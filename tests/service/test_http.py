@@ -50,7 +50,7 @@ def _error(client: TestClient, body: dict[str, Any]) -> dict[str, Any]:
     return dict(payload["error"])
 
 
-# --- meta ----------------------------------------------------------------------------------------------------
+# --- meta ---------------------------------------------------------------------------------------------------
 def test_healthz(client: TestClient) -> None:
     r = client.get("/healthz")
     assert r.status_code == 200
@@ -63,7 +63,7 @@ def test_version(client: TestClient) -> None:
     assert r.json() == {"kinopt": __version__, "casadi": casadi.__version__}
 
 
-# --- planning ------------------------------------------------------------------------------------------------
+# --- planning -----------------------------------------------------------------------------------------------
 def test_plan_lab_is_optimal_and_verified(lab_answer: dict[str, Any]) -> None:
     PlanResponseModel.model_validate(lab_answer)  # the answer has the documented shape
     assert lab_answer["status"] == "optimal", lab_answer["reason"]
@@ -131,7 +131,8 @@ def test_invalid_json_body(client: TestClient) -> None:
 
 
 def test_non_utf8_body(client: TestClient) -> None:
-    r = client.post("/v1/plan", content=b"\xff\xfe\x00\x81garbage", headers={"content-type": "application/json"})
+    body = b"\xff\xfe\x00\x81garbage"  # not decodable as any JSON encoding
+    r = client.post("/v1/plan", content=body, headers={"content-type": "application/json"})
     assert r.status_code == 422, r.text
     assert r.json()["error"]["code"] == "validation_error"
 
@@ -251,7 +252,9 @@ def test_goal_out_of_bounds(client: TestClient) -> None:
     assert err["field"] == "goal.position"
 
 
-@pytest.mark.parametrize(("key", "value", "field"), [("pitch", 1.3, "start.pitch"), ("speed", 2.0, "start.speed")])
+@pytest.mark.parametrize(
+    ("key", "value", "field"), [("pitch", 1.3, "start.pitch"), ("speed", 2.0, "start.speed")]
+)
 def test_start_violating_state_bounds_names_request_field(
     client: TestClient, key: str, value: float, field: str
 ) -> None:
@@ -280,7 +283,7 @@ def test_budget_above_schema_limit(client: TestClient) -> None:
     assert err["field"] == "options.budget_s"
 
 
-# --- OpenAPI -------------------------------------------------------------------------------------------------
+# --- OpenAPI ------------------------------------------------------------------------------------------------
 def test_openapi_document(client: TestClient) -> None:
     r = client.get("/openapi.json")
     assert r.status_code == 200

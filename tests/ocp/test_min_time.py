@@ -1,0 +1,105 @@
+import numpy as np
+import pytest
+
+from core.scene import Cylinder, Room, Scene
+from core.problem import GoalRegion, PlanningProblem
+from core.status import PlanStatus
+from ocp import min_time
+from ocp.min_time import MinTimeOCP, OCPOptions
+from ocp.pipeline import PlanOptions, plan
+from tests.conftest import assert_verified, cluttered_problem, open_room_problem
+
+
+@pytest.mark.parametrize("speed_max, extra", [(None, 1.0), (0.0, 2.0)])
+def test_straight_line_closed_form(speed_max, extra):
+    """From rest, facing the goal at its height: T* = (d - r) + 1 s free, (d - r) + 2 s when stopping."""
+    d, r = 6.0, 0.3
+    pb = open_room_problem(distance=d, radius=r, speed_max=speed_max)
+    res = plan(pb, PlanOptions(seed=1, budget_s=30))
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    expected = (d - r) + extra
+    # The OCP aims at the ball shrunk by its 1 cm goal margin, so allow that too.
+    assert res.duration_s == pytest.approx(expected, rel=0.005, abs=0.011)
+    assert res.duration_s >= res.lower_bound.time_s - 1e-6
+    assert res.lower_bound.time_s == pytest.approx(expected, rel=1e-9)
+    assert_verified(pb, res.trajectory)
+    if speed_max == 0.0:
+        assert abs(res.trajectory.states[-1, 5]) <= 1e-9
+
+
+def test_refined_trajectory_beats_its_seed_and_verifies():
+    pb = cluttered_problem()
+    for seed in range(3):
+        res = plan(pb, PlanOptions(seed=seed, budget_s=30))
+        assert res.status is PlanStatus.OPTIMAL, res.reason
+        assert res.duration_s <= res.seed.duration
+        assert res.duration_s >= res.lower_bound.time_s
+        assert_verified(pb, res.trajectory)
+        assert_verified(pb, res.seed)
+        assert res.ocp_stage is not None and res.ocp_stage.verified
+
+
+def test_cached_solver_gives_the_cold_answer():
+    pb = cluttered_problem()
+    first = plan(pb, PlanOptions(seed=4, budget_s=30))
+    warm = first.seed
+    from core.verify import Verifier
+
+    flown = Verifier(pb).fly(warm)
+    from core.trajectory import Trajectory
+
+    dense = Trajectory(flown.times, flown.states, warm.control_at(flown.times), warm.hold)
+    min_time.clear_cache()
+    cold = MinTimeOCP(pb).solve(dense)
+    cached = MinTimeOCP(pb).solve(dense)
+    assert not cold.cached and cold.build_time_s > 0
+    assert cached.cached and cached.build_time_s == 0.0
+    np.testing.assert_allclose(cached.trajectory.states, cold.trajectory.states, atol=1e-9)
+    assert cached.trajectory.duration == pytest.approx(cold.trajectory.duration, abs=1e-9)
+
+
+def test_time_energy_objective_is_slower_but_gentler():
+    pb = cluttered_problem()
+    fast = plan(pb, PlanOptions(seed=0, budget_s=30))
+    from dataclasses import replace
+
+    from core.problem import Objective
+
+    gentle = plan(replace(pb, objective=Objective.TIME_ENERGY), PlanOptions(seed=0, budget_s=30))
+    assert gentle.status is PlanStatus.OPTIMAL, gentle.reason
+    assert gentle.duration_s >= fast.duration_s - 1e-6
+    energy = lambda t: float(np.sum(np.abs(t.controls[:, 2])))  # noqa: E731
+    assert energy(gentle.trajectory) <= energy(fast.trajectory) + 1e-6
+
+
+def test_ocp_failure_falls_back_to_the_verified_seed():
+    pb = cluttered_problem()
+    res = plan(pb, PlanOptions(seed=0, budget_s=30, ocp=OCPOptions(max_iter=2)))
+    assert res.status is PlanStatus.SEED_ONLY
+    assert "did not converge" in res.reason
+    assert res.trajectory is res.seed
+    assert_verified(pb, res.trajectory)
+
+
+def test_thin_pillar_at_a_bend_is_not_cut():
+    """The verifier at 5 ms finds no clearance violation between collocation points."""
+    scene = Scene(Room((0, 0, 0), (8, 6, 3)), (Cylinder((4.0, 3.0), 0.05, 0.0, 3.0),))
+    pb = PlanningProblem(scene, (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((7.0, 3.0, 1.5), 0.3))
+    res = plan(pb, PlanOptions(seed=2, budget_s=30))
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    cert = assert_verified(pb, res.trajectory, step_s=0.005)
+    assert cert.min_clearance_m > 0.0
+
+
+def test_ocp_stops_at_its_deadline():
+    from core.termination import Termination
+    from core.trajectory import Trajectory
+    from core.verify import Verifier
+
+    pb = cluttered_problem()
+    seed = plan(pb, PlanOptions(seed=0, budget_s=30, refine=False)).seed
+    flown = Verifier(pb).fly(seed)
+    dense = Trajectory(flown.times, flown.states, seed.control_at(flown.times), seed.hold)
+    res = MinTimeOCP(pb, OCPOptions(tol=1e-12, max_iter=3000)).solve(dense, Termination.after(1e-3))
+    assert res.solver_status == "Deadline_Reached" and not res.success
+    assert res.iterations <= 2

@@ -1,0 +1,92 @@
+"""The ``kinopt`` command in-process: plan a request file (JSON answer, PNG), errors, JSON Schema output."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from service.cli import main
+from service.schemas import PlanRequestModel, SceneModel
+from tests.conftest import LAB_JSON, lab_request
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _write(path: Path, body: dict) -> Path:
+    path.write_text(json.dumps(body))
+    return path
+
+
+def test_plan_lab_writes_answer_and_picture(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, png = tmp_path / "plan.json", tmp_path / "plan.png"
+    code = main(["plan", str(LAB_JSON), "--out", str(out), "--plot", str(png), "--budget", "10"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+
+    answer = json.loads(out.read_text())
+    assert answer["status"] == "optimal", answer["reason"]
+    assert answer["certificate"]["passed"] is True
+    assert answer["duration_s"] >= answer["lower_bound_s"] > 0.0
+    assert len(answer["trajectory"]["times"]) == len(answer["trajectory"]["states"])
+
+    data = png.read_bytes()
+    assert data.startswith(PNG_MAGIC)
+    assert len(data) > 10_000
+
+    assert "status        optimal" in captured.out
+    assert "verification  PASSED" in captured.out
+    assert f"wrote {out}" in captured.out
+    assert f"wrote {png}" in captured.out
+
+
+def test_plan_start_in_collision(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    body = lab_request()
+    body["start"]["position"] = [2.5, 2.0, 1.0]  # inside pillar-a
+    out = tmp_path / "plan.json"
+    code = main(["plan", str(_write(tmp_path / "bad.json", body)), "--out", str(out)])
+    captured = capsys.readouterr()
+    assert code == 2
+    assert "start_in_collision" in captured.err
+    assert "start.position" in captured.err
+    assert not out.exists()
+
+
+def test_plan_invalid_request_names_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    body = lab_request()
+    body["vehicle"] = {"bounds": {"speed_max": -1}}
+    code = main(["plan", str(_write(tmp_path / "bad.json", body))])
+    captured = capsys.readouterr()
+    assert code == 2
+    assert "invalid request: vehicle.bounds.speed_max" in captured.err
+
+
+def test_plan_unreadable_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "broken.json").write_text("{not json")
+    assert main(["plan", str(tmp_path / "broken.json")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+    assert main(["plan", str(tmp_path / "missing.json")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_schema_scene(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["schema", "scene"]) == 0
+    schema = json.loads(capsys.readouterr().out)
+    assert {"room", "obstacles"} <= set(schema["properties"])
+    assert schema["required"] == ["room"]
+    assert schema == SceneModel.model_json_schema()
+
+
+def test_schema_request(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["schema", "request"]) == 0
+    schema = json.loads(capsys.readouterr().out)
+    assert set(schema["properties"]) == {"scene", "start", "goal", "vehicle", "objective", "options"}
+    assert schema == PlanRequestModel.model_json_schema()
+
+
+def test_unknown_schema_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["schema", "vehicle"])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err

@@ -1,0 +1,112 @@
+"""Committed JSON Schema files, the request round trip to core types, and schema defaults against core."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from pydantic import BaseModel, ValidationError
+
+from core.problem import Objective, PlanningProblem
+from core.scene import Box, Cylinder, Sphere
+from core.vehicle import Body, Bounds, BrokenMotor
+from ocp.pipeline import PlannerKind
+from service.schemas import (
+    BoundsModel,
+    BrokenMotorModel,
+    PlanRequestModel,
+    SceneModel,
+    VehicleModel,
+    to_problem,
+    to_vehicle,
+)
+from tests.conftest import lab_request
+
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "service" / "jsonschema"
+
+
+@pytest.mark.parametrize(
+    ("filename", "model", "command"),
+    [
+        ("scene.schema.json", SceneModel, "kinopt schema scene"),
+        ("plan_request.schema.json", PlanRequestModel, "kinopt schema request"),
+    ],
+)
+def test_committed_schema_is_current(filename: str, model: type[BaseModel], command: str) -> None:
+    path = SCHEMA_DIR / filename
+    assert path.is_file(), f"{path} is missing: generate it with `{command} > service/jsonschema/{filename}`"
+    assert json.loads(path.read_text()) == model.model_json_schema(), (
+        f"{path} is out of date: regenerate it with `{command} > service/jsonschema/{filename}`"
+    )
+
+
+def test_lab_request_round_trip() -> None:
+    raw = lab_request()
+    req = PlanRequestModel.model_validate(raw)
+    problem, options = to_problem(req)
+    assert isinstance(problem, PlanningProblem)
+
+    s = raw["start"]
+    assert problem.start == (*s["position"], s["yaw"], s["pitch"], s["speed"])
+    assert problem.goal.center == tuple(raw["goal"]["position"])
+    assert problem.goal.radius == raw["goal"]["radius"]
+    assert problem.goal.speed_max is None
+    assert problem.objective is Objective.MIN_TIME
+
+    room = problem.scene.room
+    assert tuple(room.lo) == tuple(raw["scene"]["room"]["min"])
+    assert tuple(room.hi) == tuple(raw["scene"]["room"]["max"])
+    kinds = [type(ob) for ob in problem.scene.obstacles]
+    assert kinds == [Cylinder, Cylinder, Cylinder, Box, Box, Sphere]
+    assert [ob.name for ob in problem.scene.obstacles] == [ob["name"] for ob in raw["scene"]["obstacles"]]
+    pillar = problem.scene.obstacles[0]
+    assert isinstance(pillar, Cylinder)
+    assert tuple(pillar.center_xy) == (2.5, 2.0)
+    assert pillar.radius == 0.3
+
+    assert options.planner is PlannerKind.RRT
+    assert options.seed == 0
+    assert options.budget_s == 10.0
+    assert options.refine is True
+    problem.validate()  # the example is a plannable request
+
+
+def test_json_dump_round_trip_is_lossless() -> None:
+    # The app sends request.model_dump(mode="json") to the worker, which validates it again.
+    req = PlanRequestModel.model_validate(lab_request())
+    again = PlanRequestModel.model_validate(json.loads(json.dumps(req.model_dump(mode="json"))))
+    assert again == req
+    assert to_problem(again)[0] == to_problem(req)[0]
+
+
+def test_schema_defaults_match_core_defaults() -> None:
+    assert to_vehicle(VehicleModel()).bounds == Bounds()
+    assert to_vehicle(VehicleModel()).body == Body()
+    assert to_vehicle(VehicleModel()).broken == BrokenMotor()
+    b = BoundsModel()
+    assert (b.omega_max, b.alpha_max, b.accel_max, b.theta_max, b.speed_max) == (
+        Bounds().omega_max,
+        Bounds().alpha_max,
+        Bounds().accel_max,
+        Bounds().theta_max,
+        Bounds().speed_max,
+    )
+    broken = BrokenMotorModel()
+    assert (broken.kappa, broken.eps_psi) == (BrokenMotor().kappa, BrokenMotor().eps_psi)
+
+
+def test_obstacle_type_discriminator() -> None:
+    raw = lab_request()
+    raw["scene"]["obstacles"] = [{"type": "torus", "center": [1, 1, 1], "radius": 0.2}]
+    with pytest.raises(ValidationError) as exc:
+        PlanRequestModel.model_validate(raw)
+    err = exc.value.errors()[0]
+    assert err["type"] == "union_tag_invalid"
+    assert err["loc"] == ("scene", "obstacles", 0)
+
+
+def test_room_must_be_ordered() -> None:
+    with pytest.raises(ValidationError) as exc:
+        SceneModel.model_validate({"room": {"min": [0, 0, 0], "max": [10, 0, 3]}})
+    assert "room.max must exceed room.min" in str(exc.value)
