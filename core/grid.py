@@ -38,7 +38,7 @@ def min_time_1d(length_m: float, v0: float, v_final_max: float | None, v_max: fl
     if v_final_max is None or v_final_max >= v_max or math.sqrt(v0 * v0 + 2 * a * L) <= v_final_max:
         return free_final(L)
     vf = v_final_max
-    if v0 > vf and L < (v0 * v0 - vf * vf) / (2 * a):
+    if v0 > vf and (v0 * v0 - vf * vf) / (2 * a) > L:
         return (v0 - vf) / a  # cannot brake within L: at least the braking time
     vp = math.sqrt((2 * a * L + v0 * v0 + vf * vf) / 2)
     if vp >= v_max:
@@ -64,7 +64,9 @@ class OccupancyGrid:
     Cell (i, j, k) has centre ``origin + (i, j, k) * resolution``; ``free``: (nx, ny, nz) bool.
     """
 
-    def __init__(self, scene: Scene, inflate_m: float, resolution_m: float | None = None, max_cells: int = 60_000):
+    def __init__(
+        self, scene: Scene, inflate_m: float, resolution_m: float | None = None, max_cells: int = 60_000
+    ):
         size = scene.room.size
         if resolution_m is None:
             resolution_m = max(0.05, float((np.prod(size) / max_cells) ** (1 / 3)))
@@ -99,7 +101,7 @@ class OccupancyGrid:
         pts = a[:, None, :] + s * (b - a)[:, None, :]
         return np.all(self.scene.clearance(pts) >= self.threshold, axis=1)
 
-    def _graph(self) -> tuple[coo_matrix, Array]:
+    def _graph(self) -> tuple[coo_matrix, np.ndarray]:
         flat_free = self.free.reshape(-1)
         ids = np.arange(flat_free.size).reshape(self.shape)
         rows, cols, w = [], [], []

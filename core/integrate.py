@@ -28,7 +28,9 @@ def rollout_constant(vehicle: Vehicle, x0: Array, u: Array, h: float, steps: int
 
     x0: (..., 6), u: (..., 3) broadcastable, h: step [s]. Returns (steps + 1, ..., 6) including x0.
     """
-    x = np.broadcast_to(np.asarray(x0, dtype=float), np.broadcast_shapes(np.shape(x0), np.shape(u)[:-1] + (6,)))
+    x = np.broadcast_to(
+        np.asarray(x0, dtype=float), np.broadcast_shapes(np.shape(x0), np.shape(u)[:-1] + (6,))
+    )
     out = np.empty((steps + 1,) + x.shape)
     out[0] = x
     for i in range(steps):

@@ -93,5 +93,7 @@ class NearestNeighbors:
             out.extend(self._tree.query_ball_point(query, radius))
         if self._n > self._indexed:
             buf = self._data[self._indexed : self._n]
-            out.extend((self._indexed + np.flatnonzero(np.linalg.norm(buf - query, axis=1) <= radius)).tolist())
+            out.extend(
+                (self._indexed + np.flatnonzero(np.linalg.norm(buf - query, axis=1) <= radius)).tolist()
+            )
         return np.asarray(sorted(out), dtype=int)

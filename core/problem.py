@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
+from numpy.typing import NDArray
 
 from core.errors import ErrorCode, InvalidRequestError
 from core.scene import Scene
@@ -55,7 +56,7 @@ class GoalRegion:
             return np.zeros(states.shape[:-1])
         return np.maximum(np.abs(states[..., 5]) - self.speed_max, 0.0)
 
-    def contains(self, states: Array, tol: float = 0.0) -> Array:
+    def contains(self, states: Array, tol: float = 0.0) -> NDArray[np.bool_]:
         """Boolean (...): inside the ball and within the speed bound."""
         return (self.position_error(states) <= tol) & (self.speed_error(states) <= tol)
 
@@ -91,28 +92,40 @@ class PlanningProblem:
         room = self.scene.room
         start = self.start_array
         if np.any(start[:3] < room.lo_array) or np.any(start[:3] > room.hi_array):
-            raise InvalidRequestError("start position is outside the room", "start.position",
-                                      ErrorCode.START_OUT_OF_BOUNDS)
+            raise InvalidRequestError(
+                "start position is outside the room", "start.position", ErrorCode.START_OUT_OF_BOUNDS
+            )
         if self.body_clearance(start) < 0:
             raise InvalidRequestError(
                 f"the body at the start overlaps an obstacle or wall (clearance "
-                f"{float(self.body_clearance(start)):.3f} m)", "start.position", ErrorCode.START_IN_COLLISION)
+                f"{float(self.body_clearance(start)):.3f} m)",
+                "start.position",
+                ErrorCode.START_IN_COLLISION,
+            )
         b = self.vehicle.bounds
         if abs(start[4]) > b.theta_max:
-            raise InvalidRequestError(f"|theta| exceeds theta_max = {b.theta_max:.4f}", "start.theta",
-                                      ErrorCode.START_VIOLATES_BOUNDS)
+            raise InvalidRequestError(
+                f"|theta| exceeds theta_max = {b.theta_max:.4f}",
+                "start.theta",
+                ErrorCode.START_VIOLATES_BOUNDS,
+            )
         if abs(start[5]) > b.speed_max:
-            raise InvalidRequestError(f"|v| exceeds speed_max = {b.speed_max:.4f}", "start.v",
-                                      ErrorCode.START_VIOLATES_BOUNDS)
+            raise InvalidRequestError(
+                f"|v| exceeds speed_max = {b.speed_max:.4f}", "start.v", ErrorCode.START_VIOLATES_BOUNDS
+            )
         g = self.goal.center_array
         if np.any(g < room.lo_array) or np.any(g > room.hi_array):
-            raise InvalidRequestError("goal position is outside the room", "goal.position",
-                                      ErrorCode.GOAL_OUT_OF_BOUNDS)
+            raise InvalidRequestError(
+                "goal position is outside the room", "goal.position", ErrorCode.GOAL_OUT_OF_BOUNDS
+            )
         # The goal is reachable only if some body position in the ball is free; test the centre, and
         # otherwise a ring of points inside the ball, so that a large ball around an obstacle is accepted.
         if not self._goal_has_free_point():
-            raise InvalidRequestError("no collision-free body position inside the goal ball", "goal.position",
-                                      ErrorCode.GOAL_IN_COLLISION)
+            raise InvalidRequestError(
+                "no collision-free body position inside the goal ball",
+                "goal.position",
+                ErrorCode.GOAL_IN_COLLISION,
+            )
 
     def _goal_has_free_point(self) -> bool:
         g, r = self.goal.center_array, self.goal.radius

@@ -106,7 +106,9 @@ class RRTPlanner:
         v = rng.uniform(0.0, b.speed_max)
         return np.array([*p, psi, theta, v]), False
 
-    def _candidates(self, problem: PlanningProblem, x: Array, target: Array, rng: np.random.Generator) -> Array:
+    def _candidates(
+        self, problem: PlanningProblem, x: Array, target: Array, rng: np.random.Generator
+    ) -> Array:
         """(k, 3) controls: one steering heuristic towards target, the rest uniform in the control box."""
         umax = problem.vehicle.bounds.control_max
         k = self.options.k_controls
@@ -149,7 +151,9 @@ class RRTPlanner:
         return end, u, steps, h
 
     # -- search ---------------------------------------------------------------------------------------------
-    def solve(self, problem: PlanningProblem, termination: Termination, rng: np.random.Generator) -> SeedResult:
+    def solve(
+        self, problem: PlanningProblem, termination: Termination, rng: np.random.Generator
+    ) -> SeedResult:
         t0 = time.perf_counter()
         opt = self.options
         tree = _Tree(problem.start_array, opt.metric)
@@ -225,6 +229,11 @@ class RRTPlanner:
         controls.append(controls[-1])
         traj = Trajectory(np.asarray(times), np.asarray(states), np.asarray(controls), ControlHold.ZERO_ORDER)
         elapsed = time.perf_counter() - t0
-        log.info("rrt: seed of %.2f s after %d iterations, %d nodes, %.3f s", traj.duration, iterations,
-                 len(tree), elapsed)
+        log.info(
+            "rrt: seed of %.2f s after %d iterations, %d nodes, %.3f s",
+            traj.duration,
+            iterations,
+            len(tree),
+            elapsed,
+        )
         return SeedResult(traj, self.name, len(tree), iterations, elapsed)

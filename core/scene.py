@@ -25,8 +25,14 @@ def _vec(values: tuple[float, ...] | list[float] | Array, n: int, fieldname: str
 
 def rotation_rpy(roll: float, pitch: float, yaw: float) -> Array:
     """Rotation matrix (3, 3) ``Rz(yaw) Ry(pitch) Rx(roll)``: body-to-world, radians."""
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(roll),
+        math.sin(roll),
+        math.cos(pitch),
+        math.sin(pitch),
+        math.cos(yaw),
+        math.sin(yaw),
+    )
     return np.array(
         [
             [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],

@@ -29,4 +29,6 @@ class SeedPlanner(Protocol):
 
     name: str
 
-    def solve(self, problem: PlanningProblem, termination: Termination, rng: np.random.Generator) -> SeedResult: ...
+    def solve(
+        self, problem: PlanningProblem, termination: Termination, rng: np.random.Generator
+    ) -> SeedResult: ...

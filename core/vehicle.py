@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,17 +30,16 @@ STATE_NAMES = ("px", "py", "pz", "psi", "theta", "v")
 CONTROL_NAMES = ("omega", "alpha", "a")
 
 Array = NDArray[np.float64]
-T = TypeVar("T")
 
 
 def derivative_terms(
-    x: Sequence[T],
-    u: Sequence[T],
+    x: Sequence[Any],
+    u: Sequence[Any],
     sign: Any,
     eps_psi: Any,
-    cos: Callable[[T], T],
-    sin: Callable[[T], T],
-) -> tuple[T, ...]:
+    cos: Callable[[Any], Any],
+    sin: Callable[[Any], Any],
+) -> tuple[Any, ...]:
     """The six components of ``f(x, u, s)``, for any algebra that has ``cos``, ``sin``, ``*`` and ``+``."""
     _px, _py, _pz, psi, theta, v = x[0], x[1], x[2], x[3], x[4], x[5]
     omega, alpha, a = u[0], u[1], u[2]
@@ -63,7 +62,12 @@ def dynamics(x: Array, u: Array, sign: float = 0.0, eps_psi: float = 0.0) -> Arr
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     terms = derivative_terms(
-        [x[..., i] for i in range(STATE_DIM)], [u[..., i] for i in range(CONTROL_DIM)], sign, eps_psi, np.cos, np.sin
+        [x[..., i] for i in range(STATE_DIM)],
+        [u[..., i] for i in range(CONTROL_DIM)],
+        sign,
+        eps_psi,
+        np.cos,
+        np.sin,
     )
     out = np.empty(np.broadcast_shapes(x.shape[:-1], u.shape[:-1]) + (STATE_DIM,))
     for i, t in enumerate(terms):
@@ -127,7 +131,9 @@ class Body:
 
     def __post_init__(self) -> None:
         if len(self.offsets) != len(self.radii) or not self.radii:
-            raise InvalidBoundsError("offsets and radii must be non-empty and of equal length", field="vehicle.body")
+            raise InvalidBoundsError(
+                "offsets and radii must be non-empty and of equal length", field="vehicle.body"
+            )
         for i, r in enumerate(self.radii):
             if not (math.isfinite(r) and r > 0):
                 raise InvalidBoundsError("must be positive", field=f"vehicle.body.radii.{i}")

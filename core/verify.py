@@ -136,7 +136,9 @@ class Verifier:
         final = flown.states[-1]
         goal_err = float(goal.position_error(final))
         speed_err = float(goal.speed_error(final))
-        deviation = float(np.max(np.linalg.norm(flown.states[flown.knot_index, :3] - traj.states[:, :3], axis=1)))
+        deviation = float(
+            np.max(np.linalg.norm(flown.states[flown.knot_index, :3] - traj.states[:, :3], axis=1))
+        )
 
         reasons = []
         if not collision_free:

@@ -37,7 +37,7 @@ import numpy as np
 from core.problem import Objective, PlanningProblem
 from core.termination import Termination
 from core.trajectory import ControlHold, Trajectory
-from core.vehicle import Array, Body
+from core.vehicle import Body
 from ocp.model import body_sphere_centers, f_casadi
 from ocp.obstacles import clearance_constraints, obstacle_counts, obstacle_parameters
 
@@ -98,14 +98,20 @@ class _ShapeKey:
     tol: float
 
 
-class _StopCallback(ca.Callback):  # type: ignore[misc]
+class _StopCallback(ca.Callback):
     """IPOPT's per-iteration callback: counts iterations and stops the solve when the current termination
     object (deadline or cancel) says so. ``termination`` is swapped in for each solve."""
 
     def __init__(self, nx: int, ng: int, npar: int) -> None:
         ca.Callback.__init__(self)
-        self._shapes = {"x": (nx, 1), "f": (1, 1), "g": (ng, 1), "lam_x": (nx, 1), "lam_g": (ng, 1),
-                        "lam_p": (npar, 1)}
+        self._shapes = {
+            "x": (nx, 1),
+            "f": (1, 1),
+            "g": (ng, 1),
+            "lam_x": (nx, 1),
+            "lam_g": (ng, 1),
+            "lam_p": (npar, 1),
+        }
         self.termination: Termination | None = None
         self.iterations = 0
         self.stopped = False
@@ -224,10 +230,23 @@ def _build(key: _ShapeKey) -> _Built:
             },
         },
     )
-    built = _Built(solver, callback, 6 * N, 2 * N, len(g_obs), int(P.shape[0]), time.perf_counter() - t0,
-                   threading.Lock())
-    log.info("built min-time NLP: N=%d, %d vars, %d constraints in %.3f s", N, w.shape[0], g.shape[0],
-             built.build_time_s)
+    built = _Built(
+        solver,
+        callback,
+        6 * N,
+        2 * N,
+        len(g_obs),
+        int(P.shape[0]),
+        time.perf_counter() - t0,
+        threading.Lock(),
+    )
+    log.info(
+        "built min-time NLP: N=%d, %d vars, %d constraints in %.3f s",
+        N,
+        w.shape[0],
+        g.shape[0],
+        built.build_time_s,
+    )
     return built
 
 
@@ -256,12 +275,15 @@ class MinTimeOCP:
         self.options = options or OCPOptions()
         self.sign = sign
 
-    def solve(self, warm: Trajectory, termination: Termination | None = None,
-              intervals: int | None = None) -> OCPResult:
+    def solve(
+        self, warm: Trajectory, termination: Termination | None = None, intervals: int | None = None
+    ) -> OCPResult:
         """Solve warm-started from ``warm`` (any hold; sampled at the knots). ``warm.states[0]`` is the start."""
         opt, problem, vehicle = self.options, self.problem, self.problem.vehicle
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
-        key = _ShapeKey(N, obstacle_counts(problem.scene), vehicle.body, problem.objective, opt.max_iter, opt.tol)
+        key = _ShapeKey(
+            N, obstacle_counts(problem.scene), vehicle.body, problem.objective, opt.max_iter, opt.tol
+        )
         built, cached = _get(key)
 
         b = vehicle.bounds
@@ -285,23 +307,47 @@ class MinTimeOCP:
         lbx = np.concatenate([[1e-3], x_lo.reshape(-1, order="F"), u_lo.reshape(-1, order="F")])
         ubx = np.concatenate([[t_hi], x_hi.reshape(-1, order="F"), u_hi.reshape(-1, order="F")])
 
-        lbg = np.concatenate([np.zeros(built.n_g_defect), np.full(N, -thmax), np.full(N, -vmax),
-                              np.zeros(built.n_g_obs), [-np.inf]])
-        ubg = np.concatenate([np.zeros(built.n_g_defect), np.full(N, thmax), np.full(N, vmax),
-                              np.full(built.n_g_obs, np.inf), [0.0]])
+        lbg = np.concatenate(
+            [
+                np.zeros(built.n_g_defect),
+                np.full(N, -thmax),
+                np.full(N, -vmax),
+                np.zeros(built.n_g_obs),
+                [-np.inf],
+            ]
+        )
+        ubg = np.concatenate(
+            [
+                np.zeros(built.n_g_defect),
+                np.full(N, thmax),
+                np.full(N, vmax),
+                np.full(built.n_g_obs, np.inf),
+                [0.0],
+            ]
+        )
 
         goal_r = max(problem.goal.radius - opt.goal_margin_m, 0.5 * problem.goal.radius)
         required = vehicle.body.radii_array + opt.clearance_margin_m
-        p = np.concatenate([problem.goal.center_array, [goal_r], required, [self.sign * vehicle.eps_psi(self.sign)],
-                            umax, [opt.control_rate_weight, opt.energy_offset_b],
-                            obstacle_parameters(problem.scene)])
+        p = np.concatenate(
+            [
+                problem.goal.center_array,
+                [goal_r],
+                required,
+                [self.sign * vehicle.eps_psi(self.sign)],
+                umax,
+                [opt.control_rate_weight, opt.energy_offset_b],
+                obstacle_parameters(problem.scene),
+            ]
+        )
 
         # Warm start: the seed sampled at N + 1 uniform knots over its duration.
         tk = np.linspace(0.0, warm.duration, N + 1)
         x0 = warm.state_at(tk)
         u0 = warm.control_at(tk)
         x0[:, 0:3] = np.clip(x0[:, 0:3], lo_p, hi_p)
-        w0 = np.concatenate([[warm.duration], x0.T.reshape(-1, order="F"), np.clip(u0, -umax, umax).T.reshape(-1, order="F")])
+        w0 = np.concatenate(
+            [[warm.duration], x0.T.reshape(-1, order="F"), np.clip(u0, -umax, umax).T.reshape(-1, order="F")]
+        )
 
         with built.lock:  # one solve at a time per cached solver (its callback carries this solve's state)
             built.callback.termination = termination
@@ -315,8 +361,14 @@ class MinTimeOCP:
             built.callback.termination = None
         w = np.asarray(sol["x"]).reshape(-1)
         g = np.asarray(sol["g"]).reshape(-1)
-        viol = float(max(np.max(np.maximum(lbg - g, 0), initial=0), np.max(np.maximum(g - ubg, 0), initial=0),
-                         np.max(np.maximum(lbx - w, 0)), np.max(np.maximum(w - ubx, 0))))
+        viol = float(
+            max(
+                np.max(np.maximum(lbg - g, 0), initial=0),
+                np.max(np.maximum(g - ubg, 0), initial=0),
+                np.max(np.maximum(lbx - w, 0)),
+                np.max(np.maximum(w - ubx, 0)),
+            )
+        )
         T = float(w[0])
         X = w[1 : 1 + 6 * (N + 1)].reshape(N + 1, 6)
         U = w[1 + 6 * (N + 1) :].reshape(N + 1, 3)
@@ -325,8 +377,14 @@ class MinTimeOCP:
         if stopped:
             status = "Cancelled" if termination is not None and termination.cancelled else "Deadline_Reached"
         success = bool(stats.get("success", False)) and not stopped
-        log.info("ocp: %s after %d iterations, T = %.3f s, violation %.2e, %.3f s", status,
-                 stats.get("iter_count", -1), T, viol, solve_time)
+        log.info(
+            "ocp: %s after %d iterations, T = %.3f s, violation %.2e, %.3f s",
+            status,
+            stats.get("iter_count", -1),
+            T,
+            viol,
+            solve_time,
+        )
         return OCPResult(
             trajectory=traj,
             success=success,

@@ -109,7 +109,9 @@ def _dense(traj: Trajectory, times: np.ndarray, states: np.ndarray) -> Trajector
     return Trajectory(times, states, traj.control_at(times), traj.hold)
 
 
-def plan(problem: PlanningProblem, options: PlanOptions | None = None, cancel: CancelFlag | None = None) -> PlanResult:
+def plan(
+    problem: PlanningProblem, options: PlanOptions | None = None, cancel: CancelFlag | None = None
+) -> PlanResult:
     """Run the whole pipeline. Raises ``InvalidRequestError`` for requests that cannot be planned as posed."""
     options = options or PlanOptions()
     t_start = time.perf_counter()
@@ -157,14 +159,38 @@ def plan(problem: PlanningProblem, options: PlanOptions | None = None, cancel: C
             stopped_status = PlanStatus.CANCELLED
             stop_reason = "cancelled"
     seed_time = time.perf_counter() - t0
-    seed_stage = SeedStage(planner.name, seed_time, attempts, nodes, iterations,
-                           seed_res.trajectory.duration if seed_res else None)
+    seed_stage = SeedStage(
+        planner.name,
+        seed_time,
+        attempts,
+        nodes,
+        iterations,
+        seed_res.trajectory.duration if seed_res else None,
+    )
 
-    def finish(status: PlanStatus, reason: str, traj: Trajectory | None, cert: Certificate | None,
-               ocp_stage: OCPStage | None) -> PlanResult:
-        result = PlanResult(status, reason, traj, cert, seed_res.trajectory if seed_res else None, seed_cert,
-                            bound, seed_stage, ocp_stage, lb_time, time.perf_counter() - t_start)
-        log.info("plan: %s (%s) duration %s, bound %.3f s", status, reason or "ok", result.duration_s, bound.time_s)
+    def finish(
+        status: PlanStatus,
+        reason: str,
+        traj: Trajectory | None,
+        cert: Certificate | None,
+        ocp_stage: OCPStage | None,
+    ) -> PlanResult:
+        result = PlanResult(
+            status,
+            reason,
+            traj,
+            cert,
+            seed_res.trajectory if seed_res else None,
+            seed_cert,
+            bound,
+            seed_stage,
+            ocp_stage,
+            lb_time,
+            time.perf_counter() - t_start,
+        )
+        log.info(
+            "plan: %s (%s) duration %s, bound %.3f s", status, reason or "ok", result.duration_s, bound.time_s
+        )
         return result
 
     if seed_res is None or flown is None:
@@ -181,16 +207,41 @@ def plan(problem: PlanningProblem, options: PlanOptions | None = None, cancel: C
     warm = _dense(seed_res.trajectory, flown.times, flown.states)
     ocp_res: OCPResult = MinTimeOCP(problem, options.ocp).solve(warm, termination)
     cert = verifier.verify(ocp_res.trajectory)
-    ocp_stage = OCPStage("ipopt", ocp_res.solver_status, ocp_res.success, ocp_res.iterations,
-                         ocp_res.constraint_violation, ocp_res.build_time_s, ocp_res.solve_time_s, ocp_res.cached,
-                         ocp_res.intervals, ocp_res.trajectory.duration, cert.passed)
+    ocp_stage = OCPStage(
+        "ipopt",
+        ocp_res.solver_status,
+        ocp_res.success,
+        ocp_res.iterations,
+        ocp_res.constraint_violation,
+        ocp_res.build_time_s,
+        ocp_res.solve_time_s,
+        ocp_res.cached,
+        ocp_res.intervals,
+        ocp_res.trajectory.duration,
+        cert.passed,
+    )
     if not ocp_res.success:
-        return finish(PlanStatus.SEED_ONLY, f"OCP did not converge: {ocp_res.solver_status}",
-                      seed_res.trajectory, seed_cert, ocp_stage)
+        return finish(
+            PlanStatus.SEED_ONLY,
+            f"OCP did not converge: {ocp_res.solver_status}",
+            seed_res.trajectory,
+            seed_cert,
+            ocp_stage,
+        )
     if not cert.passed:
-        return finish(PlanStatus.SEED_ONLY, f"OCP result failed verification: {cert.reason}",
-                      seed_res.trajectory, seed_cert, ocp_stage)
+        return finish(
+            PlanStatus.SEED_ONLY,
+            f"OCP result failed verification: {cert.reason}",
+            seed_res.trajectory,
+            seed_cert,
+            ocp_stage,
+        )
     if ocp_res.trajectory.duration > seed_res.trajectory.duration:
-        return finish(PlanStatus.SEED_ONLY, "OCP result is slower than its seed", seed_res.trajectory, seed_cert,
-                      ocp_stage)
+        return finish(
+            PlanStatus.SEED_ONLY,
+            "OCP result is slower than its seed",
+            seed_res.trajectory,
+            seed_cert,
+            ocp_stage,
+        )
     return finish(PlanStatus.OPTIMAL, "", ocp_res.trajectory, cert, ocp_stage)

@@ -91,7 +91,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def version() -> dict[str, str]:
         import casadi
 
-        return {"kinopt": __version__, "casadi": casadi.__version__}
+        return {"kinopt": __version__, "casadi": str(getattr(casadi, "__version__", "unknown"))}
 
     @app.post(
         "/v1/plan",
@@ -101,13 +101,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         responses={422: {"model": ErrorResponse, "description": "invalid request (code and field given)"}},
     )
     async def plan(
-        request: PlanRequestModel = Body(..., openapi_examples={"lab": {"summary": "examples/lab.json",
-                                                                        "value": _example()}}),
+        request: PlanRequestModel = Body(
+            ..., openapi_examples={"lab": {"summary": "examples/lab.json", "value": _example()}}
+        ),
     ) -> Any:
         if request.options.budget_s > settings.max_sync_budget_s:
-            return _error(422, str(ErrorCode.BUDGET_TOO_LARGE),
-                          f"synchronous plans are capped at {settings.max_sync_budget_s} s",
-                          "options.budget_s")
+            return _error(
+                422,
+                str(ErrorCode.BUDGET_TOO_LARGE),
+                f"synchronous plans are capped at {settings.max_sync_budget_s} s",
+                "options.budget_s",
+            )
         loop = asyncio.get_running_loop()
         answer = await loop.run_in_executor(app.state.pool, run_plan, request.model_dump(mode="json"))
         if "error" in answer:

@@ -25,10 +25,16 @@ def _summary(resp: dict) -> str:
     lines.append(f"lower bound   {resp['lower_bound_s']:.3f} s")
     if resp["gap"] is not None:
         lines.append(f"gap           {100 * resp['gap']:.2f} %")
-    lines.append(f"stage times   lower bound {st['lower_bound']['time_s']:.3f} s, "
-                 f"seed {st['seed']['time_s']:.3f} s ({st['seed']['planner']}, {st['seed']['nodes']} nodes)"
-                 + (f", OCP build {st['ocp']['build_time_s']:.3f} s + solve {st['ocp']['solve_time_s']:.3f} s "
-                    f"({st['ocp']['status']}, {st['ocp']['iterations']} it)" if st["ocp"] else ""))
+    lines.append(
+        f"stage times   lower bound {st['lower_bound']['time_s']:.3f} s, "
+        f"seed {st['seed']['time_s']:.3f} s ({st['seed']['planner']}, {st['seed']['nodes']} nodes)"
+        + (
+            f", OCP build {st['ocp']['build_time_s']:.3f} s + solve {st['ocp']['solve_time_s']:.3f} s "
+            f"({st['ocp']['status']}, {st['ocp']['iterations']} it)"
+            if st["ocp"]
+            else ""
+        )
+    )
     if resp["seed"] is not None and st["seed"]["duration_s"] is not None:
         lines.append(f"seed duration {st['seed']['duration_s']:.3f} s")
     c = resp["certificate"]
@@ -108,7 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("plan", help="plan a request file (the body of POST /v1/plan)")
     p.add_argument("request", help="JSON plan request, e.g. examples/lab.json")
     p.add_argument("--seed", type=int, default=None, help="random seed (overrides options.seed)")
-    p.add_argument("--budget", type=float, default=None, help="time budget in seconds (overrides options.budget_s)")
+    p.add_argument(
+        "--budget", type=float, default=None, help="time budget in seconds (overrides options.budget_s)"
+    )
     p.add_argument("--out", default=None, help="write the answer as JSON here")
     p.add_argument("--plot", default=None, help="write a PNG picture here")
     p.set_defaults(func=_cmd_plan)
@@ -121,8 +129,10 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("which", choices=["scene", "request"])
     c.set_defaults(func=_cmd_schema)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
     return int(args.func(args))
 
 

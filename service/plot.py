@@ -6,6 +6,7 @@ Kept apart from the algorithms (which never plot). Uses matplotlib's Agg backend
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -46,17 +47,29 @@ def _draw_scene_top(ax: plt.Axes, problem: PlanningProblem) -> None:
     ax.add_patch(Circle(g.center[:2], g.radius, fc="none", ec="g", lw=1.5, ls="--"))
 
 
-def _draw_scene_3d(ax: plt.Axes, problem: PlanningProblem) -> None:
+def _draw_scene_3d(ax: Any, problem: PlanningProblem) -> None:  # a 3-D Axes
     u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 18), np.linspace(0, np.pi, 10))
     for ob in problem.scene.obstacles:
         if isinstance(ob, Sphere):
             c, r = np.asarray(ob.center), ob.radius
-            ax.plot_surface(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
-                            c[2] + r * np.cos(v), color="0.7", alpha=0.5, linewidth=0)
+            ax.plot_surface(
+                c[0] + r * np.cos(u) * np.sin(v),
+                c[1] + r * np.sin(u) * np.sin(v),
+                c[2] + r * np.cos(v),
+                color="0.7",
+                alpha=0.5,
+                linewidth=0,
+            )
         elif isinstance(ob, Cylinder):
             th, z = np.meshgrid(np.linspace(0, 2 * np.pi, 18), np.array([ob.z_min, ob.z_max]))
-            ax.plot_surface(ob.center_xy[0] + ob.radius * np.cos(th), ob.center_xy[1] + ob.radius * np.sin(th), z,
-                            color="0.6", alpha=0.5, linewidth=0)
+            ax.plot_surface(
+                ob.center_xy[0] + ob.radius * np.cos(th),
+                ob.center_xy[1] + ob.radius * np.sin(th),
+                z,
+                color="0.6",
+                alpha=0.5,
+                linewidth=0,
+            )
         elif isinstance(ob, Box):
             c = _box_corners(ob)
             for i in range(8):
@@ -82,7 +95,7 @@ def plot_plan(
     verifier = Verifier(problem)
     fig = plt.figure(figsize=(15, 9))
     grid = fig.add_gridspec(3, 4)
-    ax3 = fig.add_subplot(grid[0:2, 0:2], projection="3d")
+    ax3: Any = fig.add_subplot(grid[0:2, 0:2], projection="3d")
     axt = fig.add_subplot(grid[0:2, 2:4])
     panels = [fig.add_subplot(grid[2, i]) for i in range(4)]
     _draw_scene_3d(ax3, problem)
@@ -101,8 +114,13 @@ def plot_plan(
         panels[1].plot(t, np.degrees(x[:, 4]), style, color=color)
         u = traj.control_at(t)
         panels[2].plot(t, u[:, 0], style, color=color, label="omega" if label == "trajectory" else None)
-        panels[2].plot(t, u[:, 1], style, color="tab:green" if label == "trajectory" else "tab:olive",
-                       label="alpha" if label == "trajectory" else None)
+        panels[2].plot(
+            t,
+            u[:, 1],
+            style,
+            color="tab:green" if label == "trajectory" else "tab:olive",
+            label="alpha" if label == "trajectory" else None,
+        )
         panels[3].plot(t, u[:, 2], style, color=color)
     s = problem.start_array
     for ax in (axt,):

@@ -115,7 +115,9 @@ class BrokenMotorModel(_Model):
 
 class VehicleModel(_Model):
     bounds: BoundsModel = Field(default_factory=BoundsModel)
-    body: list[BodySphereModel] = Field(default_factory=lambda: [BodySphereModel()], min_length=1, max_length=16)
+    body: list[BodySphereModel] = Field(
+        default_factory=lambda: [BodySphereModel()], min_length=1, max_length=16
+    )
     broken: BrokenMotorModel = Field(default_factory=BrokenMotorModel)
 
 
@@ -309,7 +311,7 @@ def trajectory_model(traj: Trajectory | None) -> TrajectoryModel | None:
 
 
 def certificate_model(cert: Certificate | None) -> CertificateModel | None:
-    return None if cert is None else CertificateModel(**cert.to_dict())
+    return None if cert is None else CertificateModel.model_validate(cert.to_dict())
 
 
 def response_model(result: PlanResult) -> PlanResponseModel:

@@ -21,7 +21,9 @@ def lab_request() -> dict:
     return json.loads(LAB_JSON.read_text())
 
 
-def open_room_problem(distance: float = 6.0, radius: float = 0.3, speed_max: float | None = None) -> PlanningProblem:
+def open_room_problem(
+    distance: float = 6.0, radius: float = 0.3, speed_max: float | None = None
+) -> PlanningProblem:
     """Empty 12 x 4 x 3 room; start at rest at (1, 2, 1.5) facing +x; goal ball ``distance`` ahead."""
     scene = Scene(Room((0.0, 0.0, 0.0), (12.0, 4.0, 3.0)))
     return PlanningProblem(
@@ -41,7 +43,9 @@ def cluttered_problem() -> PlanningProblem:
             Sphere((5.5, 3.6, 1.5), 0.5),
         ),
     )
-    return PlanningProblem(scene=scene, start=(0.7, 2.5, 1.5, 0.0, 0.0, 0.0), goal=GoalRegion((7.2, 2.5, 1.5), 0.3))
+    return PlanningProblem(
+        scene=scene, start=(0.7, 2.5, 1.5, 0.0, 0.0, 0.0), goal=GoalRegion((7.2, 2.5, 1.5), 0.3)
+    )
 
 
 def assert_verified(problem: PlanningProblem, traj: Trajectory, step_s: float = 0.01) -> Certificate:

@@ -44,10 +44,18 @@ def test_rrt_honours_its_deadline():
 
     walls = tuple(
         Box(c, s)
-        for c, s in [((8, 2, 0.5), (2.0, 2.0, 0.2)), ((8, 2, 2.5), (2.0, 2.0, 0.2)), ((7.1, 2, 1.5), (0.2, 2.0, 2.2)),
-                     ((8.9, 2, 1.5), (0.2, 2.0, 2.2)), ((8, 1.1, 1.5), (2.0, 0.2, 2.2)), ((8, 2.9, 1.5), (2.0, 0.2, 2.2))]
+        for c, s in [
+            ((8, 2, 0.5), (2.0, 2.0, 0.2)),
+            ((8, 2, 2.5), (2.0, 2.0, 0.2)),
+            ((7.1, 2, 1.5), (0.2, 2.0, 2.2)),
+            ((8.9, 2, 1.5), (0.2, 2.0, 2.2)),
+            ((8, 1.1, 1.5), (2.0, 0.2, 2.2)),
+            ((8, 2.9, 1.5), (2.0, 0.2, 2.2)),
+        ]
     )
-    pb = PlanningProblem(Scene(Room((0, 0, 0), (10, 4, 3)), walls), (1, 2, 1.5, 0, 0, 0), GoalRegion((8, 2, 1.5), 0.3))
+    pb = PlanningProblem(
+        Scene(Room((0, 0, 0), (10, 4, 3)), walls), (1, 2, 1.5, 0, 0, 0), GoalRegion((8, 2, 1.5), 0.3)
+    )
     t0 = time.monotonic()
     with pytest.raises(PlanningStopped):
         RRTPlanner().solve(pb, Termination.after(0.05), np.random.default_rng(0))

@@ -14,7 +14,9 @@ def test_dynamics_matches_the_model_formula(rng):
     f = dynamics(x, u)
     psi, th, v = x[:, 3], x[:, 4], x[:, 5]
     np.testing.assert_allclose(f[:, 0], v * np.cos(psi) * np.cos(th), atol=1e-15)
-    np.testing.assert_allclose(f[:, 1], v * np.sin(psi) * np.cos(th), atol=1e-15)  # not sin(theta): source typo
+    np.testing.assert_allclose(
+        f[:, 1], v * np.sin(psi) * np.cos(th), atol=1e-15
+    )  # not sin(theta): source typo
     np.testing.assert_allclose(f[:, 2], v * np.sin(th), atol=1e-15)
     np.testing.assert_allclose(f[:, 3:], u, atol=1e-15)
     # Speed along the path equals |v|.
@@ -70,8 +72,11 @@ def test_rk4_step_linear_control_is_exact_for_speed():
 
 @pytest.mark.parametrize(
     "kwargs, field",
-    [({"speed_max": -1.0}, "vehicle.speed_max"), ({"theta_max": 1.6}, "vehicle.theta_max"),
-     ({"accel_max": float("nan")}, "vehicle.accel_max")],
+    [
+        ({"speed_max": -1.0}, "vehicle.speed_max"),
+        ({"theta_max": 1.6}, "vehicle.theta_max"),
+        ({"accel_max": float("nan")}, "vehicle.accel_max"),
+    ],
 )
 def test_bad_bounds_raise_typed_errors(kwargs, field):
     with pytest.raises(InvalidBoundsError) as err:

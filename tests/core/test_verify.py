@@ -16,8 +16,12 @@ def _straight(pb: PlanningProblem, accel_s: float, cruise_s: float, u_scale: flo
     u1 = np.array([0.0, 0.0, 0.5 * u_scale])
     x1 = rollout_constant(veh, x0, u1, accel_s / 100, 100)[-1]
     x2 = rollout_constant(veh, x1, np.zeros(3), cruise_s / 100, 100)[-1]
-    return Trajectory(np.array([0.0, accel_s, accel_s + cruise_s]), np.stack([x0, x1, x2]),
-                      np.stack([u1, np.zeros(3), np.zeros(3)]), ControlHold.ZERO_ORDER)
+    return Trajectory(
+        np.array([0.0, accel_s, accel_s + cruise_s]),
+        np.stack([x0, x1, x2]),
+        np.stack([u1, np.zeros(3), np.zeros(3)]),
+        ControlHold.ZERO_ORDER,
+    )
 
 
 def test_accepts_the_time_optimal_straight_line():
@@ -53,8 +57,9 @@ def test_rejects_states_that_do_not_follow_from_the_controls():
 
 
 def test_speed_bound_is_checked_on_the_fine_samples():
-    pb = PlanningProblem(Scene(Room((0, 0, 0), (20, 4, 3))), (1.0, 2.0, 1.5, 0, 0, 0),
-                         GoalRegion((15.0, 2.0, 1.5), 0.5))
+    pb = PlanningProblem(
+        Scene(Room((0, 0, 0), (20, 4, 3))), (1.0, 2.0, 1.5, 0, 0, 0), GoalRegion((15.0, 2.0, 1.5), 0.5)
+    )
     traj = _straight(pb, 3.0, 8.0)  # accelerating 3 s reaches 1.5 m/s > 1
     cert = Verifier(pb).verify(traj)
     assert cert.max_bound_violation == pytest.approx(0.5, abs=1e-9)

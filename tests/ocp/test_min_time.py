@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from core.scene import Cylinder, Room, Scene
 from core.problem import GoalRegion, PlanningProblem
+from core.scene import Cylinder, Room, Scene
 from core.status import PlanStatus
 from ocp import min_time
 from ocp.min_time import MinTimeOCP, OCPOptions

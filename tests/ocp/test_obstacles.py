@@ -14,8 +14,11 @@ def test_smooth_constraints_are_conservative(rng):
     )
     required = 0.25
     for ob in obstacles:
-        ordered = (*(o for o in (ob,) if isinstance(o, Sphere)), *(o for o in (ob,) if isinstance(o, Box)),
-                   *(o for o in (ob,) if isinstance(o, Cylinder)))
+        ordered = (
+            *(o for o in (ob,) if isinstance(o, Sphere)),
+            *(o for o in (ob,) if isinstance(o, Box)),
+            *(o for o in (ob,) if isinstance(o, Cylinder)),
+        )
         scene = Scene(Room((-5, -5, -5), (5, 5, 5)), ordered)
         p = ca.SX.sym("p", 3)
         g = clearance_constraints(p, obstacle_parameters(scene), obstacle_counts(scene), required)
