@@ -106,12 +106,12 @@ class PlanningProblem:
         if abs(start[4]) > b.theta_max:
             raise InvalidRequestError(
                 f"|theta| exceeds theta_max = {b.theta_max:.4f}",
-                "start.theta",
+                "start.pitch",
                 ErrorCode.START_VIOLATES_BOUNDS,
             )
         if abs(start[5]) > b.speed_max:
             raise InvalidRequestError(
-                f"|v| exceeds speed_max = {b.speed_max:.4f}", "start.v", ErrorCode.START_VIOLATES_BOUNDS
+                f"|v| exceeds speed_max = {b.speed_max:.4f}", "start.speed", ErrorCode.START_VIOLATES_BOUNDS
             )
         g = self.goal.center_array
         if np.any(g < room.lo_array) or np.any(g > room.hi_array):

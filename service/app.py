@@ -12,6 +12,7 @@ import logging
 import multiprocessing
 from collections.abc import AsyncIterator
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from fastapi import Body, FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from core.errors import ErrorCode
 from service import __version__
@@ -50,21 +52,25 @@ def _error(status: int, code: str, message: str, field: str | None, detail: Any 
     return JSONResponse(status_code=status, content=jsonable_encoder(body))
 
 
+def _make_pool(settings: Settings) -> ProcessPoolExecutor:
+    # spawn: workers must not inherit the event loop's threads and locks.
+    return ProcessPoolExecutor(
+        max_workers=settings.workers, mp_context=multiprocessing.get_context("spawn"), initializer=warm_up
+    )
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        # spawn: workers must not inherit the event loop's threads and locks.
-        pool = ProcessPoolExecutor(
-            max_workers=settings.workers, mp_context=multiprocessing.get_context("spawn"), initializer=warm_up
-        )
-        app.state.pool = pool
+        app.state.pool = _make_pool(settings)
         log.info("kinopt %s: %d planning workers", __version__, settings.workers)
         try:
             yield
         finally:
-            pool.shutdown(wait=False, cancel_futures=True)
+            # Wait: uvicorn re-raises SIGTERM after the lifespan ends, which would orphan the workers.
+            app.state.pool.shutdown(wait=True, cancel_futures=True)
 
     app = FastAPI(
         title="kinopt",
@@ -76,12 +82,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = exc.errors()
-        first = errors[0] if errors else {}
-        loc = [str(p) for p in first.get("loc", ()) if p != "body"]
-        field = ".".join(loc) or None
-        message = str(first.get("msg", "invalid request"))
-        return _error(422, str(ErrorCode.VALIDATION_ERROR), message, field, errors)
+        # Only loc/msg/type go back: the offending input may be NaN or huge, which JSON cannot carry.
+        errors = [
+            {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+            for e in exc.errors()
+        ]
+        first = errors[0] if errors else {"loc": [], "msg": "invalid request", "type": ""}
+        loc = [str(p) for p in first["loc"] if p != "body"]
+        field = None if first["type"] == "json_invalid" else (".".join(loc) or None)
+        return _error(422, str(ErrorCode.VALIDATION_ERROR), str(first["msg"]), field, errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400:  # an undecodable body: bad input like any other
+            return _error(422, str(ErrorCode.VALIDATION_ERROR), str(exc.detail), "body")
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, f"http_{exc.status_code}")
+        return _error(exc.status_code, code, str(exc.detail), None)
 
     @app.get("/healthz", operation_id="healthz", tags=["meta"])
     async def healthz() -> dict[str, str]:
@@ -113,10 +129,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "options.budget_s",
             )
         loop = asyncio.get_running_loop()
-        answer = await loop.run_in_executor(app.state.pool, run_plan, request.model_dump(mode="json"))
+        try:
+            answer = await loop.run_in_executor(app.state.pool, run_plan, request.model_dump(mode="json"))
+        except BrokenProcessPool:
+            log.exception("a planning worker died; restarting the pool")
+            app.state.pool = _make_pool(settings)
+            return _error(503, "worker_crashed", "the planning worker died; retry the request", None)
         if "error" in answer:
             e = answer["error"]
-            return _error(422, e["code"], e["message"], e["field"])
+            return _error(int(answer.get("status", 422)), e["code"], e["message"], e["field"])
         return JSONResponse(answer["ok"])
 
     return app

@@ -95,7 +95,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     if args.workers is not None:
         os.environ["KINOPT_WORKERS"] = str(args.workers)
-    uvicorn.run("service.app:app", host=args.host, port=args.port, log_level="info")
+    from service.settings import Settings
+
+    level = Settings().log_level.upper()
+    logging.getLogger().setLevel(level)
+    uvicorn.run("service.app:app", host=args.host, port=args.port, log_level=level.lower())
     return 0
 
 

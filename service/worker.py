@@ -29,4 +29,10 @@ def run_plan(request: dict[str, Any]) -> dict[str, Any]:
         result = plan(problem, options)
     except KinoptError as exc:
         return {"error": exc.to_dict()}
+    except Exception as exc:  # a bug, not bad input: log it, answer a typed error rather than a dead worker
+        log.exception("planning failed")
+        return {
+            "error": {"code": "internal_error", "message": f"{type(exc).__name__}: {exc}", "field": None},
+            "status": 500,
+        }
     return {"ok": response_model(result).model_dump(mode="json")}
