@@ -21,7 +21,7 @@ from core.trajectory import Trajectory
 from core.vehicle import STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
 from core.verify import Certificate
 from ocp.min_time import OCPOptions
-from ocp.pipeline import PlannerKind, PlanOptions, PlanResult
+from ocp.pipeline import OCPStage, PlannerKind, PlanOptions, PlanResult, SeedStage
 
 MAX_OBSTACLES = 500
 
@@ -170,44 +170,6 @@ class TrajectoryModel(BaseModel):
     control_names: list[str] = ["omega", "alpha", "a"]
 
 
-class CertificateModel(BaseModel):
-    passed: bool
-    collision_free: bool
-    min_clearance_m: float
-    min_clearance_time_s: float
-    max_bound_violation: float
-    goal_error_m: float
-    final_speed_error: float
-    max_state_deviation_m: float
-    step_s: float
-    samples: int
-    sign: int
-    reason: str
-
-
-class SeedStageModel(BaseModel):
-    planner: str
-    time_s: float
-    attempts: int
-    nodes: int
-    iterations: int
-    duration_s: float | None
-
-
-class OCPStageModel(BaseModel):
-    solver: str
-    status: str
-    success: bool
-    iterations: int
-    constraint_violation: float
-    build_time_s: float
-    solve_time_s: float
-    cached: bool
-    intervals: int
-    duration_s: float
-    verified: bool
-
-
 class LowerBoundStageModel(BaseModel):
     time_s: float
     lower_bound_s: float
@@ -217,20 +179,23 @@ class LowerBoundStageModel(BaseModel):
 
 class StagesModel(BaseModel):
     lower_bound: LowerBoundStageModel
-    seed: SeedStageModel
-    ocp: OCPStageModel | None
+    seed: SeedStage
+    ocp: OCPStage | None
 
 
 class PlanResponseModel(BaseModel):
+    """The answer. The certificates and stage reports are the core's frozen dataclasses used as they are
+    (pydantic serialises standard dataclasses), so the two layers cannot drift apart."""
+
     status: PlanStatus
     reason: str
     duration_s: float | None
     lower_bound_s: float
     gap: float | None
     trajectory: TrajectoryModel | None
-    certificate: CertificateModel | None
+    certificate: Certificate | None
     seed: TrajectoryModel | None
-    seed_certificate: CertificateModel | None
+    seed_certificate: Certificate | None
     stages: StagesModel
     total_time_s: float
 
@@ -310,10 +275,6 @@ def trajectory_model(traj: Trajectory | None) -> TrajectoryModel | None:
     )
 
 
-def certificate_model(cert: Certificate | None) -> CertificateModel | None:
-    return None if cert is None else CertificateModel.model_validate(cert.to_dict())
-
-
 def response_model(result: PlanResult) -> PlanResponseModel:
     ocp = result.ocp_stage
     return PlanResponseModel(
@@ -323,9 +284,9 @@ def response_model(result: PlanResult) -> PlanResponseModel:
         lower_bound_s=result.lower_bound.time_s,
         gap=result.gap,
         trajectory=trajectory_model(result.trajectory),
-        certificate=certificate_model(result.certificate),
+        certificate=result.certificate,
         seed=trajectory_model(result.seed),
-        seed_certificate=certificate_model(result.seed_certificate),
+        seed_certificate=result.seed_certificate,
         stages=StagesModel(
             lower_bound=LowerBoundStageModel(
                 time_s=result.lower_bound_time_s,
@@ -333,8 +294,8 @@ def response_model(result: PlanResult) -> PlanResponseModel:
                 path_length_m=result.lower_bound.path_length_m,
                 resolution_m=result.lower_bound.resolution_m,
             ),
-            seed=SeedStageModel(**vars(result.seed_stage)),
-            ocp=None if ocp is None else OCPStageModel(**vars(ocp)),
+            seed=result.seed_stage,
+            ocp=ocp,
         ),
         total_time_s=result.total_time_s,
     )
