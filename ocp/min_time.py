@@ -191,11 +191,12 @@ def _build(key: _ShapeKey) -> _Built:
     g_mid = ca.vertcat(ca.vec(Xmid[4, :]), ca.vec(Xmid[5, :]))  # pitch then speed at midpoints
     g_obs = []
     if n_obs:
-        for pts in (X[:, 1:], Xmid):
-            for k in range(N):
-                centers = body_sphere_centers(body, pts[:, k])
-                for j, c in enumerate(centers):
-                    g_obs.extend(clearance_constraints(c, obs, key.counts, required[j]))
+        pts = ca.horzcat(X[:, 1:], Xmid)  # (6, 2N): knots after the start, then midpoints
+        centers_fn = ca.Function("centers", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(2 * N)
+        centers = centers_fn(pts)  # (3, n_sph * 2N), sphere-major within each point
+        for j in range(n_sph):
+            cj = centers[:, j::n_sph]
+            g_obs.extend(ca.vec(row.T) for row in clearance_constraints(cj, obs, key.counts, required[j]))
     dg = X[0:3, N] - goal_c
     g_goal = ca.dot(dg, dg) - goal_r**2
 
@@ -235,7 +236,7 @@ def _build(key: _ShapeKey) -> _Built:
         callback,
         6 * N,
         2 * N,
-        len(g_obs),
+        sum(int(e.shape[0]) for e in g_obs),
         int(P.shape[0]),
         time.perf_counter() - t0,
         threading.Lock(),

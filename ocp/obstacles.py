@@ -81,16 +81,27 @@ def obstacle_parameters(scene: Scene) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros(0)
 
 
+_KINDS = (
+    (sphere_constraint, SPHERE_PARAMS),
+    (box_constraint, BOX_PARAMS),
+    (cylinder_constraint, CYLINDER_PARAMS),
+)
+
+
 def clearance_constraints(p: Any, params: Any, counts: tuple[int, int, int], required: Any) -> list[Any]:
-    """One constraint expression (>= 0 when clear) per obstacle for point p (3,)."""
+    """Constraint rows (>= 0 when clear), one per obstacle, for points p (3, M): each row is (1, M).
+
+    Each obstacle kind is one CasADi function mapped over the M points, so building the NLP costs one
+    Python call per obstacle, not per obstacle and point."""
     out: list[Any] = []
     off = 0
-    for fn, n, size in (
-        (sphere_constraint, counts[0], SPHERE_PARAMS),
-        (box_constraint, counts[1], BOX_PARAMS),
-        (cylinder_constraint, counts[2], CYLINDER_PARAMS),
-    ):
+    m = int(p.shape[1])
+    for (fn, size), n in zip(_KINDS, counts, strict=True):
+        if n == 0:
+            continue
+        ps, pars, req = ca.SX.sym("p", 3), ca.SX.sym("par", size), ca.SX.sym("req")
+        mapped = ca.Function(fn.__name__, [ps, pars, req], [fn(ps, pars, req)]).map(m)
         for _ in range(n):
-            out.append(fn(p, params[off : off + size], required))
+            out.append(mapped(p, params[off : off + size], required))
             off += size
     return out
