@@ -130,6 +130,19 @@ class RRTPlanner:
         # Leading run of True along the step axis.
         return np.argmin(np.vstack([ok, np.zeros((1, ok.shape[1]), dtype=bool)]), axis=0)
 
+    @staticmethod
+    def _braking_end(problem: PlanningProblem, states: Array) -> Array:
+        """Where straight braking to the goal's final-speed bound would end. (..., 6) -> (..., 3) [m]."""
+        pos = states[..., :3]
+        vf = problem.goal.speed_max
+        if vf is None:
+            return pos
+        v = states[..., 5]
+        dist = np.maximum(v * v - vf * vf, 0.0) / (2 * problem.vehicle.bounds.accel_max)
+        psi, th = states[..., 3], states[..., 4]
+        heading = np.stack([np.cos(psi) * np.cos(th), np.sin(psi) * np.cos(th), np.sin(th)], axis=-1)
+        return pos + (np.sign(v) * dist)[..., None] * heading
+
     def _brake(self, problem: PlanningProblem, x: Array) -> tuple[Array, Array, int, float] | None:
         """Exact braking segment from x to the goal's final-speed bound, or None if it leaves the goal/free space.
         Returns (end state, control, steps, step length)."""
@@ -178,8 +191,9 @@ class RRTPlanner:
             usable = np.flatnonzero(n_valid > 0)
             if usable.size == 0:
                 continue
-            # Goal: the first valid state of any candidate inside the goal ball (speed fixed by braking).
-            in_ball = problem.goal.position_error(traj[1:]) <= 0.0
+            # Goal: the first valid state of any candidate inside the goal ball, or, with a final-speed bound,
+            # from which a straight braking segment ends inside it.
+            in_ball = problem.goal.position_error(self._braking_end(problem, traj[1:])) <= 0.0
             step_idx = np.arange(1, steps + 1)[:, None]
             in_ball &= step_idx <= n_valid[None, :]
             for c in usable:
