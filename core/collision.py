@@ -50,7 +50,9 @@ class CollisionWorld:
         self._manager = fcl.DynamicAABBTreeCollisionManager()
         self._manager.registerObjects(self._objects)
         self._manager.setup()
-        self._request = fcl.DistanceRequest(enable_signed_distance=True)
+        # Unsigned distances only: libccd's penetration (EPA) path under-reports small overlaps and can abort
+        # the process near contact; overlaps are decided by ``collide`` instead.
+        self._request = fcl.DistanceRequest(enable_signed_distance=False)
         self._probes: dict[float, fcl.CollisionObject] = {}
 
     def _probe(self, radius: float) -> fcl.CollisionObject:
@@ -58,16 +60,28 @@ class CollisionWorld:
             self._probes[radius] = fcl.CollisionObject(fcl.Sphere(radius), fcl.Transform())
         return self._probes[radius]
 
-    def sphere_clearance(self, centers: Array, radius: float) -> Array:
-        """Signed distance [m] from spheres of the given radius at centers (m, 3) to the scene; < 0 overlaps."""
+    def sphere_clearance(self, centers: Array, radius: float) -> tuple[Array, Array]:
+        """Spheres of the given radius at centers (m, 3) against the scene: (distance [m], collides (m,) bool).
+
+        The distance is FCL's unsigned minimum distance, meaningful where the sphere does not collide (0 or
+        negative otherwise)."""
         probe = self._probe(float(radius))
-        out = np.empty(len(centers))
-        for i, c in enumerate(np.asarray(centers, dtype=float)):
+        pts = np.asarray(centers, dtype=float)
+        dist = np.empty(len(pts))
+        hit = np.zeros(len(pts), dtype=bool)
+        creq = fcl.CollisionRequest()
+        for i, c in enumerate(pts):
             probe.setTranslation(c)
+            cdata = fcl.CollisionData(request=creq)
+            self._manager.collide(probe, cdata, fcl.defaultCollisionCallback)
+            if cdata.result.is_collision:
+                hit[i] = True
+                dist[i] = 0.0
+                continue
             data = fcl.DistanceData(request=self._request)
             self._manager.distance(probe, data, fcl.defaultDistanceCallback)
-            out[i] = data.result.min_distance
-        return out
+            dist[i] = data.result.min_distance
+        return dist, hit
 
     def collides(self, center: Array, radius: float) -> bool:
         """Exact boolean collision test of one sphere against the scene."""

@@ -192,15 +192,19 @@ def lower_bound(problem: PlanningProblem, grid: OccupancyGrid | None = None) -> 
     """Lower bound on the minimum flight time of ``problem`` (see the module docstring)."""
     vehicle, goal = problem.vehicle, problem.goal
     if grid is None:
-        grid = OccupancyGrid(problem.scene, vehicle.body.bounding_radius)
+        # The inner radius, not the bounding one: an elongated body fits where its bounding sphere does not.
+        grid = OccupancyGrid(problem.scene, vehicle.body.inner_radius)
     start = problem.start_array
     straight = max(0.0, float(np.linalg.norm(goal.center_array - start[:3])) - goal.radius)
     path = grid.shortest_path(start[:3], goal.center_array)
     if path is None:
         length, path = straight, np.stack([start[:3], goal.center_array])
-    else:
-        # Subtracting the radius is valid when the segment from the ball's edge to its centre is free.
+    elif float(problem.scene.clearance(goal.center_array)) >= goal.radius + grid.inflate_m:
+        # Subtracting the radius is valid because every segment inside the ball is free for the body.
         length = max(straight, path_length(path) - goal.radius)
+    else:
+        # The ball reaches into an obstacle: a path may enter it from any side; only the straight line is sure.
+        length = straight
     b = vehicle.bounds
     t = min_time_1d(length, float(start[5]), goal.speed_max, b.speed_max, b.accel_max)
     return LowerBound(time_s=t, path_length_m=length, path=path, resolution_m=grid.resolution)

@@ -152,6 +152,12 @@ class Body:
         return float(np.max(np.linalg.norm(self.offsets_array, axis=1) + self.radii_array))
 
     @property
+    def inner_radius(self) -> float:
+        """Radius of the largest ball about the origin that the body always contains [m] (0 if none):
+        whatever the attitude, obstacles must stay at least this far from the body's centre."""
+        return float(max(0.0, np.max(self.radii_array - np.linalg.norm(self.offsets_array, axis=1))))
+
+    @property
     def is_single_centered_sphere(self) -> bool:
         return len(self.radii) == 1 and not np.any(self.offsets_array)
 

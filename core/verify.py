@@ -29,7 +29,8 @@ class Certificate:
     max_bound_violation: largest excess over any state or control bound, in that bound's unit;
     goal_error_m: distance of the final position outside the goal ball [m];
     final_speed_error: excess of the final speed over the goal's bound [m/s];
-    max_state_deviation_m: largest distance between returned and re-flown positions at the knots [m].
+    max_state_deviation_m: largest distance between returned and re-flown positions at the knots [m]
+    (yaw, pitch and speed are compared too, in rad and m/s, with the same tolerance).
     """
 
     passed: bool
@@ -120,25 +121,39 @@ class Verifier:
         flown = self.fly(traj, start_arr)
         sign = traj.sign
 
-        state_viol = float(np.max(vehicle.state_violation(flown.states, sign)))
+        state_viol = float(
+            max(
+                np.max(vehicle.state_violation(flown.states, sign)),
+                np.max(vehicle.state_violation(traj.states, sign)),
+            )
+        )
         control_viol = float(np.max(vehicle.control_violation(traj.controls)))
         max_viol = max(state_viol, control_viol)
 
+        # Two independent answers must agree that the body is clear: FCL (collide + distance) and the
+        # analytic signed distances. The clearance reported is the more pessimistic of the two.
         body = vehicle.body
         centers = body.sphere_centers(flown.states)  # (m, n, 3)
         clear = np.full(len(flown.times), np.inf)
+        hit = np.zeros(len(flown.times), dtype=bool)
         for j, r in enumerate(body.radii):
-            clear = np.minimum(clear, self.world.sphere_clearance(centers[:, j, :], r))
+            d, h = self.world.sphere_clearance(centers[:, j, :], r)
+            clear = np.minimum(clear, d)
+            hit |= h
+        analytic = problem.body_clearance(flown.states)
+        clear = np.where(hit, np.minimum(analytic, 0.0), np.minimum(clear, analytic))
         i_min = int(np.argmin(clear))
         min_clear = float(clear[i_min])
-        collision_free = min_clear >= 0.0
+        collision_free = not bool(hit.any()) and min_clear >= 0.0
 
         final = flown.states[-1]
         goal_err = float(goal.position_error(final))
         speed_err = float(goal.speed_error(final))
-        deviation = float(
-            np.max(np.linalg.norm(flown.states[flown.knot_index, :3] - traj.states[:, :3], axis=1))
-        )
+        at_knots = flown.states[flown.knot_index]
+        deviation = float(np.max(np.linalg.norm(at_knots[:, :3] - traj.states[:, :3], axis=1)))
+        d_yaw = np.abs((at_knots[:, 3] - traj.states[:, 3] + np.pi) % (2 * np.pi) - np.pi)
+        d_rest = np.abs(at_knots[:, 4:] - traj.states[:, 4:])
+        deviation_other = float(max(np.max(d_yaw), np.max(d_rest)))
 
         reasons = []
         if not collision_free:
@@ -150,8 +165,14 @@ class Verifier:
         if speed_err > self.goal_tol:
             reasons.append(f"final speed exceeds the goal bound by {speed_err:.4f} m/s")
         if deviation > self.deviation_tol_m:
-            reasons.append(f"returned states deviate {deviation:.4f} m from the re-flown controls")
-        if np.linalg.norm(traj.states[0] - start_arr) > 1e-9:
+            reasons.append(f"returned positions deviate {deviation:.4f} m from the re-flown controls")
+        if deviation_other > self.deviation_tol_m:
+            reasons.append(
+                f"returned yaw/pitch/speed deviate {deviation_other:.4f} from the re-flown controls"
+            )
+        first = traj.states[0] - start_arr
+        first[3] = (first[3] + np.pi) % (2 * np.pi) - np.pi
+        if np.linalg.norm(first) > 1e-9:
             reasons.append("trajectory does not begin at the start state")
         cert = Certificate(
             passed=not reasons,

@@ -189,7 +189,7 @@ def _build(key: _ShapeKey) -> _Built:
     defects = X[:, 1:] - X[:, :-1] - (h / 6) * (F[:, :-1] + 4 * Fmid + F[:, 1:])
 
     g_mid = ca.vertcat(ca.vec(Xmid[4, :]), ca.vec(Xmid[5, :]))  # pitch then speed at midpoints
-    g_obs = []
+    g_obs: list[Any] = []
     if n_obs:
         pts = ca.horzcat(X[:, 1:], Xmid)  # (6, 2N): knots after the start, then midpoints
         centers_fn = ca.Function("centers", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(2 * N)
@@ -288,8 +288,13 @@ class MinTimeOCP:
         built, cached = _get(key)
 
         b = vehicle.bounds
-        vmax = vehicle.speed_max(self.sign) * (1 - opt.bound_backoff)
-        thmax = b.theta_max * (1 - opt.bound_backoff)
+        # With linear controls, v and theta are quadratic on each interval; holding them at knots and the
+        # midpoint lets the peak bulge by up to rate_max * h / 24. Back off by that (h from the warm start,
+        # which is longer than the refined one), or by the relative back-off if larger.
+        h_est = warm.duration / N
+        v_lim = vehicle.speed_max(self.sign)
+        vmax = v_lim - max(opt.bound_backoff * v_lim, 1.05 * b.accel_max * h_est / 24)
+        thmax = b.theta_max - max(opt.bound_backoff * b.theta_max, 1.05 * b.alpha_max * h_est / 24)
         umax = b.control_max
         room = problem.scene.room
         r_body = vehicle.body.bounding_radius + opt.clearance_margin_m

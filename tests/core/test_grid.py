@@ -47,3 +47,26 @@ def test_lower_bound_detours_around_a_wall():
     # The path keeps the conservative clearance (to the sampling of the segment checks).
     assert np.min(scene.clearance(pts)) >= grid.threshold - 0.01
     assert path_length(lb.path) == pytest.approx(lb.path_length_m + 0.3)
+
+
+def test_lower_bound_with_a_goal_ball_across_a_wall_stays_below_a_feasible_flight():
+    # The ball (radius 1.5) reaches over a thin wall: entering it from this side is allowed.
+    scene = Scene(Room((0, 0, 0), (10, 8, 3)), (Box((5.5, 4.0, 1.5), (0.1, 8.0, 3.0)),))
+    pb = PlanningProblem(scene, (1.0, 5.0, 1.5, 0, 0, 0), GoalRegion((6.0, 5.0, 1.5), 1.5))
+    # Straight flight to x = 4.5 (ball edge) from rest: 3.5 m in 4.5 s.
+    assert lower_bound(pb).time_s <= 4.5 + 1e-9
+
+
+def test_lower_bound_lets_an_elongated_body_through_a_slot():
+    from core.vehicle import Body, Vehicle
+
+    body = Body(offsets=((0.3, 0.0, 0.0), (-0.3, 0.0, 0.0)), radii=(0.1, 0.1))
+    # A 2 m wall with a 0.35 m slot at the start's height and y: too narrow for the bounding sphere (0.4 m).
+    wall = (Box((3.0, 2.0, 0.75), (0.2, 4.0, 1.5 - 0.175)), Box((3.0, 2.0, 2.4125), (0.2, 4.0, 1.175)))
+    scene = Scene(Room((0, 0, 0), (6, 4, 3)), wall)
+    pb = PlanningProblem(
+        scene, (1.0, 2.0, 1.5, 0, 0, 0), GoalRegion((4.0, 2.0, 1.5), 0.3), Vehicle(body=body)
+    )
+    assert body.inner_radius == 0.0 and body.bounding_radius == pytest.approx(0.4)
+    # Flying straight through the slot from rest: 2.7 m in 3.7 s.
+    assert lower_bound(pb).time_s <= 3.7 + 1e-9

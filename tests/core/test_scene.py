@@ -24,12 +24,12 @@ def test_analytic_distances_agree_with_fcl(rng):
     world = CollisionWorld(scene)
     pts = rng.uniform([0.3, 0.3, 0.3], [5.7, 5.7, 2.7], size=(400, 3))
     r = 0.05
-    fcl_d = world.sphere_clearance(pts, r)
+    fcl_d, hit = world.sphere_clearance(pts, r)
     ana = scene.clearance(pts) - r
     outside = ana > 0.01
     np.testing.assert_allclose(fcl_d[outside], ana[outside], atol=2e-3)
     # Inside an obstacle both say negative.
-    assert np.all(fcl_d[ana < -0.01] < 0)
+    assert np.all(hit[ana < -0.01]) and not np.any(hit[ana > 0.01])
 
 
 def test_sdf_closed_forms():
@@ -51,9 +51,9 @@ def test_sdf_closed_forms():
 def test_walls_collide_in_fcl():
     scene = Scene(Room((0, 0, 0), (4, 4, 4)))
     world = CollisionWorld(scene)
-    d = world.sphere_clearance(np.array([[0.5, 2, 2], [0.1, 2, 2], [2, 2, 3.8]]), 0.2)
+    d, hit = world.sphere_clearance(np.array([[0.5, 2, 2], [0.1, 2, 2], [2, 2, 3.8]]), 0.2)
     np.testing.assert_allclose(d[[0, 2]], [0.3, 0.0], atol=1e-6)
-    assert d[1] < 0
+    assert hit[1] and not hit[0]
     assert world.collides(np.array([0.1, 2, 2]), 0.2)
     assert not world.collides(np.array([2.0, 2, 2]), 0.2)
 

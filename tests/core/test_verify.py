@@ -64,3 +64,32 @@ def test_speed_bound_is_checked_on_the_fine_samples():
     cert = Verifier(pb).verify(traj)
     assert cert.max_bound_violation == pytest.approx(0.5, abs=1e-9)
     assert not cert.passed
+
+
+def test_forged_yaw_and_speed_are_caught():
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    good = _straight(pb, 2.0, 4.75)
+    states = good.states.copy()
+    states[1:, 3] += 1.0
+    forged = Trajectory(good.times, states, good.controls, good.hold)
+    cert = Verifier(pb).verify(forged)
+    assert not cert.passed and "yaw/pitch/speed" in cert.reason
+    states = good.states.copy()
+    states[1:, 5] = 3.0  # claims a speed far above the bound
+    cert = Verifier(pb).verify(Trajectory(good.times, states, good.controls, good.hold))
+    assert not cert.passed and cert.max_bound_violation == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("depth", [1e-4, 1e-3, 0.01])
+def test_small_penetration_of_a_sphere_is_a_collision(depth):
+    from core.scene import Sphere
+
+    centre = np.array([5.0, 2.0, 1.5])
+    scene = Scene(Room((0, 0, 0), (12, 4, 3)), (Sphere((5.0 + 0.7 - depth, 2.0, 1.5), 0.5),))
+    pb = PlanningProblem(scene, (*centre, 0, 0, 0), GoalRegion(tuple(centre), 0.3))
+    hover = Trajectory(
+        np.array([0.0, 1.0]), np.array([[*centre, 0, 0, 0]] * 2), np.zeros((2, 3)), ControlHold.ZERO_ORDER
+    )
+    cert = Verifier(pb).verify(hover)
+    assert not cert.collision_free and not cert.passed
+    assert cert.min_clearance_m == pytest.approx(-depth, abs=1e-9)
