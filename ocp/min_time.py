@@ -28,6 +28,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -113,6 +114,7 @@ class _StopCallback(ca.Callback):
             "lam_p": (npar, 1),
         }
         self.termination: Termination | None = None
+        self.on_iteration: Callable[[int, float], None] | None = None
         self.iterations = 0
         self.stopped = False
         self.construct("kinopt_stop", {})
@@ -134,6 +136,8 @@ class _StopCallback(ca.Callback):
 
     def eval(self, args: Any) -> list[int]:
         self.iterations += 1
+        if self.on_iteration is not None:
+            self.on_iteration(self.iterations, float(args[1]))
         if self.termination is not None and self.termination.should_stop():
             self.stopped = True
             return [1]  # non-zero asks IPOPT to stop
@@ -277,9 +281,14 @@ class MinTimeOCP:
         self.sign = sign
 
     def solve(
-        self, warm: Trajectory, termination: Termination | None = None, intervals: int | None = None
+        self,
+        warm: Trajectory,
+        termination: Termination | None = None,
+        intervals: int | None = None,
+        on_iteration: Callable[[int, float], None] | None = None,
     ) -> OCPResult:
-        """Solve warm-started from ``warm`` (any hold; sampled at the knots). ``warm.states[0]`` is the start."""
+        """Solve warm-started from ``warm`` (any hold; sampled at the knots). ``warm.states[0]`` is the start.
+        ``on_iteration(k, objective)`` is called after each IPOPT iteration."""
         opt, problem, vehicle = self.options, self.problem, self.problem.vehicle
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
         key = _ShapeKey(
@@ -357,6 +366,7 @@ class MinTimeOCP:
 
         with built.lock:  # one solve at a time per cached solver (its callback carries this solve's state)
             built.callback.termination = termination
+            built.callback.on_iteration = on_iteration
             built.callback.iterations = 0
             built.callback.stopped = False
             t0 = time.perf_counter()
@@ -365,6 +375,7 @@ class MinTimeOCP:
             stats = built.solver.stats()
             stopped = built.callback.stopped
             built.callback.termination = None
+            built.callback.on_iteration = None
         w = np.asarray(sol["x"]).reshape(-1)
         g = np.asarray(sol["g"]).reshape(-1)
         viol = float(

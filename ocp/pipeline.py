@@ -17,6 +17,7 @@ import numpy as np
 from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
 from core.grid import LowerBound, lower_bound
 from core.problem import PlanningProblem
+from core.progress import EventKind, ProgressSink, emit
 from core.rrt import RRTOptions, RRTPlanner
 from core.seed import SeedPlanner, SeedResult
 from core.status import PlanStatus
@@ -110,7 +111,10 @@ def _dense(traj: Trajectory, times: np.ndarray, states: np.ndarray) -> Trajector
 
 
 def plan(
-    problem: PlanningProblem, options: PlanOptions | None = None, cancel: CancelFlag | None = None
+    problem: PlanningProblem,
+    options: PlanOptions | None = None,
+    cancel: CancelFlag | None = None,
+    progress: ProgressSink | None = None,
 ) -> PlanResult:
     """Run the whole pipeline. Raises ``InvalidRequestError`` for requests that cannot be planned as posed."""
     options = options or PlanOptions()
@@ -120,8 +124,10 @@ def plan(
     rng = np.random.default_rng(options.seed)
 
     t0 = time.perf_counter()
+    emit(progress, EventKind.STAGE_STARTED, "lower_bound")
     bound = lower_bound(problem)
     lb_time = time.perf_counter() - t0
+    emit(progress, EventKind.STAGE_FINISHED, "lower_bound", time_s=lb_time, lower_bound_s=bound.time_s)
 
     verifier = Verifier(problem, step_s=options.verify_step_s)
     planner = make_planner(options.planner, options)
@@ -134,6 +140,7 @@ def plan(
     t0 = time.perf_counter()
     stop_reason = ""
     stopped_status = PlanStatus.NO_SOLUTION
+    emit(progress, EventKind.STAGE_STARTED, "seed", planner=planner.name)
     while not termination.should_stop():
         attempts += 1
         try:
@@ -151,6 +158,7 @@ def plan(
         cert, fl = verifier.check(res.trajectory)
         if cert.passed:
             seed_res, seed_cert, flown = res, cert, fl
+            emit(progress, EventKind.SEED_FOUND, "seed", duration_s=res.trajectory.duration, nodes=res.nodes)
             break
         log.warning("seed attempt %d failed verification: %s", attempts, cert.reason)
         stop_reason = f"seeds failed verification: {cert.reason}"
@@ -159,6 +167,7 @@ def plan(
             stopped_status = PlanStatus.CANCELLED
             stop_reason = "cancelled"
     seed_time = time.perf_counter() - t0
+    emit(progress, EventKind.STAGE_FINISHED, "seed", time_s=seed_time, found=seed_res is not None)
     seed_stage = SeedStage(
         planner.name,
         seed_time,
@@ -191,6 +200,9 @@ def plan(
         log.info(
             "plan: %s (%s) duration %s, bound %.3f s", status, reason or "ok", result.duration_s, bound.time_s
         )
+        emit(
+            progress, EventKind.FINAL, "plan", status=str(status), reason=reason, duration_s=result.duration_s
+        )
         return result
 
     if seed_res is None or flown is None:
@@ -205,7 +217,17 @@ def plan(
         return finish(PlanStatus.SEED_ONLY, why, seed_res.trajectory, seed_cert, None)
 
     warm = _dense(seed_res.trajectory, flown.times, flown.states)
-    ocp_res: OCPResult = MinTimeOCP(problem, options.ocp).solve(warm, termination)
+    emit(progress, EventKind.STAGE_STARTED, "ocp")
+
+    def on_iteration(k: int, objective: float) -> None:
+        emit(progress, EventKind.OCP_ITERATION, "ocp", iteration=k, objective=objective)
+
+    ocp_res: OCPResult = MinTimeOCP(problem, options.ocp).solve(
+        warm, termination, on_iteration=on_iteration if progress is not None else None
+    )
+    emit(progress, EventKind.STAGE_FINISHED, "ocp", time_s=ocp_res.solve_time_s, status=ocp_res.solver_status)
+    if termination.cancelled:
+        return finish(PlanStatus.CANCELLED, "cancelled during refinement", None, None, None)
     cert = verifier.verify(ocp_res.trajectory)
     ocp_stage = OCPStage(
         "ipopt",
