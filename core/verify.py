@@ -45,6 +45,9 @@ class Certificate:
     samples: int
     sign: int
     reason: str
+    violation_times_s: tuple[
+        float, ...
+    ] = ()  # fine-sample times of clearance or state-bound violations (<= 50)
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -146,6 +149,11 @@ class Verifier:
         min_clear = float(clear[i_min])
         collision_free = not bool(hit.any()) and min_clear >= 0.0
 
+        bad = hit | (clear < 0.0) | (vehicle.state_violation(flown.states, sign) > self.bound_tol)
+        bad_times = flown.times[bad]
+        if bad_times.size > 50:
+            bad_times = bad_times[np.linspace(0, bad_times.size - 1, 50).astype(int)]
+
         final = flown.states[-1]
         goal_err = float(goal.position_error(final))
         speed_err = float(goal.speed_error(final))
@@ -187,5 +195,6 @@ class Verifier:
             samples=len(flown.times),
             sign=sign,
             reason="; ".join(reasons),
+            violation_times_s=tuple(float(t) for t in bad_times),
         )
         return cert, flown

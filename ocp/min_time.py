@@ -1,6 +1,7 @@
 """MinTimeOCP: free-final-time Hermite-Simpson direct collocation, solved with IPOPT.
 
-Transcription. ``N`` uniform intervals of length ``h = T / N``; states ``x_k`` and controls ``u_k`` at the
+Transcription. ``N`` intervals of lengths ``h_k = T * tau_k`` (the mesh ``tau`` is a parameter summing to 1:
+uniform by default, denser where a previous solution failed verification); states ``x_k`` and controls ``u_k`` at the
 ``N + 1`` knots; controls are **piecewise linear** between knots (``u_mid = (u_k + u_k+1) / 2``), which is the
 hold the verifier re-integrates. Hermite-Simpson defects (separated form, midpoint eliminated)::
 
@@ -38,7 +39,7 @@ import numpy as np
 from core.problem import Objective, PlanningProblem
 from core.termination import Termination
 from core.trajectory import ControlHold, Trajectory
-from core.vehicle import Body
+from core.vehicle import Array, Body
 from ocp.model import body_sphere_centers, f_casadi
 from ocp.obstacles import clearance_constraints, obstacle_counts, obstacle_parameters
 
@@ -180,17 +181,19 @@ def _build(key: _ShapeKey) -> _Built:
     umax = ca.SX.sym("umax", 3)
     weights = ca.SX.sym("weights", 2)  # control-rate weight, energy offset b
     obs = ca.SX.sym("obs", obstacle_parameters_size(key.counts))
-    P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs)
+    tau = ca.SX.sym("tau", N)  # mesh: interval k lasts T * tau_k, sum(tau) = 1
+    P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau)
 
-    h = T / N
+    h = T * tau.T  # (1, N) interval lengths
+    h6 = ca.repmat(h, 6, 1)
     xk = ca.SX.sym("xk", 6)
     uk = ca.SX.sym("uk", 3)
     f = ca.Function("f", [xk, uk, yaw_bias], [f_casadi(xk, uk, yaw_bias)])
     F = f.map(N + 1)(X, U, yaw_bias)  # (6, N+1)
     Umid = 0.5 * (U[:, :-1] + U[:, 1:])
-    Xmid = 0.5 * (X[:, :-1] + X[:, 1:]) + (h / 8) * (F[:, :-1] - F[:, 1:])
+    Xmid = 0.5 * (X[:, :-1] + X[:, 1:]) + (h6 / 8) * (F[:, :-1] - F[:, 1:])
     Fmid = f.map(N)(Xmid, Umid, yaw_bias)
-    defects = X[:, 1:] - X[:, :-1] - (h / 6) * (F[:, :-1] + 4 * Fmid + F[:, 1:])
+    defects = X[:, 1:] - X[:, :-1] - (h6 / 6) * (F[:, :-1] + 4 * Fmid + F[:, 1:])
 
     g_mid = ca.vertcat(ca.vec(Xmid[4, :]), ca.vec(Xmid[5, :]))  # pitch then speed at midpoints
     g_obs: list[Any] = []
@@ -210,7 +213,7 @@ def _build(key: _ShapeKey) -> _Built:
         un = U / ca.repmat(umax, 1, N + 1)
         # Smoothed |u| (a kink at u = 0 stalls IPOPT); the offset keeps it 0 at rest.
         mag = ca.sqrt(ca.sum1(un * un) + 1e-3) - math.sqrt(1e-3) + weights[1]  # (1, N+1)
-        J = h * (0.5 * mag[0] + ca.sum2(mag[1:N]) + 0.5 * mag[N]) + reg
+        J = ca.sum2(h * 0.5 * (mag[:, :-1] + mag[:, 1:])) + reg  # trapezoid over the mesh
     else:
         J = T + reg
 
@@ -228,7 +231,10 @@ def _build(key: _ShapeKey) -> _Built:
                 "print_level": 0,
                 "sb": "yes",
                 "hessian_approximation": "exact",
-                "mu_strategy": "adaptive",
+                # Monotone barrier from a small mu: the warm start is close; measured on the benchmark
+                # scenes it halves the iterations of the adaptive strategy in clutter.
+                "mu_strategy": "monotone",
+                "mu_init": 1e-2,
                 "linear_solver": "mumps",
                 "max_iter": key.max_iter,
                 "tol": key.tol,
@@ -286,6 +292,7 @@ class MinTimeOCP:
         termination: Termination | None = None,
         intervals: int | None = None,
         on_iteration: Callable[[int, float], None] | None = None,
+        mesh: Array | None = None,
     ) -> OCPResult:
         """Solve warm-started from ``warm`` (any hold; sampled at the knots). ``warm.states[0]`` is the start.
         ``on_iteration(k, objective)`` is called after each IPOPT iteration."""
@@ -300,7 +307,10 @@ class MinTimeOCP:
         # With linear controls, v and theta are quadratic on each interval; holding them at knots and the
         # midpoint lets the peak bulge by up to rate_max * h / 24. Back off by that (h from the warm start,
         # which is longer than the refined one), or by the relative back-off if larger.
-        h_est = warm.duration / N
+        tau = np.full(N, 1.0 / N) if mesh is None else np.asarray(mesh, dtype=float) / float(np.sum(mesh))
+        if tau.shape != (N,) or np.any(tau <= 0):
+            raise ValueError(f"mesh must hold {N} positive fractions")
+        h_est = warm.duration * float(np.max(tau))
         v_lim = vehicle.speed_max(self.sign)
         vmax = v_lim - max(opt.bound_backoff * v_lim, 1.05 * b.accel_max * h_est / 24)
         thmax = b.theta_max - max(opt.bound_backoff * b.theta_max, 1.05 * b.alpha_max * h_est / 24)
@@ -352,11 +362,13 @@ class MinTimeOCP:
                 umax,
                 [opt.control_rate_weight, opt.energy_offset_b],
                 obstacle_parameters(problem.scene),
+                tau,
             ]
         )
 
-        # Warm start: the seed sampled at N + 1 uniform knots over its duration.
-        tk = np.linspace(0.0, warm.duration, N + 1)
+        # Warm start: the seed sampled at the N + 1 knots of the mesh over its duration.
+        tk = warm.duration * np.concatenate([[0.0], np.cumsum(tau)])
+        tk[-1] = warm.duration
         x0 = warm.state_at(tk)
         u0 = warm.control_at(tk)
         x0[:, 0:3] = np.clip(x0[:, 0:3], lo_p, hi_p)
@@ -389,7 +401,9 @@ class MinTimeOCP:
         T = float(w[0])
         X = w[1 : 1 + 6 * (N + 1)].reshape(N + 1, 6)
         U = w[1 + 6 * (N + 1) :].reshape(N + 1, 3)
-        traj = Trajectory(np.linspace(0.0, T, N + 1), X, U, ControlHold.LINEAR, sign=self.sign)
+        times = T * np.concatenate([[0.0], np.cumsum(tau)])
+        times[-1] = T
+        traj = Trajectory(times, X, U, ControlHold.LINEAR, sign=self.sign)
         status = str(stats.get("return_status", "unknown"))
         if stopped:
             status = "Cancelled" if termination is not None and termination.cancelled else "Deadline_Reached"

@@ -24,7 +24,9 @@ from core.status import PlanStatus
 from core.termination import CancelFlag, Termination
 from core.trajectory import Trajectory
 from core.verify import Certificate, Verifier
-from ocp.min_time import MinTimeOCP, OCPOptions, OCPResult
+from ocp.min_time import OCPOptions
+from ocp.refine import Refinement, RefineOptions, refine
+from ocp.warm_start import guide_warm_start
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +38,9 @@ class PlannerKind(StrEnum):
 @dataclass(frozen=True)
 class PlanOptions:
     """planner: seed planner; seed: random seed; budget_s: wall-clock budget of the whole pipeline [s];
-    refine: run the OCP; verify_step_s: verifier's RK4 step (<= 10 ms)."""
+    refine: run the OCP; verify_step_s: verifier's RK4 step (<= 10 ms); starts: OCP warm starts to try
+    (``guide``: the lower bound's taut path; ``seed``: the sampler's seed); seed_budget_after_ocp_s: seed
+    search budget once a verified refinement exists [s]."""
 
     planner: PlannerKind = PlannerKind.RRT
     seed: int = 0
@@ -45,6 +49,9 @@ class PlanOptions:
     verify_step_s: float = 0.01
     rrt: RRTOptions = field(default_factory=RRTOptions)
     ocp: OCPOptions = field(default_factory=OCPOptions)
+    refine_options: RefineOptions = field(default_factory=RefineOptions)
+    starts: tuple[str, ...] = ("guide", "seed")
+    seed_budget_after_ocp_s: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -59,17 +66,37 @@ class SeedStage:
 
 @dataclass(frozen=True)
 class OCPStage:
+    """The refinement that produced the answer (``start``: ``guide`` or ``seed``), with every start tried."""
+
     solver: str
+    start: str
     status: str
     success: bool
     iterations: int
+    rounds: int
     constraint_violation: float
     build_time_s: float
     solve_time_s: float
     cached: bool
     intervals: int
+    active_obstacles: int
     duration_s: float
     verified: bool
+    starts: tuple[StartReport, ...] = ()
+
+
+@dataclass(frozen=True)
+class StartReport:
+    """One warm start's outcome: converged and verified, duration [s], solve time [s], iterations, rounds."""
+
+    start: str
+    verified: bool
+    status: str
+    duration_s: float
+    solve_time_s: float
+    build_time_s: float
+    iterations: int
+    rounds: int
 
 
 @dataclass(frozen=True)
@@ -110,13 +137,51 @@ def _dense(traj: Trajectory, times: np.ndarray, states: np.ndarray) -> Trajector
     return Trajectory(times, states, traj.control_at(times), traj.hold)
 
 
+def _report(r: Refinement) -> StartReport:
+    return StartReport(
+        r.start,
+        r.verified,
+        r.result.solver_status,
+        r.result.trajectory.duration,
+        r.solve_time_s,
+        r.build_time_s,
+        r.iterations,
+        r.rounds,
+    )
+
+
+def _stage(best: Refinement, tried: list[Refinement]) -> OCPStage:
+    res = best.result
+    return OCPStage(
+        solver="ipopt",
+        start=best.start,
+        status=res.solver_status,
+        success=res.success,
+        iterations=best.iterations,
+        rounds=best.rounds,
+        constraint_violation=res.constraint_violation,
+        build_time_s=sum(r.build_time_s for r in tried),
+        solve_time_s=sum(r.solve_time_s for r in tried),
+        cached=res.cached,
+        intervals=res.intervals,
+        active_obstacles=best.active_obstacles,
+        duration_s=res.trajectory.duration,
+        verified=best.certificate.passed,
+        starts=tuple(_report(r) for r in tried),
+    )
+
+
 def plan(
     problem: PlanningProblem,
     options: PlanOptions | None = None,
     cancel: CancelFlag | None = None,
     progress: ProgressSink | None = None,
 ) -> PlanResult:
-    """Run the whole pipeline. Raises ``InvalidRequestError`` for requests that cannot be planned as posed."""
+    """Run the whole pipeline. Raises ``InvalidRequestError`` for requests that cannot be planned as posed.
+
+    Stages: lower bound (its taut path is also the ``guide`` warm start); OCP from the guide; seed search
+    (given a shorter budget once a verified OCP answer exists); OCP from the seed; the fastest verified
+    refinement wins. Without a verified refinement the verified seed is returned as ``seed_only``."""
     options = options or PlanOptions()
     t_start = time.perf_counter()
     problem.validate()
@@ -131,8 +196,43 @@ def plan(
 
     verifier = Verifier(problem, step_s=options.verify_step_s)
     planner = make_planner(options.planner, options)
+    tried: list[Refinement] = []
 
-    # Seed: sample until a seed passes the verifier (the sampler checks coarser than the verifier).
+    def on_iteration(k: int, objective: float) -> None:
+        emit(progress, EventKind.OCP_ITERATION, "ocp", iteration=k, objective=objective)
+
+    def run_ocp(name: str, warm: Trajectory) -> None:
+        emit(progress, EventKind.STAGE_STARTED, "ocp", start=name)
+        ref = refine(
+            problem,
+            warm,
+            name,
+            verifier,
+            termination,
+            options.ocp,
+            options.refine_options,
+            on_iteration if progress is not None else None,
+        )
+        tried.append(ref)
+        emit(
+            progress,
+            EventKind.STAGE_FINISHED,
+            "ocp",
+            start=name,
+            time_s=ref.solve_time_s,
+            status=ref.result.solver_status,
+            verified=ref.verified,
+            duration_s=ref.result.trajectory.duration,
+        )
+
+    if options.refine and "guide" in options.starts and not termination.should_stop():
+        run_ocp("guide", guide_warm_start(problem, bound.path))
+
+    # Seed: sample until a seed passes the verifier (the sampler checks coarser than the verifier). Once a
+    # verified refinement exists the seed only serves as a second start, so it gets a shorter budget.
+    seed_term = termination
+    if any(r.verified for r in tried):
+        seed_term = termination.sub(options.seed_budget_after_ocp_s)
     seed_res: SeedResult | None = None
     seed_cert: Certificate | None = None
     flown = None
@@ -141,10 +241,10 @@ def plan(
     stop_reason = ""
     stopped_status = PlanStatus.NO_SOLUTION
     emit(progress, EventKind.STAGE_STARTED, "seed", planner=planner.name)
-    while not termination.should_stop():
+    while not seed_term.should_stop():
         attempts += 1
         try:
-            res = planner.solve(problem, termination, rng)
+            res = planner.solve(problem, seed_term, rng)
         except PlanningStopped as exc:
             stop_reason = exc.message
             if exc.code is ErrorCode.CANCELLED:
@@ -162,10 +262,6 @@ def plan(
             break
         log.warning("seed attempt %d failed verification: %s", attempts, cert.reason)
         stop_reason = f"seeds failed verification: {cert.reason}"
-    else:
-        if termination.cancelled:
-            stopped_status = PlanStatus.CANCELLED
-            stop_reason = "cancelled"
     seed_time = time.perf_counter() - t0
     emit(progress, EventKind.STAGE_FINISHED, "seed", time_s=seed_time, found=seed_res is not None)
     seed_stage = SeedStage(
@@ -205,65 +301,54 @@ def plan(
         )
         return result
 
-    if seed_res is None or flown is None:
-        if termination.cancelled:
-            stopped_status = PlanStatus.CANCELLED
-        return finish(stopped_status, stop_reason or "no seed found within the budget", None, None, None)
+    if termination.cancelled:
+        return finish(
+            PlanStatus.CANCELLED, "cancelled", None, None, _stage(tried[0], tried) if tried else None
+        )
 
+    if (
+        options.refine
+        and "seed" in options.starts
+        and seed_res is not None
+        and flown is not None
+        and not termination.should_stop()
+    ):
+        run_ocp("seed", _dense(seed_res.trajectory, flown.times, flown.states))
+        if termination.cancelled:
+            return finish(
+                PlanStatus.CANCELLED, "cancelled during refinement", None, None, _stage(tried[-1], tried)
+            )
+
+    verified = [r for r in tried if r.verified]
+    if verified:
+        best = min(verified, key=lambda r: r.result.trajectory.duration)
+        stage = _stage(best, tried)
+        if seed_res is not None and best.result.trajectory.duration > seed_res.trajectory.duration:
+            return finish(
+                PlanStatus.SEED_ONLY,
+                "OCP result is slower than its seed",
+                seed_res.trajectory,
+                seed_cert,
+                stage,
+            )
+        return finish(PlanStatus.OPTIMAL, "", best.result.trajectory, best.certificate, stage)
+
+    last = _stage(tried[-1], tried) if tried else None
+    if seed_res is None:
+        why = stop_reason or "no seed found within the budget"
+        if tried:
+            why += "; " + "; ".join(f"OCP from {r.start}: {_failure(r)}" for r in tried)
+        return finish(stopped_status, why, None, None, last)
     if not options.refine:
         return finish(PlanStatus.SEED_ONLY, "refinement disabled", seed_res.trajectory, seed_cert, None)
-    if termination.should_stop():
+    if not tried:
         why = "cancelled before refinement" if termination.cancelled else "budget exhausted before refinement"
         return finish(PlanStatus.SEED_ONLY, why, seed_res.trajectory, seed_cert, None)
+    why = "; ".join(f"OCP from {r.start}: {_failure(r)}" for r in tried)
+    return finish(PlanStatus.SEED_ONLY, why, seed_res.trajectory, seed_cert, last)
 
-    warm = _dense(seed_res.trajectory, flown.times, flown.states)
-    emit(progress, EventKind.STAGE_STARTED, "ocp")
 
-    def on_iteration(k: int, objective: float) -> None:
-        emit(progress, EventKind.OCP_ITERATION, "ocp", iteration=k, objective=objective)
-
-    ocp_res: OCPResult = MinTimeOCP(problem, options.ocp).solve(
-        warm, termination, on_iteration=on_iteration if progress is not None else None
-    )
-    emit(progress, EventKind.STAGE_FINISHED, "ocp", time_s=ocp_res.solve_time_s, status=ocp_res.solver_status)
-    if termination.cancelled:
-        return finish(PlanStatus.CANCELLED, "cancelled during refinement", None, None, None)
-    cert = verifier.verify(ocp_res.trajectory)
-    ocp_stage = OCPStage(
-        "ipopt",
-        ocp_res.solver_status,
-        ocp_res.success,
-        ocp_res.iterations,
-        ocp_res.constraint_violation,
-        ocp_res.build_time_s,
-        ocp_res.solve_time_s,
-        ocp_res.cached,
-        ocp_res.intervals,
-        ocp_res.trajectory.duration,
-        cert.passed,
-    )
-    if not ocp_res.success:
-        return finish(
-            PlanStatus.SEED_ONLY,
-            f"OCP did not converge: {ocp_res.solver_status}",
-            seed_res.trajectory,
-            seed_cert,
-            ocp_stage,
-        )
-    if not cert.passed:
-        return finish(
-            PlanStatus.SEED_ONLY,
-            f"OCP result failed verification: {cert.reason}",
-            seed_res.trajectory,
-            seed_cert,
-            ocp_stage,
-        )
-    if ocp_res.trajectory.duration > seed_res.trajectory.duration:
-        return finish(
-            PlanStatus.SEED_ONLY,
-            "OCP result is slower than its seed",
-            seed_res.trajectory,
-            seed_cert,
-            ocp_stage,
-        )
-    return finish(PlanStatus.OPTIMAL, "", ocp_res.trajectory, cert, ocp_stage)
+def _failure(r: Refinement) -> str:
+    if not r.result.success:
+        return f"did not converge: {r.result.solver_status}"
+    return f"result failed verification: {r.certificate.reason}"

@@ -1,0 +1,143 @@
+"""Refinement: solve the minimum-time OCP from one warm start until its result passes the verifier.
+
+Round 0 solves with the obstacles near the warm start only (within ``active_radius_m`` of any of its
+samples): far obstacles cannot become active without the trajectory moving a long way, and leaving them out
+makes the NLP much smaller. After each round the verifier re-flies the result at <= 10 ms against the full
+scene. If a bound or clearance is violated, the next round (warm-started from the result) adds the obstacles
+near the result, concentrates mesh intervals around the times of the violations (the mesh is an NLP
+parameter, so this reuses the cached solver), and, from the second refinement on, adds intervals. A bounded
+number of rounds; the last verified result or the reason is returned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.problem import PlanningProblem
+from core.scene import Obstacle, Scene
+from core.termination import Termination
+from core.trajectory import Trajectory
+from core.vehicle import Array
+from core.verify import Certificate, Verifier
+from ocp.min_time import MinTimeOCP, OCPOptions, OCPResult
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """active_radius_m: obstacles within this distance of the warm start enter the NLP [m];
+    max_rounds: solves per warm start; refine_width_s: width of the mesh refinement around a violation [s]."""
+
+    active_radius_m: float = 1.0
+    max_rounds: int = 3
+    refine_width_s: float = 0.6
+    refine_gain: float = 3.0
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """The outcome for one warm start: the last OCP result, its certificate, the number of rounds, total solve
+    and build time [s], and the number of obstacles in the last NLP."""
+
+    start: str
+    result: OCPResult
+    certificate: Certificate
+    rounds: int
+    solve_time_s: float
+    build_time_s: float
+    iterations: int
+    active_obstacles: int
+
+    @property
+    def verified(self) -> bool:
+        return self.result.success and self.certificate.passed
+
+
+def _near(obstacles: tuple[Obstacle, ...], points: Array, radius: float) -> set[int]:
+    return {i for i, ob in enumerate(obstacles) if float(np.min(ob.signed_distance(points))) < radius}
+
+
+def refined_mesh(times: Array, violation_times: tuple[float, ...], width_s: float, gain: float) -> Array:
+    """Interval fractions (N,) for N = len(times) - 1, denser near the violation times. Each interval's
+    length is proportional to 1 / (1 + gain * sum exp(-((t - t_v) / width)^2)), the density is smooth so that
+    neighbouring intervals differ little."""
+    t = np.asarray(times, dtype=float)
+    T = t[-1]
+    n = len(t) - 1
+    fine = np.linspace(0.0, T, 20 * n + 1)
+    density = np.ones_like(fine)
+    for tv in violation_times:
+        density += gain * np.exp(-(((fine - tv) / width_s) ** 2))
+    # Equidistribute the density: knot k sits where the cumulative density reaches k / n of its total.
+    cum = np.concatenate([[0.0], np.cumsum(0.5 * (density[1:] + density[:-1]) * np.diff(fine))])
+    knots = np.interp(np.linspace(0.0, cum[-1], n + 1), cum, fine)
+    tau = np.diff(knots) / T
+    return np.maximum(tau, 1e-6)
+
+
+def refine(
+    problem: PlanningProblem,
+    warm: Trajectory,
+    start: str,
+    verifier: Verifier,
+    termination: Termination | None,
+    ocp_options: OCPOptions,
+    options: RefineOptions | None = None,
+    on_iteration: Callable[[int, float], None] | None = None,
+) -> Refinement:
+    """Solve and verify from ``warm`` (see the module docstring)."""
+    options = options or RefineOptions()
+    obstacles = problem.scene.obstacles
+    active = _near(obstacles, warm.states[:, :3], options.active_radius_m)
+    n_intervals = ocp_options.intervals_for(warm.duration)
+    mesh: Array | None = None
+    solve_t = build_t = 0.0
+    iterations = 0
+    result: OCPResult | None = None
+    cert: Certificate | None = None
+    for rnd in range(options.max_rounds):
+        sub = dataclasses.replace(
+            problem, scene=Scene(problem.scene.room, tuple(obstacles[i] for i in sorted(active)))
+        )
+        t0 = time.perf_counter()
+        result = MinTimeOCP(sub, ocp_options).solve(
+            warm, termination, intervals=n_intervals, on_iteration=on_iteration, mesh=mesh
+        )
+        solve_t += result.solve_time_s
+        build_t += result.build_time_s
+        iterations += max(result.iterations, 0)
+        cert = verifier.verify(result.trajectory)
+        log.info(
+            "refine[%s] round %d: %s, %d obstacles, T = %.3f s, verified %s (%.3f s)",
+            start,
+            rnd,
+            result.solver_status,
+            len(active),
+            result.trajectory.duration,
+            cert.passed,
+            time.perf_counter() - t0,
+        )
+        if not result.success or cert.passed:
+            break
+        if termination is not None and termination.should_stop():
+            break
+        # Refine: more obstacles, a denser mesh where it failed, more intervals after the first retry.
+        active |= _near(obstacles, result.trajectory.states[:, :3], options.active_radius_m)
+        if rnd >= 1:
+            n_intervals = min(ocp_options.max_intervals, n_intervals + 10)
+        mesh = refined_mesh(
+            np.linspace(0.0, result.trajectory.duration, n_intervals + 1),
+            cert.violation_times_s,
+            options.refine_width_s,
+            options.refine_gain,
+        )
+        warm = result.trajectory
+    assert result is not None and cert is not None
+    return Refinement(start, result, cert, rnd + 1, solve_t, build_t, iterations, len(active))

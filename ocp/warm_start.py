@@ -1,0 +1,62 @@
+"""Warm starts for the OCP that do not come from the sampler.
+
+:func:`guide_warm_start` turns the lower bound's taut free path (``core.grid``) into a trajectory: the path
+flown at the fastest speed profile the speed and acceleration bounds allow (accelerate, cruise, brake to the
+goal's final-speed bound), heading and pitch along the path tangent, controls by finite differences, clipped
+to their bounds. It is not dynamically feasible at the corners; IPOPT makes it so. Because the path is the
+shortest on the grid, the OCP started from it lands in the homotopy class of the global optimum far more often
+than one started from a wandering sampler seed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.grid import min_time_1d, path_length
+from core.problem import PlanningProblem
+from core.trajectory import ControlHold, Trajectory
+from core.vehicle import Array
+
+
+def _speed_profile(length: float, v0: float, vf: float | None, vmax: float, amax: float, t: Array) -> Array:
+    """Arc length s(t) [m] of the fastest 1-D profile over ``length`` (accelerate, cruise, brake)."""
+    total = min_time_1d(length, v0, vf, vmax, amax)
+    v_end = vmax if vf is None else vf
+    # Numerically integrate the bang-cruise-bang speed: v(t) = min(v0 + a t, vmax, v_end + a (T - t)).
+    v = np.minimum(np.minimum(v0 + amax * t, vmax), v_end + amax * (total - t) if vf is not None else np.inf)
+    v = np.maximum(v, 0.0)
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+    return np.minimum(s * (length / max(s[-1], 1e-12)), length)
+
+
+def guide_warm_start(problem: PlanningProblem, path: Array, step_s: float = 0.05) -> Trajectory:
+    """A trajectory (linear hold) along ``path`` (k, 3) [m] from the problem's start state."""
+    b = problem.vehicle.bounds
+    start = problem.start_array
+    pts = np.asarray(path, dtype=float)
+    pts[0] = start[:3]
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    pts = pts[keep]
+    length = path_length(pts)
+    vf = problem.goal.speed_max
+    total = min_time_1d(length, float(abs(start[5])), vf, b.speed_max, b.accel_max)
+    n = max(int(np.ceil(total / step_s)), 4)
+    t = np.linspace(0.0, total, n + 1)
+    s = _speed_profile(length, float(abs(start[5])), vf, b.speed_max, b.accel_max, t)
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    pos = np.stack([np.interp(s, cum, pts[:, j]) for j in range(3)], axis=-1)
+    d = np.gradient(pos, t, axis=0)
+    horiz = np.hypot(d[:, 0], d[:, 1])
+    psi = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    theta = np.clip(np.arctan2(d[:, 2], np.maximum(horiz, 1e-9)), -b.theta_max, b.theta_max)
+    v = np.clip(np.gradient(s, t), 0.0, b.speed_max)
+    # Begin exactly at the start state; turn the path's first heading to the nearest equivalent of the start yaw.
+    psi += 2 * np.pi * np.round((start[3] - psi[0]) / (2 * np.pi))
+    psi[0], theta[0], v[0] = start[3], start[4], start[5]
+    states = np.column_stack([pos, psi, theta, v])
+    states[0, :3] = start[:3]
+    umax = b.control_max
+    controls = np.column_stack([np.gradient(psi, t), np.gradient(theta, t), np.gradient(v, t)])
+    controls = np.clip(controls, -umax, umax)
+    return Trajectory(t, states, controls, ControlHold.LINEAR)
