@@ -1,0 +1,146 @@
+"""OCP benchmark: convergence, verification, solve and build time, iterations, and duration against the seed
+and the lower bound, per scene and warm start.
+
+    python -m bench.ocp [--seeds 20] [--scenes open_room,pillar_forest] [--csv out.csv] [--md out.md]
+
+For each scene: the ``guide`` start (the lower bound's taut path; deterministic, so it is solved once cold and
+then ``--seeds`` times against the cached NLP for timing), and the ``seed`` start (an RRT seed per random seed,
+refined). ``best`` is the faster verified of the two for each random seed, as the pipeline returns it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.scenes import SCENES
+from core.errors import KinoptError
+from core.grid import lower_bound
+from core.rrt import RRTPlanner
+from core.termination import Termination
+from core.trajectory import Trajectory
+from core.verify import Verifier
+from ocp import min_time
+from ocp.min_time import OCPOptions
+from ocp.refine import Refinement, refine
+from ocp.warm_start import guide_warm_start
+from service.schemas import PlanRequestModel, to_problem
+
+
+def _row(scene: str, start: str, seed: int, ref: Refinement | None, lb: float, seed_dur: float | None,
+         cold_build: float) -> dict[str, object]:
+    if ref is None:
+        return {"scene": scene, "start": start, "seed": seed, "verified": False, "status": "no_seed",
+                "solve_s": float("nan"), "iterations": -1, "rounds": 0, "build_cold_s": cold_build,
+                "build_cached_s": float("nan"), "duration_s": float("nan"), "lower_bound_s": lb,
+                "seed_duration_s": seed_dur if seed_dur is not None else float("nan")}
+    return {"scene": scene, "start": start, "seed": seed, "verified": ref.verified,
+            "status": ref.result.solver_status, "solve_s": ref.solve_time_s, "iterations": ref.iterations,
+            "rounds": ref.rounds, "build_cold_s": cold_build, "build_cached_s": ref.build_time_s,
+            "duration_s": ref.result.trajectory.duration, "lower_bound_s": lb,
+            "seed_duration_s": seed_dur if seed_dur is not None else float("nan")}
+
+
+def run_scene(name: str, seeds: int, seed_budget: float) -> list[dict[str, object]]:
+    problem, _ = to_problem(PlanRequestModel.model_validate(SCENES[name]()))
+    verifier = Verifier(problem)
+    lb = lower_bound(problem)
+    opts = OCPOptions()
+    rows: list[dict[str, object]] = []
+    guide = guide_warm_start(problem, lb.path)
+    min_time.clear_cache()
+    cold = refine(problem, guide, "guide", verifier, None, opts)
+    cold_build = cold.build_time_s
+    for s in range(seeds):
+        ref = refine(problem, guide, "guide", verifier, None, opts)
+        rows.append(_row(name, "guide", s, ref, lb.time_s, None, cold_build))
+    seed_cold = float("nan")
+    for s in range(seeds):
+        try:
+            res = RRTPlanner().solve(problem, Termination.after(seed_budget), np.random.default_rng(s))
+        except KinoptError:
+            rows.append(_row(name, "seed", s, None, lb.time_s, None, seed_cold))
+            continue
+        fl = verifier.fly(res.trajectory)
+        dense = Trajectory(fl.times, fl.states, res.trajectory.control_at(fl.times), res.trajectory.hold)
+        t0 = time.perf_counter()
+        ref = refine(problem, dense, "seed", verifier, None, opts)
+        if ref.build_time_s > 0 and seed_cold != seed_cold:
+            seed_cold = ref.build_time_s
+        _ = time.perf_counter() - t0
+        rows.append(_row(name, "seed", s, ref, lb.time_s, res.trajectory.duration, seed_cold))
+        g = rows[s]
+        best = min((r for r in (g, rows[-1]) if r["verified"]), key=lambda r: float(r["duration_s"]),
+                   default=None)
+        if best is not None:
+            rows.append({**best, "start": "best", "seed": s, "seed_duration_s": res.trajectory.duration})
+    return rows
+
+
+def _med(vals: list[float]) -> float:
+    vals = [v for v in vals if v == v]
+    return statistics.median(vals) if vals else float("nan")
+
+
+def table(rows: list[dict[str, object]]) -> str:
+    lines = [
+        "| scene | start | runs | converged & verified | solve s (median) | iterations | build cold s | "
+        "build cached s | duration s | / lower bound | / seed duration |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    keys = sorted({(str(r["scene"]), str(r["start"])) for r in rows}, key=lambda k: (list(SCENES).index(k[0]),
+                  ["guide", "seed", "best"].index(k[1])))
+    for scene, start in keys:
+        rs = [r for r in rows if r["scene"] == scene and r["start"] == start]
+        runs = len([r for r in rows if r["scene"] == scene and r["start"] == ("guide" if start == "guide" else
+                    "seed")])
+        ok = [r for r in rs if r["verified"]]
+        dur = [float(r["duration_s"]) for r in ok]
+        lbv = float(rs[0]["lower_bound_s"])
+        ratio_seed = [float(r["duration_s"]) / float(r["seed_duration_s"]) for r in ok
+                      if float(r["seed_duration_s"]) == float(r["seed_duration_s"])]
+        lines.append(
+            f"| {scene} | {start} | {runs} | {100 * len(ok) / max(runs, 1):.0f} % | "
+            f"{_med([float(r['solve_s']) for r in rs]):.3f} | {_med([float(r['iterations']) for r in rs]):.0f} | "
+            f"{_med([float(r['build_cold_s']) for r in rs]):.2f} | {_med([float(r['build_cached_s']) for r in rs]):.2f} | "
+            f"{_med(dur):.3f} | {_med(dur) / lbv:.3f} | "
+            + (f"{_med(ratio_seed):.3f}" if ratio_seed else "-") + " |"
+        )
+    allsolve = [float(r["solve_s"]) for r in rows if r["start"] in ("guide", "seed")]
+    lines.append("")
+    lines.append(f"median solve time over all scenes and starts: {_med(allsolve):.3f} s")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--scenes", default=",".join(SCENES))
+    ap.add_argument("--seed-budget", type=float, default=10.0, help="RRT budget per seed [s]")
+    ap.add_argument("--csv", type=Path, default=None)
+    ap.add_argument("--md", type=Path, default=None)
+    args = ap.parse_args(argv)
+    rows: list[dict[str, object]] = []
+    for name in args.scenes.split(","):
+        rows.extend(run_scene(name, args.seeds, args.seed_budget))
+        sys.stderr.write(f"{name} done\n")
+    if args.csv:
+        with args.csv.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    out = table(rows)
+    if args.md:
+        args.md.write_text(out + "\n")
+    sys.stdout.write(out + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
