@@ -75,7 +75,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     resp = response_model(result).model_dump(mode="json")
     sys.stdout.write(_summary(resp) + "\n")
     if args.out:
-        Path(args.out).write_text(json.dumps(resp, indent=1))
+        # The answer, plus the request it answers (so that `kinopt plot` can draw the scene from the file alone).
+        Path(args.out).write_text(json.dumps({**resp, "request": req.model_dump(mode="json")}, indent=1))
         sys.stdout.write(f"wrote {args.out}\n")
     if args.plot:
         from service.plot import plot_plan
@@ -88,6 +89,66 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0 if result.status.has_trajectory else 1
 
 
+def _cmd_plot(args: argparse.Namespace) -> int:
+    """Draw a saved answer: ``kinopt plan --out`` files (answer + request), or a job document
+    (``GET /v1/jobs/{id}``: request + result); ``--request`` supplies the request for a bare answer."""
+    from service.schemas import PlanRequestModel, PlanResponseModel
+
+    try:
+        doc = json.loads(Path(args.plan).read_text())
+        raw_request = json.loads(Path(args.request).read_text()) if args.request else doc.get("request")
+    except (OSError, json.JSONDecodeError) as exc:
+        sys.stderr.write(f"kinopt: cannot read: {exc}\n")
+        return 2
+    if raw_request is None:
+        sys.stderr.write(f"kinopt: {args.plan} holds no request; pass --request REQUEST.json\n")
+        return 2
+    # a job document carries the answer as "result" (null until it has one); a plan file is the answer
+    answer = doc.get("result") if "state" in doc else {k: v for k, v in doc.items() if k != "request"}
+    try:
+        request = PlanRequestModel.model_validate(raw_request)
+        response = PlanResponseModel.model_validate(answer) if answer is not None else None
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        sys.stderr.write(f"kinopt: invalid file: {'.'.join(map(str, err['loc']))}: {err['msg']}\n")
+        return 2
+    if not args.html and not args.png:
+        sys.stderr.write("kinopt: nothing to write: give --html and/or --png\n")
+        return 2
+    if args.html:
+        from service.viewer import render_html
+
+        Path(args.html).write_text(render_html(request, response))
+        sys.stdout.write(f"wrote {args.html}\n")
+    if args.png:
+        import numpy as np
+
+        from core.trajectory import ControlHold, Trajectory
+        from service.plot import plot_plan
+        from service.schemas import TrajectoryModel, to_problem
+
+        def traj(model: TrajectoryModel | None) -> Trajectory | None:
+            if model is None:
+                return None
+            return Trajectory(
+                np.asarray(model.times),
+                np.asarray(model.states),
+                np.asarray(model.controls),
+                ControlHold(model.control_hold),
+            )
+
+        problem, _ = to_problem(request)
+        plot_plan(
+            problem,
+            traj(response.trajectory if response else None),
+            traj(response.seed if response else None),
+            args.png,
+            f"{Path(args.plan).name}: {response.status if response else 'no plan'}",
+        )
+        sys.stdout.write(f"wrote {args.png}\n")
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import os
 
@@ -95,11 +156,21 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     if args.workers is not None:
         os.environ["KINOPT_WORKERS"] = str(args.workers)
+    from service.logs import configure_logging
     from service.settings import Settings
 
-    level = Settings().log_level.upper()
-    logging.getLogger().setLevel(level)
-    uvicorn.run("service.app:app", host=args.host, port=args.port, log_level=level.lower())
+    settings = Settings()
+    configure_logging(settings.log_level, settings.log_format)
+    # log_config=None: keep kinopt's structured logging; the graceful timeout bounds how long open event
+    # streams can hold up a shutdown (running jobs are then re-queued by the app's lifespan).
+    uvicorn.run(
+        "service.app:app",
+        host=args.host,
+        port=args.port,
+        log_config=None,
+        log_level=settings.log_level.lower(),
+        timeout_graceful_shutdown=5,
+    )
     return 0
 
 
@@ -124,6 +195,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="write the answer as JSON here")
     p.add_argument("--plot", default=None, help="write a PNG picture here")
     p.set_defaults(func=_cmd_plan)
+    v = sub.add_parser("plot", help="draw a saved plan: interactive 3-D HTML and/or PNG")
+    v.add_argument("plan", help="a `kinopt plan --out` file, or a job document from GET /v1/jobs/{id}")
+    v.add_argument("--request", default=None, help="the request, if the plan file does not carry it")
+    v.add_argument("--html", default=None, help="write a self-contained interactive 3-D page here")
+    v.add_argument("--png", default=None, help="write a PNG picture here")
+    v.set_defaults(func=_cmd_plot)
     s = sub.add_parser("serve", help="run the HTTP service")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)

@@ -8,6 +8,7 @@ exactly the body of ``POST /v1/plan``.
 from __future__ import annotations
 
 import math
+from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -22,6 +23,7 @@ from core.vehicle import STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
 from core.verify import Certificate
 from ocp.min_time import OCPOptions
 from ocp.pipeline import OCPStage, PlannerKind, PlanOptions, PlanResult, SeedStage
+from service.store import EventRecord, JobRecord, JobState
 
 MAX_OBSTACLES = 500
 
@@ -132,11 +134,16 @@ class StartModel(_Model):
 
 
 class GoalModel(_Model):
-    """Goal region: a ball of positions; ``speed_max`` bounds the final speed (0 = land/hover)."""
+    """Goal region: a ball of positions; ``speed_max`` bounds the final speed (0 = land/hover); ``yaw`` and
+    ``pitch`` [rad], when given, bound the final attitude within their tolerances [rad]."""
 
     position: Vec3
     radius: Positive = 0.3
     speed_max: Annotated[float, Field(ge=0)] | None = None
+    yaw: float | None = None
+    yaw_tolerance: Annotated[float, Field(gt=0, le=math.pi)] = 0.1
+    pitch: float | None = None
+    pitch_tolerance: Annotated[float, Field(gt=0, le=math.pi)] = 0.1
 
 
 class OptionsModel(_Model):
@@ -247,7 +254,15 @@ def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
     problem = PlanningProblem(
         scene=to_scene(req.scene),
         start=(*s.position, s.yaw, s.pitch, s.speed),
-        goal=GoalRegion(req.goal.position, req.goal.radius, req.goal.speed_max),
+        goal=GoalRegion(
+            req.goal.position,
+            req.goal.radius,
+            req.goal.speed_max,
+            req.goal.yaw,
+            req.goal.yaw_tolerance,
+            req.goal.pitch,
+            req.goal.pitch_tolerance,
+        ),
         vehicle=to_vehicle(req.vehicle),
         objective=req.objective,
     )
@@ -299,3 +314,75 @@ def response_model(result: PlanResult) -> PlanResponseModel:
         ),
         total_time_s=result.total_time_s,
     )
+
+
+# --- jobs ----------------------------------------------------------------------------------------------------
+class JobSummaryModel(BaseModel):
+    """A job without its request and result (as listed). Times are UTC; ``attempts`` counts starts."""
+
+    id: str
+    state: JobState
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    attempts: int
+    budget_s: float
+    plan_status: PlanStatus | None
+    error: ErrorDetail | None
+
+
+class JobModel(JobSummaryModel):
+    """A job: its request, and the plan answer once it has one (``succeeded``, or ``cancelled`` after the
+    planner returned what it had)."""
+
+    request: PlanRequestModel
+    result: PlanResponseModel | None
+
+
+class JobPageModel(BaseModel):
+    """Jobs newest first; pass ``next_cursor`` as ``cursor`` for the next page (null: no more)."""
+
+    items: list[JobSummaryModel]
+    next_cursor: str | None
+
+
+class JobEventModel(BaseModel):
+    """One entry of a job's event log (the SSE ``data``). ``kind``: ``state`` (the job's state changed:
+    ``data.state``), or the planner's ``stage_started``, ``stage_finished``, ``seed_found``, ``ocp_iteration``,
+    ``final``. ``seq`` counts from 1 per job and is the SSE ``id``."""
+
+    seq: int
+    kind: str
+    stage: str
+    data: dict[str, Any]
+    wall_time: float
+
+
+def _utc(t: float | None) -> datetime | None:
+    return None if t is None else datetime.fromtimestamp(t, tz=UTC)
+
+
+def job_summary_model(rec: JobRecord) -> JobSummaryModel:
+    return JobSummaryModel(
+        id=rec.id,
+        state=rec.state,
+        created_at=datetime.fromtimestamp(rec.created_at, tz=UTC),
+        started_at=_utc(rec.started_at),
+        finished_at=_utc(rec.finished_at),
+        attempts=rec.attempts,
+        budget_s=rec.budget_s,
+        plan_status=PlanStatus(rec.plan_status) if rec.plan_status else None,
+        error=ErrorDetail.model_validate(rec.error) if rec.error else None,
+    )
+
+
+def job_model(rec: JobRecord) -> JobModel:
+    return JobModel(
+        **job_summary_model(rec).model_dump(),
+        request=PlanRequestModel.model_validate(rec.request),
+        result=PlanResponseModel.model_validate(rec.result) if rec.result else None,
+    )
+
+
+def job_event_model(ev: EventRecord) -> JobEventModel:
+    return JobEventModel(seq=ev.seq, kind=ev.kind, stage=ev.stage, data=ev.data, wall_time=ev.wall_time)

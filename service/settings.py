@@ -1,9 +1,11 @@
-"""Service settings from ``KINOPT_*`` environment variables."""
+"""Service settings from ``KINOPT_*`` environment variables (pydantic-settings); the README's table lists them."""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
+from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -11,12 +13,54 @@ def _default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
+def _default_db_path() -> Path:
+    return Path(os.environ.get("XDG_DATA_HOME", Path.home() / ".local" / "share")) / "kinopt" / "jobs.db"
+
+
 class Settings(BaseSettings):
-    """KINOPT_WORKERS: planning worker processes; KINOPT_MAX_SYNC_BUDGET_S: cap on ``options.budget_s`` for
-    ``POST /v1/plan`` [s]; KINOPT_LOG_LEVEL: logging level."""
+    """Every field is read from ``KINOPT_<FIELD>`` (e.g. ``KINOPT_WORKERS=2``). Times in seconds."""
 
     model_config = SettingsConfigDict(env_prefix="KINOPT_")
 
-    workers: int = _default_workers()
-    max_sync_budget_s: float = 30.0
+    # --- execution ---------------------------------------------------------------------------------------
+    workers: int = Field(default_factory=_default_workers, ge=1, le=64)
+    """planning worker processes"""
+    db_path: Path = Field(default_factory=_default_db_path)
+    """SQLite file holding jobs, their events and results"""
+    max_queue: int = Field(default=64, ge=0)
+    """accepted-but-not-started plans (jobs and synchronous plans together); beyond it: 429"""
+    max_attempts: int = Field(default=3, ge=1)
+    """start-ups that may find a job running (crashes) before it is failed as ``interrupted``"""
+    cancel_grace_s: float = Field(default=0.15, gt=0, le=5)
+    """how long a cancelled planner may take to stop by itself before its worker process is killed"""
+
+    # --- limits ------------------------------------------------------------------------------------------
+    max_sync_budget_s: float = Field(default=30.0, gt=0)
+    """cap on ``options.budget_s`` for ``POST /v1/plan``"""
+    max_job_budget_s: float = Field(default=600.0, gt=0)
+    """cap on ``options.budget_s`` for ``POST /v1/jobs``"""
+    max_body_bytes: int = Field(default=1_048_576, ge=1024)
+    """request bodies above this are refused with 413"""
+    max_obstacles: int = Field(default=200, ge=0)
+    max_ocp_intervals: int = Field(default=200, ge=4)
+    sync_timeout_grace_s: float = Field(default=30.0, gt=0)
+    """a synchronous plan that has not answered after budget + this is cancelled: 504"""
+
+    # --- access ------------------------------------------------------------------------------------------
+    api_keys: str = ""
+    """comma-separated keys; when set, every route but /healthz needs ``Authorization: Bearer <key>`` or
+    ``X-API-Key: <key>``"""
+    cors_origins: str = ""
+    """comma-separated origins allowed by CORS; empty: no CORS headers at all"""
+
+    # --- logging -----------------------------------------------------------------------------------------
     log_level: str = "INFO"
+    log_format: str = Field(default="json", pattern="^(json|text)$")
+
+    @property
+    def api_key_list(self) -> list[str]:
+        return [k.strip() for k in self.api_keys.split(",") if k.strip()]
+
+    @property
+    def cors_origin_list(self) -> list[str]:
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]

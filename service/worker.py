@@ -1,15 +1,20 @@
 """Work done in the planning worker processes: parse, plan, answer, all as plain JSON-able data.
 
-Planning is CPU-bound; the HTTP event loop hands the request dict to a process pool and awaits the answer.
+Planning is CPU-bound; the server hands the request dict to a worker process (``service.executor``) and
+receives the outcome. The cancel flag and the progress sink come from the executor.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any
 
 from core.errors import KinoptError
+from core.progress import ProgressSink
+from core.termination import CancelFlag
 from ocp.pipeline import plan
+from service.executor import TaskOutcome
 from service.schemas import PlanRequestModel, response_model, to_problem
 
 log = logging.getLogger(__name__)
@@ -21,18 +26,21 @@ def warm_up() -> None:
     import fcl  # noqa: F401
 
 
-def run_plan(request: dict[str, Any]) -> dict[str, Any]:
-    """Plan one request. Returns ``{"ok": response}`` or ``{"error": {code, message, field}}``."""
+def run_task(request: dict[str, Any], cancel: CancelFlag, progress: ProgressSink | None) -> TaskOutcome:
+    """Plan one request (already schema-checked by the server, checked again here)."""
+    t0 = time.perf_counter()
     try:
+        if cancel.is_set():
+            err = {"code": "cancelled", "message": "cancelled before it started", "field": None}
+            return TaskOutcome(None, err, 499, 0.0, cancelled=True)
         req = PlanRequestModel.model_validate(request)
         problem, options = to_problem(req)
-        result = plan(problem, options)
+        result = plan(problem, options, cancel=cancel, progress=progress)
     except KinoptError as exc:
-        return {"error": exc.to_dict()}
+        return TaskOutcome(None, exc.to_dict(), 422, time.perf_counter() - t0)
     except Exception as exc:  # a bug, not bad input: log it, answer a typed error rather than a dead worker
         log.exception("planning failed")
-        return {
-            "error": {"code": "internal_error", "message": f"{type(exc).__name__}: {exc}", "field": None},
-            "status": 500,
-        }
-    return {"ok": response_model(result).model_dump(mode="json")}
+        err = {"code": "internal_error", "message": f"{type(exc).__name__}: {exc}", "field": None}
+        return TaskOutcome(None, err, 500, time.perf_counter() - t0)
+    response = response_model(result).model_dump(mode="json")
+    return TaskOutcome(response, None, 200, time.perf_counter() - t0, cancelled=cancel.is_set())

@@ -1,0 +1,448 @@
+"""Typed Python clients of the kinopt service, sync (:class:`KinoptClient`) and async (:class:`AsyncKinoptClient`),
+on httpx, speaking the service's own pydantic models (``service.schemas``).
+
+    from service.client import KinoptClient
+    with KinoptClient("http://127.0.0.1:8000", api_key=None) as kc:
+        answer = kc.plan(request)                       # PlanResponseModel (sync endpoint)
+        job = kc.submit(request)                        # JobModel, state queued/running
+        done = kc.wait(job.id, progress=print)          # JobModel once finished; progress gets JobEventModel
+        kc.cancel(job.id)                               # JobModel, planner stopped
+
+429 (queue full) and 503 (restarting, worker died) are retried with exponential back-off, honouring the
+server's ``Retry-After``; other error answers raise :class:`ApiError` subclasses carrying the server's
+``code``, ``message`` and ``field``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import random
+import time
+from collections.abc import AsyncIterator, Callable, Iterator, Mapping
+from types import TracebackType
+from typing import Any, Self
+
+import httpx
+
+from service.schemas import (
+    JobEventModel,
+    JobModel,
+    JobPageModel,
+    JobSummaryModel,
+    PlanRequestModel,
+    PlanResponseModel,
+)
+from service.store import JobState
+
+RETRY_STATUSES = frozenset({429, 503})
+Request = PlanRequestModel | Mapping[str, Any]
+ProgressCallback = Callable[[JobEventModel], None]
+
+
+# --- errors --------------------------------------------------------------------------------------------------
+class ApiError(Exception):
+    """An error answer of the service: HTTP status, machine code, message, offending field."""
+
+    def __init__(
+        self, status: int, code: str, message: str, field: str | None, retry_after_s: float | None = None
+    ):
+        super().__init__(f"{status} {code}: {message}" + (f" ({field})" if field else ""))
+        self.status, self.code, self.message, self.field = status, code, message, field
+        self.retry_after_s = retry_after_s
+
+
+class AuthenticationError(ApiError):
+    """401: no or wrong API key."""
+
+
+class NotFoundError(ApiError):
+    """404: no such job (or route)."""
+
+
+class ConflictError(ApiError):
+    """409: e.g. cancelling a job that already finished."""
+
+
+class PayloadTooLargeError(ApiError):
+    """413: the request body is above the server's limit."""
+
+
+class InvalidRequestError(ApiError):
+    """422: the request is invalid or above a server limit; ``code`` and ``field`` say which and where."""
+
+
+class QueueFullError(ApiError):
+    """429 after the retries ran out."""
+
+
+class ServerError(ApiError):
+    """5xx (after retries for 503)."""
+
+
+class RequestTimeoutError(ApiError):
+    """504, or :meth:`KinoptClient.wait` ran out of time (status 0)."""
+
+
+class TransportError(ApiError):
+    """The server could not be reached (status 0) after the retries."""
+
+
+_BY_STATUS: dict[int, type[ApiError]] = {
+    401: AuthenticationError,
+    404: NotFoundError,
+    409: ConflictError,
+    413: PayloadTooLargeError,
+    422: InvalidRequestError,
+    429: QueueFullError,
+    504: RequestTimeoutError,
+}
+
+
+def _retry_after(r: httpx.Response) -> float | None:
+    value = r.headers.get("retry-after")
+    try:
+        return max(0.0, float(value)) if value is not None else None
+    except ValueError:
+        return None
+
+
+def error_from_response(r: httpx.Response) -> ApiError:
+    try:
+        err = r.json()["error"]
+        code, message, field = str(err["code"]), str(err["message"]), err.get("field")
+    except (ValueError, KeyError, TypeError):
+        code, message, field = f"http_{r.status_code}", r.text[:200] or r.reason_phrase, None
+    cls = _BY_STATUS.get(r.status_code, ServerError if r.status_code >= 500 else ApiError)
+    return cls(r.status_code, code, message, field, _retry_after(r))
+
+
+def _body(request: Request) -> dict[str, Any]:
+    if isinstance(request, PlanRequestModel):
+        return request.model_dump(mode="json")
+    return PlanRequestModel.model_validate(dict(request)).model_dump(mode="json")  # fail early, locally
+
+
+def _parse_sse(lines: Iterator[str]) -> Iterator[JobEventModel]:
+    data: list[str] = []
+    for line in lines:
+        if line == "":
+            if data:
+                yield JobEventModel.model_validate(json.loads("\n".join(data)))
+            data = []
+        elif line.startswith("data:"):
+            data.append(line[5:].lstrip(" "))
+        # id:, event: and ": keep-alive" comments carry nothing the data does not
+
+
+class _Base:
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None,
+        timeout_s: float,
+        max_retries: int,
+        backoff_s: float,
+        max_backoff_s: float,
+    ) -> None:
+        self.base_url = base_url.rstrip("/")
+        self.headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.timeout_s, self.max_retries = timeout_s, max_retries
+        self.backoff_s, self.max_backoff_s = backoff_s, max_backoff_s
+
+    def _delay(self, attempt: int, r: httpx.Response | None) -> float:
+        """Back-off before retry ``attempt`` (0-based): the server's Retry-After if given, else exponential
+        with full jitter, capped."""
+        hinted = _retry_after(r) if r is not None else None
+        if hinted is not None:
+            return min(self.max_backoff_s, hinted)
+        return random.uniform(0.0, min(self.max_backoff_s, self.backoff_s * 2**attempt))
+
+    @staticmethod
+    def _check(r: httpx.Response) -> httpx.Response:
+        if r.status_code >= 400:
+            raise error_from_response(r)
+        return r
+
+
+class KinoptClient(_Base):
+    """Synchronous client. ``timeout_s`` bounds each HTTP exchange (a sync plan waits up to its budget more)."""
+
+    def __init__(
+        self,
+        base_url: str = "http://127.0.0.1:8000",
+        api_key: str | None = None,
+        timeout_s: float = 30.0,
+        max_retries: int = 5,
+        backoff_s: float = 0.25,
+        max_backoff_s: float = 10.0,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        super().__init__(base_url, api_key, timeout_s, max_retries, backoff_s, max_backoff_s)
+        self._http = httpx.Client(
+            base_url=self.base_url, headers=self.headers, timeout=timeout_s, transport=transport
+        )
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _request(self, method: str, path: str, **kw: Any) -> httpx.Response:
+        for attempt in range(self.max_retries + 1):
+            try:
+                r = self._http.request(method, path, **kw)
+            except httpx.TransportError as exc:
+                if attempt == self.max_retries:
+                    raise TransportError(0, "unreachable", str(exc), None) from exc
+                time.sleep(self._delay(attempt, None))
+                continue
+            if r.status_code not in RETRY_STATUSES or attempt == self.max_retries:
+                return self._check(r)
+            time.sleep(self._delay(attempt, r))
+        raise AssertionError("unreachable")
+
+    # --- API ---------------------------------------------------------------------------------------------
+    def health(self) -> bool:
+        return self._request("GET", "/healthz").json().get("status") == "ok"
+
+    def version(self) -> dict[str, str]:
+        return dict(self._request("GET", "/v1/version").json())
+
+    def plan(self, request: Request) -> PlanResponseModel:
+        """Plan synchronously (``POST /v1/plan``)."""
+        body = _body(request)
+        r = self._request(
+            "POST", "/v1/plan", json=body, timeout=self.timeout_s + float(body["options"]["budget_s"])
+        )
+        return PlanResponseModel.model_validate(r.json())
+
+    def submit(self, request: Request) -> JobModel:
+        """Submit a job (``POST /v1/jobs``); it is stored before this returns."""
+        return JobModel.model_validate(self._request("POST", "/v1/jobs", json=_body(request)).json())
+
+    def get(self, job_id: str) -> JobModel:
+        return JobModel.model_validate(self._request("GET", f"/v1/jobs/{job_id}").json())
+
+    def list(
+        self, limit: int = 20, cursor: str | None = None, state: JobState | str | None = None
+    ) -> JobPageModel:
+        params: dict[str, Any] = {"limit": limit}
+        if cursor:
+            params["cursor"] = cursor
+        if state:
+            params["state"] = str(state)
+        return JobPageModel.model_validate(self._request("GET", "/v1/jobs", params=params).json())
+
+    def iter_jobs(
+        self, state: JobState | str | None = None, page_size: int = 50
+    ) -> Iterator[JobSummaryModel]:
+        """Every job (summaries), newest first, following the pages."""
+        cursor: str | None = None
+        while True:
+            page = self.list(page_size, cursor, state)
+            yield from page.items
+            if page.next_cursor is None:
+                return
+            cursor = page.next_cursor
+
+    def cancel(self, job_id: str) -> JobModel:
+        """Cancel (``DELETE``); returns once the planner stopped."""
+        return JobModel.model_validate(self._request("DELETE", f"/v1/jobs/{job_id}").json())
+
+    def events(self, job_id: str, after: int = 0) -> Iterator[JobEventModel]:
+        """The job's events as they come (SSE), ending after its terminal state; reconnects on a dropped
+        stream, resuming after the last event seen."""
+        seen, attempt = after, 0
+        while True:
+            try:
+                with self._http.stream(
+                    "GET",
+                    f"/v1/jobs/{job_id}/events",
+                    params={"after": seen},
+                    timeout=httpx.Timeout(self.timeout_s, read=60.0),
+                ) as r:
+                    if r.status_code >= 400:
+                        r.read()
+                        if r.status_code in RETRY_STATUSES and attempt < self.max_retries:
+                            time.sleep(self._delay(attempt, r))
+                            attempt += 1
+                            continue
+                        raise error_from_response(r)
+                    for ev in _parse_sse(r.iter_lines()):
+                        seen, attempt = ev.seq, 0
+                        yield ev
+                        if ev.kind == "state" and JobState(ev.data["state"]).terminal:
+                            return
+            except httpx.TransportError as exc:
+                if attempt >= self.max_retries:
+                    raise TransportError(0, "unreachable", str(exc), None) from exc
+                time.sleep(self._delay(attempt, None))
+                attempt += 1
+                continue
+            # the stream ended without a terminal state (server shutting down): resume after the last event
+            if attempt >= self.max_retries:
+                raise TransportError(
+                    0, "stream_ended", "the event stream ended before the job finished", None
+                )
+            time.sleep(self._delay(attempt, None))
+            attempt += 1
+
+    def wait(
+        self, job_id: str, progress: ProgressCallback | None = None, timeout_s: float | None = None
+    ) -> JobModel:
+        """Follow the job's events until it finishes (``progress`` sees each one), then return the job."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        for ev in self.events(job_id):
+            if progress is not None:
+                progress(ev)
+            if deadline is not None and time.monotonic() > deadline:
+                raise RequestTimeoutError(
+                    0, "wait_timeout", f"job {job_id} not finished after {timeout_s} s", None
+                )
+        return self.get(job_id)
+
+    def view(self, job_id: str) -> str:
+        """The job's self-contained 3-D viewer page (HTML)."""
+        return self._request("GET", f"/v1/jobs/{job_id}/view").text
+
+
+class AsyncKinoptClient(_Base):
+    """The same API for asyncio (``await``; ``async for ev in client.events(job_id)``)."""
+
+    def __init__(
+        self,
+        base_url: str = "http://127.0.0.1:8000",
+        api_key: str | None = None,
+        timeout_s: float = 30.0,
+        max_retries: int = 5,
+        backoff_s: float = 0.25,
+        max_backoff_s: float = 10.0,
+        transport: httpx.AsyncBaseTransport | None = None,
+    ) -> None:
+        super().__init__(base_url, api_key, timeout_s, max_retries, backoff_s, max_backoff_s)
+        self._http = httpx.AsyncClient(
+            base_url=self.base_url, headers=self.headers, timeout=timeout_s, transport=transport
+        )
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        await self._http.aclose()
+
+    async def _request(self, method: str, path: str, **kw: Any) -> httpx.Response:
+        for attempt in range(self.max_retries + 1):
+            try:
+                r = await self._http.request(method, path, **kw)
+            except httpx.TransportError as exc:
+                if attempt == self.max_retries:
+                    raise TransportError(0, "unreachable", str(exc), None) from exc
+                await asyncio.sleep(self._delay(attempt, None))
+                continue
+            if r.status_code not in RETRY_STATUSES or attempt == self.max_retries:
+                return self._check(r)
+            await asyncio.sleep(self._delay(attempt, r))
+        raise AssertionError("unreachable")
+
+    async def health(self) -> bool:
+        return (await self._request("GET", "/healthz")).json().get("status") == "ok"
+
+    async def plan(self, request: Request) -> PlanResponseModel:
+        body = _body(request)
+        r = await self._request(
+            "POST", "/v1/plan", json=body, timeout=self.timeout_s + float(body["options"]["budget_s"])
+        )
+        return PlanResponseModel.model_validate(r.json())
+
+    async def submit(self, request: Request) -> JobModel:
+        return JobModel.model_validate((await self._request("POST", "/v1/jobs", json=_body(request))).json())
+
+    async def get(self, job_id: str) -> JobModel:
+        return JobModel.model_validate((await self._request("GET", f"/v1/jobs/{job_id}")).json())
+
+    async def list(
+        self, limit: int = 20, cursor: str | None = None, state: JobState | str | None = None
+    ) -> JobPageModel:
+        params: dict[str, Any] = {"limit": limit}
+        if cursor:
+            params["cursor"] = cursor
+        if state:
+            params["state"] = str(state)
+        return JobPageModel.model_validate((await self._request("GET", "/v1/jobs", params=params)).json())
+
+    async def cancel(self, job_id: str) -> JobModel:
+        return JobModel.model_validate((await self._request("DELETE", f"/v1/jobs/{job_id}")).json())
+
+    async def events(self, job_id: str, after: int = 0) -> AsyncIterator[JobEventModel]:
+        seen, attempt = after, 0
+        while True:
+            try:
+                async with self._http.stream(
+                    "GET",
+                    f"/v1/jobs/{job_id}/events",
+                    params={"after": seen},
+                    timeout=httpx.Timeout(self.timeout_s, read=60.0),
+                ) as r:
+                    if r.status_code >= 400:
+                        await r.aread()
+                        if r.status_code in RETRY_STATUSES and attempt < self.max_retries:
+                            await asyncio.sleep(self._delay(attempt, r))
+                            attempt += 1
+                            continue
+                        raise error_from_response(r)
+                    data: list[str] = []
+                    async for line in r.aiter_lines():
+                        if line == "":
+                            if not data:
+                                continue
+                            ev = JobEventModel.model_validate(json.loads("\n".join(data)))
+                            data = []
+                            seen, attempt = ev.seq, 0
+                            yield ev
+                            if ev.kind == "state" and JobState(ev.data["state"]).terminal:
+                                return
+                        elif line.startswith("data:"):
+                            data.append(line[5:].lstrip(" "))
+            except httpx.TransportError as exc:
+                if attempt >= self.max_retries:
+                    raise TransportError(0, "unreachable", str(exc), None) from exc
+                await asyncio.sleep(self._delay(attempt, None))
+                attempt += 1
+                continue
+            if attempt >= self.max_retries:
+                raise TransportError(
+                    0, "stream_ended", "the event stream ended before the job finished", None
+                )
+            await asyncio.sleep(self._delay(attempt, None))
+            attempt += 1
+
+    async def wait(
+        self, job_id: str, progress: ProgressCallback | None = None, timeout_s: float | None = None
+    ) -> JobModel:
+        async def follow() -> None:
+            async for ev in self.events(job_id):
+                if progress is not None:
+                    progress(ev)
+
+        try:
+            await asyncio.wait_for(follow(), timeout_s)
+        except TimeoutError:
+            raise RequestTimeoutError(
+                0, "wait_timeout", f"job {job_id} not finished after {timeout_s} s", None
+            ) from None
+        return await self.get(job_id)
+
+    async def view(self, job_id: str) -> str:
+        return (await self._request("GET", f"/v1/jobs/{job_id}/view")).text

@@ -1,0 +1,405 @@
+"""Where plans run: the :class:`Executor` interface and :class:`LocalProcessExecutor`, a pool of spawned worker
+processes on this machine (a distributed engine can implement the same interface later).
+
+Each worker has its own pair of pipes (task in, messages out) and its own cancel flag in shared memory, so a
+worker can be killed without harming the others. A worker streams ``("event", task_id, event)`` messages while
+it plans and ends each task with ``("done", task_id, outcome)`` on the same pipe, so a task's events always
+arrive before its outcome. One I/O thread in the server reads all pipes, watches the processes, and enforces
+two deadlines: a cancelled task that has not stopped by itself within ``cancel_grace_s`` has its worker killed
+(and replaced), so a cancel stops the planner within that grace whatever stage it is in; a task that outlives
+its hard deadline (budget + grace) is cancelled the same way and reported as ``timeout``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import multiprocessing.connection as mpc
+import os
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing.process import BaseProcess
+from typing import Any, Protocol
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TaskOutcome:
+    """How a task ended. ``response``: the plan answer (JSON) when the planner returned; otherwise ``error``
+    ``{code, message, field}`` with the HTTP status it maps to (422 bad request, 500 bug, 503 crash, 504
+    timeout); ``killed``: the worker had to be killed (cancel grace or hard deadline passed)."""
+
+    response: dict[str, Any] | None
+    error: dict[str, Any] | None
+    http_status: int
+    elapsed_s: float
+    cancelled: bool = False
+    killed: bool = False
+
+
+class TaskSink(Protocol):
+    """Receives what the executor reports, from its I/O thread. Must not block for long."""
+
+    def on_event(self, task_id: str, event: dict[str, Any]) -> None: ...
+    def on_done(self, task_id: str, outcome: TaskOutcome) -> None: ...
+    def on_capacity(self) -> None: ...
+
+
+class Executor(Protocol):
+    """Runs plan requests (JSON dicts) by task id; at most ``workers`` at a time."""
+
+    @property
+    def workers(self) -> int: ...
+    def start(self, sink: TaskSink) -> None: ...
+    def idle(self) -> int: ...
+    def busy(self) -> int: ...
+    def submit(self, task_id: str, request: dict[str, Any], hard_deadline_s: float) -> bool: ...
+    def cancel(self, task_id: str) -> bool: ...
+    def shutdown(self, timeout_s: float = 10.0) -> None: ...
+
+
+# --- the worker process ------------------------------------------------------------------------------------
+class SharedFlag:
+    """A cancel flag in shared memory: ``is_set()`` is a plain memory read (no lock, no IPC), cheap enough for
+    the planner to poll every iteration."""
+
+    def __init__(self, value: Any) -> None:  # a ctypes c_byte in shared memory
+        self._value = value
+
+    def is_set(self) -> bool:
+        return bool(self._value.value)
+
+    def set(self) -> None:
+        self._value.value = 1
+
+    def clear(self) -> None:
+        self._value.value = 0
+
+
+def _watch_parent() -> None:
+    """Exit when the server process dies (e.g. SIGKILL), instead of planning for nobody."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+    mpc.wait([parent.sentinel])
+    os._exit(0)
+
+
+def worker_main(
+    worker_id: int,
+    tasks: mpc.Connection,
+    out: mpc.Connection,
+    flag_value: Any,
+    log_level: str,
+    log_format: str,
+) -> None:
+    """Entry point of a worker process: warm up, then plan tasks until the pipe closes or ``None`` arrives."""
+    from service.logs import configure_logging, job_id_var
+    from service.worker import run_task, warm_up
+
+    configure_logging(log_level, log_format)
+    threading.Thread(target=_watch_parent, name="watch-parent", daemon=True).start()
+    flag = SharedFlag(flag_value)
+    warm_up()
+    out.send(("ready", None, None))
+    while True:
+        try:
+            msg = tasks.recv()
+        except (EOFError, OSError):
+            break
+        if msg is None:
+            break
+        task_id, request = msg
+        token = job_id_var.set(task_id)
+        try:
+
+            def progress(event: Any, task_id: str = task_id) -> None:
+                out.send(("event", task_id, event.to_dict()))
+
+            outcome = run_task(request, flag, progress)
+            out.send(("done", task_id, outcome))
+        except (BrokenPipeError, OSError):
+            break
+        finally:
+            job_id_var.reset(token)
+
+
+# --- the pool, server side ---------------------------------------------------------------------------------
+@dataclass
+class _Worker:
+    worker_id: int
+    process: BaseProcess
+    tasks: mpc.Connection
+    out: mpc.Connection
+    flag: SharedFlag
+    ready: bool = False
+    task_id: str | None = None
+    started: float = 0.0
+    hard_deadline: float = float("inf")
+    kill_at: float = float("inf")  # set by cancel(): past it, the worker is killed
+    timed_out: bool = False
+    cancel_requested: bool = False
+    dead: bool = False
+
+
+class LocalProcessExecutor:
+    """:class:`Executor` on spawned local processes (spawn: workers share no threads or locks with the
+    server's event loop; each imports CasADi and FCL once and keeps its NLP cache between tasks)."""
+
+    def __init__(
+        self, workers: int, cancel_grace_s: float = 0.15, log_level: str = "INFO", log_format: str = "json"
+    ) -> None:
+        self._n = workers
+        self._grace = cancel_grace_s
+        self._log_level, self._log_format = log_level, log_format
+        self._ctx = multiprocessing.get_context("spawn")
+        self._lock = threading.Lock()
+        self._workers: list[_Worker] = []
+        self._sink: TaskSink | None = None
+        self._closing = False
+        self._thread: threading.Thread | None = None
+        self._wake_r, self._wake_w = self._ctx.Pipe(duplex=False)
+        self._next_id = 0
+
+    @property
+    def workers(self) -> int:
+        return self._n
+
+    def start(self, sink: TaskSink) -> None:
+        self._sink = sink
+        with self._lock:
+            self._workers = [self._spawn() for _ in range(self._n)]
+        self._thread = threading.Thread(target=self._loop, name="executor-io", daemon=True)
+        self._thread.start()
+
+    def _spawn(self) -> _Worker:
+        task_r, task_w = self._ctx.Pipe(duplex=False)
+        out_r, out_w = self._ctx.Pipe(duplex=False)
+        value = self._ctx.Value("b", 0, lock=False)
+        self._next_id += 1
+        proc = self._ctx.Process(
+            target=worker_main,
+            args=(self._next_id, task_r, out_w, value, self._log_level, self._log_format),
+            name=f"kinopt-worker-{self._next_id}",
+            daemon=True,
+        )
+        proc.start()
+        task_r.close()  # the child holds its own ends now
+        out_w.close()
+        return _Worker(self._next_id, proc, task_w, out_r, SharedFlag(value))
+
+    def idle(self) -> int:
+        with self._lock:
+            return sum(1 for w in self._workers if w.ready and not w.dead and w.task_id is None)
+
+    def busy(self) -> int:
+        with self._lock:
+            return sum(1 for w in self._workers if w.task_id is not None)
+
+    def submit(self, task_id: str, request: dict[str, Any], hard_deadline_s: float) -> bool:
+        """Start ``task_id`` on an idle worker now. False if none is idle (or the pool is closing)."""
+        with self._lock:
+            if self._closing:
+                return False
+            for w in self._workers:
+                if w.ready and not w.dead and w.task_id is None:
+                    w.flag.clear()
+                    try:
+                        w.tasks.send((task_id, request))
+                    except OSError:
+                        continue  # it just died; the I/O thread replaces it
+                    w.task_id, w.started = task_id, time.monotonic()
+                    w.hard_deadline = w.started + hard_deadline_s
+                    w.kill_at, w.timed_out, w.cancel_requested = float("inf"), False, False
+                    return True
+        return False
+
+    def cancel(self, task_id: str) -> bool:
+        """Raise the task's cancel flag; the worker is killed if the planner has not stopped within the grace."""
+        with self._lock:
+            for w in self._workers:
+                if w.task_id == task_id:
+                    w.flag.set()
+                    w.cancel_requested = True
+                    w.kill_at = min(w.kill_at, time.monotonic() + self._grace)
+                    self._wake()
+                    return True
+        return False
+
+    def _wake(self) -> None:
+        with contextlib.suppress(OSError):
+            self._wake_w.send(None)
+
+    # --- I/O thread --------------------------------------------------------------------------------------
+    def _loop(self) -> None:
+        while True:
+            with self._lock:
+                if self._closing and all(w.task_id is None for w in self._workers):
+                    return
+                live = [w for w in self._workers if not w.dead]
+                waitables: list[Any] = [self._wake_r]
+                for w in live:
+                    waitables += [w.out, w.process.sentinel]
+                horizon = min([float("inf")] + [min(w.kill_at, w.hard_deadline) for w in live])
+            timeout = max(0.0, min(0.5, horizon - time.monotonic()))
+            try:
+                ready = mpc.wait(waitables, timeout=timeout)
+            except OSError:
+                ready = []
+            calls: list[tuple[str, Any]] = []
+            with self._lock:
+                if self._wake_r in ready:
+                    while self._wake_r.poll():
+                        self._wake_r.recv()
+                for i, w in enumerate(list(self._workers)):
+                    if w.dead:
+                        continue
+                    if w.out in ready or w.out.poll():
+                        self._drain(w, calls)
+                    if not w.process.is_alive():
+                        self._drain(w, calls)
+                        self._replace(i, w, calls, crashed=True)
+                now = time.monotonic()
+                for i, w in enumerate(list(self._workers)):
+                    if w.dead or w.task_id is None:
+                        continue
+                    if now >= w.hard_deadline and not w.cancel_requested:
+                        log.warning("task %s passed its hard deadline: cancelling", w.task_id)
+                        w.flag.set()
+                        w.cancel_requested, w.timed_out = True, True
+                        w.kill_at = now + self._grace
+                    if now >= w.kill_at:
+                        self._drain(w, calls)
+                        if w.task_id is not None:
+                            log.warning(
+                                "task %s did not stop within %.3f s: killing its worker",
+                                w.task_id,
+                                self._grace,
+                            )
+                            w.process.kill()
+                            w.process.join(5.0)
+                            self._replace(i, w, calls, crashed=False)
+            self._dispatch(calls)
+
+    def _drain(self, w: _Worker, calls: list[tuple[str, Any]]) -> None:
+        while True:
+            try:
+                if not w.out.poll():
+                    return
+                kind, task_id, payload = w.out.recv()
+            except (EOFError, OSError):
+                return
+            if kind == "ready":
+                w.ready = True
+                calls.append(("capacity", None))
+            elif kind == "event":
+                calls.append(("event", (task_id, payload)))
+            elif kind == "done":
+                outcome: TaskOutcome = payload
+                if w.timed_out:
+                    outcome = TaskOutcome(
+                        None,
+                        {
+                            "code": "timeout",
+                            "message": "the plan outlived its budget and was stopped",
+                            "field": None,
+                        },
+                        504,
+                        outcome.elapsed_s,
+                        cancelled=True,
+                    )
+                w.task_id, w.kill_at, w.hard_deadline = None, float("inf"), float("inf")
+                calls.append(("done", (task_id, outcome)))
+                calls.append(("capacity", None))
+
+    def _replace(self, i: int, w: _Worker, calls: list[tuple[str, Any]], crashed: bool) -> None:
+        if w.task_id is not None:
+            elapsed = time.monotonic() - w.started
+            if w.timed_out:
+                err = {
+                    "code": "timeout",
+                    "message": "the plan outlived its budget and was stopped",
+                    "field": None,
+                }
+                outcome = TaskOutcome(None, err, 504, elapsed, cancelled=True, killed=True)
+            elif w.cancel_requested:
+                err = {"code": "cancelled", "message": "cancelled", "field": None}
+                outcome = TaskOutcome(None, err, 499, elapsed, cancelled=True, killed=True)
+            else:
+                code = w.process.exitcode
+                log.error("worker %d died (exit code %s) running %s", w.worker_id, code, w.task_id)
+                err = {
+                    "code": "worker_crashed",
+                    "message": f"the planning worker died (exit code {code})",
+                    "field": None,
+                }
+                outcome = TaskOutcome(None, err, 503, elapsed)
+            calls.append(("done", (w.task_id, outcome)))
+            w.task_id = None
+        elif crashed and not self._closing:
+            log.error("idle worker %d died (exit code %s)", w.worker_id, w.process.exitcode)
+        for conn in (w.tasks, w.out):
+            conn.close()
+        w.dead, w.ready = True, False
+        if not self._closing:
+            self._workers[i] = self._spawn()
+
+    def _dispatch(self, calls: list[tuple[str, Any]]) -> None:
+        sink = self._sink
+        if sink is None:
+            return
+        capacity = False
+        for kind, payload in calls:
+            try:
+                if kind == "event":
+                    sink.on_event(*payload)
+                elif kind == "done":
+                    sink.on_done(*payload)
+                else:
+                    capacity = True
+            except Exception:  # a sink bug must not kill the I/O thread
+                log.exception("executor sink failed on %s", kind)
+        if capacity and not self._closing:
+            try:
+                sink.on_capacity()
+            except Exception:
+                log.exception("executor sink failed on capacity")
+
+    # --- shutdown ----------------------------------------------------------------------------------------
+    def cancel_all(self) -> list[str]:
+        with self._lock:
+            running = [w.task_id for w in self._workers if w.task_id is not None]
+        for task_id in running:
+            self.cancel(task_id)
+        return running
+
+    def shutdown(self, timeout_s: float = 10.0) -> None:
+        """Cancel what runs (each stops or is killed within the grace), then stop every worker."""
+        self.cancel_all()
+        deadline = time.monotonic() + timeout_s
+        while self.busy() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        with self._lock:
+            self._closing = True
+            workers = list(self._workers)
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(max(0.1, deadline - time.monotonic()))
+        for w in workers:
+            if not w.dead:
+                with contextlib.suppress(OSError):
+                    w.tasks.send(None)
+        for w in workers:
+            w.process.join(max(0.1, deadline - time.monotonic()))
+            if w.process.is_alive():
+                w.process.kill()
+                w.process.join(2.0)
+            if not w.dead:
+                for conn in (w.tasks, w.out):
+                    conn.close()
+                w.dead = True
+        self._wake_r.close()
+        self._wake_w.close()
