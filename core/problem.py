@@ -21,14 +21,20 @@ class Objective(StrEnum):
 
 @dataclass(frozen=True)
 class GoalRegion:
-    """A ball of positions, with an optional bound on the final speed (``speed_max = 0`` means "land/hover").
+    """A ball of positions, with an optional bound on the final speed (``speed_max = 0`` means "land/hover")
+    and optional final yaw and pitch within a tolerance.
 
-    center: (3,) [m]; radius [m]; speed_max [m/s] or None for a free final speed.
+    center: (3,) [m]; radius [m]; speed_max [m/s] or None for a free final speed; yaw [rad] (on the circle)
+    and pitch [rad] or None for free, each within its tolerance [rad].
     """
 
     center: tuple[float, float, float]
     radius: float
     speed_max: float | None = None
+    yaw: float | None = None
+    yaw_tolerance: float = 0.1
+    pitch: float | None = None
+    pitch_tolerance: float = 0.1
 
     def __post_init__(self) -> None:
         c = np.asarray(self.center, dtype=float).reshape(-1)
@@ -39,6 +45,13 @@ class GoalRegion:
             raise InvalidRequestError("must be positive", field="goal.radius")
         if self.speed_max is not None and not (math.isfinite(self.speed_max) and self.speed_max >= 0):
             raise InvalidRequestError("must be >= 0", field="goal.speed_max")
+        for name in ("yaw", "pitch"):
+            value = getattr(self, name)
+            if value is not None and not math.isfinite(value):
+                raise InvalidRequestError("must be finite", field=f"goal.{name}")
+            tol = getattr(self, f"{name}_tolerance")
+            if not (math.isfinite(tol) and 0 < tol <= math.pi):
+                raise InvalidRequestError("must be in (0, pi]", field=f"goal.{name}_tolerance")
 
     @property
     def center_array(self) -> Array:
@@ -56,9 +69,24 @@ class GoalRegion:
             return np.zeros(states.shape[:-1])
         return np.maximum(np.abs(states[..., 5]) - self.speed_max, 0.0)
 
+    def attitude_error(self, states: Array) -> Array:
+        """Excess of the final yaw (wrapped) and pitch over their tolerances [rad], 0 when within. (..., 6) -> (...)."""
+        states = np.asarray(states)
+        err = np.zeros(states.shape[:-1])
+        if self.yaw is not None:
+            d = np.abs((states[..., 3] - self.yaw + np.pi) % (2 * np.pi) - np.pi)
+            err = np.maximum(err, d - self.yaw_tolerance)
+        if self.pitch is not None:
+            err = np.maximum(err, np.abs(states[..., 4] - self.pitch) - self.pitch_tolerance)
+        return np.maximum(err, 0.0)
+
     def contains(self, states: Array, tol: float = 0.0) -> NDArray[np.bool_]:
-        """Boolean (...): inside the ball and within the speed bound."""
-        return (self.position_error(states) <= tol) & (self.speed_error(states) <= tol)
+        """Boolean (...): inside the ball, within the speed bound and the attitude tolerances."""
+        return (
+            (self.position_error(states) <= tol)
+            & (self.speed_error(states) <= tol)
+            & (self.attitude_error(states) <= tol)
+        )
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ class Certificate:
     max_bound_violation: largest excess over any state or control bound, in that bound's unit;
     goal_error_m: distance of the final position outside the goal ball [m];
     final_speed_error: excess of the final speed over the goal's bound [m/s];
+    final_attitude_error_rad: excess of the final yaw/pitch over the goal's tolerances [rad];
     max_state_deviation_m: largest distance between returned and re-flown positions at the knots [m]
     (yaw, pitch and speed are compared too, in rad and m/s, with the same tolerance).
     """
@@ -40,6 +41,7 @@ class Certificate:
     max_bound_violation: float
     goal_error_m: float
     final_speed_error: float
+    final_attitude_error_rad: float
     max_state_deviation_m: float
     step_s: float
     samples: int
@@ -157,6 +159,7 @@ class Verifier:
         final = flown.states[-1]
         goal_err = float(goal.position_error(final))
         speed_err = float(goal.speed_error(final))
+        attitude_err = float(goal.attitude_error(final))
         at_knots = flown.states[flown.knot_index]
         deviation = float(np.max(np.linalg.norm(at_knots[:, :3] - traj.states[:, :3], axis=1)))
         d_yaw = np.abs((at_knots[:, 3] - traj.states[:, 3] + np.pi) % (2 * np.pi) - np.pi)
@@ -172,6 +175,8 @@ class Verifier:
             reasons.append(f"final position {goal_err:.4f} m outside the goal ball")
         if speed_err > self.goal_tol:
             reasons.append(f"final speed exceeds the goal bound by {speed_err:.4f} m/s")
+        if attitude_err > self.goal_tol:
+            reasons.append(f"final yaw/pitch outside the goal tolerance by {attitude_err:.4f} rad")
         if deviation > self.deviation_tol_m:
             reasons.append(f"returned positions deviate {deviation:.4f} m from the re-flown controls")
         if deviation_other > self.deviation_tol_m:
@@ -190,6 +195,7 @@ class Verifier:
             max_bound_violation=max_viol,
             goal_error_m=goal_err,
             final_speed_error=speed_err,
+            final_attitude_error_rad=attitude_err,
             max_state_deviation_m=deviation,
             step_s=self.step_s,
             samples=len(flown.times),

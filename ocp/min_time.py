@@ -36,6 +36,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from core.errors import InvalidRequestError
 from core.problem import Objective, PlanningProblem
 from core.termination import Termination
 from core.trajectory import ControlHold, Trajectory
@@ -62,6 +63,7 @@ class OCPOptions:
     bound_backoff: float = 1e-3
     control_rate_weight: float = 1e-3
     energy_offset_b: float = 1.0
+    attitude_margin_rad: float = 0.005
     max_iter: int = 1000
     tol: float = 1e-6
 
@@ -98,6 +100,7 @@ class _ShapeKey:
     objective: Objective
     max_iter: int
     tol: float
+    final_yaw: bool = False
 
 
 class _StopCallback(ca.Callback):
@@ -182,7 +185,8 @@ def _build(key: _ShapeKey) -> _Built:
     weights = ca.SX.sym("weights", 2)  # control-rate weight, energy offset b
     obs = ca.SX.sym("obs", obstacle_parameters_size(key.counts))
     tau = ca.SX.sym("tau", N)  # mesh: interval k lasts T * tau_k, sum(tau) = 1
-    P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau)
+    goal_yaw = ca.SX.sym("goal_yaw", 2)  # target yaw [rad], cos(tolerance)
+    P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau, goal_yaw)
 
     h = T * tau.T  # (1, N) interval lengths
     h6 = ca.repmat(h, 6, 1)
@@ -218,7 +222,10 @@ def _build(key: _ShapeKey) -> _Built:
         J = T + reg
 
     w = ca.vertcat(T, ca.vec(X), ca.vec(U))
-    g = ca.vertcat(ca.vec(defects), g_mid, *g_obs, g_goal)
+    g_extra = []
+    if key.final_yaw:  # cos(psi_N - yaw_goal) >= cos(tolerance): the yaw on the circle, smooth
+        g_extra.append(ca.cos(X[3, N] - goal_yaw[0]) - goal_yaw[1])
+    g = ca.vertcat(ca.vec(defects), g_mid, *g_obs, g_goal, *g_extra)
     callback = _StopCallback(int(w.shape[0]), int(g.shape[0]), int(P.shape[0]))
     solver = ca.nlpsol(
         "min_time",
@@ -298,8 +305,15 @@ class MinTimeOCP:
         ``on_iteration(k, objective)`` is called after each IPOPT iteration."""
         opt, problem, vehicle = self.options, self.problem, self.problem.vehicle
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
+        goal = problem.goal
         key = _ShapeKey(
-            N, obstacle_counts(problem.scene), vehicle.body, problem.objective, opt.max_iter, opt.tol
+            N,
+            obstacle_counts(problem.scene),
+            vehicle.body,
+            problem.objective,
+            opt.max_iter,
+            opt.tol,
+            goal.yaw is not None,
         )
         built, cached = _get(key)
 
@@ -326,6 +340,12 @@ class MinTimeOCP:
         if problem.goal.speed_max is not None:
             vf = min(problem.goal.speed_max, vmax)
             x_lo[5, N], x_hi[5, N] = -vf, vf
+        if goal.pitch is not None:
+            half = max(goal.pitch_tolerance - opt.attitude_margin_rad, 1e-3)
+            x_lo[4, N] = max(x_lo[4, N], goal.pitch - half)
+            x_hi[4, N] = min(x_hi[4, N], goal.pitch + half)
+            if x_lo[4, N] > x_hi[4, N]:
+                raise InvalidRequestError("the goal pitch is outside the pitch bound", field="goal.pitch")
         u_lo = np.tile(-umax[:, None], (1, N + 1))
         u_hi = np.tile(umax[:, None], (1, N + 1))
         t_hi = max(10.0 * warm.duration, 1.0)
@@ -339,6 +359,7 @@ class MinTimeOCP:
                 np.full(N, -vmax),
                 np.zeros(built.n_g_obs),
                 [-np.inf],
+                [0.0] if key.final_yaw else [],
             ]
         )
         ubg = np.concatenate(
@@ -348,6 +369,7 @@ class MinTimeOCP:
                 np.full(N, vmax),
                 np.full(built.n_g_obs, np.inf),
                 [0.0],
+                [np.inf] if key.final_yaw else [],
             ]
         )
 
@@ -363,6 +385,7 @@ class MinTimeOCP:
                 [opt.control_rate_weight, opt.energy_offset_b],
                 obstacle_parameters(problem.scene),
                 tau,
+                [goal.yaw or 0.0, math.cos(max(goal.yaw_tolerance - opt.attitude_margin_rad, 1e-3))],
             ]
         )
 

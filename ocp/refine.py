@@ -129,7 +129,9 @@ def refine(
         if termination is not None and termination.should_stop():
             break
         # Refine: more obstacles, a denser mesh where it failed, more intervals after the first retry.
-        active |= _near(obstacles, result.trajectory.states[:, :3], options.active_radius_m)
+        # At least every obstacle the result came within reach of (the ones it may have hit).
+        reach = max(options.active_radius_m, problem.vehicle.body.bounding_radius + 0.3)
+        active |= _near(obstacles, verifier.fly(result.trajectory).states[:, :3], reach)
         if rnd >= 1:
             n_intervals = min(ocp_options.max_intervals, n_intervals + 10)
         mesh = refined_mesh(

@@ -39,6 +39,8 @@ def guide_warm_start(problem: PlanningProblem, path: Array, step_s: float = 0.05
     keep = np.concatenate([[True], seg > 1e-9])
     pts = pts[keep]
     length = path_length(pts)
+    # Stop just inside the goal ball rather than at its centre (the path ends at the centre).
+    length = max(length - max(problem.goal.radius - 0.02, 0.0), 0.5 * length)
     vf = problem.goal.speed_max
     total = min_time_1d(length, float(abs(start[5])), vf, b.speed_max, b.accel_max)
     n = max(int(np.ceil(total / step_s)), 4)

@@ -103,3 +103,36 @@ def test_ocp_stops_at_its_deadline():
     res = MinTimeOCP(pb, OCPOptions(tol=1e-12, max_iter=3000)).solve(dense, Termination.after(1e-3))
     assert res.solver_status == "Deadline_Reached" and not res.success
     assert res.iterations <= 2
+
+
+def test_goal_yaw_pitch_and_speed_bounds_hold_at_arrival():
+    import math
+    from dataclasses import replace
+
+    pb = cluttered_problem()
+    g = pb.goal
+    goal = GoalRegion(
+        g.center, g.radius, 0.2, yaw=math.pi / 2, yaw_tolerance=0.1, pitch=-0.3, pitch_tolerance=0.05
+    )
+    pb = replace(pb, goal=goal)
+    res = plan(pb, PlanOptions(seed=0, budget_s=30))
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    final = res.trajectory.states[-1]
+    assert abs((final[3] - math.pi / 2 + math.pi) % (2 * math.pi) - math.pi) <= 0.1
+    assert abs(final[4] + 0.3) <= 0.05
+    assert abs(final[5]) <= 0.2 + 1e-9
+    cert = assert_verified(pb, res.trajectory)
+    assert cert.final_attitude_error_rad == 0.0
+
+
+def test_guide_start_converges_where_the_sampler_has_no_seed():
+    """A wall with one small window: the OCP from the lower bound's path succeeds even with no RRT seed."""
+    from bench.scenes import wall_window
+    from service.schemas import PlanRequestModel, to_problem
+
+    pb, _ = to_problem(PlanRequestModel.model_validate(wall_window()))
+    res = plan(pb, PlanOptions(seed=0, budget_s=30, starts=("guide",), seed_budget_after_ocp_s=0.05))
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    assert res.ocp_stage is not None and res.ocp_stage.start == "guide"
+    assert res.duration_s <= 1.1 * res.lower_bound.time_s
+    assert_verified(pb, res.trajectory)
