@@ -36,43 +36,16 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from core.errors import InvalidRequestError
 from core.problem import Objective, PlanningProblem
 from core.termination import Termination
 from core.trajectory import ControlHold, Trajectory
 from core.vehicle import Array, Body
+from ocp.bounds import ProblemData, problem_data
 from ocp.model import body_sphere_centers, f_casadi
-from ocp.obstacles import clearance_constraints, obstacle_counts, obstacle_parameters
+from ocp.obstacles import clearance_constraints, obstacle_counts
+from ocp.options import OCPOptions
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class OCPOptions:
-    """intervals: number of collocation intervals (None: from the seed duration, ``seconds_per_interval``);
-    clearance_margin_m: clearance demanded beyond the body [m]; goal_margin_m: goal ball shrink [m];
-    bound_backoff: relative tightening of pitch/speed bounds; control_rate_weight: regularisation weight;
-    energy_offset_b: Hsu's b in the time_energy cost; max_iter, tol: IPOPT settings."""
-
-    intervals: int | None = None
-    seconds_per_interval: float = 0.2
-    min_intervals: int = 20
-    max_intervals: int = 150
-    clearance_margin_m: float = 0.03
-    goal_margin_m: float = 0.01
-    bound_backoff: float = 1e-3
-    control_rate_weight: float = 1e-3
-    energy_offset_b: float = 1.0
-    attitude_margin_rad: float = 0.005
-    max_iter: int = 1000
-    tol: float = 1e-6
-
-    def intervals_for(self, duration_s: float) -> int:
-        if self.intervals is not None:
-            return self.intervals
-        # Rounded up to a multiple of 10 so that similar requests share one cached NLP.
-        n = 10 * math.ceil(duration_s / self.seconds_per_interval / 10)
-        return int(min(self.max_intervals, max(self.min_intervals, n)))
 
 
 @dataclass(frozen=True)
@@ -284,6 +257,16 @@ def _get(key: _ShapeKey) -> tuple[_Built, bool]:
     return built, False
 
 
+def _hs_layout(data: ProblemData) -> tuple[Array, Array, Array]:
+    """Variable bounds and warm start for w = [T, vec(X), vec(U)] (knot-major)."""
+    N = data.intervals
+    lbx = np.concatenate([[1e-3], data.x_lo.reshape(-1), data.u_lo.reshape(-1)])
+    ubx = np.concatenate([[data.t_max], data.x_hi.reshape(-1), data.u_hi.reshape(-1)])
+    w0 = np.concatenate([[data.warm_duration], data.warm_x.reshape(-1), data.warm_u.reshape(-1)])
+    assert lbx.shape == (1 + 9 * (N + 1),)
+    return lbx, ubx, w0
+
+
 class MinTimeOCP:
     """Refines a feasible trajectory of ``problem`` to (locally) minimum time. ``sign`` selects the dynamics
     (0 intact, +-1 broken motor with its speed bound and yaw bias)."""
@@ -317,46 +300,13 @@ class MinTimeOCP:
         )
         built, cached = _get(key)
 
-        b = vehicle.bounds
-        # With linear controls, v and theta are quadratic on each interval; holding them at knots and the
-        # midpoint lets the peak bulge by up to rate_max * h / 24. Back off by that (h from the warm start,
-        # which is longer than the refined one), or by the relative back-off if larger.
-        tau = np.full(N, 1.0 / N) if mesh is None else np.asarray(mesh, dtype=float) / float(np.sum(mesh))
-        if tau.shape != (N,) or np.any(tau <= 0):
-            raise ValueError(f"mesh must hold {N} positive fractions")
-        h_est = warm.duration * float(np.max(tau))
-        v_lim = vehicle.speed_max(self.sign)
-        vmax = v_lim - max(opt.bound_backoff * v_lim, 1.05 * b.accel_max * h_est / 24)
-        thmax = b.theta_max - max(opt.bound_backoff * b.theta_max, 1.05 * b.alpha_max * h_est / 24)
-        umax = b.control_max
-        room = problem.scene.room
-        r_body = vehicle.body.bounding_radius + opt.clearance_margin_m
-        lo_p, hi_p = room.lo_array + r_body, room.hi_array - r_body
-
-        x_lo = np.tile(np.array([*lo_p, -np.inf, -thmax, -vmax])[:, None], (1, N + 1))
-        x_hi = np.tile(np.array([*hi_p, np.inf, thmax, vmax])[:, None], (1, N + 1))
-        start = warm.states[0]
-        x_lo[:, 0] = x_hi[:, 0] = start
-        if problem.goal.speed_max is not None:
-            vf = min(problem.goal.speed_max, vmax)
-            x_lo[5, N], x_hi[5, N] = -vf, vf
-        if goal.pitch is not None:
-            half = max(goal.pitch_tolerance - opt.attitude_margin_rad, 1e-3)
-            x_lo[4, N] = max(x_lo[4, N], goal.pitch - half)
-            x_hi[4, N] = min(x_hi[4, N], goal.pitch + half)
-            if x_lo[4, N] > x_hi[4, N]:
-                raise InvalidRequestError("the goal pitch is outside the pitch bound", field="goal.pitch")
-        u_lo = np.tile(-umax[:, None], (1, N + 1))
-        u_hi = np.tile(umax[:, None], (1, N + 1))
-        t_hi = max(10.0 * warm.duration, 1.0)
-        lbx = np.concatenate([[1e-3], x_lo.reshape(-1, order="F"), u_lo.reshape(-1, order="F")])
-        ubx = np.concatenate([[t_hi], x_hi.reshape(-1, order="F"), u_hi.reshape(-1, order="F")])
-
+        data = problem_data(problem, opt, self.sign, warm, N, mesh)
+        lbx, ubx, w0 = _hs_layout(data)
         lbg = np.concatenate(
             [
                 np.zeros(built.n_g_defect),
-                np.full(N, -thmax),
-                np.full(N, -vmax),
+                np.full(N, -data.theta_max),
+                np.full(N, -data.speed_max),
                 np.zeros(built.n_g_obs),
                 [-np.inf],
                 [0.0] if key.final_yaw else [],
@@ -365,39 +315,15 @@ class MinTimeOCP:
         ubg = np.concatenate(
             [
                 np.zeros(built.n_g_defect),
-                np.full(N, thmax),
-                np.full(N, vmax),
+                np.full(N, data.theta_max),
+                np.full(N, data.speed_max),
                 np.full(built.n_g_obs, np.inf),
                 [0.0],
                 [np.inf] if key.final_yaw else [],
             ]
         )
-
-        goal_r = max(problem.goal.radius - opt.goal_margin_m, 0.5 * problem.goal.radius)
-        required = vehicle.body.radii_array + opt.clearance_margin_m
-        p = np.concatenate(
-            [
-                problem.goal.center_array,
-                [goal_r],
-                required,
-                [self.sign * vehicle.eps_psi(self.sign)],
-                umax,
-                [opt.control_rate_weight, opt.energy_offset_b],
-                obstacle_parameters(problem.scene),
-                tau,
-                [goal.yaw or 0.0, math.cos(max(goal.yaw_tolerance - opt.attitude_margin_rad, 1e-3))],
-            ]
-        )
-
-        # Warm start: the seed sampled at the N + 1 knots of the mesh over its duration.
-        tk = warm.duration * np.concatenate([[0.0], np.cumsum(tau)])
-        tk[-1] = warm.duration
-        x0 = warm.state_at(tk)
-        u0 = warm.control_at(tk)
-        x0[:, 0:3] = np.clip(x0[:, 0:3], lo_p, hi_p)
-        w0 = np.concatenate(
-            [[warm.duration], x0.T.reshape(-1, order="F"), np.clip(u0, -umax, umax).T.reshape(-1, order="F")]
-        )
+        p = data.parameters
+        tau = data.tau
 
         with built.lock:  # one solve at a time per cached solver (its callback carries this solve's state)
             built.callback.termination = termination

@@ -30,9 +30,10 @@ def test_straight_line_closed_form(speed_max, extra):
 def test_refined_trajectory_beats_its_seed_and_verifies():
     pb = cluttered_problem()
     for seed in range(3):
-        res = plan(pb, PlanOptions(seed=seed, budget_s=30))
+        # A full seed budget, so that every run has a seed to compare with.
+        res = plan(pb, PlanOptions(seed=seed, budget_s=30, seed_budget_after_ocp_s=30))
         assert res.status is PlanStatus.OPTIMAL, res.reason
-        assert res.duration_s <= res.seed.duration
+        assert res.seed is not None and res.duration_s <= res.seed.duration
         assert res.duration_s >= res.lower_bound.time_s
         assert_verified(pb, res.trajectory)
         assert_verified(pb, res.seed)
@@ -41,7 +42,7 @@ def test_refined_trajectory_beats_its_seed_and_verifies():
 
 def test_cached_solver_gives_the_cold_answer():
     pb = cluttered_problem()
-    first = plan(pb, PlanOptions(seed=4, budget_s=30))
+    first = plan(pb, PlanOptions(seed=4, budget_s=30, seed_budget_after_ocp_s=30))
     warm = first.seed
     from core.verify import Verifier
 
