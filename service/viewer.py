@@ -167,6 +167,9 @@ def build_figure(request: PlanRequestModel, response: PlanResponseModel | None, 
                     "active": 0,
                     "currentvalue": {"prefix": "t = ", "suffix": " s"},
                     "pad": {"t": 30},
+                    "x": 0.1,
+                    "len": 0.9,
+                    "ticklen": 2,
                     "steps": [
                         {"label": f.name, "method": "animate", "args": [[f.name], step_args]}
                         for f in fig.frames
@@ -210,7 +213,7 @@ def render_html(request: PlanRequestModel, response: PlanResponseModel | None, t
     if not title:
         title = _title(response)
     fig = build_figure(request, response, html.escape(title))
-    return str(
+    page = str(
         fig.to_html(
             include_plotlyjs=True,
             full_html=True,
@@ -220,6 +223,11 @@ def render_html(request: PlanRequestModel, response: PlanResponseModel | None, t
             default_height="95vh",
         )
     )
+    # an inline icon and title: the browser then asks the server for nothing (no /favicon.ico)
+    head = f'<head>\n    <title>{html.escape(title)}</title>\n    <link rel="icon" href="data:," />'
+    if "<head>" not in page:
+        raise RuntimeError("plotly's page has no <head>")
+    return page.replace("<head>", head, 1)
 
 
 def _title(response: PlanResponseModel | None) -> str:

@@ -1,0 +1,65 @@
+"""A restart loses no accepted job: after a crash (SIGKILL of the server and its workers) and after a graceful
+stop (SIGTERM), jobs left queued or running are run again; after too many crashes, failed as ``interrupted``."""
+
+from __future__ import annotations
+
+import signal
+from typing import Any
+
+import httpx
+
+from tests.conftest import lab_request
+from tests.service.conftest import walled_request, wait_event, wait_state
+
+TERMINAL = {"succeeded", "failed", "cancelled"}
+
+
+def _submit(url: str, body: dict[str, Any]) -> str:
+    r = httpx.post(f"{url}/v1/jobs", json=body, timeout=10.0)
+    assert r.status_code == 202, r.text
+    return str(r.json()["id"])
+
+
+def test_restart_mid_job_loses_nothing(make_server: Any) -> None:
+    srv = make_server(workers=1).start()
+    long_id = _submit(srv.url, walled_request(4.0))  # runs 4 s, answers no_solution
+    lab_id = _submit(srv.url, lab_request())  # waits behind it
+    wait_event(srv.url, long_id, "stage_started", "seed")
+
+    # 1. crash: the server and its workers die at once; the database says "running" and "queued"
+    srv.stop(signal.SIGKILL)
+    srv.start()
+    long_job = wait_state(srv.url, long_id, TERMINAL, timeout_s=90)
+    lab_job = wait_state(srv.url, lab_id, TERMINAL, timeout_s=90)
+    assert long_job["state"] == "succeeded" and long_job["plan_status"] == "no_solution"
+    assert long_job["attempts"] == 2  # the crashed attempt counts
+    assert lab_job["state"] == "succeeded" and lab_job["plan_status"] == "optimal"
+    assert lab_job["attempts"] == 1
+    events = httpx.get(f"{srv.url}/v1/jobs/{long_id}/events", timeout=30.0).text
+    assert '"reason":"server restart"' in events  # the re-queue is in the job's log
+    assert "recovered jobs left by the previous run: 1 re-queued" in srv.log_path.read_text()
+
+    # 2. graceful stop while a job runs: it is re-queued without spending an attempt
+    graceful_id = _submit(srv.url, walled_request(3.0))
+    wait_event(srv.url, graceful_id, "stage_started", "seed")
+    assert srv.stop(signal.SIGTERM) in (0, -signal.SIGTERM)
+    srv.start()
+    job = wait_state(srv.url, graceful_id, TERMINAL, timeout_s=90)
+    assert job["state"] == "succeeded" and job["attempts"] == 1
+
+    # every job accepted before the restarts is there and finished
+    listed = httpx.get(f"{srv.url}/v1/jobs", params={"limit": 100}, timeout=10.0).json()["items"]
+    assert {j["id"] for j in listed} == {long_id, lab_id, graceful_id}
+    assert all(j["state"] == "succeeded" for j in listed)
+
+
+def test_too_many_crashes_fail_as_interrupted(make_server: Any) -> None:
+    srv = make_server(workers=1, KINOPT_MAX_ATTEMPTS="1").start()
+    job_id = _submit(srv.url, walled_request(30.0))
+    wait_state(srv.url, job_id, {"running"})
+    srv.stop(signal.SIGKILL)
+    srv.start()
+    job = httpx.get(f"{srv.url}/v1/jobs/{job_id}", timeout=10.0).json()
+    assert job["state"] == "failed"
+    assert job["error"]["code"] == "interrupted"
+    assert job["attempts"] == 1
