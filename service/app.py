@@ -398,6 +398,19 @@ def create_app(
         401: _ERRORS[401],
         404: {"model": ErrorResponse, "description": "no such job"},
     }
+    # Routes answering text (HTML, SSE, Prometheus) still answer errors as JSON: say so explicitly, or the
+    # error responses would be documented with the route's own media type.
+    _text_route_errors: dict[int | str, dict[str, Any]] = {
+        code: {
+            "description": desc,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorResponse"}}},
+        }
+        for code, desc in (
+            (401, _ERRORS[401]["description"]),
+            (404, "no such job"),
+            (422, "invalid parameter"),
+        )
+    }
 
     @app.get(
         "/v1/jobs/{job_id}",
@@ -434,7 +447,7 @@ def create_app(
                 "content": {"text/event-stream": {}},
                 "description": "server-sent events, data: JobEventModel",
             },
-            **_job_errors,
+            **_text_route_errors,
         },
     )
     async def job_events(
@@ -480,7 +493,7 @@ def create_app(
         response_class=HTMLResponse,
         responses={
             200: {"content": {"text/html": {}}, "description": "self-contained 3-D viewer"},
-            **_job_errors,
+            **_text_route_errors,
         },
     )
     async def view_job(job_id: str) -> HTMLResponse:

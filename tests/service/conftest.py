@@ -69,7 +69,16 @@ class LiveServer:
         full.update(env)
         with self.log_path.open("ab") as out:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--workers", str(self.workers)],
+                [
+                    sys.executable,
+                    "-m",
+                    "service.cli",
+                    "serve",
+                    "--port",
+                    str(self.port),
+                    "--workers",
+                    str(self.workers),
+                ],
                 cwd=REPO,
                 env=full,
                 stdout=out,
@@ -137,7 +146,9 @@ def make_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
         srv.stop()
 
 
-def wait_state(url: str, job_id: str, states: set[str], timeout_s: float = 60.0, headers: dict | None = None) -> dict:
+def wait_state(
+    url: str, job_id: str, states: set[str], timeout_s: float = 60.0, headers: dict | None = None
+) -> dict:
     """Poll a job until its state is one of ``states``."""
     deadline = time.monotonic() + timeout_s
     while True:
@@ -166,7 +177,9 @@ def wait_event(url: str, job_id: str, kind: str, stage: str | None = None, timeo
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     """The shared live server of the job tests: one worker, at most 2 plans waiting."""
     d = tmp_path_factory.mktemp("live")
-    srv = LiveServer(d / "jobs.db", d / "server.log", workers=1, KINOPT_MAX_QUEUE="2", KINOPT_MAX_JOB_BUDGET_S="60")
+    srv = LiveServer(
+        d / "jobs.db", d / "server.log", workers=1, KINOPT_MAX_QUEUE="2", KINOPT_MAX_JOB_BUDGET_S="60"
+    )
     srv.start()
     yield srv
     srv.stop()

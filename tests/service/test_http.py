@@ -22,10 +22,13 @@ SYNC_CAP_S = 20.0
 
 
 @pytest.fixture(scope="module")
-def client() -> Iterator[TestClient]:
+def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     # One app (and one spawned worker) for the whole module: starting workers is slow.
     # raise_server_exceptions=False: a server crash shows up as a 500 the tests can assert on.
-    app = create_app(Settings(workers=1, max_sync_budget_s=SYNC_CAP_S))
+    db = tmp_path_factory.mktemp("http") / "jobs.db"
+    app = create_app(
+        Settings(workers=1, max_sync_budget_s=SYNC_CAP_S, db_path=db, max_obstacles=8, max_ocp_intervals=100)
+    )
     with TestClient(app, raise_server_exceptions=False) as c:
         yield c
 
@@ -298,3 +301,84 @@ def test_openapi_document(client: TestClient) -> None:
     }
     assert doc["paths"]["/healthz"]["get"]["operationId"] == "healthz"
     assert doc["paths"]["/v1/version"]["get"]["operationId"] == "version"
+
+
+# --- limits ---------------------------------------------------------------------------------------------------
+def test_body_too_large_is_413(client: TestClient) -> None:
+    big = b'{"scene": ' + b" " * (1_048_576 + 10) + b"}"
+    r = client.post("/v1/plan", content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    assert r.json()["error"] == {
+        "code": "payload_too_large",
+        "message": "request bodies are limited to 1048576 bytes",
+        "field": "body",
+    }
+
+
+def test_streamed_body_too_large_is_413(client: TestClient) -> None:
+    def chunks() -> Iterator[bytes]:  # no Content-Length: the limit counts what arrives
+        for _ in range(20):
+            yield b" " * 65536
+
+    r = client.post("/v1/jobs", content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    assert r.json()["error"]["code"] == "payload_too_large"
+
+
+@pytest.mark.parametrize("path", ["/v1/plan", "/v1/jobs"])
+def test_too_many_obstacles(client: TestClient, path: str) -> None:
+    body = _lab()
+    body["scene"]["obstacles"] = body["scene"]["obstacles"] + [
+        {"type": "sphere", "center": [1.0 + 0.5 * i, 5.5, 2.5], "radius": 0.1} for i in range(3)
+    ]  # 9 > 8
+    r = client.post(path, json=body)
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert (err["code"], err["field"]) == ("too_many_obstacles", "scene.obstacles")
+    assert "at most 8" in err["message"]
+
+
+def test_ocp_resolution_cap(client: TestClient) -> None:
+    body = _lab()
+    body["options"]["ocp_intervals"] = 150
+    r = client.post("/v1/jobs", json=body)
+    assert r.status_code == 422
+    err = r.json()["error"]
+    assert (err["code"], err["field"]) == ("ocp_resolution_too_large", "options.ocp_intervals")
+
+
+def test_job_budget_cap_is_separate_from_sync_cap(client: TestClient) -> None:
+    body = _lab()
+    body["options"]["budget_s"] = SYNC_CAP_S + 5.0  # too long to wait for, fine as a job (cap 600 s)
+    r = client.post("/v1/jobs", json=body)
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    assert client.delete(f"/v1/jobs/{job_id}").json()["state"] == "cancelled"
+
+
+def test_cors_is_off_by_default(client: TestClient) -> None:
+    r = client.get("/healthz", headers={"Origin": "https://example.org"})
+    assert "access-control-allow-origin" not in r.headers
+    r = client.options(
+        "/v1/plan", headers={"Origin": "https://example.org", "Access-Control-Request-Method": "POST"}
+    )
+    assert "access-control-allow-origin" not in r.headers
+
+
+def test_openapi_operation_ids(client: TestClient) -> None:
+    doc = client.get("/openapi.json").json()
+    ops = {op["operationId"] for path in doc["paths"].values() for op in path.values()}
+    assert ops == {
+        "healthz",
+        "version",
+        "metrics",
+        "plan",
+        "submit_job",
+        "list_jobs",
+        "get_job",
+        "cancel_job",
+        "job_events",
+        "view_job",
+    }
+    submit = doc["paths"]["/v1/jobs"]["post"]
+    assert set(submit["responses"]) >= {"202", "401", "413", "422", "429"}

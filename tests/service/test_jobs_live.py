@@ -12,13 +12,15 @@ import pytest
 
 from service.schemas import PlanRequestModel
 from tests.conftest import lab_request
-from tests.service.conftest import LiveServer, check_viewer_page, walled_request, wait_event, wait_state
+from tests.service.conftest import LiveServer, check_viewer_page, wait_event, wait_state, walled_request
 
 TERMINAL = {"succeeded", "failed", "cancelled"}
 CANCEL_BOUND_S = 0.2
 
 
-def _sse_events(url: str, job_id: str, headers: dict[str, str] | None = None, timeout_s: float = 90.0) -> list[dict]:
+def _sse_events(
+    url: str, job_id: str, headers: dict[str, str] | None = None, timeout_s: float = 90.0
+) -> list[dict]:
     events = []
     with httpx.stream("GET", f"{url}/v1/jobs/{job_id}/events", headers=headers, timeout=timeout_s) as r:
         assert r.status_code == 200
@@ -195,10 +197,16 @@ def test_list_pagination(live: LiveServer, lab_job: dict[str, Any]) -> None:
             break
     assert paged == all_ids
 
-    cancelled = httpx.get(f"{live.url}/v1/jobs", params={"state": "cancelled", "limit": 100}, timeout=10.0).json()
+    cancelled = httpx.get(
+        f"{live.url}/v1/jobs", params={"state": "cancelled", "limit": 100}, timeout=10.0
+    ).json()
     assert cancelled["items"] and all(j["state"] == "cancelled" for j in cancelled["items"])
 
-    for params, field in (({"cursor": "abc"}, "cursor"), ({"limit": 0}, "limit"), ({"state": "done"}, "state")):
+    for params, field in (
+        ({"cursor": "abc"}, "cursor"),
+        ({"limit": 0}, "limit"),
+        ({"state": "done"}, "state"),
+    ):
         r = httpx.get(f"{live.url}/v1/jobs", params=params, timeout=10.0)
         assert r.status_code == 422, r.text
         assert r.json()["error"]["field"] == field
@@ -248,7 +256,7 @@ def test_viewer_route_in_chromium(live: LiveServer, lab_job: dict[str, Any]) -> 
     r = httpx.get(f"{live.url}/v1/jobs/{job_id}/view", timeout=30.0)
     assert r.status_code == 200
     assert r.headers["content-type"].startswith("text/html")
-    assert "<script src=" not in r.text  # plotly.js is inline
+    assert "plotly.js v" in r.text[:20_000]  # inline; check_viewer_page asserts the page fetches nothing
     # room, 6 obstacles, goal, start, seed, trajectory, vehicle
     info = check_viewer_page(f"{live.url}/v1/jobs/{job_id}/view", expect_traces=12)
     assert info["frames"] >= 50

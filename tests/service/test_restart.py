@@ -9,7 +9,7 @@ from typing import Any
 import httpx
 
 from tests.conftest import lab_request
-from tests.service.conftest import walled_request, wait_event, wait_state
+from tests.service.conftest import wait_event, wait_state, walled_request
 
 TERMINAL = {"succeeded", "failed", "cancelled"}
 

@@ -25,7 +25,9 @@ def test_lifecycle_and_state_events(store: SqliteJobStore) -> None:
     assert running is not None and running.state is JobState.RUNNING and running.attempts == 1
     assert store.mark_running(job.id) is None  # no longer queued
     store.append_event(job.id, "stage_started", "seed", {"planner": "rrt"}, 1.0)
-    assert store.finish(job.id, JobState.SUCCEEDED, plan_status="optimal", result={"status": "optimal", "x": 1.5})
+    assert store.finish(
+        job.id, JobState.SUCCEEDED, plan_status="optimal", result={"status": "optimal", "x": 1.5}
+    )
     assert not store.finish(job.id, JobState.FAILED)  # terminal states are final
     done = store.get(job.id)
     assert done is not None
@@ -104,7 +106,9 @@ def test_graceful_requeue_gives_the_attempt_back(store: SqliteJobStore) -> None:
     store.mark_running(job.id)
     assert store.requeue(job.id, count_attempt=False)
     back = store.get(job.id)
-    assert back is not None and back.state is JobState.QUEUED and back.attempts == 0 and back.started_at is None
+    assert (
+        back is not None and back.state is JobState.QUEUED and back.attempts == 0 and back.started_at is None
+    )
     assert not store.requeue(job.id, count_attempt=False)  # only running jobs
 
 

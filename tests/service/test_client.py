@@ -1,0 +1,180 @@
+"""The SDK (sync and async) against a live server: typed answers, progress, cancel, typed errors, retries."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from typing import Any
+
+import httpx
+import pytest
+
+from service.client import (
+    ApiError,
+    AsyncKinoptClient,
+    AuthenticationError,
+    ConflictError,
+    InvalidRequestError,
+    KinoptClient,
+    NotFoundError,
+    QueueFullError,
+)
+from service.schemas import JobEventModel, JobModel, PlanResponseModel
+from tests.conftest import lab_request
+from tests.service.conftest import LiveServer, walled_request
+
+
+def test_sync_plan_and_job(live: LiveServer) -> None:
+    with KinoptClient(live.url) as kc:
+        assert kc.health()
+        answer = kc.plan(lab_request())
+        assert isinstance(answer, PlanResponseModel)
+        assert answer.status == "optimal" and answer.certificate is not None and answer.certificate.passed
+
+        job = kc.submit(lab_request())
+        assert isinstance(job, JobModel) and job.state in ("queued", "running")
+        seen: list[JobEventModel] = []
+        done = kc.wait(job.id, progress=seen.append, timeout_s=120)
+        assert done.state == "succeeded" and done.result is not None
+        assert done.result.duration_s == pytest.approx(answer.duration_s, rel=0.2)
+        assert [e.seq for e in seen] == list(range(1, len(seen) + 1))
+        assert seen[-1].kind == "state" and seen[-1].data["state"] == "succeeded"
+        assert any(e.kind == "final" for e in seen)
+        assert kc.get(job.id).state == "succeeded"
+        ids = [j.id for j in kc.iter_jobs(page_size=1)]
+        assert job.id in ids and len(ids) == len(set(ids))
+        assert "<html>" in kc.view(job.id)[:200]
+
+
+def test_sync_errors_are_typed(live: LiveServer) -> None:
+    bad = lab_request()
+    bad["start"]["position"] = [2.5, 2.0, 1.0]  # inside pillar-a
+    with KinoptClient(live.url) as kc:
+        with pytest.raises(InvalidRequestError) as exc:
+            kc.plan(bad)
+        assert (exc.value.status, exc.value.code, exc.value.field) == (
+            422,
+            "start_in_collision",
+            "start.position",
+        )
+        with pytest.raises(NotFoundError) as nf:
+            kc.get("nope")
+        assert nf.value.code == "not_found"
+        with pytest.raises(ApiError):
+            kc.cancel("nope")
+        wrong = lab_request()
+        wrong["options"]["budget_s"] = 100.0  # sync cap 30 s
+        with pytest.raises(InvalidRequestError) as cap:
+            kc.plan(wrong)
+        assert (cap.value.code, cap.value.field) == ("budget_too_large", "options.budget_s")
+
+
+def test_client_validates_locally() -> None:
+    from pydantic import ValidationError
+
+    body = lab_request()
+    body["colour"] = "red"
+    with KinoptClient("http://127.0.0.1:9", max_retries=0) as kc, pytest.raises(ValidationError):
+        kc.submit(body)  # refused before anything is sent (nothing listens on port 9)
+
+
+def test_sync_cancel(live: LiveServer) -> None:
+    with KinoptClient(live.url) as kc:
+        job = kc.submit(walled_request(30.0))
+        for ev in kc.events(job.id):
+            if ev.kind == "state" and ev.data["state"] == "running":
+                break
+        t0 = time.perf_counter()
+        cancelled = kc.cancel(job.id)
+        assert time.perf_counter() - t0 < 0.25
+        assert cancelled.state == "cancelled"
+        with pytest.raises(ConflictError) as conflict:
+            kc.cancel(_finished_job(kc))
+        assert conflict.value.code == "job_finished"
+
+
+def _finished_job(kc: KinoptClient) -> str:
+    page = kc.list(limit=100, state="succeeded")
+    assert page.items
+    return page.items[0].id
+
+
+def test_429_raises_after_retries_then_succeeds_with_back_off(live: LiveServer) -> None:
+    with KinoptClient(live.url, max_retries=0) as kc:
+        blockers = [kc.submit(walled_request(30.0)) for _ in range(3)]  # 1 running + 2 waiting: full
+        try:
+            with pytest.raises(QueueFullError) as exc:
+                kc.submit(lab_request())
+            assert exc.value.code == "queue_full" and exc.value.retry_after_s is not None
+
+            # With retries, the client backs off until there is room: free it from another thread.
+            def free() -> None:
+                time.sleep(1.0)
+                for b in blockers:
+                    httpx.delete(f"{live.url}/v1/jobs/{b.id}", timeout=10.0)
+
+            t = threading.Thread(target=free)
+            t.start()
+            with KinoptClient(live.url, max_retries=8, backoff_s=0.2, max_backoff_s=0.5) as patient:
+                job = patient.submit(lab_request())
+            t.join()
+            assert job.state in ("queued", "running")
+            assert kc.wait(job.id, timeout_s=120).state == "succeeded"
+        finally:
+            for b in blockers:
+                httpx.delete(f"{live.url}/v1/jobs/{b.id}", timeout=10.0)
+
+
+def test_retries_honour_503_then_give_up() -> None:
+    calls: list[float] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(time.monotonic())
+        return httpx.Response(
+            503,
+            headers={"Retry-After": "0"},
+            json={"error": {"code": "shutting_down", "message": "bye", "field": None}},
+        )
+
+    transport = httpx.MockTransport(handler)
+    with (
+        KinoptClient("http://kinopt.test", max_retries=3, transport=transport) as kc,
+        pytest.raises(ApiError) as exc,
+    ):
+        kc.get("x")
+    assert len(calls) == 4 and exc.value.status == 503 and exc.value.code == "shutting_down"
+
+
+def test_async_client(live: LiveServer) -> None:
+    async def run() -> dict[str, Any]:
+        async with AsyncKinoptClient(live.url) as kc:
+            assert await kc.health()
+            jobs = [await kc.submit(lab_request()) for _ in range(2)]
+            kinds: list[str] = []
+            done = await asyncio.gather(
+                *(kc.wait(j.id, progress=lambda e: kinds.append(e.kind)) for j in jobs)
+            )
+            events = [e async for e in kc.events(jobs[0].id)]
+            page = await kc.list(limit=1)
+            with pytest.raises(NotFoundError):
+                await kc.get("nope")
+            return {"done": done, "kinds": kinds, "events": events, "page": page}
+
+    out = asyncio.run(run())
+    assert all(j.state == "succeeded" and j.result is not None for j in out["done"])
+    assert out["kinds"].count("final") == 2
+    assert out["events"][-1].data["state"] == "succeeded"
+    assert len(out["page"].items) == 1 and out["page"].next_cursor is not None
+
+
+def test_auth_error_is_typed(make_server: Any) -> None:
+    srv = make_server(workers=1, KINOPT_API_KEYS="s3cret").start()
+    with KinoptClient(srv.url) as anonymous:
+        with pytest.raises(AuthenticationError) as exc:
+            anonymous.list()
+        assert exc.value.status == 401 and exc.value.code == "unauthorized"
+        assert anonymous.health()  # /healthz stays public
+    with KinoptClient(srv.url, api_key="s3cret") as kc:
+        assert kc.list().items == []
+        assert kc.plan(lab_request()).status == "optimal"

@@ -1,0 +1,65 @@
+"""`kinopt plot plan.json --html view.html`: a self-contained page that draws in headless chromium."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from service.cli import main
+from service.schemas import PlanRequestModel, PlanResponseModel
+from service.viewer import build_figure
+from tests.conftest import LAB_JSON, lab_request
+from tests.service.conftest import check_viewer_page
+
+
+@pytest.fixture(scope="module")
+def plan_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("plot") / "plan.json"
+    assert main(["plan", str(LAB_JSON), "--out", str(out)]) == 0
+    return out
+
+
+def test_plan_file_carries_its_request(plan_file: Path) -> None:
+    doc = json.loads(plan_file.read_text())
+    assert doc["request"] == PlanRequestModel.model_validate(lab_request()).model_dump(mode="json")
+    PlanResponseModel.model_validate(doc)
+
+
+def test_plot_html_draws_in_chromium(
+    plan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    html, png = tmp_path / "view.html", tmp_path / "view.png"
+    assert main(["plot", str(plan_file), "--html", str(html), "--png", str(png)]) == 0
+    assert f"wrote {html}" in capsys.readouterr().out
+    assert (
+        "plotly.js v" in html.read_text()[:20_000]
+    )  # the library is inline; check_viewer_page sees no fetch
+    assert png.read_bytes().startswith(b"\x89PNG")
+    info = check_viewer_page(html.as_uri(), expect_traces=12)
+    assert info["sliders"] == 1 and info["frames"] >= 50
+    final = json.loads(plan_file.read_text())["trajectory"]["states"][-1]
+    assert info["vehicle_at_end"] == pytest.approx(final[:3], abs=1e-6)
+
+
+def test_plot_bare_answer_needs_the_request(
+    plan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bare = tmp_path / "answer.json"
+    doc = json.loads(plan_file.read_text())
+    del doc["request"]
+    bare.write_text(json.dumps(doc))
+    assert main(["plot", str(bare), "--html", str(tmp_path / "v.html")]) == 2
+    assert "holds no request" in capsys.readouterr().err
+    assert main(["plot", str(bare), "--request", str(LAB_JSON), "--html", str(tmp_path / "v.html")]) == 0
+    assert main(["plot", str(bare), "--request", str(LAB_JSON)]) == 2  # nothing to write
+    assert "nothing to write" in capsys.readouterr().err
+
+
+def test_figure_without_a_plan_shows_the_scene() -> None:
+    fig = build_figure(PlanRequestModel.model_validate(lab_request()), None)
+    names = [t.name for t in fig.data]
+    assert names[:1] == ["room"] and "goal" in names and "start" in names
+    assert {"pillar-a", "pillar-b", "pillar-c", "workbench", "shelf", "lamp"} <= set(names)
+    assert not fig.frames  # nothing moves
