@@ -43,7 +43,7 @@ class TaskOutcome:
 class TaskSink(Protocol):
     """Receives what the executor reports, from its I/O thread. Must not block for long."""
 
-    def on_event(self, task_id: str, event: dict[str, Any]) -> None: ...
+    def on_events(self, task_id: str, events: list[dict[str, Any]]) -> None: ...
     def on_done(self, task_id: str, outcome: TaskOutcome) -> None: ...
     def on_capacity(self) -> None: ...
 
@@ -56,7 +56,9 @@ class Executor(Protocol):
     def start(self, sink: TaskSink) -> None: ...
     def idle(self) -> int: ...
     def busy(self) -> int: ...
-    def submit(self, task_id: str, request: dict[str, Any], hard_deadline_s: float) -> bool: ...
+    def submit(
+        self, task_id: str, request: dict[str, Any], hard_deadline_s: float, events: bool = True
+    ) -> bool: ...
     def cancel(self, task_id: str) -> bool: ...
     def shutdown(self, timeout_s: float = 10.0) -> None: ...
 
@@ -112,19 +114,49 @@ def worker_main(
             break
         if msg is None:
             break
-        task_id, request = msg
+        task_id, request, want_events = msg
         token = job_id_var.set(task_id)
         try:
-
-            def progress(event: Any, task_id: str = task_id) -> None:
-                out.send(("event", task_id, event.to_dict()))
-
-            outcome = run_task(request, flag, progress)
+            sink = _ThrottledEvents(out, task_id) if want_events else None
+            outcome = run_task(request, flag, sink)
+            if sink is not None:
+                sink.flush()
             out.send(("done", task_id, outcome))
         except (BrokenPipeError, OSError):
             break
         finally:
             job_id_var.reset(token)
+
+
+class _ThrottledEvents:
+    """The progress sink of one task: sends every event to the server, except that OCP iterations (dozens per
+    second) are coalesced to at most one per ``ITERATION_PERIOD_S``, the latest; a pending iteration is sent
+    before the next event of another kind, so the order is kept."""
+
+    ITERATION_PERIOD_S = 0.1
+
+    def __init__(self, out: mpc.Connection, task_id: str) -> None:
+        self.out, self.task_id = out, task_id
+        self.pending: dict[str, Any] | None = None
+        self.last_sent = 0.0
+
+    def __call__(self, event: Any) -> None:
+        ev = event.to_dict()
+        now = time.monotonic()
+        if ev["kind"] == "ocp_iteration":
+            if now - self.last_sent < self.ITERATION_PERIOD_S:
+                self.pending = ev
+                return
+        else:
+            self.flush()
+        self.pending = None
+        self.last_sent = now
+        self.out.send(("event", self.task_id, ev))
+
+    def flush(self) -> None:
+        if self.pending is not None:
+            self.out.send(("event", self.task_id, self.pending))
+            self.pending = None
 
 
 # --- the pool, server side ---------------------------------------------------------------------------------
@@ -199,8 +231,11 @@ class LocalProcessExecutor:
         with self._lock:
             return sum(1 for w in self._workers if w.task_id is not None)
 
-    def submit(self, task_id: str, request: dict[str, Any], hard_deadline_s: float) -> bool:
-        """Start ``task_id`` on an idle worker now. False if none is idle (or the pool is closing)."""
+    def submit(
+        self, task_id: str, request: dict[str, Any], hard_deadline_s: float, events: bool = True
+    ) -> bool:
+        """Start ``task_id`` on an idle worker now (``events``: report its progress). False if none is idle
+        (or the pool is closing)."""
         with self._lock:
             if self._closing:
                 return False
@@ -208,7 +243,7 @@ class LocalProcessExecutor:
                 if w.ready and not w.dead and w.task_id is None:
                     w.flag.clear()
                     try:
-                        w.tasks.send((task_id, request))
+                        w.tasks.send((task_id, request, events))
                     except OSError:
                         continue  # it just died; the I/O thread replaces it
                     w.task_id, w.started = task_id, time.monotonic()
@@ -352,11 +387,27 @@ class LocalProcessExecutor:
         if sink is None:
             return
         capacity = False
+        batch: list[dict[str, Any]] = []
+        batch_task: str | None = None
+        # consecutive events of one task go to the sink together (one database transaction)
+        calls = [*calls, ("flush", None)]
         for kind, payload in calls:
+            if kind == "event" and payload[0] == batch_task:
+                batch.append(payload[1])
+                continue
+            if batch_task is not None:
+                try:
+                    sink.on_events(batch_task, batch)
+                except Exception:  # a sink bug must not kill the I/O thread
+                    log.exception("executor sink failed on events")
+                batch_task, batch = None, []
+            if kind == "event":
+                batch_task, batch = payload[0], [payload[1]]
+                continue
             try:
-                if kind == "event":
-                    sink.on_event(*payload)
-                elif kind == "done":
+                if kind == "flush":
+                    continue
+                if kind == "done":
                     sink.on_done(*payload)
                 else:
                     capacity = True

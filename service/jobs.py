@@ -130,9 +130,8 @@ class JobManager:
                     self._sync.popleft()
                     if sync.future.done():  # its client gave up
                         continue
-                    if not self.executor.submit(
-                        sync.task_id, sync.request, sync.budget_s + self.settings.sync_timeout_grace_s
-                    ):
+                    hard = sync.budget_s + self.settings.sync_timeout_grace_s
+                    if not self.executor.submit(sync.task_id, sync.request, hard, events=False):
                         self._sync.appendleft(sync)
                         return
                     self._sync_running[sync.task_id] = sync
@@ -227,12 +226,10 @@ class JobManager:
             self._loop.call_soon_threadsafe(set_result)
 
     # --- TaskSink (executor I/O thread) ------------------------------------------------------------------
-    def on_event(self, task_id: str, event: dict[str, Any]) -> None:
-        if task_id.startswith(SYNC_PREFIX):
+    def on_events(self, task_id: str, events: list[dict[str, Any]]) -> None:
+        if task_id.startswith(SYNC_PREFIX) or not events:
             return
-        self.store.append_event(
-            task_id, str(event["kind"]), str(event["stage"]), dict(event["data"]), float(event["wall_time"])
-        )
+        self.store.append_events(task_id, events)
         self._notify(task_id)
 
     def on_done(self, task_id: str, outcome: TaskOutcome) -> None:

@@ -152,7 +152,8 @@ class OptionsModel(_Model):
     budget_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     refine: bool = True
     ocp_intervals: Annotated[int, Field(ge=4, le=400)] | None = None
-    clearance_margin_m: Annotated[float, Field(ge=0, le=0.5)] = 0.03
+    clearance_margin_m: Annotated[float, Field(ge=0, le=0.5)] = 0.01
+    ocp_solver: Literal["ipopt", "fatrop"] = "ipopt"
 
 
 class PlanRequestModel(_Model):
@@ -273,7 +274,9 @@ def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
         budget_s=o.budget_s,
         refine=o.refine,
         rrt=RRTOptions(),
-        ocp=OCPOptions(intervals=o.ocp_intervals, clearance_margin_m=o.clearance_margin_m),
+        ocp=OCPOptions(
+            intervals=o.ocp_intervals, clearance_margin_m=o.clearance_margin_m, solver=o.ocp_solver
+        ),
     )
     return problem, options
 

@@ -98,6 +98,7 @@ class JobStore(Protocol):
     def append_event(
         self, job_id: str, kind: str, stage: str, data: dict[str, Any], wall_time: float
     ) -> int: ...
+    def append_events(self, job_id: str, events: list[dict[str, Any]]) -> int: ...
     def events(self, job_id: str, after_seq: int = 0) -> list[EventRecord]: ...
     def recover(self, max_attempts: int) -> Recovery: ...
     def close(self) -> None: ...
@@ -337,6 +338,16 @@ class SqliteJobStore:
     def append_event(self, job_id: str, kind: str, stage: str, data: dict[str, Any], wall_time: float) -> int:
         with self._tx() as db:
             return self._event(db, job_id, kind, stage, data, wall_time)
+
+    def append_events(self, job_id: str, events: list[dict[str, Any]]) -> int:
+        """Several ``{kind, stage, data, wall_time}`` events in one transaction; returns the last seq."""
+        seq = 0
+        with self._tx() as db:
+            for ev in events:
+                seq = self._event(
+                    db, job_id, str(ev["kind"]), str(ev["stage"]), dict(ev["data"]), float(ev["wall_time"])
+                )
+        return seq
 
     def events(self, job_id: str, after_seq: int = 0) -> list[EventRecord]:
         with self._lock:

@@ -1,0 +1,268 @@
+"""Bounded load test of the HTTP service on loopback.
+
+    python -m bench.load [--requests 200] [--concurrency 16] [--workers 2] [--mode jobs|sync]
+                         [--single 10] [--url URL] [--request examples/lab.json]
+
+Without ``--url`` it starts its own ``kinopt serve`` on a free loopback port (fresh SQLite file, ``--workers``
+planning processes, a queue long enough for every client) and stops it at the end. Phases:
+
+1. warm-up: one plan per worker at once (each worker builds its NLP once);
+2. single-plan time: ``--single`` plans one after another (seeds 0, 1, ...), client-side latency;
+3. load: ``--requests`` plans from ``--concurrency`` concurrent clients (the SDK's AsyncKinoptClient; seeds
+   cycle like phase 2), as jobs (submit, then follow the SSE stream to the end) or synchronous plans;
+4. audit: every accepted job must be listed and finished (no lost jobs).
+
+Prints throughput, latency percentiles, errors and lost jobs, and the throughput against the ideal
+``workers / median single-plan time``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import copy
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from service.client import ApiError, AsyncKinoptClient
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass
+class Outcome:
+    latency_s: float
+    ok: bool
+    detail: str
+    job_id: str | None = None
+
+
+@dataclass
+class Report:
+    mode: str
+    requests: int
+    concurrency: int
+    workers: int
+    single_s: list[float]
+    wall_s: float
+    outcomes: list[Outcome] = field(default_factory=list)
+    lost: int = 0
+
+    def table(self) -> str:
+        lat = np.array([o.latency_s for o in self.outcomes])
+        errors = [o for o in self.outcomes if not o.ok]
+        done = len(self.outcomes) - len(errors)
+        throughput = done / self.wall_s
+        single = statistics.median(self.single_s)
+        ideal = self.workers / single
+        rows = [
+            ("mode", self.mode),
+            (
+                "requests / concurrent clients / workers",
+                f"{self.requests} / {self.concurrency} / {self.workers}",
+            ),
+            (
+                "median single-plan time",
+                f"{single:.3f} s (min {min(self.single_s):.3f}, max {max(self.single_s):.3f})",
+            ),
+            ("wall time", f"{self.wall_s:.1f} s"),
+            ("throughput", f"{throughput:.3f} plans/s"),
+            ("ideal (workers / median single)", f"{ideal:.3f} plans/s"),
+            ("throughput / ideal", f"{100 * throughput / ideal:.1f} %"),
+            ("latency p50 / p95 / p99", " / ".join(f"{np.percentile(lat, q):.2f} s" for q in (50, 95, 99))),
+            ("latency max", f"{lat.max():.2f} s"),
+            ("errors", f"{len(errors)}" + (f" ({errors[0].detail})" if errors else "")),
+            ("lost jobs", str(self.lost) if self.mode == "jobs" else "n/a"),
+        ]
+        width = max(len(k) for k, _ in rows)
+        lines = [f"| {'figure':<{width}} | value |", f"|{'-' * (width + 2)}|-------|"]
+        lines += [f"| {k:<{width}} | {v} |" for k, v in rows]
+        return "\n".join(lines)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_server(workers: int, queue: int, db: Path, log: Path) -> tuple[subprocess.Popen[bytes], str]:
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("KINOPT_")}
+    env.update(
+        {
+            "KINOPT_WORKERS": str(workers),
+            "KINOPT_MAX_QUEUE": str(queue),
+            "KINOPT_DB_PATH": str(db),
+            "KINOPT_LOG_LEVEL": "WARNING",
+            "PYTHONPATH": os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]),
+        }
+    )
+    with log.open("wb") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
+            cwd=ROOT,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"server exited: {log.read_text()[-2000:]}")
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                return proc, url
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise SystemExit("server did not start")
+
+
+def stop_server(proc: subprocess.Popen[bytes]) -> None:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+
+
+def with_seed(request: dict[str, Any], seed: int) -> dict[str, Any]:
+    body = copy.deepcopy(request)
+    body.setdefault("options", {})["seed"] = seed
+    return body
+
+
+async def one(client: AsyncKinoptClient, mode: str, body: dict[str, Any]) -> Outcome:
+    t0 = time.perf_counter()
+    try:
+        if mode == "sync":
+            answer = await client.plan(body)
+            ok = (
+                answer.trajectory is not None and answer.certificate is not None and answer.certificate.passed
+            )
+            return Outcome(time.perf_counter() - t0, ok, str(answer.status))
+        job = await client.submit(body)
+        done = await client.wait(job.id)
+        result = done.result
+        ok = done.state == "succeeded" and result is not None and result.trajectory is not None
+        return Outcome(
+            time.perf_counter() - t0, ok, f"{done.state}/{result.status if result else '-'}", job.id
+        )
+    except ApiError as exc:
+        return Outcome(time.perf_counter() - t0, False, f"{exc.status} {exc.code}")
+    except Exception as exc:  # a load test reports every failure rather than stopping at the first
+        return Outcome(time.perf_counter() - t0, False, f"{type(exc).__name__}: {exc}")
+
+
+async def run(args: argparse.Namespace, url: str, request: dict[str, Any]) -> Report:
+    async with AsyncKinoptClient(
+        url, timeout_s=120.0, max_retries=20, backoff_s=0.2, max_backoff_s=2.0
+    ) as client:
+        warm = await asyncio.gather(
+            *(one(client, "sync", with_seed(request, s)) for s in range(args.workers))
+        )
+        if not all(o.ok for o in warm):
+            raise SystemExit(f"warm-up failed: {[o.detail for o in warm]}")
+        single = []
+        for s in range(args.single):
+            o = await one(client, "sync", with_seed(request, s))
+            if not o.ok:
+                raise SystemExit(f"single plan failed: {o.detail}")
+            single.append(o.latency_s)
+        sys.stderr.write(f"median single-plan time {statistics.median(single):.3f} s; load test ...\n")
+
+        counter = iter(range(args.requests))
+        outcomes: list[Outcome] = []
+
+        async def worker() -> None:
+            for i in counter:
+                outcomes.append(await one(client, args.mode, with_seed(request, i % max(1, args.single))))
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(worker() for _ in range(args.concurrency)))
+        wall = time.perf_counter() - t0
+
+        lost = 0
+        if args.mode == "jobs":
+            listed: dict[str, str] = {}
+            cursor = None
+            while True:
+                page = await client.list(limit=100, cursor=cursor)
+                listed.update({j.id: str(j.state) for j in page.items})
+                cursor = page.next_cursor
+                if cursor is None:
+                    break
+            submitted = [o.job_id for o in outcomes if o.job_id]
+            lost = sum(1 for j in submitted if listed.get(j) != "succeeded")
+            lost += args.requests - len(outcomes)
+    return Report(args.mode, args.requests, args.concurrency, args.workers, single, wall, outcomes, lost)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--requests", type=int, default=200)
+    parser.add_argument("--concurrency", type=int, default=16)
+    parser.add_argument("--workers", type=int, default=2, help="planning workers of the server it starts")
+    parser.add_argument("--mode", choices=["jobs", "sync"], default="jobs")
+    parser.add_argument("--single", type=int, default=10, help="sequential plans for the single-plan time")
+    parser.add_argument(
+        "--url", default=None, help="an already running server (then --workers must match it)"
+    )
+    parser.add_argument("--request", default=str(ROOT / "examples" / "lab.json"))
+    parser.add_argument("--json", default=None, help="also write the raw figures here")
+    args = parser.parse_args()
+    request = json.loads(Path(args.request).read_text())
+
+    proc = None
+    tmp = tempfile.TemporaryDirectory(prefix="kinopt-load-")
+    try:
+        if args.url is None:
+            proc, url = start_server(
+                args.workers, args.concurrency + 4, Path(tmp.name) / "jobs.db", Path(tmp.name) / "server.log"
+            )
+        else:
+            url = args.url
+        report = asyncio.run(run(args, url, request))
+    finally:
+        if proc is not None:
+            stop_server(proc)
+        tmp.cleanup()
+    sys.stdout.write(report.table() + "\n")
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "single_s": report.single_s,
+                    "wall_s": report.wall_s,
+                    "latencies_s": [o.latency_s for o in report.outcomes],
+                    "errors": [o.detail for o in report.outcomes if not o.ok],
+                    "lost": report.lost,
+                },
+                indent=1,
+            )
+        )
+    errors = sum(1 for o in report.outcomes if not o.ok)
+    return 0 if errors == 0 and report.lost == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
