@@ -25,6 +25,7 @@ margins, bounds and the yaw bias enter as parameters or variable bounds.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -42,8 +43,9 @@ from core.trajectory import ControlHold, Trajectory
 from core.vehicle import Array, Body
 from ocp.bounds import ProblemData, problem_data
 from ocp.model import body_sphere_centers, f_casadi
-from ocp.obstacles import clearance_constraints, obstacle_counts
+from ocp.obstacles import clearance_constraints, obstacle_counts, obstacle_parameters_size
 from ocp.options import OCPOptions
+from ocp.shooting import ShootingLayout, build_shooting, shooting_arrays, shooting_solution
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +65,7 @@ class OCPResult:
     cached: bool
     intervals: int
     objective: float
+    solver: str = "ipopt"
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,7 @@ class _ShapeKey:
     max_iter: int
     tol: float
     final_yaw: bool = False
+    solver: str = "ipopt"
 
 
 class _StopCallback(ca.Callback):
@@ -131,6 +135,7 @@ class _Built:
     n_p: int
     build_time_s: float
     lock: threading.Lock
+    layout: ShootingLayout | None = None
 
 
 _CACHE: dict[_ShapeKey, _Built] = {}
@@ -241,17 +246,34 @@ def _build(key: _ShapeKey) -> _Built:
     return built
 
 
-def obstacle_parameters_size(counts: tuple[int, int, int]) -> int:
-    from ocp.obstacles import BOX_PARAMS, CYLINDER_PARAMS, SPHERE_PARAMS
+def _build_fatrop(key: _ShapeKey, n_params: int) -> _Built:
+    t0 = time.perf_counter()
+    nlp, equality, layout = build_shooting(
+        key.intervals, key.counts, key.body, key.objective, key.final_yaw, n_params
+    )
+    callback = _StopCallback(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(nlp["p"].shape[0]))
+    solver = ca.nlpsol(
+        "min_time_fatrop",
+        "fatrop",
+        nlp,
+        {
+            "print_time": False,
+            "structure_detection": "auto",
+            "equality": equality,
+            "iteration_callback": callback,
+            "fatrop": {"print_level": 0, "max_iter": key.max_iter, "tol": key.tol, "mu_init": 1e-2},
+        },
+    )
+    return _Built(
+        solver, callback, 0, 0, 0, int(nlp["p"].shape[0]), time.perf_counter() - t0, threading.Lock(), layout
+    )
 
-    return counts[0] * SPHERE_PARAMS + counts[1] * BOX_PARAMS + counts[2] * CYLINDER_PARAMS
 
-
-def _get(key: _ShapeKey) -> tuple[_Built, bool]:
+def _get(key: _ShapeKey, n_params: int = 0) -> tuple[_Built, bool]:
     with _CACHE_LOCK:
         if key in _CACHE:
             return _CACHE[key], True
-    built = _build(key)
+    built = _build_fatrop(key, n_params) if key.solver == "fatrop" else _build(key)
     with _CACHE_LOCK:
         _CACHE.setdefault(key, built)
     return built, False
@@ -285,10 +307,36 @@ class MinTimeOCP:
         mesh: Array | None = None,
     ) -> OCPResult:
         """Solve warm-started from ``warm`` (any hold; sampled at the knots). ``warm.states[0]`` is the start.
-        ``on_iteration(k, objective)`` is called after each IPOPT iteration."""
-        opt, problem, vehicle = self.options, self.problem, self.problem.vehicle
+        ``on_iteration(k, objective)`` is called after each solver iteration. With ``solver = fatrop`` a
+        failed fatrop solve falls back to IPOPT; the result's ``solver`` says which one answered."""
+        opt, problem = self.options, self.problem
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
-        goal = problem.goal
+        data = problem_data(problem, opt, self.sign, warm, N, mesh)
+        if opt.solver == "fatrop" and problem.objective is Objective.MIN_TIME:
+            first = self._run("fatrop", data, termination, on_iteration)
+            stopped = termination is not None and termination.should_stop()
+            if first.success or stopped:
+                return first
+            log.info("fatrop failed (%s); falling back to IPOPT", first.solver_status)
+            second = self._run("ipopt", data, termination, on_iteration)
+            return dataclasses.replace(
+                second,
+                solver_status=f"fatrop {first.solver_status}; ipopt {second.solver_status}",
+                solve_time_s=first.solve_time_s + second.solve_time_s,
+                build_time_s=first.build_time_s + second.build_time_s,
+                iterations=first.iterations + second.iterations,
+            )
+        return self._run("ipopt", data, termination, on_iteration)
+
+    def _run(
+        self,
+        solver_name: str,
+        data: ProblemData,
+        termination: Termination | None,
+        on_iteration: Callable[[int, float], None] | None,
+    ) -> OCPResult:
+        opt, problem, vehicle = self.options, self.problem, self.problem.vehicle
+        N = data.intervals
         key = _ShapeKey(
             N,
             obstacle_counts(problem.scene),
@@ -296,34 +344,35 @@ class MinTimeOCP:
             problem.objective,
             opt.max_iter,
             opt.tol,
-            goal.yaw is not None,
+            problem.goal.yaw is not None,
+            solver_name,
         )
-        built, cached = _get(key)
-
-        data = problem_data(problem, opt, self.sign, warm, N, mesh)
-        lbx, ubx, w0 = _hs_layout(data)
-        lbg = np.concatenate(
-            [
-                np.zeros(built.n_g_defect),
-                np.full(N, -data.theta_max),
-                np.full(N, -data.speed_max),
-                np.zeros(built.n_g_obs),
-                [-np.inf],
-                [0.0] if key.final_yaw else [],
-            ]
-        )
-        ubg = np.concatenate(
-            [
-                np.zeros(built.n_g_defect),
-                np.full(N, data.theta_max),
-                np.full(N, data.speed_max),
-                np.full(built.n_g_obs, np.inf),
-                [0.0],
-                [np.inf] if key.final_yaw else [],
-            ]
-        )
-        p = data.parameters
-        tau = data.tau
+        built, cached = _get(key, len(data.parameters))
+        if built.layout is not None:
+            lbx, ubx, w0, lbg, ubg, p = shooting_arrays(data, built.layout)
+        else:
+            lbx, ubx, w0 = _hs_layout(data)
+            lbg = np.concatenate(
+                [
+                    np.zeros(built.n_g_defect),
+                    np.full(N, -data.theta_max),
+                    np.full(N, -data.speed_max),
+                    np.zeros(built.n_g_obs),
+                    [-np.inf],
+                    [0.0] if key.final_yaw else [],
+                ]
+            )
+            ubg = np.concatenate(
+                [
+                    np.zeros(built.n_g_defect),
+                    np.full(N, data.theta_max),
+                    np.full(N, data.speed_max),
+                    np.full(built.n_g_obs, np.inf),
+                    [0.0],
+                    [np.inf] if key.final_yaw else [],
+                ]
+            )
+            p = data.parameters
 
         with built.lock:  # one solve at a time per cached solver (its callback carries this solve's state)
             built.callback.termination = termination
@@ -331,36 +380,54 @@ class MinTimeOCP:
             built.callback.iterations = 0
             built.callback.stopped = False
             t0 = time.perf_counter()
-            sol = built.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=p)
+            try:
+                sol = built.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=p)
+                error = ""
+            except RuntimeError as exc:  # fatrop raises on some failures instead of returning a status
+                sol, error = None, str(exc).splitlines()[-1][:200]
             solve_time = time.perf_counter() - t0
             stats = built.solver.stats()
             stopped = built.callback.stopped
             built.callback.termination = None
             built.callback.on_iteration = None
-        w = np.asarray(sol["x"]).reshape(-1)
-        g = np.asarray(sol["g"]).reshape(-1)
+        if sol is None:
+            w = w0
+            g = np.full(len(lbg), np.nan)
+            objective = float("nan")
+        else:
+            w = np.asarray(sol["x"]).reshape(-1)
+            g = np.asarray(sol["g"]).reshape(-1)
+            objective = float(sol["f"])
         viol = float(
             max(
-                np.max(np.maximum(lbg - g, 0), initial=0),
-                np.max(np.maximum(g - ubg, 0), initial=0),
+                np.nanmax(np.maximum(lbg - g, 0), initial=0),
+                np.nanmax(np.maximum(g - ubg, 0), initial=0),
                 np.max(np.maximum(lbx - w, 0)),
                 np.max(np.maximum(w - ubx, 0)),
             )
         )
-        T = float(w[0])
-        X = w[1 : 1 + 6 * (N + 1)].reshape(N + 1, 6)
-        U = w[1 + 6 * (N + 1) :].reshape(N + 1, 3)
-        times = T * np.concatenate([[0.0], np.cumsum(tau)])
+        if built.layout is not None:
+            T, X, U = shooting_solution(w, built.layout)
+        else:
+            T = float(w[0])
+            X = w[1 : 1 + 6 * (N + 1)].reshape(N + 1, 6)
+            U = w[1 + 6 * (N + 1) :].reshape(N + 1, 3)
+        T = max(T, 1e-3)
+        times = T * np.concatenate([[0.0], np.cumsum(data.tau)])
         times[-1] = T
         traj = Trajectory(times, X, U, ControlHold.LINEAR, sign=self.sign)
-        status = str(stats.get("return_status", "unknown"))
+        success = bool(stats.get("success", False)) and not error
+        # fatrop reports a numeric code; name success the same way for both solvers.
+        status = error or ("Solve_Succeeded" if success else str(stats.get("return_status", "unknown")))
         if stopped:
             status = "Cancelled" if termination is not None and termination.cancelled else "Deadline_Reached"
-        success = bool(stats.get("success", False)) and not stopped
+        success = success and not stopped
+        iters = int(stats.get("iter_count", built.callback.iterations))
         log.info(
-            "ocp: %s after %d iterations, T = %.3f s, violation %.2e, %.3f s",
+            "ocp[%s]: %s after %d iterations, T = %.3f s, violation %.2e, %.3f s",
+            solver_name,
             status,
-            stats.get("iter_count", -1),
+            iters,
             T,
             viol,
             solve_time,
@@ -369,11 +436,12 @@ class MinTimeOCP:
             trajectory=traj,
             success=success,
             solver_status=status,
-            iterations=int(stats.get("iter_count", -1)),
+            iterations=iters,
             constraint_violation=viol,
             solve_time_s=solve_time,
             build_time_s=0.0 if cached else built.build_time_s,
             cached=cached,
             intervals=N,
-            objective=float(sol["f"]),
+            objective=objective,
+            solver=solver_name,
         )

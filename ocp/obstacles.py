@@ -19,7 +19,7 @@ import numpy as np
 
 from core.scene import Box, Cylinder, Scene, Sphere
 
-SMOOTHING_M = 0.02
+SMOOTHING_M = 0.01
 
 SPHERE_PARAMS = 4  # cx, cy, cz, r
 BOX_PARAMS = 15  # cx, cy, cz, hx, hy, hz, R (9, row-major body-to-world)
@@ -65,6 +65,11 @@ def obstacle_counts(scene: Scene) -> tuple[int, int, int]:
         sum(isinstance(o, Box) for o in obs),
         sum(isinstance(o, Cylinder) for o in obs),
     )
+
+
+def obstacle_parameters_size(counts: tuple[int, int, int]) -> int:
+    """Length of the obstacle parameter vector for (spheres, boxes, cylinders) counts."""
+    return counts[0] * SPHERE_PARAMS + counts[1] * BOX_PARAMS + counts[2] * CYLINDER_PARAMS
 
 
 def obstacle_parameters(scene: Scene) -> np.ndarray:

@@ -1,0 +1,207 @@
+"""ShootingNLP: the minimum-time OCP as a stage-structured multiple-shooting NLP, for fatrop.
+
+fatrop (shipped with CasADi) exploits the optimal-control structure with a Riccati-based linear solver, but
+needs an NLP whose variables and constraints come stage by stage and whose dynamics are explicit gap-closing
+constraints ``z_k+1 = Phi(z_k, r_k)``. Hermite-Simpson's implicit defects are not of that form, so this
+transcription differs from ``ocp.min_time``'s while solving the same problem:
+
+- stage state ``z_k = (x_k, u_k, T)``: the vehicle state, the control at the knot, and the final time (carried
+  as a state with ``T_k+1 = T_k``, as fatrop has no global variables); stage control ``r_k``, the control's
+  rate on interval k, so controls are piecewise linear exactly as the verifier integrates them;
+- ``Phi``: two RK4 steps of ``h_k / 2`` with the linear control, the first one's end being the interval's
+  midpoint;
+- path constraints at each stage: pitch and speed at the midpoint, obstacle clearance at the knot and the
+  midpoint; the initial state as an equality on stage 0 (fatrop convention); the goal ball (and final yaw) on
+  the last stage;
+- objective ``T + w * sum |r_k h_k / u_max|^2`` (the same control-rate regularisation as the collocation).
+
+Bounds, margins, parameters and warm start come from ``ocp.bounds`` like the collocation's, so both are
+interchangeable behind ``MinTimeOCP``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from core.problem import Objective
+from core.vehicle import Array
+from ocp.bounds import ProblemData
+from ocp.model import body_sphere_centers, f_casadi
+from ocp.obstacles import clearance_constraints, obstacle_parameters_size
+
+NZ = 10  # x (6), u (3), T
+NR = 3
+
+
+@dataclass
+class ShootingLayout:
+    """Index maps of one built shooting NLP: where each stage's variables sit in w, and the constraint
+    bounds template (``lbg``/``ubg``) with the indices of the per-solve pitch and speed limits."""
+
+    n_w: int
+    z_index: Array  # (N + 1, 10)
+    r_index: Array  # (N, 3)
+    lbg: Array
+    ubg: Array
+    theta_rows: Array
+    speed_rows: Array
+
+
+def build_shooting(
+    N: int, counts: tuple[int, int, int], body: Any, objective: Objective, final_yaw: bool, n_params: int
+) -> tuple[dict[str, Any], list[bool], ShootingLayout]:
+    """The NLP dict (x, p, f, g), fatrop's equality flags and the layout. ``n_params`` is the length of the
+    shared parameter vector (``ocp.bounds``); x0 (6) is appended to it."""
+    n_sph = len(body.radii)
+    n_obs = sum(counts)
+    P = ca.SX.sym("p", n_params + 6)
+    # Unpack the shared parameter vector (layout of ocp.bounds.problem_data).
+    o = 0
+    goal_c = P[o : o + 3]
+    o += 3
+    goal_r = P[o]
+    o += 1
+    required = P[o : o + n_sph]
+    o += n_sph
+    yaw_bias = P[o]
+    o += 1
+    umax = P[o : o + 3]
+    o += 3
+    w_rate = P[o]
+    o += 2
+    n_op = obstacle_parameters_size(counts)
+    obs = P[o : o + n_op]
+    o += n_op
+    tau = P[o : o + N]
+    o += N
+    goal_yaw = P[o : o + 2]
+    o += 2
+    x0 = P[n_params : n_params + 6]
+
+    zs = ca.SX.sym("z", NZ)
+    rs = ca.SX.sym("r", NR)
+    hs = ca.SX.sym("h")
+    xa, ua, ba = ca.SX.sym("xa", 6), ca.SX.sym("ua", 3), ca.SX.sym("ba")
+    fb = ca.Function("f", [xa, ua, ba], [f_casadi(xa, ua, ba)])
+
+    def f(x: Any, u: Any) -> Any:
+        return fb(x, u, yaw_bias)
+
+    def rk4(x: Any, u0: Any, r: Any, h: Any) -> Any:
+        k1 = f(x, u0)
+        k2 = f(x + 0.5 * h * k1, u0 + 0.5 * h * r)
+        k3 = f(x + 0.5 * h * k2, u0 + 0.5 * h * r)
+        k4 = f(x + h * k3, u0 + h * r)
+        return x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    x, u, T = zs[0:6], zs[6:9], zs[9]
+    x_mid = rk4(x, u, rs, hs / 2)
+    x_end = rk4(x_mid, u + rs * hs / 2, rs, hs / 2)
+    step = ca.Function("step", [zs, rs, hs, P], [ca.vertcat(x_end, u + rs * hs, T), x_mid])
+
+    xq = ca.SX.sym("xq", 6)
+    clear_parts = []
+    for j, c in enumerate(body_sphere_centers(body, xq)):
+        clear_parts.extend(clearance_constraints(c, obs, counts, required[j]))
+    clear = ca.Function("clear", [xq, P], [ca.vertcat(*clear_parts) if clear_parts else ca.SX(0, 1)])
+
+    w: list[Any] = []
+    z_index = np.zeros((N + 1, NZ), dtype=int)
+    r_index = np.zeros((N, NR), dtype=int)
+    Z = [ca.SX.sym(f"z{k}", NZ) for k in range(N + 1)]
+    R = [ca.SX.sym(f"r{k}", NR) for k in range(N)]
+    n = 0
+    for k in range(N + 1):
+        w.append(Z[k])
+        z_index[k] = np.arange(n, n + NZ)
+        n += NZ
+        if k < N:
+            w.append(R[k])
+            r_index[k] = np.arange(n, n + NR)
+            n += NR
+
+    g: list[Any] = []
+    lbg: list[float] = []
+    ubg: list[float] = []
+    eq: list[bool] = []
+    theta_rows: list[int] = []
+    speed_rows: list[int] = []
+
+    def add(expr: Any, lo: float, hi: float, equality: bool) -> int:
+        g.append(expr)
+        m = int(expr.shape[0])
+        lbg.extend([lo] * m)
+        ubg.extend([hi] * m)
+        eq.extend([equality] * m)
+        return len(lbg) - m
+
+    J: Any = 0
+    for k in range(N):
+        h = Z[k][9] * tau[k]
+        z_next, xm = step(Z[k], R[k], h, P)
+        add(Z[k + 1] - z_next, 0.0, 0.0, True)
+        if k == 0:
+            add(Z[0][0:6] - x0, 0.0, 0.0, True)
+        theta_rows.append(add(xm[4], 0.0, 0.0, False))
+        speed_rows.append(add(xm[5], 0.0, 0.0, False))
+        if n_obs:
+            add(clear(xm, P), 0.0, np.inf, False)
+            if k > 0:
+                add(clear(Z[k][0:6], P), 0.0, np.inf, False)
+        J += w_rate * ca.sumsqr(R[k] * h / umax)
+        if k == N - 1:
+            if n_obs:
+                add(clear(Z[N][0:6], P), 0.0, np.inf, False)
+            dg = Z[N][0:3] - goal_c
+            add(ca.dot(dg, dg) - goal_r**2, -np.inf, 0.0, False)
+            if final_yaw:
+                add(ca.cos(Z[N][3] - goal_yaw[0]) - goal_yaw[1], 0.0, np.inf, False)
+    if objective is Objective.TIME_ENERGY:
+        raise ValueError("the shooting transcription serves min_time only")
+    J += Z[0][9]
+    nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*g)}
+    layout = ShootingLayout(
+        n, z_index, r_index, np.asarray(lbg), np.asarray(ubg), np.asarray(theta_rows), np.asarray(speed_rows)
+    )
+    return nlp, eq, layout
+
+
+def shooting_arrays(
+    data: ProblemData, layout: ShootingLayout
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """lbx, ubx, w0, lbg, ubg and the parameter vector for one solve."""
+    N = data.intervals
+    lbx = np.full(layout.n_w, -np.inf)
+    ubx = np.full(layout.n_w, np.inf)
+    w0 = np.zeros(layout.n_w)
+    zi, ri = layout.z_index, layout.r_index
+    # The initial state is an equality constraint (fatrop convention): free it in the bounds.
+    x_lo, x_hi = data.x_lo.copy(), data.x_hi.copy()
+    x_lo[0, :], x_hi[0, :] = -np.inf, np.inf
+    lbx[zi[:, 0:6]] = x_lo
+    ubx[zi[:, 0:6]] = x_hi
+    lbx[zi[:, 6:9]] = data.u_lo
+    ubx[zi[:, 6:9]] = data.u_hi
+    lbx[zi[:, 9]] = 1e-3
+    ubx[zi[:, 9]] = data.t_max
+    w0[zi[:, 0:6]] = data.warm_x
+    w0[zi[:, 6:9]] = data.warm_u
+    w0[zi[:, 9]] = data.warm_duration
+    h = data.warm_duration * data.tau
+    w0[ri] = (data.warm_u[1:] - data.warm_u[:-1]) / h[:, None]
+    lbg, ubg = layout.lbg.copy(), layout.ubg.copy()
+    lbg[layout.theta_rows], ubg[layout.theta_rows] = -data.theta_max, data.theta_max
+    lbg[layout.speed_rows], ubg[layout.speed_rows] = -data.speed_max, data.speed_max
+    p = np.concatenate([data.parameters, data.start])
+    assert len(ri) == N
+    return lbx, ubx, w0, lbg, ubg, p
+
+
+def shooting_solution(w: Array, layout: ShootingLayout) -> tuple[float, Array, Array]:
+    """(T, X (N + 1, 6), U (N + 1, 3)) from a solution vector."""
+    z = w[layout.z_index]
+    return float(z[0, 9]), z[:, 0:6], z[:, 6:9]
