@@ -4,8 +4,9 @@ and the lower bound, per scene and warm start.
     python -m bench.ocp [--seeds 20] [--scenes open_room,pillar_forest] [--csv out.csv] [--md out.md]
 
 For each scene: the ``guide`` start (the lower bound's taut path; deterministic, so it is solved once cold and
-then ``--seeds`` times against the cached NLP for timing), and the ``seed`` start (an RRT seed per random seed,
-refined). ``best`` is the faster verified of the two for each random seed, as the pipeline returns it.
+then ``--seeds`` times against the cached NLP for timing) with IPOPT and with fatrop, and the ``seed`` start
+(an RRT seed per random seed, refined with IPOPT; only runs whose RRT found a seed count). ``best`` is the
+faster verified of guide and seed for each random seed, as the pipeline returns it.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import argparse
 import csv
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -33,53 +33,94 @@ from ocp.warm_start import guide_warm_start
 from service.schemas import PlanRequestModel, to_problem
 
 
-def _row(scene: str, start: str, seed: int, ref: Refinement | None, lb: float, seed_dur: float | None,
-         cold_build: float) -> dict[str, object]:
+def _row(
+    scene: str,
+    start: str,
+    seed: int,
+    ref: Refinement | None,
+    lb: float,
+    seed_dur: float | None,
+    cold_build: float,
+) -> dict[str, object]:
     if ref is None:
-        return {"scene": scene, "start": start, "seed": seed, "verified": False, "status": "no_seed",
-                "solve_s": float("nan"), "iterations": -1, "rounds": 0, "build_cold_s": cold_build,
-                "build_cached_s": float("nan"), "duration_s": float("nan"), "lower_bound_s": lb,
-                "seed_duration_s": seed_dur if seed_dur is not None else float("nan")}
-    return {"scene": scene, "start": start, "seed": seed, "verified": ref.verified,
-            "status": ref.result.solver_status, "solve_s": ref.solve_time_s, "iterations": ref.iterations,
-            "rounds": ref.rounds, "build_cold_s": cold_build, "build_cached_s": ref.build_time_s,
-            "duration_s": ref.result.trajectory.duration, "lower_bound_s": lb,
-            "seed_duration_s": seed_dur if seed_dur is not None else float("nan")}
+        return {
+            "scene": scene,
+            "start": start,
+            "seed": seed,
+            "verified": False,
+            "status": "no_seed",
+            "solve_s": float("nan"),
+            "iterations": -1,
+            "rounds": 0,
+            "build_cold_s": cold_build,
+            "build_cached_s": float("nan"),
+            "duration_s": float("nan"),
+            "lower_bound_s": lb,
+            "seed_duration_s": seed_dur if seed_dur is not None else float("nan"),
+        }
+    return {
+        "scene": scene,
+        "start": start,
+        "seed": seed,
+        "verified": ref.verified,
+        "status": ref.result.solver_status,
+        "solve_s": ref.solve_time_s,
+        "iterations": ref.iterations,
+        "rounds": ref.rounds,
+        "build_cold_s": cold_build,
+        "build_cached_s": ref.build_time_s,
+        "duration_s": ref.result.trajectory.duration,
+        "lower_bound_s": lb,
+        "seed_duration_s": seed_dur if seed_dur is not None else float("nan"),
+    }
 
 
 def run_scene(name: str, seeds: int, seed_budget: float) -> list[dict[str, object]]:
     problem, _ = to_problem(PlanRequestModel.model_validate(SCENES[name]()))
     verifier = Verifier(problem)
     lb = lower_bound(problem)
-    opts = OCPOptions()
     rows: list[dict[str, object]] = []
     guide = guide_warm_start(problem, lb.path)
-    min_time.clear_cache()
-    cold = refine(problem, guide, "guide", verifier, None, opts)
-    cold_build = cold.build_time_s
-    for s in range(seeds):
-        ref = refine(problem, guide, "guide", verifier, None, opts)
-        rows.append(_row(name, "guide", s, ref, lb.time_s, None, cold_build))
+    guide_rows: dict[str, list[dict[str, object]]] = {}
+    for solver in ("ipopt", "fatrop"):
+        opts = OCPOptions(solver=solver)
+        min_time.clear_cache()
+        cold = refine(problem, guide, "guide", verifier, None, opts)
+        guide_rows[solver] = []
+        for s in range(seeds):
+            ref = refine(problem, guide, "guide", verifier, None, opts)
+            row = _row(name, f"guide/{solver}", s, ref, lb.time_s, None, cold.build_time_s)
+            guide_rows[solver].append(row)
+            rows.append(row)
+    opts = OCPOptions()
     seed_cold = float("nan")
     for s in range(seeds):
         try:
             res = RRTPlanner().solve(problem, Termination.after(seed_budget), np.random.default_rng(s))
         except KinoptError:
-            rows.append(_row(name, "seed", s, None, lb.time_s, None, seed_cold))
-            continue
-        fl = verifier.fly(res.trajectory)
-        dense = Trajectory(fl.times, fl.states, res.trajectory.control_at(fl.times), res.trajectory.hold)
-        t0 = time.perf_counter()
-        ref = refine(problem, dense, "seed", verifier, None, opts)
-        if ref.build_time_s > 0 and seed_cold != seed_cold:
-            seed_cold = ref.build_time_s
-        _ = time.perf_counter() - t0
-        rows.append(_row(name, "seed", s, ref, lb.time_s, res.trajectory.duration, seed_cold))
-        g = rows[s]
-        best = min((r for r in (g, rows[-1]) if r["verified"]), key=lambda r: float(r["duration_s"]),
-                   default=None)
-        if best is not None:
-            rows.append({**best, "start": "best", "seed": s, "seed_duration_s": res.trajectory.duration})
+            seed_row = _row(name, "seed/ipopt", s, None, lb.time_s, None, seed_cold)
+            seed_dur = None
+        else:
+            fl = verifier.fly(res.trajectory)
+            dense = Trajectory(fl.times, fl.states, res.trajectory.control_at(fl.times), res.trajectory.hold)
+            ref = refine(problem, dense, "seed", verifier, None, opts)
+            if ref.build_time_s > 0 and seed_cold != seed_cold:
+                seed_cold = ref.build_time_s
+            seed_dur = res.trajectory.duration
+            seed_row = _row(name, "seed/ipopt", s, ref, lb.time_s, seed_dur, seed_cold)
+        rows.append(seed_row)
+        # What the pipeline returns: the faster verified of the guide and seed starts (IPOPT).
+        g = guide_rows["ipopt"][s]
+        cands = [r for r in (g, seed_row) if r["verified"]]
+        best = min(cands, key=lambda r: float(r["duration_s"])) if cands else g
+        rows.append(
+            {
+                **best,
+                "start": "best",
+                "seed": s,
+                "seed_duration_s": seed_dur if seed_dur is not None else float("nan"),
+            }
+        )
     return rows
 
 
@@ -94,27 +135,38 @@ def table(rows: list[dict[str, object]]) -> str:
         "build cached s | duration s | / lower bound | / seed duration |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    keys = sorted({(str(r["scene"]), str(r["start"])) for r in rows}, key=lambda k: (list(SCENES).index(k[0]),
-                  ["guide", "seed", "best"].index(k[1])))
+    order = ["guide/ipopt", "guide/fatrop", "seed/ipopt", "best"]
+    keys = sorted(
+        {(str(r["scene"]), str(r["start"])) for r in rows},
+        key=lambda k: (list(SCENES).index(k[0]), order.index(k[1])),
+    )
     for scene, start in keys:
         rs = [r for r in rows if r["scene"] == scene and r["start"] == start]
-        runs = len([r for r in rows if r["scene"] == scene and r["start"] == ("guide" if start == "guide" else
-                    "seed")])
+        runs = len(rs)
+        if start == "seed/ipopt":
+            found = [r for r in rs if r["status"] != "no_seed"]
+            start = f"seed/ipopt ({len(found)}/{runs} seeds)"
+            rs, runs = found, len(found)
         ok = [r for r in rs if r["verified"]]
         dur = [float(r["duration_s"]) for r in ok]
         lbv = float(rs[0]["lower_bound_s"])
-        ratio_seed = [float(r["duration_s"]) / float(r["seed_duration_s"]) for r in ok
-                      if float(r["seed_duration_s"]) == float(r["seed_duration_s"])]
+        ratio_seed = [
+            float(r["duration_s"]) / float(r["seed_duration_s"])
+            for r in ok
+            if float(r["seed_duration_s"]) == float(r["seed_duration_s"])
+        ]
         lines.append(
             f"| {scene} | {start} | {runs} | {100 * len(ok) / max(runs, 1):.0f} % | "
             f"{_med([float(r['solve_s']) for r in rs]):.3f} | {_med([float(r['iterations']) for r in rs]):.0f} | "
             f"{_med([float(r['build_cold_s']) for r in rs]):.2f} | {_med([float(r['build_cached_s']) for r in rs]):.2f} | "
             f"{_med(dur):.3f} | {_med(dur) / lbv:.3f} | "
-            + (f"{_med(ratio_seed):.3f}" if ratio_seed else "-") + " |"
+            + (f"{_med(ratio_seed):.3f}" if ratio_seed else "-")
+            + " |"
         )
-    allsolve = [float(r["solve_s"]) for r in rows if r["start"] in ("guide", "seed")]
     lines.append("")
-    lines.append(f"median solve time over all scenes and starts: {_med(allsolve):.3f} s")
+    for start in ("guide/ipopt", "guide/fatrop", "seed/ipopt"):
+        vals = [float(r["solve_s"]) for r in rows if r["start"] == start]
+        lines.append(f"median solve time over all scenes, {start}: {_med(vals):.3f} s")
     return "\n".join(lines)
 
 
