@@ -26,7 +26,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from core.errors import ErrorCode
+from core.errors import ErrorCode, KinoptError
 from service import __version__
 from service.errors import ServiceError, ServiceErrorCode, error_response
 from service.executor import Executor, LocalProcessExecutor
@@ -43,6 +43,7 @@ from service.schemas import (
     job_event_model,
     job_model,
     job_summary_model,
+    to_problem,
 )
 from service.settings import Settings
 from service.store import STATE_EVENT, JobState, JobStore, SqliteJobStore
@@ -219,6 +220,11 @@ def check_limits(req: PlanRequestModel, settings: Settings, budget_cap_s: float,
         )
 
 
+def _validate_problem(req: PlanRequestModel) -> None:
+    problem, _ = to_problem(req)
+    problem.validate()
+
+
 def _outcome_response(outcome: Any) -> JSONResponse:
     if outcome.response is not None:
         return JSONResponse(outcome.response)
@@ -361,6 +367,12 @@ def create_app(
     ) -> JobModel:
         """Accept a plan as a job: 202 with its Location. The job is stored before this answers."""
         check_limits(request, settings, settings.max_job_budget_s, "jobs")
+        # The planner's own checks (start and goal in the room, clear, within the bounds: about 1 ms) now,
+        # so that a job that cannot be planned is a 422 rather than an accepted job that fails.
+        try:
+            await asyncio.to_thread(_validate_problem, request)
+        except KinoptError as exc:
+            raise ServiceError(422, str(exc.code), exc.message, exc.field) from None
         rec = manager().submit_job(request.model_dump(mode="json"), request.options.budget_s)
         response.headers["Location"] = f"/v1/jobs/{rec.id}"
         return job_model(rec)

@@ -382,3 +382,14 @@ def test_openapi_operation_ids(client: TestClient) -> None:
     }
     submit = doc["paths"]["/v1/jobs"]["post"]
     assert set(submit["responses"]) >= {"202", "401", "413", "422", "429"}
+
+
+def test_job_that_cannot_be_planned_is_refused_at_submission(client: TestClient) -> None:
+    before = len(client.get("/v1/jobs", params={"limit": 100}).json()["items"])
+    body = _lab()
+    body["start"]["position"] = [2.5, 2.0, 1.0]  # inside pillar-a
+    r = client.post("/v1/jobs", json=body)
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert (err["code"], err["field"]) == ("start_in_collision", "start.position")
+    assert len(client.get("/v1/jobs", params={"limit": 100}).json()["items"]) == before  # nothing stored
