@@ -137,3 +137,28 @@ def test_guide_start_converges_where_the_sampler_has_no_seed():
     assert res.ocp_stage is not None and res.ocp_stage.start == "guide"
     assert res.duration_s <= 1.1 * res.lower_bound.time_s
     assert_verified(pb, res.trajectory)
+
+
+def test_thin_pillar_at_the_inner_corner_of_a_bend_is_not_cut():
+    """An L-shaped route around a wall, with a 5 cm pillar just off the wall's corner, where the fastest path
+    bends: the result re-flown at 5 ms keeps clear of both."""
+    from core.scene import Box
+
+    scene = Scene(
+        Room((0, 0, 0), (8, 8, 3)),
+        (Box((2.5, 5.5, 1.5), (5.0, 5.0, 3.0)), Cylinder((5.35, 2.65), 0.05, 0.0, 3.0)),
+    )
+    pb = PlanningProblem(scene, (1.0, 1.5, 1.5, 0, 0, 0), GoalRegion((6.5, 7.0, 1.5), 0.3))
+    res = plan(pb, PlanOptions(seed=0, budget_s=30))
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    cert = assert_verified(pb, res.trajectory, step_s=0.005)
+    assert cert.samples >= res.trajectory.duration / 0.005
+    # The route really bends past the pillar: it goes round the corner region on one side of it.
+    xy = _flown_xy(pb, res.trajectory)
+    assert np.min(np.linalg.norm(xy - np.array([5.35, 2.65]), axis=1)) < 0.6
+
+
+def _flown_xy(pb: PlanningProblem, traj) -> np.ndarray:
+    from core.verify import Verifier
+
+    return Verifier(pb, step_s=0.005).fly(traj).states[:, :2]
