@@ -42,8 +42,8 @@ from core.termination import Termination
 from core.trajectory import ControlHold, Trajectory
 from core.vehicle import Array, Body
 from ocp.bounds import ProblemData, problem_data
-from ocp.model import body_sphere_centers, f_casadi
-from ocp.obstacles import clearance_constraints, obstacle_counts, obstacle_parameters_size
+from ocp.collocation import hermite_simpson_phase
+from ocp.obstacles import obstacle_counts, obstacle_parameters_size
 from ocp.options import OCPOptions
 from ocp.shooting import ShootingLayout, build_shooting, shooting_arrays, shooting_solution
 
@@ -151,7 +151,6 @@ def _build(key: _ShapeKey) -> _Built:
     t0 = time.perf_counter()
     N, body = key.intervals, key.body
     n_sph = len(body.radii)
-    n_obs = sum(key.counts)
     T = ca.SX.sym("T")
     X = ca.SX.sym("X", 6, N + 1)
     U = ca.SX.sym("U", 3, N + 1)
@@ -166,31 +165,11 @@ def _build(key: _ShapeKey) -> _Built:
     goal_yaw = ca.SX.sym("goal_yaw", 2)  # target yaw [rad], cos(tolerance)
     P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau, goal_yaw)
 
-    h = T * tau.T  # (1, N) interval lengths
-    h6 = ca.repmat(h, 6, 1)
-    xk = ca.SX.sym("xk", 6)
-    uk = ca.SX.sym("uk", 3)
-    f = ca.Function("f", [xk, uk, yaw_bias], [f_casadi(xk, uk, yaw_bias)])
-    F = f.map(N + 1)(X, U, yaw_bias)  # (6, N+1)
-    Umid = 0.5 * (U[:, :-1] + U[:, 1:])
-    Xmid = 0.5 * (X[:, :-1] + X[:, 1:]) + (h6 / 8) * (F[:, :-1] - F[:, 1:])
-    Fmid = f.map(N)(Xmid, Umid, yaw_bias)
-    defects = X[:, 1:] - X[:, :-1] - (h6 / 6) * (F[:, :-1] + 4 * Fmid + F[:, 1:])
-
-    g_mid = ca.vertcat(ca.vec(Xmid[4, :]), ca.vec(Xmid[5, :]))  # pitch then speed at midpoints
-    g_obs: list[Any] = []
-    if n_obs:
-        pts = ca.horzcat(X[:, 1:], Xmid)  # (6, 2N): knots after the start, then midpoints
-        centers_fn = ca.Function("centers", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(2 * N)
-        centers = centers_fn(pts)  # (3, n_sph * 2N), sphere-major within each point
-        for j in range(n_sph):
-            cj = centers[:, j::n_sph]
-            g_obs.extend(ca.vec(row.T) for row in clearance_constraints(cj, obs, key.counts, required[j]))
+    phase = hermite_simpson_phase(X, U, T, tau, yaw_bias, umax, obs, key.counts, body, required)
+    h, defects, g_mid, g_obs = phase.h, phase.defects, phase.g_mid, phase.g_obs
     dg = X[0:3, N] - goal_c
     g_goal = ca.dot(dg, dg) - goal_r**2
-
-    dU = (U[:, 1:] - U[:, :-1]) / ca.repmat(umax, 1, N)
-    reg = weights[0] * ca.sumsqr(dU)
+    reg = weights[0] * phase.reg
     if key.objective is Objective.TIME_ENERGY:
         un = U / ca.repmat(umax, 1, N + 1)
         # Smoothed |u| (a kink at u = 0 stalls IPOPT); the offset keeps it 0 at rest.
@@ -203,7 +182,7 @@ def _build(key: _ShapeKey) -> _Built:
     g_extra = []
     if key.final_yaw:  # cos(psi_N - yaw_goal) >= cos(tolerance): the yaw on the circle, smooth
         g_extra.append(ca.cos(X[3, N] - goal_yaw[0]) - goal_yaw[1])
-    g = ca.vertcat(ca.vec(defects), g_mid, *g_obs, g_goal, *g_extra)
+    g = ca.vertcat(defects, g_mid, *g_obs, g_goal, *g_extra)
     callback = _StopCallback(int(w.shape[0]), int(g.shape[0]), int(P.shape[0]))
     solver = ca.nlpsol(
         "min_time",

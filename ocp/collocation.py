@@ -1,0 +1,64 @@
+"""Hermite-Simpson collocation of one phase, as CasADi expressions shared by every OCP that needs it.
+
+A phase has ``N`` intervals of lengths ``T * tau_k``, states ``X`` (6, N + 1) and controls ``U`` (3, N + 1)
+held piecewise linear. :func:`hermite_simpson_phase` returns its defects (separated form, midpoint
+eliminated), the midpoint states, the pitch/speed rows at the midpoints, the obstacle-clearance rows at the
+knots after the first and at the midpoints, and the control-rate regularisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+
+from core.vehicle import Body
+from ocp.model import body_sphere_centers, f_casadi
+from ocp.obstacles import clearance_constraints
+
+
+@dataclass
+class PhaseExpr:
+    defects: Any  # (6N, 1), = 0
+    x_mid: Any  # (6, N)
+    g_mid: Any  # (2N, 1): pitch at the midpoints, then speed
+    g_obs: list[Any]  # blocks (M, 1), >= 0
+    reg: Any  # scalar: sum |du / u_max|^2
+    h: Any  # (1, N) interval lengths
+
+
+def hermite_simpson_phase(
+    X: Any,
+    U: Any,
+    T: Any,
+    tau: Any,
+    yaw_bias: Any,
+    umax: Any,
+    obs: Any,
+    counts: tuple[int, int, int],
+    body: Body,
+    required: Any,
+) -> PhaseExpr:
+    N = int(X.shape[1]) - 1
+    h = T * tau.T
+    h6 = ca.repmat(h, 6, 1)
+    xk, uk, bk = ca.SX.sym("xk", 6), ca.SX.sym("uk", 3), ca.SX.sym("bk")
+    f = ca.Function("f", [xk, uk, bk], [f_casadi(xk, uk, bk)])
+    F = f.map(N + 1)(X, U, yaw_bias)
+    Umid = 0.5 * (U[:, :-1] + U[:, 1:])
+    Xmid = 0.5 * (X[:, :-1] + X[:, 1:]) + (h6 / 8) * (F[:, :-1] - F[:, 1:])
+    Fmid = f.map(N)(Xmid, Umid, yaw_bias)
+    defects = X[:, 1:] - X[:, :-1] - (h6 / 6) * (F[:, :-1] + 4 * Fmid + F[:, 1:])
+    g_mid = ca.vertcat(ca.vec(Xmid[4, :]), ca.vec(Xmid[5, :]))
+    g_obs: list[Any] = []
+    if sum(counts):
+        pts = ca.horzcat(X[:, 1:], Xmid)  # (6, 2N)
+        n_sph = len(body.radii)
+        centers_fn = ca.Function("centers", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(2 * N)
+        centers = centers_fn(pts)  # (3, n_sph * 2N), sphere-major within each point
+        for j in range(n_sph):
+            cj = centers[:, j::n_sph]
+            g_obs.extend(ca.vec(row.T) for row in clearance_constraints(cj, obs, counts, required[j]))
+    dU = (U[:, 1:] - U[:, :-1]) / ca.repmat(umax, 1, N)
+    return PhaseExpr(ca.vec(defects), Xmid, g_mid, g_obs, ca.sumsqr(dU), h)
