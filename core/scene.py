@@ -173,11 +173,37 @@ class Room:
 
 
 @dataclass(frozen=True)
+class RopePlane:
+    """The vertical plane through the line from ``a`` to ``b`` (x-y points [m]), spanning the room's height and,
+    along the line, its whole extent: ropes hang somewhere on it. Not an obstacle: a switching surface."""
+
+    a: tuple[float, float]
+    b: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "a", _vec(self.a, 2, "scene.rope_plane.a"))
+        object.__setattr__(self, "b", _vec(self.b, 2, "scene.rope_plane.b"))
+        if math.dist(self.a, self.b) < 1e-6:
+            raise InvalidSceneError("the two points must differ", field="scene.rope_plane.b")
+
+    @property
+    def normal(self) -> Array:
+        """(2,) unit normal of the plane in x-y (left of a -> b)."""
+        d = np.asarray(self.b) - np.asarray(self.a)
+        return np.array([-d[1], d[0]]) / float(np.linalg.norm(d))
+
+    def side(self, p: Array) -> Array:
+        """Signed distance [m] of points (..., >= 2) to the plane; positive on the normal's side."""
+        return (np.asarray(p)[..., :2] - np.asarray(self.a)) @ self.normal
+
+
+@dataclass(frozen=True)
 class Scene:
-    """Room and static obstacles."""
+    """Room, static obstacles and an optional rope plane."""
 
     room: Room
     obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
+    rope_plane: RopePlane | None = None
 
     def obstacle_distance(self, p: Array) -> Array:
         """Signed distance from points to the nearest obstacle (+inf when there are none). (..., 3) -> (...)."""

@@ -1,0 +1,468 @@
+"""ContingencyOCP: the switched-dynamics plan for a rope plane, so that a motor lost there never strands the drone.
+
+Phases (Hermite-Simpson collocation each, ``ocp.collocation``):
+
+- phase 0, intact dynamics, from the start to a crossing state on the rope plane (its time free);
+- from that shared crossing state, three branches to the goal, each with its own free duration: ``intact``
+  (s = 0), ``plus`` (s = +1) and ``minus`` (s = -1). The broken branches fly with the speed bound
+  ``kappa * v_max`` and the yaw drift ``s * eps_psi``; the bound holds from the strike on, so the crossing speed is
+  at most ``kappa * v_max`` too. Nothing before the crossing depends on s. The intact branch continues the phase
+  0 controls (one nominal trajectory); a broken branch may change the controls at the strike.
+
+The plan crosses the plane exactly once: phase 0 stays on the start's side (at every knot and midpoint), the
+branches on the goal's side. Objective, by mode (arrival times ``T0 + T_b``): ``nominal`` - the intact arrival,
+with the broken branches only required to reach the goal (their durations weigh 1 %, so that they are
+themselves near-minimum-time); ``worst_case`` - the largest arrival (an epigraph variable); ``expected`` -
+``(1 - p) T_intact + p/2 (T_plus + T_minus)``. One NLP serves all three modes: the mode's weights are parameters.
+
+Warm start: phase 0 and the intact branch from the plain minimum-time plan split at its crossing; the broken
+branches from the lower bound's taut path from the crossing point, flown at ``kappa * v_max`` (``guide``).
+Every branch is verified under its own dynamics from the crossing state (RK4 at <= 10 ms, bounds with the
+broken speed bound, FCL clearance, goal), and the nominal trajectory from the start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from core.grid import OccupancyGrid
+from core.problem import PlanningProblem
+from core.scene import RopePlane
+from core.termination import Termination
+from core.trajectory import ControlHold, Trajectory
+from core.vehicle import Array, Body
+from core.verify import Certificate, Verifier
+from ocp.bounds import problem_data
+from ocp.collocation import hermite_simpson_phase
+from ocp.obstacles import obstacle_counts, obstacle_parameters, obstacle_parameters_size
+from ocp.options import OCPOptions
+from ocp.warm_start import guide_warm_start
+
+log = logging.getLogger(__name__)
+
+BRANCHES: tuple[tuple[str, int], ...] = (("intact", 0), ("plus", 1), ("minus", -1))
+
+
+class ContingencyMode(StrEnum):
+    NONE = "none"
+    NOMINAL = "nominal"
+    WORST_CASE = "worst_case"
+    EXPECTED = "expected"
+
+
+@dataclass(frozen=True)
+class ContingencyOptions:
+    """mode; strike_probability p for ``expected``; broken_weight: weight of the broken branches' durations in
+    ``nominal`` mode; ocp: transcription options (intervals, margins, tolerances)."""
+
+    mode: ContingencyMode = ContingencyMode.NONE
+    strike_probability: float = 0.1
+    broken_weight: float = 0.01
+    ocp: OCPOptions = field(default_factory=OCPOptions)
+
+    def weights(self) -> tuple[float, float, float, float, float]:
+        """(c0, c_intact, c_plus, c_minus, c_worst) on T0, the branch durations and the epigraph variable."""
+        w = self.broken_weight
+        if self.mode is ContingencyMode.NOMINAL:
+            return (1.0, 1.0, w, w, 0.0)
+        if self.mode is ContingencyMode.WORST_CASE:
+            return (0.0, w, w, w, 1.0)
+        if self.mode is ContingencyMode.EXPECTED:
+            p = self.strike_probability
+            return (1.0, 1.0 - p, 0.5 * p, 0.5 * p, 0.0)
+        raise ValueError("no contingency weights for mode none")
+
+
+@dataclass(frozen=True)
+class Branch:
+    """One branch from the crossing state: trajectory (times from 0 at the crossing), duration [s], arrival
+    [s] (crossing time + duration), certificate under the branch's own dynamics."""
+
+    name: str
+    sign: int
+    trajectory: Trajectory
+    duration_s: float
+    arrival_s: float
+    certificate: Certificate
+
+
+@dataclass(frozen=True)
+class ContingencyPlan:
+    """The answer of a contingency plan. ``nominal``: the intact trajectory from the start to the goal (phase 0
+    then the intact branch); ``price_of_robustness_s``: nominal arrival minus the plain plan's duration."""
+
+    mode: ContingencyMode
+    strike_probability: float
+    crossing_time_s: float
+    crossing_state: tuple[float, ...]
+    nominal: Trajectory
+    nominal_certificate: Certificate
+    branches: tuple[Branch, ...]
+    crossings: int
+    verified: bool
+    reason: str
+    solver_status: str
+    iterations: int
+    solve_time_s: float
+    build_time_s: float
+    plain_duration_s: float
+    price_of_robustness_s: float
+
+    def branch(self, sign: int) -> Branch:
+        return next(b for b in self.branches if b.sign == sign)
+
+
+def crossing_count(plane: RopePlane, points: Array, tol: float = 1e-6) -> int:
+    """How many times a polyline of points (m, >= 2) passes from one side of the plane to the other."""
+    s = plane.side(points)
+    s = s[np.abs(s) > tol]
+    return int(np.count_nonzero(np.diff(np.sign(s)) != 0))
+
+
+def first_crossing_time(plane: RopePlane, times: Array, states: Array) -> float | None:
+    """Time [s] of the first crossing of a densely sampled trajectory, linearly interpolated."""
+    s = plane.side(states)
+    idx = np.flatnonzero(np.sign(s[1:]) != np.sign(s[:-1]))
+    if idx.size == 0:
+        return None
+    i = int(idx[0])
+    frac = s[i] / (s[i] - s[i + 1]) if s[i] != s[i + 1] else 0.0
+    return float(times[i] + frac * (times[i + 1] - times[i]))
+
+
+@dataclass(frozen=True)
+class _Key:
+    n0: int
+    nb: int
+    counts: tuple[int, int, int]
+    body: Body
+    max_iter: int
+    tol: float
+
+
+@dataclass
+class _Built:
+    solver: Any
+    n_w: int
+    lbg: Array
+    ubg: Array
+    speed_rows_intact: np.ndarray
+    speed_rows_broken: np.ndarray
+    theta_rows: np.ndarray
+    build_time_s: float
+    lock: threading.Lock
+
+
+_CACHE: dict[_Key, _Built] = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def _build(key: _Key) -> _Built:
+    t0 = time.perf_counter()
+    N0, Nb, body, counts = key.n0, key.nb, key.body, key.counts
+    n_sph = len(body.radii)
+    goal_c, goal_r = ca.SX.sym("goal_c", 3), ca.SX.sym("goal_r")
+    required, umax, w_rate = ca.SX.sym("required", n_sph), ca.SX.sym("umax", 3), ca.SX.sym("w_rate")
+    eps = ca.SX.sym("eps")
+    obs = ca.SX.sym("obs", obstacle_parameters_size(counts))
+    tau0, taub = ca.SX.sym("tau0", N0), ca.SX.sym("taub", Nb)
+    plane_a, plane_n, side0 = ca.SX.sym("plane_a", 2), ca.SX.sym("plane_n", 2), ca.SX.sym("side0")
+    coef = ca.SX.sym("coef", 5)
+    P = ca.vertcat(
+        goal_c, goal_r, required, umax, w_rate, eps, obs, tau0, taub, plane_a, plane_n, side0, coef
+    )
+
+    T0 = ca.SX.sym("T0")
+    X0 = ca.SX.sym("X0", 6, N0 + 1)
+    U0 = ca.SX.sym("U0", 3, N0 + 1)
+    z = ca.SX.sym("z")
+    w: list[Any] = [T0, ca.vec(X0), ca.vec(U0)]
+    g: list[Any] = []
+    lo: list[float] = []
+    hi: list[float] = []
+    tags: list[str] = []
+
+    def add(expr: Any, a: float, b: float, tag: str = "") -> None:
+        m = int(expr.shape[0])
+        g.append(expr)
+        lo.extend([a] * m)
+        hi.extend([b] * m)
+        tags.extend([tag] * m)
+
+    def side(points: Any) -> Any:  # (6, M) -> (M, 1) signed distance to the plane
+        return ca.vec(ca.mtimes(plane_n.T, points[0:2, :] - ca.repmat(plane_a, 1, int(points.shape[1]))).T)
+
+    def add_phase(ph: Any, speed_tag: str) -> None:
+        add(ph.defects, 0.0, 0.0)
+        n = int(ph.x_mid.shape[1])
+        add(ph.g_mid[:n], 0.0, 0.0, "theta")
+        add(ph.g_mid[n:], 0.0, 0.0, speed_tag)
+        for blk in ph.g_obs:
+            add(blk, 0.0, np.inf)
+
+    ph0 = hermite_simpson_phase(X0, U0, T0, tau0, 0.0, umax, obs, counts, body, required)
+    add_phase(ph0, "speed_intact")
+    # Phase 0 stays on the start's side and ends on the plane.
+    add(side0 * side(ca.horzcat(X0[:, 1:N0], ph0.x_mid)), 0.0, np.inf)
+    add(side(X0[:, N0 : N0 + 1]), 0.0, 0.0)
+    J = coef[4] * z + coef[0] * T0 + w_rate * ph0.reg
+    for bi, (name, sign) in enumerate(BRANCHES):
+        Tb = ca.SX.sym(f"T_{name}")
+        Xr = ca.SX.sym(f"X_{name}", 6, Nb)
+        Xb = ca.horzcat(X0[:, N0], Xr)
+        if sign == 0:  # the intact branch continues the nominal controls
+            Ur = ca.SX.sym(f"U_{name}", 3, Nb)
+            Ub = ca.horzcat(U0[:, N0], Ur)
+        else:
+            Ur = ca.SX.sym(f"U_{name}", 3, Nb + 1)
+            Ub = Ur
+        w.extend([Tb, ca.vec(Xr), ca.vec(Ur)])
+        ph = hermite_simpson_phase(Xb, Ub, Tb, taub, sign * eps, umax, obs, counts, body, required)
+        add_phase(ph, "speed_intact" if sign == 0 else "speed_broken")
+        add(-side0 * side(ca.horzcat(Xr, ph.x_mid)), 0.0, np.inf)
+        dg = Xb[0:3, Nb] - goal_c
+        add(ca.dot(dg, dg) - goal_r**2, -np.inf, 0.0)
+        add(z - T0 - Tb, 0.0, np.inf)
+        J += coef[1 + bi] * Tb + w_rate * ph.reg
+    w.append(z)
+    nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*g)}
+    solver = ca.nlpsol(
+        "contingency",
+        "ipopt",
+        nlp,
+        {
+            "print_time": False,
+            "ipopt": {
+                "print_level": 0,
+                "sb": "yes",
+                "mu_strategy": "monotone",
+                "mu_init": 1e-2,
+                "max_iter": key.max_iter,
+                "tol": key.tol,
+                "linear_solver": "mumps",
+            },
+        },
+    )
+    t = np.asarray(tags)
+    return _Built(
+        solver,
+        int(nlp["x"].shape[0]),
+        np.asarray(lo),
+        np.asarray(hi),
+        np.flatnonzero(t == "speed_intact"),
+        np.flatnonzero(t == "speed_broken"),
+        np.flatnonzero(t == "theta"),
+        time.perf_counter() - t0,
+        threading.Lock(),
+    )
+
+
+def _get(key: _Key) -> tuple[_Built, bool]:
+    with _CACHE_LOCK:
+        if key in _CACHE:
+            return _CACHE[key], True
+    built = _build(key)
+    with _CACHE_LOCK:
+        _CACHE.setdefault(key, built)
+    return built, False
+
+
+def _resample(traj: Trajectory, n: int) -> tuple[Array, Array]:
+    t = np.linspace(traj.times[0], traj.times[-1], n + 1)
+    return traj.state_at(t), traj.control_at(t)
+
+
+class ContingencyOCP:
+    """Plans the contingency for ``problem`` (which must have a rope plane with start and goal on opposite
+    sides) from a plain minimum-time trajectory ``plain`` (verified, intact)."""
+
+    def __init__(self, problem: PlanningProblem, options: ContingencyOptions) -> None:
+        if problem.scene.rope_plane is None:
+            raise ValueError("the scene has no rope plane")
+        self.problem = problem
+        self.options = options
+        self.plane = problem.scene.rope_plane
+
+    def solve(self, plain: Trajectory, termination: Termination | None = None) -> ContingencyPlan:
+        problem, opt, plane = self.problem, self.options.ocp, self.plane
+        vehicle = problem.vehicle
+        verifier = Verifier(problem)
+        flown = verifier.fly(plain)
+        tc = first_crossing_time(plane, flown.times, flown.states)
+        if tc is None:
+            raise ValueError("the plain trajectory does not cross the rope plane")
+        xc = plain.state_at(np.array([tc]))[0]
+        # Warm starts: the plain plan split at its crossing; broken branches along the taut path at kappa v_max.
+        n0 = opt.intervals_for(tc)
+        nb = opt.intervals_for(max(plain.duration - tc, 1.0) / vehicle.broken.kappa)
+        t0s = np.linspace(0.0, tc, n0 + 1)
+        x0w, u0w = plain.state_at(t0s), plain.control_at(t0s)
+        tis = np.linspace(tc, plain.duration, nb + 1)
+        xiw, uiw = plain.state_at(tis), plain.control_at(tis)
+        broken_vehicle = dataclasses.replace(
+            vehicle, bounds=dataclasses.replace(vehicle.bounds, speed_max=vehicle.speed_max(1))
+        )
+        crossing_problem = dataclasses.replace(
+            problem, start=tuple(np.clip(xc, -1e9, 1e9)), vehicle=broken_vehicle
+        )
+        grid = OccupancyGrid(problem.scene, vehicle.body.inner_radius)
+        path = grid.shortest_path(xc[:3], problem.goal.center_array)
+        if path is None:
+            path = np.stack([xc[:3], problem.goal.center_array])
+        start_b = xc.copy()
+        start_b[5] = float(np.clip(start_b[5], -vehicle.speed_max(1), vehicle.speed_max(1)))
+        guide = guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
+        xbw, ubw = _resample(guide, nb)
+
+        key = _Key(n0, nb, obstacle_counts(problem.scene), vehicle.body, opt.max_iter, opt.tol)
+        built, cached = _get(key)
+        # Bounds: the shared per-knot limits of ocp.bounds, once for the intact and once for the broken vehicle.
+        intact = problem_data(problem, opt, 0, Trajectory(t0s, x0w, u0w, ControlHold.LINEAR), n0, None)
+        broken = problem_data(problem, opt, 1, guide, nb, None)
+        intact_b = problem_data(problem, opt, 0, guide, nb, None)
+        x_lo0, x_hi0 = intact.x_lo.copy(), intact.x_hi.copy()
+        x_lo0[n0, 5], x_hi0[n0, 5] = -broken.speed_max, broken.speed_max  # the crossing: broken bound
+        lbx: list[Array] = [np.array([1e-3]), x_lo0.reshape(-1), intact.u_lo.reshape(-1)]
+        ubx: list[Array] = [np.array([intact.t_max]), x_hi0.reshape(-1), intact.u_hi.reshape(-1)]
+        w0: list[Array] = [
+            np.array([tc]),
+            x0w.reshape(-1),
+            np.clip(u0w, intact.u_lo, intact.u_hi).reshape(-1),
+        ]
+        t_max_b = max(10.0 * guide.duration, 1.0)
+        for _name, sign in BRANCHES:
+            d = intact_b if sign == 0 else broken
+            xl, xh = d.x_lo[1:], d.x_hi[1:]
+            ul, uh = (d.u_lo[1:], d.u_hi[1:]) if sign == 0 else (d.u_lo, d.u_hi)
+            xw = xiw[1:] if sign == 0 else xbw[1:]
+            uw = uiw[1:] if sign == 0 else ubw
+            dur = plain.duration - tc if sign == 0 else guide.duration
+            lbx += [np.array([1e-3]), xl.reshape(-1), ul.reshape(-1)]
+            ubx += [np.array([t_max_b]), xh.reshape(-1), uh.reshape(-1)]
+            w0 += [np.array([dur]), xw.reshape(-1), np.clip(uw, ul, uh).reshape(-1)]
+        lbx.append(np.array([0.0]))
+        ubx.append(np.array([np.inf]))
+        w0.append(np.array([plain.duration / vehicle.broken.kappa]))
+        LBX, UBX, W0 = np.concatenate(lbx), np.concatenate(ubx), np.concatenate(w0)
+        assert LBX.shape == (built.n_w,)
+        lbg, ubg = built.lbg.copy(), built.ubg.copy()
+        lbg[built.theta_rows], ubg[built.theta_rows] = -intact.theta_max, intact.theta_max
+        lbg[built.speed_rows_intact], ubg[built.speed_rows_intact] = -intact.speed_max, intact.speed_max
+        lbg[built.speed_rows_broken], ubg[built.speed_rows_broken] = -broken.speed_max, broken.speed_max
+        side0 = float(np.sign(plane.side(problem.start_array)))
+        goal = problem.goal
+        p = np.concatenate(
+            [
+                goal.center_array,
+                [max(goal.radius - opt.goal_margin_m, 0.5 * goal.radius)],
+                vehicle.body.radii_array + opt.clearance_margin_m,
+                vehicle.bounds.control_max,
+                [opt.control_rate_weight, vehicle.broken.eps_psi],
+                obstacle_parameters(problem.scene),
+                np.full(n0, 1.0 / n0),
+                np.full(nb, 1.0 / nb),
+                plane.a,
+                plane.normal,
+                [side0],
+                self.options.weights(),
+            ]
+        )
+        with built.lock:
+            t_solve = time.perf_counter()
+            sol = built.solver(x0=W0, lbx=LBX, ubx=UBX, lbg=lbg, ubg=ubg, p=p)
+            solve_time = time.perf_counter() - t_solve
+            stats = built.solver.stats()
+        wv = np.asarray(sol["x"]).reshape(-1)
+        return self._assemble(
+            wv, stats, n0, nb, solve_time, 0.0 if cached else built.build_time_s, plain, verifier
+        )
+
+    def _assemble(
+        self,
+        wv: Array,
+        stats: dict[str, Any],
+        n0: int,
+        nb: int,
+        solve_time: float,
+        build_time: float,
+        plain: Trajectory,
+        verifier: Verifier,
+    ) -> ContingencyPlan:
+        problem, plane = self.problem, self.plane
+        o = 0
+        T0 = float(wv[o])
+        o += 1
+        X0 = wv[o : o + 6 * (n0 + 1)].reshape(n0 + 1, 6)
+        o += 6 * (n0 + 1)
+        U0 = wv[o : o + 3 * (n0 + 1)].reshape(n0 + 1, 3)
+        o += 3 * (n0 + 1)
+        t0 = np.linspace(0.0, T0, n0 + 1)
+        xc = X0[n0]
+        branches: list[Branch] = []
+        nominal: Trajectory | None = None
+        for name, sign in BRANCHES:
+            Tb = float(wv[o])
+            o += 1
+            Xr = wv[o : o + 6 * nb].reshape(nb, 6)
+            o += 6 * nb
+            nu = nb if sign == 0 else nb + 1
+            Ur = wv[o : o + 3 * nu].reshape(nu, 3)
+            o += 3 * nu
+            Xb = np.vstack([xc, Xr])
+            Ub = np.vstack([U0[n0], Ur]) if sign == 0 else Ur
+            tb = np.linspace(0.0, Tb, nb + 1)
+            traj = Trajectory(tb, Xb, Ub, ControlHold.LINEAR, sign=sign)
+            cert = verifier.verify(traj, start=xc)
+            if sign == 0:
+                nominal = Trajectory(
+                    np.concatenate([t0, T0 + tb[1:]]),
+                    np.vstack([X0, Xr]),
+                    np.vstack([U0, Ur]),
+                    ControlHold.LINEAR,
+                )
+            branches.append(Branch(name, sign, traj, Tb, T0 + Tb, cert))
+        assert nominal is not None
+        nominal_cert, flown = verifier.check(nominal)
+        crossings = crossing_count(plane, flown.states)
+        reasons = []
+        if not stats.get("success", False):
+            reasons.append(f"contingency OCP did not converge: {stats.get('return_status')}")
+        if not nominal_cert.passed:
+            reasons.append(f"nominal: {nominal_cert.reason}")
+        if crossings != 1:
+            reasons.append(f"the nominal trajectory crosses the rope plane {crossings} times")
+        goal_side = -np.sign(plane.side(problem.start_array))
+        for b in branches:
+            if not b.certificate.passed:
+                reasons.append(f"{b.name} branch: {b.certificate.reason}")
+            fb = verifier.fly(b.trajectory, start=xc)
+            if np.min(goal_side * plane.side(fb.states[1:])) < -1e-3:
+                reasons.append(f"{b.name} branch crosses back over the rope plane")
+        intact = branches[0]
+        return ContingencyPlan(
+            mode=self.options.mode,
+            strike_probability=self.options.strike_probability,
+            crossing_time_s=T0,
+            crossing_state=tuple(float(v) for v in xc),
+            nominal=nominal,
+            nominal_certificate=nominal_cert,
+            branches=tuple(branches),
+            crossings=crossings,
+            verified=not reasons,
+            reason="; ".join(reasons),
+            solver_status=str(stats.get("return_status", "unknown")),
+            iterations=int(stats.get("iter_count", -1)),
+            solve_time_s=solve_time,
+            build_time_s=build_time,
+            plain_duration_s=plain.duration,
+            price_of_robustness_s=intact.arrival_s - plain.duration,
+        )
