@@ -29,7 +29,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
+from typing import Any, cast
 
 import casadi as ca
 import numpy as np
@@ -43,12 +43,14 @@ from core.vehicle import Array, Body
 from core.verify import Certificate, Verifier
 from ocp.bounds import problem_data
 from ocp.collocation import hermite_simpson_phase
+from ocp.min_time import IterationCallback
 from ocp.obstacles import obstacle_counts, obstacle_parameters, obstacle_parameters_size
 from ocp.options import OCPOptions
 from ocp.warm_start import guide_warm_start
 
 log = logging.getLogger(__name__)
 
+State6 = tuple[float, float, float, float, float, float]
 BRANCHES: tuple[tuple[str, int], ...] = (("intact", 0), ("plus", 1), ("minus", -1))
 
 
@@ -160,6 +162,7 @@ class _Built:
     theta_rows: np.ndarray
     build_time_s: float
     lock: threading.Lock
+    callback: IterationCallback
 
 
 _CACHE: dict[_Key, _Built] = {}
@@ -235,12 +238,14 @@ def _build(key: _Key) -> _Built:
         J += coef[1 + bi] * Tb + w_rate * ph.reg
     w.append(z)
     nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*g)}
+    callback = IterationCallback(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(P.shape[0]))
     solver = ca.nlpsol(
         "contingency",
         "ipopt",
         nlp,
         {
             "print_time": False,
+            "iteration_callback": callback,
             "ipopt": {
                 "print_level": 0,
                 "sb": "yes",
@@ -263,6 +268,7 @@ def _build(key: _Key) -> _Built:
         np.flatnonzero(t == "theta"),
         time.perf_counter() - t0,
         threading.Lock(),
+        callback,
     )
 
 
@@ -377,10 +383,19 @@ class ContingencyOCP:
             ]
         )
         with built.lock:
+            built.callback.termination = termination
+            built.callback.iterations = 0
+            built.callback.stopped = False
             t_solve = time.perf_counter()
             sol = built.solver(x0=W0, lbx=LBX, ubx=UBX, lbg=lbg, ubg=ubg, p=p)
             solve_time = time.perf_counter() - t_solve
-            stats = built.solver.stats()
+            stats = dict(built.solver.stats())
+            if built.callback.stopped:
+                stats["success"] = False
+                stats["return_status"] = (
+                    "Cancelled" if termination and termination.cancelled else "Deadline_Reached"
+                )
+            built.callback.termination = None
         wv = np.asarray(sol["x"]).reshape(-1)
         return self._assemble(
             wv, stats, n0, nb, solve_time, 0.0 if cached else built.build_time_s, plain, verifier
@@ -466,3 +481,53 @@ class ContingencyOCP:
             plain_duration_s=plain.duration,
             price_of_robustness_s=intact.arrival_s - plain.duration,
         )
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """The plan after a strike: ``source`` is ``stored`` (the branch as planned) or ``resolved`` (a broken-motor
+    OCP from the measured state, warm-started from the branch)."""
+
+    sign: int
+    source: str
+    trajectory: Trajectory
+    certificate: Certificate
+    solver_status: str
+    solve_time_s: float
+
+
+def recover(
+    problem: PlanningProblem,
+    plan: ContingencyPlan,
+    sign: int,
+    measured_state: Array | None = None,
+    measured_time_s: float | None = None,
+    termination: Termination | None = None,
+    ocp: OCPOptions | None = None,
+) -> Recovery:
+    """The broken-motor plan after a strike with motor sign ``sign`` (+1 or -1).
+
+    Without a measured state, the stored branch is returned at once. With one (and optionally the time of the
+    strike on the nominal plan, default the planned crossing), the broken-motor minimum-time OCP is solved
+    from it, warm-started from the rest of the branch after that time, and verified under the broken dynamics."""
+    from ocp.min_time import MinTimeOCP
+
+    if sign not in (1, -1):
+        raise ValueError("sign must be +1 or -1")
+    branch = plan.branch(sign)
+    if measured_state is None:
+        return Recovery(sign, "stored", branch.trajectory, branch.certificate, "stored", 0.0)
+    x = np.asarray(measured_state, dtype=float).reshape(6)
+    sub = dataclasses.replace(problem, start=cast(State6, tuple(float(v) for v in x)))
+    sub.validate()
+    offset = 0.0 if measured_time_s is None else max(0.0, measured_time_s - plan.crossing_time_s)
+    bt = branch.trajectory
+    offset = min(offset, 0.9 * bt.duration)
+    t = np.linspace(offset, bt.duration, max(len(bt.times), 8))
+    states = bt.state_at(t)
+    states[0] = x
+    warm = Trajectory(t - offset, states, bt.control_at(t), ControlHold.LINEAR, sign=sign)
+    res = MinTimeOCP(sub, ocp or OCPOptions(), sign=sign).solve(warm, termination)
+    cert = Verifier(sub).verify(res.trajectory)
+    status = res.solver_status if res.success else f"failed: {res.solver_status}"
+    return Recovery(sign, "resolved", res.trajectory, cert, status, res.solve_time_s)

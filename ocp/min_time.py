@@ -80,7 +80,7 @@ class _ShapeKey:
     solver: str = "ipopt"
 
 
-class _StopCallback(ca.Callback):
+class IterationCallback(ca.Callback):
     """IPOPT's per-iteration callback: counts iterations and stops the solve when the current termination
     object (deadline or cancel) says so. ``termination`` is swapped in for each solve."""
 
@@ -128,7 +128,7 @@ class _StopCallback(ca.Callback):
 @dataclass
 class _Built:
     solver: Any
-    callback: _StopCallback
+    callback: IterationCallback
     n_g_defect: int
     n_g_mid: int
     n_g_obs: int
@@ -183,7 +183,7 @@ def _build(key: _ShapeKey) -> _Built:
     if key.final_yaw:  # cos(psi_N - yaw_goal) >= cos(tolerance): the yaw on the circle, smooth
         g_extra.append(ca.cos(X[3, N] - goal_yaw[0]) - goal_yaw[1])
     g = ca.vertcat(defects, g_mid, *g_obs, g_goal, *g_extra)
-    callback = _StopCallback(int(w.shape[0]), int(g.shape[0]), int(P.shape[0]))
+    callback = IterationCallback(int(w.shape[0]), int(g.shape[0]), int(P.shape[0]))
     solver = ca.nlpsol(
         "min_time",
         "ipopt",
@@ -230,7 +230,7 @@ def _build_fatrop(key: _ShapeKey, n_params: int) -> _Built:
     nlp, equality, layout = build_shooting(
         key.intervals, key.counts, key.body, key.objective, key.final_yaw, n_params
     )
-    callback = _StopCallback(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(nlp["p"].shape[0]))
+    callback = IterationCallback(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(nlp["p"].shape[0]))
     solver = ca.nlpsol(
         "min_time_fatrop",
         "fatrop",

@@ -7,6 +7,7 @@ found within the budget, ``cancelled`` when the cancel flag was raised.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -24,6 +25,13 @@ from core.status import PlanStatus
 from core.termination import CancelFlag, Termination
 from core.trajectory import Trajectory
 from core.verify import Certificate, Verifier
+from ocp.contingency import (
+    ContingencyMode,
+    ContingencyOCP,
+    ContingencyOptions,
+    ContingencyPlan,
+    crossing_count,
+)
 from ocp.min_time import OCPOptions
 from ocp.refine import Refinement, RefineOptions, refine
 from ocp.warm_start import guide_warm_start
@@ -52,6 +60,7 @@ class PlanOptions:
     refine_options: RefineOptions = field(default_factory=RefineOptions)
     starts: tuple[str, ...] = ("guide", "seed")
     seed_budget_after_ocp_s: float = 3.0
+    contingency: ContingencyOptions = field(default_factory=ContingencyOptions)
 
 
 @dataclass(frozen=True)
@@ -114,6 +123,7 @@ class PlanResult:
     ocp_stage: OCPStage | None
     lower_bound_time_s: float
     total_time_s: float
+    contingency: ContingencyPlan | None = None
 
     @property
     def duration_s(self) -> float | None:
@@ -176,6 +186,101 @@ def plan(
     options: PlanOptions | None = None,
     cancel: CancelFlag | None = None,
     progress: ProgressSink | None = None,
+) -> PlanResult:
+    """Run the whole pipeline. Raises ``InvalidRequestError`` for requests that cannot be planned as posed.
+
+    Without a contingency mode (or rope plane) this is the plain plan of :func:`plan_plain`. With one, the plain
+    plan is the warm start of the switched-dynamics OCP (``ocp.contingency``); the answer is then ``optimal``
+    with the nominal trajectory and its branches when every branch verifies, else ``no_solution`` with the
+    reason (the failed attempt is kept in ``contingency``)."""
+    options = options or PlanOptions()
+    t_start = time.perf_counter()
+    guarded = options.contingency.mode is not ContingencyMode.NONE and problem.scene.rope_plane is not None
+    plain = plan_plain(problem, options, cancel, progress, final_event=not guarded)
+    copts = options.contingency
+    plane = problem.scene.rope_plane
+    if copts.mode is ContingencyMode.NONE or plane is None or plain.trajectory is None:
+        return plain
+    if np.sign(plane.side(problem.start_array)) == np.sign(plane.side(problem.goal.center_array)):
+        flown = Verifier(problem).fly(plain.trajectory)
+        if crossing_count(plane, flown.states) == 0:
+            return plain  # start and goal on the same side and the plan never crosses: nothing to guard
+        return dataclasses.replace(
+            plain,
+            status=PlanStatus.NO_SOLUTION,
+            trajectory=None,
+            certificate=None,
+            reason="start and goal lie on the same side of the rope plane but the plan crosses it; "
+            "contingency plans handle one crossing from the start's side to the goal's",
+        )
+    remaining = options.budget_s - (time.perf_counter() - t_start)
+    termination = Termination.after(max(remaining, 0.0), cancel)
+    if termination.should_stop():
+        return dataclasses.replace(
+            plain,
+            status=PlanStatus.NO_SOLUTION,
+            trajectory=None,
+            certificate=None,
+            reason="budget exhausted before the contingency plan",
+        )
+    emit(progress, EventKind.STAGE_STARTED, "contingency", mode=str(copts.mode))
+    cplan = ContingencyOCP(problem, copts).solve(plain.trajectory, termination)
+    emit(
+        progress,
+        EventKind.STAGE_FINISHED,
+        "contingency",
+        time_s=cplan.solve_time_s,
+        verified=cplan.verified,
+        price_of_robustness_s=cplan.price_of_robustness_s,
+    )
+    total = time.perf_counter() - t_start
+    if termination.cancelled:
+        return dataclasses.replace(
+            plain,
+            status=PlanStatus.CANCELLED,
+            trajectory=None,
+            certificate=None,
+            reason="cancelled during the contingency plan",
+            contingency=cplan,
+            total_time_s=total,
+        )
+    if cplan.verified:
+        result = dataclasses.replace(
+            plain,
+            status=PlanStatus.OPTIMAL,
+            reason="",
+            trajectory=cplan.nominal,
+            certificate=cplan.nominal_certificate,
+            contingency=cplan,
+            total_time_s=total,
+        )
+    else:
+        result = dataclasses.replace(
+            plain,
+            status=PlanStatus.NO_SOLUTION,
+            trajectory=None,
+            certificate=None,
+            reason=f"no verified contingency plan: {cplan.reason}",
+            contingency=cplan,
+            total_time_s=total,
+        )
+    emit(
+        progress,
+        EventKind.FINAL,
+        "plan",
+        status=str(result.status),
+        reason=result.reason,
+        duration_s=result.duration_s,
+    )
+    return result
+
+
+def plan_plain(
+    problem: PlanningProblem,
+    options: PlanOptions | None = None,
+    cancel: CancelFlag | None = None,
+    progress: ProgressSink | None = None,
+    final_event: bool = True,
 ) -> PlanResult:
     """Run the whole pipeline. Raises ``InvalidRequestError`` for requests that cannot be planned as posed.
 

@@ -44,6 +44,20 @@ def _summary(resp: dict) -> str:
             f"min clearance {c['min_clearance_m']:.3f} m, max bound violation {c['max_bound_violation']:.2e}, "
             f"goal error {c['goal_error_m']:.2e} m, RK4 step {1000 * c['step_s']:.0f} ms ({c['samples']} samples)"
         )
+    cont = resp.get("contingency")
+    if cont:
+        xc = cont["crossing_state"]
+        lines.append(
+            f"contingency   {cont['mode']}: {'verified' if cont['verified'] else 'NOT verified'}, crossing at "
+            f"t = {cont['crossing_time_s']:.2f} s, ({xc[0]:.2f}, {xc[1]:.2f}, {xc[2]:.2f}) m, {xc[5]:.2f} m/s; "
+            f"price of robustness {cont['price_of_robustness_s']:+.2f} s against the plain {cont['plain_duration_s']:.2f} s"
+        )
+        for b in cont["branches"]:
+            lines.append(
+                f"  branch {b['name']:<7} s = {b['sign']:+d}: arrival {b['arrival_s']:.2f} s "
+                f"({b['duration_s']:.2f} s after the crossing), verification "
+                f"{'PASSED' if b['certificate']['passed'] else 'FAILED: ' + b['certificate']['reason']}"
+            )
     lines.append(f"total         {resp['total_time_s']:.3f} s")
     return "\n".join(lines)
 
@@ -84,7 +98,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         title = f"{Path(args.request).name}: {resp['status']}"
         if result.duration_s is not None:
             title += f", {result.duration_s:.2f} s (bound {result.lower_bound.time_s:.2f} s)"
-        plot_plan(problem, result.trajectory, result.seed, args.plot, title)
+        branches = [(b.name, b.trajectory) for b in result.contingency.branches] if result.contingency else []
+        plot_plan(problem, result.trajectory, result.seed, args.plot, title, branches)
         sys.stdout.write(f"wrote {args.plot}\n")
     return 0 if result.status.has_trajectory else 1
 

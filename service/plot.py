@@ -5,6 +5,7 @@ Kept apart from the algorithms (which never plot). Uses matplotlib's Agg backend
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -83,15 +84,34 @@ def _draw_scene_3d(ax: Any, problem: PlanningProblem) -> None:  # a 3-D Axes
     ax.set_box_aspect(tuple(room.size))
 
 
+def _plane_ends(plane: Any, lo: np.ndarray, hi: np.ndarray) -> tuple[Any, Any] | None:
+    """Where the rope plane's line meets the room's x-y rectangle."""
+    a = np.asarray(plane.a, dtype=float)
+    d = np.asarray(plane.b, dtype=float) - a
+    ts = []
+    for k in range(2):
+        if abs(d[k]) > 1e-12:
+            for bound in (lo[k], hi[k]):
+                t = (bound - a[k]) / d[k]
+                p = a + t * d
+                if np.all(p >= lo - 1e-9) and np.all(p <= hi + 1e-9):
+                    ts.append(t)
+    if len(ts) < 2:
+        return None
+    return tuple(a + min(ts) * d), tuple(a + max(ts) * d)
+
+
 def plot_plan(
     problem: PlanningProblem,
     trajectory: Trajectory | None,
     seed: Trajectory | None,
     path: str | Path,
     title: str = "",
+    branches: Sequence[tuple[str, Trajectory]] = (),
 ) -> None:
     """Write a PNG: 3-D and top views of the scene with the seed (dashed) and the trajectory (solid), and
-    speed, pitch and the three controls against time with their bounds."""
+    speed, pitch and the three controls against time with their bounds. With a rope plane: the plane, and the
+    contingency ``branches`` (name, trajectory from the crossing state) in their own colours."""
     verifier = Verifier(problem)
     fig = plt.figure(figsize=(15, 9))
     grid = fig.add_gridspec(3, 4)
@@ -101,6 +121,30 @@ def plot_plan(
     _draw_scene_3d(ax3, problem)
     _draw_scene_top(axt, problem)
     b = problem.vehicle.bounds
+    plane = problem.scene.rope_plane
+    if plane is not None:
+        room = problem.scene.room
+        ends = _plane_ends(plane, room.lo_array[:2], room.hi_array[:2])
+        if ends is not None:
+            (x0, y0), (x1, y1) = ends
+            axt.plot([x0, x1], [y0, y1], color="tab:brown", lw=2, ls="-.", label="rope plane")
+            zs = [room.lo[2], room.hi[2]]
+            ax3.plot_surface(
+                np.array([[x0, x1], [x0, x1]]),
+                np.array([[y0, y1], [y0, y1]]),
+                np.array([[zs[0], zs[0]], [zs[1], zs[1]]]),
+                color="tab:brown",
+                alpha=0.15,
+            )
+    colours = {"plus": "tab:red", "minus": "tab:purple", "intact": "tab:cyan"}
+    for name, branch in branches:
+        if name == "intact":
+            continue  # the intact branch is the rest of the nominal trajectory
+        bx = verifier.fly(branch, start=branch.states[0]).states
+        c = colours.get(name, "tab:gray")
+        label = f"branch {name} ({branch.duration:.2f} s after the strike)"
+        axt.plot(bx[:, 0], bx[:, 1], "-", color=c, lw=1.2, label=label)
+        ax3.plot(bx[:, 0], bx[:, 1], bx[:, 2], "-", color=c, lw=1.2)
     for traj, style, label in ((seed, "--", "seed"), (trajectory, "-", "trajectory")):
         if traj is None:
             continue

@@ -16,11 +16,12 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from core.errors import InvalidRequestError, KinoptError
 from core.problem import GoalRegion, Objective, PlanningProblem
 from core.rrt import RRTOptions
-from core.scene import Box, Cylinder, Obstacle, Room, Scene, Sphere
+from core.scene import Box, Cylinder, Obstacle, Room, RopePlane, Scene, Sphere
 from core.status import PlanStatus
 from core.trajectory import Trajectory
 from core.vehicle import STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
 from core.verify import Certificate
+from ocp.contingency import ContingencyMode, ContingencyOptions, ContingencyPlan
 from ocp.min_time import OCPOptions
 from ocp.pipeline import OCPStage, PlannerKind, PlanOptions, PlanResult, SeedStage
 from service.store import EventRecord, JobRecord, JobState
@@ -87,11 +88,19 @@ class CylinderModel(_Model):
 ObstacleModel = Annotated[BoxModel | SphereModel | CylinderModel, Field(discriminator="type")]
 
 
+class RopePlaneModel(_Model):
+    """The vertical plane through two x-y points [m], full height; ropes hang somewhere on it."""
+
+    a: Vec2
+    b: Vec2
+
+
 class SceneModel(_Model):
-    """A room and its static obstacles."""
+    """A room, its static obstacles and an optional rope plane."""
 
     room: RoomModel
     obstacles: list[ObstacleModel] = Field(default_factory=list, max_length=MAX_OBSTACLES)
+    rope_plane: RopePlaneModel | None = None
 
 
 # --- vehicle -------------------------------------------------------------------------------------------------
@@ -154,6 +163,8 @@ class OptionsModel(_Model):
     ocp_intervals: Annotated[int, Field(ge=4, le=400)] | None = None
     clearance_margin_m: Annotated[float, Field(ge=0, le=0.5)] = 0.01
     ocp_solver: Literal["ipopt", "fatrop"] = "ipopt"
+    contingency: ContingencyMode = ContingencyMode.NONE
+    strike_probability: Annotated[float, Field(ge=0, le=1)] = 0.1
 
 
 class PlanRequestModel(_Model):
@@ -191,6 +202,37 @@ class StagesModel(BaseModel):
     ocp: OCPStage | None
 
 
+class BranchModel(BaseModel):
+    """One contingency branch from the crossing state (times from 0 at the crossing)."""
+
+    name: str
+    sign: int
+    duration_s: float
+    arrival_s: float
+    trajectory: TrajectoryModel
+    certificate: Certificate
+
+
+class ContingencyModel(BaseModel):
+    """The contingency plan: where the nominal trajectory crosses the rope plane, the three branches from there,
+    and the price of robustness (nominal arrival minus the plain minimum-time plan's duration)."""
+
+    mode: str
+    strike_probability: float
+    verified: bool
+    reason: str
+    crossing_time_s: float
+    crossing_state: list[float]
+    crossings: int
+    branches: list[BranchModel]
+    plain_duration_s: float
+    price_of_robustness_s: float
+    solver_status: str
+    iterations: int
+    solve_time_s: float
+    build_time_s: float
+
+
 class PlanResponseModel(BaseModel):
     """The answer. The certificates and stage reports are the core's frozen dataclasses used as they are
     (pydantic serialises standard dataclasses), so the two layers cannot drift apart."""
@@ -206,6 +248,7 @@ class PlanResponseModel(BaseModel):
     seed_certificate: Certificate | None
     stages: StagesModel
     total_time_s: float
+    contingency: ContingencyModel | None = None
 
 
 class ErrorDetail(BaseModel):
@@ -237,7 +280,8 @@ def to_scene(model: SceneModel) -> Scene:
                 obstacles.append(Cylinder(ob.center_xy, ob.radius, ob.z_min, ob.z_max, ob.name))
         except KinoptError as exc:
             raise _prefixed(exc, f"scene.obstacles.{i}") from exc
-    return Scene(Room(model.room.min, model.room.max), tuple(obstacles))
+    rope = None if model.rope_plane is None else RopePlane(model.rope_plane.a, model.rope_plane.b)
+    return Scene(Room(model.room.min, model.room.max), tuple(obstacles), rope)
 
 
 def to_vehicle(model: VehicleModel) -> Vehicle:
@@ -268,15 +312,15 @@ def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
         objective=req.objective,
     )
     o = req.options
+    ocp = OCPOptions(intervals=o.ocp_intervals, clearance_margin_m=o.clearance_margin_m, solver=o.ocp_solver)
     options = PlanOptions(
         planner=o.planner,
         seed=o.seed,
         budget_s=o.budget_s,
         refine=o.refine,
         rrt=RRTOptions(),
-        ocp=OCPOptions(
-            intervals=o.ocp_intervals, clearance_margin_m=o.clearance_margin_m, solver=o.ocp_solver
-        ),
+        ocp=ocp,
+        contingency=ContingencyOptions(o.contingency, o.strike_probability, ocp=ocp),
     )
     return problem, options
 
@@ -316,6 +360,7 @@ def response_model(result: PlanResult) -> PlanResponseModel:
             ocp=ocp,
         ),
         total_time_s=result.total_time_s,
+        contingency=contingency_model(result.contingency),
     )
 
 
@@ -389,3 +434,34 @@ def job_model(rec: JobRecord) -> JobModel:
 
 def job_event_model(ev: EventRecord) -> JobEventModel:
     return JobEventModel(seq=ev.seq, kind=ev.kind, stage=ev.stage, data=ev.data, wall_time=ev.wall_time)
+
+
+def contingency_model(plan: ContingencyPlan | None) -> ContingencyModel | None:
+    if plan is None:
+        return None
+    return ContingencyModel(
+        mode=str(plan.mode),
+        strike_probability=plan.strike_probability,
+        verified=plan.verified,
+        reason=plan.reason,
+        crossing_time_s=plan.crossing_time_s,
+        crossing_state=list(plan.crossing_state),
+        crossings=plan.crossings,
+        branches=[
+            BranchModel(
+                name=b.name,
+                sign=b.sign,
+                duration_s=b.duration_s,
+                arrival_s=b.arrival_s,
+                trajectory=trajectory_model(b.trajectory),  # type: ignore[arg-type]
+                certificate=b.certificate,
+            )
+            for b in plan.branches
+        ],
+        plain_duration_s=plan.plain_duration_s,
+        price_of_robustness_s=plan.price_of_robustness_s,
+        solver_status=plan.solver_status,
+        iterations=plan.iterations,
+        solve_time_s=plan.solve_time_s,
+        build_time_s=plan.build_time_s,
+    )
