@@ -1,0 +1,149 @@
+"""The switched-dynamics contingency plan for a rope plane."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from core.problem import GoalRegion, PlanningProblem
+from core.scene import Room, RopePlane, Scene
+from core.status import PlanStatus
+from core.vehicle import BrokenMotor, Vehicle
+from core.verify import Verifier
+from ocp.contingency import (
+    ContingencyMode,
+    ContingencyOCP,
+    ContingencyOptions,
+    ContingencyPlan,
+    crossing_count,
+    first_crossing_time,
+    recover,
+)
+from ocp.pipeline import PlanOptions, plan
+from tests.conftest import assert_verified
+
+
+def rope_problem(vehicle: Vehicle | None = None) -> PlanningProblem:
+    scene = Scene(Room((0, 0, 0), (10, 6, 3)), (), RopePlane((5.0, 0.0), (5.0, 6.0)))
+    return PlanningProblem(
+        scene, (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((9.0, 3.0, 1.5), 0.3), vehicle or Vehicle()
+    )
+
+
+@pytest.fixture(scope="module")
+def plain():
+    pb = rope_problem()
+    res = plan(pb, PlanOptions(seed=0, budget_s=30, seed_budget_after_ocp_s=0.5))
+    assert res.status is PlanStatus.OPTIMAL and res.contingency is None
+    return pb, res.trajectory
+
+
+@pytest.fixture(scope="module")
+def nominal(plain) -> ContingencyPlan:
+    pb, traj = plain
+    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL)).solve(traj)
+    assert c.verified, c.reason
+    return c
+
+
+def test_branches_start_exactly_at_the_crossing_state_on_the_plane(plain, nominal):
+    pb, _ = plain
+    xc = np.asarray(nominal.crossing_state)
+    assert abs(pb.scene.rope_plane.side(xc)) < 1e-6
+    assert abs(xc[5]) <= pb.vehicle.speed_max(1) + 1e-9
+    for b in nominal.branches:
+        np.testing.assert_array_equal(b.trajectory.states[0], xc)
+        assert b.arrival_s == pytest.approx(nominal.crossing_time_s + b.duration_s)
+    # The nominal trajectory passes through the crossing state at the crossing time, and crosses once.
+    k = int(np.argmin(np.abs(nominal.nominal.times - nominal.crossing_time_s)))
+    np.testing.assert_allclose(nominal.nominal.states[k], xc, atol=1e-12)
+    assert nominal.crossings == 1
+
+
+def test_broken_branches_respect_the_reduced_speed_and_carry_the_yaw_bias(plain, nominal):
+    pb, _ = plain
+    verifier = Verifier(pb)
+    for sign in (1, -1):
+        b = nominal.branch(sign)
+        assert b.certificate.passed and b.certificate.sign == sign
+        flown = verifier.fly(b.trajectory, start=b.trajectory.states[0])
+        assert np.max(np.abs(flown.states[:, 5])) <= 0.6 + 1e-6
+        # psi' = omega + s * eps: integrate omega alone and compare with the yaw actually flown.
+        omega = b.trajectory.control_at(flown.times)[:, 0]
+        integral = np.concatenate([[0.0], np.cumsum(0.5 * (omega[1:] + omega[:-1]) * np.diff(flown.times))])
+        drift = (flown.states[-1, 3] - flown.states[0, 3]) - integral[-1]
+        assert drift == pytest.approx(sign * 0.2 * b.duration_s, abs=1e-3)
+
+
+def test_without_a_motor_penalty_the_three_branches_coincide():
+    veh = Vehicle(broken=BrokenMotor(kappa=1.0, eps_psi=0.0))
+    pb = rope_problem(veh)
+    base = plan(pb, PlanOptions(seed=0, budget_s=30, seed_budget_after_ocp_s=0.5)).trajectory
+    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.WORST_CASE)).solve(base)
+    assert c.verified, c.reason
+    arrivals = [b.arrival_s for b in c.branches]
+    assert max(arrivals) - min(arrivals) < 1e-3
+    ref = c.branches[0].trajectory.states
+    for b in c.branches[1:]:
+        np.testing.assert_allclose(b.trajectory.states[:, :3], ref[:, :3], atol=5e-3)
+    # And nothing is lost against the plain plan.
+    assert c.price_of_robustness_s == pytest.approx(0.0, abs=0.02)
+
+
+def test_the_plain_plan_is_unrecoverable_where_the_contingency_plan_is_not(plain, nominal):
+    """The plain plan crosses at full speed: after a strike its state already breaks the broken speed bound."""
+    pb, traj = plain
+    flown = Verifier(pb).fly(traj)
+    tc = first_crossing_time(pb.scene.rope_plane, flown.times, flown.states)
+    v_cross = traj.state_at(np.array([tc]))[0, 5]
+    assert v_cross > pb.vehicle.speed_max(1) + 0.2
+    assert all(b.certificate.passed for b in nominal.branches)
+    assert nominal.price_of_robustness_s > 0.0
+
+
+def test_modes_trade_nominal_time_against_the_worst_case(plain, nominal):
+    pb, traj = plain
+    worst = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.WORST_CASE)).solve(traj)
+    assert worst.verified, worst.reason
+    assert max(b.arrival_s for b in worst.branches) <= max(b.arrival_s for b in nominal.branches) + 1e-2
+    assert nominal.branch(0).arrival_s <= worst.branch(0).arrival_s + 1e-2
+
+
+def test_strike_recovery_returns_the_stored_branch_or_resolves(plain, nominal):
+    pb, _ = plain
+    for sign in (1, -1):
+        rec = recover(pb, nominal, sign)
+        assert rec.source == "stored" and rec.trajectory is nominal.branch(sign).trajectory
+    # A measured state 10 cm off the plan, a little after the crossing.
+    x = np.asarray(nominal.crossing_state).copy()
+    x[0] += 0.2
+    x[1] += 0.1
+    rec = recover(pb, nominal, -1, measured_state=x, measured_time_s=nominal.crossing_time_s + 0.3)
+    assert rec.source == "resolved", rec.solver_status
+    np.testing.assert_array_equal(rec.trajectory.states[0], x)
+    assert rec.certificate.passed, rec.certificate.reason
+    assert rec.trajectory.sign == -1
+    with pytest.raises(ValueError):
+        recover(pb, nominal, 0)
+
+
+def test_pipeline_returns_the_contingency_plan_with_its_branches():
+    pb = rope_problem()
+    opts = PlanOptions(
+        seed=1,
+        budget_s=60,
+        seed_budget_after_ocp_s=0.5,
+        contingency=ContingencyOptions(ContingencyMode.EXPECTED, 0.3),
+    )
+    res = plan(pb, opts)
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    assert res.contingency is not None and res.contingency.verified
+    assert res.trajectory is res.contingency.nominal
+    assert_verified(pb, res.trajectory)
+    assert crossing_count(pb.scene.rope_plane, Verifier(pb).fly(res.trajectory).states) == 1
+    assert {b.name for b in res.contingency.branches} == {"intact", "plus", "minus"}
+    same_side = dataclasses.replace(pb, goal=GoalRegion((3.0, 3.0, 1.5), 0.3))
+    plain_res = plan(same_side, opts)
+    assert plain_res.status is PlanStatus.OPTIMAL and plain_res.contingency is None
