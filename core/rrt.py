@@ -1,253 +1,212 @@
 """RRTPlanner: kinodynamic RRT with RK4 propagation of piecewise-constant controls (Hsu et al. style).
 
-Each iteration samples a state (the goal region with probability ``goal_bias``), finds its nearest tree node
-under the weighted state metric (``core.neighbors``; position only for goal samples), propagates ``k`` candidate
-controls from it at once (one batched RK4 rollout and one batched clearance query), keeps the longest valid
-prefix of each, and adds the candidate ending closest to the sample. One of the candidates is a steering
-heuristic towards the sample; the others are uniform in the control box. Any candidate passing through the
-goal region ends the search; when the goal bounds the final speed, an exact braking segment is appended.
+Each iteration samples a state (the goal region with probability ``goal_bias``, a point near the grid guide's
+path with probability ``guide_bias``, else uniform), finds its nearest tree node under the weighted state metric
+(``core.neighbors``; position only for goal samples), propagates ``k`` candidate controls from it at once (one
+batched RK4 rollout and one batched clearance query), keeps the longest valid prefix of each, and adds the
+candidate ending closest to the sample. One candidate is a steering heuristic towards the sample; the others
+are uniform in the control box. A candidate passing through the goal region ends the search (with an exact
+braking segment when the goal bounds the final speed); so does an exact state-based connection into the goal
+ball, tried from every node that comes closer to the goal (by the guide's cost-to-go) than any before it.
+
+With ``steering = state`` the extension is an exact steered connection towards the sample (clipped to 2 m)
+where one is admissible, and every new node is rewired RRT*-style: its parent, and its neighbours' parents, are
+re-chosen through exact steering whenever that lowers their arrival time. The solution path is then rewired
+through steering (``TreeOptions.shortcut``); with ``improve`` the search restarts until the termination and
+the shortest seed is kept.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
+from core.errors import NoSolutionFound
 from core.integrate import rollout_constant
-from core.neighbors import NearestNeighbors, StateMetric
-from core.problem import PlanningProblem
-from core.seed import SeedResult
-from core.termination import Termination
-from core.trajectory import ControlHold, Trajectory
-from core.vehicle import Array
+from core.tree import (
+    Edge,
+    Steering,
+    Tree,
+    TreeOptions,
+    TreePlanner,
+    _Context,
+    _Found,
+    join,
+    path_edge,
+    wrap_angle,
+)
 
-log = logging.getLogger(__name__)
+RRTOptions = TreeOptions  # the RRT's options are the shared tree options
 
-
-def wrap_angle(a: Array | float) -> Array:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-@dataclass(frozen=True)
-class RRTOptions:
-    """goal_bias: probability of sampling the goal; k_controls: candidates per extension; step_s: RK4 step [s];
-    steps_min/steps_max: extension duration in steps; clearance_margin_m: extra clearance demanded of the seed
-    on top of the body radius [m] (covers the gaps between checked samples); metric: nearest-neighbour metric."""
-
-    goal_bias: float = 0.1
-    k_controls: int = 16
-    step_s: float = 0.1
-    steps_min: int = 3
-    steps_max: int = 10
-    clearance_margin_m: float = 0.03
-    max_nodes: int = 200_000
-    metric: StateMetric = field(default_factory=StateMetric)
+__all__ = ["RRTOptions", "RRTPlanner", "wrap_angle"]
 
 
-class _Tree:
-    """Growable node arrays: states (n, 6), parent, edge control (3,), edge steps, arrival time [s]."""
-
-    def __init__(self, root: Array, metric: StateMetric) -> None:
-        self.states = [np.asarray(root, dtype=float)]
-        self.parent = [-1]
-        self.control = [np.zeros(3)]
-        self.steps = [0]
-        self.time = [0.0]
-        self.metric = metric
-        self.nn_full = NearestNeighbors(7)
-        self.nn_pos = NearestNeighbors(3)
-        self.nn_full.add(metric.embed(root))
-        self.nn_pos.add(root[:3])
-
-    def __len__(self) -> int:
-        return len(self.states)
-
-    def add(self, state: Array, parent: int, u: Array, steps: int, dt: float) -> int:
-        self.states.append(state)
-        self.parent.append(parent)
-        self.control.append(u)
-        self.steps.append(steps)
-        self.time.append(self.time[parent] + dt)
-        self.nn_full.add(self.metric.embed(state))
-        self.nn_pos.add(state[:3])
-        return len(self.states) - 1
-
-    def chain(self, i: int) -> list[int]:
-        out = [i]
-        while self.parent[out[-1]] >= 0:
-            out.append(self.parent[out[-1]])
-        return out[::-1]
-
-
-class RRTPlanner:
+class RRTPlanner(TreePlanner):
     name = "rrt"
 
-    def __init__(self, options: RRTOptions | None = None) -> None:
-        self.options = options or RRTOptions()
-
-    # -- sampling -------------------------------------------------------------------------------------------
-    def _sample(self, problem: PlanningProblem, rng: np.random.Generator) -> tuple[Array, bool]:
-        b = problem.vehicle.bounds
-        if rng.random() < self.options.goal_bias:
-            g = problem.goal
-            d = rng.normal(size=3)
-            p = g.center_array + d / np.linalg.norm(d) * g.radius * rng.random() ** (1 / 3)
-            return np.array([*p, 0.0, 0.0, 0.0]), True
-        room = problem.scene.room
-        r = problem.vehicle.body.bounding_radius
-        p = rng.uniform(room.lo_array + r, room.hi_array - r)
-        psi = rng.uniform(-np.pi, np.pi)
-        theta = rng.uniform(-0.5, 0.5) * b.theta_max
-        v = rng.uniform(0.0, b.speed_max)
-        return np.array([*p, psi, theta, v]), False
-
-    def _candidates(
-        self, problem: PlanningProblem, x: Array, target: Array, rng: np.random.Generator
-    ) -> Array:
-        """(k, 3) controls: one steering heuristic towards target, the rest uniform in the control box."""
-        umax = problem.vehicle.bounds.control_max
-        k = self.options.k_controls
-        u = rng.uniform(-1.0, 1.0, size=(k, 3)) * umax
-        d = target[:3] - x[:3]
-        horiz = math.hypot(d[0], d[1])
-        psi_des = math.atan2(d[1], d[0])
-        theta_des = math.atan2(d[2], max(horiz, 1e-9))
-        u[0] = np.clip(
-            [2.0 * float(wrap_angle(psi_des - x[3])), 2.0 * (theta_des - x[4]), umax[2]], -umax, umax
-        )
-        return u
-
-    # -- validity -------------------------------------------------------------------------------------------
-    def _valid_prefix(self, problem: PlanningProblem, traj: Array) -> Array:
-        """traj: (s+1, k, 6) rollouts -> (k,) number of valid steps from the start of each."""
-        ok = problem.body_clearance(traj[1:]) >= self.options.clearance_margin_m
-        ok &= problem.vehicle.state_violation(traj[1:]) <= 0.0
-        # Leading run of True along the step axis.
-        return np.argmin(np.vstack([ok, np.zeros((1, ok.shape[1]), dtype=bool)]), axis=0)
-
-    @staticmethod
-    def _braking_end(problem: PlanningProblem, states: Array) -> Array:
-        """Where straight braking to the goal's final-speed bound would end. (..., 6) -> (..., 3) [m]."""
-        pos = states[..., :3]
-        vf = problem.goal.speed_max
-        if vf is None:
-            return pos
-        v = states[..., 5]
-        dist = np.maximum(v * v - vf * vf, 0.0) / (2 * problem.vehicle.bounds.accel_max)
-        psi, th = states[..., 3], states[..., 4]
-        heading = np.stack([np.cos(psi) * np.cos(th), np.sin(psi) * np.cos(th), np.sin(th)], axis=-1)
-        return pos + (np.sign(v) * dist)[..., None] * heading
-
-    def _brake(self, problem: PlanningProblem, x: Array) -> tuple[Array, Array, int, float] | None:
-        """Exact braking segment from x to the goal's final-speed bound, or None if it leaves the goal/free space.
-        Returns (end state, control, steps, step length)."""
-        vf = problem.goal.speed_max
-        if vf is None or abs(x[5]) <= vf:
-            return None
-        amax = problem.vehicle.bounds.accel_max
-        dt = (abs(x[5]) - vf) / amax
-        steps = max(1, math.ceil(dt / self.options.step_s))
-        h = dt / steps
-        u = np.array([0.0, 0.0, -math.copysign(amax, x[5])])
-        traj = rollout_constant(problem.vehicle, x, u[None, :], h, steps)
-        if self._valid_prefix(problem, traj)[0] < steps:
-            return None
-        end = traj[-1, 0].copy()
-        end[5] = math.copysign(vf, x[5])  # remove round-off so the bound holds exactly
-        if not problem.goal.contains(end):
-            return None
-        return end, u, steps, h
-
-    # -- search ---------------------------------------------------------------------------------------------
-    def solve(
-        self, problem: PlanningProblem, termination: Termination, rng: np.random.Generator
-    ) -> SeedResult:
-        t0 = time.perf_counter()
+    def _search(self, ctx: _Context, rng: np.random.Generator) -> _Found:
         opt = self.options
-        tree = _Tree(problem.start_array, opt.metric)
+        problem = ctx.problem
+        tree = Tree(opt.metric)
+        tree.add_root(problem.start_array)
         h = opt.step_s
         iterations = 0
+        best_ctg = math.inf
+        visits: list[int] = [0]
+        ctgs: list[float] = [self.cost_to_go(ctx, problem.start_array)]
+        self._ctgs = ctgs
+        self._visits = visits
         while len(tree) < opt.max_nodes:
-            if termination.should_stop():
-                if termination.cancelled:
-                    raise PlanningStopped("seed search cancelled", code=ErrorCode.CANCELLED)
-                raise PlanningStopped("seed search ran out of time", code=ErrorCode.TIMEOUT)
+            self.check_stop(ctx.termination)
             iterations += 1
-            target, goal_mode = self._sample(problem, rng)
-            if goal_mode:
+            if ctx.guide is not None and rng.random() < opt.greedy_bias:
+                j = self._greedy(ctx, tree, rng, visits)
+                if isinstance(j, _Found):
+                    j.iterations = iterations
+                    return j
+                if j < 0:
+                    continue
+                ctg = self.cost_to_go(ctx, tree.states[j])
+                if ctg < opt.goal_steer_radius_m and ctg < best_ctg - 0.1:
+                    best_ctg = ctg
+                    e = self.steer_to_goal(ctx, tree.states[j], rng)
+                    if e is not None:
+                        return _Found(join(path_edge(tree, j), e), len(tree), iterations)
+                continue
+            target, kind = self.sample_state(problem, rng, ctx.guide)
+            if kind == "goal":
                 i, _ = tree.nn_pos.nearest(target[:3])
             else:
                 i, _ = tree.nn_full.nearest(opt.metric.embed(target))
             x = tree.states[i]
-            controls = self._candidates(problem, x, target, rng)
-            steps = int(rng.integers(opt.steps_min, opt.steps_max + 1))
-            traj = rollout_constant(problem.vehicle, x, controls, h, steps)  # (steps+1, k, 6)
-            n_valid = self._valid_prefix(problem, traj)
-            usable = np.flatnonzero(n_valid > 0)
-            if usable.size == 0:
-                continue
-            # Goal: the first valid state of any candidate inside the goal ball, or, with a final-speed bound,
-            # from which a straight braking segment ends inside it.
-            in_ball = problem.goal.position_error(self._braking_end(problem, traj[1:])) <= 0.0
-            step_idx = np.arange(1, steps + 1)[:, None]
-            in_ball &= step_idx <= n_valid[None, :]
-            for c in usable:
-                hits = np.flatnonzero(in_ball[:, c])
-                for s in hits:
-                    end = traj[s + 1, c]
-                    if problem.goal.contains(end):
-                        j = tree.add(end.copy(), i, controls[c], int(s + 1), (s + 1) * h)
-                        return self._result(problem, tree, j, [], iterations, t0)
-                    brake = self._brake(problem, end)
-                    if brake is not None:
-                        j = tree.add(end.copy(), i, controls[c], int(s + 1), (s + 1) * h)
-                        return self._result(problem, tree, j, [brake], iterations, t0)
-            ends = traj[n_valid[usable], usable]
-            if goal_mode:
-                d = np.linalg.norm(ends[:, :3] - target[:3], axis=1)
-            else:
-                d = opt.metric.distance(ends, target[None, :])
-            best = int(np.argmin(d))
-            c = usable[best]
-            tree.add(ends[best].copy(), i, controls[c], int(n_valid[c]), float(n_valid[c]) * h)
+            j = -1
+            if opt.steering is Steering.STATE and kind != "goal":
+                j = self._steer_extend(ctx, tree, i, target)
+            if j < 0:
+                controls = self.random_controls(problem, rng, opt.k_controls)
+                controls[0] = self.towards(problem, x, target)
+                steps = int(rng.integers(opt.steps_min, opt.steps_max + 1))
+                traj = rollout_constant(problem.vehicle, x, controls, h, steps)  # (steps+1, k, 6)
+                n_valid = self.valid_prefix(problem, traj)
+                usable = np.flatnonzero(n_valid > 0)
+                if usable.size == 0:
+                    continue
+                hit = self.goal_hit(problem, traj, n_valid, controls, h)
+                if hit is not None:
+                    return _Found(join(path_edge(tree, i), hit[1]), len(tree) + 1, iterations)
+                ends = traj[n_valid[usable], usable]
+                if kind == "goal":
+                    d = np.linalg.norm(ends[:, :3] - target[:3], axis=1)
+                else:
+                    d = opt.metric.distance(ends, target[None, :])
+                best = int(np.argmin(d))
+                c = usable[best]
+                end = ends[best].copy()
+                j = tree.add(end, i, Edge.constant(controls[c], float(n_valid[c]) * h, end))
+                visits.append(0)
+                ctgs.append(self.cost_to_go(ctx, end))
+                if opt.steering is Steering.STATE:
+                    self._rewire(ctx, tree, j)
+            end = tree.states[j]
+            ctg = self.cost_to_go(ctx, end)
+            if ctg < opt.goal_steer_radius_m and ctg < best_ctg - 0.1:
+                best_ctg = ctg
+                e = self.steer_to_goal(ctx, end, rng)
+                if e is not None:
+                    return _Found(join(path_edge(tree, j), e), len(tree), iterations)
         raise NoSolutionFound(f"no trajectory found with {len(tree)} nodes")
 
-    def _result(
-        self,
-        problem: PlanningProblem,
-        tree: _Tree,
-        leaf: int,
-        tail: list[tuple[Array, Array, int, float]],
-        iterations: int,
-        t0: float,
-    ) -> SeedResult:
-        """Zero-order-hold trajectory along the chain root -> leaf, plus optional tail segments."""
-        chain = tree.chain(leaf)
-        h = self.options.step_s
-        times = [0.0]
-        states = [tree.states[chain[0]]]
-        controls = []
-        for node in chain[1:]:
-            times.append(times[-1] + tree.steps[node] * h)
-            states.append(tree.states[node])
-            controls.append(tree.control[node])
-        for end, u, steps, hh in tail:
-            times.append(times[-1] + steps * hh)
-            states.append(end)
-            controls.append(u)
-        controls.append(controls[-1])
-        traj = Trajectory(np.asarray(times), np.asarray(states), np.asarray(controls), ControlHold.ZERO_ORDER)
-        elapsed = time.perf_counter() - t0
-        log.info(
-            "rrt: seed of %.2f s after %d iterations, %d nodes, %.3f s",
-            traj.duration,
-            iterations,
-            len(tree),
-            elapsed,
-        )
-        return SeedResult(traj, self.name, len(tree), iterations, elapsed)
+    def _greedy(self, ctx: _Context, tree: Tree, rng: np.random.Generator, visits: list[int]) -> int | _Found:
+        """Guided extension: a node drawn with weight exp(-cost_to_go / lambda) / (1 + visits)^2, candidates
+        headed at the guide's look-ahead point (full, no and reverse throttle) plus random ones; the candidate
+        ending lowest on the cost-to-go is added. Returns the new node (-1: none) or a solution."""
+        opt = self.options
+        problem = ctx.problem
+        assert ctx.guide is not None
+        c = np.asarray(self._ctgs)
+        w = np.exp(-(c - c.min()) / opt.greedy_lambda_m) / (1.0 + np.asarray(visits, dtype=float)) ** 2
+        i = int(rng.choice(len(w), p=w / w.sum()))
+        visits[i] += 1
+        x = tree.states[i]
+        look = ctx.guide.lookahead(x[:3])
+        controls = self.random_controls(problem, rng, opt.k_controls)
+        base = self.towards(problem, x, look)
+        amax = problem.vehicle.bounds.accel_max
+        for m, a in enumerate((amax, 0.0, -amax)):
+            controls[m] = base
+            controls[m, 2] = a
+        h = opt.step_s
+        steps = int(rng.integers(opt.steps_min, opt.steps_max + 1))
+        traj = rollout_constant(problem.vehicle, x, controls, h, steps)
+        n_valid = self.valid_prefix(problem, traj)
+        usable = np.flatnonzero(n_valid > 0)
+        if usable.size == 0:
+            visits[i] += 2
+            return -1
+        hit = self.goal_hit(problem, traj, n_valid, controls, h)
+        if hit is not None:
+            return _Found(join(path_edge(tree, i), hit[1]), len(tree) + 1, 0)
+        ends = traj[n_valid[usable], usable]
+        ctg = ctx.guide.cost_to_go(ends[:, :3])
+        best = int(np.argmin(ctg))
+        cc = usable[best]
+        end = ends[best].copy()
+        j = tree.add(end, i, Edge.constant(controls[cc], float(n_valid[cc]) * h, end))
+        visits.append(0)
+        self._ctgs.append(float(ctg[best]))
+        return j
+
+    @staticmethod
+    def cost_to_go(ctx: _Context, x: np.ndarray) -> float:
+        if ctx.guide is not None:
+            return float(ctx.guide.cost_to_go(x[:3]))
+        return float(ctx.problem.goal.position_error(x))
+
+    def _steer_extend(self, ctx: _Context, tree: Tree, i: int, target: np.ndarray) -> int:
+        """Exact steered extension from node i towards target (clipped to 2 m); -1 when not admissible."""
+        x = tree.states[i]
+        t = target.copy()
+        d = t[:3] - x[:3]
+        dist = float(np.linalg.norm(d))
+        if dist < 1e-6:
+            return -1
+        if dist > 2.0:
+            t[:3] = x[:3] + d * (2.0 / dist)
+        seg = ctx.steering.steer(x, t)
+        if seg is None:
+            return -1
+        j = tree.add(seg.states[-1].copy(), i, Edge.of_segment(seg))
+        self._visits.append(0)
+        self._ctgs.append(self.cost_to_go(ctx, tree.states[j]))
+        self._rewire(ctx, tree, j)
+        return j
+
+    def _rewire(self, ctx: _Context, tree: Tree, j: int) -> None:
+        """RRT*-style: re-choose j's parent, then its neighbours' parents, through exact steering whenever
+        that lowers the arrival time (neighbours: the ``rewire_k`` nearest within 2 m)."""
+        opt = self.options
+        vmax = ctx.problem.vehicle.speed_max()
+        xj = tree.states[j]
+        near = tree.nn_full.within(opt.metric.embed(xj), 2.0)
+        near = near[near != j]
+        if near.size == 0:
+            return
+        dist = np.linalg.norm(np.asarray([tree.states[k][:3] for k in near]) - xj[:3], axis=1)
+        near = near[np.argsort(dist)][: opt.rewire_k]
+        for k in near:
+            k = int(k)
+            gap = float(np.linalg.norm(tree.states[k][:3] - xj[:3])) / vmax
+            if k == tree.parent[j] or tree.time[k] + gap >= tree.time[j] - 1e-6 or tree.is_ancestor(j, k):
+                continue
+            seg = ctx.steering.steer(tree.states[k], xj)
+            if seg is not None and tree.time[k] + seg.duration < tree.time[j] - 1e-6:
+                tree.reparent(j, k, Edge.of_segment(seg))
+        for k in near:
+            k = int(k)
+            gap = float(np.linalg.norm(tree.states[k][:3] - xj[:3])) / vmax
+            if tree.parent[k] < 0 or tree.time[j] + gap >= tree.time[k] - 1e-6 or tree.is_ancestor(k, j):
+                continue
+            seg = ctx.steering.steer(xj, tree.states[k])
+            if seg is not None and tree.time[j] + seg.duration < tree.time[k] - 1e-6:
+                tree.reparent(k, j, Edge.of_segment(seg))
