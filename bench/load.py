@@ -44,10 +44,13 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @dataclass
 class Outcome:
+    """latency_s: client-side; plan_s: the planner's own wall time in its worker (answer's total_time_s)."""
+
     latency_s: float
     ok: bool
     detail: str
     job_id: str | None = None
+    plan_s: float = 0.0
 
 
 @dataclass
@@ -60,6 +63,9 @@ class Report:
     wall_s: float
     outcomes: list[Outcome] = field(default_factory=list)
     lost: int = 0
+    single_plan_s: list[float] = field(default_factory=list)
+    load_before: float = 0.0
+    load_after: float = 0.0
 
     def table(self) -> str:
         lat = np.array([o.latency_s for o in self.outcomes])
@@ -84,6 +90,16 @@ class Report:
             ("throughput / ideal", f"{100 * throughput / ideal:.1f} %"),
             ("latency p50 / p95 / p99", " / ".join(f"{np.percentile(lat, q):.2f} s" for q in (50, 95, 99))),
             ("latency max", f"{lat.max():.2f} s"),
+            (
+                "planner time per plan: alone / under load",
+                f"{statistics.median(self.single_plan_s):.3f} s / "
+                f"{statistics.median([o.plan_s for o in self.outcomes if o.ok] or [0.0]):.3f} s (medians)",
+            ),
+            (
+                "worker occupancy (planner time / workers x wall)",
+                f"{100 * sum(o.plan_s for o in self.outcomes) / (self.workers * self.wall_s):.1f} %",
+            ),
+            ("machine load average before / after", f"{self.load_before:.2f} / {self.load_after:.2f}"),
             ("errors", f"{len(errors)}" + (f" ({errors[0].detail})" if errors else "")),
             ("lost jobs", str(self.lost) if self.mode == "jobs" else "n/a"),
         ]
@@ -180,12 +196,14 @@ async def run(args: argparse.Namespace, url: str, request: dict[str, Any]) -> Re
         )
         if not all(o.ok for o in warm):
             raise SystemExit(f"warm-up failed: {[o.detail for o in warm]}")
-        single = []
+        single, single_plan = [], []
         for s in range(args.single):
             o = await one(client, "sync", with_seed(request, s))
             if not o.ok:
                 raise SystemExit(f"single plan failed: {o.detail}")
             single.append(o.latency_s)
+            single_plan.append(o.plan_s)
+        load_before = os.getloadavg()[0]
         sys.stderr.write(f"median single-plan time {statistics.median(single):.3f} s; load test ...\n")
 
         counter = iter(range(args.requests))
@@ -212,7 +230,19 @@ async def run(args: argparse.Namespace, url: str, request: dict[str, Any]) -> Re
             submitted = [o.job_id for o in outcomes if o.job_id]
             lost = sum(1 for j in submitted if listed.get(j) != "succeeded")
             lost += args.requests - len(outcomes)
-    return Report(args.mode, args.requests, args.concurrency, args.workers, single, wall, outcomes, lost)
+    return Report(
+        args.mode,
+        args.requests,
+        args.concurrency,
+        args.workers,
+        single,
+        wall,
+        outcomes,
+        lost,
+        single_plan,
+        load_before,
+        os.getloadavg()[0],
+    )
 
 
 def main() -> int:
