@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
@@ -19,10 +19,13 @@ from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
 from core.grid import LowerBound, lower_bound
 from core.problem import PlanningProblem
 from core.progress import EventKind, ProgressSink, emit
+from core.birrt import BiRRTPlanner
+from core.est import ESTPlanner
 from core.rrt import RRTOptions, RRTPlanner
 from core.seed import SeedPlanner, SeedResult
 from core.status import PlanStatus
 from core.termination import CancelFlag, Termination
+from core.tree import Steering
 from core.trajectory import Trajectory
 from core.verify import Certificate, Verifier
 from ocp.contingency import (
@@ -40,13 +43,19 @@ log = logging.getLogger(__name__)
 
 
 class PlannerKind(StrEnum):
+    """Seed planners (``core``): ``auto`` is the RRT, the fastest with 100 % success on ``bench.seeds``."""
+
     RRT = "rrt"
+    BIRRT = "birrt"
+    EST = "est"
+    AUTO = "auto"
 
 
 @dataclass(frozen=True)
 class PlanOptions:
     """planner: seed planner; seed: random seed; budget_s: wall-clock budget of the whole pipeline [s];
-    refine: run the OCP; verify_step_s: verifier's RK4 step (<= 10 ms); starts: OCP warm starts to try
+    steering: the seed planners' extension (``control`` or ``state``, see ``core.tree.Steering``); improve:
+    keep the seed search going until its budget and keep the shortest seed; refine: run the OCP; verify_step_s: verifier's RK4 step (<= 10 ms); starts: OCP warm starts to try
     (``guide``: the lower bound's taut path; ``seed``: the sampler's seed); seed_budget_after_ocp_s: seed
     search budget once a verified refinement exists [s]."""
 
@@ -56,6 +65,8 @@ class PlanOptions:
     refine: bool = True
     verify_step_s: float = 0.01
     rrt: RRTOptions = field(default_factory=RRTOptions)
+    steering: Steering = Steering.CONTROL
+    improve: bool = False
     ocp: OCPOptions = field(default_factory=OCPOptions)
     refine_options: RefineOptions = field(default_factory=RefineOptions)
     starts: tuple[str, ...] = ("guide", "seed")
@@ -137,8 +148,13 @@ class PlanResult:
 
 
 def make_planner(kind: PlannerKind, options: PlanOptions) -> SeedPlanner:
-    if kind is PlannerKind.RRT:
-        return RRTPlanner(options.rrt)
+    tree = replace(options.rrt, steering=options.steering, improve=options.improve)
+    if kind in (PlannerKind.RRT, PlannerKind.AUTO):
+        return RRTPlanner(tree)
+    if kind is PlannerKind.BIRRT:
+        return BiRRTPlanner(tree)
+    if kind is PlannerKind.EST:
+        return ESTPlanner(tree)
     raise ValueError(f"unknown planner {kind}")
 
 

@@ -19,6 +19,7 @@ from core.rrt import RRTOptions
 from core.scene import Box, Cylinder, Obstacle, Room, RopePlane, Scene, Sphere
 from core.status import PlanStatus
 from core.trajectory import Trajectory
+from core.tree import Steering
 from core.vehicle import STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
 from core.verify import Certificate
 from ocp.contingency import ContingencyMode, ContingencyOptions, ContingencyPlan
@@ -157,6 +158,8 @@ class GoalModel(_Model):
 
 class OptionsModel(_Model):
     planner: PlannerKind = PlannerKind.RRT
+    steering: Steering = Steering.CONTROL
+    improve: bool = False
     seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
     budget_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     refine: bool = True
@@ -315,6 +318,8 @@ def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
     ocp = OCPOptions(intervals=o.ocp_intervals, clearance_margin_m=o.clearance_margin_m, solver=o.ocp_solver)
     options = PlanOptions(
         planner=o.planner,
+        steering=o.steering,
+        improve=o.improve,
         seed=o.seed,
         budget_s=o.budget_s,
         refine=o.refine,
