@@ -6,8 +6,8 @@ Phases (Hermite-Simpson collocation each, ``ocp.collocation``):
 - from that shared crossing state, three branches to the goal, each with its own free duration: ``intact``
   (s = 0), ``plus`` (s = +1) and ``minus`` (s = -1). The broken branches fly with the speed bound
   ``kappa * v_max`` and the yaw drift ``s * eps_psi``; the bound holds from the strike on, so the crossing speed is
-  at most ``kappa * v_max`` too. Nothing before the crossing depends on s. The intact branch continues the phase
-  0 controls (one nominal trajectory); a broken branch may change the controls at the strike.
+  at most ``kappa * v_max`` too. Nothing before the crossing depends on s. Every branch starts from the phase 0
+  controls at the crossing (the intact branch and phase 0 form one nominal trajectory).
 
 The plan crosses the plane exactly once: phase 0 stays on the start's side (at every knot and midpoint), the
 branches on the goal's side. Objective, by mode (arrival times ``T0 + T_b``): ``nominal`` - the intact arrival,
@@ -157,9 +157,11 @@ class _Built:
     n_w: int
     lbg: Array
     ubg: Array
+    speed_rows_0: np.ndarray
     speed_rows_intact: np.ndarray
     speed_rows_broken: np.ndarray
-    theta_rows: np.ndarray
+    theta_rows_0: np.ndarray
+    theta_rows_b: np.ndarray
     build_time_s: float
     lock: threading.Lock
     callback: IterationCallback
@@ -204,16 +206,16 @@ def _build(key: _Key) -> _Built:
     def side(points: Any) -> Any:  # (6, M) -> (M, 1) signed distance to the plane
         return ca.vec(ca.mtimes(plane_n.T, points[0:2, :] - ca.repmat(plane_a, 1, int(points.shape[1]))).T)
 
-    def add_phase(ph: Any, speed_tag: str) -> None:
+    def add_phase(ph: Any, speed_tag: str, theta_tag: str) -> None:
         add(ph.defects, 0.0, 0.0)
         n = int(ph.x_mid.shape[1])
-        add(ph.g_mid[:n], 0.0, 0.0, "theta")
+        add(ph.g_mid[:n], 0.0, 0.0, theta_tag)
         add(ph.g_mid[n:], 0.0, 0.0, speed_tag)
         for blk in ph.g_obs:
             add(blk, 0.0, np.inf)
 
     ph0 = hermite_simpson_phase(X0, U0, T0, tau0, 0.0, umax, obs, counts, body, required)
-    add_phase(ph0, "speed_intact")
+    add_phase(ph0, "speed_0", "theta_0")
     # Phase 0 stays on the start's side and ends on the plane.
     add(side0 * side(ca.horzcat(X0[:, 1:N0], ph0.x_mid)), 0.0, np.inf)
     add(side(X0[:, N0 : N0 + 1]), 0.0, 0.0)
@@ -222,15 +224,13 @@ def _build(key: _Key) -> _Built:
         Tb = ca.SX.sym(f"T_{name}")
         Xr = ca.SX.sym(f"X_{name}", 6, Nb)
         Xb = ca.horzcat(X0[:, N0], Xr)
-        if sign == 0:  # the intact branch continues the nominal controls
-            Ur = ca.SX.sym(f"U_{name}", 3, Nb)
-            Ub = ca.horzcat(U0[:, N0], Ur)
-        else:
-            Ur = ca.SX.sym(f"U_{name}", 3, Nb + 1)
-            Ub = Ur
+        # Every branch starts from the controls at the crossing (continuous through the strike: the broken
+        # plan may steer away at once, but from where the controls were).
+        Ur = ca.SX.sym(f"U_{name}", 3, Nb)
+        Ub = ca.horzcat(U0[:, N0], Ur)
         w.extend([Tb, ca.vec(Xr), ca.vec(Ur)])
         ph = hermite_simpson_phase(Xb, Ub, Tb, taub, sign * eps, umax, obs, counts, body, required)
-        add_phase(ph, "speed_intact" if sign == 0 else "speed_broken")
+        add_phase(ph, "speed_intact" if sign == 0 else "speed_broken", "theta_b")
         add(-side0 * side(ca.horzcat(Xr, ph.x_mid)), 0.0, np.inf)
         dg = Xb[0:3, Nb] - goal_c
         add(ca.dot(dg, dg) - goal_r**2, -np.inf, 0.0)
@@ -263,9 +263,11 @@ def _build(key: _Key) -> _Built:
         int(nlp["x"].shape[0]),
         np.asarray(lo),
         np.asarray(hi),
+        np.flatnonzero(t == "speed_0"),
         np.flatnonzero(t == "speed_intact"),
         np.flatnonzero(t == "speed_broken"),
-        np.flatnonzero(t == "theta"),
+        np.flatnonzero(t == "theta_0"),
+        np.flatnonzero(t == "theta_b"),
         time.perf_counter() - t0,
         threading.Lock(),
         callback,
@@ -348,9 +350,9 @@ class ContingencyOCP:
         for _name, sign in BRANCHES:
             d = intact_b if sign == 0 else broken
             xl, xh = d.x_lo[1:], d.x_hi[1:]
-            ul, uh = (d.u_lo[1:], d.u_hi[1:]) if sign == 0 else (d.u_lo, d.u_hi)
+            ul, uh = d.u_lo[1:], d.u_hi[1:]
             xw = xiw[1:] if sign == 0 else xbw[1:]
-            uw = uiw[1:] if sign == 0 else ubw
+            uw = uiw[1:] if sign == 0 else ubw[1:]
             dur = plain.duration - tc if sign == 0 else guide.duration
             lbx += [np.array([1e-3]), xl.reshape(-1), ul.reshape(-1)]
             ubx += [np.array([t_max_b]), xh.reshape(-1), uh.reshape(-1)]
@@ -361,8 +363,11 @@ class ContingencyOCP:
         LBX, UBX, W0 = np.concatenate(lbx), np.concatenate(ubx), np.concatenate(w0)
         assert LBX.shape == (built.n_w,)
         lbg, ubg = built.lbg.copy(), built.ubg.copy()
-        lbg[built.theta_rows], ubg[built.theta_rows] = -intact.theta_max, intact.theta_max
-        lbg[built.speed_rows_intact], ubg[built.speed_rows_intact] = -intact.speed_max, intact.speed_max
+        # Pitch and speed limits between knots depend on each phase's interval length (the bulge back-off).
+        lbg[built.theta_rows_0], ubg[built.theta_rows_0] = -intact.theta_max, intact.theta_max
+        lbg[built.theta_rows_b], ubg[built.theta_rows_b] = -broken.theta_max, broken.theta_max
+        lbg[built.speed_rows_0], ubg[built.speed_rows_0] = -intact.speed_max, intact.speed_max
+        lbg[built.speed_rows_intact], ubg[built.speed_rows_intact] = -intact_b.speed_max, intact_b.speed_max
         lbg[built.speed_rows_broken], ubg[built.speed_rows_broken] = -broken.speed_max, broken.speed_max
         side0 = float(np.sign(plane.side(problem.start_array)))
         goal = problem.goal
@@ -429,11 +434,10 @@ class ContingencyOCP:
             o += 1
             Xr = wv[o : o + 6 * nb].reshape(nb, 6)
             o += 6 * nb
-            nu = nb if sign == 0 else nb + 1
-            Ur = wv[o : o + 3 * nu].reshape(nu, 3)
-            o += 3 * nu
+            Ur = wv[o : o + 3 * nb].reshape(nb, 3)
+            o += 3 * nb
             Xb = np.vstack([xc, Xr])
-            Ub = np.vstack([U0[n0], Ur]) if sign == 0 else Ur
+            Ub = np.vstack([U0[n0], Ur])
             tb = np.linspace(0.0, Tb, nb + 1)
             traj = Trajectory(tb, Xb, Ub, ControlHold.LINEAR, sign=sign)
             cert = verifier.verify(traj, start=xc)

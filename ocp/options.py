@@ -16,7 +16,7 @@ class OCPOptions:
     to IPOPT when it fails)."""
 
     intervals: int | None = None
-    seconds_per_interval: float = 0.2
+    seconds_per_interval: float = 0.3
     min_intervals: int = 20
     max_intervals: int = 150
     clearance_margin_m: float = 0.01
