@@ -1,7 +1,8 @@
 """An interactive 3-D view of a plan as one self-contained HTML page (plotly, with plotly.js inlined: the page
 fetches nothing at run time).
 
-It shows the room, the obstacles, start and goal ball, the seed (dashed) and the trajectory, and the vehicle
+It shows the room, the obstacles, start and goal ball, the rope plane and the contingency branches (dotted) when
+the scene has them, the seed (dashed) and the trajectory, and the vehicle
 moving along the trajectory with a time slider and play/pause. Served by ``GET /v1/jobs/{id}/view`` and
 written by ``kinopt plot plan.json --html view.html``. Kept apart from the algorithms (which never plot).
 """
@@ -20,6 +21,7 @@ from service.schemas import PlanRequestModel, PlanResponseModel, TrajectoryModel
 DIV_ID = "kinopt-view"
 MAX_FRAMES = 150
 _SEED_COLOR, _TRAJ_COLOR, _OBST_COLOR = "#ff7f0e", "#1f77b4", "#8c8c8c"
+_BRANCH_COLORS = {0: "#2ca02c", 1: "#9467bd", -1: "#8c564b"}  # intact, motor sign +1, -1
 
 
 def _sphere_mesh(center: np.ndarray, radius: float, n: int = 16) -> tuple[np.ndarray, np.ndarray]:
@@ -116,6 +118,11 @@ def build_figure(request: PlanRequestModel, response: PlanResponseModel | None, 
         else:
             raise TypeError(f"the viewer cannot draw {type(ob).__name__} obstacles")
         traces.append(_mesh(v, tri, name, _OBST_COLOR, 0.55))
+    rope = request.scene.rope_plane
+    if rope is not None:  # the switching surface: a vertical plane through a-b, full height
+        lo_z, hi_z = scene.room.lo[2], scene.room.hi[2]
+        v = np.array([[*rope.a, lo_z], [*rope.b, lo_z], [*rope.b, hi_z], [*rope.a, hi_z]], dtype=float)
+        traces.append(_mesh(v, np.array([[0, 1, 2], [0, 2, 3]]), "rope plane", "#e6b800", 0.2))
     goal = request.goal
     v, tri = _sphere_mesh(np.asarray(goal.position), goal.radius)
     traces.append(_mesh(v, tri, "goal", "#2ca02c", 0.25))
@@ -132,6 +139,10 @@ def build_figure(request: PlanRequestModel, response: PlanResponseModel | None, 
     if response is not None and response.trajectory is not None:
         traces.append(_path(response.trajectory, "trajectory", _TRAJ_COLOR, "solid"))
         moving = response.trajectory
+    if response is not None and response.contingency is not None:
+        for branch in response.contingency.branches:  # from the crossing state; positions are absolute
+            color = _BRANCH_COLORS.get(branch.sign, "#7f7f7f")
+            traces.append(_path(branch.trajectory, f"branch {branch.name}", color, "dot"))
 
     fig = go.Figure(data=traces)
     if moving is not None:

@@ -63,3 +63,21 @@ def test_figure_without_a_plan_shows_the_scene() -> None:
     assert names[:1] == ["room"] and "goal" in names and "start" in names
     assert {"pillar-a", "pillar-b", "pillar-c", "workbench", "shelf", "lamp"} <= set(names)
     assert not fig.frames  # nothing moves
+
+
+ROPE_PLAN = (
+    Path(__file__).resolve().parent / "data" / "rope_plan.json"
+)  # `kinopt plan examples/rope_lab.json --out`
+
+
+def test_rope_plane_and_branches_drawn_in_chromium(tmp_path: Path) -> None:
+    doc = json.loads(ROPE_PLAN.read_text())
+    request, answer = PlanRequestModel.model_validate(doc["request"]), PlanResponseModel.model_validate(doc)
+    assert answer.contingency is not None
+    names = [t.name for t in build_figure(request, answer).data]
+    assert "rope plane" in names
+    branches = [n for n in names if n.startswith("branch ")]
+    assert [b.split(" (")[0] for b in branches] == [f"branch {b.name}" for b in answer.contingency.branches]
+    html = tmp_path / "rope.html"
+    assert main(["plot", str(ROPE_PLAN), "--html", str(html)]) == 0
+    check_viewer_page(html.as_uri(), expect_traces=len(names))
