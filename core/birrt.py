@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -27,10 +28,12 @@ from core.tree import Edge, Tree, TreeOptions, _Context, _Found, join, path_edge
 @dataclass(frozen=True)
 class BiRRTOptions:
     """connect_radius: metric distance within which a bridge is tried; root_every: a new backward root every
-    this many iterations (the goal region is a set)."""
+    this many iterations (the goal region is a set); forward_goal: the forward tree may also end the search by
+    itself (a rollout through the goal ball, or steering into it); without it only a bridge does."""
 
     connect_radius: float = 2.0
     root_every: int = 50
+    forward_goal: bool = True
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,12 @@ class BiRRTPlanner(RRTPlanner):
         self.bi = bi or BiRRTOptions()
         self.last_junction: Junction | None = None
 
+    def goal_hit(self, *args: Any, **kwargs: Any) -> Any:
+        return super().goal_hit(*args, **kwargs) if self.bi.forward_goal else None
+
+    def steer_to_goal(self, *args: Any, **kwargs: Any) -> Any:
+        return super().steer_to_goal(*args, **kwargs) if self.bi.forward_goal else None
+
     def _root(self, ctx: _Context, bwd: Tree, rng: np.random.Generator) -> None:
         """A goal-region state as a new backward root: approach direction from the guide (else from the
         start), jittered."""
@@ -59,7 +68,10 @@ class BiRRTPlanner(RRTPlanner):
             src[:3] = ctx.guide.path[-2]
         for x in self.goal_states(problem, src, rng, k=3)[rng.permutation(3)]:
             x[3] += rng.normal(scale=0.3) if problem.goal.yaw is None else 0.0
-            if problem.goal.contains(x) and float(problem.body_clearance(x)) >= self.options.clearance_margin_m:
+            if (
+                problem.goal.contains(x)
+                and float(problem.body_clearance(x)) >= self.options.clearance_margin_m
+            ):
                 bwd.add_root(x)
                 return
 
@@ -96,8 +108,12 @@ class BiRRTPlanner(RRTPlanner):
         dist = float(np.linalg.norm(dp))
         if dist > 0.3:
             u = dp / dist
-            hf = np.array([math.cos(xf[3]) * math.cos(xf[4]), math.sin(xf[3]) * math.cos(xf[4]), math.sin(xf[4])])
-            hb = np.array([math.cos(xb[3]) * math.cos(xb[4]), math.sin(xb[3]) * math.cos(xb[4]), math.sin(xb[4])])
+            hf = np.array(
+                [math.cos(xf[3]) * math.cos(xf[4]), math.sin(xf[3]) * math.cos(xf[4]), math.sin(xf[4])]
+            )
+            hb = np.array(
+                [math.cos(xb[3]) * math.cos(xb[4]), math.sin(xb[3]) * math.cos(xb[4]), math.sin(xb[4])]
+            )
             if (xf[5] > 0.05 and hf @ u < 0.3) or (xb[5] > 0.05 and hb @ u < 0.3):
                 return None
         seg = ctx.steering.steer(xf, xb)
@@ -157,7 +173,11 @@ class BiRRTPlanner(RRTPlanner):
                 j = self._greedy(ctx, fwd, rng, self._visits)
             else:
                 target, kind = self.sample_state(problem, rng, ctx.guide)
-                i = (fwd.nn_pos.nearest(target[:3]) if kind == "goal" else fwd.nn_full.nearest(opt.metric.embed(target)))[0]
+                i = (
+                    fwd.nn_pos.nearest(target[:3])
+                    if kind == "goal"
+                    else fwd.nn_full.nearest(opt.metric.embed(target))
+                )[0]
                 x = fwd.states[i]
                 controls = self.random_controls(problem, rng, opt.k_controls)
                 controls[0] = self.towards(problem, x, target)
@@ -183,8 +203,8 @@ class BiRRTPlanner(RRTPlanner):
             if j >= 0:
                 xj = fwd.states[j]
                 if len(bwd):
-                    b, d = bwd.nn_full.nearest(opt.metric.embed(xj))
-                    if d < r:
+                    b, gap = bwd.nn_full.nearest(opt.metric.embed(xj))
+                    if gap < r:
                         found = self._bridge(ctx, fwd, j, bwd, b)
                         if found is not None:
                             found.iterations = iterations
@@ -199,8 +219,8 @@ class BiRRTPlanner(RRTPlanner):
             if len(bwd):
                 m = self._extend_backward(ctx, bwd, rng)
                 if m >= 0:
-                    f, d = fwd.nn_full.nearest(opt.metric.embed(bwd.states[m]))
-                    if d < r:
+                    f, gap = fwd.nn_full.nearest(opt.metric.embed(bwd.states[m]))
+                    if gap < r:
                         found = self._bridge(ctx, fwd, f, bwd, m)
                         if found is not None:
                             found.iterations = iterations

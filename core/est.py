@@ -17,7 +17,7 @@ import numpy as np
 
 from core.errors import NoSolutionFound
 from core.integrate import rollout_constant
-from core.tree import Edge, Tree, TreeOptions, TreePlanner, _Context, _Found, join, path_edge
+from core.tree import Edge, Tree, TreeOptions, TreePlanner, _Context, _finite, _Found, join, path_edge
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ class ESTPlanner(TreePlanner):
             self.check_stop(ctx.termination)
             iterations += 1
             density = np.array([counts[k] for k in bins], dtype=float)
-            c = np.asarray(ctgs)
+            c = _finite(np.asarray(ctgs))
             w = np.exp(-(c - c.min()) / eo.lambda_m) / density
             i = int(rng.choice(len(w), p=w / w.sum()))
             x = tree.states[i]

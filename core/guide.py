@@ -93,7 +93,7 @@ class Guide:
         centre = g.origin + ijk * g.resolution
         return c + np.linalg.norm(p - centre, axis=-1)
 
-    def _next_hops(self) -> Array:
+    def _next_hops(self) -> np.ndarray:
         """(cells,) flat index of each cell's lowest-cost neighbour (itself at the goal or where cut off)."""
         g = self.grid
         cost = self.cost
@@ -138,7 +138,9 @@ class Guide:
             k = int(np.argmin(np.linalg.norm(flat - start, axis=1)))
             i = tuple(int(v) for v in np.unravel_index(self._free_idx[k], g.shape))  # type: ignore[assignment]
         pts = [start, g.centers[i]]
-        offs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) != (0, 0, 0)])
+        offs = np.array(
+            [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) != (0, 0, 0)]
+        )
         steps = np.linalg.norm(offs, axis=1) * g.resolution
         cur = np.array(i)
         for _ in range(int(np.prod(g.shape))):

@@ -31,6 +31,7 @@ from core.tree import (
     TreeOptions,
     TreePlanner,
     _Context,
+    _finite,
     _Found,
     join,
     path_edge,
@@ -124,7 +125,7 @@ class RRTPlanner(TreePlanner):
         opt = self.options
         problem = ctx.problem
         assert ctx.guide is not None
-        c = np.asarray(self._ctgs)
+        c = _finite(np.asarray(self._ctgs))
         w = np.exp(-(c - c.min()) / opt.greedy_lambda_m) / (1.0 + np.asarray(visits, dtype=float)) ** 2
         i = int(rng.choice(len(w), p=w / w.sum()))
         visits[i] += 1

@@ -126,7 +126,9 @@ class StateSteering:
         dpsi = _wrap(np.diff(psi, axis=1))
         h = (T / n)[:, None]
         controls = np.stack([dpsi / h, np.diff(theta, axis=1) / h, np.diff(v, axis=1) / h], axis=-1)
-        flat = np.stack([x0[3] + np.concatenate([np.zeros((len(T), 1)), np.cumsum(dpsi, axis=1)], 1), theta, v], -1)
+        flat = np.stack(
+            [x0[3] + np.concatenate([np.zeros((len(T), 1)), np.cumsum(dpsi, axis=1)], 1), theta, v], -1
+        )
         return pos, flat, controls
 
     def _end_accels(self, x0: Array, x1: Array, T: Array, scale: Array) -> tuple[Array, Array]:
@@ -166,8 +168,14 @@ class StateSteering:
             abs(x1[5] - x0[5]) / b.accel_max,
             1e-3,
         )
-        Ts = np.repeat(t_lo * _T_FACTORS, len(_A_SCALES))
-        scales = np.tile(_A_SCALES, len(_T_FACTORS))
+        # The durations tried: from the straight-line minimum time up, and around the time at the mean speed
+        # (for two states on one smooth admissible flight that is their time apart to second order).
+        base = t_lo * _T_FACTORS
+        if x0[5] + x1[5] > 1e-6:
+            base = np.concatenate([base, 2 * L / (x0[5] + x1[5]) * np.array([0.98, 1.0, 1.02])])
+        base = np.sort(base[base >= t_lo])
+        Ts = np.repeat(base, len(_A_SCALES))
+        scales = np.tile(_A_SCALES, len(base))
         keep = Ts <= opt.max_duration_s
         Ts, scales = Ts[keep], scales[keep]
         if Ts.size == 0:
@@ -197,7 +205,9 @@ class StateSteering:
         )
         return self._knots(x0, x1, c, Ts, n)
 
-    def _bounds_ok(self, flat: Array, controls: Array, pos: Array, v_interior_min: float = 1e-3) -> Array:
+    def _bounds_ok(
+        self, flat: Array, controls: Array, pos: Array, v_interior_min: float = 1e-3
+    ) -> np.ndarray:
         """(m,) admissible: control, pitch and speed bounds, positive interior speed, clearance at the knots."""
         veh = self.problem.vehicle
         b = veh.bounds
@@ -215,7 +225,7 @@ class StateSteering:
     def _knot_count(self, T: float) -> int:
         return max(2, math.ceil(T / self.options.step_s - 1e-9))
 
-    def _prefilter(self, x0: Array, x1: Array, p1: Array, Ts: Array, scales: Array) -> Array:
+    def _prefilter(self, x0: Array, x1: Array, p1: Array, Ts: Array, scales: Array) -> np.ndarray:
         """(m,) candidates whose analytic rates on a fixed grid stay within 1.1 x the bounds (a cheap,
         vectorised screen before the exact check on each candidate's own knots)."""
         veh = self.problem.vehicle
@@ -294,6 +304,8 @@ class StateSteering:
             if err <= self.options.tol:
                 if not self._bounds_ok(flat, controls, states[None, :, :3])[0]:
                     return None
+                if np.all(np.abs(states[-1, 4:] - x1[4:]) <= 1e-12):
+                    states[-1, 4:] = x1[4:]  # pitch and speed are pure integrators: remove the round-off
                 yaw_err = abs(float(_wrap(np.asarray(states[-1, 3] - x1[3]))))
                 other = float(np.max(np.abs(states[-1, 4:] - x1[4:])))
                 return Segment(np.linspace(0.0, T, n + 1), states, controls[0], max(err, yaw_err, other))

@@ -378,7 +378,10 @@ class TreePlanner:
         # Path knots: start + end of each piece, with arrival times.
         states = np.vstack([ctx.problem.start_array[None], e.states])
         times = np.concatenate([[0.0], np.cumsum(e.durations)])
-        pieces = [(e.controls[i : i + 1], e.durations[i : i + 1], e.states[i : i + 1]) for i in range(len(e.durations))]
+        pieces = [
+            (e.controls[i : i + 1], e.durations[i : i + 1], e.states[i : i + 1])
+            for i in range(len(e.durations))
+        ]
         i = 0
         while i < len(states) - 2 and not term.should_stop():
             n = len(states)
@@ -404,9 +407,7 @@ class TreePlanner:
                 ]
                 # Pieces are indexed by their end knot - 1.
                 pieces = pieces[:i] + seg_pieces + pieces[j:]
-                states = np.vstack(
-                    [ctx.problem.start_array[None], np.vstack([p[2] for p in pieces])]
-                )
+                states = np.vstack([ctx.problem.start_array[None], np.vstack([p[2] for p in pieces])])
                 times = np.concatenate([[0.0], np.cumsum(np.concatenate([p[1] for p in pieces]))])
                 i = i + len(seg_pieces)
                 done = True
@@ -414,23 +415,28 @@ class TreePlanner:
             if not done:
                 i += 1
         edge = Edge(
-            np.vstack([p[0] for p in pieces]), np.concatenate([p[1] for p in pieces]), np.vstack([p[2] for p in pieces])
+            np.vstack([p[0] for p in pieces]),
+            np.concatenate([p[1] for p in pieces]),
+            np.vstack([p[2] for p in pieces]),
         )
         return _Found(edge, found.nodes, found.iterations)
 
     def _trajectory(self, problem: PlanningProblem, edge: Edge) -> Trajectory:
-        """The zero-order-hold trajectory of a root-to-goal edge, re-integrated from the start at <= step_s so
-        that its states follow from its controls exactly as the sampler flew them."""
-        h = self.options.step_s
-        x = problem.start_array.copy()
-        states = [x]
-        for u, dt in zip(edge.controls, edge.durations, strict=True):
-            n = max(1, math.ceil(dt / h - 1e-9))
-            x = rollout_constant(problem.vehicle, x, u, dt / n, n)[-1]
-            states.append(x)
+        """The zero-order-hold trajectory of a root-to-goal edge. Its states are the sampler's own RK4 flight
+        of each piece (every piece was integrated from the previous piece's end state, bridges and replayed
+        backward chains included), so they follow from the controls; braking ends carry the exact final
+        speed."""
         times = np.concatenate([[0.0], np.cumsum(edge.durations)])
+        states = np.vstack([problem.start_array[None], edge.states])
         controls = np.vstack([edge.controls, edge.controls[-1:]])
-        return Trajectory(times, np.asarray(states), controls, ControlHold.ZERO_ORDER)
+        return Trajectory(times, states, controls, ControlHold.ZERO_ORDER)
+
+
+def _finite(cost: Array) -> Array:
+    """Cost-to-go with the unreachable (inf) replaced by 1 km more than the largest finite value."""
+    ok = np.isfinite(cost)
+    top = float(cost[ok].max()) if ok.any() else 0.0
+    return np.where(ok, cost, top + 1e3)
 
 
 def join(*edges: Edge) -> Edge:
