@@ -514,18 +514,44 @@ def recover(
     Without a measured state, the stored branch is returned at once. With one (and optionally the time of the
     strike on the nominal plan, default the planned crossing), the broken-motor minimum-time OCP is solved
     from it, warm-started from the rest of the branch after that time, and verified under the broken dynamics."""
-    from ocp.min_time import MinTimeOCP
-
     if sign not in (1, -1):
         raise ValueError("sign must be +1 or -1")
     branch = plan.branch(sign)
     if measured_state is None:
         return Recovery(sign, "stored", branch.trajectory, branch.certificate, "stored", 0.0)
+    return resolve_branch(
+        problem,
+        branch.trajectory,
+        plan.crossing_time_s,
+        sign,
+        measured_state,
+        measured_time_s,
+        termination,
+        ocp,
+    )
+
+
+def resolve_branch(
+    problem: PlanningProblem,
+    branch: Trajectory,
+    crossing_time_s: float,
+    sign: int,
+    measured_state: Array,
+    measured_time_s: float | None = None,
+    termination: Termination | None = None,
+    ocp: OCPOptions | None = None,
+) -> Recovery:
+    """The broken-motor minimum-time plan from a measured state, warm-started from the rest of ``branch`` (a
+    trajectory from the crossing, as stored) after ``measured_time_s`` (default: the crossing)."""
+    from ocp.min_time import MinTimeOCP
+
+    if sign not in (1, -1):
+        raise ValueError("sign must be +1 or -1")
     x = np.asarray(measured_state, dtype=float).reshape(6)
     sub = dataclasses.replace(problem, start=cast(State6, tuple(float(v) for v in x)))
     sub.validate()
-    offset = 0.0 if measured_time_s is None else max(0.0, measured_time_s - plan.crossing_time_s)
-    bt = branch.trajectory
+    offset = 0.0 if measured_time_s is None else max(0.0, measured_time_s - crossing_time_s)
+    bt = branch
     offset = min(offset, 0.9 * bt.duration)
     t = np.linspace(offset, bt.duration, max(len(bt.times), 8))
     states = bt.state_at(t)
