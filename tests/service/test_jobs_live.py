@@ -35,11 +35,16 @@ def _sse_events(
     return events
 
 
-def _busy(url: str) -> float:
+def _metric(url: str, name: str) -> float:
+    """A sample of /metrics by its full name with labels (0 if not exported yet)."""
     for line in httpx.get(f"{url}/metrics", timeout=5.0).text.splitlines():
-        if line.startswith("kinopt_workers_busy "):
-            return float(line.split()[1])
-    raise AssertionError("no kinopt_workers_busy in /metrics")
+        if line.startswith(name + " "):
+            return float(line.split()[-1])
+    return 0.0
+
+
+def _busy(url: str) -> float:
+    return _metric(url, "kinopt_workers_busy")
 
 
 @pytest.fixture(scope="module")
@@ -148,6 +153,8 @@ def test_unknown_job(live: LiveServer) -> None:
 def test_queue_full_is_429_with_retry_after(live: LiveServer) -> None:
     # One worker, at most two waiting: a running job plus two queued fill it.
     ids = []
+    rejected = 'kinopt_rejected_total{code="queue_full"}'
+    rejected_before = _metric(live.url, rejected)
     first = httpx.post(f"{live.url}/v1/jobs", json=walled_request(30.0), timeout=10.0).json()["id"]
     ids.append(first)
     wait_state(live.url, first, {"running"})
@@ -163,9 +170,8 @@ def test_queue_full_is_429_with_retry_after(live: LiveServer) -> None:
             assert r.status_code == 429, (path, r.text)
             assert r.json()["error"]["code"] == "queue_full"
             assert int(r.headers["retry-after"]) >= 1
-        metrics = httpx.get(f"{live.url}/metrics", timeout=5.0).text
-        assert "kinopt_queue_depth 2.0" in metrics
-        assert 'kinopt_rejected_total{code="queue_full"} 2.0' in metrics
+        assert _metric(live.url, "kinopt_queue_depth") == 2.0
+        assert _metric(live.url, rejected) == rejected_before + 2
     finally:
         for job_id in reversed(ids):
             assert httpx.delete(f"{live.url}/v1/jobs/{job_id}", timeout=10.0).json()["state"] == "cancelled"
