@@ -197,6 +197,8 @@ class RRTPlanner(TreePlanner):
         near = near[np.argsort(dist)][: opt.rewire_k]
         for k in near:
             k = int(k)
+            if ctx.termination.should_stop():
+                return
             gap = float(np.linalg.norm(tree.states[k][:3] - xj[:3])) / vmax
             if k == tree.parent[j] or tree.time[k] + gap >= tree.time[j] - 1e-6 or tree.is_ancestor(j, k):
                 continue
@@ -205,6 +207,8 @@ class RRTPlanner(TreePlanner):
                 tree.reparent(j, k, Edge.of_segment(seg))
         for k in near:
             k = int(k)
+            if ctx.termination.should_stop():
+                return
             gap = float(np.linalg.norm(tree.states[k][:3] - xj[:3])) / vmax
             if tree.parent[k] < 0 or tree.time[j] + gap >= tree.time[k] - 1e-6 or tree.is_ancestor(k, j):
                 continue

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.clearance import BatchedClearance
 from core.grid import min_time_1d
 from core.integrate import rk4_step
 from core.problem import PlanningProblem
@@ -83,9 +84,15 @@ class SteeringOptions:
 class StateSteering:
     """Steering by flat-output interpolation for one problem (bounds, body and scene)."""
 
-    def __init__(self, problem: PlanningProblem, options: SteeringOptions | None = None) -> None:
+    def __init__(
+        self,
+        problem: PlanningProblem,
+        options: SteeringOptions | None = None,
+        clearance: BatchedClearance | None = None,
+    ) -> None:
         self.problem = problem
         self.options = options or SteeringOptions()
+        self.clearance = clearance or BatchedClearance(problem.scene)
         self.calls = 0
 
     # -- interpolation --------------------------------------------------------------------------------------
@@ -218,7 +225,7 @@ class StateSteering:
             ok &= np.all(flat[:, 1:-1, 2] > v_interior_min, axis=1)
         if np.any(ok):
             states = np.concatenate([pos[ok], flat[ok]], axis=-1)
-            clear = self.problem.body_clearance(states[:, 1:])
+            clear = self.clearance.body_clearance(self.problem, states[:, 1:])
             ok[np.flatnonzero(ok)] = np.all(clear >= self.options.clearance_margin_m, axis=1)
         return ok
 

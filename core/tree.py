@@ -24,6 +24,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from core.clearance import BatchedClearance
 from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
 from core.guide import Guide, GuideOptions, guide_for
 from core.integrate import rollout_constant
@@ -148,8 +149,9 @@ class TreeOptions:
     RK4 step [s]; steps_min/steps_max: extension duration in steps; clearance_margin_m: extra clearance of the
     seed over the body [m] (covers the gaps between checked samples; the verifier checks every 10 ms);
     goal_steer_radius_m: nodes this close to the goal (cost-to-go) try exact steering into the goal ball;
-    shortcut: rewire the solution path through exact steering; shortcut_budget: fraction of the search time
-    spent on it (at least 50 ms); steering: ``control`` or ``state`` (see :class:`Steering`); rewire_k:
+    shortcut: rewire the solution path through exact steering (always on with ``improve``; off by default:
+    on the benchmark it shortened seeds by under 2 % for 40-60 % more time); shortcut_budget: fraction of the
+    search time spent on it (at least 50 ms); steering: ``control`` or ``state`` (see :class:`Steering`); rewire_k:
     neighbours re-chosen through steering per new node with ``state`` steering; improve: keep searching until
     the termination and return the shortest seed; max_nodes: per tree."""
 
@@ -163,7 +165,7 @@ class TreeOptions:
     steps_max: int = 10
     clearance_margin_m: float = 0.03
     goal_steer_radius_m: float = 3.0
-    shortcut: bool = True
+    shortcut: bool = False
     shortcut_budget: float = 0.5
     steering: Steering = Steering.CONTROL
     rewire_k: int = 6
@@ -189,6 +191,7 @@ class TreePlanner:
 
     def __init__(self, options: TreeOptions | None = None) -> None:
         self.options = options or TreeOptions()
+        self._clearance: BatchedClearance | None = None
 
     # -- the interface ----------------------------------------------------------------------------------------
     def solve(
@@ -197,13 +200,19 @@ class TreePlanner:
         t0 = time.perf_counter()
         opt = self.options
         guide = guide_for(problem, opt.guide) if opt.guide_bias > 0 else None
+        if guide is not None and not guide.reachable:
+            guide = None  # the grid cuts the goal off: plain sampling (the grid may be too coarse)
+        clearance = self.clearance_of(problem)
         steering = StateSteering(
-            problem, SteeringOptions(step_s=opt.step_s, clearance_margin_m=opt.clearance_margin_m)
+            problem,
+            SteeringOptions(step_s=opt.step_s, clearance_margin_m=opt.clearance_margin_m),
+            clearance,
         )
         ctx = _Context(problem, termination, guide, steering)
         best = self._search(ctx, rng)
         found_at = time.perf_counter() - t0
-        best = self._shortcut(ctx, best, rng, t0)
+        if opt.shortcut or opt.improve:
+            best = self._shortcut(ctx, best, rng, t0)
         solutions = 1
         if opt.improve:
             while not termination.should_stop():
@@ -243,9 +252,15 @@ class TreePlanner:
                 raise PlanningStopped("seed search cancelled", code=ErrorCode.CANCELLED)
             raise PlanningStopped("seed search ran out of time", code=ErrorCode.TIMEOUT)
 
+    def clearance_of(self, problem: PlanningProblem) -> BatchedClearance:
+        """The batched clearance of problem's scene (built once per scene)."""
+        if self._clearance is None or self._clearance.scene is not problem.scene:
+            self._clearance = BatchedClearance(problem.scene)
+        return self._clearance
+
     def valid_prefix(self, problem: PlanningProblem, traj: Array) -> Array:
         """traj: (s+1, k, 6) rollouts -> (k,) number of valid steps from the start of each."""
-        ok = problem.body_clearance(traj[1:]) >= self.options.clearance_margin_m
+        ok = self.clearance_of(problem).body_clearance(problem, traj[1:]) >= self.options.clearance_margin_m
         ok &= problem.vehicle.state_violation(traj[1:]) <= 0.0
         return np.argmin(np.vstack([ok, np.zeros((1, ok.shape[1]), dtype=bool)]), axis=0)
 
@@ -359,6 +374,8 @@ class TreePlanner:
 
     def steer_to_goal(self, ctx: _Context, x: Array, rng: np.random.Generator) -> Edge | None:
         for target in self.goal_states(ctx.problem, x, rng):
+            if ctx.termination.should_stop():
+                return None
             if not ctx.problem.goal.contains(target):
                 continue
             seg = ctx.steering.steer(x, target)

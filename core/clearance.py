@@ -1,0 +1,70 @@
+"""BatchedClearance: the scene's analytic signed distances with all obstacles of a type in one broadcast.
+
+``core.scene.Scene.clearance`` loops over obstacles (a few NumPy calls each); the samplers query thousands of
+points per second against tens of obstacles, where that loop dominates. This evaluates the same formulas
+(boxes: ``|R^T (p - c)| - half``, cylinders: radial and axial distance, spheres, walls) for every obstacle of
+a type at once; a test checks it against ``Scene.clearance`` to 1e-12.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.problem import PlanningProblem
+from core.scene import Box, Cylinder, Scene, Sphere
+from core.vehicle import Array
+
+
+def _sdf(q: Array) -> Array:
+    """Box-style signed distance from the per-axis excess q (..., m, k) -> (..., m)."""
+    out = np.maximum(q, 0.0)
+    return np.sqrt(np.sum(out * out, axis=-1)) + np.minimum(np.max(q, axis=-1), 0.0)
+
+
+class BatchedClearance:
+    """Signed clearance [m] of points to a scene's obstacles and walls, vectorised over obstacles."""
+
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        self.room = scene.room
+        spheres = [o for o in scene.obstacles if isinstance(o, Sphere)]
+        cyls = [o for o in scene.obstacles if isinstance(o, Cylinder)]
+        boxes = [o for o in scene.obstacles if isinstance(o, Box)]
+        self._sc = np.array([s.center for s in spheres]).reshape(-1, 3)
+        self._sr = np.array([s.radius for s in spheres])
+        self._cxy = np.array([c.center_xy for c in cyls]).reshape(-1, 2)
+        self._cr = np.array([c.radius for c in cyls])
+        self._cz = np.array([0.5 * (c.z_min + c.z_max) for c in cyls])
+        self._ch = np.array([0.5 * (c.z_max - c.z_min) for c in cyls])
+        self._bc = np.array([b.center for b in boxes]).reshape(-1, 3)
+        self._br = np.array([b.rotation for b in boxes]).reshape(-1, 3, 3)
+        self._bh = np.array([b.half_extents for b in boxes]).reshape(-1, 3)
+
+    def __call__(self, points: Array) -> Array:
+        """points (..., 3) -> (...) signed distance to the nearest obstacle or wall [m]."""
+        p = np.asarray(points, dtype=float)
+        d = self.room.wall_distance(p)
+        if len(self._sr):
+            r = p[..., None, :] - self._sc
+            ds = np.sqrt(np.sum(r * r, axis=-1)) - self._sr
+            d = np.minimum(d, ds.min(axis=-1))
+        if len(self._cr):
+            r2 = p[..., None, :2] - self._cxy
+            dr = np.sqrt(np.sum(r2 * r2, axis=-1)) - self._cr
+            dz = np.abs(p[..., None, 2] - self._cz) - self._ch
+            d = np.minimum(d, _sdf(np.stack([dr, dz], axis=-1)).min(axis=-1))
+        if len(self._bh):
+            rel = p[..., None, :] - self._bc  # (..., m, 3)
+            local = (
+                rel[..., 0:1] * self._br[:, 0, :]
+                + rel[..., 1:2] * self._br[:, 1, :]
+                + rel[..., 2:3] * self._br[:, 2, :]
+            )
+            d = np.minimum(d, _sdf(np.abs(local) - self._bh).min(axis=-1))
+        return d
+
+    def body_clearance(self, problem: PlanningProblem, states: Array) -> Array:
+        """Like ``PlanningProblem.body_clearance``: (..., 6) -> (...) [m]."""
+        body = problem.vehicle.body
+        centers = body.sphere_centers(states)
+        return np.min(self(centers) - body.radii_array, axis=-1)
