@@ -1,0 +1,61 @@
+"""Strike answers from a stored contingency plan (the HTTP route is tested in test_strike_http)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ocp.pipeline import plan
+from service.schemas import PlanRequestModel, response_model, to_problem
+from service.strike import NoContingency, StrikeRequest, resolve_answer, stored_answer
+
+ROPE = Path(__file__).resolve().parents[2] / "examples" / "rope_lab.json"
+
+
+@pytest.fixture(scope="module")
+def rope_plan() -> tuple[dict, dict]:
+    raw = json.loads(ROPE.read_text())
+    raw["options"].update({"budget_s": 60.0})
+    req = PlanRequestModel.model_validate(raw)
+    problem, options = to_problem(req)
+    result = response_model(plan(problem, options)).model_dump(mode="json")
+    assert result["status"] == "optimal" and result["contingency"]["verified"]
+    return req.model_dump(mode="json"), result
+
+
+def test_stored_branch_matches_the_sign(rope_plan):
+    _, result = rope_plan
+    for sign in (1, -1):
+        ans = stored_answer("p1", result, sign)
+        branch = next(b for b in result["contingency"]["branches"] if b["sign"] == sign)
+        assert ans.source == "stored" and ans.sign == sign and ans.certificate.passed
+        assert ans.trajectory.states == branch["trajectory"]["states"]
+
+
+def test_a_measured_state_is_resolved_and_verified(rope_plan):
+    request, result = rope_plan
+    xc = result["contingency"]["crossing_state"]
+    strike = {
+        "sign": 1,
+        "state": {
+            "position": [xc[0] + 0.15, xc[1] - 0.1, xc[2]],
+            "yaw": xc[3],
+            "pitch": xc[4],
+            "speed": min(xc[5], 0.5),
+        },
+        "time_s": result["contingency"]["crossing_time_s"],
+    }
+    ans = resolve_answer("p1", request, result, strike)
+    assert ans["source"] == "resolved" and ans["certificate"]["passed"], ans["certificate"]["reason"]
+    np.testing.assert_allclose(ans["trajectory"]["states"][0][:3], strike["state"]["position"])
+    assert ans["trajectory"]["sign"] == 1
+
+
+def test_plans_without_branches_are_refused():
+    with pytest.raises(NoContingency):
+        stored_answer("p2", {"status": "optimal", "contingency": None}, 1)
+    with pytest.raises(ValueError):
+        StrikeRequest.model_validate({"sign": 0})
