@@ -104,6 +104,8 @@ class RRTPlanner(TreePlanner):
                 best = int(np.argmin(d))
                 c = usable[best]
                 end = ends[best].copy()
+                if self._pruned(ctx, tree.time[i] + float(n_valid[c]) * h, self.cost_to_go(ctx, end)):
+                    continue
                 j = tree.add(end, i, Edge.constant(controls[c], float(n_valid[c]) * h, end))
                 visits.append(0)
                 ctgs.append(self.cost_to_go(ctx, end))
@@ -152,11 +154,18 @@ class RRTPlanner(TreePlanner):
         ctg = ctx.guide.cost_to_go(ends[:, :3])
         best = int(np.argmin(ctg))
         cc = usable[best]
+        if self._pruned(ctx, tree.time[i] + float(n_valid[cc]) * h, float(ctg[best])):
+            visits[i] += 1
+            return -1
         end = ends[best].copy()
         j = tree.add(end, i, Edge.constant(controls[cc], float(n_valid[cc]) * h, end))
         visits.append(0)
         self._ctgs.append(float(ctg[best]))
         return j
+
+    def _pruned(self, ctx: _Context, arrival_s: float, ctg_m: float) -> bool:
+        """Whether a node reached at arrival_s with cost-to-go ctg_m cannot beat the bound (improve)."""
+        return arrival_s + ctg_m / ctx.problem.vehicle.speed_max() >= self._bound
 
     @staticmethod
     def cost_to_go(ctx: _Context, x: np.ndarray) -> float:

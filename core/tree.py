@@ -152,8 +152,9 @@ class TreeOptions:
     shortcut: rewire the solution path through exact steering (always on with ``improve``; off by default:
     on the benchmark it shortened seeds by under 2 % for 40-60 % more time); shortcut_budget: fraction of the
     search time spent on it (at least 50 ms); steering: ``control`` or ``state`` (see :class:`Steering`); rewire_k:
-    neighbours re-chosen through steering per new node with ``state`` steering; improve: keep searching until
-    the termination and return the shortest seed; max_nodes: per tree."""
+    neighbours re-chosen through steering per new node with ``state`` steering; improve: after the first seed,
+    keep searching (restarts pruned by the best arrival time) for ``improve_fraction`` of the time left and
+    return the shortest seed; max_nodes: per tree."""
 
     goal_bias: float = 0.1
     guide_bias: float = 0.3
@@ -170,6 +171,7 @@ class TreeOptions:
     steering: Steering = Steering.CONTROL
     rewire_k: int = 6
     improve: bool = False
+    improve_fraction: float = 0.5
     max_nodes: int = 200_000
     metric: StateMetric = field(default_factory=StateMetric)
     guide: GuideOptions = field(default_factory=GuideOptions)
@@ -192,6 +194,7 @@ class TreePlanner:
     def __init__(self, options: TreeOptions | None = None) -> None:
         self.options = options or TreeOptions()
         self._clearance: BatchedClearance | None = None
+        self._bound = math.inf  # arrival time no node may exceed (the best seed so far, with improve) [s]
 
     # -- the interface ----------------------------------------------------------------------------------------
     def solve(
@@ -215,17 +218,26 @@ class TreePlanner:
             best = self._shortcut(ctx, best, rng, t0)
         solutions = 1
         if opt.improve:
-            while not termination.should_stop():
+            # Keep searching for a share of what is left (the rest is the OCP's), pruning every node that
+            # cannot beat the best seed so far (arrival time + cost-to-go / v_max).
+            share = opt.improve_fraction * max(termination.remaining(), 0.0)
+            ctx = _Context(problem, termination.sub(share), guide, steering)
+            while not ctx.termination.should_stop():
+                self._bound = best.edge.duration
                 try:
                     cand = self._search(ctx, rng)
                 except (PlanningStopped, NoSolutionFound):
                     break
+                finally:
+                    self._bound = math.inf
                 cand = self._shortcut(ctx, cand, rng, t0)
                 solutions += 1
                 best.nodes += cand.nodes
                 best.iterations += cand.iterations
                 if cand.edge.duration < best.edge.duration:
                     best = _Found(cand.edge, best.nodes, best.iterations)
+        if termination.cancelled:
+            raise PlanningStopped("seed search cancelled", code=ErrorCode.CANCELLED)
         traj = self._trajectory(problem, best.edge)
         elapsed = time.perf_counter() - t0
         log.info(
