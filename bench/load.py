@@ -7,7 +7,8 @@ Without ``--url`` it starts its own ``kinopt serve`` on a free loopback port (fr
 planning processes, a queue long enough for every client) and stops it at the end. Phases:
 
 1. warm-up: one plan per worker at once (each worker builds its NLP once);
-2. single-plan time: ``--single`` plans one after another (seeds 0, 1, ...), client-side latency;
+2. single-plan time: ``--single`` plans one after another (seeds 0, 1, ...), client-side latency, measured
+   before the load and again after it (the median of both is the reference);
 3. load: ``--requests`` plans from ``--concurrency`` concurrent clients (the SDK's AsyncKinoptClient; seeds
    cycle like phase 2), as jobs (submit, then follow the SSE stream to the end) or synchronous plans;
 4. audit: every accepted job must be listed and finished (no lost jobs).
@@ -81,7 +82,7 @@ class Report:
                 f"{self.requests} / {self.concurrency} / {self.workers}",
             ),
             (
-                "median single-plan time",
+                "median single-plan time (before + after)",
                 f"{single:.3f} s (min {min(self.single_s):.3f}, max {max(self.single_s):.3f})",
             ),
             ("wall time", f"{self.wall_s:.1f} s"),
@@ -173,14 +174,14 @@ async def one(client: AsyncKinoptClient, mode: str, body: dict[str, Any]) -> Out
             ok = (
                 answer.trajectory is not None and answer.certificate is not None and answer.certificate.passed
             )
-            return Outcome(time.perf_counter() - t0, ok, str(answer.status))
+            return Outcome(time.perf_counter() - t0, ok, str(answer.status), plan_s=answer.total_time_s)
         job = await client.submit(body)
         done = await client.wait(job.id)
         result = done.result
         ok = done.state == "succeeded" and result is not None and result.trajectory is not None
-        return Outcome(
-            time.perf_counter() - t0, ok, f"{done.state}/{result.status if result else '-'}", job.id
-        )
+        detail = f"{done.state}/{result.status if result else '-'}"
+        plan_s = result.total_time_s if result is not None else 0.0
+        return Outcome(time.perf_counter() - t0, ok, detail, job.id, plan_s)
     except ApiError as exc:
         return Outcome(time.perf_counter() - t0, False, f"{exc.status} {exc.code}")
     except Exception as exc:  # a load test reports every failure rather than stopping at the first
@@ -216,6 +217,13 @@ async def run(args: argparse.Namespace, url: str, request: dict[str, Any]) -> Re
         t0 = time.perf_counter()
         await asyncio.gather(*(worker() for _ in range(args.concurrency)))
         wall = time.perf_counter() - t0
+
+        # the single-plan time again, after the load: the machine may be shared, and its load may have changed
+        for s in range(args.single):
+            o = await one(client, "sync", with_seed(request, s))
+            if o.ok:
+                single.append(o.latency_s)
+                single_plan.append(o.plan_s)
 
         lost = 0
         if args.mode == "jobs":
