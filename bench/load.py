@@ -67,6 +67,8 @@ class Report:
     single_plan_s: list[float] = field(default_factory=list)
     load_before: float = 0.0
     load_after: float = 0.0
+    server_cpu_s: float | None = None  # the server process alone (not its workers), during the load phase
+    client_cpu_s: float = 0.0  # this process, during the load phase
 
     def table(self) -> str:
         lat = np.array([o.latency_s for o in self.outcomes])
@@ -99,6 +101,15 @@ class Report:
             (
                 "worker occupancy (planner time / workers x wall)",
                 f"{100 * sum(o.plan_s for o in self.outcomes) / (self.workers * self.wall_s):.1f} %",
+            ),
+            (
+                "service CPU per plan: server process / load client",
+                (
+                    f"{1000 * self.server_cpu_s / len(self.outcomes):.1f} ms"
+                    if self.server_cpu_s is not None
+                    else "n/a"
+                )
+                + f" / {1000 * self.client_cpu_s / len(self.outcomes):.1f} ms",
             ),
             ("machine load average before / after", f"{self.load_before:.2f} / {self.load_after:.2f}"),
             ("errors", f"{len(errors)}" + (f" ({errors[0].detail})" if errors else "")),
@@ -160,6 +171,17 @@ def stop_server(proc: subprocess.Popen[bytes]) -> None:
         proc.wait(timeout=10)
 
 
+def process_cpu_s(pid: int | None) -> float | None:
+    """User + system CPU seconds of one process (Linux /proc), None if unknown."""
+    if pid is None:
+        return None
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def with_seed(request: dict[str, Any], seed: int) -> dict[str, Any]:
     body = copy.deepcopy(request)
     body.setdefault("options", {})["seed"] = seed
@@ -188,7 +210,7 @@ async def one(client: AsyncKinoptClient, mode: str, body: dict[str, Any]) -> Out
         return Outcome(time.perf_counter() - t0, False, f"{type(exc).__name__}: {exc}")
 
 
-async def run(args: argparse.Namespace, url: str, request: dict[str, Any]) -> Report:
+async def run(args: argparse.Namespace, url: str, request: dict[str, Any], server_pid: int | None) -> Report:
     async with AsyncKinoptClient(
         url, timeout_s=120.0, max_retries=20, backoff_s=0.2, max_backoff_s=2.0
     ) as client:
@@ -214,9 +236,12 @@ async def run(args: argparse.Namespace, url: str, request: dict[str, Any]) -> Re
             for i in counter:
                 outcomes.append(await one(client, args.mode, with_seed(request, i % max(1, args.single))))
 
+        server0, client0 = process_cpu_s(server_pid), time.process_time()
         t0 = time.perf_counter()
         await asyncio.gather(*(worker() for _ in range(args.concurrency)))
         wall = time.perf_counter() - t0
+        server1, client_cpu = process_cpu_s(server_pid), time.process_time() - client0
+        server_cpu = server1 - server0 if server0 is not None and server1 is not None else None
 
         # the single-plan time again, after the load: the machine may be shared, and its load may have changed
         for s in range(args.single):
@@ -250,6 +275,8 @@ async def run(args: argparse.Namespace, url: str, request: dict[str, Any]) -> Re
         single_plan,
         load_before,
         os.getloadavg()[0],
+        server_cpu,
+        client_cpu,
     )
 
 
@@ -279,7 +306,7 @@ def main() -> int:
             )
         else:
             url = args.url
-        report = asyncio.run(run(args, url, request))
+        report = asyncio.run(run(args, url, request, proc.pid if proc is not None else None))
     finally:
         if proc is not None:
             stop_server(proc)
