@@ -158,7 +158,7 @@ class TreeOptions:
 
     goal_bias: float = 0.1
     guide_bias: float = 0.3
-    greedy_bias: float = 0.5
+    greedy_bias: float = 0.7
     greedy_lambda_m: float = 0.5
     k_controls: int = 16
     step_s: float = 0.1
