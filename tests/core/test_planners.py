@@ -110,3 +110,16 @@ def test_a_planner_given_50_ms_returns_within_50_ms_after_it(cls):
         cls().solve(pb, term, np.random.default_rng(0))
     assert time.monotonic() - term.deadline < 0.05
     assert time.monotonic() - t0 < 0.1
+
+
+@pytest.mark.parametrize("cls", PLANNERS)
+def test_a_cancelled_planner_stops_with_the_cancel_code(cls):
+    import threading
+
+    from core.errors import ErrorCode
+
+    flag = threading.Event()
+    flag.set()
+    with pytest.raises(PlanningStopped) as err:
+        cls().solve(cluttered_problem(), Termination.after(20, flag), np.random.default_rng(0))
+    assert err.value.code is ErrorCode.CANCELLED
