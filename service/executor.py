@@ -99,6 +99,10 @@ def worker_main(
     log_format: str,
 ) -> None:
     """Entry point of a worker process: warm up, then plan tasks until the pipe closes or ``None`` arrives."""
+    # One thread per worker: the pool already has a process per core, so BLAS/OpenMP threads would only
+    # oversubscribe the machine. Set before numpy is first imported in this process.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     from service.logs import configure_logging, job_id_var
     from service.worker import run_task, warm_up
 
