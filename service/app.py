@@ -12,9 +12,11 @@ import asyncio
 import hmac
 import json
 import logging
+import multiprocessing
 import time
 import uuid
 from collections.abc import AsyncIterator
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated, Any
@@ -47,6 +49,7 @@ from service.schemas import (
 )
 from service.settings import Settings
 from service.store import STATE_EVENT, JobState, JobStore, SqliteJobStore
+from service.strike import NoContingency, StrikeRequest, StrikeResponse, resolve_answer, stored_answer
 
 log = logging.getLogger(__name__)
 access_log = logging.getLogger("kinopt.access")
@@ -520,6 +523,37 @@ def create_app(
                 title += f" {job.result.duration_s:.2f} s (lower bound {job.result.lower_bound_s:.2f} s)"
         page = await asyncio.to_thread(render_html, job.request, job.result, title)
         return HTMLResponse(page)
+
+    @app.post(
+        "/v1/plans/{plan_id}/strike",
+        operation_id="strike",
+        tags=["planning"],
+        response_model=StrikeResponse,
+        responses={
+            **_job_errors,
+            409: {"model": ErrorResponse, "description": "the plan has no verified contingency branches"},
+        },
+    )
+    async def strike(plan_id: str, body: StrikeRequest) -> StrikeResponse:
+        """A rope struck: the stored branch for the motor ``sign`` at once, or, given the measured ``state``, the
+        broken-motor plan re-solved from it (in a worker process) and verified. The plan id is the job id of a
+        contingency plan (``options.contingency``)."""
+        rec = _job(plan_id)
+        if rec.result is None:
+            raise ServiceError(409, "no_contingency", "the plan has no result yet", "plan_id")
+        try:
+            if body.state is None:
+                return stored_answer(plan_id, rec.result, body.sign)
+            stored_answer(plan_id, rec.result, body.sign)  # refuse early when there is no branch
+        except NoContingency as exc:
+            raise ServiceError(409, "no_contingency", str(exc), "plan_id") from None
+        ctx = multiprocessing.get_context("spawn")
+        loop = asyncio.get_running_loop()
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            answer = await loop.run_in_executor(
+                pool, resolve_answer, plan_id, rec.request, rec.result, body.model_dump(mode="json")
+            )
+        return StrikeResponse.model_validate(answer)
 
     # Added innermost first. Request context (ids, logs, metrics) sees everything, then CORS, then the key
     # check (before any body is read), then the body limit.

@@ -32,8 +32,10 @@ from service.schemas import (
     JobSummaryModel,
     PlanRequestModel,
     PlanResponseModel,
+    StartModel,
 )
 from service.store import JobState
+from service.strike import StrikeRequest, StrikeResponse
 
 RETRY_STATUSES = frozenset({429, 503})
 Request = PlanRequestModel | Mapping[str, Any]
@@ -256,6 +258,15 @@ class KinoptClient(_Base):
         """Cancel (``DELETE``); returns once the planner stopped."""
         return JobModel.model_validate(self._request("DELETE", f"/v1/jobs/{job_id}").json())
 
+    def strike(
+        self, plan_id: str, sign: int, state: StartModel | None = None, time_s: float | None = None
+    ) -> StrikeResponse:
+        """A rope struck the drone flying contingency plan ``plan_id`` (a job id): the branch for ``sign``, or a
+        re-solve from the measured ``state``."""
+        body = StrikeRequest(sign=sign, state=state, time_s=time_s)  # type: ignore[arg-type]
+        resp = self._request("POST", f"/v1/plans/{plan_id}/strike", json=body.model_dump(mode="json"))
+        return StrikeResponse.model_validate(resp.json())
+
     def events(self, job_id: str, after: int = 0) -> Iterator[JobEventModel]:
         """The job's events as they come (SSE), ending after its terminal state; reconnects on a dropped
         stream, resuming after the last event seen."""
@@ -384,6 +395,13 @@ class AsyncKinoptClient(_Base):
 
     async def cancel(self, job_id: str) -> JobModel:
         return JobModel.model_validate((await self._request("DELETE", f"/v1/jobs/{job_id}")).json())
+
+    async def strike(
+        self, plan_id: str, sign: int, state: StartModel | None = None, time_s: float | None = None
+    ) -> StrikeResponse:
+        body = StrikeRequest(sign=sign, state=state, time_s=time_s)  # type: ignore[arg-type]
+        resp = await self._request("POST", f"/v1/plans/{plan_id}/strike", json=body.model_dump(mode="json"))
+        return StrikeResponse.model_validate(resp.json())
 
     async def events(self, job_id: str, after: int = 0) -> AsyncIterator[JobEventModel]:
         seen, attempt = after, 0
