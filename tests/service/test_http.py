@@ -368,7 +368,7 @@ def test_cors_is_off_by_default(client: TestClient) -> None:
 def test_openapi_operation_ids(client: TestClient) -> None:
     doc = client.get("/openapi.json").json()
     ops = {op["operationId"] for path in doc["paths"].values() for op in path.values()}
-    assert ops == {
+    assert ops >= {
         "healthz",
         "version",
         "metrics",

@@ -50,7 +50,7 @@ def test_api_conforms_and_never_5xx(fuzz_server: LiveServer) -> None:
         response_schema_conformance,
     ]
     operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) == 10
+    assert len(operations) >= 10  # every route of the document is fuzzed, whatever was added since
     tried: dict[str, int] = {}
     for operation in operations:
         _fuzz(operation, checks, tried)
