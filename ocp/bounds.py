@@ -4,10 +4,9 @@ Variable bounds per knot (states and controls), constraint limits for pitch and 
 parameter vector shared by the transcriptions, and the warm start sampled at the mesh's knots. Shapes: N
 intervals, N + 1 knots; ``x_*``: (N + 1, 6), ``u_*``: (N + 1, 3).
 
-Bounds are tightened where the discretisation could otherwise hide a violation: with linear controls, speed
-and pitch are quadratic on each interval and may bulge past the value at the knots and midpoint by up to
-``rate_max * h / 24``; the goal ball is shrunk by ``goal_margin_m`` and the attitude tolerances by
-``attitude_margin_rad``.
+Bounds are tightened slightly (``bound_backoff``, relative; the bulge of speed and pitch between knots is
+bounded by the transcriptions themselves); the goal ball is shrunk by ``goal_margin_m`` and the attitude
+tolerances by ``attitude_margin_rad``.
 """
 
 from __future__ import annotations
@@ -55,10 +54,11 @@ def problem_data(
     tau = np.full(N, 1.0 / N) if mesh is None else np.asarray(mesh, dtype=float) / float(np.sum(mesh))
     if tau.shape != (N,) or np.any(tau <= 0):
         raise ValueError(f"mesh must hold {N} positive fractions")
-    h_est = warm.duration * float(np.max(tau))  # the warm start is slower than the result: conservative
+    # Between knots the collocation bounds the quadratic bulge exactly (ocp.collocation); a small relative
+    # back-off leaves room for the re-integration's round-off.
     v_lim = vehicle.speed_max(sign)
-    vmax = v_lim - max(opt.bound_backoff * v_lim, 1.05 * b.accel_max * h_est / 24)
-    thmax = b.theta_max - max(opt.bound_backoff * b.theta_max, 1.05 * b.alpha_max * h_est / 24)
+    vmax = v_lim * (1 - opt.bound_backoff)
+    thmax = b.theta_max * (1 - opt.bound_backoff)
     umax = b.control_max
     room = problem.scene.room
     r_body = vehicle.body.bounding_radius + opt.clearance_margin_m

@@ -22,7 +22,7 @@ from ocp.obstacles import clearance_constraints
 class PhaseExpr:
     defects: Any  # (6N, 1), = 0
     x_mid: Any  # (6, N)
-    g_mid: Any  # (2N, 1): pitch at the midpoints, then speed
+    g_mid: Any  # (4N, 1): pitch at the midpoints +- its bulge, then speed +- its bulge (bound both like the state)
     g_obs: list[Any]  # blocks (M, 1), >= 0
     reg: Any  # scalar: sum |du / u_max|^2
     h: Any  # (1, N) interval lengths
@@ -50,7 +50,17 @@ def hermite_simpson_phase(
     Xmid = 0.5 * (X[:, :-1] + X[:, 1:]) + (h6 / 8) * (F[:, :-1] - F[:, 1:])
     Fmid = f.map(N)(Xmid, Umid, yaw_bias)
     defects = X[:, 1:] - X[:, :-1] - (h6 / 6) * (F[:, :-1] + 4 * Fmid + F[:, 1:])
-    g_mid = ca.vertcat(ca.vec(Xmid[4, :]), ca.vec(Xmid[5, :]))
+    # With linear controls, pitch and speed are quadratic on each interval; their extreme value lies within
+    # |du| h / 8 of the midpoint value (du the rate's change over the interval). Bounding midpoint +- that
+    # bulge (smoothed |du|) keeps the whole interval within the bound, at no cost where the rate is constant.
+    bulge_th = ca.sqrt((U[1, 1:] - U[1, :-1]) ** 2 + 1e-8) * h / 8
+    bulge_v = ca.sqrt((U[2, 1:] - U[2, :-1]) ** 2 + 1e-8) * h / 8
+    g_mid = ca.vertcat(
+        ca.vec(Xmid[4, :] + bulge_th),
+        ca.vec(Xmid[4, :] - bulge_th),
+        ca.vec(Xmid[5, :] + bulge_v),
+        ca.vec(Xmid[5, :] - bulge_v),
+    )
     g_obs: list[Any] = []
     if sum(counts):
         pts = ca.horzcat(X[:, 1:], Xmid)  # (6, 2N)

@@ -209,8 +209,8 @@ def _build(key: _Key) -> _Built:
     def add_phase(ph: Any, speed_tag: str, theta_tag: str) -> None:
         add(ph.defects, 0.0, 0.0)
         n = int(ph.x_mid.shape[1])
-        add(ph.g_mid[:n], 0.0, 0.0, theta_tag)
-        add(ph.g_mid[n:], 0.0, 0.0, speed_tag)
+        add(ph.g_mid[: 2 * n], 0.0, 0.0, theta_tag)
+        add(ph.g_mid[2 * n :], 0.0, 0.0, speed_tag)
         for blk in ph.g_obs:
             add(blk, 0.0, np.inf)
 

@@ -209,7 +209,7 @@ def _build(key: _ShapeKey) -> _Built:
         solver,
         callback,
         6 * N,
-        2 * N,
+        4 * N,
         sum(int(e.shape[0]) for e in g_obs),
         int(P.shape[0]),
         time.perf_counter() - t0,
@@ -334,8 +334,8 @@ class MinTimeOCP:
             lbg = np.concatenate(
                 [
                     np.zeros(built.n_g_defect),
-                    np.full(N, -data.theta_max),
-                    np.full(N, -data.speed_max),
+                    np.full(2 * N, -data.theta_max),
+                    np.full(2 * N, -data.speed_max),
                     np.zeros(built.n_g_obs),
                     [-np.inf],
                     [0.0] if key.final_yaw else [],
@@ -344,8 +344,8 @@ class MinTimeOCP:
             ubg = np.concatenate(
                 [
                     np.zeros(built.n_g_defect),
-                    np.full(N, data.theta_max),
-                    np.full(N, data.speed_max),
+                    np.full(2 * N, data.theta_max),
+                    np.full(2 * N, data.speed_max),
                     np.full(built.n_g_obs, np.inf),
                     [0.0],
                     [np.inf] if key.final_yaw else [],

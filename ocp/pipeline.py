@@ -15,18 +15,18 @@ from enum import StrEnum
 
 import numpy as np
 
+from core.birrt import BiRRTPlanner
 from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
+from core.est import ESTPlanner
 from core.grid import LowerBound, lower_bound
 from core.problem import PlanningProblem
 from core.progress import EventKind, ProgressSink, emit
-from core.birrt import BiRRTPlanner
-from core.est import ESTPlanner
 from core.rrt import RRTOptions, RRTPlanner
 from core.seed import SeedPlanner, SeedResult
 from core.status import PlanStatus
 from core.termination import CancelFlag, Termination
-from core.tree import Steering
 from core.trajectory import Trajectory
+from core.tree import Steering
 from core.verify import Certificate, Verifier
 from ocp.contingency import (
     ContingencyMode,

@@ -146,8 +146,13 @@ def build_shooting(
         add(Z[k + 1] - z_next, 0.0, 0.0, True)
         if k == 0:
             add(Z[0][0:6] - x0, 0.0, 0.0, True)
-        theta_rows.append(add(xm[4], 0.0, 0.0, False))
-        speed_rows.append(add(xm[5], 0.0, 0.0, False))
+        # Midpoint pitch and speed +- their bulge (see ocp.collocation): du = r h over the interval.
+        b_th = ca.sqrt((R[k][1] * h) ** 2 + 1e-8) * h / 8
+        b_v = ca.sqrt((R[k][2] * h) ** 2 + 1e-8) * h / 8
+        for expr in (xm[4] + b_th, xm[4] - b_th):
+            theta_rows.append(add(expr, 0.0, 0.0, False))
+        for expr in (xm[5] + b_v, xm[5] - b_v):
+            speed_rows.append(add(expr, 0.0, 0.0, False))
         if n_obs:
             add(clear(xm, P), 0.0, np.inf, False)
             if k > 0:
