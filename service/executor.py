@@ -186,7 +186,7 @@ class LocalProcessExecutor:
     server's event loop; each imports CasADi and FCL once and keeps its NLP cache between tasks)."""
 
     def __init__(
-        self, workers: int, cancel_grace_s: float = 0.15, log_level: str = "INFO", log_format: str = "json"
+        self, workers: int, cancel_grace_s: float = 0.1, log_level: str = "INFO", log_format: str = "json"
     ) -> None:
         self._n = workers
         self._grace = cancel_grace_s
@@ -318,10 +318,23 @@ class LocalProcessExecutor:
                                 w.task_id,
                                 self._grace,
                             )
-                            w.process.kill()
-                            w.process.join(5.0)
+                            w.process.kill()  # SIGKILL: the planner runs no further instruction
                             self._replace(i, w, calls, crashed=False)
+                retired = [(i, w) for i, w in enumerate(self._workers) if w.dead and not self._closing]
+            # Report first (a cancel answers as soon as the worker is killed), then reap and replace the dead
+            # workers outside the lock: spawning a process takes a while on a loaded machine.
             self._dispatch(calls)
+            for i, w in retired:
+                w.process.join(5.0)
+                fresh = self._spawn()
+                with self._lock:
+                    if self._closing or self._workers[i] is not w:
+                        fresh.process.kill()
+                        fresh.process.join(5.0)
+                        for conn in (fresh.tasks, fresh.out):
+                            conn.close()
+                    else:
+                        self._workers[i] = fresh
 
     def _drain(self, w: _Worker, calls: list[tuple[str, Any]]) -> None:
         while True:
@@ -382,9 +395,7 @@ class LocalProcessExecutor:
             log.error("idle worker %d died (exit code %s)", w.worker_id, w.process.exitcode)
         for conn in (w.tasks, w.out):
             conn.close()
-        w.dead, w.ready = True, False
-        if not self._closing:
-            self._workers[i] = self._spawn()
+        w.dead, w.ready = True, False  # replaced by the I/O loop once the outcome is reported
 
     def _dispatch(self, calls: list[tuple[str, Any]]) -> None:
         sink = self._sink

@@ -31,7 +31,7 @@ class Settings(BaseSettings):
     """accepted-but-not-started plans (jobs and synchronous plans together); beyond it: 429"""
     max_attempts: int = Field(default=3, ge=1)
     """start-ups that may find a job running (crashes) before it is failed as ``interrupted``"""
-    cancel_grace_s: float = Field(default=0.15, gt=0, le=5)
+    cancel_grace_s: float = Field(default=0.1, gt=0, le=5)
     """how long a cancelled planner may take to stop by itself before its worker process is killed"""
 
     # --- limits ------------------------------------------------------------------------------------------

@@ -87,7 +87,7 @@ def test_sync_cancel(live: LiveServer) -> None:
                 break
         t0 = time.perf_counter()
         cancelled = kc.cancel(job.id)
-        assert time.perf_counter() - t0 < 0.25
+        assert time.perf_counter() - t0 < 0.2 + 0.3  # the stop bound plus the HTTP round trip
         assert cancelled.state == "cancelled"
         with pytest.raises(ConflictError) as conflict:
             kc.cancel(_finished_job(kc))

@@ -16,6 +16,21 @@ from tests.service.conftest import LiveServer, check_viewer_page, wait_event, wa
 
 TERMINAL = {"succeeded", "failed", "cancelled"}
 CANCEL_BOUND_S = 0.2
+HTTP_SLACK_S = 0.3  # the request's own way in and out, on a machine whose two cores may be shared
+
+
+def _cancel(url: str, job_id: str) -> tuple[float, float]:
+    """DELETE the job; (seconds until the server recorded the planner stopped, seconds until the answer).
+    The stop time is the wall time of the job's ``cancelled`` state event, written when the worker reported
+    the planner stopped or was killed."""
+    t0 = time.time()
+    r = httpx.delete(f"{url}/v1/jobs/{job_id}", timeout=10.0)
+    answered = time.time() - t0
+    assert r.status_code == 200, r.text
+    assert r.json()["state"] == "cancelled"
+    events = _sse_events(url, job_id)
+    assert events[-1]["data"]["state"] == "cancelled"
+    return events[-1]["wall_time"] - t0, answered
 
 
 def _sse_events(
@@ -110,15 +125,10 @@ def test_cancel_stops_a_long_job(live: LiveServer) -> None:
     job_id = r.json()["id"]
     wait_event(live.url, job_id, "stage_started", "seed")  # sampling: it would go on for 30 s
     time.sleep(0.3)
-    t0 = time.perf_counter()
-    r = httpx.delete(f"{live.url}/v1/jobs/{job_id}", timeout=10.0)
-    elapsed = time.perf_counter() - t0
-    assert r.status_code == 200, r.text
-    assert r.json()["state"] == "cancelled"
-    assert elapsed < CANCEL_BOUND_S + 0.05, elapsed  # includes the HTTP round trip
+    stopped_s, answered_s = _cancel(live.url, job_id)
+    assert stopped_s < CANCEL_BOUND_S, stopped_s
+    assert answered_s < CANCEL_BOUND_S + HTTP_SLACK_S, answered_s
     assert _busy(live.url) == 0.0  # the worker is free: the planner has stopped
-    events = _sse_events(live.url, job_id)
-    assert events[-1]["data"]["state"] == "cancelled"
     # cancelling again is a no-op
     again = httpx.delete(f"{live.url}/v1/jobs/{job_id}", timeout=10.0)
     assert again.status_code == 200 and again.json()["state"] == "cancelled"
@@ -130,10 +140,9 @@ def test_cancel_early_is_as_fast(live: LiveServer) -> None:
     r = httpx.post(f"{live.url}/v1/jobs", json=walled_request(30.0), timeout=10.0)
     job_id = r.json()["id"]
     wait_state(live.url, job_id, {"running"})
-    t0 = time.perf_counter()
-    r = httpx.delete(f"{live.url}/v1/jobs/{job_id}", timeout=10.0)
-    assert time.perf_counter() - t0 < CANCEL_BOUND_S + 0.05
-    assert r.json()["state"] == "cancelled"
+    stopped_s, answered_s = _cancel(live.url, job_id)
+    assert stopped_s < CANCEL_BOUND_S, stopped_s
+    assert answered_s < CANCEL_BOUND_S + HTTP_SLACK_S, answered_s
     assert _busy(live.url) == 0.0
 
 
