@@ -115,7 +115,7 @@ def solve(
     si.setPropagationStepSize(step_s)
     si.setMinMaxControlDuration(3, 10)
 
-    class _Goal(ob.GoalRegion):  # type: ignore[misc]
+    class _Goal(ob.GoalRegion):
         def __init__(self, si: object) -> None:
             super().__init__(si)
             self.setThreshold(1e-12)

@@ -94,6 +94,10 @@ def _fmt(v: float, budget: float) -> str:
     return "n/a" if v != v else f"{v:.3f}" if v < 10 else f"{v:.2f}"
 
 
+def _count(v: float) -> str:
+    return "n/a" if v != v else f"{v:.0f}"
+
+
 def table(rows: list[dict[str, Any]], budget: float, auto: str = "rrt") -> str:
     lines = [
         "| scene | planner | success | median time [s] | median seed duration [s] | median nodes | verified at 10 ms | clearance violations |",
@@ -109,7 +113,7 @@ def table(rows: list[dict[str, Any]], budget: float, auto: str = "rrt") -> str:
             viol = sum(1 for r in ok if r["min_clearance_m"] < 0)
             lines.append(
                 f"| {scene} | {p} | {len(ok)}/{len(rs)} | {_fmt(_median_time(rs), budget)} | "
-                f"{_fmt(_median([r['duration_s'] for r in ok]), budget)} | {_median([r['nodes'] for r in rs]):.0f} | "
+                f"{_fmt(_median([r['duration_s'] for r in ok]), budget)} | {_count(_median([r['nodes'] for r in rs if r['nodes'] >= 0]))} | "
                 f"{sum(r['verified'] for r in ok)}/{len(ok)} | {viol if p.startswith('ompl') else '-'} |"
             )
         om = [p for p in OMPL if per[p]]
@@ -142,6 +146,26 @@ def table(rows: list[dict[str, Any]], budget: float, auto: str = "rrt") -> str:
     return "\n".join(lines)
 
 
+def _read(path: Path) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    with path.open() as fh:
+        for r in csv.DictReader(fh):
+            rows.append(
+                {
+                    "scene": r["scene"],
+                    "planner": r["planner"],
+                    "seed": int(r["seed"]),
+                    "success": r["success"] == "True",
+                    "time_s": float(r["time_s"]),
+                    "nodes": int(r["nodes"]),
+                    "duration_s": float(r["duration_s"]),
+                    "verified": r["verified"] == "True",
+                    "min_clearance_m": float(r["min_clearance_m"]),
+                }
+            )
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=20)
@@ -151,7 +175,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--planners", nargs="*", default=list(KINOPT + OMPL))
     ap.add_argument("--csv", type=Path, default=None)
     ap.add_argument("--md", type=Path, default=None)
+    ap.add_argument("--table-from", type=Path, default=None, help="print the table of an earlier run's CSV")
     args = ap.parse_args(argv)
+    if args.table_from:
+        sys.stdout.write(table(_read(args.table_from), args.budget) + "\n")
+        return 0
     jobs = [(s, p, k, args.budget) for k in range(args.seeds) for s in args.scenes for p in args.planners]
     # OMPL's runs are the long ones: start them first so the pool stays busy.
     jobs.sort(key=lambda j: not j[1].startswith("ompl:"))
