@@ -22,9 +22,10 @@ def _submit(url: str, body: dict[str, Any]) -> str:
 
 def test_restart_mid_job_loses_nothing(make_server: Any) -> None:
     srv = make_server(workers=1).start()
-    long_id = _submit(srv.url, walled_request(4.0))  # runs 4 s, answers no_solution
+    long_id = _submit(srv.url, walled_request(8.0))  # runs 8 s, answers no_solution
     lab_id = _submit(srv.url, lab_request())  # waits behind it
     wait_event(srv.url, long_id, "stage_started", "seed")
+    assert httpx.get(f"{srv.url}/v1/jobs/{long_id}", timeout=10.0).json()["state"] == "running"
 
     # 1. crash: the server and its workers die at once; the database says "running" and "queued"
     srv.stop(signal.SIGKILL)
@@ -40,8 +41,9 @@ def test_restart_mid_job_loses_nothing(make_server: Any) -> None:
     assert "recovered jobs left by the previous run: 1 re-queued" in srv.log_path.read_text()
 
     # 2. graceful stop while a job runs: it is re-queued without spending an attempt
-    graceful_id = _submit(srv.url, walled_request(3.0))
+    graceful_id = _submit(srv.url, walled_request(8.0))
     wait_event(srv.url, graceful_id, "stage_started", "seed")
+    assert httpx.get(f"{srv.url}/v1/jobs/{graceful_id}", timeout=10.0).json()["state"] == "running"
     assert srv.stop(signal.SIGTERM) in (0, -signal.SIGTERM)
     srv.start()
     job = wait_state(srv.url, graceful_id, TERMINAL, timeout_s=90)
