@@ -46,10 +46,11 @@ def test_same_seed_same_result(cls):
     assert a.nodes == b.nodes
 
 
-def test_bidirectional_result_is_continuous_at_the_junction():
-    pb = _wall_problem()
-    bi = BiRRTPlanner(TreeOptions(shortcut=False), BiRRTOptions(forward_goal=False))  # only a bridge ends it
-    res = bi.solve(pb, Termination.after(20), np.random.default_rng(1))
+@pytest.mark.parametrize("make, seed", [(cluttered_problem, 0), (_wall_problem, 2)])
+def test_bidirectional_result_is_continuous_at_the_junction(make, seed):
+    pb = make()
+    bi = BiRRTPlanner(TreeOptions(), BiRRTOptions(forward_goal=False))  # only a bridge ends the search
+    res = bi.solve(pb, Termination.after(30), np.random.default_rng(seed))
     assert bi.last_junction is not None and bi.last_junction.jump < 1e-6
     traj = res.trajectory
     # Every stored state follows from the previous one under its control (RK4 at the seed's 0.1 s step).
