@@ -56,6 +56,7 @@ class LowerBound:
     path_length_m: float
     path: Array
     resolution_m: float
+    connected: bool = True  # False: the grid separates start and goal (path is then the straight segment)
 
 
 class OccupancyGrid:
@@ -197,6 +198,7 @@ def lower_bound(problem: PlanningProblem, grid: OccupancyGrid | None = None) -> 
     start = problem.start_array
     straight = max(0.0, float(np.linalg.norm(goal.center_array - start[:3])) - goal.radius)
     path = grid.shortest_path(start[:3], goal.center_array)
+    connected = path is not None
     if path is None:
         length, path = straight, np.stack([start[:3], goal.center_array])
     elif float(problem.scene.clearance(goal.center_array)) >= goal.radius + grid.inflate_m:
@@ -207,4 +209,6 @@ def lower_bound(problem: PlanningProblem, grid: OccupancyGrid | None = None) -> 
         length = straight
     b = vehicle.bounds
     t = min_time_1d(length, float(start[5]), goal.speed_max, b.speed_max, b.accel_max)
-    return LowerBound(time_s=t, path_length_m=length, path=path, resolution_m=grid.resolution)
+    return LowerBound(
+        time_s=t, path_length_m=length, path=path, resolution_m=grid.resolution, connected=connected
+    )

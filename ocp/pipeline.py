@@ -346,7 +346,9 @@ def plan_plain(
             duration_s=ref.result.trajectory.duration,
         )
 
-    if options.refine and "guide" in options.starts and not termination.should_stop():
+    # The guide needs a free grid path; without one (the grid separates start and goal) it would only lead the
+    # OCP through walls.
+    if options.refine and "guide" in options.starts and bound.connected and not termination.should_stop():
         run_ocp("guide", guide_warm_start(problem, bound.path))
 
     # Seed: sample until a seed passes the verifier (the sampler checks coarser than the verifier). Once a
