@@ -48,11 +48,24 @@ def run(path: Path, seeds: int, budget: float | None) -> list[dict[str, float | 
 
 
 def table(rows: list[dict[str, float | str]]) -> str:
-    keys = ["seed_time_s", "seed_duration_s", "ocp_build_s", "ocp_solve_s", "ocp_iterations", "duration_s",
-            "lower_bound_s", "gap", "total_s"]
+    keys = [
+        "seed_time_s",
+        "seed_duration_s",
+        "ocp_build_s",
+        "ocp_solve_s",
+        "ocp_iterations",
+        "duration_s",
+        "lower_bound_s",
+        "gap",
+        "total_s",
+    ]
     ok = sum(r["status"] == "optimal" and r["verified"] == "True" for r in rows)
-    lines = [f"runs: {len(rows)}, optimal and verified: {ok}", "", "| figure | median | min | max |",
-             "|---|---|---|---|"]
+    lines = [
+        f"runs: {len(rows)}, optimal and verified: {ok}",
+        "",
+        "| figure | median | min | max |",
+        "|---|---|---|---|",
+    ]
     for k in keys:
         vals = [float(r[k]) for r in rows if r[k] == r[k]]  # drop NaN
         if k == "ocp_build_s":

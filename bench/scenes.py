@@ -13,8 +13,12 @@ import numpy as np
 ROOM = {"min": [0.0, 0.0, 0.0], "max": [10.0, 6.0, 3.0]}
 
 
-def _request(obstacles: list[dict[str, Any]], start: list[float], goal: list[float],
-             room: dict[str, list[float]] | None = None) -> dict[str, Any]:
+def _request(
+    obstacles: list[dict[str, Any]],
+    start: list[float],
+    goal: list[float],
+    room: dict[str, list[float]] | None = None,
+) -> dict[str, Any]:
     return {
         "scene": {"room": room or ROOM, "obstacles": obstacles},
         "start": {"position": start, "yaw": 0.0, "pitch": 0.0, "speed": 0.0},
