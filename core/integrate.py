@@ -12,7 +12,7 @@ from core.vehicle import Array, Vehicle
 
 
 def rk4_step(
-    vehicle: Vehicle, x: Array, u0: Array, um: Array, u1: Array, h: float | Array, sign: int = 0
+    vehicle: Vehicle, x: Array, u0: Array, um: Array, u1: Array, h: float | Array, sign: int | None = None
 ) -> Array:
     """One RK4 step of length h [s]. x: (..., 6); controls (..., 3); returns (..., 6)."""
     h = np.asarray(h, dtype=float)[..., None] if np.ndim(h) else h
@@ -23,7 +23,9 @@ def rk4_step(
     return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def rollout_constant(vehicle: Vehicle, x0: Array, u: Array, h: float, steps: int, sign: int = 0) -> Array:
+def rollout_constant(
+    vehicle: Vehicle, x0: Array, u: Array, h: float, steps: int, sign: int | None = None
+) -> Array:
     """Propagate a batch of states under constant controls.
 
     x0: (..., 6), u: (..., 3) broadcastable, h: step [s]. Returns (steps + 1, ..., 6) including x0.

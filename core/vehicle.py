@@ -189,20 +189,28 @@ class Vehicle:
     bounds: Bounds = field(default_factory=Bounds)
     body: Body = field(default_factory=Body)
     broken: BrokenMotor = field(default_factory=BrokenMotor)
+    # The dynamics used when a call names no sign: 0 intact; +-1 a vehicle that has lost a motor (the
+    # samplers plan broken-motor branches with such a vehicle, unchanged).
+    mode_sign: int = 0
 
-    def speed_max(self, sign: int = 0) -> float:
+    def _sign(self, sign: int | None) -> int:
+        return self.mode_sign if sign is None else sign
+
+    def speed_max(self, sign: int | None = None) -> float:
         """Speed bound [m/s] for the intact (sign 0) or broken (sign +-1) vehicle."""
-        return self.bounds.speed_max * (self.broken.kappa if sign else 1.0)
+        return self.bounds.speed_max * (self.broken.kappa if self._sign(sign) else 1.0)
 
-    def eps_psi(self, sign: int = 0) -> float:
-        return self.broken.eps_psi if sign else 0.0
+    def eps_psi(self, sign: int | None = None) -> float:
+        return self.broken.eps_psi if self._sign(sign) else 0.0
 
-    def f(self, x: Array, u: Array, sign: int = 0) -> Array:
+    def f(self, x: Array, u: Array, sign: int | None = None) -> Array:
         """NumPy ``f(x, u, s)``: (..., 6), (..., 3) -> (..., 6)."""
-        return dynamics(x, u, float(sign), self.eps_psi(sign))
+        s = self._sign(sign)
+        return dynamics(x, u, float(s), self.eps_psi(s))
 
-    def state_violation(self, states: Array, sign: int = 0) -> Array:
+    def state_violation(self, states: Array, sign: int | None = None) -> Array:
         """How far each state exceeds the pitch and speed bounds (0 when inside). (..., 6) -> (...)."""
+        sign = self._sign(sign)
         states = np.asarray(states, dtype=float)
         th = np.abs(states[..., 4]) - self.bounds.theta_max
         sp = np.abs(states[..., 5]) - self.speed_max(sign)

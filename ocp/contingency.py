@@ -64,12 +64,17 @@ class ContingencyMode(StrEnum):
 @dataclass(frozen=True)
 class ContingencyOptions:
     """mode; strike_probability p for ``expected``; broken_weight: weight of the broken branches' durations in
-    ``nominal`` mode; ocp: transcription options (intervals, margins, tolerances)."""
+    ``nominal`` mode; ocp: transcription options (intervals, margins, tolerances); branch_warm_start: ``guide``
+    (the taut path from the crossing at kappa * v_max) or ``sampler`` (RRT seeds from the crossing state under
+    the broken dynamics, ``sampler_budget_s`` each, falling back to the guide)."""
 
     mode: ContingencyMode = ContingencyMode.NONE
     strike_probability: float = 0.1
     broken_weight: float = 0.01
     ocp: OCPOptions = field(default_factory=OCPOptions)
+    branch_warm_start: str = "guide"  # or "sampler": RRT seeds under the broken dynamics
+    sampler_budget_s: float = 3.0
+    seed: int = 0
 
     def weights(self) -> tuple[float, float, float, float, float]:
         """(c0, c_intact, c_plus, c_minus, c_worst) on T0, the branch durations and the epigraph variable."""
@@ -300,6 +305,26 @@ class ContingencyOCP:
         self.options = options
         self.plane = problem.scene.rope_plane
 
+    def _sampler_seed(self, start: Array, sign: int) -> Trajectory | None:
+        """An RRT seed from the crossing state flown with the broken dynamics (a vehicle whose default mode is
+        the strike ``sign``; the mini-project's switch variable), or None within the budget."""
+        from core.errors import KinoptError
+        from core.rrt import RRTPlanner
+
+        problem = self.problem
+        broken = dataclasses.replace(problem.vehicle, mode_sign=sign)
+        sub = dataclasses.replace(problem, start=cast(State6, tuple(float(v) for v in start)), vehicle=broken)
+        try:
+            res = RRTPlanner().solve(
+                sub,
+                Termination.after(self.options.sampler_budget_s),
+                np.random.default_rng(self.options.seed + (sign > 0)),
+            )
+        except KinoptError:
+            return None
+        t = res.trajectory
+        return Trajectory(t.times, t.states, t.controls, t.hold, sign=sign)
+
     def solve(self, plain: Trajectory, termination: Termination | None = None) -> ContingencyPlan:
         problem, opt, plane = self.problem, self.options.ocp, self.plane
         vehicle = problem.vehicle
@@ -329,7 +354,12 @@ class ContingencyOCP:
         start_b = xc.copy()
         start_b[5] = float(np.clip(start_b[5], -vehicle.speed_max(1), vehicle.speed_max(1)))
         guide = guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
-        xbw, ubw = _resample(guide, nb)
+        warm_b: dict[int, tuple[Array, Array, float]] = {}
+        for s in (1, -1):
+            seed = self._sampler_seed(start_b, s) if self.options.branch_warm_start == "sampler" else None
+            src = guide if seed is None else seed
+            xw_s, uw_s = _resample(src, nb)
+            warm_b[s] = (xw_s, uw_s, src.duration)
 
         key = _Key(n0, nb, obstacle_counts(problem.scene), vehicle.body, opt.max_iter, opt.tol)
         built, cached = _get(key)
@@ -346,14 +376,14 @@ class ContingencyOCP:
             x0w.reshape(-1),
             np.clip(u0w, intact.u_lo, intact.u_hi).reshape(-1),
         ]
-        t_max_b = max(10.0 * guide.duration, 1.0)
+        t_max_b = max(10.0 * max(guide.duration, *(w[2] for w in warm_b.values())), 1.0)
         for _name, sign in BRANCHES:
             d = intact_b if sign == 0 else broken
             xl, xh = d.x_lo[1:], d.x_hi[1:]
             ul, uh = d.u_lo[1:], d.u_hi[1:]
-            xw = xiw[1:] if sign == 0 else xbw[1:]
-            uw = uiw[1:] if sign == 0 else ubw[1:]
-            dur = plain.duration - tc if sign == 0 else guide.duration
+            xw = xiw[1:] if sign == 0 else warm_b[sign][0][1:]
+            uw = uiw[1:] if sign == 0 else warm_b[sign][1][1:]
+            dur = plain.duration - tc if sign == 0 else warm_b[sign][2]
             lbx += [np.array([1e-3]), xl.reshape(-1), ul.reshape(-1)]
             ubx += [np.array([t_max_b]), xh.reshape(-1), uh.reshape(-1)]
             w0 += [np.array([dur]), xw.reshape(-1), np.clip(uw, ul, uh).reshape(-1)]

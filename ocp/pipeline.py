@@ -241,6 +241,11 @@ def plan(
         )
     emit(progress, EventKind.STAGE_STARTED, "contingency", mode=str(copts.mode))
     cplan = ContingencyOCP(problem, copts).solve(plain.trajectory, termination)
+    if not cplan.verified and copts.branch_warm_start == "guide" and not termination.should_stop():
+        # Second try: warm-start the broken branches from sampler seeds flown with the broken dynamics.
+        log.info("contingency from the guide failed (%s); retrying from sampler seeds", cplan.reason)
+        retry = dataclasses.replace(copts, branch_warm_start="sampler", seed=options.seed)
+        cplan = ContingencyOCP(problem, retry).solve(plain.trajectory, termination)
     emit(
         progress,
         EventKind.STAGE_FINISHED,

@@ -147,3 +147,20 @@ def test_pipeline_returns_the_contingency_plan_with_its_branches():
     same_side = dataclasses.replace(pb, goal=GoalRegion((3.0, 3.0, 1.5), 0.3))
     plain_res = plan(same_side, opts)
     assert plain_res.status is PlanStatus.OPTIMAL and plain_res.contingency is None
+
+
+def test_branches_can_start_from_sampler_seeds_under_broken_dynamics(plain):
+    pb, traj = plain
+    opts = ContingencyOptions(ContingencyMode.NOMINAL, branch_warm_start="sampler", sampler_budget_s=10.0)
+    ocp = ContingencyOCP(pb, opts)
+    xc = np.array([5.0, 3.0, 1.5, 0.0, 0.0, 0.6])
+    for sign in (1, -1):
+        seed = ocp._sampler_seed(xc, sign)
+        assert seed is not None and seed.sign == sign
+        # The seed follows the broken dynamics: the verifier, flying it with its sign, accepts it.
+        sub = PlanningProblem(pb.scene, tuple(xc), pb.goal, pb.vehicle)
+        cert = Verifier(sub).verify(seed)
+        assert cert.passed, cert.reason
+    c = ocp.solve(traj)
+    assert c.verified, c.reason
+    assert all(b.certificate.passed for b in c.branches)
