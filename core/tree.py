@@ -16,6 +16,7 @@ steered connection that arrives earlier at the same state), the result's traject
 
 from __future__ import annotations
 
+import abc
 import logging
 import math
 import time
@@ -186,7 +187,7 @@ class _Found:
     iterations: int
 
 
-class TreePlanner:
+class TreePlanner(abc.ABC):
     """Base of the tree planners: subclasses implement :meth:`_search`."""
 
     name = "tree"
@@ -253,8 +254,9 @@ class TreePlanner:
         )
         return SeedResult(traj, self.name, best.nodes, best.iterations, elapsed)
 
+    @abc.abstractmethod
     def _search(self, ctx: _Context, rng: np.random.Generator) -> _Found:
-        raise NotImplementedError
+        """One search until the first solution (each planner's own expansion)."""
 
     # -- shared pieces ----------------------------------------------------------------------------------------
     @staticmethod
