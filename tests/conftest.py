@@ -48,6 +48,22 @@ def cluttered_problem() -> PlanningProblem:
     )
 
 
+def sealed_goal_problem() -> PlanningProblem:
+    """The goal inside a closed box shell: unreachable, so only a deadline ends a search."""
+    shell = [
+        ((8, 2, 0.5), (2.0, 2.0, 0.2)),
+        ((8, 2, 2.5), (2.0, 2.0, 0.2)),
+        ((7.1, 2, 1.5), (0.2, 2.0, 2.2)),
+        ((8.9, 2, 1.5), (0.2, 2.0, 2.2)),
+        ((8, 1.1, 1.5), (2.0, 0.2, 2.2)),
+        ((8, 2.9, 1.5), (2.0, 0.2, 2.2)),
+    ]
+    walls = tuple(Box(c, s) for c, s in shell)
+    return PlanningProblem(
+        Scene(Room((0, 0, 0), (10, 4, 3)), walls), (1, 2, 1.5, 0, 0, 0), GoalRegion((8, 2, 1.5), 0.3)
+    )
+
+
 def assert_verified(problem: PlanningProblem, traj: Trajectory, step_s: float = 0.01) -> Certificate:
     """Every trajectory a test obtains must pass the independent verifier."""
     cert = Verifier(problem, step_s=step_s).verify(traj)

@@ -15,7 +15,7 @@ from core.scene import Box, Room, Scene
 from core.termination import Termination
 from core.trajectory import ControlHold
 from core.tree import Steering, TreeOptions
-from tests.conftest import assert_verified, cluttered_problem, open_room_problem
+from tests.conftest import assert_verified, cluttered_problem, open_room_problem, sealed_goal_problem
 
 PLANNERS = [RRTPlanner, BiRRTPlanner, ESTPlanner]
 
@@ -90,20 +90,7 @@ def test_guide_cost_to_go_is_cached_and_decreases_along_its_path():
 
 @pytest.mark.parametrize("cls", PLANNERS)
 def test_a_planner_given_50_ms_returns_within_50_ms_after_it(cls):
-    walls = tuple(
-        Box(c, s)
-        for c, s in [
-            ((8, 2, 0.5), (2.0, 2.0, 0.2)),
-            ((8, 2, 2.5), (2.0, 2.0, 0.2)),
-            ((7.1, 2, 1.5), (0.2, 2.0, 2.2)),
-            ((8.9, 2, 1.5), (0.2, 2.0, 2.2)),
-            ((8, 1.1, 1.5), (2.0, 0.2, 2.2)),
-            ((8, 2.9, 1.5), (2.0, 0.2, 2.2)),
-        ]
-    )
-    pb = PlanningProblem(
-        Scene(Room((0, 0, 0), (10, 4, 3)), walls), (1, 2, 1.5, 0, 0, 0), GoalRegion((8, 2, 1.5), 0.3)
-    )
+    pb = sealed_goal_problem()
     guide_for(pb)  # the guide is per-scene preprocessing, cached; the deadline bounds the search
     t0 = time.monotonic()
     term = Termination.after(0.05)

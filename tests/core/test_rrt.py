@@ -1,10 +1,6 @@
-import time
-
 import numpy as np
 import pytest
 
-from core.errors import PlanningStopped
-from core.problem import GoalRegion, PlanningProblem
 from core.rrt import RRTPlanner
 from core.termination import Termination
 from core.trajectory import ControlHold
@@ -36,27 +32,3 @@ def test_rrt_brakes_exactly_for_a_landing_goal():
     res = RRTPlanner().solve(pb, Termination.after(20), np.random.default_rng(0))
     assert res.trajectory.states[-1, 5] == 0.0
     assert_verified(pb, res.trajectory)
-
-
-def test_rrt_honours_its_deadline():
-    # Goal sealed inside a box shell: unreachable, so only the deadline ends the search.
-    from core.scene import Box, Room, Scene
-
-    walls = tuple(
-        Box(c, s)
-        for c, s in [
-            ((8, 2, 0.5), (2.0, 2.0, 0.2)),
-            ((8, 2, 2.5), (2.0, 2.0, 0.2)),
-            ((7.1, 2, 1.5), (0.2, 2.0, 2.2)),
-            ((8.9, 2, 1.5), (0.2, 2.0, 2.2)),
-            ((8, 1.1, 1.5), (2.0, 0.2, 2.2)),
-            ((8, 2.9, 1.5), (2.0, 0.2, 2.2)),
-        ]
-    )
-    pb = PlanningProblem(
-        Scene(Room((0, 0, 0), (10, 4, 3)), walls), (1, 2, 1.5, 0, 0, 0), GoalRegion((8, 2, 1.5), 0.3)
-    )
-    t0 = time.monotonic()
-    with pytest.raises(PlanningStopped):
-        RRTPlanner().solve(pb, Termination.after(0.05), np.random.default_rng(0))
-    assert time.monotonic() - t0 < 0.1
