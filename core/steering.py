@@ -195,13 +195,13 @@ class StateSteering:
                 return seg
         return None
 
-    def _candidate_data(
-        self, x0: Array, x1: Array, p1: Array, Ts: Array, scales: Array, n: int
-    ) -> tuple[Array, Array, Array]:
+    def _candidate_coefficients(self, x0: Array, x1: Array, p1: Array, Ts: Array, scales: Array) -> Array:
+        """Polynomial coefficients of every candidate duration in ``Ts`` (ends matched in position, velocity
+        and acceleration)."""
         d0, d1 = heading(x0[3], x0[4]), heading(x1[3], x1[4])
         A0, A1 = self._end_accels(x0, np.concatenate([p1, x1[3:]]), Ts, scales)
         m = len(Ts)
-        c = self._coefficients(
+        return self._coefficients(
             np.broadcast_to(x0[:3], (m, 3)),
             np.broadcast_to(x0[5] * d0, (m, 3)),
             A0,
@@ -210,7 +210,11 @@ class StateSteering:
             A1,
             Ts,
         )
-        return self._knots(x0, x1, c, Ts, n)
+
+    def _candidate_data(
+        self, x0: Array, x1: Array, p1: Array, Ts: Array, scales: Array, n: int
+    ) -> tuple[Array, Array, Array]:
+        return self._knots(x0, x1, self._candidate_coefficients(x0, x1, p1, Ts, scales), Ts, n)
 
     def _bounds_ok(
         self, flat: Array, controls: Array, pos: Array, v_interior_min: float = 1e-3
@@ -237,18 +241,7 @@ class StateSteering:
         vectorised screen before the exact check on each candidate's own knots)."""
         veh = self.problem.vehicle
         b = veh.bounds
-        d0, d1 = heading(x0[3], x0[4]), heading(x1[3], x1[4])
-        A0, A1 = self._end_accels(x0, np.concatenate([p1, x1[3:]]), Ts, scales)
-        m = len(Ts)
-        c = self._coefficients(
-            np.broadcast_to(x0[:3], (m, 3)),
-            np.broadcast_to(x0[5] * d0, (m, 3)),
-            A0,
-            np.broadcast_to(p1, (m, 3)),
-            np.broadcast_to(x1[5] * d1, (m, 3)),
-            A1,
-            Ts,
-        )
+        c = self._candidate_coefficients(x0, x1, p1, Ts, scales)
         s = np.linspace(0.0, 1.0, 26)[1:-1]
         pw = s[:, None] ** np.arange(6)[None, :]
         k = np.arange(6)
