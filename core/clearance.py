@@ -63,8 +63,15 @@ class BatchedClearance:
             d = np.minimum(d, _sdf(np.abs(local) - self._bh).min(axis=-1))
         return d
 
-    def body_clearance(self, problem: PlanningProblem, states: Array) -> Array:
-        """Like ``PlanningProblem.body_clearance``: (..., 6) -> (...) [m]."""
+    def body_clearance(
+        self, problem: PlanningProblem, states: Array, times: Array | float | None = None
+    ) -> Array:
+        """Like ``PlanningProblem.body_clearance``: (..., 6) -> (...) [m]; with ``times`` (broadcast to (...),
+        the scene's clock [s]) the moving obstacles count too (one loop over them, vectorised over points)."""
         body = problem.vehicle.body
         centers = body.sphere_centers(states)
-        return np.min(self(centers) - body.radii_array, axis=-1)
+        d = self(centers)
+        if times is not None and self.scene.moving:
+            t = np.broadcast_to(np.asarray(times, dtype=float), np.shape(states)[:-1])[..., None]
+            d = np.minimum(d, self.scene.moving_distance(centers, t))
+        return np.min(d - body.radii_array, axis=-1)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import fcl
 import numpy as np
 
+from core.moving import MovingObstacle
 from core.scene import Box, Cylinder, Obstacle, Scene, Sphere
 from core.vehicle import Array
 
@@ -42,10 +43,22 @@ def _wall_objects(scene: Scene) -> list[fcl.CollisionObject]:
     return walls
 
 
+def _fcl_moving(ob: MovingObstacle) -> fcl.CollisionObject:
+    """The ungrown shape at its first waypoint; its translation is set per query time."""
+    if ob.radius is not None:
+        geom = fcl.Sphere(ob.radius)
+    else:
+        assert ob.size is not None
+        geom = fcl.Box(*ob.size)
+    return fcl.CollisionObject(geom, fcl.Transform(ob.rotation, ob.positions_array[0]))
+
+
 class CollisionWorld:
-    """Exact clearance of spheres against the scene (obstacles and walls) through FCL."""
+    """Exact clearance of spheres against the scene (obstacles and walls) through FCL; moving obstacles are
+    posed at each query time (:meth:`moving_sphere_clearance`)."""
 
     def __init__(self, scene: Scene) -> None:
+        self._moving = [(ob, _fcl_moving(ob)) for ob in scene.moving]
         self._objects = [_fcl_object(ob) for ob in scene.obstacles] + _wall_objects(scene)
         self._manager = fcl.DynamicAABBTreeCollisionManager()
         self._manager.registerObjects(self._objects)
@@ -90,3 +103,46 @@ class CollisionWorld:
         data = fcl.CollisionData(request=fcl.CollisionRequest())
         self._manager.collide(probe, data, fcl.defaultCollisionCallback)
         return bool(data.result.is_collision)
+
+    def moving_sphere_clearance(
+        self, centers: Array, radius: float, times: Array, near: Array | None = None
+    ) -> tuple[Array, Array]:
+        """Spheres of the given radius at centers (m, 3) at times (m,) [s] against the moving obstacles, each
+        posed at its centre at that time: (distance [m], collides (m,) bool); +inf where none is present.
+
+        A grown obstacle is its shape's Minkowski sum with a ball of radius g(t), so it is checked as the
+        ungrown shape against a probe of radius + g(t) (exact for spheres and boxes). ``near`` (m,) bool limits
+        the FCL queries to those samples (the others get +inf); the verifier passes the samples the analytic
+        distance puts within reach."""
+        pts = np.asarray(centers, dtype=float)
+        times = np.asarray(times, dtype=float)
+        dist = np.full(len(pts), np.inf)
+        hit = np.zeros(len(pts), dtype=bool)
+        idx = np.arange(len(pts)) if near is None else np.flatnonzero(near)
+        if not self._moving or idx.size == 0:
+            return dist, hit
+        creq = fcl.CollisionRequest()
+        for ob, obj in self._moving:
+            present = ob.present(times[idx])
+            sel = idx[present]
+            if sel.size == 0:
+                continue
+            pos = ob.center_at(times[sel])
+            grow = ob.growth_at(times[sel])
+            probes: dict[float, fcl.CollisionObject] = {}
+            for k, i in enumerate(sel):
+                r = float(radius + grow[k])
+                probe = probes.get(r)
+                if probe is None:
+                    probe = probes[r] = fcl.CollisionObject(fcl.Sphere(r), fcl.Transform())
+                probe.setTranslation(pts[i])
+                obj.setTranslation(pos[k])
+                cres = fcl.CollisionResult()
+                if fcl.collide(probe, obj, creq, cres):
+                    hit[i] = True
+                    dist[i] = min(dist[i], 0.0)
+                    continue
+                dres = fcl.DistanceResult()
+                d = fcl.distance(probe, obj, self._request, dres)
+                dist[i] = min(dist[i], float(d))
+        return dist, hit

@@ -109,11 +109,19 @@ class PlanningProblem:
     def start_array(self) -> Array:
         return np.asarray(self.start)
 
-    def body_clearance(self, states: Array) -> Array:
-        """Signed clearance [m] of the body (all its spheres) to obstacles and walls. (..., 6) -> (...)."""
+    def body_clearance(self, states: Array, times: Array | float | None = None) -> Array:
+        """Signed clearance [m] of the body (all its spheres) to obstacles and walls. (..., 6) -> (...).
+
+        With ``times`` (broadcast to (...), the scene's clock [s]) the moving obstacles count too; without,
+        only the static scene."""
         body = self.vehicle.body
         centers = body.sphere_centers(states)  # (..., n, 3)
-        return np.min(self.scene.clearance(centers) - body.radii_array, axis=-1)
+        if times is None or not self.scene.moving:
+            d = self.scene.clearance(centers)
+        else:
+            t = np.broadcast_to(np.asarray(times, dtype=float), np.shape(states)[:-1])[..., None]
+            d = self.scene.clearance_at(centers, t)
+        return np.min(d - body.radii_array, axis=-1)
 
     def validate(self) -> None:
         """Reject requests that cannot be planned: start/goal outside the room or in collision, bad start state."""
@@ -123,10 +131,10 @@ class PlanningProblem:
             raise InvalidRequestError(
                 "start position is outside the room", "start.position", ErrorCode.START_OUT_OF_BOUNDS
             )
-        if self.body_clearance(start) < 0:
+        if self.body_clearance(start, 0.0) < 0:
             raise InvalidRequestError(
                 f"the body at the start overlaps an obstacle or wall (clearance "
-                f"{float(self.body_clearance(start)):.3f} m)",
+                f"{float(self.body_clearance(start, 0.0)):.3f} m at t = 0)",
                 "start.position",
                 ErrorCode.START_IN_COLLISION,
             )

@@ -8,12 +8,16 @@ vectorised over any number of points; the verifier uses FCL (``core.collision``)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from core.errors import InvalidSceneError
 from core.vehicle import Array
+
+if TYPE_CHECKING:
+    from core.moving import MovingObstacle
 
 
 def _vec(values: tuple[float, ...] | list[float] | Array, n: int, fieldname: str) -> tuple[float, ...]:
@@ -199,14 +203,21 @@ class RopePlane:
 
 @dataclass(frozen=True)
 class Scene:
-    """Room, static obstacles and an optional rope plane."""
+    """Room, static obstacles, moving obstacles (``core.moving``; their times are this scene's clock, where the
+    plan starts at t = 0) and an optional rope plane.
+
+    ``clearance`` and ``obstacle_distance`` are the static scene only (what the grid, the lower bound and the
+    guide use: leaving moving obstacles out keeps a lower bound valid); ``clearance_at`` adds the moving
+    obstacles at given times, and is what every collision check of a trajectory uses."""
 
     room: Room
     obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
     rope_plane: RopePlane | None = None
+    moving: tuple[MovingObstacle, ...] = field(default_factory=tuple)
 
     def obstacle_distance(self, p: Array) -> Array:
-        """Signed distance from points to the nearest obstacle (+inf when there are none). (..., 3) -> (...)."""
+        """Signed distance from points to the nearest static obstacle (+inf when there are none).
+        (..., 3) -> (...)."""
         p = np.asarray(p, dtype=float)
         d = np.full(p.shape[:-1], np.inf)
         for ob in self.obstacles:
@@ -214,5 +225,27 @@ class Scene:
         return d
 
     def clearance(self, p: Array) -> Array:
-        """Signed distance to the nearest obstacle or wall [m]. (..., 3) -> (...)."""
+        """Signed distance to the nearest static obstacle or wall [m]. (..., 3) -> (...)."""
         return np.minimum(self.obstacle_distance(p), self.room.wall_distance(p))
+
+    def moving_distance(self, p: Array, t: Array | float) -> Array:
+        """Signed distance [m] from points (..., 3) at times t (broadcast to (...)) to the nearest moving
+        obstacle; +inf when there are none."""
+        p = np.asarray(p, dtype=float)
+        d = np.full(p.shape[:-1], np.inf)
+        for ob in self.moving:
+            d = np.minimum(d, ob.signed_distance(p, t))
+        return d
+
+    def clearance_at(self, p: Array, t: Array | float) -> Array:
+        """Signed distance [m] to everything (static, walls, moving at times t). (..., 3), (...) -> (...)."""
+        return np.minimum(self.clearance(p), self.moving_distance(p, t))
+
+    @property
+    def horizon_s(self) -> float:
+        """Time [s] after which no moving obstacle moves any more (0 without moving obstacles)."""
+        return max((ob.end_time for ob in self.moving), default=0.0)
+
+    def shifted(self, dt: float) -> Scene:
+        """This scene on a clock that starts dt [s] later: the moving obstacles' times minus dt."""
+        return replace(self, moving=tuple(ob.shifted(dt) for ob in self.moving))

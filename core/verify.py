@@ -3,7 +3,8 @@
 The controls are re-integrated from the start state with classic RK4 at a fine step (<= 10 ms, each control
 interval split evenly so every step lies inside one interval), exactly as held (zero-order or linear). On every
 fine sample: pitch and speed bounds, control bounds, clearance of every body sphere against every obstacle and
-wall through FCL; at the end: the goal region. The states the planner returned are compared with the re-flown
+wall through FCL, and against every moving obstacle posed at that sample's time (analytic and FCL); at the end:
+the goal region. The states the planner returned are compared with the re-flown
 ones, so a trajectory whose states do not follow from its controls is caught too.
 """
 
@@ -111,13 +112,22 @@ class Verifier:
         return FlownTrajectory(np.asarray(times), np.asarray(states), np.asarray(controls), np.asarray(knots))
 
     def verify(
-        self, traj: Trajectory, start: Array | None = None, goal: GoalRegion | None = None
+        self,
+        traj: Trajectory,
+        start: Array | None = None,
+        goal: GoalRegion | None = None,
+        t0: float = 0.0,
     ) -> Certificate:
-        """Re-fly and check traj; ``start``/``goal`` override the problem's (for contingency branches)."""
-        return self.check(traj, start, goal)[0]
+        """Re-fly and check traj; ``start``/``goal`` override the problem's (for contingency branches); ``t0``
+        is the scene time [s] at which traj begins (moving obstacles are checked at t0 + its times)."""
+        return self.check(traj, start, goal, t0)[0]
 
     def check(
-        self, traj: Trajectory, start: Array | None = None, goal: GoalRegion | None = None
+        self,
+        traj: Trajectory,
+        start: Array | None = None,
+        goal: GoalRegion | None = None,
+        t0: float = 0.0,
     ) -> tuple[Certificate, FlownTrajectory]:
         """Like :meth:`verify`, also returning the re-flown trajectory."""
         problem, vehicle = self.problem, self.problem.vehicle
@@ -145,7 +155,17 @@ class Verifier:
             d, h = self.world.sphere_clearance(centers[:, j, :], r)
             clear = np.minimum(clear, d)
             hit |= h
-        analytic = problem.body_clearance(flown.states)
+        scene_times = t0 + flown.times
+        analytic = problem.body_clearance(flown.states, scene_times)
+        if problem.scene.moving:
+            # Moving obstacles posed at every fine sample's own time. FCL is asked where the analytic distance
+            # is within 0.5 m (farther samples cannot be in contact; the analytic value stands for them).
+            moving = problem.scene.moving_distance(centers, scene_times[:, None]) - body.radii_array
+            near = np.min(moving, axis=1) < 0.5
+            for j, r in enumerate(body.radii):
+                d, h = self.world.moving_sphere_clearance(centers[:, j, :], r, scene_times, near)
+                clear = np.minimum(clear, d)
+                hit |= h
         clear = np.where(hit, np.minimum(analytic, 0.0), np.minimum(clear, analytic))
         i_min = int(np.argmin(clear))
         min_clear = float(clear[i_min])

@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from core.errors import InvalidRequestError, KinoptError
+from core.moving import AfterLast, MovingObstacle
 from core.problem import GoalRegion, Objective, PlanningProblem
 from core.rrt import RRTOptions
 from core.scene import Box, Cylinder, Obstacle, Room, RopePlane, Scene, Sphere
@@ -28,6 +29,8 @@ from ocp.pipeline import OCPStage, PlannerKind, PlanOptions, PlanResult, SeedSta
 from service.store import EventRecord, JobRecord, JobState
 
 MAX_OBSTACLES = 500
+MAX_MOVING = 32
+MAX_WAYPOINTS = 64
 
 Vec3 = tuple[float, float, float]
 Vec2 = tuple[float, float]
@@ -96,11 +99,60 @@ class RopePlaneModel(_Model):
     b: Vec2
 
 
+class WaypointModel(_Model):
+    """Where a moving obstacle's centre is [m] at time t [s] (the plan's clock: the start is t = 0)."""
+
+    t: float
+    position: Vec3
+
+
+class VelocityModel(_Model):
+    """Constant-velocity shorthand: at ``position`` at time ``t0``, moving at ``velocity`` [m/s]; without
+    ``until_s`` it moves until it has left the room (``after`` is then ``leave``), with it it stops there."""
+
+    position: Vec3
+    velocity: Vec3
+    t0: float = 0.0
+    until_s: float | None = None
+
+
+class MovingObstacleModel(_Model):
+    """A sphere (``radius``) or box (``size``, fixed ``rpy``) on known piecewise-linear waypoints in time, or on
+    the constant-velocity shorthand ``motion``. It waits at its first waypoint before it, then ``hold``s at
+    the last one for ever or ``leave``s the room. ``growth_rate`` xi grows it by xi * (path length covered since
+    its first waypoint), i.e. xi * speed * t at constant velocity (Hsu et al. 7.2)."""
+
+    type: Literal["sphere", "box"]
+    name: str = ""
+    radius: Positive | None = None
+    size: tuple[Positive, Positive, Positive] | None = None
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+    waypoints: list[WaypointModel] | None = Field(default=None, min_length=1, max_length=MAX_WAYPOINTS)
+    motion: VelocityModel | None = None
+    growth_rate: float = Field(default=0.0, ge=0.0, le=10.0)
+    after: Literal["hold", "leave"] = "hold"
+
+    @model_validator(mode="after")
+    def _shape_and_path(self) -> MovingObstacleModel:
+        if self.type == "sphere" and (self.radius is None or self.size is not None):
+            raise ValueError("a moving sphere needs radius (and no size)")
+        if self.type == "box" and (self.size is None or self.radius is not None):
+            raise ValueError("a moving box needs size (and no radius)")
+        if (self.waypoints is None) == (self.motion is None):
+            raise ValueError("give exactly one of waypoints or motion")
+        if self.waypoints is not None:
+            ts = [w.t for w in self.waypoints]
+            if any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
+                raise ValueError("waypoint times must be strictly increasing")
+        return self
+
+
 class SceneModel(_Model):
-    """A room, its static obstacles and an optional rope plane."""
+    """A room, its static obstacles, moving obstacles with known trajectories and an optional rope plane."""
 
     room: RoomModel
     obstacles: list[ObstacleModel] = Field(default_factory=list, max_length=MAX_OBSTACLES)
+    moving_obstacles: list[MovingObstacleModel] = Field(default_factory=list, max_length=MAX_MOVING)
     rope_plane: RopePlaneModel | None = None
 
 
@@ -284,7 +336,46 @@ def to_scene(model: SceneModel) -> Scene:
         except KinoptError as exc:
             raise _prefixed(exc, f"scene.obstacles.{i}") from exc
     rope = None if model.rope_plane is None else RopePlane(model.rope_plane.a, model.rope_plane.b)
-    return Scene(Room(model.room.min, model.room.max), tuple(obstacles), rope)
+    room = Room(model.room.min, model.room.max)
+    moving = tuple(
+        to_moving(m, room, f"scene.moving_obstacles.{i}") for i, m in enumerate(model.moving_obstacles)
+    )
+    return Scene(room, tuple(obstacles), rope, moving)
+
+
+def to_moving(model: MovingObstacleModel, room: Room, prefix: str) -> MovingObstacle:
+    """Core moving obstacle of a validated model (errors name the field under ``prefix``)."""
+    shape: dict[str, Any] = {"radius": model.radius, "size": model.size, "rpy": model.rpy}
+    shape.update(growth_rate=model.growth_rate, name=model.name)
+    try:
+        if model.motion is not None:
+            mo = model.motion
+            return MovingObstacle.constant_velocity(
+                mo.position, mo.velocity, room, mo.t0, mo.until_s, **shape
+            )
+        assert model.waypoints is not None
+        return MovingObstacle(
+            tuple(w.t for w in model.waypoints),
+            tuple(w.position for w in model.waypoints),
+            after=AfterLast(model.after),
+            **shape,
+        )
+    except KinoptError as exc:
+        raise _prefixed(exc, prefix) from exc
+
+
+def moving_model(ob: MovingObstacle) -> MovingObstacleModel:
+    """The waypoint form of a core moving obstacle (what a replan response echoes)."""
+    return MovingObstacleModel(
+        type="sphere" if ob.radius is not None else "box",
+        name=ob.name,
+        radius=ob.radius,
+        size=ob.size,
+        rpy=ob.rpy,
+        waypoints=[WaypointModel(t=t, position=p) for t, p in zip(ob.times, ob.positions, strict=True)],
+        growth_rate=ob.growth_rate,
+        after=ob.after.value,
+    )
 
 
 def to_vehicle(model: VehicleModel) -> Vehicle:
