@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
+from numpy.typing import NDArray
 
 from core.errors import InvalidSceneError
 from core.scene import Box, Room, Sphere, _box_sdf, rotation_rpy
@@ -101,9 +102,10 @@ class MovingObstacle:
             return cls((t0,), (tuple(p0),), after=AfterLast.HOLD, **shape)  # type: ignore[arg-type]
         else:
             # Time until the centre is outside the room by more than the shape's extent on every axis it moves.
-            reach = float(shape.get("radius") or 0.0) + 0.5 * float(
-                np.linalg.norm(shape.get("size") or (0, 0, 0))
-            )
+            r_shape, s_shape = shape.get("radius"), shape.get("size")
+            reach = float(r_shape or 0.0) if isinstance(r_shape, int | float) else 0.0
+            if s_shape is not None:
+                reach += 0.5 * float(np.linalg.norm(np.asarray(s_shape, dtype=float)))
             exits = []
             for k in range(3):
                 if abs(v[k]) > 1e-12:
@@ -173,7 +175,7 @@ class MovingObstacle:
             return np.zeros(t.shape)
         return self.growth_rate * np.interp(t, self.times_array, np.asarray(self._cum))
 
-    def present(self, t: Array | float) -> Array:
+    def present(self, t: Array | float) -> NDArray[np.bool_]:
         """Whether the obstacle is in the room at times t (...) -> (...) bool."""
         t = np.asarray(t, dtype=float)
         if self.after is AfterLast.LEAVE:
