@@ -19,8 +19,8 @@ import numpy as np
 from core.errors import InvalidRequestError
 from core.problem import PlanningProblem
 from core.trajectory import Trajectory
-from core.vehicle import Array
-from ocp.obstacles import obstacle_parameters
+from core.vehicle import Array, Body
+from ocp.obstacles import moving_parameters, moving_shape, obstacle_parameters
 from ocp.options import OCPOptions
 
 
@@ -35,11 +35,18 @@ class ProblemData:
     t_max: float  # [s]
     theta_max: float  # tightened pitch bound between knots [rad]
     speed_max: float  # tightened speed bound [m/s]
-    parameters: Array  # see ``ocp.min_time._build`` for the layout
+    parameters: Array  # see ``ocp.min_time._build`` for the layout (moving obstacles last)
     start: Array  # (6,)
     warm_duration: float
     warm_x: Array  # (N + 1, 6)
     warm_u: Array  # (N + 1, 3)
+
+
+def _body_speed(body: Body, v_max: float, umax: Array) -> float:
+    """Fastest any body sphere centre can move [m/s]: the speed bound plus the turn of the farthest offset
+    (angular rate at most |(omega, alpha)|)."""
+    reach = float(np.max(np.linalg.norm(body.offsets_array, axis=1)))
+    return v_max + reach * float(np.hypot(umax[0], umax[1]))
 
 
 def problem_data(
@@ -93,6 +100,9 @@ def problem_data(
             obstacle_parameters(problem.scene),
             tau,
             [goal.yaw or 0.0, math.cos(max(goal.yaw_tolerance - opt.attitude_margin_rad, 1e-3))],
+            moving_parameters(
+                problem.scene, moving_shape(problem.scene), _body_speed(vehicle.body, vmax, umax)
+            ),
         ]
     )
     tk = warm.duration * np.concatenate([[0.0], np.cumsum(tau)])

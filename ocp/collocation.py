@@ -4,6 +4,10 @@ A phase has ``N`` intervals of lengths ``T * tau_k``, states ``X`` (6, N + 1) an
 held piecewise linear. :func:`hermite_simpson_phase` returns its defects (separated form, midpoint
 eliminated), the midpoint states, the pitch/speed rows at the midpoints, the obstacle-clearance rows at the
 knots after the first and at the midpoints, and the control-rate regularisation.
+
+Moving obstacles (``moving``, with their parameters ``moving_params``) are checked at the same points, each at
+its own time ``t_offset + T * (sum of tau up to it)``, with the between-points allowance of
+``ocp.obstacles.moving_constraint`` for its gap to the neighbouring checked points (half an interval).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import casadi as ca
 
 from core.vehicle import Body
 from ocp.model import body_sphere_centers, f_casadi
-from ocp.obstacles import clearance_constraints
+from ocp.obstacles import MovingShape, clearance_constraints, moving_constraints
 
 
 @dataclass
@@ -39,6 +43,9 @@ def hermite_simpson_phase(
     counts: tuple[int, int, int],
     body: Body,
     required: Any,
+    moving: MovingShape | None = None,
+    moving_params: Any = None,
+    t_offset: Any = 0.0,
 ) -> PhaseExpr:
     N = int(X.shape[1]) - 1
     h = T * tau.T
@@ -62,13 +69,28 @@ def hermite_simpson_phase(
         ca.vec(Xmid[5, :] - bulge_v),
     )
     g_obs: list[Any] = []
-    if sum(counts):
+    n_moving = moving.count if moving is not None else 0
+    if sum(counts) or n_moving:
         pts = ca.horzcat(X[:, 1:], Xmid)  # (6, 2N)
         n_sph = len(body.radii)
         centers_fn = ca.Function("centers", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(2 * N)
         centers = centers_fn(pts)  # (3, n_sph * 2N), sphere-major within each point
+        if n_moving:
+            assert moving is not None
+            # Each point's own time, and its gap to the neighbouring checked points (half an interval; a knot
+            # between two intervals takes the longer half).
+            cum = ca.cumsum(tau)  # (N,): end of each interval as a fraction of T
+            t_pts = t_offset + T * ca.horzcat(cum.T, (cum - 0.5 * tau).T)
+            half = 0.5 * h
+            knot_gap = ca.horzcat(ca.fmax(half[:, :-1], half[:, 1:]), half[:, -1]) if N > 1 else half
+            gaps = ca.horzcat(knot_gap, half)
         for j in range(n_sph):
             cj = centers[:, j::n_sph]
-            g_obs.extend(ca.vec(row.T) for row in clearance_constraints(cj, obs, counts, required[j]))
+            if sum(counts):
+                g_obs.extend(ca.vec(row.T) for row in clearance_constraints(cj, obs, counts, required[j]))
+            if n_moving:
+                assert moving is not None
+                rows = moving_constraints(cj, t_pts, gaps, moving_params, moving, required[j])
+                g_obs.extend(ca.vec(row.T) for row in rows)
     dU = (U[:, 1:] - U[:, :-1]) / ca.repmat(umax, 1, N)
     return PhaseExpr(ca.vec(defects), Xmid, g_mid, g_obs, ca.sumsqr(dU), h)

@@ -12,15 +12,18 @@ Constraints: start state fixed; positions inside the room shrunk by the body's b
 speed bounds at knots and midpoints (backed off by ``bound_backoff`` relative, because the quadratic state
 between them may bulge slightly); control bounds at knots (linear interpolation keeps them in between);
 clearance of every body sphere to every obstacle at every knot and midpoint (``ocp.obstacles``, with a margin
-for the chord between samples); final position in the goal ball shrunk by ``goal_margin_m``; optional final
+for the chord between samples); clearance to every moving obstacle at every knot and midpoint, posed at that
+point's own time ``T * sum(tau)`` (a function of the free final time) and with an allowance for the relative
+motion between the points (``ocp.obstacles.moving_constraint``); final position in the goal ball shrunk by ``goal_margin_m``; optional final
 speed bound.
 
 Objective: ``T`` (``min_time``) or ``sum (|u|/u_max + b) h`` (``time_energy``, Hsu et al.), plus
 ``control_rate_weight * sum |(u_k+1 - u_k) / u_max|^2``, a small regularisation that stops controls from
 chattering on singular arcs (it shifts T by well under 1 ms per control switch).
 
-The NLP is built once per shape (intervals, obstacle counts, body, objective) and cached; scene data, goal,
-margins, bounds and the yaw bias enter as parameters or variable bounds.
+The NLP is built once per shape (intervals, obstacle counts, padded moving-obstacle shape, body, objective) and
+cached; scene data (moving obstacles' waypoints too), goal, margins, bounds and the yaw bias enter as parameters
+or variable bounds.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ from core.trajectory import ControlHold, Trajectory
 from core.vehicle import Array, Body
 from ocp.bounds import ProblemData, problem_data
 from ocp.collocation import hermite_simpson_phase
-from ocp.obstacles import obstacle_counts, obstacle_parameters_size
+from ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
 from ocp.options import OCPOptions
 from ocp.shooting import ShootingLayout, build_shooting, shooting_arrays, shooting_solution
 
@@ -78,6 +81,7 @@ class _ShapeKey:
     tol: float
     final_yaw: bool = False
     solver: str = "ipopt"
+    moving: MovingShape = MovingShape()  # padded, so that replans with new predictions share the NLP
 
 
 class IterationCallback(ca.Callback):
@@ -163,9 +167,12 @@ def _build(key: _ShapeKey) -> _Built:
     obs = ca.SX.sym("obs", obstacle_parameters_size(key.counts))
     tau = ca.SX.sym("tau", N)  # mesh: interval k lasts T * tau_k, sum(tau) = 1
     goal_yaw = ca.SX.sym("goal_yaw", 2)  # target yaw [rad], cos(tolerance)
-    P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau, goal_yaw)
+    mov = ca.SX.sym("mov", key.moving.parameters_size)  # moving obstacles (ocp.obstacles.moving_parameters)
+    P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau, goal_yaw, mov)
 
-    phase = hermite_simpson_phase(X, U, T, tau, yaw_bias, umax, obs, key.counts, body, required)
+    phase = hermite_simpson_phase(
+        X, U, T, tau, yaw_bias, umax, obs, key.counts, body, required, key.moving, mov
+    )
     h, defects, g_mid, g_obs = phase.h, phase.defects, phase.g_mid, phase.g_obs
     dg = X[0:3, N] - goal_c
     g_goal = ca.dot(dg, dg) - goal_r**2
@@ -228,7 +235,7 @@ def _build(key: _ShapeKey) -> _Built:
 def _build_fatrop(key: _ShapeKey, n_params: int) -> _Built:
     t0 = time.perf_counter()
     nlp, equality, layout = build_shooting(
-        key.intervals, key.counts, key.body, key.objective, key.final_yaw, n_params
+        key.intervals, key.counts, key.body, key.objective, key.final_yaw, n_params, key.moving
     )
     callback = IterationCallback(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(nlp["p"].shape[0]))
     solver = ca.nlpsol(
@@ -325,6 +332,7 @@ class MinTimeOCP:
             opt.tol,
             problem.goal.yaw is not None,
             solver_name,
+            moving_shape(problem.scene),
         )
         built, cached = _get(key, len(data.parameters))
         if built.layout is not None:

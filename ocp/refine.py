@@ -7,6 +7,9 @@ scene. If a bound or clearance is violated, the next round (warm-started from th
 near the result, concentrates mesh intervals around the times of the violations (the mesh is an NLP
 parameter, so this reuses the cached solver), and, from the second refinement on, adds intervals. A bounded
 number of rounds; the last verified result or the reason is returned.
+
+Moving obstacles are always in the NLP: where they are matters at the time the trajectory gets there, which
+nearness to the warm start says nothing about (and their padded shape keeps the NLP cached anyway).
 """
 
 from __future__ import annotations
@@ -103,8 +106,9 @@ def refine(
     result: OCPResult | None = None
     cert: Certificate | None = None
     for rnd in range(options.max_rounds):
+        statics = tuple(obstacles[i] for i in sorted(active))
         sub = dataclasses.replace(
-            problem, scene=Scene(problem.scene.room, tuple(obstacles[i] for i in sorted(active)))
+            problem, scene=Scene(problem.scene.room, statics, moving=problem.scene.moving)
         )
         t0 = time.perf_counter()
         result = MinTimeOCP(sub, ocp_options).solve(

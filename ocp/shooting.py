@@ -11,7 +11,7 @@ transcription differs from ``ocp.min_time``'s while solving the same problem:
 - ``Phi``: two RK4 steps of ``h_k / 2`` with the linear control, the first one's end being the interval's
   midpoint;
 - path constraints at each stage: pitch and speed at the midpoint, obstacle clearance at the knot and the
-  midpoint; the initial state as an equality on stage 0 (fatrop convention); the goal ball (and final yaw) on
+  midpoint (moving obstacles posed at each point's own time ``T * sum(tau)``, as in the collocation); the initial state as an equality on stage 0 (fatrop convention); the goal ball (and final yaw) on
   the last stage;
 - objective ``T + w * sum |r_k h_k / u_max|^2`` (the same control-rate regularisation as the collocation).
 
@@ -31,7 +31,7 @@ from core.problem import Objective
 from core.vehicle import Array
 from ocp.bounds import ProblemData
 from ocp.model import body_sphere_centers, f_casadi
-from ocp.obstacles import clearance_constraints, obstacle_parameters_size
+from ocp.obstacles import MovingShape, clearance_constraints, moving_constraints, obstacle_parameters_size
 
 NZ = 10  # x (6), u (3), T
 NR = 3
@@ -52,12 +52,19 @@ class ShootingLayout:
 
 
 def build_shooting(
-    N: int, counts: tuple[int, int, int], body: Any, objective: Objective, final_yaw: bool, n_params: int
+    N: int,
+    counts: tuple[int, int, int],
+    body: Any,
+    objective: Objective,
+    final_yaw: bool,
+    n_params: int,
+    moving: MovingShape | None = None,
 ) -> tuple[dict[str, Any], list[bool], ShootingLayout]:
     """The NLP dict (x, p, f, g), fatrop's equality flags and the layout. ``n_params`` is the length of the
     shared parameter vector (``ocp.bounds``); x0 (6) is appended to it."""
     n_sph = len(body.radii)
-    n_obs = sum(counts)
+    moving = moving or MovingShape()
+    n_obs = sum(counts) + moving.count
     P = ca.SX.sym("p", n_params + 6)
     # Unpack the shared parameter vector (layout of ocp.bounds.problem_data).
     o = 0
@@ -80,6 +87,9 @@ def build_shooting(
     o += N
     goal_yaw = P[o : o + 2]
     o += 2
+    mov = P[o : o + moving.parameters_size]
+    o += moving.parameters_size
+    assert o == n_params, "parameter layout differs from ocp.bounds.problem_data"
     x0 = P[n_params : n_params + 6]
 
     zs = ca.SX.sym("z", NZ)
@@ -103,11 +113,14 @@ def build_shooting(
     x_end = rk4(x_mid, u + rs * hs / 2, rs, hs / 2)
     step = ca.Function("step", [zs, rs, hs, P], [ca.vertcat(x_end, u + rs * hs, T), x_mid])
 
-    xq = ca.SX.sym("xq", 6)
+    xq, tq, gq = ca.SX.sym("xq", 6), ca.SX.sym("tq"), ca.SX.sym("gq")  # point, its time, its half-gap [s]
     clear_parts = []
     for j, c in enumerate(body_sphere_centers(body, xq)):
         clear_parts.extend(clearance_constraints(c, obs, counts, required[j]))
-    clear = ca.Function("clear", [xq, P], [ca.vertcat(*clear_parts) if clear_parts else ca.SX(0, 1)])
+        clear_parts.extend(moving_constraints(c, tq, gq, mov, moving, required[j]))
+    clear_expr = ca.vertcat(*clear_parts) if clear_parts else ca.SX(0, 1)
+    clear = ca.Function("clear", [xq, tq, gq, P], [clear_expr])
+    cum = ca.vertcat(0, ca.cumsum(tau))  # (N + 1,): knot times as fractions of T
 
     w: list[Any] = []
     z_index = np.zeros((N + 1, NZ), dtype=int)
@@ -154,13 +167,15 @@ def build_shooting(
         for expr in (xm[5] + b_v, xm[5] - b_v):
             speed_rows.append(add(expr, 0.0, 0.0, False))
         if n_obs:
-            add(clear(xm, P), 0.0, np.inf, False)
+            Tk = Z[k][9]
+            add(clear(xm, Tk * (cum[k] + 0.5 * tau[k]), 0.5 * h, P), 0.0, np.inf, False)
             if k > 0:
-                add(clear(Z[k][0:6], P), 0.0, np.inf, False)
+                gap = 0.5 * Tk * ca.fmax(tau[k - 1], tau[k])
+                add(clear(Z[k][0:6], Tk * cum[k], gap, P), 0.0, np.inf, False)
         J += w_rate * ca.sumsqr(R[k] * h / umax)
         if k == N - 1:
             if n_obs:
-                add(clear(Z[N][0:6], P), 0.0, np.inf, False)
+                add(clear(Z[N][0:6], Z[N][9], 0.5 * Z[N][9] * tau[N - 1], P), 0.0, np.inf, False)
             dg = Z[N][0:3] - goal_c
             add(ca.dot(dg, dg) - goal_r**2, -np.inf, 0.0, False)
             if final_yaw:
