@@ -9,10 +9,16 @@ node is paired with the nearest node of the other tree (weighted state metric, K
 backward node to 1e-9. The backward tree's controls are then re-flown forward from the bridge's end (same RK4
 step) and re-checked, so the result is one continuous trajectory whose states follow from its controls; the
 state jump at the junction is the steering's end error.
+
+Moving obstacles: a backward tree cannot know when its nodes will be reached (its times are times to go, not
+scene times), so its edges cannot be checked against moving obstacles. When the scene has any, the search
+**falls back to the forward RRT** (:class:`core.rrt.RRTPlanner`'s search, with the forward goal connection on
+whatever ``forward_goal`` says; logged at INFO); the result is still reported as ``birrt``.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -23,6 +29,8 @@ from core.errors import NoSolutionFound
 from core.integrate import rollout_constant
 from core.rrt import RRTPlanner
 from core.tree import Edge, Tree, TreeOptions, _Context, _Found, join, path_edge
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -53,11 +61,14 @@ class BiRRTPlanner(RRTPlanner):
         self.bi = bi or BiRRTOptions()
         self.last_junction: Junction | None = None
 
-    def goal_hit(self, *args: Any, **kwargs: Any) -> Any:
-        return super().goal_hit(*args, **kwargs) if self.bi.forward_goal else None
+    def goal_hit(self, problem: Any, *args: Any, **kwargs: Any) -> Any:
+        # The forward-RRT fallback (moving obstacles) can only end through the forward goal connection.
+        use = self.bi.forward_goal or bool(problem.scene.moving)
+        return super().goal_hit(problem, *args, **kwargs) if use else None
 
-    def steer_to_goal(self, *args: Any, **kwargs: Any) -> Any:
-        return super().steer_to_goal(*args, **kwargs) if self.bi.forward_goal else None
+    def steer_to_goal(self, ctx: _Context, *args: Any, **kwargs: Any) -> Any:
+        use = self.bi.forward_goal or bool(ctx.problem.scene.moving)
+        return super().steer_to_goal(ctx, *args, **kwargs) if use else None
 
     def _root(self, ctx: _Context, bwd: Tree, rng: np.random.Generator) -> None:
         """A goal-region state as a new backward root: approach direction from the guide (else from the
@@ -152,6 +163,9 @@ class BiRRTPlanner(RRTPlanner):
     def _search(self, ctx: _Context, rng: np.random.Generator) -> _Found:
         opt = self.options
         problem = ctx.problem
+        if problem.scene.moving:
+            log.info("birrt: %d moving obstacles, falling back to the forward RRT", len(problem.scene.moving))
+            return super()._search(ctx, rng)
         fwd = Tree(opt.metric)
         fwd.add_root(problem.start_array)
         bwd = Tree(opt.metric, reverse=True)

@@ -14,6 +14,13 @@ where one is admissible, and every new node is rewired RRT*-style: its parent, a
 re-chosen through exact steering whenever that lowers their arrival time. The solution path is then rewired
 through steering (``TreeOptions.shortcut``); with ``improve`` the search restarts until the termination and
 the shortest seed is kept.
+
+Moving obstacles (see ``core.tree``): every extension is checked at its own times from the node's arrival time;
+with probability ``wait_bias`` an iteration is a wait (brake to rest, hover) from the node nearest a sampled
+state x time, sampled extensions pick their node in the state x time index, and a guided extension whose
+candidates are all blocked or make no progress down the guide waits instead. RRT* rewiring (``steering =
+state``) re-times whole subtrees, so it is **disabled** under moving obstacles (the steered extension itself
+stays, checked at its times), as is the path shortcut.
 """
 
 from __future__ import annotations
@@ -49,7 +56,8 @@ class RRTPlanner(TreePlanner):
     def _search(self, ctx: _Context, rng: np.random.Generator) -> _Found:
         opt = self.options
         problem = ctx.problem
-        tree = Tree(opt.metric)
+        timed = bool(problem.scene.moving)
+        tree = Tree(opt.metric, time_weight=opt.time_weight if timed else None)
         tree.add_root(problem.start_array)
         h = opt.step_s
         iterations = 0
@@ -61,6 +69,10 @@ class RRTPlanner(TreePlanner):
         while len(tree) < opt.max_nodes:
             self.check_stop(ctx.termination)
             iterations += 1
+            if timed and rng.random() < opt.wait_bias:
+                target, _ = self.sample_state(problem, rng, ctx.guide)
+                self._wait(ctx, tree, tree.nearest_timed(target, self.sample_time(tree, rng)), rng)
+                continue
             if ctx.guide is not None and rng.random() < opt.greedy_bias:
                 j = self._greedy(ctx, tree, rng, visits)
                 if isinstance(j, _Found):
@@ -71,16 +83,19 @@ class RRTPlanner(TreePlanner):
                 ctg = self.cost_to_go(ctx, tree.states[j])
                 if ctg < opt.goal_steer_radius_m and ctg < best_ctg - 0.1:
                     best_ctg = ctg
-                    e = self.steer_to_goal(ctx, tree.states[j], rng)
+                    e = self.steer_to_goal(ctx, tree.states[j], rng, tree.time[j])
                     if e is not None:
                         return _Found(join(path_edge(tree, j), e), len(tree), iterations)
                 continue
             target, kind = self.sample_state(problem, rng, ctx.guide)
             if kind == "goal":
                 i, _ = tree.nn_pos.nearest(target[:3])
+            elif timed:
+                i = tree.nearest_timed(target, self.sample_time(tree, rng))
             else:
                 i, _ = tree.nn_full.nearest(opt.metric.embed(target))
             x = tree.states[i]
+            t0 = tree.time[i] if timed else None
             j = -1
             if opt.steering is Steering.STATE and kind != "goal":
                 j = self._steer_extend(ctx, tree, i, target)
@@ -89,11 +104,11 @@ class RRTPlanner(TreePlanner):
                 controls[0] = self.towards(problem, x, target)
                 steps = int(rng.integers(opt.steps_min, opt.steps_max + 1))
                 traj = rollout_constant(problem.vehicle, x, controls, h, steps)  # (steps+1, k, 6)
-                n_valid = self.valid_prefix(problem, traj)
+                n_valid = self.valid_prefix(problem, traj, t0, h)
                 usable = np.flatnonzero(n_valid > 0)
                 if usable.size == 0:
                     continue
-                hit = self.goal_hit(problem, traj, n_valid, controls, h)
+                hit = self.goal_hit(problem, traj, n_valid, controls, h, t0)
                 if hit is not None:
                     return _Found(join(path_edge(tree, i), hit[1]), len(tree) + 1, iterations)
                 ends = traj[n_valid[usable], usable]
@@ -115,7 +130,7 @@ class RRTPlanner(TreePlanner):
             ctg = self.cost_to_go(ctx, end)
             if ctg < opt.goal_steer_radius_m and ctg < best_ctg - 0.1:
                 best_ctg = ctg
-                e = self.steer_to_goal(ctx, end, rng)
+                e = self.steer_to_goal(ctx, end, rng, tree.time[j])
                 if e is not None:
                     return _Found(join(path_edge(tree, j), e), len(tree), iterations)
         raise NoSolutionFound(f"no trajectory found with {len(tree)} nodes")
@@ -123,7 +138,9 @@ class RRTPlanner(TreePlanner):
     def _greedy(self, ctx: _Context, tree: Tree, rng: np.random.Generator, visits: list[int]) -> int | _Found:
         """Guided extension: a node drawn with weight exp(-cost_to_go / lambda) / (1 + visits)^2, candidates
         headed at the guide's look-ahead point (full, no and reverse throttle) plus random ones; the candidate
-        ending lowest on the cost-to-go is added. Returns the new node (-1: none) or a solution."""
+        ending lowest on the cost-to-go is added. Under moving obstacles a wait from the node is the fallback
+        candidate: taken when every candidate is cut short by a collision or none lowers the cost-to-go. Returns the
+        new node (-1: none) or a solution."""
         opt = self.options
         problem = ctx.problem
         assert ctx.guide is not None
@@ -142,17 +159,24 @@ class RRTPlanner(TreePlanner):
         h = opt.step_s
         steps = int(rng.integers(opt.steps_min, opt.steps_max + 1))
         traj = rollout_constant(problem.vehicle, x, controls, h, steps)
-        n_valid = self.valid_prefix(problem, traj)
+        timed = bool(problem.scene.moving)
+        t0 = tree.time[i] if timed else None
+        n_valid = self.valid_prefix(problem, traj, t0, h)
         usable = np.flatnonzero(n_valid > 0)
         if usable.size == 0:
             visits[i] += 2
-            return -1
-        hit = self.goal_hit(problem, traj, n_valid, controls, h)
+            return self._wait(ctx, tree, i, rng) if timed else -1
+        hit = self.goal_hit(problem, traj, n_valid, controls, h, t0)
         if hit is not None:
             return _Found(join(path_edge(tree, i), hit[1]), len(tree) + 1, 0)
         ends = traj[n_valid[usable], usable]
         ctg = ctx.guide.cost_to_go(ends[:, :3])
         best = int(np.argmin(ctg))
+        # Blocked: every candidate cut short by a collision, or none gets closer down the guide.
+        if timed and bool(np.all(n_valid < steps)):
+            j = self._wait(ctx, tree, i, rng)
+            if j >= 0:
+                return j
         cc = usable[best]
         if self._pruned(ctx, tree.time[i] + float(n_valid[cc]) * h, float(ctg[best])):
             visits[i] += 1
@@ -161,6 +185,20 @@ class RRTPlanner(TreePlanner):
         j = tree.add(end, i, Edge.constant(controls[cc], float(n_valid[cc]) * h, end))
         visits.append(0)
         self._ctgs.append(float(ctg[best]))
+        return j
+
+    def _wait(self, ctx: _Context, tree: Tree, i: int, rng: np.random.Generator) -> int:
+        """Add a wait (``TreePlanner.wait_edge``) from node i; the new node (-1: none, or pruned)."""
+        e = self.wait_edge(ctx.problem, tree.states[i], tree.time[i], rng)
+        if e is None:
+            return -1
+        end = e.states[-1].copy()
+        ctg = self.cost_to_go(ctx, end)
+        if self._pruned(ctx, tree.time[i] + e.duration, ctg):
+            return -1
+        j = tree.add(end, i, e)
+        self._visits.append(0)
+        self._ctgs.append(ctg)
         return j
 
     def _pruned(self, ctx: _Context, arrival_s: float, ctg_m: float) -> bool:
@@ -183,7 +221,7 @@ class RRTPlanner(TreePlanner):
             return -1
         if dist > 2.0:
             t[:3] = x[:3] + d * (2.0 / dist)
-        seg = ctx.steering.steer(x, t)
+        seg = ctx.steering.steer(x, t, tree.time[i])
         if seg is None:
             return -1
         j = tree.add(seg.states[-1].copy(), i, Edge.of_segment(seg))
@@ -194,7 +232,10 @@ class RRTPlanner(TreePlanner):
 
     def _rewire(self, ctx: _Context, tree: Tree, j: int) -> None:
         """RRT*-style: re-choose j's parent, then its neighbours' parents, through exact steering whenever
-        that lowers the arrival time (neighbours: the ``rewire_k`` nearest within 2 m)."""
+        that lowers the arrival time (neighbours: the ``rewire_k`` nearest within 2 m). Off under moving
+        obstacles: reparenting shifts a whole subtree in time, and its edges were checked at the old times."""
+        if ctx.problem.scene.moving:
+            return
         opt = self.options
         vmax = ctx.problem.vehicle.speed_max()
         xj = tree.states[j]

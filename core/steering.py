@@ -21,6 +21,10 @@ zero-order-hold controls ends at ``x1`` to ``tol`` (1e-9 m by default). A candid
 control, pitch or speed bound or the clearance (with ``clearance_margin_m``, on every knot) is violated;
 several durations from the straight-line minimum time up are tried at once (vectorised) and the shortest
 admissible one is kept.
+
+Moving obstacles: ``steer(x0, x1, t0)`` checks every knot against them at its own scene time ``t0 + t_k``,
+with :func:`moving_margin_m` extra clearance (the drone and the obstacles both move between knots). Without
+moving obstacles ``t0`` is ignored and nothing else changes.
 """
 
 from __future__ import annotations
@@ -39,6 +43,19 @@ from core.vehicle import Array
 _T_FACTORS = np.array([1.0, 1.12, 1.25, 1.4, 1.6, 1.85, 2.15, 2.5, 3.0, 3.6, 4.4, 5.5])
 _A_SCALES = np.array([1.0, 0.5])
 _V_EPS = 1e-9
+
+
+def moving_margin_m(problem: PlanningProblem, step_s: float, drone_speed: float | None = None) -> float:
+    """Extra clearance [m] against moving obstacles for samples ``step_s`` [s] apart: every instant between
+    two samples is within step_s / 2 of one, over which the gap can close by at most (drone speed + obstacle
+    speed + growth speed) per second. ``drone_speed`` defaults to the vehicle's bound; 0 without moving
+    obstacles."""
+    moving = problem.scene.moving
+    if not moving:
+        return 0.0
+    v = problem.vehicle.speed_max() if drone_speed is None else drone_speed
+    w = max(ob.max_speed + ob.max_growth_speed for ob in moving)
+    return (v + w) * step_s / 2.0
 
 
 def heading(psi: Array | float, theta: Array | float) -> Array:
@@ -94,6 +111,8 @@ class StateSteering:
         self.options = options or SteeringOptions()
         self.clearance = clearance or BatchedClearance(problem.scene)
         self.calls = 0
+        self.timed = bool(problem.scene.moving)
+        self.moving_margin_m = moving_margin_m(problem, self.options.step_s)
 
     # -- interpolation --------------------------------------------------------------------------------------
     @staticmethod
@@ -157,10 +176,11 @@ class StateSteering:
         return A0, A1
 
     # -- steering -------------------------------------------------------------------------------------------
-    def steer(self, x0: Array, x1: Array) -> Segment | None:
+    def steer(self, x0: Array, x1: Array, t0: float = 0.0) -> Segment | None:
         """An admissible connection from x0 to x1 (each (6,)), or None when none of the tried durations is.
 
-        Both speeds must be >= 0 (the flat heading is the direction of motion)."""
+        Both speeds must be >= 0 (the flat heading is the direction of motion). t0: the scene time [s] at x0
+        (moving obstacles are checked at t0 + the knot times; ignored without them)."""
         self.calls += 1
         x0, x1 = np.asarray(x0, dtype=float), np.asarray(x1, dtype=float)
         veh, opt = self.problem.vehicle, self.options
@@ -188,9 +208,9 @@ class StateSteering:
         if Ts.size == 0:
             return None
         # One knot count for all candidates: the longest needs h <= step_s.
-        cand = self._admissible(x0, x1, x1[:3], Ts, scales)
+        cand = self._admissible(x0, x1, x1[:3], Ts, scales, t0)
         for j in cand:
-            seg = self._corrected(x0, x1, float(Ts[j]), float(scales[j]))
+            seg = self._corrected(x0, x1, float(Ts[j]), float(scales[j]), t0)
             if seg is not None:
                 return seg
         return None
@@ -217,9 +237,15 @@ class StateSteering:
         return self._knots(x0, x1, self._candidate_coefficients(x0, x1, p1, Ts, scales), Ts, n)
 
     def _bounds_ok(
-        self, flat: Array, controls: Array, pos: Array, v_interior_min: float = 1e-3
+        self,
+        flat: Array,
+        controls: Array,
+        pos: Array,
+        v_interior_min: float = 1e-3,
+        times: Array | None = None,
     ) -> np.ndarray:
-        """(m,) admissible: control, pitch and speed bounds, positive interior speed, clearance at the knots."""
+        """(m,) admissible: control, pitch and speed bounds, positive interior speed, clearance at the knots.
+        times: (m, n+1) scene times of the knots [s], for the moving obstacles (None: static only)."""
         veh = self.problem.vehicle
         b = veh.bounds
         ok = np.all(np.abs(controls) <= b.control_max * (1 - 1e-9), axis=(1, 2))
@@ -230,8 +256,19 @@ class StateSteering:
         if np.any(ok):
             states = np.concatenate([pos[ok], flat[ok]], axis=-1)
             clear = self.clearance.body_clearance(self.problem, states[:, 1:])
-            ok[np.flatnonzero(ok)] = np.all(clear >= self.options.clearance_margin_m, axis=1)
+            good = np.all(clear >= self.options.clearance_margin_m, axis=1)
+            if times is not None and self.timed:
+                mov = self._moving_body_clearance(states[:, 1:], times[ok][:, 1:])
+                good &= np.all(mov >= self.options.clearance_margin_m + self.moving_margin_m, axis=1)
+            ok[np.flatnonzero(ok)] = good
         return ok
+
+    def _moving_body_clearance(self, states: Array, times: Array) -> Array:
+        """Clearance [m] of the body to the moving obstacles only. states (..., 6), times (...) -> (...)."""
+        body = self.problem.vehicle.body
+        centers = body.sphere_centers(states)
+        d = self.problem.scene.moving_distance(centers, np.asarray(times)[..., None])
+        return np.min(d - body.radii_array, axis=-1)
 
     def _knot_count(self, T: float) -> int:
         return max(2, math.ceil(T / self.options.step_s - 1e-9))
@@ -269,7 +306,15 @@ class StateSteering:
         ok &= np.all(v <= veh.speed_max() * 1.02, axis=1)
         return np.nan_to_num(ok.astype(float)) > 0
 
-    def _admissible(self, x0: Array, x1: Array, p1: Array, Ts: Array, scales: Array) -> Array:
+    def _knot_times(self, t0: float, Ts: Array, n: int) -> Array | None:
+        """(m, n+1) scene times of the knots of candidates of durations Ts, or None without moving obstacles."""
+        if not self.timed:
+            return None
+        return t0 + np.linspace(0.0, 1.0, n + 1)[None, :] * np.asarray(Ts)[:, None]
+
+    def _admissible(
+        self, x0: Array, x1: Array, p1: Array, Ts: Array, scales: Array, t0: float = 0.0
+    ) -> Array:
         """Indices of admissible candidates, shortest first (each evaluated on its own knot count)."""
         out = []
         counts = np.array([self._knot_count(float(T)) for T in Ts])
@@ -277,7 +322,8 @@ class StateSteering:
         for n in np.unique(counts[counts > 0]):
             idx = np.flatnonzero(counts == n)
             pos, flat, controls = self._candidate_data(x0, x1, p1, Ts[idx], scales[idx], int(n))
-            out.extend(idx[self._bounds_ok(flat, controls, pos)].tolist())
+            times = self._knot_times(t0, Ts[idx], int(n))
+            out.extend(idx[self._bounds_ok(flat, controls, pos, times=times)].tolist())
         return np.asarray(sorted(out, key=lambda j: (Ts[j], j)), dtype=int)
 
     def _integrate(self, x0: Array, controls: Array, h: float) -> Array:
@@ -290,7 +336,7 @@ class StateSteering:
             out[k + 1] = x
         return out
 
-    def _corrected(self, x0: Array, x1: Array, T: float, scale: float) -> Segment | None:
+    def _corrected(self, x0: Array, x1: Array, T: float, scale: float, t0: float = 0.0) -> Segment | None:
         """Integrate the candidate's controls and correct its end position until RK4 lands on x1."""
         n = self._knot_count(T)
         h = T / n
@@ -302,7 +348,8 @@ class StateSteering:
             miss = x1[:3] - states[-1, :3]
             err = float(np.linalg.norm(miss))
             if err <= self.options.tol:
-                if not self._bounds_ok(flat, controls, states[None, :, :3])[0]:
+                times = self._knot_times(t0, Ts, n)
+                if not self._bounds_ok(flat, controls, states[None, :, :3], times=times)[0]:
                     return None
                 if np.all(np.abs(states[-1, 4:] - x1[4:]) <= 1e-12):
                     states[-1, 4:] = x1[4:]  # pitch and speed are pure integrators: remove the round-off

@@ -12,6 +12,19 @@ rollouts (with the exact braking segment when the goal bounds the final speed), 
 ball, rewiring of the solution path through steering (each shortcut replaces a stretch of the path by a
 steered connection that arrives earlier at the same state), the result's trajectory, and the anytime loop of
 ``improve``.
+
+Moving obstacles (state x time, Hsu et al. section 6): every node carries its arrival time ``Tree.time`` on the
+scene clock (the plan starts at t = 0), and every rollout, braking segment, steered connection and wait is
+checked against the moving obstacles at its own propagated times (the node's arrival time plus the step
+offsets), with :func:`core.steering.moving_margin_m` extra clearance on top of ``clearance_margin_m`` (drone and
+obstacles both move between the samples). The goal connection of a forward tree (a rollout through the goal
+ball, its braking end, steering into the ball) is checked at the times it would be flown from the node's own
+arrival time. A **wait** (``wait_edge``: brake straight to v = 0, then hover with zero controls for a random
+time) puts a node at the same place later, so a passage blocked for a while can be passed once it clears;
+a separate nearest-neighbour index over (state embedding, ``time_weight`` * arrival time) with sampled target
+times lets late nodes be expanded. Shortcutting re-times the later pieces of a path, so it is **disabled** when
+the scene has moving obstacles (the path is returned as searched). Without moving obstacles none of this runs:
+no times are passed, no random numbers drawn, static scenes are planned exactly as before.
 """
 
 from __future__ import annotations
@@ -24,6 +37,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
+from numpy.typing import NDArray
 
 from core.clearance import BatchedClearance
 from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
@@ -32,7 +46,7 @@ from core.integrate import rollout_constant
 from core.neighbors import NearestNeighbors, StateMetric
 from core.problem import PlanningProblem
 from core.seed import SeedResult
-from core.steering import Segment, StateSteering, SteeringOptions
+from core.steering import Segment, StateSteering, SteeringOptions, moving_margin_m
 from core.termination import Termination
 from core.trajectory import ControlHold, Trajectory
 from core.vehicle import Array
@@ -77,9 +91,10 @@ _EMPTY = Edge(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 6)))
 
 
 class Tree:
-    """Growable tree with a KD-tree over the weighted state embedding and one over positions."""
+    """Growable tree with a KD-tree over the weighted state embedding and one over positions; with
+    ``time_weight`` (moving obstacles) a third over (embedding, time_weight * arrival time) [m, m/s * s]."""
 
-    def __init__(self, metric: StateMetric, reverse: bool = False) -> None:
+    def __init__(self, metric: StateMetric, reverse: bool = False, time_weight: float | None = None) -> None:
         self.metric = metric
         self.reverse = reverse
         self.states: list[Array] = []
@@ -89,6 +104,8 @@ class Tree:
         self.children: list[list[int]] = []
         self.nn_full = NearestNeighbors(7)
         self.nn_pos = NearestNeighbors(3)
+        self.time_weight = time_weight
+        self.nn_time = NearestNeighbors(8) if time_weight is not None else None
 
     def __len__(self) -> int:
         return len(self.states)
@@ -109,10 +126,19 @@ class Tree:
         self.children.append([])
         self.nn_full.add(self.metric.embed(state))
         self.nn_pos.add(state[:3])
+        if self.nn_time is not None:
+            assert self.time_weight is not None
+            self.nn_time.add(np.append(self.metric.embed(state), self.time_weight * t))
         return len(self.states) - 1
 
+    def nearest_timed(self, target: Array, t: float) -> int:
+        """Nearest node to (target state, time t) in the state x time index (needs ``time_weight``)."""
+        assert self.nn_time is not None and self.time_weight is not None
+        return self.nn_time.nearest(np.append(self.metric.embed(target), self.time_weight * t))[0]
+
     def reparent(self, i: int, parent: int, edge: Edge) -> None:
-        """Give node i a new parent and edge; shift the arrival times of its subtree."""
+        """Give node i a new parent and edge; shift the arrival times of its subtree (the state x time index
+        is not updated: rewiring is off under moving obstacles)."""
         old = self.parent[i]
         if old >= 0:
             self.children[old].remove(i)
@@ -155,7 +181,9 @@ class TreeOptions:
     search time spent on it (at least 50 ms); steering: ``control`` or ``state`` (see :class:`Steering`); rewire_k:
     neighbours re-chosen through steering per new node with ``state`` steering; improve: after the first seed,
     keep searching (restarts pruned by the best arrival time) for ``improve_fraction`` of the time left and
-    return the shortest seed; max_nodes: per tree."""
+    return the shortest seed; max_nodes: per tree. Under moving obstacles only (see the module docstring):
+    wait_bias: probability of a wait extension per iteration; wait_s_min/wait_s_max: its hover time range [s];
+    time_weight: weight of the arrival time in the state x time index [m/s]."""
 
     goal_bias: float = 0.1
     guide_bias: float = 0.3
@@ -174,6 +202,10 @@ class TreeOptions:
     improve: bool = False
     improve_fraction: float = 0.5
     max_nodes: int = 200_000
+    wait_bias: float = 0.1
+    wait_s_min: float = 0.5
+    wait_s_max: float = 3.0
+    time_weight: float = 0.3
     metric: StateMetric = field(default_factory=StateMetric)
     guide: GuideOptions = field(default_factory=GuideOptions)
 
@@ -196,6 +228,8 @@ class TreePlanner(abc.ABC):
         self.options = options or TreeOptions()
         self._clearance: BatchedClearance | None = None
         self._bound = math.inf  # arrival time no node may exceed (the best seed so far, with improve) [s]
+        self._margin_key: tuple[int, float] | None = None
+        self._margin = 0.0
 
     # -- the interface ----------------------------------------------------------------------------------------
     def solve(
@@ -272,11 +306,78 @@ class TreePlanner(abc.ABC):
             self._clearance = BatchedClearance(problem.scene)
         return self._clearance
 
-    def valid_prefix(self, problem: PlanningProblem, traj: Array) -> Array:
-        """traj: (s+1, k, 6) rollouts -> (k,) number of valid steps from the start of each."""
+    def moving_margin(self, problem: PlanningProblem) -> float:
+        """Extra clearance against moving obstacles [m] for samples ``step_s`` apart (once per problem)."""
+        key = (id(problem), self.options.step_s)
+        if self._margin_key != key:
+            self._margin_key = key
+            self._margin = moving_margin_m(problem, self.options.step_s)
+        return self._margin
+
+    def moving_ok(self, problem: PlanningProblem, states: Array, times: Array | float) -> NDArray[np.bool_]:
+        """Whether the body clears the moving obstacles by clearance_margin_m + the moving margin.
+        states (..., 6), times broadcast to (...) [s, scene clock] -> (...) bool."""
+        body = problem.vehicle.body
+        centers = body.sphere_centers(states)
+        t = np.broadcast_to(np.asarray(times, dtype=float), np.shape(states)[:-1])[..., None]
+        d = np.min(problem.scene.moving_distance(centers, t) - body.radii_array, axis=-1)
+        ok: NDArray[np.bool_] = d >= self.options.clearance_margin_m + self.moving_margin(problem)
+        return ok
+
+    def valid_prefix(
+        self, problem: PlanningProblem, traj: Array, t0: Array | float | None = None, h: float | None = None
+    ) -> Array:
+        """traj: (s+1, k, 6) rollouts -> (k,) number of valid steps from the start of each.
+
+        t0: scene time [s] of the rollouts' start (scalar or (k,)) and h: their step [s]; with both and moving
+        obstacles in the scene, step i is also checked against them at t0 + i * h (else static only)."""
         ok = self.clearance_of(problem).body_clearance(problem, traj[1:]) >= self.options.clearance_margin_m
         ok &= problem.vehicle.state_violation(traj[1:]) <= 0.0
+        if t0 is not None and h is not None and problem.scene.moving:
+            steps = traj.shape[0] - 1
+            times = np.asarray(t0, dtype=float) + h * np.arange(1, steps + 1).reshape(
+                (steps,) + (1,) * (traj.ndim - 2)
+            )
+            ok &= self.moving_ok(problem, traj[1:], times)
         return np.argmin(np.vstack([ok, np.zeros((1, ok.shape[1]), dtype=bool)]), axis=0)
+
+    def wait_edge(
+        self, problem: PlanningProblem, x: Array, t0: float, rng: np.random.Generator
+    ) -> Edge | None:
+        """A wait from x reached at scene time t0 [s]: brake straight to v = 0 (a = -sign(v) a_max), then hover
+        with zero controls for a random time in [wait_s_min, wait_s_max] (at v = 0 the state is fixed whatever
+        the pitch); every sample checked at its time. None if the brake or the hover collides."""
+        opt = self.options
+        amax = problem.vehicle.bounds.accel_max
+        hold_s = float(rng.uniform(opt.wait_s_min, opt.wait_s_max))
+        controls, durations, ends = [], [], []
+        t = t0
+        x = np.asarray(x, dtype=float)
+        if abs(x[5]) > 0.0:
+            dt = abs(x[5]) / amax
+            steps = max(1, math.ceil(dt / opt.step_s - 1e-9))
+            u = np.array([0.0, 0.0, -math.copysign(amax, x[5])])
+            traj = rollout_constant(problem.vehicle, x, u[None, :], dt / steps, steps)
+            if self.valid_prefix(problem, traj, t0, dt / steps)[0] < steps:
+                return None
+            x = traj[-1, 0].copy()
+            x[5] = 0.0  # remove round-off: the hover must be exact
+            controls.append(u)
+            durations.append(dt)
+            ends.append(x)
+            t += dt
+        n = max(1, math.ceil(hold_s / opt.step_s - 1e-9))
+        times: Array = t + hold_s / n * np.arange(1, n + 1, dtype=float)
+        if not bool(np.all(self.moving_ok(problem, np.broadcast_to(x, (n, 6)), times))):
+            return None
+        controls.append(np.zeros(3))
+        durations.append(hold_s)
+        ends.append(x.copy())
+        return Edge(np.asarray(controls), np.asarray(durations), np.asarray(ends))
+
+    def sample_time(self, tree: Tree, rng: np.random.Generator) -> float:
+        """A target arrival time [s] for the state x time index: uniform up to a wait past the latest node."""
+        return float(rng.uniform(0.0, max(tree.time) + self.options.wait_s_max))
 
     def random_controls(self, problem: PlanningProblem, rng: np.random.Generator, k: int) -> Array:
         return rng.uniform(-1.0, 1.0, size=(k, 3)) * problem.vehicle.bounds.control_max
@@ -330,9 +431,9 @@ class TreePlanner(abc.ABC):
         heading = np.stack([np.cos(psi) * np.cos(th), np.sin(psi) * np.cos(th), np.sin(th)], axis=-1)
         return pos + (np.sign(v) * dist)[..., None] * heading
 
-    def brake(self, problem: PlanningProblem, x: Array) -> Edge | None:
-        """Exact braking segment from x to the goal's final-speed bound, or None if it leaves the goal or
-        free space."""
+    def brake(self, problem: PlanningProblem, x: Array, t0: float | None = None) -> Edge | None:
+        """Exact braking segment from x (reached at scene time t0 [s], None: static check only) to the goal's
+        final-speed bound, or None if it leaves the goal or free space."""
         vf = problem.goal.speed_max
         if vf is None or abs(x[5]) <= vf:
             return None
@@ -342,7 +443,7 @@ class TreePlanner(abc.ABC):
         h = dt / steps
         u = np.array([0.0, 0.0, -math.copysign(amax, x[5])])
         traj = rollout_constant(problem.vehicle, x, u[None, :], h, steps)
-        if self.valid_prefix(problem, traj)[0] < steps:
+        if self.valid_prefix(problem, traj, t0, h)[0] < steps:
             return None
         end = traj[-1, 0].copy()
         end[5] = math.copysign(vf, x[5])  # remove round-off so the bound holds exactly
@@ -351,10 +452,17 @@ class TreePlanner(abc.ABC):
         return Edge.constant(u, dt, end)
 
     def goal_hit(
-        self, problem: PlanningProblem, traj: Array, n_valid: Array, controls: Array, h: float
+        self,
+        problem: PlanningProblem,
+        traj: Array,
+        n_valid: Array,
+        controls: Array,
+        h: float,
+        t0: float | None = None,
     ) -> tuple[int, Edge] | None:
         """The first candidate of a rollout (steps+1, k, 6) that reaches the goal region within its valid
-        prefix: (candidate, edge from the rollout's start, braking included)."""
+        prefix: (candidate, edge from the rollout's start, braking included). t0: scene time of the rollout's
+        start [s] (the braking end is checked at its own times; None: static check only)."""
         steps = traj.shape[0] - 1
         in_ball = problem.goal.position_error(self.braking_end(problem, traj[1:])) <= 0.0
         in_ball &= np.arange(1, steps + 1)[:, None] <= n_valid[None, :]
@@ -364,7 +472,7 @@ class TreePlanner(abc.ABC):
                 first = Edge.constant(controls[c], (s + 1) * h, end.copy())
                 if problem.goal.contains(end):
                     return int(c), first
-                brake = self.brake(problem, end)
+                brake = self.brake(problem, end, None if t0 is None else t0 + (s + 1) * h)
                 if brake is not None:
                     return int(c), join(first, brake)
         return None
@@ -386,13 +494,16 @@ class TreePlanner(abc.ABC):
             out.append([*p, psi, theta, v])
         return np.asarray(out)
 
-    def steer_to_goal(self, ctx: _Context, x: Array, rng: np.random.Generator) -> Edge | None:
+    def steer_to_goal(
+        self, ctx: _Context, x: Array, rng: np.random.Generator, t0: float = 0.0
+    ) -> Edge | None:
+        """An exact steered connection from x (reached at scene time t0 [s]) into the goal region, or None."""
         for target in self.goal_states(ctx.problem, x, rng):
             if ctx.termination.should_stop():
                 return None
             if not ctx.problem.goal.contains(target):
                 continue
-            seg = ctx.steering.steer(x, target)
+            seg = ctx.steering.steer(x, target, t0)
             if seg is not None and bool(ctx.problem.goal.contains(seg.states[-1], tol=1e-9)):
                 return Edge.of_segment(seg)
         return None
@@ -400,8 +511,11 @@ class TreePlanner(abc.ABC):
     def _shortcut(self, ctx: _Context, found: _Found, rng: np.random.Generator, t0: float) -> _Found:
         """Rewire the solution path through exact steering: from each knot, connect to the farthest later
         knot (tried from the far end) whose steered arrival is earlier than the path's; repeat until the budget
-        or no improvement."""
+        or no improvement. Off under moving obstacles: a shortcut would shift every later piece in time."""
         if not self.options.shortcut:
+            return found
+        if ctx.problem.scene.moving:
+            log.debug("%s: shortcutting skipped (moving obstacles)", self.name)
             return found
         budget = max(0.05, self.options.shortcut_budget * (time.perf_counter() - t0))
         term = ctx.termination.sub(budget)
