@@ -7,6 +7,9 @@ overestimates the true one by at most ``d/2 * sqrt(k)`` for a k-dimensional kink
 required clearance: a point satisfying the smooth constraint is at least ``required`` away from the true shape.
 Spheres need no smoothing. Obstacle data enter as NLP parameters, so one solver serves every scene of the same
 shape (counts per type).
+
+Moving obstacles (``core.moving``) get their own rows, evaluated at each point's time and padded to a fixed
+shape (:class:`MovingShape`, :func:`moving_parameters`, :func:`moving_constraint`).
 """
 
 from __future__ import annotations

@@ -188,6 +188,7 @@ def test_refine_keeps_moving_obstacles_even_far_from_the_warm_start():
         pb, _straight_warm(pb), "line", Verifier(pb), None, OCPOptions(), RefineOptions(active_radius_m=-1.0)
     )
     assert ref.verified, ref.certificate.reason
+    assert ref.rounds == 1  # in the NLP from round 0, though no static obstacle is
 
 
 @pytest.mark.parametrize("box", [False, True])
