@@ -212,3 +212,22 @@ def lower_bound(problem: PlanningProblem, grid: OccupancyGrid | None = None) -> 
     return LowerBound(
         time_s=t, path_length_m=length, path=path, resolution_m=grid.resolution, connected=connected
     )
+
+
+def straight_lower_bound(problem: PlanningProblem) -> LowerBound:
+    """The straight-line bound: ``min_time_1d`` over the distance to the goal ball, ignoring obstacles.
+
+    Weaker than :func:`lower_bound` but free (no grid), for replans that must answer within a few hundred
+    milliseconds. ``connected`` is False: there is no free path to guide the OCP."""
+    vehicle, goal = problem.vehicle, problem.goal
+    start = problem.start_array
+    length = max(0.0, float(np.linalg.norm(goal.center_array - start[:3])) - goal.radius)
+    b = vehicle.bounds
+    t = min_time_1d(length, float(start[5]), goal.speed_max, b.speed_max, b.accel_max)
+    return LowerBound(
+        time_s=t,
+        path_length_m=length,
+        path=np.stack([start[:3], goal.center_array]),
+        resolution_m=0.0,
+        connected=False,
+    )

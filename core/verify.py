@@ -117,10 +117,12 @@ class Verifier:
         start: Array | None = None,
         goal: GoalRegion | None = None,
         t0: float = 0.0,
+        require_goal: bool = True,
     ) -> Certificate:
         """Re-fly and check traj; ``start``/``goal`` override the problem's (for contingency branches); ``t0``
-        is the scene time [s] at which traj begins (moving obstacles are checked at t0 + its times)."""
-        return self.check(traj, start, goal, t0)[0]
+        is the scene time [s] at which traj begins (moving obstacles are checked at t0 + its times);
+        ``require_goal=False`` checks everything but the goal (escape trajectories)."""
+        return self.check(traj, start, goal, t0, require_goal)[0]
 
     def check(
         self,
@@ -128,6 +130,7 @@ class Verifier:
         start: Array | None = None,
         goal: GoalRegion | None = None,
         t0: float = 0.0,
+        require_goal: bool = True,
     ) -> tuple[Certificate, FlownTrajectory]:
         """Like :meth:`verify`, also returning the re-flown trajectory."""
         problem, vehicle = self.problem, self.problem.vehicle
@@ -191,11 +194,11 @@ class Verifier:
             reasons.append(f"collision at t = {flown.times[i_min]:.3f} s (clearance {min_clear:.4f} m)")
         if max_viol > self.bound_tol:
             reasons.append(f"bound violated by {max_viol:.3g}")
-        if goal_err > self.goal_tol:
+        if require_goal and goal_err > self.goal_tol:
             reasons.append(f"final position {goal_err:.4f} m outside the goal ball")
-        if speed_err > self.goal_tol:
+        if require_goal and speed_err > self.goal_tol:
             reasons.append(f"final speed exceeds the goal bound by {speed_err:.4f} m/s")
-        if attitude_err > self.goal_tol:
+        if require_goal and attitude_err > self.goal_tol:
             reasons.append(f"final yaw/pitch outside the goal tolerance by {attitude_err:.4f} rad")
         if deviation > self.deviation_tol_m:
             reasons.append(f"returned positions deviate {deviation:.4f} m from the re-flown controls")

@@ -18,7 +18,7 @@ import numpy as np
 from core.birrt import BiRRTPlanner
 from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
 from core.est import ESTPlanner
-from core.grid import LowerBound, lower_bound
+from core.grid import LowerBound, lower_bound, straight_lower_bound
 from core.problem import PlanningProblem
 from core.progress import EventKind, ProgressSink, emit
 from core.rrt import RRTOptions, RRTPlanner
@@ -57,7 +57,11 @@ class PlanOptions:
     steering: the seed planners' extension (``control`` or ``state``, see ``core.tree.Steering``); improve:
     keep the seed search going until its budget and keep the shortest seed; refine: run the OCP; verify_step_s: verifier's RK4 step (<= 10 ms); starts: OCP warm starts to try
     (``guide``: the lower bound's taut path; ``seed``: the sampler's seed); seed_budget_after_ocp_s: seed
-    search budget once a verified refinement exists [s]."""
+    search budget once a verified refinement exists [s]; lower_bound: ``grid`` (the occupancy-grid bound, which
+    also gives the ``guide`` start) or ``straight`` (free, for replans on a deadline); escape: compute a safe
+    escape motion alongside the search (``None``: when the scene has moving obstacles or the start moves),
+    returned with status ``escape`` when no plan to the goal is found in the budget; escape_horizon_s: how long
+    the escape motion lasts at least [s]; escape_budget_fraction: share of the budget it may use."""
 
     planner: PlannerKind = PlannerKind.RRT
     seed: int = 0
@@ -72,6 +76,15 @@ class PlanOptions:
     starts: tuple[str, ...] = ("guide", "seed")
     seed_budget_after_ocp_s: float = 3.0
     contingency: ContingencyOptions = field(default_factory=ContingencyOptions)
+    lower_bound: str = "grid"
+    escape: bool | None = None
+    escape_horizon_s: float = 2.0
+    escape_budget_fraction: float = 0.15
+
+    def escape_enabled(self, problem: PlanningProblem) -> bool:
+        if self.escape is not None:
+            return self.escape
+        return bool(problem.scene.moving) or abs(problem.start[5]) > 1e-9
 
 
 @dataclass(frozen=True)
@@ -135,6 +148,7 @@ class PlanResult:
     lower_bound_time_s: float
     total_time_s: float
     contingency: ContingencyPlan | None = None
+    escape_time_s: float | None = None  # time spent computing the escape motion, when one was computed
 
     @property
     def duration_s(self) -> float | None:
@@ -302,12 +316,15 @@ def plan_plain(
     cancel: CancelFlag | None = None,
     progress: ProgressSink | None = None,
     final_event: bool = True,
+    warm_starts: tuple[tuple[str, Trajectory], ...] = (),
 ) -> PlanResult:
     """Run the whole pipeline. Raises ``InvalidRequestError`` for requests that cannot be planned as posed.
 
-    Stages: lower bound (its taut path is also the ``guide`` warm start); OCP from the guide; seed search
-    (given a shorter budget once a verified OCP answer exists); OCP from the seed; the fastest verified
-    refinement wins. Without a verified refinement the verified seed is returned as ``seed_only``."""
+    Stages: lower bound (its taut path is also the ``guide`` warm start); the escape motion when enabled; OCP
+    from each given warm start (a replan passes the rest of the current plan), then from the guide; seed
+    search (given a shorter budget once a verified OCP answer exists); OCP from the seed; the fastest verified
+    refinement wins. Without a verified refinement the verified seed is returned as ``seed_only``; without a
+    seed, the verified escape motion as ``escape``."""
     options = options or PlanOptions()
     t_start = time.perf_counter()
     problem.validate()
@@ -316,13 +333,32 @@ def plan_plain(
 
     t0 = time.perf_counter()
     emit(progress, EventKind.STAGE_STARTED, "lower_bound")
-    bound = lower_bound(problem)
+    bound = straight_lower_bound(problem) if options.lower_bound == "straight" else lower_bound(problem)
     lb_time = time.perf_counter() - t0
     emit(progress, EventKind.STAGE_FINISHED, "lower_bound", time_s=lb_time, lower_bound_s=bound.time_s)
 
     verifier = Verifier(problem, step_s=options.verify_step_s)
     planner = make_planner(options.planner, options)
     tried: list[Refinement] = []
+
+    # Safe mode (Hsu et al. 7.2): an escape motion first, cheap, so that a fallback exists whenever the search
+    # below runs out of time.
+    escape: tuple[Trajectory, Certificate] | None = None
+    escape_time: float | None = None
+    if options.escape_enabled(problem):
+        t0 = time.perf_counter()
+        emit(progress, EventKind.STAGE_STARTED, "escape")
+        escape, why_not = escape_motion(
+            problem,
+            verifier,
+            termination.sub(options.escape_budget_fraction * options.budget_s),
+            np.random.default_rng([options.seed, 1]),
+            options.escape_horizon_s,
+        )
+        escape_time = time.perf_counter() - t0
+        emit(progress, EventKind.STAGE_FINISHED, "escape", time_s=escape_time, found=escape is not None)
+        if escape is None:
+            log.info("no escape motion: %s", why_not)
 
     def on_iteration(k: int, objective: float) -> None:
         emit(progress, EventKind.OCP_ITERATION, "ocp", iteration=k, objective=objective)
@@ -350,6 +386,10 @@ def plan_plain(
             verified=ref.verified,
             duration_s=ref.result.trajectory.duration,
         )
+
+    for name, warm in warm_starts:
+        if options.refine and not termination.should_stop():
+            run_ocp(name, warm)
 
     # The guide needs a free grid path; without one (the grid separates start and goal) it would only lead the
     # OCP through walls.
@@ -420,6 +460,7 @@ def plan_plain(
             ocp_stage,
             lb_time,
             time.perf_counter() - t_start,
+            escape_time_s=escape_time,
         )
         log.info(
             "plan: %s (%s) duration %s, bound %.3f s", status, reason or "ok", result.duration_s, bound.time_s
@@ -462,10 +503,25 @@ def plan_plain(
         return finish(PlanStatus.OPTIMAL, "", best.result.trajectory, best.certificate, stage)
 
     last = _stage(tried[-1], tried) if tried else None
+    feasible = [r for r in tried if r.certificate.passed]
+    if seed_res is None and feasible:
+        # Stopped (deadline) before converging, but its last iterate verified: a feasible trajectory to the
+        # goal, better than none (the seed_only contract: verified, not optimal).
+        best = min(feasible, key=lambda r: r.result.trajectory.duration)
+        return finish(
+            PlanStatus.SEED_ONLY,
+            f"OCP from {best.start} stopped before converging ({best.result.solver_status}); its last iterate "
+            "passed verification",
+            best.result.trajectory,
+            best.certificate,
+            _stage(best, tried),
+        )
     if seed_res is None:
         why = stop_reason or "no seed found within the budget"
         if tried:
             why += "; " + "; ".join(f"OCP from {r.start}: {_failure(r)}" for r in tried)
+        if escape is not None and stopped_status is not PlanStatus.CANCELLED:
+            return finish(PlanStatus.ESCAPE, f"no plan to the goal: {why}", escape[0], escape[1], last)
         return finish(stopped_status, why, None, None, last)
     if not options.refine:
         return finish(PlanStatus.SEED_ONLY, "refinement disabled", seed_res.trajectory, seed_cert, None)
@@ -474,6 +530,46 @@ def plan_plain(
         return finish(PlanStatus.SEED_ONLY, why, seed_res.trajectory, seed_cert, None)
     why = "; ".join(f"OCP from {r.start}: {_failure(r)}" for r in tried)
     return finish(PlanStatus.SEED_ONLY, why, seed_res.trajectory, seed_cert, last)
+
+
+def escape_motion(
+    problem: PlanningProblem,
+    verifier: Verifier,
+    termination: Termination,
+    rng: np.random.Generator,
+    horizon_s: float,
+) -> tuple[tuple[Trajectory, Certificate] | None, str]:
+    """A verified escape motion, or None and why not.
+
+    The planner's candidate is accepted only after two independent checks: the verifier (everything but the
+    goal), and the hover that follows it: the body held still at the final position must stay clear of every
+    obstacle at every 10 ms until ``scene.horizon_s`` (after which nothing moves any more)."""
+    from core.escape import EscapePlanner  # noqa: PLC0415  (lazy until core.escape lands)
+
+    try:
+        traj = EscapePlanner().solve(problem, termination, rng, horizon_s)
+    except (NoSolutionFound, PlanningStopped) as exc:
+        return None, exc.message
+    cert = verifier.verify(traj, require_goal=False)
+    if not cert.passed:
+        return None, f"escape candidate failed verification: {cert.reason}"
+    final = traj.states[-1]
+    if abs(final[5]) > 1e-6 or traj.duration < horizon_s - 1e-9:
+        return None, "escape candidate does not stop or is shorter than the horizon"
+    if not hover_is_clear(problem, final, traj.duration, problem.scene.horizon_s, verifier.step_s):
+        return None, "the escape's stopping point is hit by a moving obstacle later"
+    return (traj, cert), ""
+
+
+def hover_is_clear(
+    problem: PlanningProblem, state: np.ndarray, t_from: float, t_to: float, step_s: float
+) -> bool:
+    """Whether the body held still in ``state`` is clear of everything at every step from t_from to t_to [s]
+    (the scene's clock; at least the instant t_from)."""
+    n = max(1, int(np.ceil(max(t_to - t_from, 0.0) / step_s)) + 1)
+    times = t_from + step_s * np.arange(n, dtype=float)
+    states = np.broadcast_to(np.asarray(state, dtype=float), (n, 6))
+    return bool(np.all(problem.body_clearance(states, times) >= 0.0))
 
 
 def _failure(r: Refinement) -> str:

@@ -35,6 +35,7 @@ from service.executor import Executor, LocalProcessExecutor
 from service.jobs import JobManager
 from service.logs import request_id_var
 from service.metrics import Metrics
+from service.replanning import REPLAN_TASK, ReplanRequestModel, ReplanResponseModel
 from service.schemas import (
     ErrorResponse,
     JobEventModel,
@@ -554,6 +555,44 @@ def create_app(
                 pool, resolve_answer, plan_id, rec.request, rec.result, body.model_dump(mode="json")
             )
         return StrikeResponse.model_validate(answer)
+
+    @app.post(
+        "/v1/plans/{plan_id}/replan",
+        operation_id="replan",
+        tags=["planning"],
+        response_model=ReplanResponseModel,
+        responses={
+            **_ERRORS,
+            404: {"model": ErrorResponse, "description": "no such plan"},
+            409: {"model": ErrorResponse, "description": "the plan has no trajectory to replan from"},
+            504: {"model": ErrorResponse, "description": "no answer in time"},
+        },
+    )
+    async def replan(plan_id: str, body: ReplanRequestModel) -> Any:
+        """Replan on the fly: from the state predicted ``start_delay_s`` ahead along the plan ``plan_id`` (a job
+        id or an earlier replan's ``plan_id``), which the drone keeps flying meanwhile, with the updated
+        obstacle predictions, within ``deadline_s``. Without a plan to the goal by then the answer is a verified
+        escape motion (status ``escape``). The new plan is stored (a finished job): replan from its id next."""
+        rec = _job(plan_id)
+        result = rec.result
+        if result is None or result.get("trajectory") is None:
+            raise ServiceError(409, "no_trajectory", "the plan has no trajectory to replan from", "plan_id")
+        task = {
+            "task": REPLAN_TASK,
+            "plan_request": rec.request,
+            "plan_result": result,
+            "replan": body.model_dump(mode="json"),
+        }
+        budget = body.deadline_s if body.deadline_s is not None else body.start_delay_s
+        outcome = await manager().run_sync(task, budget)
+        if outcome.response is None:
+            return _outcome_response(outcome)
+        out = outcome.response
+        plan = out["replan"]["plan"]
+        new = await asyncio.to_thread(
+            manager().store.create_finished, out["request"], budget, str(out["status"]), plan
+        )
+        return ReplanResponseModel.model_validate({**out["replan"], "plan_id": new.id, "parent_id": plan_id})
 
     # Added innermost first. Request context (ids, logs, metrics) sees everything, then CORS, then the key
     # check (before any body is read), then the body limit.

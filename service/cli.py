@@ -1,4 +1,5 @@
-"""The ``kinopt`` command: ``plan`` a request file, ``serve`` the HTTP API, print the JSON ``schema``."""
+"""The ``kinopt`` command: ``plan`` a request file, ``simulate`` a flight with replanning, ``serve`` the HTTP
+API, print the JSON ``schema``."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import logging
 import sys
 from pathlib import Path
 
+import numpy as np
 from pydantic import ValidationError
 
 from core.errors import KinoptError
@@ -164,6 +166,83 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    """Fly a plan through obstacle deviations, replanning on each (``ocp.simulation``)."""
+    import dataclasses
+
+    from ocp.simulation import SimulationOptions, simulate
+    from service.schemas import EventsModel, PlanRequestModel, to_deviations, to_problem
+
+    try:
+        raw = json.loads(Path(args.scene).read_text())
+        events_raw = json.loads(Path(args.events).read_text()) if args.events else {}
+    except (OSError, json.JSONDecodeError) as exc:
+        sys.stderr.write(f"kinopt: cannot read the input: {exc}\n")
+        return 2
+    if args.seed is not None:
+        raw.setdefault("options", {})["seed"] = args.seed
+    try:
+        req = PlanRequestModel.model_validate(raw)
+        ev = EventsModel.model_validate(events_raw)
+        problem, options = to_problem(req)
+        deviations = to_deviations(ev, problem.scene)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        sys.stderr.write(f"kinopt: invalid input: {'.'.join(map(str, err['loc']))}: {err['msg']}\n")
+        return 2
+    except KinoptError as exc:
+        sys.stderr.write(f"kinopt: {exc}\n")
+        return 2
+    sim = SimulationOptions(ev.start_delay_s, ev.deadline_s, ev.retry_s)
+    try:
+        res = simulate(problem, deviations, options, sim)
+    except (RuntimeError, KinoptError) as exc:
+        sys.stderr.write(f"kinopt: {exc}\n")
+        return 1
+    lat = np.asarray(res.latencies_s) if res.replans else np.zeros(0)
+    lines = [
+        f"first plan    {res.first.status}, {res.first.duration_s or float('nan'):.2f} s",
+        f"replans       {len(res.replans)} ({sum(r.adopted for r in res.replans)} adopted, "
+        f"{sum(not r.on_time for r in res.replans)} late, "
+        f"{sum(r.status == 'escape' for r in res.replans)} escapes)",
+    ]
+    if lat.size:
+        lines.append(
+            f"latency       p50 {np.percentile(lat, 50):.3f} s, p95 {np.percentile(lat, 95):.3f} s, "
+            f"max {lat.max():.3f} s (start delay {sim.start_delay_s:.2f} s)"
+        )
+    for r in res.replans:
+        lines.append(
+            f"  t = {r.time_s:6.2f} s  {r.cause:<9} {r.status:<10} latency {r.latency_s:.3f} s"
+            f"{'' if r.on_time else '  LATE'}{'  adopted' if r.adopted else ''}"
+        )
+    lines += [
+        f"collisions    {res.collisions} (min clearance {res.min_clearance_m:.3f} m against the truth)",
+        f"bounds        max violation {res.max_bound_violation:.2e}",
+        "arrival       " + (f"{res.arrival_s:.2f} s" if res.arrival_s is not None else "goal NOT reached"),
+    ]
+    sys.stdout.write("\n".join(lines) + "\n")
+    if args.out:
+        report = {
+            "first_plan": {"status": str(res.first.status), "duration_s": res.first.duration_s},
+            "replans": [dataclasses.asdict(r) for r in res.replans],
+            "collisions": res.collisions,
+            "min_clearance_m": res.min_clearance_m,
+            "max_bound_violation": res.max_bound_violation,
+            "arrival_s": res.arrival_s,
+            "times": res.times.tolist(),
+            "states": res.states.tolist(),
+        }
+        Path(args.out).write_text(json.dumps(report, indent=1))
+        sys.stdout.write(f"wrote {args.out}\n")
+    if args.gif:
+        from service.animate import animate_simulation
+
+        frames = animate_simulation(res, args.gif)
+        sys.stdout.write(f"wrote {args.gif} ({frames} frames)\n")
+    return 0 if res.collisions == 0 and res.arrival_s is not None else 1
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import os
 
@@ -216,6 +295,13 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--html", default=None, help="write a self-contained interactive 3-D page here")
     v.add_argument("--png", default=None, help="write a PNG picture here")
     v.set_defaults(func=_cmd_plot)
+    m = sub.add_parser("simulate", help="fly a plan through obstacle deviations, replanning on each")
+    m.add_argument("scene", help="JSON plan request with moving obstacles, e.g. examples/traffic.json")
+    m.add_argument("--events", default=None, help="JSON deviations and replanning settings")
+    m.add_argument("--seed", type=int, default=None, help="random seed (overrides options.seed)")
+    m.add_argument("--out", default=None, help="write a JSON report (replans, flight) here")
+    m.add_argument("--gif", default=None, help="write an animated top view (GIF) here")
+    m.set_defaults(func=_cmd_simulate)
     s = sub.add_parser("serve", help="run the HTTP service")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)

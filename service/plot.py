@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle, Polygon  # noqa: E402
 
+from core.moving import MovingObstacle  # noqa: E402
 from core.problem import PlanningProblem  # noqa: E402
 from core.scene import Box, Cylinder, Sphere  # noqa: E402
 from core.trajectory import Trajectory  # noqa: E402
@@ -46,6 +47,41 @@ def _draw_scene_top(ax: plt.Axes, problem: PlanningProblem) -> None:
             ax.add_patch(Polygon(c[order][hull.vertices], fc="0.5", ec="k", alpha=0.8))
     g = problem.goal
     ax.add_patch(Circle(g.center[:2], g.radius, fc="none", ec="g", lw=1.5, ls="--"))
+
+
+def moving_patch(ob: MovingObstacle, t: float, **style: Any) -> Any:
+    """The top-view patch of a moving obstacle at time t (grown), or None once it has left."""
+    snap = ob.snapshot(t)
+    if snap is None:
+        return None
+    if isinstance(snap, Sphere):
+        return Circle(snap.center[:2], snap.radius, **style)
+    c = _box_corners(snap)[:, :2]
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(c)
+    return Polygon(c[hull.vertices], **style)
+
+
+def _draw_moving_top(ax: plt.Axes, problem: PlanningProblem, times: np.ndarray, states: np.ndarray) -> None:
+    """Each moving obstacle's path (dotted) and the obstacle where it comes closest to the flight, labelled
+    with that time."""
+    for k, ob in enumerate(problem.scene.moving):
+        colour = plt.get_cmap("tab10")((k + 3) % 10)
+        p = ob.positions_array
+        t_end = max(ob.end_time, float(times[-1]) if len(times) else ob.end_time)
+        if len(p) > 1 or t_end > ob.end_time:
+            ax.plot(p[:, 0], p[:, 1], ":", color=colour, lw=1)
+        if len(times) == 0:
+            continue
+        d = ob.signed_distance(states[:, :3], times)
+        i = int(np.argmin(d))
+        patch = moving_patch(ob, float(times[i]), fc=colour, ec="k", alpha=0.45)
+        if patch is not None:
+            ax.add_patch(patch)
+            cx, cy = (float(v) for v in ob.center_at(times[i])[:2])
+            ax.annotate(f"{ob.name or k} @ {times[i]:.1f} s", (cx, cy), fontsize=7)
+            ax.plot(states[i, 0], states[i, 1], "x", color=colour)
 
 
 def _draw_scene_3d(ax: Any, problem: PlanningProblem) -> None:  # a 3-D Axes
@@ -166,6 +202,13 @@ def plot_plan(
             label="alpha" if label == "trajectory" else None,
         )
         panels[3].plot(t, u[:, 2], style, color=color)
+    if problem.scene.moving:
+        main = trajectory if trajectory is not None else seed
+        if main is not None:
+            fl = verifier.fly(main)
+            _draw_moving_top(axt, problem, fl.times, fl.states)
+        else:
+            _draw_moving_top(axt, problem, np.zeros(0), np.zeros((0, 6)))
     s = problem.start_array
     for ax in (axt,):
         ax.plot(*s[:2], "ko")

@@ -26,6 +26,7 @@ from core.verify import Certificate
 from ocp.contingency import ContingencyMode, ContingencyOptions, ContingencyPlan
 from ocp.min_time import OCPOptions
 from ocp.pipeline import OCPStage, PlannerKind, PlanOptions, PlanResult, SeedStage
+from ocp.simulation import Deviation
 from service.store import EventRecord, JobRecord, JobState
 
 MAX_OBSTACLES = 500
@@ -220,6 +221,12 @@ class OptionsModel(_Model):
     ocp_solver: Literal["ipopt", "fatrop"] = "ipopt"
     contingency: ContingencyMode = ContingencyMode.NONE
     strike_probability: Annotated[float, Field(ge=0, le=1)] = 0.1
+    escape: bool | None = Field(
+        default=None,
+        description="compute a safe escape motion alongside the search, returned with status escape when no "
+        "plan to the goal is found (default: when the scene has moving obstacles or the start moves)",
+    )
+    escape_horizon_s: Annotated[float, Field(gt=0, le=60)] = 2.0
 
 
 class PlanRequestModel(_Model):
@@ -304,6 +311,12 @@ class PlanResponseModel(BaseModel):
     stages: StagesModel
     total_time_s: float
     contingency: ContingencyModel | None = None
+    start_time_s: float = Field(
+        default=0.0, description="when the trajectory's t = 0 is on the plan clock [s] (a replan's start)"
+    )
+    escape_time_s: float | None = Field(
+        default=None, description="time spent computing the escape motion [s], when one was computed"
+    )
 
 
 class ErrorDetail(BaseModel):
@@ -406,6 +419,11 @@ def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
         objective=req.objective,
     )
     o = req.options
+    if o.contingency is not ContingencyMode.NONE and problem.scene.moving:
+        raise InvalidRequestError(
+            "contingency plans do not support moving obstacles yet; plan without one or the other",
+            field="options.contingency",
+        )
     ocp = OCPOptions(intervals=o.ocp_intervals, clearance_margin_m=o.clearance_margin_m, solver=o.ocp_solver)
     options = PlanOptions(
         planner=o.planner,
@@ -417,6 +435,8 @@ def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
         rrt=RRTOptions(),
         ocp=ocp,
         contingency=ContingencyOptions(o.contingency, o.strike_probability, ocp=ocp),
+        escape=o.escape,
+        escape_horizon_s=o.escape_horizon_s,
     )
     return problem, options
 
@@ -433,7 +453,7 @@ def trajectory_model(traj: Trajectory | None) -> TrajectoryModel | None:
     )
 
 
-def response_model(result: PlanResult) -> PlanResponseModel:
+def response_model(result: PlanResult, start_time_s: float = 0.0) -> PlanResponseModel:
     ocp = result.ocp_stage
     return PlanResponseModel(
         status=result.status,
@@ -457,7 +477,66 @@ def response_model(result: PlanResult) -> PlanResponseModel:
         ),
         total_time_s=result.total_time_s,
         contingency=contingency_model(result.contingency),
+        start_time_s=start_time_s,
+        escape_time_s=result.escape_time_s,
     )
+
+
+# --- simulation events (``kinopt simulate --events``) ---------------------------------------------------------
+class DeviationModel(_Model):
+    """At ``time_s`` the moving obstacle named ``obstacle`` leaves its prediction: from where it truly is it
+    moves at ``velocity`` [m/s] (until ``until_s``, then holds; without, until it has left the room), or along
+    ``waypoints`` (all later than ``time_s``) and then ``after``."""
+
+    time_s: float = Field(ge=0)
+    obstacle: str
+    velocity: Vec3 | None = None
+    until_s: float | None = None
+    waypoints: list[WaypointModel] | None = Field(default=None, min_length=1, max_length=MAX_WAYPOINTS)
+    after: Literal["hold", "leave"] = "hold"
+
+    @model_validator(mode="after")
+    def _one_motion(self) -> DeviationModel:
+        if (self.velocity is None) == (self.waypoints is None):
+            raise ValueError("give exactly one of velocity or waypoints")
+        if self.waypoints is not None:
+            ts = [w.t for w in self.waypoints]
+            if ts[0] <= self.time_s or any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
+                raise ValueError("waypoint times must increase and follow time_s")
+        if self.until_s is not None and self.until_s <= self.time_s:
+            raise ValueError("until_s must follow time_s")
+        return self
+
+
+class EventsModel(_Model):
+    """What happens during a simulated flight: obstacle deviations, and the replanning settings."""
+
+    events: list[DeviationModel] = Field(default_factory=list, max_length=100)
+    start_delay_s: float = Field(default=0.4, ge=0, le=10)
+    deadline_s: float | None = Field(default=None, gt=0, le=60)
+    retry_s: float = Field(default=1.0, gt=0, le=60)
+
+
+def to_deviations(model: EventsModel, scene: Scene) -> tuple[Deviation, ...]:
+    """Core deviations of a validated events file; an unknown obstacle name is an error naming the event."""
+    names = {ob.name for ob in scene.moving}
+    out = []
+    for i, ev in enumerate(model.events):
+        if ev.obstacle not in names:
+            raise InvalidRequestError(
+                f"no moving obstacle named {ev.obstacle!r} (names: {sorted(names)})", f"events.{i}.obstacle"
+            )
+        out.append(
+            Deviation(
+                ev.time_s,
+                ev.obstacle,
+                ev.velocity,
+                ev.until_s,
+                tuple((w.t, w.position) for w in ev.waypoints or ()),
+                AfterLast(ev.after),
+            )
+        )
+    return tuple(out)
 
 
 # --- jobs ----------------------------------------------------------------------------------------------------

@@ -78,6 +78,9 @@ class JobStore(Protocol):
     """Persistence of jobs (thread-safe). A distributed deployment swaps this for a shared database."""
 
     def create(self, request: dict[str, Any], budget_s: float) -> JobRecord: ...
+    def create_finished(
+        self, request: dict[str, Any], budget_s: float, plan_status: str, result: dict[str, Any]
+    ) -> JobRecord: ...
     def get(self, job_id: str) -> JobRecord | None: ...
     def list_jobs(
         self, limit: int, before_seq: int | None = None, state: JobState | None = None
@@ -229,6 +232,24 @@ class SqliteJobStore:
                 (job_id, str(JobState.QUEUED), dumps(request), budget_s, now),
             )
             self._state_event(db, job_id, JobState.QUEUED)
+            row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return self._record(row, with_result=True)
+
+    def create_finished(
+        self, request: dict[str, Any], budget_s: float, plan_status: str, result: dict[str, Any]
+    ) -> JobRecord:
+        """Record work done outside the queue (a replan) as a succeeded job, in one transaction, so the
+        dispatcher never sees it queued."""
+        job_id = uuid.uuid4().hex
+        now = time.time()
+        state = JobState.SUCCEEDED
+        with self._tx() as db:
+            db.execute(
+                "INSERT INTO jobs (id, state, request, budget_s, created_at, started_at, finished_at, attempts, "
+                "plan_status, result) VALUES (?, ?, ?, ?, ?, ?, ?, 1, ?, ?)",
+                (job_id, str(state), dumps(request), budget_s, now, now, now, plan_status, dumps(result)),
+            )
+            self._state_event(db, job_id, state, plan_status=plan_status)
             row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
         return self._record(row, with_result=True)
 

@@ -15,6 +15,7 @@ from core.progress import ProgressSink
 from core.termination import CancelFlag
 from ocp.pipeline import plan
 from service.executor import TaskOutcome
+from service.replanning import REPLAN_TASK, run_replan
 from service.schemas import PlanRequestModel, response_model, to_problem
 
 log = logging.getLogger(__name__)
@@ -27,12 +28,15 @@ def warm_up() -> None:
 
 
 def run_task(request: dict[str, Any], cancel: CancelFlag, progress: ProgressSink | None) -> TaskOutcome:
-    """Plan one request (already schema-checked by the server, checked again here)."""
+    """Plan one request (already schema-checked by the server, checked again here), or run a replan task
+    (``service.replanning``)."""
     t0 = time.perf_counter()
     try:
         if cancel.is_set():
             err = {"code": "cancelled", "message": "cancelled before it started", "field": None}
             return TaskOutcome(None, err, 499, 0.0, cancelled=True)
+        if request.get("task") == REPLAN_TASK:
+            return TaskOutcome(run_replan(request), None, 200, time.perf_counter() - t0)
         req = PlanRequestModel.model_validate(request)
         problem, options = to_problem(req)
         result = plan(problem, options, cancel=cancel, progress=progress)
