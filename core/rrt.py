@@ -139,7 +139,7 @@ class RRTPlanner(TreePlanner):
         """Guided extension: a node drawn with weight exp(-cost_to_go / lambda) / (1 + visits)^2, candidates
         headed at the guide's look-ahead point (full, no and reverse throttle) plus random ones; the candidate
         ending lowest on the cost-to-go is added. Under moving obstacles a wait from the node is the fallback
-        candidate: taken when every candidate is cut short by a collision or none lowers the cost-to-go. Returns the
+        candidate: taken when every candidate is cut short (not from a node reached by a wait). Returns the
         new node (-1: none) or a solution."""
         opt = self.options
         problem = ctx.problem
@@ -165,15 +165,15 @@ class RRTPlanner(TreePlanner):
         usable = np.flatnonzero(n_valid > 0)
         if usable.size == 0:
             visits[i] += 2
-            return self._wait(ctx, tree, i, rng) if timed else -1
+            return self._wait(ctx, tree, i, rng) if timed and not self._waited(tree, i) else -1
         hit = self.goal_hit(problem, traj, n_valid, controls, h, t0)
         if hit is not None:
             return _Found(join(path_edge(tree, i), hit[1]), len(tree) + 1, 0)
         ends = traj[n_valid[usable], usable]
         ctg = ctx.guide.cost_to_go(ends[:, :3])
         best = int(np.argmin(ctg))
-        # Blocked: every candidate cut short by a collision, or none gets closer down the guide.
-        if timed and bool(np.all(n_valid < steps)):
+        # Blocked: every candidate cut short (by a collision or a bound); wait instead, unless it just waited.
+        if timed and bool(np.all(n_valid < steps)) and not self._waited(tree, i):
             j = self._wait(ctx, tree, i, rng)
             if j >= 0:
                 return j
@@ -186,6 +186,13 @@ class RRTPlanner(TreePlanner):
         visits.append(0)
         self._ctgs.append(float(ctg[best]))
         return j
+
+    @staticmethod
+    def _waited(tree: Tree, i: int) -> bool:
+        """Whether node i was reached by a wait (guided waits are not chained: a passage still blocked after
+        one wait is more likely blocked for good, e.g. by an obstacle that has stopped there)."""
+        e = tree.edge[i]
+        return len(e.durations) > 0 and not e.controls[-1].any() and e.states[-1, 5] == 0.0
 
     def _wait(self, ctx: _Context, tree: Tree, i: int, rng: np.random.Generator) -> int:
         """Add a wait (``TreePlanner.wait_edge``) from node i; the new node (-1: none, or pruned)."""
