@@ -123,7 +123,7 @@ def clearance_constraints(p: Any, params: Any, counts: tuple[int, int, int], req
 # scene is padded to a fixed shape (waypoint count, obstacle count) so that replans with updated predictions
 # reuse one cached NLP.
 
-WAYPOINT_PADS = (2, 4, 8, 16, 32, 64)
+WAYPOINT_PADS = (4, 8, 16, 32, 64)  # from 4: a prediction that drops a passed waypoint keeps its shape
 MOVING_COUNT_PAD = 4
 LEAVE_GAIN_M_PER_S = (
     50.0  # a left obstacle's distance grows this fast after its last waypoint: continuous, soon huge

@@ -165,11 +165,23 @@ def remainder(current: CurrentPlan, from_s: float, start: np.ndarray) -> Traject
     return Trajectory(times - a, states, traj.control_at(times), traj.hold, traj.sign)
 
 
-def _intervals(result: PlanResult) -> int | None:
-    return result.ocp_stage.intervals if result.ocp_stage is not None else None
+REPLAN_HEADROOM_S = 0.04
+REPLAN_MAX_INTERVALS = 30  # a replan's NLP: about 0.1-0.2 s per solve on this machine's cores at 30
 
 
-def current_plan(problem: PlanningProblem, result: PlanResult) -> CurrentPlan:
+def replan_intervals(duration_s: float, options: PlanOptions | None = None) -> int:
+    """The collocation intervals every replan of a flight uses (one NLP shape, cached): from the first plan's
+    duration as usual (``OCPOptions.intervals_for``), capped at :data:`REPLAN_MAX_INTERVALS` so that a solve
+    fits the start delay."""
+    ocp = (options or PlanOptions()).ocp
+    if ocp.intervals is not None:
+        return ocp.intervals
+    return min(ocp.intervals_for(duration_s), REPLAN_MAX_INTERVALS)
+
+
+def current_plan(
+    problem: PlanningProblem, result: PlanResult, options: PlanOptions | None = None
+) -> CurrentPlan:
     """A first plan as the :class:`CurrentPlan` to replan from."""
     if result.trajectory is None:
         raise ValueError(f"the plan has no trajectory ({result.status})")
@@ -178,7 +190,7 @@ def current_plan(problem: PlanningProblem, result: PlanResult) -> CurrentPlan:
         result.trajectory,
         0.0,
         reaches_goal=result.status is not PlanStatus.ESCAPE,
-        intervals=_intervals(result),
+        intervals=replan_intervals(result.trajectory.duration, options),
     )
 
 
@@ -223,14 +235,18 @@ def replan(
     # One NLP shape for every replan of a flight (the cache answers in microseconds, a build takes seconds):
     # the current plan's intervals, and every static obstacle active (their count no longer depends on
     # where the warm start runs).
-    ocp = options.ocp
-    if ocp.intervals is None and current.intervals is not None:
-        ocp = dataclasses.replace(ocp, intervals=current.intervals)
+    ocp = dataclasses.replace(
+        options.ocp,
+        intervals=current.intervals
+        if current.intervals is not None
+        else replan_intervals(current.trajectory.duration, options),
+    )
     plan_options = dataclasses.replace(
         options,
         ocp=ocp,
         refine_options=dataclasses.replace(options.refine_options, active_radius_m=math.inf),
-        budget_s=max(request.budget_s - spent, 1e-3),
+        # Headroom for what follows the planner's own deadline (the last verification, the answer).
+        budget_s=max(request.budget_s - spent - REPLAN_HEADROOM_S, 1e-3),
         lower_bound="straight",
         starts=("seed",),
         escape=True,
@@ -259,7 +275,7 @@ def replan(
             result.trajectory,
             t_start,
             reaches_goal=result.status is not PlanStatus.ESCAPE,
-            intervals=ocp.intervals if ocp.intervals is not None else _intervals(result),
+            intervals=ocp.intervals,
         )
     log.info(
         "replan at %.3f s: %s, new plan from %.3f s, latency %.3f s (delay %.3f s)",

@@ -167,12 +167,15 @@ def simulate(
     deviations: tuple[Deviation, ...],
     options: PlanOptions | None = None,
     sim: SimulationOptions | None = None,
+    first: PlanResult | None = None,
 ) -> SimulationResult:
-    """Plan, then fly and replan through ``deviations`` (see the module docstring)."""
+    """Plan (unless ``first``, the plan of ``problem``, is given), then fly and replan through ``deviations``
+    (see the module docstring)."""
     t_wall = time.perf_counter()
     options = options or PlanOptions()
     sim = sim or SimulationOptions()
-    first = plan(problem, options)
+    if first is None:
+        first = plan(problem, options)
     if first.trajectory is None:
         raise RuntimeError(f"the initial plan failed: {first.status}: {first.reason}")
     room = problem.scene.room
@@ -181,7 +184,7 @@ def simulate(
     for dev in deviations:
         if dev.obstacle not in truth:
             raise ValueError(f"deviation names an unknown obstacle {dev.obstacle!r}")
-    current = current_plan(problem, first)
+    current = current_plan(problem, first, options)
     warm_up_s = warm_up(current, options, sim.start_delay_s) if sim.warm_up and deviations else 0.0
     flown_pieces: list[tuple[float, float, CurrentPlan]] = []
     plans: list[tuple[float, Trajectory, str]] = [(0.0, first.trajectory, str(first.status))]
@@ -206,8 +209,8 @@ def simulate(
     while queue and len(records) < sim.max_replans:
         queue.sort(key=lambda e: e[0])
         t_e, cause, deviation = queue.pop(0)
-        if current.reaches_goal and t_e >= current.end_time_s - 1e-9:
-            break  # arrived before it happened
+        if current.reaches_goal and t_e + sim.start_delay_s >= current.end_time_s - 1e-9:
+            break  # arrived (or committed to the last start delay of the plan) before it happened
         advance(t_e)
         if deviation is not None:
             truth[deviation.obstacle] = deviate(truth[deviation.obstacle], deviation, room)

@@ -19,23 +19,48 @@ import asyncio
 import json
 import random
 import time
-from collections.abc import AsyncIterator, Callable, Iterator, Mapping
+from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
 from types import TracebackType
 from typing import Any, Self
 
 import httpx
 
+from service.replanning import ReplanRequestModel, ReplanResponseModel
 from service.schemas import (
     JobEventModel,
     JobModel,
     JobPageModel,
     JobSummaryModel,
+    MovingObstacleModel,
     PlanRequestModel,
     PlanResponseModel,
     StartModel,
 )
 from service.store import JobState
 from service.strike import StrikeRequest, StrikeResponse
+
+
+def _replan_body(
+    time_s: float,
+    state: StartModel,
+    moving: Sequence[MovingObstacleModel | Mapping[str, Any]] | None,
+    start_delay_s: float,
+    deadline_s: float | None,
+    seed: int,
+) -> dict[str, Any]:
+    """The replan body, validated here first so a bad one fails before any request is sent."""
+    body = ReplanRequestModel.model_validate(
+        {
+            "time_s": time_s,
+            "state": state,
+            "moving_obstacles": moving,
+            "start_delay_s": start_delay_s,
+            "deadline_s": deadline_s,
+            "seed": seed,
+        }
+    )
+    return body.model_dump(mode="json")
+
 
 RETRY_STATUSES = frozenset({429, 503})
 Request = PlanRequestModel | Mapping[str, Any]
@@ -267,6 +292,23 @@ class KinoptClient(_Base):
         resp = self._request("POST", f"/v1/plans/{plan_id}/strike", json=body.model_dump(mode="json"))
         return StrikeResponse.model_validate(resp.json())
 
+    def replan(
+        self,
+        plan_id: str,
+        time_s: float,
+        state: StartModel,
+        moving_obstacles: Sequence[MovingObstacleModel | Mapping[str, Any]] | None = None,
+        start_delay_s: float = 0.4,
+        deadline_s: float | None = None,
+        seed: int = 0,
+    ) -> ReplanResponseModel:
+        """Replan from the state predicted ``start_delay_s`` ahead along plan ``plan_id`` (a job id or an earlier
+        replan's ``plan_id``) with updated obstacle predictions (plan clock); the answer's ``plan_id`` is the new
+        plan to replan from next. ``plan.status`` is ``escape`` when no plan to the goal was found in time."""
+        body = _replan_body(time_s, state, moving_obstacles, start_delay_s, deadline_s, seed)
+        resp = self._request("POST", f"/v1/plans/{plan_id}/replan", json=body)
+        return ReplanResponseModel.model_validate(resp.json())
+
     def events(self, job_id: str, after: int = 0) -> Iterator[JobEventModel]:
         """The job's events as they come (SSE), ending after its terminal state; reconnects on a dropped
         stream, resuming after the last event seen."""
@@ -402,6 +444,20 @@ class AsyncKinoptClient(_Base):
         body = StrikeRequest(sign=sign, state=state, time_s=time_s)  # type: ignore[arg-type]
         resp = await self._request("POST", f"/v1/plans/{plan_id}/strike", json=body.model_dump(mode="json"))
         return StrikeResponse.model_validate(resp.json())
+
+    async def replan(
+        self,
+        plan_id: str,
+        time_s: float,
+        state: StartModel,
+        moving_obstacles: Sequence[MovingObstacleModel | Mapping[str, Any]] | None = None,
+        start_delay_s: float = 0.4,
+        deadline_s: float | None = None,
+        seed: int = 0,
+    ) -> ReplanResponseModel:
+        body = _replan_body(time_s, state, moving_obstacles, start_delay_s, deadline_s, seed)
+        resp = await self._request("POST", f"/v1/plans/{plan_id}/replan", json=body)
+        return ReplanResponseModel.model_validate(resp.json())
 
     async def events(self, job_id: str, after: int = 0) -> AsyncIterator[JobEventModel]:
         seen, attempt = after, 0

@@ -1,0 +1,219 @@
+"""Moving-obstacle benchmark: crossing traffic, a gate that opens late, and the replanning loop.
+
+    python -m bench.moving [--seeds 20] [--counts 3 5 8] [--workers 1] [--csv out.csv] [--md out.md]
+
+Scenes (generated from the seed, so every run is a different scene): the lab room 10 x 6 x 3 m, start and goal
+at the two ends; ``traffic-k``: k moving obstacles (people as boxes, carts, other drones as spheres) crossing
+the room at 0.3-0.8 m/s at random times and places, some growing for uncertainty; ``gate``: a wall with one
+window that a cart blocks until a random time in [4, 8] s (a plan exists only by waiting for it).
+
+For each run: the plan (``ocp.pipeline.plan``, budget 10 s): status, planning time, duration, lower bound (the
+grid bound ignores moving obstacles, so it is weak here). Then the closed loop (``ocp.simulation``): two random
+deviations (an obstacle turns to a random heading and speed) at random times in the first 60 % of the flight;
+each is replanned with the 0.4 s start delay as the deadline. The replans' NLP is built before the flight
+(``ocp.replan.warm_up``, timed separately), as a flight stack would. Reported: replan latency p50 / p95 / max
+against the delay, replans that were late, collisions of the flight with the truth (must be 0), arrivals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.moving import MovingObstacle
+from core.problem import GoalRegion, PlanningProblem
+from core.scene import Box, Room, Scene
+from core.status import PlanStatus
+from ocp.pipeline import PlanOptions, plan
+from ocp.simulation import Deviation, SimulationOptions, simulate
+
+ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
+START = (0.6, 3.0, 1.2, 0.0, 0.0, 0.0)
+GOAL = GoalRegion((9.4, 3.0, 1.5), 0.3)
+
+
+def traffic(k: int, seed: int) -> PlanningProblem:
+    """k obstacles crossing the start-goal corridor in y at random x, times and speeds."""
+    rng = np.random.default_rng([k, seed])
+    moving = []
+    xs = np.sort(rng.uniform(2.2, 8.2, size=k))
+    for i, x in enumerate(xs):
+        kind = ("person", "cart", "drone")[int(rng.integers(3))]
+        speed = rng.uniform(0.3, 0.8)
+        up = rng.random() < 0.5
+        # Aim to be on the corridor line y = 3 around when the drone might pass x (at ~1 m/s), +- 3 s.
+        t_cross = x * rng.uniform(0.7, 1.4) + rng.uniform(-3.0, 3.0)
+        y0 = 3.0 - (1 if up else -1) * speed * t_cross
+        vel = (rng.uniform(-0.1, 0.1), speed if up else -speed, 0.0)
+        growth = 0.05 if rng.random() < 0.5 else 0.0
+        if kind == "person":
+            shape: dict[str, Any] = {"size": (0.5, 0.5, 1.9)}
+            z = 0.95
+        elif kind == "cart":
+            shape = {"size": (1.0, 0.6, 1.2)}
+            z = 0.6
+        else:
+            shape = {"radius": float(rng.uniform(0.25, 0.4))}
+            z = float(rng.uniform(0.9, 2.1))
+        p0 = (float(x), float(y0), z)
+        if abs(y0 - 3.0) > 1e-9 and 0.0 < y0 < 6.0 and rng.random() < 0.3:
+            p0 = (float(x), float(np.clip(y0, 0.4, 5.6)), z)
+        ob = MovingObstacle.constant_velocity(
+            p0, vel, ROOM, t0=0.0, growth_rate=growth, name=f"{kind}-{i}", **shape
+        )
+        # Constant-velocity obstacles that start inside the room near the start are moved off it.
+        moving.append(ob)
+    problem = PlanningProblem(Scene(ROOM, moving=tuple(moving)), START, GOAL)
+    clear = problem.body_clearance(np.asarray(START), 0.0)
+    if float(clear) < 0.3:
+        return traffic(k, seed + 1000)  # an obstacle starts on the drone: draw again
+    return problem
+
+
+def gate(seed: int) -> PlanningProblem:
+    """A wall at x = 5 with one 1.2 m window, blocked by a cart until t_open in [4, 8] s, which then leaves."""
+    rng = np.random.default_rng([99, seed])
+    t_open = float(rng.uniform(4.0, 8.0))
+    walls = (
+        Box((5.0, 1.2, 1.5), (0.2, 2.4, 3.0), name="wall-s"),
+        Box((5.0, 4.8, 1.5), (0.2, 2.4, 3.0), name="wall-n"),
+        Box((5.0, 3.0, 2.55), (0.2, 1.2, 0.9), name="lintel"),
+        Box((5.0, 3.0, 0.45), (0.2, 1.2, 0.9), name="sill"),
+    )
+    cart = MovingObstacle(
+        (0.0, t_open, t_open + 2.0),
+        ((5.0, 3.0, 1.5), (5.0, 3.0, 1.5), (7.0, 3.0, 1.5)),
+        size=(0.6, 1.2, 1.2),
+        name="cart",
+    )
+    return PlanningProblem(Scene(ROOM, walls, moving=(cart,)), START, GOAL)
+
+
+def deviations(problem: PlanningProblem, duration: float, seed: int) -> tuple[Deviation, ...]:
+    rng = np.random.default_rng([7, seed])
+    names = [ob.name for ob in problem.scene.moving]
+    times = np.sort(rng.uniform(0.1, 0.6, size=2) * duration)
+    out = []
+    for t in times:
+        heading = rng.uniform(-np.pi, np.pi)
+        speed = rng.uniform(0.3, 0.8)
+        out.append(
+            Deviation(
+                float(t),
+                names[int(rng.integers(len(names)))],
+                velocity=(float(speed * np.cos(heading)), float(speed * np.sin(heading)), 0.0),
+            )
+        )
+    return tuple(out)
+
+
+def run_one(args: tuple[str, int]) -> dict[str, Any]:
+    name, seed = args
+    problem = gate(seed) if name == "gate" else traffic(int(name.split("-")[1]), seed)
+    options = PlanOptions(seed=seed, budget_s=10.0)
+    t0 = time.perf_counter()
+    result = plan(problem, options)
+    row: dict[str, Any] = {
+        "scene": name,
+        "seed": seed,
+        "status": str(result.status),
+        "plan_time_s": time.perf_counter() - t0,
+        "duration_s": result.duration_s,
+        "lower_bound_s": result.lower_bound.time_s,
+    }
+    if result.status not in (PlanStatus.OPTIMAL, PlanStatus.SEED_ONLY) or result.duration_s is None:
+        return row
+    devs = deviations(problem, result.duration_s, seed)
+    sim = simulate(problem, devs, options, SimulationOptions(start_delay_s=0.4), first=result)
+    row.update(
+        warm_up_s=sim.warm_up_s,
+        latencies=[r.latency_s for r in sim.replans],
+        late=sum(not r.on_time for r in sim.replans),
+        replans=len(sim.replans),
+        replan_statuses=[r.status for r in sim.replans],
+        collisions=sim.collisions,
+        min_clearance_m=sim.min_clearance_m,
+        arrived=sim.arrival_s is not None,
+        arrival_s=sim.arrival_s,
+    )
+    return row
+
+
+def _median(xs: list[float]) -> float:
+    return statistics.median(xs) if xs else float("nan")
+
+
+def _pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else float("nan")
+
+
+def summarise(rows: list[dict[str, Any]], seeds: int) -> str:
+    scenes = list(dict.fromkeys(r["scene"] for r in rows))
+    out = [
+        "| scene | plans found | median planning time (s) | median duration (s) | replans | late | "
+        "latency p50 / p95 / max (s) | escapes | collisions | arrived |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    all_lat: list[float] = []
+    for sc in scenes:
+        rs = [r for r in rows if r["scene"] == sc]
+        found = [r for r in rs if r["status"] in ("optimal", "seed_only")]
+        lat = [x for r in found for x in r.get("latencies", [])]
+        all_lat += lat
+        out.append(
+            f"| {sc} | {len(found)}/{len(rs)} | {_median([r['plan_time_s'] for r in rs]):.2f} | "
+            f"{_median([r['duration_s'] for r in found]):.2f} | {sum(r.get('replans', 0) for r in found)} | "
+            f"{sum(r.get('late', 0) for r in found)} | {_pct(lat, 50):.3f} / {_pct(lat, 95):.3f} / "
+            f"{max(lat, default=float('nan')):.3f} | "
+            f"{sum(s == 'escape' for r in found for s in r.get('replan_statuses', []))} | "
+            f"{sum(r.get('collisions', 0) for r in found)} | {sum(bool(r.get('arrived')) for r in found)}"
+            f"/{len(found)} |"
+        )
+    out.append("")
+    out.append(
+        f"All replans: {len(all_lat)}, latency p50 {_pct(all_lat, 50):.3f} s, p95 {_pct(all_lat, 95):.3f} s "
+        f"(start delay 0.400 s), {seeds} seeds per scene."
+    )
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--counts", type=int, nargs="+", default=[3, 5, 8], help="moving obstacles per scene")
+    ap.add_argument("--no-gate", action="store_true", help="skip the gate scene")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--csv", type=Path, default=None)
+    ap.add_argument("--md", type=Path, default=None)
+    args = ap.parse_args(argv)
+    names = [f"traffic-{k}" for k in args.counts] + ([] if args.no_gate else ["gate"])
+    jobs = [(n, s) for n in names for s in range(args.seeds)]
+    t0 = time.perf_counter()
+    if args.workers > 1:
+        with ProcessPoolExecutor(args.workers) as pool:
+            rows = list(pool.map(run_one, jobs))
+    else:
+        rows = [run_one(j) for j in jobs]
+    table = summarise(rows, args.seeds)
+    sys.stdout.write(table + f"\n\nwall time {time.perf_counter() - t0:.0f} s, {args.workers} worker(s)\n")
+    if args.csv:
+        keys = sorted({k for r in rows for k in r})
+        with args.csv.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(rows)
+    if args.md:
+        args.md.write_text(table + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""Replanning on the fly, escape trajectories and the closed-loop simulation (``ocp.replan``, ``ocp.simulation``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from core.errors import InvalidRequestError
+from core.moving import AfterLast, MovingObstacle
+from core.problem import GoalRegion, PlanningProblem
+from core.scene import Box, Room, Scene
+from core.status import PlanStatus
+from core.verify import Verifier
+from ocp.pipeline import PlanOptions, plan
+from ocp.replan import ReplanRequest, current_plan, replan, warm_up
+from ocp.simulation import Deviation, SimulationOptions, simulate
+
+ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
+START = (1.0, 3.0, 1.5, 0.0, 0.0, 0.0)
+GOAL = GoalRegion((9.0, 3.0, 1.5), 0.3)
+
+
+def open_problem(*moving: MovingObstacle, static: tuple[Box, ...] = ()) -> PlanningProblem:
+    return PlanningProblem(Scene(ROOM, static, moving=moving), START, GOAL)
+
+
+def far_sphere(name: str = "walker") -> MovingObstacle:
+    """Walks along the far wall: harmless to the straight line until it deviates."""
+    return MovingObstacle.constant_velocity((2.0, 5.5, 1.5), (0.5, 0.0, 0.0), ROOM, radius=0.3, name=name)
+
+
+@pytest.fixture(scope="module")
+def first() -> tuple[PlanningProblem, object]:
+    problem = open_problem(far_sphere())
+    result = plan(problem, PlanOptions(seed=0, budget_s=20.0))
+    assert result.status is PlanStatus.OPTIMAL, result.reason
+    return problem, result
+
+
+def test_replan_is_continuous_with_the_committed_prefix(first: tuple[PlanningProblem, object]) -> None:
+    problem, result = first
+    cur = current_plan(problem, result)  # type: ignore[arg-type]
+    warm_up(cur)
+    planned = Verifier(problem).fly(cur.trajectory)
+    i = int(np.argmin(np.abs(planned.times - 3.0)))
+    t_now, x_now = float(planned.times[i]), planned.states[i]
+    out = replan(cur, ReplanRequest(t_now, tuple(x_now), None, start_delay_s=0.4, deadline_s=5.0))  # type: ignore[arg-type]
+    assert out.result.status is PlanStatus.OPTIMAL, out.result.reason
+    assert out.start_time_s == pytest.approx(t_now + 0.4)
+    # The prefix is the current plan over [t, t + 0.4], flown from the measured state: from a state on the
+    # plan it reproduces the plan's own flight (interpolated between its 10 ms samples).
+    at = np.array([np.interp(t_now + 0.4, planned.times, planned.states[:, j]) for j in range(6)])
+    np.testing.assert_allclose(out.prefix.states[-1], at, atol=1e-4)
+    # The new plan starts exactly where the prefix ends, and arrives no later than the old plan did.
+    np.testing.assert_allclose(out.result.trajectory.states[0], out.prefix.states[-1], atol=1e-12)  # type: ignore[union-attr]
+    assert out.start_time_s + out.result.duration_s <= cur.end_time_s + 0.05  # type: ignore[operator]
+    assert out.prefix_certificate.collision_free
+    assert out.current is not None and out.current.start_time_s == pytest.approx(t_now + 0.4)
+
+
+def test_replan_avoids_an_updated_prediction(first: tuple[PlanningProblem, object]) -> None:
+    problem, result = first
+    cur = current_plan(problem, result)  # type: ignore[arg-type]
+    # At t = 2 the walker turns and will stand on the straight line at x = 6 from t = 4 on.
+    turned = MovingObstacle((2.0, 4.0), ((3.0, 5.5, 1.5), (6.0, 3.0, 1.5)), radius=0.4, name="walker")
+    planned = Verifier(problem).fly(cur.trajectory)
+    x_now = planned.states[np.argmin(np.abs(planned.times - 2.0))]
+    updated = dataclasses.replace(problem, scene=dataclasses.replace(problem.scene, moving=(turned,)))
+    # The old plan would hit it.
+    old_cert = Verifier(updated).verify(cur.trajectory)
+    assert not old_cert.collision_free
+    out = replan(cur, ReplanRequest(2.0, tuple(x_now), (turned,), 0.4, deadline_s=10.0))  # type: ignore[arg-type]
+    assert out.result.status in (PlanStatus.OPTIMAL, PlanStatus.SEED_ONLY), out.result.reason
+    new = out.result.trajectory
+    assert new is not None
+    # Independent check on the plan clock: the prefix from the measured state, then the new plan.
+    v = Verifier(updated)
+    assert v.verify(out.prefix, np.asarray(x_now), t0=2.0, require_goal=False).collision_free
+    cert = v.verify(new, new.states[0], t0=out.start_time_s)
+    assert cert.passed, cert.reason
+
+
+def test_escape_when_the_goal_stays_blocked_past_the_deadline() -> None:
+    # A box parked on the goal until t = 100 s: no plan to the goal can exist within the budget.
+    parked = MovingObstacle((0.0, 100.0), ((9.0, 3.0, 1.5), (9.0, 3.0, 1.5)), size=(1.2, 1.2, 1.2), name="cart")
+    crossing = MovingObstacle.constant_velocity((3.0, 0.2, 1.5), (0.0, 0.6, 0.0), ROOM, radius=0.3, name="walker")
+    moving_start = (1.0, 3.0, 1.5, 0.0, 0.0, 0.8)
+    problem = PlanningProblem(Scene(ROOM, moving=(parked, crossing)), moving_start, GOAL)
+    result = plan(problem, PlanOptions(seed=3, budget_s=1.0, escape_horizon_s=2.5))
+    assert result.status is PlanStatus.ESCAPE, result.reason
+    traj = result.trajectory
+    assert traj is not None and traj.duration >= 2.5 - 1e-9
+    assert abs(traj.states[-1, 5]) <= 1e-6  # ends at rest
+    cert = Verifier(problem).verify(traj, require_goal=False)
+    assert cert.collision_free and cert.max_bound_violation <= 1e-6, cert.reason
+    assert result.certificate is not None and result.certificate.passed
+    assert "no plan to the goal" in result.reason
+
+
+def test_replan_refuses_a_time_outside_the_plan(first: tuple[PlanningProblem, object]) -> None:
+    problem, result = first
+    cur = current_plan(problem, result)  # type: ignore[arg-type]
+    with pytest.raises(InvalidRequestError) as err:
+        replan(cur, ReplanRequest(cur.end_time_s + 5.0, START, None))
+    assert err.value.field == "time_s"
+    with pytest.raises(InvalidRequestError) as err:
+        ReplanRequest(1.0, (0.0,) * 5, None)  # type: ignore[arg-type]
+    assert err.value.field == "state"
+
+
+def test_simulation_replans_on_each_deviation_without_collisions() -> None:
+    problem = open_problem(far_sphere("walker"), far_sphere("runner"))
+    devs = (
+        Deviation(2.0, "walker", velocity=(0.6, -0.6, 0.0)),
+        Deviation(4.0, "runner", waypoints=((7.0, (6.5, 3.0, 1.5)),), after=AfterLast.HOLD),
+    )
+    res = simulate(problem, devs, PlanOptions(seed=1, budget_s=20.0), SimulationOptions(deadline_s=5.0))
+    assert [r.cause for r in res.replans][:2] == ["deviation", "deviation"]
+    assert all(r.adopted for r in res.replans if r.cause == "deviation")
+    assert res.collisions == 0 and res.min_clearance_m >= 0.0
+    assert res.max_bound_violation <= 1e-6
+    assert res.arrival_s is not None
+    # The truth really changed: the runner ends parked on the straight line, which the flight went around.
+    runner = next(ob for ob in res.truth if ob.name == "runner")
+    np.testing.assert_allclose(runner.center_at(20.0), (6.5, 3.0, 1.5))
+    assert all(c.collision_free for c in res.certificates)
