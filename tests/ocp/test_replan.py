@@ -84,8 +84,12 @@ def test_replan_avoids_an_updated_prediction(first: tuple[PlanningProblem, objec
 
 def test_escape_when_the_goal_stays_blocked_past_the_deadline() -> None:
     # A box parked on the goal until t = 100 s: no plan to the goal can exist within the budget.
-    parked = MovingObstacle((0.0, 100.0), ((9.0, 3.0, 1.5), (9.0, 3.0, 1.5)), size=(1.2, 1.2, 1.2), name="cart")
-    crossing = MovingObstacle.constant_velocity((3.0, 0.2, 1.5), (0.0, 0.6, 0.0), ROOM, radius=0.3, name="walker")
+    parked = MovingObstacle(
+        (0.0, 100.0), ((9.0, 3.0, 1.5), (9.0, 3.0, 1.5)), size=(1.2, 1.2, 1.2), name="cart"
+    )
+    crossing = MovingObstacle.constant_velocity(
+        (3.0, 0.2, 1.5), (0.0, 0.6, 0.0), ROOM, radius=0.3, name="walker"
+    )
     moving_start = (1.0, 3.0, 1.5, 0.0, 0.0, 0.8)
     problem = PlanningProblem(Scene(ROOM, moving=(parked, crossing)), moving_start, GOAL)
     result = plan(problem, PlanOptions(seed=3, budget_s=1.0, escape_horizon_s=2.5))
