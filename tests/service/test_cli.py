@@ -90,3 +90,45 @@ def test_unknown_schema_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> 
         main(["schema", "vehicle"])
     assert exc.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_simulate_replans_reports_and_animates(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    scene = {
+        "scene": {
+            "room": {"min": [0, 0, 0], "max": [10, 6, 3]},
+            "moving_obstacles": [
+                {
+                    "type": "sphere",
+                    "name": "walker",
+                    "radius": 0.3,
+                    "motion": {"position": [2.0, 5.5, 1.5], "velocity": [0.5, 0.0, 0.0]},
+                }
+            ],
+        },
+        "start": {"position": [1.0, 3.0, 1.5]},
+        "goal": {"position": [9.0, 3.0, 1.5], "radius": 0.3},
+        "options": {"budget_s": 20.0},
+    }
+    events = {
+        "deadline_s": 5.0,
+        "events": [{"time_s": 2.0, "obstacle": "walker", "velocity": [0.6, -0.6, 0]}],
+    }
+    out, gif = tmp_path / "sim.json", tmp_path / "sim.gif"
+    args = [
+        "simulate",
+        str(_write(tmp_path / "s.json", scene)),
+        "--events",
+        str(_write(tmp_path / "e.json", events)),
+    ]
+    code = main([*args, "--out", str(out), "--gif", str(gif)])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "collisions    0" in text and "arrival" in text and "NOT reached" not in text
+    report = json.loads(out.read_text())
+    assert report["collisions"] == 0 and report["arrival_s"] > 8.0
+    assert report["replans"][0]["cause"] == "deviation" and report["replans"][0]["adopted"]
+    assert gif.read_bytes()[:6] == b"GIF89a" and gif.stat().st_size > 10_000
+    # An event naming an unknown obstacle is refused with its field.
+    bad = {"events": [{"time_s": 1.0, "obstacle": "nobody", "velocity": [0, 0, 0]}]}
+    assert main(["simulate", args[1], "--events", str(_write(tmp_path / "b.json", bad))]) == 2
+    assert "events.0.obstacle" in capsys.readouterr().err
