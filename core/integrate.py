@@ -6,9 +6,12 @@ same control three times, a linear hold passes the interpolated values. Both are
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 
-from core.vehicle import Array, Vehicle
+from core.vehicle import Array, Vehicle, derivative_terms
 
 
 def rk4_step(
@@ -21,6 +24,33 @@ def rk4_step(
     k3 = vehicle.f(x + 0.5 * h * k2, um, sign)
     k4 = vehicle.f(x + h * k3, u1, sign)
     return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def rk4_step_scalar(
+    vehicle: Vehicle,
+    x: Sequence[float],
+    u0: Sequence[float],
+    um: Sequence[float],
+    u1: Sequence[float],
+    h: float,
+    sign: int | None = None,
+) -> tuple[float, ...]:
+    """:func:`rk4_step` for one state on Python floats (the same ``derivative_terms``, with ``math``): about
+    five times faster than NumPy on 6-vectors, for the verifier's long sequential re-flights."""
+    s = vehicle._sign(sign)
+    eps = vehicle.eps_psi(s)
+
+    def f(y: Sequence[float], u: Sequence[float]) -> tuple[float, ...]:
+        return derivative_terms(y, u, float(s), eps, math.cos, math.sin)
+
+    k1 = f(x, u0)
+    k2 = f([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)], um)
+    k3 = f([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], um)
+    k4 = f([a + h * b for a, b in zip(x, k3, strict=True)], u1)
+    return tuple(
+        a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)
+    )
 
 
 def rollout_constant(

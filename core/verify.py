@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from core.collision import CollisionWorld
-from core.integrate import rk4_step
+from core.integrate import rk4_step_scalar
 from core.problem import GoalRegion, PlanningProblem
 from core.trajectory import ControlHold, Trajectory
 from core.vehicle import Array
@@ -90,26 +90,42 @@ class Verifier:
     def fly(self, traj: Trajectory, start: Array | None = None) -> FlownTrajectory:
         """Re-integrate traj's controls from ``start`` (default: the problem's start) at <= step_s."""
         vehicle = self.problem.vehicle
-        x = np.asarray(self.problem.start if start is None else start, dtype=float).copy()
+        x0 = np.asarray(self.problem.start if start is None else start, dtype=float)
+        x = tuple(float(v) for v in x0)
         t_knots, u_knots = traj.times, traj.controls
-        times, states, controls, knots = [t_knots[0]], [x.copy()], [u_knots[0]], [0]
+        n_steps = [
+            max(1, math.ceil((t_knots[k + 1] - t_knots[k]) / self.step_s - 1e-9))
+            for k in range(len(t_knots) - 1)
+        ]
+        total = sum(n_steps) + 1
+        times = np.empty(total)
+        states = np.empty((total, 6))
+        controls = np.empty((total, 3))
+        knots = [0]
+        times[0], states[0], controls[0] = t_knots[0], x0, u_knots[0]
         linear = traj.hold is ControlHold.LINEAR
-        for k in range(len(t_knots) - 1):
+        m = 1
+        for k, n in enumerate(n_steps):
             dt = t_knots[k + 1] - t_knots[k]
-            n = max(1, math.ceil(dt / self.step_s - 1e-9))
             h = dt / n
             ua, ub = u_knots[k], (u_knots[k + 1] if linear else u_knots[k])
             for i in range(n):
-                s0, s1 = i / n, (i + 1) / n
-                u0 = ua + (ub - ua) * s0
-                um = ua + (ub - ua) * (0.5 * (s0 + s1))
-                u1 = ua + (ub - ua) * s1
-                x = rk4_step(vehicle, x, u0, um, u1, h, traj.sign)
-                times.append(t_knots[k] + (i + 1) * h)
-                states.append(x.copy())
-                controls.append(u1 if linear else ua)
-            knots.append(len(states) - 1)
-        return FlownTrajectory(np.asarray(times), np.asarray(states), np.asarray(controls), np.asarray(knots))
+                if linear:
+                    s0, s1 = i / n, (i + 1) / n
+                    u0 = ua + (ub - ua) * s0
+                    um = ua + (ub - ua) * (0.5 * (s0 + s1))
+                    u1 = ua + (ub - ua) * s1
+                    x = rk4_step_scalar(vehicle, x, u0.tolist(), um.tolist(), u1.tolist(), h, traj.sign)
+                    controls[m] = u1
+                else:
+                    uz = ua.tolist()
+                    x = rk4_step_scalar(vehicle, x, uz, uz, uz, h, traj.sign)
+                    controls[m] = ua
+                times[m] = t_knots[k] + (i + 1) * h
+                states[m] = x
+                m += 1
+            knots.append(m - 1)
+        return FlownTrajectory(times, states, controls, np.asarray(knots))
 
     def verify(
         self,

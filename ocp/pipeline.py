@@ -17,6 +17,7 @@ import numpy as np
 
 from core.birrt import BiRRTPlanner
 from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
+from core.escape import EscapePlanner
 from core.est import ESTPlanner
 from core.grid import LowerBound, lower_bound, straight_lower_bound
 from core.problem import PlanningProblem
@@ -343,14 +344,15 @@ def plan_plain(
 
     # Safe mode (Hsu et al. 7.2): an escape motion first, cheap, so that a fallback exists whenever the search
     # below runs out of time.
-    escape: tuple[Trajectory, Certificate] | None = None
+    # Safe mode (Hsu et al. 7.2): the escape candidate first (a few milliseconds), so that a fallback exists
+    # whenever the search below runs out of time; it is verified only if it is to be returned.
+    escape: Trajectory | None = None
     escape_time: float | None = None
     if options.escape_enabled(problem):
         t0 = time.perf_counter()
         emit(progress, EventKind.STAGE_STARTED, "escape")
-        escape, why_not = escape_motion(
+        escape, why_not = escape_candidate(
             problem,
-            verifier,
             termination.sub(options.escape_budget_fraction * options.budget_s),
             np.random.default_rng([options.seed, 1]),
             options.escape_horizon_s,
@@ -521,7 +523,10 @@ def plan_plain(
         if tried:
             why += "; " + "; ".join(f"OCP from {r.start}: {_failure(r)}" for r in tried)
         if escape is not None and stopped_status is not PlanStatus.CANCELLED:
-            return finish(PlanStatus.ESCAPE, f"no plan to the goal: {why}", escape[0], escape[1], last)
+            escape_cert, why_not = verify_escape(problem, verifier, escape, options.escape_horizon_s)
+            if escape_cert is not None:
+                return finish(PlanStatus.ESCAPE, f"no plan to the goal: {why}", escape, escape_cert, last)
+            why += f"; no escape motion: {why_not}"
         return finish(stopped_status, why, None, None, last)
     if not options.refine:
         return finish(PlanStatus.SEED_ONLY, "refinement disabled", seed_res.trajectory, seed_cert, None)
@@ -532,24 +537,22 @@ def plan_plain(
     return finish(PlanStatus.SEED_ONLY, why, seed_res.trajectory, seed_cert, last)
 
 
-def escape_motion(
-    problem: PlanningProblem,
-    verifier: Verifier,
-    termination: Termination,
-    rng: np.random.Generator,
-    horizon_s: float,
-) -> tuple[tuple[Trajectory, Certificate] | None, str]:
-    """A verified escape motion, or None and why not.
-
-    The planner's candidate is accepted only after two independent checks: the verifier (everything but the
-    goal), and the hover that follows it: the body held still at the final position must stay clear of every
-    obstacle at every 10 ms until ``scene.horizon_s`` (after which nothing moves any more)."""
-    from core.escape import EscapePlanner  # noqa: PLC0415  (lazy until core.escape lands)
-
+def escape_candidate(
+    problem: PlanningProblem, termination: Termination, rng: np.random.Generator, horizon_s: float
+) -> tuple[Trajectory | None, str]:
+    """The escape planner's candidate (not yet verified), or None and why not."""
     try:
-        traj = EscapePlanner().solve(problem, termination, rng, horizon_s)
+        return EscapePlanner().solve(problem, termination, rng, horizon_s), ""
     except (NoSolutionFound, PlanningStopped) as exc:
         return None, exc.message
+
+
+def verify_escape(
+    problem: PlanningProblem, verifier: Verifier, traj: Trajectory, horizon_s: float
+) -> tuple[Certificate | None, str]:
+    """Accept an escape candidate only after two independent checks: the verifier (everything but the goal),
+    and the hover that follows it: the body held still at the final position must stay clear of every obstacle
+    at every verifier step until ``scene.horizon_s`` (after which nothing moves any more)."""
     cert = verifier.verify(traj, require_goal=False)
     if not cert.passed:
         return None, f"escape candidate failed verification: {cert.reason}"
@@ -558,7 +561,7 @@ def escape_motion(
         return None, "escape candidate does not stop or is shorter than the horizon"
     if not hover_is_clear(problem, final, traj.duration, problem.scene.horizon_s, verifier.step_s):
         return None, "the escape's stopping point is hit by a moving obstacle later"
-    return (traj, cert), ""
+    return cert, ""
 
 
 def hover_is_clear(

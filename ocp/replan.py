@@ -166,7 +166,7 @@ def remainder(current: CurrentPlan, from_s: float, start: np.ndarray) -> Traject
 
 
 REPLAN_HEADROOM_S = 0.04
-REPLAN_MAX_INTERVALS = 30  # a replan's NLP: about 0.1-0.2 s per solve on this machine's cores at 30
+REPLAN_MAX_INTERVALS = 20  # replans solve in 0.1-0.3 s at 20 (0.2-0.45 s at 30) with durations within 0.01 s
 
 
 def replan_intervals(duration_s: float, options: PlanOptions | None = None) -> int:
