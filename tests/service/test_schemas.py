@@ -110,3 +110,68 @@ def test_room_must_be_ordered() -> None:
     with pytest.raises(ValidationError) as exc:
         SceneModel.model_validate({"room": {"min": [0, 0, 0], "max": [10, 0, 3]}})
     assert "room.max must exceed room.min" in str(exc.value)
+
+
+def _with_moving(*moving: dict) -> dict:
+    req = lab_request()
+    req["scene"]["moving_obstacles"] = list(moving)
+    return req
+
+
+def test_moving_obstacles_convert_to_core() -> None:
+    req = _with_moving(
+        {
+            "type": "box",
+            "name": "cart",
+            "size": [1, 0.6, 1.2],
+            "waypoints": [{"t": 0, "position": [5, 0.5, 0.6]}, {"t": 4, "position": [5, 3, 0.6]}],
+            "after": "leave",
+        },
+        {
+            "type": "sphere",
+            "name": "d2",
+            "radius": 0.3,
+            "motion": {"position": [9, 1, 1.5], "velocity": [-0.5, 0, 0]},
+        },
+    )
+    problem, options = to_problem(PlanRequestModel.model_validate(req))
+    cart, d2 = problem.scene.moving
+    assert cart.size == (1.0, 0.6, 1.2) and cart.times == (0.0, 4.0) and cart.after == "leave"
+    assert d2.radius == 0.3 and d2.after == "leave" and d2.end_time == pytest.approx((9 + 0.3) / 0.5)
+    assert options.escape_enabled(problem)  # on by default with moving obstacles
+
+
+@pytest.mark.parametrize(
+    ("moving", "message"),
+    [
+        ({"type": "sphere", "waypoints": [{"t": 0, "position": [1, 1, 1]}]}, "needs radius"),
+        ({"type": "box", "radius": 0.3, "waypoints": [{"t": 0, "position": [1, 1, 1]}]}, "needs size"),
+        ({"type": "sphere", "radius": 0.3}, "exactly one of waypoints or motion"),
+        (
+            {
+                "type": "sphere",
+                "radius": 0.3,
+                "waypoints": [{"t": 1, "position": [1, 1, 1]}, {"t": 1, "position": [2, 1, 1]}],
+            },
+            "strictly increasing",
+        ),
+    ],
+)
+def test_bad_moving_obstacles_name_the_field(moving: dict, message: str) -> None:
+    with pytest.raises(ValidationError) as err:
+        PlanRequestModel.model_validate(_with_moving(moving))
+    e = err.value.errors()[0]
+    assert e["loc"][:3] == ("scene", "moving_obstacles", 0) and message in e["msg"]
+
+
+def test_contingency_with_moving_obstacles_is_refused_naming_the_option() -> None:
+    req = _with_moving(
+        {"type": "sphere", "radius": 0.3, "motion": {"position": [9, 1, 1.5], "velocity": [0, 0, 0]}}
+    )
+    req["scene"]["rope_plane"] = {"a": [5, 0], "b": [5, 6]}
+    req["options"]["contingency"] = "nominal"
+    from core.errors import InvalidRequestError
+
+    with pytest.raises(InvalidRequestError) as err:
+        to_problem(PlanRequestModel.model_validate(req))
+    assert err.value.field == "options.contingency"

@@ -1,0 +1,61 @@
+"""The whole pipeline among moving obstacles: waiting for a gap, time-aware versus frozen obstacles."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from core.moving import MovingObstacle
+from core.problem import GoalRegion, PlanningProblem
+from core.scene import Box, Room, Scene
+from core.status import PlanStatus
+from core.verify import Verifier
+from ocp.pipeline import PlanOptions, plan
+
+ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
+WALL = (
+    Box((5.0, 1.2, 1.5), (0.2, 2.4, 3.0)),
+    Box((5.0, 4.8, 1.5), (0.2, 2.4, 3.0)),
+    Box((5.0, 3.0, 2.55), (0.2, 1.2, 0.9)),
+    Box((5.0, 3.0, 0.45), (0.2, 1.2, 0.9)),
+)
+
+
+def test_plan_waits_for_the_window_to_clear() -> None:
+    # A cart fills the only window until t = 7 s, then leaves along +x; straight flight would reach the
+    # window at about 5 s.
+    cart = MovingObstacle(
+        (0.0, 7.0, 9.0), ((5.0, 3.0, 1.5), (5.0, 3.0, 1.5), (7.0, 3.0, 1.5)), size=(0.6, 1.2, 1.2)
+    )
+    problem = PlanningProblem(
+        Scene(ROOM, WALL, moving=(cart,)), (0.6, 3.0, 1.5, 0.0, 0.0, 0.0), GoalRegion((9.4, 3.0, 1.5), 0.3)
+    )
+    result = plan(problem, PlanOptions(seed=0, budget_s=20.0))
+    assert result.status in (PlanStatus.OPTIMAL, PlanStatus.SEED_ONLY), result.reason
+    traj = result.trajectory
+    assert traj is not None and result.certificate is not None and result.certificate.passed
+    flown = Verifier(problem).fly(traj)
+    t_pass = float(flown.times[np.argmax(flown.states[:, 0] >= 5.0)])
+    assert t_pass > 7.0  # through the window only once the cart has started to leave
+    assert traj.duration < 14.0  # it waits, but not for ever
+    # Without the cart the same request is about 5 s faster: the wait is real.
+    free = dataclasses.replace(problem, scene=Scene(ROOM, WALL))
+    assert plan(free, PlanOptions(seed=0, budget_s=20.0)).duration_s < traj.duration - 2.0  # type: ignore[operator]
+
+
+def test_plan_against_moving_obstacles_differs_from_frozen() -> None:
+    # The obstacle sits on the straight line at t = 0 and leaves at 1 m/s; frozen, it would force a detour.
+    leaving = MovingObstacle.constant_velocity((4.0, 3.0, 1.5), (0.0, 1.0, 0.0), ROOM, radius=0.5)
+    start, goal = (1.0, 3.0, 1.5, 0.0, 0.0, 0.0), GoalRegion((9.0, 3.0, 1.5), 0.3)
+    moving = PlanningProblem(Scene(ROOM, moving=(leaving,)), start, goal)
+    frozen = PlanningProblem(Scene(ROOM, (leaving.snapshot(0.0),)), start, goal)  # type: ignore[arg-type]
+    r_moving = plan(moving, PlanOptions(seed=0, budget_s=20.0))
+    r_frozen = plan(frozen, PlanOptions(seed=0, budget_s=20.0))
+    assert r_moving.status is PlanStatus.OPTIMAL and r_frozen.status is PlanStatus.OPTIMAL
+    assert r_moving.trajectory is not None and r_frozen.trajectory is not None
+    # Moving: straight through where the obstacle was (it has gone by then): the closed form 8 - 0.3 + 1 s.
+    assert abs(r_moving.duration_s - 8.7) < 0.05  # type: ignore[operator]
+    assert not Verifier(frozen).verify(r_moving.trajectory).collision_free
+    # Frozen: a detour, which is slower.
+    assert r_frozen.duration_s > r_moving.duration_s + 0.02  # type: ignore[operator]
