@@ -21,6 +21,39 @@ def lab_request() -> dict:
     return json.loads(LAB_JSON.read_text())
 
 
+def walker_request() -> dict:
+    """Open 10 x 6 x 3 room, start (1, 3, 1.5) at rest, goal ball at (9, 3, 1.5); one sphere walking along the
+    far wall at 0.5 m/s ("walker"), harmless to the straight line until it deviates."""
+    return {
+        "scene": {
+            "room": {"min": [0, 0, 0], "max": [10, 6, 3]},
+            "moving_obstacles": [
+                {
+                    "type": "sphere",
+                    "name": "walker",
+                    "radius": 0.3,
+                    "motion": {"position": [2.0, 5.5, 1.5], "velocity": [0.5, 0.0, 0.0]},
+                }
+            ],
+        },
+        "start": {"position": [1.0, 3.0, 1.5]},
+        "goal": {"position": [9.0, 3.0, 1.5], "radius": 0.3},
+        "options": {"seed": 0, "budget_s": 30.0},
+    }
+
+
+def window_wall(width: float, z_lo: float = 1.0, z_hi: float = 2.0) -> tuple[Box, ...]:
+    """A wall across the 10 x 6 x 3 room at x = 5 (0.2 m thick) with one window centred at y = 3, ``width``
+    wide, from z_lo to z_hi."""
+    y_lo, y_hi = 3.0 - width / 2, 3.0 + width / 2
+    return (
+        Box((5.0, y_lo / 2, 1.5), (0.2, y_lo, 3.0)),
+        Box((5.0, (y_hi + 6.0) / 2, 1.5), (0.2, 6.0 - y_hi, 3.0)),
+        Box((5.0, 3.0, z_lo / 2), (0.2, width, z_lo)),
+        Box((5.0, 3.0, (z_hi + 3.0) / 2), (0.2, width, 3.0 - z_hi)),
+    )
+
+
 def open_room_problem(
     distance: float = 6.0, radius: float = 0.3, speed_max: float | None = None
 ) -> PlanningProblem:

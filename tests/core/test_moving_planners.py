@@ -8,12 +8,12 @@ from core.est import ESTPlanner
 from core.moving import AfterLast, MovingObstacle
 from core.problem import GoalRegion, PlanningProblem
 from core.rrt import RRTPlanner
-from core.scene import Box, Room, Scene
+from core.scene import Room, Scene
 from core.steering import StateSteering, SteeringOptions, moving_margin_m
 from core.termination import Termination
 from core.tree import Steering, TreeOptions
 from core.verify import Verifier
-from tests.conftest import assert_verified, cluttered_problem, open_room_problem
+from tests.conftest import assert_verified, cluttered_problem, open_room_problem, window_wall
 
 ROOM = Room((0.0, 0.0, 0.0), (12.0, 4.0, 3.0))
 START = (1.0, 2.0, 1.5, 0.0, 0.0, 0.0)
@@ -71,12 +71,7 @@ def _window_problem() -> PlanningProblem:
     """Room 10 x 6 x 3, a wall at x = 5 with one 1 m window (y 2.5-3.5, z 1-2); a box fills the window until
     t = 6 s, then rises out of it (clear of it by t = 7 s) and leaves."""
     room = Room((0, 0, 0), (10, 6, 3))
-    wall = (
-        Box((5, 1.25, 1.5), (0.2, 2.5, 3)),
-        Box((5, 4.75, 1.5), (0.2, 2.5, 3)),
-        Box((5, 3, 0.5), (0.2, 1, 1)),
-        Box((5, 3, 2.5), (0.2, 1, 1)),
-    )
+    wall = window_wall(1.0)
     blocker = MovingObstacle(
         (0.0, 6.0, 7.0),
         ((5, 3, 1.5), (5, 3, 1.5), (5, 3, 2.8)),

@@ -8,18 +8,14 @@ import numpy as np
 
 from core.moving import MovingObstacle
 from core.problem import GoalRegion, PlanningProblem
-from core.scene import Box, Room, Scene
+from core.scene import Room, Scene
 from core.status import PlanStatus
 from core.verify import Verifier
 from ocp.pipeline import PlanOptions, plan
+from tests.conftest import window_wall
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
-WALL = (
-    Box((5.0, 1.2, 1.5), (0.2, 2.4, 3.0)),
-    Box((5.0, 4.8, 1.5), (0.2, 2.4, 3.0)),
-    Box((5.0, 3.0, 2.55), (0.2, 1.2, 0.9)),
-    Box((5.0, 3.0, 0.45), (0.2, 1.2, 0.9)),
-)
+WALL = window_wall(1.2, 0.9, 2.1)
 
 
 def test_plan_waits_for_the_window_to_clear() -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from service.cli import main
 from service.schemas import PlanRequestModel, SceneModel
-from tests.conftest import LAB_JSON, lab_request
+from tests.conftest import LAB_JSON, lab_request, walker_request
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -93,22 +93,8 @@ def test_unknown_schema_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> 
 
 
 def test_simulate_replans_reports_and_animates(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    scene = {
-        "scene": {
-            "room": {"min": [0, 0, 0], "max": [10, 6, 3]},
-            "moving_obstacles": [
-                {
-                    "type": "sphere",
-                    "name": "walker",
-                    "radius": 0.3,
-                    "motion": {"position": [2.0, 5.5, 1.5], "velocity": [0.5, 0.0, 0.0]},
-                }
-            ],
-        },
-        "start": {"position": [1.0, 3.0, 1.5]},
-        "goal": {"position": [9.0, 3.0, 1.5], "radius": 0.3},
-        "options": {"budget_s": 20.0},
-    }
+    scene = walker_request()
+    scene["options"]["budget_s"] = 20.0
     events = {
         "deadline_s": 5.0,
         "events": [{"time_s": 2.0, "obstacle": "walker", "velocity": [0.6, -0.6, 0]}],

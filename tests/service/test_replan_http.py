@@ -2,34 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import httpx
 import numpy as np
 import pytest
 
 from service.client import ApiError, KinoptClient
 from service.schemas import StartModel, TrajectoryModel
+from tests.conftest import walker_request
 from tests.service.conftest import LiveServer
-
-
-def moving_request() -> dict[str, Any]:
-    return {
-        "scene": {
-            "room": {"min": [0, 0, 0], "max": [10, 6, 3]},
-            "moving_obstacles": [
-                {
-                    "type": "sphere",
-                    "name": "walker",
-                    "radius": 0.3,
-                    "motion": {"position": [2.0, 5.5, 1.5], "velocity": [0.5, 0.0, 0.0]},
-                }
-            ],
-        },
-        "start": {"position": [1.0, 3.0, 1.5]},
-        "goal": {"position": [9.0, 3.0, 1.5], "radius": 0.3},
-        "options": {"seed": 0, "budget_s": 30.0},
-    }
 
 
 def state_at(traj: TrajectoryModel, t: float) -> StartModel:
@@ -46,7 +26,7 @@ def test_replan_chain_and_escape_over_http(live: LiveServer) -> None:
         "waypoints": [{"t": 2.0, "position": [3.0, 5.5, 1.5]}, {"t": 4.0, "position": [6.0, 3.0, 1.5]}],
     }
     with KinoptClient(live.url) as kc:
-        job = kc.wait(kc.submit(moving_request()).id, timeout_s=180)
+        job = kc.wait(kc.submit(walker_request()).id, timeout_s=180)
         assert job.state == "succeeded" and job.result is not None and job.result.trajectory is not None
         assert job.result.status == "optimal"
         first = job.result.trajectory
