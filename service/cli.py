@@ -64,6 +64,16 @@ def _summary(resp: dict) -> str:
     return "\n".join(lines)
 
 
+def _input_error(exc: ValidationError | KinoptError, what: str) -> int:
+    """Report a bad input on stderr, naming the field; the exit code 2."""
+    if isinstance(exc, ValidationError):
+        err = exc.errors()[0]
+        sys.stderr.write(f"kinopt: invalid {what}: {'.'.join(map(str, err['loc']))}: {err['msg']}\n")
+    else:
+        sys.stderr.write(f"kinopt: {exc}\n")
+    return 2
+
+
 def _cmd_plan(args: argparse.Namespace) -> int:
     from ocp.pipeline import plan
     from service.schemas import PlanRequestModel, response_model, to_problem
@@ -81,13 +91,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         req = PlanRequestModel.model_validate(raw)
         problem, options = to_problem(req)
         result = plan(problem, options)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        sys.stderr.write(f"kinopt: invalid request: {'.'.join(map(str, err['loc']))}: {err['msg']}\n")
-        return 2
-    except KinoptError as exc:
-        sys.stderr.write(f"kinopt: {exc}\n")
-        return 2
+    except (ValidationError, KinoptError) as exc:
+        return _input_error(exc, "request")
     resp = response_model(result).model_dump(mode="json")
     sys.stdout.write(_summary(resp) + "\n")
     if args.out:
@@ -186,13 +191,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         ev = EventsModel.model_validate(events_raw)
         problem, options = to_problem(req)
         deviations = to_deviations(ev, problem.scene)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        sys.stderr.write(f"kinopt: invalid input: {'.'.join(map(str, err['loc']))}: {err['msg']}\n")
-        return 2
-    except KinoptError as exc:
-        sys.stderr.write(f"kinopt: {exc}\n")
-        return 2
+    except (ValidationError, KinoptError) as exc:
+        return _input_error(exc, "input")
     sim = SimulationOptions(ev.start_delay_s, ev.deadline_s, ev.retry_s)
     try:
         res = simulate(problem, deviations, options, sim)
