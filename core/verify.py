@@ -127,6 +127,34 @@ class Verifier:
             knots.append(m - 1)
         return FlownTrajectory(times, states, controls, np.asarray(knots))
 
+    def hover_clear(self, state: Array, t_from: float, t_to: float) -> bool:
+        """Whether the body held still in ``state`` (6,) (v = 0: the position is fixed) is clear of everything
+        at every step from scene time t_from to t_to [s] (at least at t_from): the static scene and the walls
+        once (FCL and analytic), the moving obstacles at every step (analytic, and FCL within 0.5 m)."""
+        n = max(1, math.ceil(max(t_to - t_from, 0.0) / self.step_s - 1e-9) + 1)
+        times = t_from + self.step_s * np.arange(n, dtype=float)
+        x = np.asarray(state, dtype=float)
+        body = self.problem.vehicle.body
+        centers = body.sphere_centers(x)  # (s, 3)
+        for j, r in enumerate(body.radii):
+            d, hit = self.world.sphere_clearance(centers[j : j + 1], r)
+            if hit[0] or d[0] < 0.0:
+                return False
+        states = np.broadcast_to(x, (n, 6))
+        if np.any(self.problem.body_clearance(states, times) < 0.0):
+            return False
+        if self.problem.scene.moving:
+            pts = np.broadcast_to(centers, (n,) + centers.shape)
+            near = (
+                np.min(self.problem.scene.moving_distance(pts, times[:, None]) - body.radii_array, axis=1)
+                < 0.5
+            )
+            for j, r in enumerate(body.radii):
+                d, hit = self.world.moving_sphere_clearance(pts[:, j, :], r, times, near)
+                if hit.any() or np.any(d < 0.0):
+                    return False
+        return True
+
     def verify(
         self,
         traj: Trajectory,

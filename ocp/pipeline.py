@@ -559,20 +559,9 @@ def verify_escape(
     final = traj.states[-1]
     if abs(final[5]) > 1e-6 or traj.duration < horizon_s - 1e-9:
         return None, "escape candidate does not stop or is shorter than the horizon"
-    if not hover_is_clear(problem, final, traj.duration, problem.scene.horizon_s, verifier.step_s):
+    if not verifier.hover_clear(final, traj.duration, problem.scene.horizon_s):
         return None, "the escape's stopping point is hit by a moving obstacle later"
     return cert, ""
-
-
-def hover_is_clear(
-    problem: PlanningProblem, state: np.ndarray, t_from: float, t_to: float, step_s: float
-) -> bool:
-    """Whether the body held still in ``state`` is clear of everything at every step from t_from to t_to [s]
-    (the scene's clock; at least the instant t_from)."""
-    n = max(1, int(np.ceil(max(t_to - t_from, 0.0) / step_s)) + 1)
-    times = t_from + step_s * np.arange(n, dtype=float)
-    states = np.broadcast_to(np.asarray(state, dtype=float), (n, 6))
-    return bool(np.all(problem.body_clearance(states, times) >= 0.0))
 
 
 def _failure(r: Refinement) -> str:

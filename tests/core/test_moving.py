@@ -138,3 +138,14 @@ def test_verifier_checks_at_an_offset_clock() -> None:
     assert v.verify(traj, require_goal=False, t0=3.0).collision_free
     shifted = dataclasses.replace(p, scene=p.scene.shifted(3.0))
     assert Verifier(shifted).verify(traj, require_goal=False).collision_free
+
+
+def test_verifier_hover_clear_sees_a_later_visit() -> None:
+    # The obstacle reaches (5, 3) at t = 4 and holds there; a drone hovering there is hit, one 1 m away is not.
+    visitor = MovingObstacle((0.0, 4.0), ((5, 0.5, 1.5), (5, 3, 1.5)), radius=0.4)
+    v = Verifier(problem_with(visitor))
+    on_path = np.array([5.0, 3.0, 1.5, 0.0, 0.0, 0.0])
+    assert v.hover_clear(on_path, 0.0, 2.0)  # not there yet
+    assert not v.hover_clear(on_path, 0.0, 4.0)
+    assert v.hover_clear(np.array([6.0, 3.0, 1.5, 0.0, 0.0, 0.0]), 0.0, 30.0)
+    assert not v.hover_clear(np.array([5.0, 3.0, 0.1, 0.0, 0.0, 0.0]), 0.0, 0.0)  # in the floor
