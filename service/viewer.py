@@ -3,7 +3,8 @@ fetches nothing at run time).
 
 It shows the room, the obstacles, start and goal ball, the rope plane and the contingency branches (dotted) when
 the scene has them, the seed (dashed) and the trajectory, and the vehicle
-moving along the trajectory with a time slider and play/pause. Served by ``GET /v1/jobs/{id}/view`` and
+moving along the trajectory with a time slider and play/pause; moving obstacles move with the slider, posed at
+the same time (the plan clock: a replan's trajectory starts at its ``start_time_s``). Served by ``GET /v1/jobs/{id}/view`` and
 written by ``kinopt plot plan.json --html view.html``. Kept apart from the algorithms (which never plot).
 """
 
@@ -15,6 +16,7 @@ from typing import Any
 import numpy as np
 import plotly.graph_objects as go
 
+from core.moving import MovingObstacle
 from core.scene import Box, Cylinder, Sphere
 from service.schemas import PlanRequestModel, PlanResponseModel, TrajectoryModel, to_scene
 
@@ -67,6 +69,23 @@ def _mesh(v: np.ndarray, tri: np.ndarray, name: str, color: str, opacity: float)
         x=v[:, 0], y=v[:, 1], z=v[:, 2], i=tri[:, 0], j=tri[:, 1], k=tri[:, 2],
         color=color, opacity=opacity, name=name, hovertext=name, hoverinfo="text", flatshading=True,
     )  # fmt: skip
+
+
+_MOVING_COLOR = "#d62728"
+
+
+def _moving_mesh(ob: MovingObstacle, t: float, k: int) -> go.Mesh3d:
+    """Moving obstacle k at time t (grown), or an empty mesh once it has left."""
+    name = ob.name or f"moving {k}"
+    snap = ob.snapshot(t)
+    if snap is None:
+        empty = np.zeros((0, 3))
+        return _mesh(empty, np.zeros((0, 3), dtype=int), name, _MOVING_COLOR, 0.5)
+    if isinstance(snap, Sphere):
+        v, tri = _sphere_mesh(np.asarray(snap.center), snap.radius, n=10)
+    else:
+        v, tri = _box_mesh(snap)
+    return _mesh(v, tri, name, _MOVING_COLOR, 0.5)
 
 
 def _room_edges(lo: np.ndarray, hi: np.ndarray) -> go.Scatter3d:
@@ -144,6 +163,10 @@ def build_figure(request: PlanRequestModel, response: PlanResponseModel | None, 
             color = _BRANCH_COLORS.get(branch.sign, "#7f7f7f")
             traces.append(_path(branch.trajectory, f"branch {branch.name}", color, "dot"))
 
+    t0 = response.start_time_s if response is not None else 0.0
+    moving_index = list(range(len(traces), len(traces) + len(scene.moving)))
+    traces += [_moving_mesh(ob, t0, k) for k, ob in enumerate(scene.moving)]
+
     fig = go.Figure(data=traces)
     if moving is not None:
         duration = float(moving.times[-1])
@@ -165,7 +188,12 @@ def build_figure(request: PlanRequestModel, response: PlanResponseModel | None, 
 
         fig.add_trace(drone(0))
         fig.frames = [
-            go.Frame(data=[drone(i)], traces=[drone_index], name=f"{ts[i]:.2f}") for i in range(len(ts))
+            go.Frame(
+                data=[drone(i), *(_moving_mesh(ob, t0 + ts[i], k) for k, ob in enumerate(scene.moving))],
+                traces=[drone_index, *moving_index],
+                name=f"{ts[i]:.2f}",
+            )
+            for i in range(len(ts))
         ]
         step_args = {
             "mode": "immediate",

@@ -5,12 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from service.cli import main
 from service.schemas import PlanRequestModel, PlanResponseModel
 from service.viewer import build_figure
-from tests.conftest import LAB_JSON, lab_request
+from tests.conftest import LAB_JSON, lab_request, walker_request
 from tests.service.conftest import check_viewer_page
 
 
@@ -81,3 +82,28 @@ def test_rope_plane_and_branches_drawn_in_chromium(tmp_path: Path) -> None:
     html = tmp_path / "rope.html"
     assert main(["plot", str(ROPE_PLAN), "--html", str(html)]) == 0
     check_viewer_page(html.as_uri(), expect_traces=len(names))
+
+
+def test_moving_obstacles_move_with_the_slider(tmp_path: Path) -> None:
+    out = tmp_path / "walker.json"
+    assert main(["plan", str(_write_request(tmp_path)), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    request, answer = PlanRequestModel.model_validate(doc["request"]), PlanResponseModel.model_validate(doc)
+    fig = build_figure(request, answer)
+    names = [t.name for t in fig.data]
+    k = names.index("walker")
+    first, last = fig.frames[0], fig.frames[-1]
+    assert k in first.traces and k in last.traces
+    x0 = np.mean(first.data[list(first.traces).index(k)].x)
+    x1 = np.mean(last.data[list(last.traces).index(k)].x)
+    # 0.5 m/s along +x for the whole flight.
+    assert x1 - x0 == pytest.approx(0.5 * answer.duration_s, abs=0.05)  # type: ignore[operator]
+    html = tmp_path / "walker.html"
+    assert main(["plot", str(out), "--html", str(html)]) == 0
+    check_viewer_page(html.as_uri(), expect_traces=len(names))
+
+
+def _write_request(tmp_path: Path) -> Path:
+    path = tmp_path / "walker_request.json"
+    path.write_text(json.dumps(walker_request()))
+    return path
