@@ -3,8 +3,9 @@
 An escape trajectory starts at the problem's start state at t = 0 (scene time ``t0``, 0 by default), is
 collision-free against the static scene and the moving obstacles at its own times, keeps every state and
 control bound, lasts at least ``horizon_s``, and ends at rest (v = 0) at a position that stays clear, hovering,
-until the scene's horizon (``Scene.horizon_s``: after it every moving obstacle holds still or has left, so the
-position is clear for ever; see :func:`hover_clear`).
+for ``EscapeOptions.hold_s`` more (time to compute the next one), or until the scene's horizon
+(``Scene.horizon_s``: after it every moving obstacle holds still or has left, so the position is clear for ever;
+see :func:`hover_clear`).
 
 Candidates, all simulated at once (NumPy, vectorised over candidates) on a uniform grid of ``step_s``:
 ``brake now``, then hover; and random sequences of a few constant-control pieces (yaw rate, pitch rate and
@@ -46,7 +47,8 @@ class EscapeOptions:
     """candidates: random candidates per batch (plus brake-and-hover in the first); batches: most batches
     drawn; pieces_max: constant-control pieces per candidate (1..pieces_max); piece_s: range of a piece's
     duration [s]; step_s: simulation and check step [s]; clearance_margin_m: extra clearance on top of the
-    between-sample allowances [m]."""
+    between-sample allowances [m]; hold_s: how long the resting point must stay clear after the escape [s]
+    (None: until the scene's horizon, for ever)."""
 
     candidates: int = 96
     batches: int = 3
@@ -54,6 +56,7 @@ class EscapeOptions:
     piece_s: tuple[float, float] = (0.3, 1.5)
     step_s: float = 0.1
     clearance_margin_m: float = 0.02
+    hold_s: float | None = None
 
 
 def _hover_slack(
@@ -249,9 +252,14 @@ class EscapePlanner:
         valid &= still[-1]
         stop = np.argmax(still, axis=0)
         end_step = np.maximum(stop, steps_h)
-        # After the simulated span the end position must stay clear until the scene's horizon.
+        # After the simulated span the end position must stay clear: for hold_s more (time for the next
+        # escape or plan, as Hsu et al. compute one long before the current one ends), or until the scene's
+        # horizon (after which nothing moves) if that comes first, or with hold_s None until the horizon.
         t_sim_end = t0 + h * steps
-        t_to = max(problem.scene.horizon_s, t0 + h * end_step.max())
+        if opt.hold_s is None:
+            t_to = max(problem.scene.horizon_s, t0 + h * end_step.max())
+        else:
+            t_to = max(min(problem.scene.horizon_s, t_sim_end + opt.hold_s), t0 + h * end_step.max())
         idx = np.flatnonzero(valid)
         if idx.size and t_to > t_sim_end:
             slack = _hover_slack(

@@ -17,7 +17,7 @@ import numpy as np
 
 from core.birrt import BiRRTPlanner
 from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
-from core.escape import EscapePlanner
+from core.escape import EscapeOptions, EscapePlanner
 from core.est import ESTPlanner
 from core.grid import LowerBound, lower_bound, straight_lower_bound
 from core.problem import PlanningProblem
@@ -62,7 +62,8 @@ class PlanOptions:
     also gives the ``guide`` start) or ``straight`` (free, for replans on a deadline); escape: compute a safe
     escape motion alongside the search (``None``: when the scene has moving obstacles or the start moves),
     returned with status ``escape`` when no plan to the goal is found in the budget; escape_horizon_s: how long
-    the escape motion lasts at least [s]; escape_budget_fraction: share of the budget it may use."""
+    the escape motion lasts at least [s]; escape_hold_s: how long its resting point must stay clear after it
+    [s] (time for the next replan); escape_budget_fraction: share of the budget it may use."""
 
     planner: PlannerKind = PlannerKind.RRT
     seed: int = 0
@@ -80,6 +81,7 @@ class PlanOptions:
     lower_bound: str = "grid"
     escape: bool | None = None
     escape_horizon_s: float = 2.0
+    escape_hold_s: float = 2.0
     escape_budget_fraction: float = 0.15
 
     def escape_enabled(self, problem: PlanningProblem) -> bool:
@@ -356,6 +358,7 @@ def plan_plain(
             termination.sub(options.escape_budget_fraction * options.budget_s),
             np.random.default_rng([options.seed, 1]),
             options.escape_horizon_s,
+            options.escape_hold_s,
         )
         escape_time = time.perf_counter() - t0
         emit(progress, EventKind.STAGE_FINISHED, "escape", time_s=escape_time, found=escape is not None)
@@ -523,7 +526,9 @@ def plan_plain(
         if tried:
             why += "; " + "; ".join(f"OCP from {r.start}: {_failure(r)}" for r in tried)
         if escape is not None and stopped_status is not PlanStatus.CANCELLED:
-            escape_cert, why_not = verify_escape(problem, verifier, escape, options.escape_horizon_s)
+            escape_cert, why_not = verify_escape(
+                problem, verifier, escape, options.escape_horizon_s, options.escape_hold_s
+            )
             if escape_cert is not None:
                 return finish(PlanStatus.ESCAPE, f"no plan to the goal: {why}", escape, escape_cert, last)
             why += f"; no escape motion: {why_not}"
@@ -538,29 +543,35 @@ def plan_plain(
 
 
 def escape_candidate(
-    problem: PlanningProblem, termination: Termination, rng: np.random.Generator, horizon_s: float
+    problem: PlanningProblem,
+    termination: Termination,
+    rng: np.random.Generator,
+    horizon_s: float,
+    hold_s: float,
 ) -> tuple[Trajectory | None, str]:
     """The escape planner's candidate (not yet verified), or None and why not."""
     try:
-        return EscapePlanner().solve(problem, termination, rng, horizon_s), ""
+        return EscapePlanner(EscapeOptions(hold_s=hold_s)).solve(problem, termination, rng, horizon_s), ""
     except (NoSolutionFound, PlanningStopped) as exc:
         return None, exc.message
 
 
 def verify_escape(
-    problem: PlanningProblem, verifier: Verifier, traj: Trajectory, horizon_s: float
+    problem: PlanningProblem, verifier: Verifier, traj: Trajectory, horizon_s: float, hold_s: float
 ) -> tuple[Certificate | None, str]:
     """Accept an escape candidate only after two independent checks: the verifier (everything but the goal),
     and the hover that follows it: the body held still at the final position must stay clear of every obstacle
-    at every verifier step until ``scene.horizon_s`` (after which nothing moves any more)."""
+    at every verifier step for ``hold_s`` after the end (or until ``scene.horizon_s``, after which nothing
+    moves any more, if that comes first)."""
     cert = verifier.verify(traj, require_goal=False)
     if not cert.passed:
         return None, f"escape candidate failed verification: {cert.reason}"
     final = traj.states[-1]
     if abs(final[5]) > 1e-6 or traj.duration < horizon_s - 1e-9:
         return None, "escape candidate does not stop or is shorter than the horizon"
-    if not verifier.hover_clear(final, traj.duration, problem.scene.horizon_s):
-        return None, "the escape's stopping point is hit by a moving obstacle later"
+    until = max(traj.duration, min(problem.scene.horizon_s, traj.duration + hold_s))
+    if not verifier.hover_clear(final, traj.duration, until):
+        return None, f"the escape's resting point is hit by a moving obstacle within {hold_s:.1f} s"
     return cert, ""
 
 

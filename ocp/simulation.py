@@ -179,8 +179,13 @@ def simulate(
     if first.trajectory is None:
         raise RuntimeError(f"the initial plan failed: {first.status}: {first.reason}")
     room = problem.scene.room
-    truth = {ob.name or f"#{i}": ob for i, ob in enumerate(problem.scene.moving)}
-    growth = {name: ob.growth_rate for name, ob in truth.items()}
+    # The truth is where the obstacles really are: the predicted paths without the planner's growth (the
+    # uncertainty the planner allows for, not a property of the world).
+    truth = {
+        ob.name or f"#{i}": dataclasses.replace(ob, growth_rate=0.0)
+        for i, ob in enumerate(problem.scene.moving)
+    }
+    growth = {ob.name or f"#{i}": ob.growth_rate for i, ob in enumerate(problem.scene.moving)}
     for dev in deviations:
         if dev.obstacle not in truth:
             raise ValueError(f"deviation names an unknown obstacle {dev.obstacle!r}")
