@@ -9,8 +9,12 @@ window that a cart blocks until a random time in [4, 8] s (a plan exists only by
 
 For each run: the plan (``ocp.pipeline.plan``, budget 10 s): status, planning time, duration, lower bound (the
 grid bound ignores moving obstacles, so it is weak here). Then the closed loop (``ocp.simulation``): two random
-deviations (an obstacle turns to a random heading and speed) at random times in the first 60 % of the flight;
-each is replanned with the 0.4 s start delay as the deadline. The replans' NLP is built before the flight
+deviations (an obstacle turns to a random heading and speed) at random times in the first 60 % of the flight,
+redrawn when the new motion would meet the first plan within 1.5 s (no ambushes faster than the drone can
+react: see ``deviations``); each is replanned with the 0.4 s start delay as the deadline. A collision is "in a committed prefix" when the
+deviated obstacle reaches the drone within the start delay after the deviation (the replan's prefix certificate
+says so): the drone is committed to that motion, and no plan can act on it; every other collision is the
+planner's. The replans' NLP is built before the flight
 (``ocp.replan.warm_up``, timed separately), as a flight stack would. Reported: replan latency p50 / p95 / max
 against the delay, replans that were late, collisions of the flight with the truth (must be 0), arrivals.
 """
@@ -32,8 +36,9 @@ from core.moving import MovingObstacle
 from core.problem import GoalRegion, PlanningProblem
 from core.scene import Box, Room, Scene
 from core.status import PlanStatus
+from core.verify import Verifier
 from ocp.pipeline import PlanOptions, plan
-from ocp.simulation import Deviation, SimulationOptions, simulate
+from ocp.simulation import Deviation, SimulationOptions, deviate, simulate
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
 START = (0.6, 3.0, 1.2, 0.0, 0.0, 0.0)
@@ -97,22 +102,41 @@ def gate(seed: int) -> PlanningProblem:
     return PlanningProblem(Scene(ROOM, walls, moving=(cart,)), START, GOAL)
 
 
-def deviations(problem: PlanningProblem, duration: float, seed: int) -> tuple[Deviation, ...]:
+REACTION_S = 1.5  # a deviation gives the drone this long before it would meet the drone's current plan
+
+
+def deviations(
+    problem: PlanningProblem, flight: tuple[np.ndarray, np.ndarray], duration: float, seed: int
+) -> tuple[tuple[Deviation, ...], int]:
+    """Two random deviations (an obstacle turns to a random heading at 0.3-0.8 m/s) at random times in the
+    first 60 % of the flight, and the number of draws rejected: a draw is rejected when its new motion would
+    reach the first plan's flight (times, states) within ``REACTION_S`` of the deviation. Obstacles do not
+    ambush the drone faster than it can react (0.4 s of committed prefix plus about a second to brake or
+    swerve at 0.5 m/s^2 and pi/6 rad/s); later encounters are the planner's to avoid."""
     rng = np.random.default_rng([7, seed])
-    names = [ob.name for ob in problem.scene.moving]
+    obstacles = {ob.name: ob for ob in problem.scene.moving}
+    names = list(obstacles)
     times = np.sort(rng.uniform(0.1, 0.6, size=2) * duration)
-    out = []
+    t_fl, x_fl = flight
+    radius = problem.vehicle.body.bounding_radius
+    out, rejected = [], 0
     for t in times:
-        heading = rng.uniform(-np.pi, np.pi)
-        speed = rng.uniform(0.3, 0.8)
-        out.append(
-            Deviation(
+        for _ in range(50):
+            heading = rng.uniform(-np.pi, np.pi)
+            speed = rng.uniform(0.3, 0.8)
+            dev = Deviation(
                 float(t),
                 names[int(rng.integers(len(names)))],
                 velocity=(float(speed * np.cos(heading)), float(speed * np.sin(heading)), 0.0),
             )
-        )
-    return tuple(out)
+            new = deviate(obstacles[dev.obstacle], dev, ROOM)
+            window = (t_fl >= t) & (t_fl <= t + REACTION_S)
+            d = new.signed_distance(x_fl[window, :3], t_fl[window]) - radius
+            if d.size == 0 or float(np.min(d)) > 0.05:
+                break
+            rejected += 1
+        out.append(dev)
+    return tuple(out), rejected
 
 
 def run_one(args: tuple[str, int]) -> dict[str, Any]:
@@ -131,9 +155,18 @@ def run_one(args: tuple[str, int]) -> dict[str, Any]:
     }
     if result.status not in (PlanStatus.OPTIMAL, PlanStatus.SEED_ONLY) or result.duration_s is None:
         return row
-    devs = deviations(problem, result.duration_s, seed)
+    flown = Verifier(problem).fly(result.trajectory)
+    devs, rejected = deviations(problem, (flown.times, flown.states), result.duration_s, seed)
     sim = simulate(problem, devs, options, SimulationOptions(start_delay_s=0.4), first=result)
+    committed = [
+        tc
+        for tc in sim.contact_times_s
+        if any(not r.prefix_clear and r.time_s - 1e-6 <= tc <= r.time_s + 0.4 + 0.02 for r in sim.replans)
+    ]
     row.update(
+        rejected_draws=rejected,
+        collisions_committed=len(committed),
+        collisions_other=sim.collisions - len(committed),
         warm_up_s=sim.warm_up_s,
         latencies=[r.latency_s for r in sim.replans],
         late=sum(not r.on_time for r in sim.replans),
@@ -159,7 +192,7 @@ def summarise(rows: list[dict[str, Any]], seeds: int) -> str:
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
     out = [
         "| scene | plans found | median planning time (s) | median duration (s) | replans | late | "
-        "latency p50 / p95 / max (s) | escapes | collisions | arrived |",
+        "latency p50 / p95 / max (s) | escapes | collisions: in a committed prefix / other | arrived |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     all_lat: list[float] = []
@@ -174,7 +207,8 @@ def summarise(rows: list[dict[str, Any]], seeds: int) -> str:
             f"{sum(r.get('late', 0) for r in found)} | {_pct(lat, 50):.3f} / {_pct(lat, 95):.3f} / "
             f"{max(lat, default=float('nan')):.3f} | "
             f"{sum(s == 'escape' for r in found for s in r.get('replan_statuses', []))} | "
-            f"{sum(r.get('collisions', 0) for r in found)} | {sum(bool(r.get('arrived')) for r in found)}"
+            f"{sum(r.get('collisions_committed', 0) for r in found)} / "
+            f"{sum(r.get('collisions_other', 0) for r in found)} | {sum(bool(r.get('arrived')) for r in found)}"
             f"/{len(found)} |"
         )
     out.append("")

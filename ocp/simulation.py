@@ -76,6 +76,7 @@ class ReplanRecord:
     adopted: bool
     start_time_s: float
     reason: str = ""
+    prefix_clear: bool = True  # the committed prefix was clear of the new predictions
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,7 @@ class SimulationResult:
     per flown piece, against the truth (moving obstacles without growth); truth_problem: the problem with the
     true obstacles; plans: (start time [s], trajectory, status) of every adopted plan, the first included;
     arrival_s: when the goal was reached (None: not reached); collisions: separate contacts with anything in the
-    truth (must be 0); min_clearance_m: over the flight [m]; max_bound_violation: over the flight."""
+    truth (must be 0), beginning at contact_times_s; min_clearance_m: over the flight [m]; max_bound_violation: over the flight."""
 
     times: np.ndarray
     states: np.ndarray
@@ -96,6 +97,7 @@ class SimulationResult:
     replans: tuple[ReplanRecord, ...]
     arrival_s: float | None
     collisions: int
+    contact_times_s: tuple[float, ...]
     min_clearance_m: float
     max_bound_violation: float
     wall_time_s: float
@@ -233,7 +235,8 @@ def simulate(
             rr: ReplanResult | None = replan(current, req, options)
         except Exception as exc:  # a refused replan (e.g. the predicted start collides): keep flying, report
             log.warning("replan at %.2f s refused: %s", t_now, exc)
-            records.append(ReplanRecord(t_now, cause, "refused", 0.0, False, False, t_now, str(exc)))
+            # (a predicted start in collision means the committed prefix runs into the new prediction)
+            records.append(ReplanRecord(t_now, cause, "refused", 0.0, False, False, t_now, str(exc), False))
             rr = None
         if rr is None:
             continue
@@ -241,7 +244,15 @@ def simulate(
         adopted = rr.on_time and rr.current is not None
         records.append(
             ReplanRecord(
-                t_now, cause, status, rr.latency_s, rr.on_time, adopted, rr.start_time_s, rr.result.reason
+                t_now,
+                cause,
+                status,
+                rr.latency_s,
+                rr.on_time,
+                adopted,
+                rr.start_time_s,
+                rr.result.reason,
+                rr.prefix_certificate.collision_free,
             )
         )
         if not rr.on_time:
@@ -278,7 +289,9 @@ def simulate(
     for c in certs:  # FCL's verdict counts too
         if not c.collision_free and not contact.any():
             contact[np.argmin(np.abs(t_all - c.min_clearance_time_s))] = True
-    collisions = int(np.count_nonzero(contact[1:] & ~contact[:-1]) + (1 if contact[0] else 0))
+    starts = np.flatnonzero(np.concatenate([contact[:1], contact[1:] & ~contact[:-1]]))
+    collisions = int(starts.size)
+    contacts = tuple(float(t) for t in t_all[starts])
     arrived = current.reaches_goal and bool(problem.goal.contains(x_all[-1]))
     return SimulationResult(
         t_all,
@@ -291,6 +304,7 @@ def simulate(
         tuple(records),
         float(t_all[-1]) if arrived else None,
         collisions,
+        contacts,
         float(np.min(clear)),
         max((c.max_bound_violation for c in certs), default=0.0),
         time.perf_counter() - t_wall,
