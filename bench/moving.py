@@ -10,8 +10,10 @@ window that a cart blocks until a random time in [4, 8] s (a plan exists only by
 For each run: the plan (``ocp.pipeline.plan``, budget 10 s): status, planning time, duration, lower bound (the
 grid bound ignores moving obstacles, so it is weak here). Then the closed loop (``ocp.simulation``): two random
 deviations (an obstacle turns to a random heading and speed) at random times in the first 60 % of the flight,
-redrawn when the new motion would meet the first plan within 1.5 s (no ambushes faster than the drone can
-react: see ``deviations``); each is replanned with the 0.4 s start delay as the deadline. A collision is "in a committed prefix" when the
+redrawn when the new motion would meet the drone's flight within 1.5 s (no ambushes faster than the drone can
+react: see ``draw_deviation``; the second is drawn against the flight after the first, from a probe
+simulation); each is replanned with the 0.4 s start delay as the deadline. Only the probe's first deviation is
+replanned there: its latencies are not in the table. A collision is "in a committed prefix" when the
 deviated obstacle reaches the drone within the start delay after the deviation (the replan's prefix certificate
 says so): the drone is committed to that motion, and no plan can act on it; every other collision is the
 planner's. The replans' NLP is built before the flight
@@ -105,38 +107,35 @@ def gate(seed: int) -> PlanningProblem:
 REACTION_S = 1.5  # a deviation gives the drone this long before it would meet the drone's current plan
 
 
-def deviations(
-    problem: PlanningProblem, flight: tuple[np.ndarray, np.ndarray], duration: float, seed: int
-) -> tuple[tuple[Deviation, ...], int]:
-    """Two random deviations (an obstacle turns to a random heading at 0.3-0.8 m/s) at random times in the
-    first 60 % of the flight, and the number of draws rejected: a draw is rejected when its new motion would
-    reach the first plan's flight (times, states) within ``REACTION_S`` of the deviation. Obstacles do not
-    ambush the drone faster than it can react (0.4 s of committed prefix plus about a second to brake or
-    swerve at 0.5 m/s^2 and pi/6 rad/s); later encounters are the planner's to avoid."""
-    rng = np.random.default_rng([7, seed])
-    obstacles = {ob.name: ob for ob in problem.scene.moving}
-    names = list(obstacles)
-    times = np.sort(rng.uniform(0.1, 0.6, size=2) * duration)
+def draw_deviation(
+    obstacles: dict[str, MovingObstacle],
+    flight: tuple[np.ndarray, np.ndarray],
+    t: float,
+    rng: np.random.Generator,
+    radius: float,
+) -> tuple[Deviation, int]:
+    """A random deviation at time t (an obstacle turns to a random heading at 0.3-0.8 m/s) and the number of
+    draws rejected: a draw is rejected when its new motion would meet the flight (times, states) within
+    ``REACTION_S``. Obstacles do not ambush the drone faster than it can react (0.4 s of committed prefix plus
+    about a second to brake or swerve at 0.5 m/s^2 and pi/6 rad/s); later encounters are the planner's."""
     t_fl, x_fl = flight
-    radius = problem.vehicle.body.bounding_radius
-    out, rejected = [], 0
-    for t in times:
-        for _ in range(50):
-            heading = rng.uniform(-np.pi, np.pi)
-            speed = rng.uniform(0.3, 0.8)
-            dev = Deviation(
-                float(t),
-                names[int(rng.integers(len(names)))],
-                velocity=(float(speed * np.cos(heading)), float(speed * np.sin(heading)), 0.0),
-            )
-            new = deviate(obstacles[dev.obstacle], dev, ROOM)
-            window = (t_fl >= t) & (t_fl <= t + REACTION_S)
-            d = new.signed_distance(x_fl[window, :3], t_fl[window]) - radius
-            if d.size == 0 or float(np.min(d)) > 0.05:
-                break
-            rejected += 1
-        out.append(dev)
-    return tuple(out), rejected
+    names = list(obstacles)
+    rejected = 0
+    for _ in range(50):
+        heading = rng.uniform(-np.pi, np.pi)
+        speed = rng.uniform(0.3, 0.8)
+        dev = Deviation(
+            float(t),
+            names[int(rng.integers(len(names)))],
+            velocity=(float(speed * np.cos(heading)), float(speed * np.sin(heading)), 0.0),
+        )
+        new = deviate(obstacles[dev.obstacle], dev, ROOM)
+        window = (t_fl >= t) & (t_fl <= t + REACTION_S)
+        d = new.signed_distance(x_fl[window, :3], t_fl[window]) - radius
+        if d.size == 0 or float(np.min(d)) > 0.05:
+            break
+        rejected += 1
+    return dev, rejected
 
 
 def run_one(args: tuple[str, int]) -> dict[str, Any]:
@@ -155,16 +154,26 @@ def run_one(args: tuple[str, int]) -> dict[str, Any]:
     }
     if result.status not in (PlanStatus.OPTIMAL, PlanStatus.SEED_ONLY) or result.duration_s is None:
         return row
+    # Two deviations at random times in the first 60 % of the flight. The second is drawn against the flight
+    # the drone really makes after the first (a probe simulation), so neither is an ambush.
+    rng = np.random.default_rng([7, seed])
+    t1, t2 = np.sort(rng.uniform(0.1, 0.6, size=2) * result.duration_s)
+    radius = problem.vehicle.body.bounding_radius
     flown = Verifier(problem).fly(result.trajectory)
-    devs, rejected = deviations(problem, (flown.times, flown.states), result.duration_s, seed)
-    sim = simulate(problem, devs, options, SimulationOptions(start_delay_s=0.4), first=result)
+    obstacles = {ob.name: ob for ob in problem.scene.moving}
+    dev1, rej1 = draw_deviation(obstacles, (flown.times, flown.states), float(t1), rng, radius)
+    sim_opts = SimulationOptions(start_delay_s=0.4)
+    probe = simulate(problem, (dev1,), options, sim_opts, first=result)
+    truth = {ob.name: ob for ob in probe.truth}
+    dev2, rej2 = draw_deviation(truth, (probe.times, probe.states), float(t2), rng, radius)
+    sim = simulate(problem, (dev1, dev2), options, sim_opts, first=result)
     committed = [
         tc
         for tc in sim.contact_times_s
         if any(not r.prefix_clear and r.time_s - 1e-6 <= tc <= r.time_s + 0.4 + 0.02 for r in sim.replans)
     ]
     row.update(
-        rejected_draws=rejected,
+        rejected_draws=rej1 + rej2,
         collisions_committed=len(committed),
         collisions_other=sim.collisions - len(committed),
         warm_up_s=sim.warm_up_s,
