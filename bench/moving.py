@@ -105,6 +105,7 @@ def gate(seed: int) -> PlanningProblem:
 
 
 REACTION_S = 1.5  # a deviation gives the drone this long before it would meet the drone's current plan
+DRAWS = 50  # draws per deviation before it is dropped
 
 
 def draw_deviation(
@@ -113,15 +114,16 @@ def draw_deviation(
     t: float,
     rng: np.random.Generator,
     radius: float,
-) -> tuple[Deviation, int]:
+) -> tuple[Deviation | None, int]:
     """A random deviation at time t (an obstacle turns to a random heading at 0.3-0.8 m/s) and the number of
     draws rejected: a draw is rejected when its new motion would meet the flight (times, states) within
     ``REACTION_S``. Obstacles do not ambush the drone faster than it can react (0.4 s of committed prefix plus
-    about a second to brake or swerve at 0.5 m/s^2 and pi/6 rad/s); later encounters are the planner's."""
+    about a second to brake or swerve at 0.5 m/s^2 and pi/6 rad/s); later encounters are the planner's. None
+    when all ``DRAWS`` draws are rejected."""
     t_fl, x_fl = flight
     names = list(obstacles)
     rejected = 0
-    for _ in range(50):
+    for _ in range(DRAWS):
         heading = rng.uniform(-np.pi, np.pi)
         speed = rng.uniform(0.3, 0.8)
         dev = Deviation(
@@ -133,9 +135,9 @@ def draw_deviation(
         window = (t_fl >= t) & (t_fl <= t + REACTION_S)
         d = new.signed_distance(x_fl[window, :3], t_fl[window]) - radius
         if d.size == 0 or float(np.min(d)) > 0.05:
-            break
+            return dev, rejected
         rejected += 1
-    return dev, rejected
+    return None, rejected  # every draw would ambush the drone (it is right next to the only obstacle): none
 
 
 def run_one(args: tuple[str, int]) -> dict[str, Any]:
@@ -163,10 +165,12 @@ def run_one(args: tuple[str, int]) -> dict[str, Any]:
     obstacles = {ob.name: ob for ob in problem.scene.moving}
     dev1, rej1 = draw_deviation(obstacles, (flown.times, flown.states), float(t1), rng, radius)
     sim_opts = SimulationOptions(start_delay_s=0.4)
-    probe = simulate(problem, (dev1,), options, sim_opts, first=result)
+    first_devs = (dev1,) if dev1 is not None else ()
+    probe = simulate(problem, first_devs, options, sim_opts, first=result)
     truth = {ob.name: ob for ob in probe.truth}
     dev2, rej2 = draw_deviation(truth, (probe.times, probe.states), float(t2), rng, radius)
-    sim = simulate(problem, (dev1, dev2), options, sim_opts, first=result)
+    devs = first_devs + ((dev2,) if dev2 is not None else ())
+    sim = simulate(problem, devs, options, sim_opts, first=result)
     committed = [
         tc
         for tc in sim.contact_times_s
@@ -174,6 +178,7 @@ def run_one(args: tuple[str, int]) -> dict[str, Any]:
     ]
     row.update(
         rejected_draws=rej1 + rej2,
+        dropped=(dev1 is None) + (dev2 is None),
         collisions_committed=len(committed),
         collisions_other=sim.collisions - len(committed),
         warm_up_s=sim.warm_up_s,
@@ -223,7 +228,9 @@ def summarise(rows: list[dict[str, Any]], seeds: int) -> str:
     out.append("")
     out.append(
         f"All replans: {len(all_lat)}, latency p50 {_pct(all_lat, 50):.3f} s, p95 {_pct(all_lat, 95):.3f} s "
-        f"(start delay 0.400 s), {seeds} seeds per scene."
+        f"(start delay 0.400 s), {seeds} seeds per scene. Deviation draws rejected as ambushes: "
+        f"{sum(r.get('rejected_draws', 0) for r in rows)}; deviations dropped (every draw an ambush): "
+        f"{sum(r.get('dropped', 0) for r in rows)}."
     )
     return "\n".join(out)
 

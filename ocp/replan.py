@@ -165,7 +165,7 @@ def remainder(current: CurrentPlan, from_s: float, start: np.ndarray) -> Traject
     return Trajectory(times - a, states, traj.control_at(times), traj.hold, traj.sign)
 
 
-REPLAN_HEADROOM_S = 0.04
+REPLAN_HEADROOM_S = 0.07  # verifying the OCP's last iterate and the escape after the deadline: 30-60 ms
 REPLAN_MAX_INTERVALS = 20  # replans solve in 0.1-0.3 s at 20 (0.2-0.45 s at 30) with durations within 0.01 s
 
 
