@@ -23,7 +23,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from service.client import KinoptClient
+from service.client import InvalidRequestError, KinoptClient
 from service.schemas import StartModel, TrajectoryModel
 
 TRAFFIC = Path(__file__).resolve().parents[1] / "examples" / "traffic.json"
@@ -90,7 +90,11 @@ def main(argv: list[str] | None = None) -> int:
                 }
                 updated[k] = ob
                 t0 = time.perf_counter()
-                ans = kc.replan(job.id, t, state_at(traj, t), updated)
+                try:
+                    ans = kc.replan(job.id, t, state_at(traj, t), updated)
+                except InvalidRequestError as exc:  # the turned obstacle is on the drone within the delay
+                    statuses.append(f"refused ({exc.code})")
+                    continue
                 round_trip.append(time.perf_counter() - t0)
                 worker.append(ans.latency_s)
                 statuses.append(ans.plan.status)
@@ -104,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdout.write(
         "\n".join(
             [
-                f"{args.replans} replans of examples/traffic.json over HTTP (one worker, 0.4 s start delay)",
+                f"{len(worker)} replans of examples/traffic.json over HTTP (one worker, 0.4 s start delay)",
                 "",
                 "| latency [s] | p50 | p95 | max |",
                 "|---|---|---|---|",
