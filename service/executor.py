@@ -104,7 +104,7 @@ def worker_main(
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from service.logs import configure_logging, job_id_var
-    from service.worker import run_task, warm_up
+    from service.worker import after_task, run_task, warm_up
 
     configure_logging(log_level, log_format)
     threading.Thread(target=_watch_parent, name="watch-parent", daemon=True).start()
@@ -126,6 +126,7 @@ def worker_main(
             if sink is not None:
                 sink.flush()
             out.send(("done", task_id, outcome))
+            after_task(request, outcome)  # idle-time work; a task sent meanwhile waits in the pipe
         except (BrokenPipeError, OSError):
             break
         finally:

@@ -33,6 +33,9 @@ class Settings(BaseSettings):
     """start-ups that may find a job running (crashes) before it is failed as ``interrupted``"""
     cancel_grace_s: float = Field(default=0.1, gt=0, le=5)
     """how long a cancelled planner may take to stop by itself before its worker process is killed"""
+    replan_warm_up: bool = True
+    """after a plan among moving obstacles, the worker builds its replans' NLP while idle (read by the workers
+    from ``KINOPT_REPLAN_WARM_UP``)"""
 
     # --- limits ------------------------------------------------------------------------------------------
     max_sync_budget_s: float = Field(default=30.0, gt=0)

@@ -7,6 +7,7 @@ receives the outcome. The cancel flag and the progress sink come from the execut
 from __future__ import annotations
 
 import logging
+import os
 import time
 from typing import Any
 
@@ -14,8 +15,9 @@ from core.errors import KinoptError
 from core.progress import ProgressSink
 from core.termination import CancelFlag
 from ocp.pipeline import plan
+from ocp.replan import warm_up as warm_up_replans
 from service.executor import TaskOutcome
-from service.replanning import REPLAN_TASK, run_replan
+from service.replanning import REPLAN_TASK, current_plan, run_replan
 from service.schemas import PlanRequestModel, response_model, to_problem
 
 log = logging.getLogger(__name__)
@@ -48,3 +50,27 @@ def run_task(request: dict[str, Any], cancel: CancelFlag, progress: ProgressSink
         return TaskOutcome(None, err, 500, time.perf_counter() - t0)
     response = response_model(result).model_dump(mode="json")
     return TaskOutcome(response, None, 200, time.perf_counter() - t0, cancelled=cancel.is_set())
+
+
+def after_task(request: dict[str, Any], outcome: TaskOutcome) -> float | None:
+    """Idle-time work once the answer has been sent: after a plan among moving obstacles, build (in this
+    process's cache) the NLP its replans will use, by replanning once at its start with a generous deadline
+    (``ocp.replan.warm_up``), so that the flight's first replan meets its start delay. Returns the time it took
+    [s], or None when there was nothing to do. Off with ``KINOPT_REPLAN_WARM_UP=0``. Never raises: a failure
+    here is logged and costs only the first replan's latency."""
+    if os.environ.get("KINOPT_REPLAN_WARM_UP", "1").lower() in ("0", "false", "no"):
+        return None
+    response = outcome.response
+    if response is None or request.get("task") == REPLAN_TASK or response.get("trajectory") is None:
+        return None
+    if not (request.get("scene") or {}).get("moving_obstacles"):
+        return None
+    try:
+        req = PlanRequestModel.model_validate(request)
+        _, options = to_problem(req)
+        took = warm_up_replans(current_plan(request, response), options)
+    except Exception:  # idle-time optimisation only
+        log.exception("replan warm-up failed")
+        return None
+    log.info("replans warmed up in %.2f s", took)
+    return took
