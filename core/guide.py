@@ -7,12 +7,17 @@ length [m] of the shortest grid path to the goal; :meth:`Guide.cost_to_go` reads
 cell, plus the distance to it). The guide path from the start descends that field and is pulled taut.
 
 Guides are cached per (scene, body radius, margin, goal ball, resolution): a scene served many times pays once.
+Moving obstacles that end up parked (``after = hold``) are in the guide's grid at their final place (grown as
+they are then): the drone will meet them there unless it passes before they arrive, and a guide straight
+through a cart parked for good would lead the search into a wall. The others are not (the guide is a bias for
+the time-aware search, not a check; the lower bound never sees moving obstacles).
 :meth:`Guide.sample` draws positions near the guide path (uniform in arc length, Gaussian jitter) with the
 path's direction as heading; planners mix these into their samples and rank nodes by cost-to-go.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -24,6 +29,7 @@ import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
 from core.grid import OccupancyGrid, path_length
+from core.moving import AfterLast
 from core.problem import PlanningProblem
 from core.vehicle import Array
 
@@ -177,9 +183,20 @@ _LOCK = threading.Lock()
 _CACHE_SIZE = 16
 
 
+def _with_parked(problem: PlanningProblem) -> PlanningProblem:
+    """The problem with its parked moving obstacles as static ones at their final place, and no moving ones."""
+    scene = problem.scene
+    if not scene.moving:
+        return problem
+    parked = [ob.snapshot(ob.end_time) for ob in scene.moving if ob.after is AfterLast.HOLD]
+    static = scene.obstacles + tuple(p for p in parked if p is not None)
+    return dataclasses.replace(problem, scene=dataclasses.replace(scene, obstacles=static, moving=()))
+
+
 def guide_for(problem: PlanningProblem, options: GuideOptions | None = None) -> Guide:
     """The cached guide of ``problem``'s scene, body, goal ball and start (built on first use)."""
     options = options or GuideOptions()
+    problem = _with_parked(problem)
     g = problem.goal
     key = (
         problem.scene,

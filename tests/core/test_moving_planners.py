@@ -5,6 +5,7 @@ import pytest
 
 from core.birrt import BiRRTOptions, BiRRTPlanner
 from core.est import ESTPlanner
+from core.guide import guide_for
 from core.moving import AfterLast, MovingObstacle
 from core.problem import GoalRegion, PlanningProblem
 from core.rrt import RRTPlanner
@@ -191,3 +192,27 @@ def test_wait_edge_brakes_to_rest_and_hovers_checked_at_its_times():
     # The same wait flown 10 s earlier on the scene clock ends long before the obstacle arrives.
     short = RRTPlanner(TreeOptions(wait_s_min=0.05, wait_s_max=0.1))
     assert short.wait_edge(_problem(late), x, -10.0, np.random.default_rng(0)) is not None
+
+
+def test_guide_routes_around_an_obstacle_that_parks_for_good() -> None:
+    # A partition slides in across the corridor and parks on it at t = 3 s; a cart passing through does not
+    # count (it leaves).
+    room = Room((0, 0, 0), (10, 6, 3))
+    partition = MovingObstacle((0.0, 3.0), ((5, -1.5, 1.5), (5, 3, 1.5)), size=(0.4, 2.6, 3.0))
+    passing = MovingObstacle(
+        (0.0, 4.0), ((7, -1, 1.5), (7, 7, 1.5)), size=(0.4, 2.6, 3.0), after=AfterLast.LEAVE
+    )
+    pb = PlanningProblem(
+        Scene(room, moving=(partition, passing)), (1, 3, 1.5, 0, 0, 0), GoalRegion((9, 3, 1.5), 0.3)
+    )
+    guide = guide_for(pb)
+    assert guide.reachable
+    at_partition = guide.path[np.argmin(np.abs(guide.path[:, 0] - 5.0))]
+    assert abs(at_partition[1] - 3.0) > 1.3 + 0.2  # around its end, not through where it parks
+    assert guide.path_length_m > 8.0 + 0.5  # a detour, longer than the straight 8 m
+    # The leaving cart is not in the guide: the static scene without the partition has the straight path.
+    straight = guide_for(PlanningProblem(Scene(room, moving=(passing,)), pb.start, pb.goal))
+    assert straight.path_length_m == pytest.approx(8.0, abs=0.3)
+    # And the seed, searched in state x time with that guide, verifies.
+    res = RRTPlanner().solve(pb, Termination.after(20), np.random.default_rng(0))
+    assert_verified(pb, res.trajectory)
