@@ -19,6 +19,13 @@ Warm start: phase 0 and the intact branch from the plain minimum-time plan split
 branches from the lower bound's taut path from the crossing point, flown at ``kappa * v_max`` (``guide``).
 Every branch is verified under its own dynamics from the crossing state (RK4 at <= 10 ms, bounds with the
 broken speed bound, FCL clearance, goal), and the nominal trajectory from the start.
+
+Moving obstacles (``core.moving``): every phase is constrained against them at each knot and midpoint at its
+own scene time (phase 0 from t = 0, every branch from the free crossing time ``T0``); their padded shape joins
+the NLP cache key and their waypoints the parameters (last), as in ``ocp.min_time``. Branches are verified at
+scene time ``crossing time + branch time``, sampler seeds for the branches are grown on the scene's clock
+shifted to the warm start's crossing, and a re-solve from a measured state (:func:`resolve_branch`) plans and
+verifies on the clock shifted to the strike time. The guide warm start ignores time.
 """
 
 from __future__ import annotations
@@ -41,10 +48,17 @@ from core.termination import Termination
 from core.trajectory import ControlHold, Trajectory
 from core.vehicle import Array, Body
 from core.verify import Certificate, Verifier
-from ocp.bounds import problem_data
+from ocp.bounds import _body_speed, problem_data
 from ocp.collocation import hermite_simpson_phase
 from ocp.min_time import IterationCallback
-from ocp.obstacles import obstacle_counts, obstacle_parameters, obstacle_parameters_size
+from ocp.obstacles import (
+    MovingShape,
+    moving_parameters,
+    moving_shape,
+    obstacle_counts,
+    obstacle_parameters,
+    obstacle_parameters_size,
+)
 from ocp.options import OCPOptions
 from ocp.warm_start import guide_warm_start
 
@@ -154,6 +168,7 @@ class _Key:
     body: Body
     max_iter: int
     tol: float
+    moving: MovingShape = MovingShape()  # padded; empty without moving obstacles (static keys unchanged)
 
 
 @dataclass
@@ -187,8 +202,27 @@ def _build(key: _Key) -> _Built:
     tau0, taub = ca.SX.sym("tau0", N0), ca.SX.sym("taub", Nb)
     plane_a, plane_n, side0 = ca.SX.sym("plane_a", 2), ca.SX.sym("plane_n", 2), ca.SX.sym("side0")
     coef = ca.SX.sym("coef", 5)
+    # Moving obstacles (ocp.obstacles.moving_parameters), last: once with the intact body speed bound (phase 0
+    # and the intact branch), once with the broken one (the broken branches). Empty without moving obstacles.
+    mshape = key.moving
+    mov0 = ca.SX.sym("mov0", mshape.parameters_size)
+    movb = ca.SX.sym("movb", mshape.parameters_size)
     P = ca.vertcat(
-        goal_c, goal_r, required, umax, w_rate, eps, obs, tau0, taub, plane_a, plane_n, side0, coef
+        goal_c,
+        goal_r,
+        required,
+        umax,
+        w_rate,
+        eps,
+        obs,
+        tau0,
+        taub,
+        plane_a,
+        plane_n,
+        side0,
+        coef,
+        mov0,
+        movb,
     )
 
     T0 = ca.SX.sym("T0")
@@ -219,7 +253,9 @@ def _build(key: _Key) -> _Built:
         for blk in ph.g_obs:
             add(blk, 0.0, np.inf)
 
-    ph0 = hermite_simpson_phase(X0, U0, T0, tau0, 0.0, umax, obs, counts, body, required)
+    ph0 = hermite_simpson_phase(
+        X0, U0, T0, tau0, 0.0, umax, obs, counts, body, required, mshape, mov0, t_offset=0.0
+    )
     add_phase(ph0, "speed_0", "theta_0")
     # Phase 0 stays on the start's side and ends on the plane.
     add(side0 * side(ca.horzcat(X0[:, 1:N0], ph0.x_mid)), 0.0, np.inf)
@@ -234,7 +270,22 @@ def _build(key: _Key) -> _Built:
         Ur = ca.SX.sym(f"U_{name}", 3, Nb)
         Ub = ca.horzcat(U0[:, N0], Ur)
         w.extend([Tb, ca.vec(Xr), ca.vec(Ur)])
-        ph = hermite_simpson_phase(Xb, Ub, Tb, taub, sign * eps, umax, obs, counts, body, required)
+        # The branch starts at the crossing, scene time T0 (free): its moving obstacles are posed from there.
+        ph = hermite_simpson_phase(
+            Xb,
+            Ub,
+            Tb,
+            taub,
+            sign * eps,
+            umax,
+            obs,
+            counts,
+            body,
+            required,
+            mshape,
+            mov0 if sign == 0 else movb,
+            t_offset=T0,
+        )
         add_phase(ph, "speed_intact" if sign == 0 else "speed_broken", "theta_b")
         add(-side0 * side(ca.horzcat(Xr, ph.x_mid)), 0.0, np.inf)
         dg = Xb[0:3, Nb] - goal_c
@@ -305,15 +356,18 @@ class ContingencyOCP:
         self.options = options
         self.plane = problem.scene.rope_plane
 
-    def _sampler_seed(self, start: Array, sign: int) -> Trajectory | None:
+    def _sampler_seed(self, start: Array, sign: int, t0: float = 0.0) -> Trajectory | None:
         """An RRT seed from the crossing state flown with the broken dynamics (a vehicle whose default mode is
-        the strike ``sign``; the mini-project's switch variable), or None within the budget."""
+        the strike ``sign``; the mini-project's switch variable), or None within the budget. ``t0``: the scene
+        time of the crossing [s]; the seed is grown among the moving obstacles on the clock shifted by it."""
         from core.errors import KinoptError
         from core.rrt import RRTPlanner
 
         problem = self.problem
         broken = dataclasses.replace(problem.vehicle, mode_sign=sign)
         sub = dataclasses.replace(problem, start=cast(State6, tuple(float(v) for v in start)), vehicle=broken)
+        if problem.scene.moving:
+            sub = dataclasses.replace(sub, scene=problem.scene.shifted(t0))
         try:
             res = RRTPlanner().solve(
                 sub,
@@ -356,12 +410,13 @@ class ContingencyOCP:
         guide = guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
         warm_b: dict[int, tuple[Array, Array, float]] = {}
         for s in (1, -1):
-            seed = self._sampler_seed(start_b, s) if self.options.branch_warm_start == "sampler" else None
+            seed = self._sampler_seed(start_b, s, tc) if self.options.branch_warm_start == "sampler" else None
             src = guide if seed is None else seed
             xw_s, uw_s = _resample(src, nb)
             warm_b[s] = (xw_s, uw_s, src.duration)
 
-        key = _Key(n0, nb, obstacle_counts(problem.scene), vehicle.body, opt.max_iter, opt.tol)
+        mshape = moving_shape(problem.scene)
+        key = _Key(n0, nb, obstacle_counts(problem.scene), vehicle.body, opt.max_iter, opt.tol, mshape)
         built, cached = _get(key)
         # Bounds: the shared per-knot limits of ocp.bounds, once for the intact and once for the broken vehicle.
         intact = problem_data(problem, opt, 0, Trajectory(t0s, x0w, u0w, ControlHold.LINEAR), n0, None)
@@ -415,6 +470,17 @@ class ContingencyOCP:
                 plane.normal,
                 [side0],
                 self.options.weights(),
+                # As ocp.bounds.problem_data: the fastest a body sphere moves, intact and broken.
+                moving_parameters(
+                    problem.scene,
+                    mshape,
+                    _body_speed(vehicle.body, intact.speed_max, vehicle.bounds.control_max),
+                ),
+                moving_parameters(
+                    problem.scene,
+                    mshape,
+                    _body_speed(vehicle.body, broken.speed_max, vehicle.bounds.control_max),
+                ),
             ]
         )
         with built.lock:
@@ -470,7 +536,7 @@ class ContingencyOCP:
             Ub = np.vstack([U0[n0], Ur])
             tb = np.linspace(0.0, Tb, nb + 1)
             traj = Trajectory(tb, Xb, Ub, ControlHold.LINEAR, sign=sign)
-            cert = verifier.verify(traj, start=xc)
+            cert = verifier.verify(traj, start=xc, t0=T0)  # moving obstacles at crossing time + branch time
             if sign == 0:
                 nominal = Trajectory(
                     np.concatenate([t0, T0 + tb[1:]]),
@@ -480,7 +546,7 @@ class ContingencyOCP:
                 )
             branches.append(Branch(name, sign, traj, Tb, T0 + Tb, cert))
         assert nominal is not None
-        nominal_cert, flown = verifier.check(nominal)
+        nominal_cert, flown = verifier.check(nominal, t0=0.0)
         crossings = crossing_count(plane, flown.states)
         reasons = []
         if not stats.get("success", False):
@@ -572,13 +638,20 @@ def resolve_branch(
     ocp: OCPOptions | None = None,
 ) -> Recovery:
     """The broken-motor minimum-time plan from a measured state, warm-started from the rest of ``branch`` (a
-    trajectory from the crossing, as stored) after ``measured_time_s`` (default: the crossing)."""
+    trajectory from the crossing, as stored) after ``measured_time_s`` (default: the crossing).
+
+    ``measured_time_s`` is the strike's scene time (the nominal plan's clock, which starts at 0): the re-solve
+    poses the moving obstacles from there (the scene shifted by it), and its trajectory (times from 0 at the
+    strike) is verified against the unshifted scene with ``t0`` = that time."""
     from ocp.min_time import MinTimeOCP
 
     if sign not in (1, -1):
         raise ValueError("sign must be +1 or -1")
     x = np.asarray(measured_state, dtype=float).reshape(6)
     sub = dataclasses.replace(problem, start=cast(State6, tuple(float(v) for v in x)))
+    t_strike = crossing_time_s if measured_time_s is None else float(measured_time_s)
+    if problem.scene.moving:
+        sub = dataclasses.replace(sub, scene=problem.scene.shifted(t_strike))
     sub.validate()
     offset = 0.0 if measured_time_s is None else max(0.0, measured_time_s - crossing_time_s)
     bt = branch
@@ -588,6 +661,6 @@ def resolve_branch(
     states[0] = x
     warm = Trajectory(t - offset, states, bt.control_at(t), ControlHold.LINEAR, sign=sign)
     res = MinTimeOCP(sub, ocp or OCPOptions(), sign=sign).solve(warm, termination)
-    cert = Verifier(sub).verify(res.trajectory)
+    cert = Verifier(problem).verify(res.trajectory, start=x, t0=t_strike)
     status = res.solver_status if res.success else f"failed: {res.solver_status}"
     return Recovery(sign, "resolved", res.trajectory, cert, status, res.solve_time_s)
