@@ -419,11 +419,6 @@ def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
         objective=req.objective,
     )
     o = req.options
-    if o.contingency is not ContingencyMode.NONE and problem.scene.moving:
-        raise InvalidRequestError(
-            "contingency plans do not support moving obstacles yet; plan without one or the other",
-            field="options.contingency",
-        )
     ocp = OCPOptions(intervals=o.ocp_intervals, clearance_margin_m=o.clearance_margin_m, solver=o.ocp_solver)
     options = PlanOptions(
         planner=o.planner,

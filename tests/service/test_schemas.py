@@ -164,14 +164,12 @@ def test_bad_moving_obstacles_name_the_field(moving: dict, message: str) -> None
     assert e["loc"][:3] == ("scene", "moving_obstacles", 0) and message in e["msg"]
 
 
-def test_contingency_with_moving_obstacles_is_refused_naming_the_option() -> None:
+def test_contingency_with_moving_obstacles_converts() -> None:
     req = _with_moving(
         {"type": "sphere", "radius": 0.3, "motion": {"position": [9, 1, 1.5], "velocity": [0, 0, 0]}}
     )
     req["scene"]["rope_plane"] = {"a": [5, 0], "b": [5, 6]}
     req["options"]["contingency"] = "nominal"
-    from core.errors import InvalidRequestError
-
-    with pytest.raises(InvalidRequestError) as err:
-        to_problem(PlanRequestModel.model_validate(req))
-    assert err.value.field == "options.contingency"
+    problem, options = to_problem(PlanRequestModel.model_validate(req))
+    assert problem.scene.moving and problem.scene.rope_plane is not None
+    assert options.contingency.mode == "nominal"
