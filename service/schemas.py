@@ -227,6 +227,9 @@ class OptionsModel(_Model):
         "plan to the goal is found (default: when the scene has moving obstacles or the start moves)",
     )
     escape_horizon_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+    escape_hold_s: Annotated[float, Field(ge=0, le=60)] = Field(
+        default=2.0, description="how long the escape's resting point must stay clear after it [s]"
+    )
 
 
 class PlanRequestModel(_Model):
@@ -432,6 +435,7 @@ def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
         contingency=ContingencyOptions(o.contingency, o.strike_probability, ocp=ocp),
         escape=o.escape,
         escape_horizon_s=o.escape_horizon_s,
+        escape_hold_s=o.escape_hold_s,
     )
     return problem, options
 
