@@ -159,7 +159,7 @@ def prediction_from(truth: MovingObstacle, now_s: float, growth_rate: float) -> 
 
 def _piece(cur: CurrentPlan, a: float, b: float) -> Trajectory:
     """The controls the drone applies from plan-clock time a to b while following ``cur`` (times from 0; the
-    states are placeholders until flown)."""
+    states are zeros: only the controls are flown, and the flight gives the states)."""
     k, u = control_window(cur.trajectory, a - cur.start_time_s, b - cur.start_time_s)
     return Trajectory(k - k[0], np.zeros((len(k), 6)), u, cur.trajectory.hold, cur.trajectory.sign)
 
