@@ -24,8 +24,10 @@ COPY README.md ./
 COPY core ./core
 COPY ocp ./ocp
 COPY service ./service
+COPY planning ./planning
+COPY kinopt ./kinopt
 COPY examples ./examples
-RUN pip install --no-deps . && python -c "import service.app, casadi, fcl"
+RUN pip install --no-deps . && python -c "import kinopt.service.app, casadi, fcl"
 
 USER kinopt
 EXPOSE 8000

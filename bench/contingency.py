@@ -27,16 +27,16 @@ from typing import Any
 
 import numpy as np
 
-from core.grid import OccupancyGrid
-from core.integrate import rollout_constant
-from core.problem import PlanningProblem
-from core.trajectory import ControlHold, Trajectory
-from core.verify import Verifier
-from ocp.contingency import ContingencyMode, ContingencyOCP, ContingencyOptions, first_crossing_time
-from ocp.min_time import MinTimeOCP
-from ocp.pipeline import plan
-from ocp.warm_start import guide_warm_start
-from service.schemas import PlanRequestModel, to_problem
+from kinopt.core.grid import OccupancyGrid
+from kinopt.core.integrate import rollout_constant
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.verify import Verifier
+from kinopt.ocp.contingency import ContingencyMode, ContingencyOCP, ContingencyOptions, first_crossing_time
+from kinopt.ocp.min_time import MinTimeOCP
+from kinopt.planning.pipeline import plan
+from kinopt.ocp.warm_start import guide_warm_start
+from kinopt.service.schemas import PlanRequestModel, to_problem
 
 ROOM = {"min": [0.0, 0.0, 0.0], "max": [10.0, 6.0, 3.0]}
 

@@ -38,7 +38,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.client import ApiError, AsyncKinoptClient
+from kinopt.service.client import ApiError, AsyncKinoptClient
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -141,7 +141,7 @@ def start_server(workers: int, queue: int, db: Path, log: Path) -> tuple[subproc
     )
     with log.open("wb") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
+            [sys.executable, "-m", "kinopt.service.cli", "serve", "--port", str(port)],
             cwd=ROOT,
             env=env,
             stdout=out,

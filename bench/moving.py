@@ -7,8 +7,8 @@ at the two ends; ``traffic-k``: k moving obstacles (people as boxes, carts, othe
 the room at 0.3-0.8 m/s at random times and places, some growing for uncertainty; ``gate``: a wall with one
 window that a cart blocks until a random time in [4, 8] s (a plan exists only by waiting for it).
 
-For each run: the plan (``ocp.pipeline.plan``, budget 10 s): status, planning time, duration, lower bound (the
-grid bound ignores moving obstacles, so it is weak here). Then the closed loop (``ocp.simulation``): two random
+For each run: the plan (``planning.pipeline.plan``, budget 10 s): status, planning time, duration, lower bound (the
+grid bound ignores moving obstacles, so it is weak here). Then the closed loop (``planning.simulation``): two random
 deviations (an obstacle turns to a random heading and speed) at random times in the first 60 % of the flight,
 redrawn when the new motion would meet the drone's flight within 1.5 s (no ambushes faster than the drone can
 react: see ``draw_deviation``; the second is drawn against the flight after the first, from a probe
@@ -17,7 +17,7 @@ replanned there: its latencies are not in the table. A collision is "in a commit
 deviated obstacle reaches the drone within the start delay after the deviation (the replan's prefix certificate
 says so): the drone is committed to that motion, and no plan can act on it; every other collision is the
 planner's. The replans' NLP is built before the flight
-(``ocp.replan.warm_up``, timed separately), as a flight stack would. Reported: replan latency p50 / p95 / max
+(``planning.replan.warm_up``, timed separately), as a flight stack would. Reported: replan latency p50 / p95 / max
 against the delay, replans that were late, collisions of the flight with the truth (must be 0), arrivals.
 """
 
@@ -34,13 +34,13 @@ from typing import Any
 
 import numpy as np
 
-from core.moving import MovingObstacle
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Box, Room, Scene
-from core.status import PlanStatus
-from core.verify import Verifier
-from ocp.pipeline import PlanOptions, plan
-from ocp.simulation import Deviation, SimulationOptions, deviate, simulate
+from kinopt.core.moving import MovingObstacle
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Box, Room, Scene
+from kinopt.core.status import PlanStatus
+from kinopt.core.verify import Verifier
+from kinopt.planning.pipeline import PlanOptions, plan
+from kinopt.planning.simulation import Deviation, SimulationOptions, deviate, simulate
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
 START = (0.6, 3.0, 1.2, 0.0, 0.0, 0.0)

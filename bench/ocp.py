@@ -20,17 +20,17 @@ from pathlib import Path
 import numpy as np
 
 from bench.scenes import SCENES
-from core.errors import KinoptError
-from core.grid import lower_bound
-from core.rrt import RRTPlanner
-from core.termination import Termination
-from core.trajectory import Trajectory
-from core.verify import Verifier
-from ocp import min_time
-from ocp.min_time import OCPOptions
-from ocp.refine import Refinement, refine
-from ocp.warm_start import guide_warm_start
-from service.schemas import PlanRequestModel, to_problem
+from kinopt.core.errors import KinoptError
+from kinopt.core.grid import lower_bound
+from kinopt.core.rrt import RRTPlanner
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import Trajectory
+from kinopt.core.verify import Verifier
+from kinopt.ocp import min_time
+from kinopt.ocp.min_time import OCPOptions
+from kinopt.ocp.refine import Refinement, refine
+from kinopt.ocp.warm_start import guide_warm_start
+from kinopt.service.schemas import PlanRequestModel, to_problem
 
 
 def _row(

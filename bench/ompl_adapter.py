@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.problem import PlanningProblem
-from core.trajectory import ControlHold, Trajectory
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.trajectory import ControlHold, Trajectory
 
 PLANNERS = ("RRT", "KPIECE1", "EST")
 UNAVAILABLE = {

@@ -23,8 +23,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from service.client import InvalidRequestError, KinoptClient
-from service.schemas import StartModel, TrajectoryModel
+from kinopt.service.client import InvalidRequestError, KinoptClient
+from kinopt.service.schemas import StartModel, TrajectoryModel
 
 TRAFFIC = Path(__file__).resolve().parents[1] / "examples" / "traffic.json"
 
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     env = {**os.environ, "KINOPT_WORKERS": "1", "KINOPT_DB_PATH": f"/tmp/kinopt-bench-{os.getpid()}.db"}
     server = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--port", str(args.port), "--workers", "1"],
+        [sys.executable, "-m", "kinopt.service.cli", "serve", "--port", str(args.port), "--workers", "1"],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

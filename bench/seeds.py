@@ -31,7 +31,7 @@ OMPL = ("ompl:RRT", "ompl:KPIECE1", "ompl:EST")
 
 
 def _problem(scene: str) -> Any:
-    from service.schemas import PlanRequestModel, to_problem
+    from kinopt.service.schemas import PlanRequestModel, to_problem
 
     return to_problem(PlanRequestModel.model_validate(SCENES[scene]()))[0]
 
@@ -41,8 +41,8 @@ def run_one(job: tuple[str, str, int, float]) -> dict[str, Any]:
     import logging
 
     logging.disable(logging.INFO)
-    from core.errors import KinoptError
-    from core.verify import Verifier
+    from kinopt.core.errors import KinoptError
+    from kinopt.core.verify import Verifier
 
     problem = _problem(scene)
     row: dict[str, Any] = {"scene": scene, "planner": planner, "seed": seed}
@@ -54,9 +54,9 @@ def run_one(job: tuple[str, str, int, float]) -> dict[str, Any]:
         row.update(success=r.solved, time_s=r.time_s, nodes=r.nodes)
         traj = r.trajectory
     else:
-        from core.guide import clear_cache
-        from core.termination import Termination
-        from ocp.pipeline import PlannerKind, PlanOptions, make_planner
+        from kinopt.core.guide import clear_cache
+        from kinopt.core.termination import Termination
+        from kinopt.planning.pipeline import PlannerKind, PlanOptions, make_planner
 
         clear_cache()
         p = make_planner(PlannerKind(planner), PlanOptions())

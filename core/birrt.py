@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from core.errors import NoSolutionFound
-from core.integrate import rollout_constant
-from core.rrt import RRTPlanner
-from core.tree import Edge, Tree, TreeOptions, _Context, _Found, join, path_edge
+from kinopt.core.errors import NoSolutionFound
+from kinopt.core.integrate import rollout_constant
+from kinopt.core.rrt import RRTPlanner
+from kinopt.core.tree import Edge, Tree, TreeOptions, _Context, _Found, join, path_edge
 
 log = logging.getLogger(__name__)
 

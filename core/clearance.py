@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.problem import PlanningProblem
-from core.scene import Box, Cylinder, Scene, Sphere
-from core.vehicle import Array
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.scene import Box, Cylinder, Scene, Sphere
+from kinopt.core.vehicle import Array
 
 
 def _sdf(q: Array) -> Array:

@@ -9,9 +9,9 @@ from __future__ import annotations
 import fcl
 import numpy as np
 
-from core.moving import MovingObstacle
-from core.scene import Box, Cylinder, Obstacle, Scene, Sphere
-from core.vehicle import Array
+from kinopt.core.moving import MovingObstacle
+from kinopt.core.scene import Box, Cylinder, Obstacle, Scene, Sphere
+from kinopt.core.vehicle import Array
 
 _WALL_THICKNESS = 1.0
 

@@ -30,14 +30,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.clearance import BatchedClearance
-from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
-from core.integrate import rk4_step
-from core.problem import PlanningProblem
-from core.steering import moving_margin_m
-from core.termination import Termination
-from core.trajectory import ControlHold, Trajectory
-from core.vehicle import Array
+from kinopt.core.clearance import BatchedClearance
+from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
+from kinopt.core.integrate import rk4_step
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.steering import moving_margin_m
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.vehicle import Array
 
 log = logging.getLogger(__name__)
 

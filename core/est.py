@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.errors import NoSolutionFound
-from core.integrate import rollout_constant
-from core.tree import Edge, Tree, TreeOptions, TreePlanner, _Context, _finite, _Found, join, path_edge
+from kinopt.core.errors import NoSolutionFound
+from kinopt.core.integrate import rollout_constant
+from kinopt.core.tree import Edge, Tree, TreeOptions, TreePlanner, _Context, _finite, _Found, join, path_edge
 
 
 @dataclass(frozen=True)

@@ -28,10 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from core.grid import OccupancyGrid, path_length
-from core.moving import AfterLast
-from core.problem import PlanningProblem
-from core.vehicle import Array
+from kinopt.core.grid import OccupancyGrid, path_length
+from kinopt.core.moving import AfterLast
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.vehicle import Array
 
 log = logging.getLogger(__name__)
 

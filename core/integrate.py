@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from core.vehicle import Array, Vehicle, derivative_terms
+from kinopt.core.vehicle import Array, Vehicle, derivative_terms
 
 
 def rk4_step(

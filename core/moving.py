@@ -21,9 +21,9 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from core.errors import InvalidSceneError
-from core.scene import Box, Room, Sphere, _box_sdf, rotation_rpy
-from core.vehicle import Array
+from kinopt.core.errors import InvalidSceneError
+from kinopt.core.scene import Box, Room, Sphere, _box_sdf, rotation_rpy
+from kinopt.core.vehicle import Array
 
 
 class AfterLast(StrEnum):

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.vehicle import Array
+from kinopt.core.vehicle import Array
 
 
 @dataclass(frozen=True)

@@ -9,9 +9,9 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from core.errors import ErrorCode, InvalidRequestError
-from core.scene import Scene
-from core.vehicle import Array, Vehicle
+from kinopt.core.errors import ErrorCode, InvalidRequestError
+from kinopt.core.scene import Scene
+from kinopt.core.vehicle import Array, Vehicle
 
 
 class Objective(StrEnum):

@@ -29,9 +29,9 @@ import math
 
 import numpy as np
 
-from core.errors import NoSolutionFound
-from core.integrate import rollout_constant
-from core.tree import (
+from kinopt.core.errors import NoSolutionFound
+from kinopt.core.integrate import rollout_constant
+from kinopt.core.tree import (
     Edge,
     Steering,
     Tree,

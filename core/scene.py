@@ -13,11 +13,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from core.errors import InvalidSceneError
-from core.vehicle import Array
+from kinopt.core.errors import InvalidSceneError
+from kinopt.core.vehicle import Array
 
 if TYPE_CHECKING:
-    from core.moving import MovingObstacle
+    from kinopt.core.moving import MovingObstacle
 
 
 def _vec(values: tuple[float, ...] | list[float] | Array, n: int, fieldname: str) -> tuple[float, ...]:

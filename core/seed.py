@@ -7,9 +7,9 @@ from typing import Protocol
 
 import numpy as np
 
-from core.problem import PlanningProblem
-from core.termination import Termination
-from core.trajectory import Trajectory
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import Trajectory
 
 
 @dataclass(frozen=True)

@@ -34,11 +34,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.clearance import BatchedClearance
-from core.grid import min_time_1d
-from core.integrate import rk4_step
-from core.problem import PlanningProblem
-from core.vehicle import Array
+from kinopt.core.clearance import BatchedClearance
+from kinopt.core.grid import min_time_1d
+from kinopt.core.integrate import rk4_step
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.vehicle import Array
 
 _T_FACTORS = np.array([1.0, 1.12, 1.25, 1.4, 1.6, 1.85, 2.15, 2.5, 3.0, 3.6, 4.4, 5.5])
 _A_SCALES = np.array([1.0, 0.5])

@@ -7,7 +7,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from core.vehicle import Array
+from kinopt.core.vehicle import Array
 
 
 class ControlHold(StrEnum):

@@ -39,17 +39,17 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from core.clearance import BatchedClearance
-from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
-from core.guide import Guide, GuideOptions, guide_for
-from core.integrate import rollout_constant
-from core.neighbors import NearestNeighbors, StateMetric
-from core.problem import PlanningProblem
-from core.seed import SeedResult
-from core.steering import Segment, StateSteering, SteeringOptions, moving_margin_m
-from core.termination import Termination
-from core.trajectory import ControlHold, Trajectory
-from core.vehicle import Array
+from kinopt.core.clearance import BatchedClearance
+from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
+from kinopt.core.guide import Guide, GuideOptions, guide_for
+from kinopt.core.integrate import rollout_constant
+from kinopt.core.neighbors import NearestNeighbors, StateMetric
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.seed import SeedResult
+from kinopt.core.steering import Segment, StateSteering, SteeringOptions, moving_margin_m
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.vehicle import Array
 
 log = logging.getLogger(__name__)
 

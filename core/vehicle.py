@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from core.errors import InvalidBoundsError
+from kinopt.core.errors import InvalidBoundsError
 
 STATE_DIM = 6
 CONTROL_DIM = 3

@@ -15,11 +15,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from core.collision import CollisionWorld
-from core.integrate import rk4_step_scalar
-from core.problem import GoalRegion, PlanningProblem
-from core.trajectory import ControlHold, Trajectory
-from core.vehicle import Array
+from kinopt.core.collision import CollisionWorld
+from kinopt.core.integrate import rk4_step_scalar
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.vehicle import Array
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,8 @@ import json
 import sys
 from pathlib import Path
 
-from service.client import AsyncKinoptClient
-from service.schemas import JobModel
+from kinopt.service.client import AsyncKinoptClient
+from kinopt.service.schemas import JobModel
 
 LAB = Path(__file__).resolve().parent / "lab.json"
 

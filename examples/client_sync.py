@@ -13,8 +13,8 @@ import json
 import sys
 from pathlib import Path
 
-from service.client import ApiError, KinoptClient
-from service.schemas import JobEventModel
+from kinopt.service.client import ApiError, KinoptClient
+from kinopt.service.schemas import JobEventModel
 
 LAB = Path(__file__).resolve().parent / "lab.json"
 

@@ -16,12 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.errors import InvalidRequestError
-from core.problem import PlanningProblem
-from core.trajectory import Trajectory
-from core.vehicle import Array, Body
-from ocp.obstacles import moving_parameters, moving_shape, obstacle_parameters
-from ocp.options import OCPOptions
+from kinopt.core.errors import InvalidRequestError
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.trajectory import Trajectory
+from kinopt.core.vehicle import Array, Body
+from kinopt.ocp.obstacles import moving_parameters, moving_shape, obstacle_parameters
+from kinopt.ocp.options import OCPOptions
 
 
 @dataclass(frozen=True, eq=False)

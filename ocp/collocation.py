@@ -17,9 +17,9 @@ from typing import Any
 
 import casadi as ca
 
-from core.vehicle import Body
-from ocp.model import body_sphere_centers, f_casadi
-from ocp.obstacles import MovingShape, clearance_constraints, moving_constraints
+from kinopt.core.vehicle import Body
+from kinopt.ocp.model import body_sphere_centers, f_casadi
+from kinopt.ocp.obstacles import MovingShape, clearance_constraints, moving_constraints
 
 
 @dataclass

@@ -41,17 +41,17 @@ from typing import Any, cast
 import casadi as ca
 import numpy as np
 
-from core.grid import OccupancyGrid
-from core.problem import PlanningProblem
-from core.scene import RopePlane
-from core.termination import Termination
-from core.trajectory import ControlHold, Trajectory
-from core.vehicle import Array, Body
-from core.verify import Certificate, Verifier
-from ocp.bounds import _body_speed, problem_data
-from ocp.collocation import hermite_simpson_phase
-from ocp.min_time import IterationCallback
-from ocp.obstacles import (
+from kinopt.core.grid import OccupancyGrid
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.scene import RopePlane
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.vehicle import Array, Body
+from kinopt.core.verify import Certificate, Verifier
+from kinopt.ocp.bounds import _body_speed, problem_data
+from kinopt.ocp.collocation import hermite_simpson_phase
+from kinopt.ocp.min_time import IterationCallback
+from kinopt.ocp.obstacles import (
     MovingShape,
     moving_parameters,
     moving_shape,
@@ -59,8 +59,8 @@ from ocp.obstacles import (
     obstacle_parameters,
     obstacle_parameters_size,
 )
-from ocp.options import OCPOptions
-from ocp.warm_start import guide_warm_start
+from kinopt.ocp.options import OCPOptions
+from kinopt.ocp.warm_start import guide_warm_start
 
 log = logging.getLogger(__name__)
 
@@ -360,8 +360,8 @@ class ContingencyOCP:
         """An RRT seed from the crossing state flown with the broken dynamics (a vehicle whose default mode is
         the strike ``sign``; the mini-project's switch variable), or None within the budget. ``t0``: the scene
         time of the crossing [s]; the seed is grown among the moving obstacles on the clock shifted by it."""
-        from core.errors import KinoptError
-        from core.rrt import RRTPlanner
+        from kinopt.core.errors import KinoptError
+        from kinopt.core.rrt import RRTPlanner
 
         problem = self.problem
         broken = dataclasses.replace(problem.vehicle, mode_sign=sign)
@@ -643,7 +643,7 @@ def resolve_branch(
     ``measured_time_s`` is the strike's scene time (the nominal plan's clock, which starts at 0): the re-solve
     poses the moving obstacles from there (the scene shifted by it), and its trajectory (times from 0 at the
     strike) is verified against the unshifted scene with ``t0`` = that time."""
-    from ocp.min_time import MinTimeOCP
+    from kinopt.ocp.min_time import MinTimeOCP
 
     if sign not in (1, -1):
         raise ValueError("sign must be +1 or -1")

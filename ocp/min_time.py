@@ -40,15 +40,15 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from core.problem import Objective, PlanningProblem
-from core.termination import Termination
-from core.trajectory import ControlHold, Trajectory
-from core.vehicle import Array, Body
-from ocp.bounds import ProblemData, problem_data
-from ocp.collocation import hermite_simpson_phase
-from ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
-from ocp.options import OCPOptions
-from ocp.shooting import ShootingLayout, build_shooting, shooting_arrays, shooting_solution
+from kinopt.core.problem import Objective, PlanningProblem
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.vehicle import Array, Body
+from kinopt.ocp.bounds import ProblemData, problem_data
+from kinopt.ocp.collocation import hermite_simpson_phase
+from kinopt.ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
+from kinopt.ocp.options import OCPOptions
+from kinopt.ocp.shooting import ShootingLayout, build_shooting, shooting_arrays, shooting_solution
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from core.vehicle import Body, derivative_terms
+from kinopt.core.vehicle import Body, derivative_terms
 
 
 def f_casadi(x: Any, u: Any, yaw_bias: Any = 0.0) -> Any:

@@ -21,8 +21,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from core.moving import AfterLast, MovingObstacle
-from core.scene import Box, Cylinder, Scene, Sphere
+from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.scene import Box, Cylinder, Scene, Sphere
 
 SMOOTHING_M = 0.01
 

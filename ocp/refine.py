@@ -22,13 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.problem import PlanningProblem
-from core.scene import Obstacle, Scene
-from core.termination import Termination
-from core.trajectory import Trajectory
-from core.vehicle import Array
-from core.verify import Certificate, Verifier
-from ocp.min_time import MinTimeOCP, OCPOptions, OCPResult
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.scene import Obstacle, Scene
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import Trajectory
+from kinopt.core.vehicle import Array
+from kinopt.core.verify import Certificate, Verifier
+from kinopt.ocp.min_time import MinTimeOCP, OCPOptions, OCPResult
 
 log = logging.getLogger(__name__)
 

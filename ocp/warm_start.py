@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.grid import min_time_1d, path_length
-from core.problem import PlanningProblem
-from core.trajectory import ControlHold, Trajectory
-from core.vehicle import Array
+from kinopt.core.grid import min_time_1d, path_length
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.vehicle import Array
 
 
 def _speed_profile(length: float, v0: float, vf: float | None, vmax: float, amax: float, t: Array) -> Array:

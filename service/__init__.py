@@ -1,3 +1,2 @@
-"""kinopt service: FastAPI app, schemas, worker pool, settings, CLI and plots (imports core and ocp)."""
-
-__version__ = "0.1.0"
+"""kinopt service: FastAPI routers, tasks, jobs and storage, executors, settings, SDK, CLI and viewer (imports
+``kinopt.planning``, ``kinopt.ocp`` and ``kinopt.core``)."""

@@ -14,9 +14,9 @@ import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from core.verify import Verifier  # noqa: E402
-from ocp.simulation import SimulationResult  # noqa: E402
-from service.plot import _draw_scene_top, moving_patch  # noqa: E402
+from kinopt.core.verify import Verifier  # noqa: E402
+from kinopt.planning.simulation import SimulationResult  # noqa: E402
+from kinopt.service.plot import _draw_scene_top, moving_patch  # noqa: E402
 
 
 def animate_simulation(

@@ -28,15 +28,15 @@ from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from core.errors import ErrorCode, KinoptError
-from service import __version__
-from service.errors import ServiceError, ServiceErrorCode, error_response
-from service.executor import Executor, LocalProcessExecutor
-from service.jobs import JobManager
-from service.logs import request_id_var
-from service.metrics import Metrics
-from service.replanning import REPLAN_TASK, ReplanRequestModel, ReplanResponseModel
-from service.schemas import (
+from kinopt.core.errors import ErrorCode, KinoptError
+from kinopt import __version__
+from kinopt.service.errors import ServiceError, ServiceErrorCode, error_response
+from kinopt.service.executor import Executor, LocalProcessExecutor
+from kinopt.service.jobs import JobManager
+from kinopt.service.logs import request_id_var
+from kinopt.service.metrics import Metrics
+from kinopt.service.replanning import REPLAN_TASK, ReplanRequestModel, ReplanResponseModel
+from kinopt.service.schemas import (
     ErrorResponse,
     JobEventModel,
     JobModel,
@@ -48,9 +48,9 @@ from service.schemas import (
     job_summary_model,
     to_problem,
 )
-from service.settings import Settings
-from service.store import STATE_EVENT, JobState, JobStore, SqliteJobStore
-from service.strike import NoContingency, StrikeRequest, StrikeResponse, resolve_answer, stored_answer
+from kinopt.service.settings import Settings
+from kinopt.service.store import STATE_EVENT, JobState, JobStore, SqliteJobStore
+from kinopt.service.strike import NoContingency, StrikeRequest, StrikeResponse, resolve_answer, stored_answer
 
 log = logging.getLogger(__name__)
 access_log = logging.getLogger("kinopt.access")
@@ -514,7 +514,7 @@ def create_app(
     )
     async def view_job(job_id: str) -> HTMLResponse:
         """An interactive 3-D page of the scene, seed and trajectory with a time slider (nothing fetched)."""
-        from service.viewer import render_html
+        from kinopt.service.viewer import render_html
 
         job = job_model(_job(job_id))
         title = f"kinopt job {job.id}: {job.state}"

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from core.errors import KinoptError
+from kinopt.core.errors import KinoptError
 
 log = logging.getLogger("kinopt")
 
@@ -75,8 +75,8 @@ def _input_error(exc: ValidationError | KinoptError, what: str) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from ocp.pipeline import plan
-    from service.schemas import PlanRequestModel, response_model, to_problem
+    from kinopt.planning.pipeline import plan
+    from kinopt.service.schemas import PlanRequestModel, response_model, to_problem
 
     try:
         raw = json.loads(Path(args.request).read_text())
@@ -100,7 +100,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         Path(args.out).write_text(json.dumps({**resp, "request": req.model_dump(mode="json")}, indent=1))
         sys.stdout.write(f"wrote {args.out}\n")
     if args.plot:
-        from service.plot import plot_plan
+        from kinopt.service.plot import plot_plan
 
         title = f"{Path(args.request).name}: {resp['status']}"
         if result.duration_s is not None:
@@ -114,7 +114,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 def _cmd_plot(args: argparse.Namespace) -> int:
     """Draw a saved answer: ``kinopt plan --out`` files (answer + request), or a job document
     (``GET /v1/jobs/{id}``: request + result); ``--request`` supplies the request for a bare answer."""
-    from service.schemas import PlanRequestModel, PlanResponseModel
+    from kinopt.service.schemas import PlanRequestModel, PlanResponseModel
 
     try:
         doc = json.loads(Path(args.plan).read_text())
@@ -138,16 +138,16 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         sys.stderr.write("kinopt: nothing to write: give --html and/or --png\n")
         return 2
     if args.html:
-        from service.viewer import render_html
+        from kinopt.service.viewer import render_html
 
         Path(args.html).write_text(render_html(request, response))
         sys.stdout.write(f"wrote {args.html}\n")
     if args.png:
         import numpy as np
 
-        from core.trajectory import ControlHold, Trajectory
-        from service.plot import plot_plan
-        from service.schemas import TrajectoryModel, to_problem
+        from kinopt.core.trajectory import ControlHold, Trajectory
+        from kinopt.service.plot import plot_plan
+        from kinopt.service.schemas import TrajectoryModel, to_problem
 
         def traj(model: TrajectoryModel | None) -> Trajectory | None:
             if model is None:
@@ -172,11 +172,11 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    """Fly a plan through obstacle deviations, replanning on each (``ocp.simulation``)."""
+    """Fly a plan through obstacle deviations, replanning on each (``planning.simulation``)."""
     import dataclasses
 
-    from ocp.simulation import SimulationOptions, simulate
-    from service.schemas import EventsModel, PlanRequestModel, to_deviations, to_problem
+    from kinopt.planning.simulation import SimulationOptions, simulate
+    from kinopt.service.schemas import EventsModel, PlanRequestModel, to_deviations, to_problem
 
     try:
         raw = json.loads(Path(args.scene).read_text())
@@ -236,7 +236,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         Path(args.out).write_text(json.dumps(report, indent=1))
         sys.stdout.write(f"wrote {args.out}\n")
     if args.gif:
-        from service.animate import animate_simulation
+        from kinopt.service.animate import animate_simulation
 
         frames = animate_simulation(res, args.gif)
         sys.stdout.write(f"wrote {args.gif} ({frames} frames)\n")
@@ -250,15 +250,15 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     if args.workers is not None:
         os.environ["KINOPT_WORKERS"] = str(args.workers)
-    from service.logs import configure_logging
-    from service.settings import Settings
+    from kinopt.service.logs import configure_logging
+    from kinopt.service.settings import Settings
 
     settings = Settings()
     configure_logging(settings.log_level, settings.log_format)
     # log_config=None: keep kinopt's structured logging; the graceful timeout bounds how long open event
     # streams can hold up a shutdown (running jobs are then re-queued by the app's lifespan).
     uvicorn.run(
-        "service.app:app",
+        "kinopt.service.app:app",
         host=args.host,
         port=args.port,
         log_config=None,
@@ -269,7 +269,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_schema(args: argparse.Namespace) -> int:
-    from service.schemas import PlanRequestModel, SceneModel
+    from kinopt.service.schemas import PlanRequestModel, SceneModel
 
     model = SceneModel if args.which == "scene" else PlanRequestModel
     sys.stdout.write(json.dumps(model.model_json_schema(), indent=2) + "\n")

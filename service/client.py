@@ -1,7 +1,7 @@
 """Typed Python clients of the kinopt service, sync (:class:`KinoptClient`) and async (:class:`AsyncKinoptClient`),
 on httpx, speaking the service's own pydantic models (``service.schemas``).
 
-    from service.client import KinoptClient
+    from kinopt.service.client import KinoptClient
     with KinoptClient("http://127.0.0.1:8000", api_key=None) as kc:
         answer = kc.plan(request)                       # PlanResponseModel (sync endpoint)
         job = kc.submit(request)                        # JobModel, state queued/running
@@ -25,8 +25,8 @@ from typing import Any, Self
 
 import httpx
 
-from service.replanning import ReplanRequestModel, ReplanResponseModel
-from service.schemas import (
+from kinopt.service.replanning import ReplanRequestModel, ReplanResponseModel
+from kinopt.service.schemas import (
     JobEventModel,
     JobModel,
     JobPageModel,
@@ -36,8 +36,8 @@ from service.schemas import (
     PlanResponseModel,
     StartModel,
 )
-from service.store import JobState
-from service.strike import StrikeRequest, StrikeResponse
+from kinopt.service.store import JobState
+from kinopt.service.strike import StrikeRequest, StrikeResponse
 
 
 def _replan_body(

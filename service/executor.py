@@ -103,8 +103,8 @@ def worker_main(
     # oversubscribe the machine. Set before numpy is first imported in this process.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    from service.logs import configure_logging, job_id_var
-    from service.worker import after_task, run_task, warm_up
+    from kinopt.service.logs import configure_logging, job_id_var
+    from kinopt.service.worker import after_task, run_task, warm_up
 
     configure_logging(log_level, log_format)
     threading.Thread(target=_watch_parent, name="watch-parent", daemon=True).start()

@@ -21,12 +21,12 @@ from contextlib import asynccontextmanager, suppress
 from dataclasses import dataclass
 from typing import Any
 
-from service.errors import ServiceError, ServiceErrorCode
-from service.executor import Executor, TaskOutcome
-from service.logs import job_id_var
-from service.metrics import Metrics
-from service.settings import Settings
-from service.store import JobRecord, JobState, JobStore
+from kinopt.service.errors import ServiceError, ServiceErrorCode
+from kinopt.service.executor import Executor, TaskOutcome
+from kinopt.service.logs import job_id_var
+from kinopt.service.metrics import Metrics
+from kinopt.service.settings import Settings
+from kinopt.service.store import JobRecord, JobState, JobStore
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Replanning over HTTP: ``POST /v1/plans/{id}/replan`` (the plan id is a job id, or an earlier replan's id).
 
 The server sends the stored plan (its request, on the plan clock, and its result) with the replan body to a
-planning worker (``service.worker``), which runs :func:`ocp.replan.replan` on its warm NLP cache. The new plan is
+planning worker (``service.worker``), which runs :func:`planning.replan.replan` on its warm NLP cache. The new plan is
 stored as a finished job whose request is the original one with the updated obstacle predictions, so it can be
 viewed, listed and replanned from in turn; its result carries ``start_time_s``, where it begins on the plan clock.
 """
@@ -14,11 +14,11 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from core.status import PlanStatus
-from core.trajectory import ControlHold, Trajectory
-from core.verify import Certificate
-from ocp.replan import CurrentPlan, ReplanRequest, replan
-from service.schemas import (
+from kinopt.core.status import PlanStatus
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.verify import Certificate
+from kinopt.planning.replan import CurrentPlan, ReplanRequest, replan
+from kinopt.service.schemas import (
     MAX_MOVING,
     MovingObstacleModel,
     PlanRequestModel,

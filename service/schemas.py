@@ -13,21 +13,21 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from core.errors import InvalidRequestError, KinoptError
-from core.moving import AfterLast, MovingObstacle
-from core.problem import GoalRegion, Objective, PlanningProblem
-from core.rrt import RRTOptions
-from core.scene import Box, Cylinder, Obstacle, Room, RopePlane, Scene, Sphere
-from core.status import PlanStatus
-from core.trajectory import Trajectory
-from core.tree import Steering
-from core.vehicle import STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
-from core.verify import Certificate
-from ocp.contingency import ContingencyMode, ContingencyOptions, ContingencyPlan
-from ocp.min_time import OCPOptions
-from ocp.pipeline import OCPStage, PlannerKind, PlanOptions, PlanResult, SeedStage
-from ocp.simulation import Deviation
-from service.store import EventRecord, JobRecord, JobState
+from kinopt.core.errors import InvalidRequestError, KinoptError
+from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.problem import GoalRegion, Objective, PlanningProblem
+from kinopt.core.rrt import RRTOptions
+from kinopt.core.scene import Box, Cylinder, Obstacle, Room, RopePlane, Scene, Sphere
+from kinopt.core.status import PlanStatus
+from kinopt.core.trajectory import Trajectory
+from kinopt.core.tree import Steering
+from kinopt.core.vehicle import STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
+from kinopt.core.verify import Certificate
+from kinopt.ocp.contingency import ContingencyMode, ContingencyOptions, ContingencyPlan
+from kinopt.ocp.min_time import OCPOptions
+from kinopt.planning.pipeline import OCPStage, PlannerKind, PlanOptions, PlanResult, SeedStage
+from kinopt.planning.simulation import Deviation
+from kinopt.service.store import EventRecord, JobRecord, JobState
 
 MAX_OBSTACLES = 500
 MAX_MOVING = 32

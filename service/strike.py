@@ -13,10 +13,10 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from core.trajectory import ControlHold, Trajectory
-from core.verify import Certificate
-from ocp.contingency import resolve_branch
-from service.schemas import PlanRequestModel, StartModel, TrajectoryModel, to_problem, trajectory_model
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.verify import Certificate
+from kinopt.ocp.contingency import resolve_branch
+from kinopt.service.schemas import PlanRequestModel, StartModel, TrajectoryModel, to_problem, trajectory_model
 
 
 class StrikeRequest(BaseModel):

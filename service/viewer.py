@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import plotly.graph_objects as go
 
-from core.moving import MovingObstacle
-from core.scene import Box, Cylinder, Sphere
-from service.schemas import PlanRequestModel, PlanResponseModel, TrajectoryModel, to_scene
+from kinopt.core.moving import MovingObstacle
+from kinopt.core.scene import Box, Cylinder, Sphere
+from kinopt.service.schemas import PlanRequestModel, PlanResponseModel, TrajectoryModel, to_scene
 
 DIV_ID = "kinopt-view"
 MAX_FRAMES = 150

@@ -11,14 +11,14 @@ import os
 import time
 from typing import Any
 
-from core.errors import KinoptError
-from core.progress import ProgressSink
-from core.termination import CancelFlag
-from ocp.pipeline import plan
-from ocp.replan import warm_up as warm_up_replans
-from service.executor import TaskOutcome
-from service.replanning import REPLAN_TASK, current_plan, run_replan
-from service.schemas import PlanRequestModel, response_model, to_problem
+from kinopt.core.errors import KinoptError
+from kinopt.core.progress import ProgressSink
+from kinopt.core.termination import CancelFlag
+from kinopt.planning.pipeline import plan
+from kinopt.planning.replan import warm_up as warm_up_replans
+from kinopt.service.executor import TaskOutcome
+from kinopt.service.replanning import REPLAN_TASK, current_plan, run_replan
+from kinopt.service.schemas import PlanRequestModel, response_model, to_problem
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def run_task(request: dict[str, Any], cancel: CancelFlag, progress: ProgressSink
 def after_task(request: dict[str, Any], outcome: TaskOutcome) -> float | None:
     """Idle-time work once the answer has been sent: after a plan among moving obstacles, build (in this
     process's cache) the NLP its replans will use, by replanning once at its start with a generous deadline
-    (``ocp.replan.warm_up``), so that the flight's first replan meets its start delay. Returns the time it took
+    (``planning.replan.warm_up``), so that the flight's first replan meets its start delay. Returns the time it took
     [s], or None when there was nothing to do. Off with ``KINOPT_REPLAN_WARM_UP=0``. Never raises: a failure
     here is logged and costs only the first replan's latency."""
     if os.environ.get("KINOPT_REPLAN_WARM_UP", "1").lower() in ("0", "false", "no"):

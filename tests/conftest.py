@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Box, Cylinder, Room, Scene, Sphere
-from core.trajectory import Trajectory
-from core.verify import Certificate, Verifier
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Box, Cylinder, Room, Scene, Sphere
+from kinopt.core.trajectory import Trajectory
+from kinopt.core.verify import Certificate, Verifier
 
 ROOT = Path(__file__).resolve().parent.parent
 LAB_JSON = ROOT / "examples" / "lab.json"

@@ -1,8 +1,8 @@
 import numpy as np
 
-from core.clearance import BatchedClearance
-from core.problem import PlanningProblem
-from core.vehicle import Body, Vehicle
+from kinopt.core.clearance import BatchedClearance
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.vehicle import Body, Vehicle
 from tests.conftest import cluttered_problem
 
 

@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from core.errors import NoSolutionFound
-from core.escape import EscapeOptions, EscapePlanner, hover_clear
-from core.moving import MovingObstacle
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Box, Room, Scene
-from core.termination import Termination
-from core.trajectory import ControlHold, Trajectory
-from core.verify import Verifier
+from kinopt.core.errors import NoSolutionFound
+from kinopt.core.escape import EscapeOptions, EscapePlanner, hover_clear
+from kinopt.core.moving import MovingObstacle
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Box, Room, Scene
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.verify import Verifier
 
 ROOM = Room((0, 0, 0), (10, 6, 3))
 HORIZON = 4.0

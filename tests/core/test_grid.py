@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from core.grid import OccupancyGrid, lower_bound, min_time_1d, path_length
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Box, Room, Scene
+from kinopt.core.grid import OccupancyGrid, lower_bound, min_time_1d, path_length
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Box, Room, Scene
 from tests.conftest import open_room_problem
 
 
@@ -58,7 +58,7 @@ def test_lower_bound_with_a_goal_ball_across_a_wall_stays_below_a_feasible_fligh
 
 
 def test_lower_bound_lets_an_elongated_body_through_a_slot():
-    from core.vehicle import Body, Vehicle
+    from kinopt.core.vehicle import Body, Vehicle
 
     body = Body(offsets=((0.3, 0.0, 0.0), (-0.3, 0.0, 0.0)), radii=(0.1, 0.1))
     # A 2 m wall with a 0.35 m slot at the start's height and y: too narrow for the bounding sphere (0.4 m).

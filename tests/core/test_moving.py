@@ -7,12 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from core.errors import InvalidSceneError
-from core.moving import AfterLast, MovingObstacle
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Box, Room, Scene, Sphere
-from core.trajectory import ControlHold, Trajectory
-from core.verify import Verifier
+from kinopt.core.errors import InvalidSceneError
+from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Box, Room, Scene, Sphere
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.verify import Verifier
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
 

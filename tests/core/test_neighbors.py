@@ -1,6 +1,6 @@
 import numpy as np
 
-from core.neighbors import NearestNeighbors, StateMetric
+from kinopt.core.neighbors import NearestNeighbors, StateMetric
 
 
 def test_incremental_kdtree_matches_brute_force(rng):

@@ -4,17 +4,17 @@ import time
 import numpy as np
 import pytest
 
-from core.birrt import BiRRTOptions, BiRRTPlanner
-from core.errors import PlanningStopped
-from core.est import ESTPlanner
-from core.guide import guide_for
-from core.integrate import rollout_constant
-from core.problem import GoalRegion, PlanningProblem
-from core.rrt import RRTPlanner
-from core.scene import Box, Room, Scene
-from core.termination import Termination
-from core.trajectory import ControlHold
-from core.tree import Steering, TreeOptions
+from kinopt.core.birrt import BiRRTOptions, BiRRTPlanner
+from kinopt.core.errors import PlanningStopped
+from kinopt.core.est import ESTPlanner
+from kinopt.core.guide import guide_for
+from kinopt.core.integrate import rollout_constant
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.rrt import RRTPlanner
+from kinopt.core.scene import Box, Room, Scene
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import ControlHold
+from kinopt.core.tree import Steering, TreeOptions
 from tests.conftest import assert_verified, cluttered_problem, open_room_problem, sealed_goal_problem
 
 PLANNERS = [RRTPlanner, BiRRTPlanner, ESTPlanner]
@@ -104,7 +104,7 @@ def test_a_planner_given_50_ms_returns_within_50_ms_after_it(cls):
 def test_a_cancelled_planner_stops_with_the_cancel_code(cls):
     import threading
 
-    from core.errors import ErrorCode
+    from kinopt.core.errors import ErrorCode
 
     flag = threading.Event()
     flag.set()

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from core.rrt import RRTPlanner
-from core.termination import Termination
-from core.trajectory import ControlHold
+from kinopt.core.rrt import RRTPlanner
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import ControlHold
 from tests.conftest import assert_verified, cluttered_problem, open_room_problem
 
 

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from core.collision import CollisionWorld
-from core.errors import InvalidSceneError
-from core.scene import Box, Cylinder, Room, Scene, Sphere
+from kinopt.core.collision import CollisionWorld
+from kinopt.core.errors import InvalidSceneError
+from kinopt.core.scene import Box, Cylinder, Room, Scene, Sphere
 
 
 def _scene() -> Scene:

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from core.integrate import rollout_constant
-from core.problem import GoalRegion
-from core.steering import StateSteering, heading
-from core.trajectory import ControlHold, Trajectory
-from core.verify import Verifier
+from kinopt.core.integrate import rollout_constant
+from kinopt.core.problem import GoalRegion
+from kinopt.core.steering import StateSteering, heading
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.verify import Verifier
 from tests.conftest import open_room_problem
 
 

@@ -3,9 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from core.errors import InvalidBoundsError
-from core.integrate import rk4_step, rollout_constant
-from core.vehicle import Body, Bounds, BrokenMotor, Vehicle, dynamics
+from kinopt.core.errors import InvalidBoundsError
+from kinopt.core.integrate import rk4_step, rollout_constant
+from kinopt.core.vehicle import Body, Bounds, BrokenMotor, Vehicle, dynamics
 
 
 def test_dynamics_matches_the_model_formula(rng):

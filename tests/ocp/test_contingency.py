@@ -7,12 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Room, RopePlane, Scene
-from core.status import PlanStatus
-from core.vehicle import BrokenMotor, Vehicle
-from core.verify import Verifier
-from ocp.contingency import (
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Room, RopePlane, Scene
+from kinopt.core.status import PlanStatus
+from kinopt.core.vehicle import BrokenMotor, Vehicle
+from kinopt.core.verify import Verifier
+from kinopt.ocp.contingency import (
     ContingencyMode,
     ContingencyOCP,
     ContingencyOptions,
@@ -21,7 +21,7 @@ from ocp.contingency import (
     first_crossing_time,
     recover,
 )
-from ocp.pipeline import PlanOptions, plan
+from kinopt.planning.pipeline import PlanOptions, plan
 from tests.conftest import assert_verified
 
 

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Cylinder, Room, Scene
-from core.status import PlanStatus
-from ocp import min_time
-from ocp.min_time import MinTimeOCP, OCPOptions
-from ocp.pipeline import PlanOptions, plan
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Cylinder, Room, Scene
+from kinopt.core.status import PlanStatus
+from kinopt.ocp import min_time
+from kinopt.ocp.min_time import MinTimeOCP, OCPOptions
+from kinopt.planning.pipeline import PlanOptions, plan
 from tests.conftest import assert_verified, cluttered_problem, open_room_problem
 
 
@@ -44,10 +44,10 @@ def test_cached_solver_gives_the_cold_answer():
     pb = cluttered_problem()
     first = plan(pb, PlanOptions(seed=4, budget_s=30, seed_budget_after_ocp_s=30))
     warm = first.seed
-    from core.verify import Verifier
+    from kinopt.core.verify import Verifier
 
     flown = Verifier(pb).fly(warm)
-    from core.trajectory import Trajectory
+    from kinopt.core.trajectory import Trajectory
 
     dense = Trajectory(flown.times, flown.states, warm.control_at(flown.times), warm.hold)
     min_time.clear_cache()
@@ -64,7 +64,7 @@ def test_time_energy_objective_is_slower_but_gentler():
     fast = plan(pb, PlanOptions(seed=0, budget_s=30))
     from dataclasses import replace
 
-    from core.problem import Objective
+    from kinopt.core.problem import Objective
 
     gentle = plan(replace(pb, objective=Objective.TIME_ENERGY), PlanOptions(seed=0, budget_s=30))
     assert gentle.status is PlanStatus.OPTIMAL, gentle.reason
@@ -93,9 +93,9 @@ def test_thin_pillar_at_a_bend_is_not_cut():
 
 
 def test_ocp_stops_at_its_deadline():
-    from core.termination import Termination
-    from core.trajectory import Trajectory
-    from core.verify import Verifier
+    from kinopt.core.termination import Termination
+    from kinopt.core.trajectory import Trajectory
+    from kinopt.core.verify import Verifier
 
     pb = cluttered_problem()
     seed = plan(pb, PlanOptions(seed=0, budget_s=30, refine=False)).seed
@@ -129,7 +129,7 @@ def test_goal_yaw_pitch_and_speed_bounds_hold_at_arrival():
 def test_guide_start_converges_where_the_sampler_has_no_seed():
     """A wall with one small window: the OCP from the lower bound's path succeeds even with no RRT seed."""
     from bench.scenes import wall_window
-    from service.schemas import PlanRequestModel, to_problem
+    from kinopt.service.schemas import PlanRequestModel, to_problem
 
     pb, _ = to_problem(PlanRequestModel.model_validate(wall_window()))
     res = plan(pb, PlanOptions(seed=0, budget_s=30, starts=("guide",), seed_budget_after_ocp_s=0.05))
@@ -142,7 +142,7 @@ def test_guide_start_converges_where_the_sampler_has_no_seed():
 def test_thin_pillar_at_the_inner_corner_of_a_bend_is_not_cut():
     """An L-shaped route around a wall, with a 5 cm pillar just off the wall's corner, where the fastest path
     bends: the result re-flown at 5 ms keeps clear of both."""
-    from core.scene import Box
+    from kinopt.core.scene import Box
 
     scene = Scene(
         Room((0, 0, 0), (8, 8, 3)),
@@ -159,6 +159,6 @@ def test_thin_pillar_at_the_inner_corner_of_a_bend_is_not_cut():
 
 
 def _flown_xy(pb: PlanningProblem, traj) -> np.ndarray:
-    from core.verify import Verifier
+    from kinopt.core.verify import Verifier
 
     return Verifier(pb, step_s=0.005).fly(traj).states[:, :2]

@@ -1,8 +1,8 @@
 import casadi as ca
 import numpy as np
 
-from core.vehicle import Body, dynamics
-from ocp.model import body_sphere_centers, f_casadi
+from kinopt.core.vehicle import Body, dynamics
+from kinopt.ocp.model import body_sphere_centers, f_casadi
 
 
 def test_numpy_and_casadi_dynamics_agree(rng):

@@ -6,16 +6,16 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from core.moving import AfterLast, MovingObstacle
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Box, Room, Scene
-from core.trajectory import Trajectory
-from core.verify import Certificate, Verifier
-from ocp import min_time
-from ocp.min_time import MinTimeOCP, OCPOptions, OCPResult
-from ocp.obstacles import MovingShape, moving_constraint, moving_parameters, moving_shape
-from ocp.refine import refine
-from ocp.warm_start import guide_warm_start
+from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Box, Room, Scene
+from kinopt.core.trajectory import Trajectory
+from kinopt.core.verify import Certificate, Verifier
+from kinopt.ocp import min_time
+from kinopt.ocp.min_time import MinTimeOCP, OCPOptions, OCPResult
+from kinopt.ocp.obstacles import MovingShape, moving_constraint, moving_parameters, moving_shape
+from kinopt.ocp.refine import refine
+from kinopt.ocp.warm_start import guide_warm_start
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
 START = (1.0, 3.0, 1.5, 0.0, 0.0, 0.0)
@@ -182,7 +182,7 @@ def test_growing_obstacle_is_cleared_grown():
 
 def test_refine_keeps_moving_obstacles_even_far_from_the_warm_start():
     pb = _problem((_crossing(0.5, 0.5, radius=0.4),))
-    from ocp.refine import RefineOptions
+    from kinopt.ocp.refine import RefineOptions
 
     ref = refine(
         pb, _straight_warm(pb), "line", Verifier(pb), None, OCPOptions(), RefineOptions(active_radius_m=-1.0)

@@ -1,8 +1,8 @@
 import casadi as ca
 import numpy as np
 
-from core.scene import Box, Cylinder, Room, Scene, Sphere
-from ocp.obstacles import clearance_constraints, obstacle_counts, obstacle_parameters
+from kinopt.core.scene import Box, Cylinder, Room, Scene, Sphere
+from kinopt.ocp.obstacles import clearance_constraints, obstacle_counts, obstacle_parameters
 
 
 def test_smooth_constraints_are_conservative(rng):

@@ -5,11 +5,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from core.grid import lower_bound
-from core.verify import Verifier
-from ocp.min_time import MinTimeOCP, OCPResult
-from ocp.options import OCPOptions
-from ocp.warm_start import guide_warm_start
+from kinopt.core.grid import lower_bound
+from kinopt.core.verify import Verifier
+from kinopt.ocp.min_time import MinTimeOCP, OCPResult
+from kinopt.ocp.options import OCPOptions
+from kinopt.ocp.warm_start import guide_warm_start
 from tests.conftest import assert_verified, cluttered_problem, open_room_problem
 
 

@@ -72,7 +72,7 @@ class LiveServer:
                 [
                     sys.executable,
                     "-m",
-                    "service.cli",
+                    "kinopt.service.cli",
                     "serve",
                     "--port",
                     str(self.port),

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import ApiKeyMiddleware, create_app
-from service.settings import Settings
+from kinopt.service.app import ApiKeyMiddleware, create_app
+from kinopt.service.settings import Settings
 
 KEYS = "alpha-key-1,beta-key-2"
 

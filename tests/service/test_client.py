@@ -10,7 +10,7 @@ from typing import Any
 import httpx
 import pytest
 
-from service.client import (
+from kinopt.service.client import (
     ApiError,
     AsyncKinoptClient,
     AuthenticationError,
@@ -20,7 +20,7 @@ from service.client import (
     NotFoundError,
     QueueFullError,
 )
-from service.schemas import JobEventModel, JobModel, PlanResponseModel
+from kinopt.service.schemas import JobEventModel, JobModel, PlanResponseModel
 from tests.conftest import lab_request
 from tests.service.conftest import LiveServer, walled_request
 

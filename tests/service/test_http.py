@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service import __version__
-from service.app import create_app
-from service.schemas import PlanResponseModel
-from service.settings import Settings
+from kinopt import __version__
+from kinopt.service.app import create_app
+from kinopt.service.schemas import PlanResponseModel
+from kinopt.service.settings import Settings
 from tests.conftest import lab_request
 
 SYNC_CAP_S = 20.0

@@ -10,7 +10,7 @@ from typing import Any
 import httpx
 import pytest
 
-from service.schemas import PlanRequestModel
+from kinopt.service.schemas import PlanRequestModel
 from tests.conftest import lab_request
 from tests.service.conftest import LiveServer, check_viewer_page, wait_event, wait_state, walled_request
 
@@ -260,8 +260,8 @@ def test_structured_logs_carry_request_and_job_ids(live: LiveServer, lab_job: di
     assert access and access[0]["route"] == "/healthz" and access[0]["status"] == 200
     job_lines = [rec for rec in records if rec["job_id"] == job_id]
     loggers = {rec["logger"] for rec in job_lines}
-    assert "service.jobs" in loggers  # the server's view of the job
-    assert loggers - {"service.jobs"}, loggers  # and the planner's own lines, from the worker process
+    assert "kinopt.service.jobs" in loggers  # the server's view of the job
+    assert loggers - {"kinopt.service.jobs"}, loggers  # and the planner's own lines, from the worker process
     accepted = [rec for rec in job_lines if rec["msg"].startswith("job accepted")]
     assert accepted and accepted[0]["request_id"] is not None
 

@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from core.problem import Objective, PlanningProblem
-from core.scene import Box, Cylinder, Sphere
-from core.vehicle import Body, Bounds, BrokenMotor
-from ocp.pipeline import PlannerKind
-from service.schemas import (
+from kinopt.core.problem import Objective, PlanningProblem
+from kinopt.core.scene import Box, Cylinder, Sphere
+from kinopt.core.vehicle import Body, Bounds, BrokenMotor
+from kinopt.planning.pipeline import PlannerKind
+from kinopt.service.schemas import (
     BoundsModel,
     BrokenMotorModel,
     PlanRequestModel,

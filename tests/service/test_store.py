@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from service.store import JobState, SqliteJobStore
+from kinopt.service.store import JobState, SqliteJobStore
 
 REQ = {"scene": {"room": {"min": [0, 0, 0], "max": [1, 1, 1]}}, "options": {"budget_s": 3.0}}
 

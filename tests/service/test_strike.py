@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ocp.pipeline import plan
-from service.schemas import PlanRequestModel, response_model, to_problem
-from service.strike import NoContingency, StrikeRequest, resolve_answer, stored_answer
+from kinopt.planning.pipeline import plan
+from kinopt.service.schemas import PlanRequestModel, response_model, to_problem
+from kinopt.service.strike import NoContingency, StrikeRequest, resolve_answer, stored_answer
 
 ROPE = Path(__file__).resolve().parents[2] / "examples" / "rope_lab.json"
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.client import ApiError, KinoptClient
-from service.schemas import StartModel
+from kinopt.service.client import ApiError, KinoptClient
+from kinopt.service.schemas import StartModel
 from tests.conftest import lab_request
 from tests.service.conftest import LiveServer
 

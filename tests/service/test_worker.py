@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from ocp.min_time import clear_cache
-from service.replanning import REPLAN_TASK
-from service.worker import after_task, run_task
+from kinopt.ocp.min_time import clear_cache
+from kinopt.service.replanning import REPLAN_TASK
+from kinopt.service.worker import after_task, run_task
 from tests.conftest import walker_request
 
 

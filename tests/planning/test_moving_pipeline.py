@@ -6,12 +6,12 @@ import dataclasses
 
 import numpy as np
 
-from core.moving import MovingObstacle
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Room, Scene
-from core.status import PlanStatus
-from core.verify import Verifier
-from ocp.pipeline import PlanOptions, plan
+from kinopt.core.moving import MovingObstacle
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Room, Scene
+from kinopt.core.status import PlanStatus
+from kinopt.core.verify import Verifier
+from kinopt.planning.pipeline import PlanOptions, plan
 from tests.conftest import window_wall
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))

@@ -4,7 +4,7 @@ deviation, and check what was really flown against what really moved.
 The world's **truth** starts as the predictions. A :class:`Deviation` at time t_e changes one obstacle's motion
 from t_e on (continuously: it leaves its true position at t_e along new waypoints or at a new velocity); the
 planner learns of it at t_e (the new motion, as observed then, becomes its prediction, grown from t_e by the
-obstacle's growth rate) and replans from the drone's true state with :func:`ocp.replan.replan`. The drone keeps
+obstacle's growth rate) and replans from the drone's true state with :func:`planning.replan.replan`. The drone keeps
 flying the current plan during the start delay; the new plan takes over at t_e + delay only if it was ready by
 then (its latency within the delay): a late plan is discarded and the replan is repeated at once from where the
 drone is. After an ``escape`` answer the planner tries again every ``retry_s`` until it has a plan to the goal.
@@ -22,14 +22,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.moving import AfterLast, MovingObstacle
-from core.problem import PlanningProblem
-from core.scene import Room
-from core.status import PlanStatus
-from core.trajectory import Trajectory
-from core.verify import Certificate, Verifier
-from ocp.pipeline import PlanOptions, PlanResult, plan
-from ocp.replan import CurrentPlan, ReplanRequest, ReplanResult, control_window, current_plan, replan, warm_up
+from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.scene import Room
+from kinopt.core.status import PlanStatus
+from kinopt.core.trajectory import Trajectory
+from kinopt.core.verify import Certificate, Verifier
+from kinopt.planning.pipeline import PlanOptions, PlanResult, plan
+from kinopt.planning.replan import CurrentPlan, ReplanRequest, ReplanResult, control_window, current_plan, replan, warm_up
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ class Deviation:
 class SimulationOptions:
     """start_delay_s: how far ahead each replan starts [s]; deadline_s: replan budget (None: the delay);
     retry_s: after an escape, replan again this often [s]; max_replans: safety stop; step_s: flight and
-    verification step [s]; warm_up: build the replans' NLP before the flight (``ocp.replan.warm_up``), as a
+    verification step [s]; warm_up: build the replans' NLP before the flight (``planning.replan.warm_up``), as a
     flight stack would, so that the first replan's latency is not an NLP build."""
 
     start_delay_s: float = 0.4

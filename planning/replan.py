@@ -27,15 +27,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.errors import ErrorCode, InvalidRequestError
-from core.moving import MovingObstacle
-from core.problem import PlanningProblem
-from core.scene import Scene
-from core.status import PlanStatus
-from core.termination import CancelFlag
-from core.trajectory import ControlHold, Trajectory
-from core.verify import Certificate, Verifier
-from ocp.pipeline import PlanOptions, PlanResult, plan_plain
+from kinopt.core.errors import ErrorCode, InvalidRequestError
+from kinopt.core.moving import MovingObstacle
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.scene import Scene
+from kinopt.core.status import PlanStatus
+from kinopt.core.termination import CancelFlag
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.verify import Certificate, Verifier
+from kinopt.planning.pipeline import PlanOptions, PlanResult, plan_plain
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""Replanning on the fly, escape trajectories and the closed-loop simulation (``ocp.replan``, ``ocp.simulation``)."""
+"""Replanning on the fly, escape trajectories and the closed-loop simulation (``planning.replan``, ``planning.simulation``)."""
 
 from __future__ import annotations
 
@@ -7,15 +7,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from core.errors import InvalidRequestError
-from core.moving import AfterLast, MovingObstacle
-from core.problem import GoalRegion, PlanningProblem
-from core.scene import Box, Room, Scene
-from core.status import PlanStatus
-from core.verify import Verifier
-from ocp.pipeline import PlanOptions, plan
-from ocp.replan import ReplanRequest, current_plan, replan, warm_up
-from ocp.simulation import Deviation, SimulationOptions, simulate
+from kinopt.core.errors import InvalidRequestError
+from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.scene import Box, Room, Scene
+from kinopt.core.status import PlanStatus
+from kinopt.core.verify import Verifier
+from kinopt.planning.pipeline import PlanOptions, plan
+from kinopt.planning.replan import ReplanRequest, current_plan, replan, warm_up
+from kinopt.planning.simulation import Deviation, SimulationOptions, simulate
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
 START = (1.0, 3.0, 1.5, 0.0, 0.0, 0.0)

@@ -15,30 +15,30 @@ from enum import StrEnum
 
 import numpy as np
 
-from core.birrt import BiRRTPlanner
-from core.errors import ErrorCode, NoSolutionFound, PlanningStopped
-from core.escape import EscapeOptions, EscapePlanner
-from core.est import ESTPlanner
-from core.grid import LowerBound, lower_bound, straight_lower_bound
-from core.problem import PlanningProblem
-from core.progress import EventKind, ProgressSink, emit
-from core.rrt import RRTOptions, RRTPlanner
-from core.seed import SeedPlanner, SeedResult
-from core.status import PlanStatus
-from core.termination import CancelFlag, Termination
-from core.trajectory import Trajectory
-from core.tree import Steering
-from core.verify import Certificate, Verifier
-from ocp.contingency import (
+from kinopt.core.birrt import BiRRTPlanner
+from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
+from kinopt.core.escape import EscapeOptions, EscapePlanner
+from kinopt.core.est import ESTPlanner
+from kinopt.core.grid import LowerBound, lower_bound, straight_lower_bound
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.progress import EventKind, ProgressSink, emit
+from kinopt.core.rrt import RRTOptions, RRTPlanner
+from kinopt.core.seed import SeedPlanner, SeedResult
+from kinopt.core.status import PlanStatus
+from kinopt.core.termination import CancelFlag, Termination
+from kinopt.core.trajectory import Trajectory
+from kinopt.core.tree import Steering
+from kinopt.core.verify import Certificate, Verifier
+from kinopt.ocp.contingency import (
     ContingencyMode,
     ContingencyOCP,
     ContingencyOptions,
     ContingencyPlan,
     crossing_count,
 )
-from ocp.min_time import OCPOptions
-from ocp.refine import Refinement, RefineOptions, refine
-from ocp.warm_start import guide_warm_start
+from kinopt.ocp.min_time import OCPOptions
+from kinopt.ocp.refine import Refinement, RefineOptions, refine
+from kinopt.ocp.warm_start import guide_warm_start
 
 log = logging.getLogger(__name__)
 
