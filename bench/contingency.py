@@ -27,15 +27,16 @@ from typing import Any
 
 import numpy as np
 
-from kinopt.core.grid import OccupancyGrid
+from kinopt.core.geometry.grid import OccupancyGrid
 from kinopt.core.integrate import rollout_constant
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import Verifier
-from kinopt.ocp.contingency import ContingencyMode, ContingencyOCP, ContingencyOptions, first_crossing_time
+from kinopt.ocp.contingency import ContingencyOCP, first_crossing_time
 from kinopt.ocp.min_time import MinTimeOCP
-from kinopt.planning.pipeline import plan
+from kinopt.ocp.options import ContingencyMode, ContingencyOptions
 from kinopt.ocp.warm_start import guide_warm_start
+from kinopt.planning.pipeline import plan
 from kinopt.service.schemas import PlanRequestModel, to_problem
 
 ROOM = {"min": [0.0, 0.0, 0.0], "max": [10.0, 6.0, 3.0]}

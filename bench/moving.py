@@ -34,12 +34,13 @@ from typing import Any
 
 import numpy as np
 
-from kinopt.core.moving import MovingObstacle
+from kinopt.core.geometry.moving import MovingObstacle
+from kinopt.core.geometry.scene import Box, Room, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Box, Room, Scene
 from kinopt.core.status import PlanStatus
 from kinopt.core.verify import Verifier
-from kinopt.planning.pipeline import PlanOptions, plan
+from kinopt.planning.options import PlanOptions
+from kinopt.planning.pipeline import plan
 from kinopt.planning.simulation import Deviation, SimulationOptions, deviate, simulate
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))

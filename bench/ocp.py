@@ -21,13 +21,13 @@ import numpy as np
 
 from bench.scenes import SCENES
 from kinopt.core.errors import KinoptError
-from kinopt.core.grid import lower_bound
-from kinopt.core.rrt import RRTPlanner
+from kinopt.core.geometry.grid import lower_bound
+from kinopt.core.planners.rrt import RRTPlanner
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import Trajectory
 from kinopt.core.verify import Verifier
 from kinopt.ocp import min_time
-from kinopt.ocp.min_time import OCPOptions
+from kinopt.ocp.options import OCPOptions
 from kinopt.ocp.refine import Refinement, refine
 from kinopt.ocp.warm_start import guide_warm_start
 from kinopt.service.schemas import PlanRequestModel, to_problem

@@ -2,7 +2,7 @@
 
 Same model (``core.vehicle.dynamics``' six equations, written out for one state), same RK4 propagation step
 (0.1 s) and control durations (3-10 steps), same validity (pitch and speed bounds, sphere body clearance
-against the analytic signed distances of ``core.scene``, no extra margin) and the same goal region (ball, and
+against the analytic signed distances of ``core.geometry.scene``, no extra margin) and the same goal region (ball, and
 speed/attitude bounds when the goal has them). The state space is ``RealVectorStateSpace(6)`` (positions in
 the room shrunk by the body radius, yaw wrapped into [-pi, pi] by the propagator, pitch and speed within their
 bounds); the controls a ``RealVectorControlSpace(3)`` box.

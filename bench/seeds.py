@@ -54,9 +54,10 @@ def run_one(job: tuple[str, str, int, float]) -> dict[str, Any]:
         row.update(success=r.solved, time_s=r.time_s, nodes=r.nodes)
         traj = r.trajectory
     else:
-        from kinopt.core.guide import clear_cache
+        from kinopt.core.planners.guide import clear_cache
         from kinopt.core.termination import Termination
-        from kinopt.planning.pipeline import PlannerKind, PlanOptions, make_planner
+        from kinopt.planning.options import PlannerKind, PlanOptions
+        from kinopt.planning.pipeline import make_planner
 
         clear_cache()
         p = make_planner(PlannerKind(planner), PlanOptions())

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinopt.core.errors import ErrorCode, InvalidRequestError
-from kinopt.core.scene import Scene
+from kinopt.core.geometry.scene import Scene
 from kinopt.core.vehicle import Array, Vehicle
 
 

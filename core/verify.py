@@ -11,49 +11,16 @@ ones, so a trajectory whose states do not follow from its controls is caught too
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
-from kinopt.core.collision import CollisionWorld
+from kinopt.core.certificate import Certificate
+from kinopt.core.geometry.collision import CollisionWorld
 from kinopt.core.integrate import rk4_step_scalar
 from kinopt.core.problem import GoalRegion, PlanningProblem
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array
-
-
-@dataclass(frozen=True)
-class Certificate:
-    """What the verifier established about one trajectory.
-
-    min_clearance_m: smallest signed distance body-to-scene over the fine samples (FCL) [m];
-    max_bound_violation: largest excess over any state or control bound, in that bound's unit;
-    goal_error_m: distance of the final position outside the goal ball [m];
-    final_speed_error: excess of the final speed over the goal's bound [m/s];
-    final_attitude_error_rad: excess of the final yaw/pitch over the goal's tolerances [rad];
-    max_state_deviation_m: largest distance between returned and re-flown positions at the knots [m]
-    (yaw, pitch and speed are compared too, in rad and m/s, with the same tolerance).
-    """
-
-    passed: bool
-    collision_free: bool
-    min_clearance_m: float
-    min_clearance_time_s: float
-    max_bound_violation: float
-    goal_error_m: float
-    final_speed_error: float
-    final_attitude_error_rad: float
-    max_state_deviation_m: float
-    step_s: float
-    samples: int
-    sign: int
-    reason: str
-    violation_times_s: tuple[
-        float, ...
-    ] = ()  # fine-sample times of clearance or state-bound violations (<= 50)
-
-    def to_dict(self) -> dict[str, object]:
-        return asdict(self)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ branches from the lower bound's taut path from the crossing point, flown at ``ka
 Every branch is verified under its own dynamics from the crossing state (RK4 at <= 10 ms, bounds with the
 broken speed bound, FCL clearance, goal), and the nominal trajectory from the start.
 
-Moving obstacles (``core.moving``): every phase is constrained against them at each knot and midpoint at its
+Moving obstacles (``core.geometry.moving``): every phase is constrained against them at each knot and midpoint at its
 own scene time (phase 0 from t = 0, every branch from the free crossing time ``T0``); their padded shape joins
 the NLP cache key and their waypoints the parameters (last), as in ``ocp.min_time``. Branches are verified at
 scene time ``crossing time + branch time``, sampler seeds for the branches are grown on the scene's clock
@@ -34,20 +34,20 @@ import dataclasses
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
-from enum import StrEnum
+from dataclasses import dataclass
 from typing import Any, cast
 
 import casadi as ca
 import numpy as np
 
-from kinopt.core.grid import OccupancyGrid
+from kinopt.core.certificate import Certificate
+from kinopt.core.geometry.grid import OccupancyGrid
+from kinopt.core.geometry.scene import RopePlane
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.scene import RopePlane
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
-from kinopt.core.verify import Certificate, Verifier
+from kinopt.core.verify import Verifier
 from kinopt.ocp.bounds import _body_speed, problem_data
 from kinopt.ocp.collocation import hermite_simpson_phase
 from kinopt.ocp.min_time import IterationCallback
@@ -59,48 +59,13 @@ from kinopt.ocp.obstacles import (
     obstacle_parameters,
     obstacle_parameters_size,
 )
-from kinopt.ocp.options import OCPOptions
+from kinopt.ocp.options import BranchWarmStart, ContingencyMode, ContingencyOptions, OCPOptions
 from kinopt.ocp.warm_start import guide_warm_start
 
 log = logging.getLogger(__name__)
 
 State6 = tuple[float, float, float, float, float, float]
 BRANCHES: tuple[tuple[str, int], ...] = (("intact", 0), ("plus", 1), ("minus", -1))
-
-
-class ContingencyMode(StrEnum):
-    NONE = "none"
-    NOMINAL = "nominal"
-    WORST_CASE = "worst_case"
-    EXPECTED = "expected"
-
-
-@dataclass(frozen=True)
-class ContingencyOptions:
-    """mode; strike_probability p for ``expected``; broken_weight: weight of the broken branches' durations in
-    ``nominal`` mode; ocp: transcription options (intervals, margins, tolerances); branch_warm_start: ``guide``
-    (the taut path from the crossing at kappa * v_max) or ``sampler`` (RRT seeds from the crossing state under
-    the broken dynamics, ``sampler_budget_s`` each, falling back to the guide)."""
-
-    mode: ContingencyMode = ContingencyMode.NONE
-    strike_probability: float = 0.1
-    broken_weight: float = 0.01
-    ocp: OCPOptions = field(default_factory=OCPOptions)
-    branch_warm_start: str = "guide"  # or "sampler": RRT seeds under the broken dynamics
-    sampler_budget_s: float = 3.0
-    seed: int = 0
-
-    def weights(self) -> tuple[float, float, float, float, float]:
-        """(c0, c_intact, c_plus, c_minus, c_worst) on T0, the branch durations and the epigraph variable."""
-        w = self.broken_weight
-        if self.mode is ContingencyMode.NOMINAL:
-            return (1.0, 1.0, w, w, 0.0)
-        if self.mode is ContingencyMode.WORST_CASE:
-            return (0.0, w, w, w, 1.0)
-        if self.mode is ContingencyMode.EXPECTED:
-            p = self.strike_probability
-            return (1.0, 1.0 - p, 0.5 * p, 0.5 * p, 0.0)
-        raise ValueError("no contingency weights for mode none")
 
 
 @dataclass(frozen=True)
@@ -361,7 +326,7 @@ class ContingencyOCP:
         the strike ``sign``; the mini-project's switch variable), or None within the budget. ``t0``: the scene
         time of the crossing [s]; the seed is grown among the moving obstacles on the clock shifted by it."""
         from kinopt.core.errors import KinoptError
-        from kinopt.core.rrt import RRTPlanner
+        from kinopt.core.planners.rrt import RRTPlanner
 
         problem = self.problem
         broken = dataclasses.replace(problem.vehicle, mode_sign=sign)
@@ -410,7 +375,11 @@ class ContingencyOCP:
         guide = guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
         warm_b: dict[int, tuple[Array, Array, float]] = {}
         for s in (1, -1):
-            seed = self._sampler_seed(start_b, s, tc) if self.options.branch_warm_start == "sampler" else None
+            seed = (
+                self._sampler_seed(start_b, s, tc)
+                if self.options.branch_warm_start is BranchWarmStart.SAMPLER
+                else None
+            )
             src = guide if seed is None else seed
             xw_s, uw_s = _resample(src, nb)
             warm_b[s] = (xw_s, uw_s, src.duration)

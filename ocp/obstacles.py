@@ -8,7 +8,7 @@ required clearance: a point satisfying the smooth constraint is at least ``requi
 Spheres need no smoothing. Obstacle data enter as NLP parameters, so one solver serves every scene of the same
 shape (counts per type).
 
-Moving obstacles (``core.moving``) get their own rows, evaluated at each point's time and padded to a fixed
+Moving obstacles (``core.geometry.moving``) get their own rows, evaluated at each point's time and padded to a fixed
 shape (:class:`MovingShape`, :func:`moving_parameters`, :func:`moving_constraint`).
 """
 
@@ -21,8 +21,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from kinopt.core.moving import AfterLast, MovingObstacle
-from kinopt.core.scene import Box, Cylinder, Scene, Sphere
+from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.scene import Box, Cylinder, Scene, Sphere
 
 SMOOTHING_M = 0.01
 

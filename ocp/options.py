@@ -1,9 +1,20 @@
-"""OCPOptions: how the minimum-time OCP is transcribed and solved."""
+"""The OCP layer's options: how the minimum-time OCP is transcribed and solved (:class:`OCPOptions`), refined
+(:class:`RefineOptions`), and how the contingency plan is posed (:class:`ContingencyOptions`). No casadi here:
+the request format and the SDK import these."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+
+class OCPSolver(StrEnum):
+    """``ipopt``: Hermite-Simpson collocation solved by IPOPT (the default); ``fatrop``: stage-structured multiple
+    shooting solved by fatrop, falling back to IPOPT when it fails."""
+
+    IPOPT = "ipopt"
+    FATROP = "fatrop"
 
 
 @dataclass(frozen=True)
@@ -27,11 +38,10 @@ class OCPOptions:
     attitude_margin_rad: float = 0.005
     max_iter: int = 1000
     tol: float = 1e-6
-    solver: str = "ipopt"
+    solver: OCPSolver = OCPSolver.IPOPT
 
     def __post_init__(self) -> None:
-        if self.solver not in ("ipopt", "fatrop"):
-            raise ValueError(f"unknown OCP solver {self.solver!r}")
+        object.__setattr__(self, "solver", OCPSolver(self.solver))  # raises ValueError for an unknown name
 
     def intervals_for(self, duration_s: float) -> int:
         if self.intervals is not None:
@@ -39,3 +49,58 @@ class OCPOptions:
         # Rounded up to a multiple of 10 so that similar requests share one cached NLP.
         n = 10 * math.ceil(duration_s / self.seconds_per_interval / 10)
         return int(min(self.max_intervals, max(self.min_intervals, n)))
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """active_radius_m: obstacles within this distance of the warm start enter the NLP [m];
+    max_rounds: solves per warm start; refine_width_s: width of the mesh refinement around a violation [s]."""
+
+    active_radius_m: float = 1.0
+    max_rounds: int = 3
+    refine_width_s: float = 0.6
+    refine_gain: float = 3.0
+
+
+class BranchWarmStart(StrEnum):
+    """How the contingency OCP's broken-motor branches are warm-started: ``guide``, the lower bound's taut path
+    from the crossing at kappa * v_max; ``sampler``, RRT seeds from the crossing state under the broken dynamics
+    (falling back to the guide)."""
+
+    GUIDE = "guide"
+    SAMPLER = "sampler"
+
+
+class ContingencyMode(StrEnum):
+    NONE = "none"
+    NOMINAL = "nominal"
+    WORST_CASE = "worst_case"
+    EXPECTED = "expected"
+
+
+@dataclass(frozen=True)
+class ContingencyOptions:
+    """mode; strike_probability p for ``expected``; broken_weight: weight of the broken branches' durations in
+    ``nominal`` mode; ocp: transcription options (intervals, margins, tolerances); branch_warm_start: ``guide``
+    (the taut path from the crossing at kappa * v_max) or ``sampler`` (RRT seeds from the crossing state under
+    the broken dynamics, ``sampler_budget_s`` each, falling back to the guide)."""
+
+    mode: ContingencyMode = ContingencyMode.NONE
+    strike_probability: float = 0.1
+    broken_weight: float = 0.01
+    ocp: OCPOptions = field(default_factory=OCPOptions)
+    branch_warm_start: BranchWarmStart = BranchWarmStart.GUIDE
+    sampler_budget_s: float = 3.0
+    seed: int = 0
+
+    def weights(self) -> tuple[float, float, float, float, float]:
+        """(c0, c_intact, c_plus, c_minus, c_worst) on T0, the branch durations and the epigraph variable."""
+        w = self.broken_weight
+        if self.mode is ContingencyMode.NOMINAL:
+            return (1.0, 1.0, w, w, 0.0)
+        if self.mode is ContingencyMode.WORST_CASE:
+            return (0.0, w, w, w, 1.0)
+        if self.mode is ContingencyMode.EXPECTED:
+            p = self.strike_probability
+            return (1.0, 1.0 - p, 0.5 * p, 0.5 * p, 0.0)
+        raise ValueError("no contingency weights for mode none")

@@ -22,26 +22,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kinopt.core.certificate import Certificate
+from kinopt.core.geometry.scene import Obstacle, Scene
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.scene import Obstacle, Scene
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import Trajectory
 from kinopt.core.vehicle import Array
-from kinopt.core.verify import Certificate, Verifier
-from kinopt.ocp.min_time import MinTimeOCP, OCPOptions, OCPResult
+from kinopt.core.verify import Verifier
+from kinopt.ocp.min_time import MinTimeOCP, OCPResult
+from kinopt.ocp.options import OCPOptions, RefineOptions
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class RefineOptions:
-    """active_radius_m: obstacles within this distance of the warm start enter the NLP [m];
-    max_rounds: solves per warm start; refine_width_s: width of the mesh refinement around a violation [s]."""
-
-    active_radius_m: float = 1.0
-    max_rounds: int = 3
-    refine_width_s: float = 0.6
-    refine_gain: float = 3.0
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,12 @@ from kinopt.core.problem import Objective
 from kinopt.core.vehicle import Array
 from kinopt.ocp.bounds import ProblemData
 from kinopt.ocp.model import body_sphere_centers, f_casadi
-from kinopt.ocp.obstacles import MovingShape, clearance_constraints, moving_constraints, obstacle_parameters_size
+from kinopt.ocp.obstacles import (
+    MovingShape,
+    clearance_constraints,
+    moving_constraints,
+    obstacle_parameters_size,
+)
 
 NZ = 10  # x (6), u (3), T
 NR = 3

@@ -1,6 +1,6 @@
 """Warm starts for the OCP that do not come from the sampler.
 
-:func:`guide_warm_start` turns the lower bound's taut free path (``core.grid``) into a trajectory: the path
+:func:`guide_warm_start` turns the lower bound's taut free path (``core.geometry.grid``) into a trajectory: the path
 flown at the fastest speed profile the speed and acceleration bounds allow (accelerate, cruise, brake to the
 goal's final-speed bound), heading and pitch along the path tangent, controls by finite differences, clipped
 to their bounds. It is not dynamically feasible at the corners; IPOPT makes it so. Because the path is the
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kinopt.core.grid import min_time_1d, path_length
+from kinopt.core.geometry.grid import min_time_1d, path_length
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array

@@ -10,158 +10,32 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass, field, replace
-from enum import StrEnum
+from dataclasses import replace
 
 import numpy as np
 
-from kinopt.core.birrt import BiRRTPlanner
+from kinopt.core.certificate import Certificate
 from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
-from kinopt.core.escape import EscapeOptions, EscapePlanner
-from kinopt.core.est import ESTPlanner
-from kinopt.core.grid import LowerBound, lower_bound, straight_lower_bound
+from kinopt.core.geometry.grid import lower_bound, straight_lower_bound
+from kinopt.core.planners.birrt import BiRRTPlanner
+from kinopt.core.planners.escape import EscapeOptions, EscapePlanner
+from kinopt.core.planners.est import ESTPlanner
+from kinopt.core.planners.rrt import RRTPlanner
+from kinopt.core.planners.seed import SeedPlanner, SeedResult
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
-from kinopt.core.rrt import RRTOptions, RRTPlanner
-from kinopt.core.seed import SeedPlanner, SeedResult
 from kinopt.core.status import PlanStatus
 from kinopt.core.termination import CancelFlag, Termination
 from kinopt.core.trajectory import Trajectory
-from kinopt.core.tree import Steering
-from kinopt.core.verify import Certificate, Verifier
-from kinopt.ocp.contingency import (
-    ContingencyMode,
-    ContingencyOCP,
-    ContingencyOptions,
-    ContingencyPlan,
-    crossing_count,
-)
-from kinopt.ocp.min_time import OCPOptions
-from kinopt.ocp.refine import Refinement, RefineOptions, refine
+from kinopt.core.verify import Verifier
+from kinopt.ocp.contingency import ContingencyOCP, crossing_count
+from kinopt.ocp.options import BranchWarmStart, ContingencyMode
+from kinopt.ocp.refine import Refinement, refine
 from kinopt.ocp.warm_start import guide_warm_start
+from kinopt.planning.options import LowerBoundKind, PlannerKind, PlanOptions, WarmStart
+from kinopt.planning.result import OCPStage, PlanResult, SeedStage, StartReport
 
 log = logging.getLogger(__name__)
-
-
-class PlannerKind(StrEnum):
-    """Seed planners (``core``): ``auto`` is the RRT, the fastest with 100 % success on ``bench.seeds``."""
-
-    RRT = "rrt"
-    BIRRT = "birrt"
-    EST = "est"
-    AUTO = "auto"
-
-
-@dataclass(frozen=True)
-class PlanOptions:
-    """planner: seed planner; seed: random seed; budget_s: wall-clock budget of the whole pipeline [s];
-    steering: the seed planners' extension (``control`` or ``state``, see ``core.tree.Steering``); improve:
-    keep the seed search going until its budget and keep the shortest seed; refine: run the OCP; verify_step_s: verifier's RK4 step (<= 10 ms); starts: OCP warm starts to try
-    (``guide``: the lower bound's taut path; ``seed``: the sampler's seed); seed_budget_after_ocp_s: seed
-    search budget once a verified refinement exists [s]; lower_bound: ``grid`` (the occupancy-grid bound, which
-    also gives the ``guide`` start) or ``straight`` (free, for replans on a deadline); escape: compute a safe
-    escape motion alongside the search (``None``: when the scene has moving obstacles or the start moves),
-    returned with status ``escape`` when no plan to the goal is found in the budget; escape_horizon_s: how long
-    the escape motion lasts at least [s]; escape_hold_s: how long its resting point must stay clear after it
-    [s] (time for the next replan); escape_budget_fraction: share of the budget it may use."""
-
-    planner: PlannerKind = PlannerKind.RRT
-    seed: int = 0
-    budget_s: float = 10.0
-    refine: bool = True
-    verify_step_s: float = 0.01
-    rrt: RRTOptions = field(default_factory=RRTOptions)
-    steering: Steering = Steering.CONTROL
-    improve: bool = False
-    ocp: OCPOptions = field(default_factory=OCPOptions)
-    refine_options: RefineOptions = field(default_factory=RefineOptions)
-    starts: tuple[str, ...] = ("guide", "seed")
-    seed_budget_after_ocp_s: float = 3.0
-    contingency: ContingencyOptions = field(default_factory=ContingencyOptions)
-    lower_bound: str = "grid"
-    escape: bool | None = None
-    escape_horizon_s: float = 2.0
-    escape_hold_s: float = 2.0
-    escape_budget_fraction: float = 0.15
-
-    def escape_enabled(self, problem: PlanningProblem) -> bool:
-        if self.escape is not None:
-            return self.escape
-        return bool(problem.scene.moving) or abs(problem.start[5]) > 1e-9
-
-
-@dataclass(frozen=True)
-class SeedStage:
-    planner: str
-    time_s: float
-    attempts: int
-    nodes: int
-    iterations: int
-    duration_s: float | None
-
-
-@dataclass(frozen=True)
-class OCPStage:
-    """The refinement that produced the answer (``start``: ``guide`` or ``seed``), with every start tried."""
-
-    solver: str
-    start: str
-    status: str
-    success: bool
-    iterations: int
-    rounds: int
-    constraint_violation: float
-    build_time_s: float
-    solve_time_s: float
-    cached: bool
-    intervals: int
-    active_obstacles: int
-    duration_s: float
-    verified: bool
-    starts: tuple[StartReport, ...] = ()
-
-
-@dataclass(frozen=True)
-class StartReport:
-    """One warm start's outcome: converged and verified, duration [s], solve time [s], iterations, rounds."""
-
-    start: str
-    verified: bool
-    status: str
-    duration_s: float
-    solve_time_s: float
-    build_time_s: float
-    iterations: int
-    rounds: int
-
-
-@dataclass(frozen=True)
-class PlanResult:
-    """The answer. ``trajectory`` is set exactly when ``status.has_trajectory``; gap = duration / bound - 1."""
-
-    status: PlanStatus
-    reason: str
-    trajectory: Trajectory | None
-    certificate: Certificate | None
-    seed: Trajectory | None
-    seed_certificate: Certificate | None
-    lower_bound: LowerBound
-    seed_stage: SeedStage
-    ocp_stage: OCPStage | None
-    lower_bound_time_s: float
-    total_time_s: float
-    contingency: ContingencyPlan | None = None
-    escape_time_s: float | None = None  # time spent computing the escape motion, when one was computed
-
-    @property
-    def duration_s(self) -> float | None:
-        return self.trajectory.duration if self.trajectory is not None else None
-
-    @property
-    def gap(self) -> float | None:
-        if self.trajectory is None or self.lower_bound.time_s <= 0:
-            return None
-        return self.trajectory.duration / self.lower_bound.time_s - 1.0
 
 
 def make_planner(kind: PlannerKind, options: PlanOptions) -> SeedPlanner:
@@ -258,10 +132,14 @@ def plan(
         )
     emit(progress, EventKind.STAGE_STARTED, "contingency", mode=str(copts.mode))
     cplan = ContingencyOCP(problem, copts).solve(plain.trajectory, termination)
-    if not cplan.verified and copts.branch_warm_start == "guide" and not termination.should_stop():
+    if (
+        not cplan.verified
+        and copts.branch_warm_start is BranchWarmStart.GUIDE
+        and not termination.should_stop()
+    ):
         # Second try: warm-start the broken branches from sampler seeds flown with the broken dynamics.
         log.info("contingency from the guide failed (%s); retrying from sampler seeds", cplan.reason)
-        retry = dataclasses.replace(copts, branch_warm_start="sampler", seed=options.seed)
+        retry = dataclasses.replace(copts, branch_warm_start=BranchWarmStart.SAMPLER, seed=options.seed)
         cplan = ContingencyOCP(problem, retry).solve(plain.trajectory, termination)
     emit(
         progress,
@@ -336,7 +214,11 @@ def plan_plain(
 
     t0 = time.perf_counter()
     emit(progress, EventKind.STAGE_STARTED, "lower_bound")
-    bound = straight_lower_bound(problem) if options.lower_bound == "straight" else lower_bound(problem)
+    bound = (
+        straight_lower_bound(problem)
+        if options.lower_bound is LowerBoundKind.STRAIGHT
+        else lower_bound(problem)
+    )
     lb_time = time.perf_counter() - t0
     emit(progress, EventKind.STAGE_FINISHED, "lower_bound", time_s=lb_time, lower_bound_s=bound.time_s)
 
@@ -398,7 +280,12 @@ def plan_plain(
 
     # The guide needs a free grid path; without one (the grid separates start and goal) it would only lead the
     # OCP through walls.
-    if options.refine and "guide" in options.starts and bound.connected and not termination.should_stop():
+    if (
+        options.refine
+        and WarmStart.GUIDE in options.starts
+        and bound.connected
+        and not termination.should_stop()
+    ):
         run_ocp("guide", guide_warm_start(problem, bound.path))
 
     # Seed: sample until a seed passes the verifier (the sampler checks coarser than the verifier). Once a
@@ -482,7 +369,7 @@ def plan_plain(
 
     if (
         options.refine
-        and "seed" in options.starts
+        and WarmStart.SEED in options.starts
         and seed_res is not None
         and flown is not None
         and not termination.should_stop()

@@ -27,15 +27,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kinopt.core.certificate import Certificate
 from kinopt.core.errors import ErrorCode, InvalidRequestError
-from kinopt.core.moving import MovingObstacle
+from kinopt.core.geometry.moving import MovingObstacle
+from kinopt.core.geometry.scene import Scene
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.scene import Scene
 from kinopt.core.status import PlanStatus
 from kinopt.core.termination import CancelFlag
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.verify import Certificate, Verifier
-from kinopt.planning.pipeline import PlanOptions, PlanResult, plan_plain
+from kinopt.core.verify import Verifier
+from kinopt.planning.options import LowerBoundKind, PlanOptions, WarmStart
+from kinopt.planning.pipeline import plan_plain
+from kinopt.planning.result import PlanResult
 
 log = logging.getLogger(__name__)
 
@@ -247,8 +250,8 @@ def replan(
         refine_options=dataclasses.replace(options.refine_options, active_radius_m=math.inf),
         # Headroom for what follows the planner's own deadline (the last verification, the answer).
         budget_s=max(request.budget_s - spent - REPLAN_HEADROOM_S, 1e-3),
-        lower_bound="straight",
-        starts=("seed",),
+        lower_bound=LowerBoundKind.STRAIGHT,
+        starts=(WarmStart.SEED,),
         escape=True,
         # Once the rest of the current plan refines to a verified plan, answer at once: latency matters more
         # than the few per cent a second start might win.

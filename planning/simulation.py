@@ -22,14 +22,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.certificate import Certificate
+from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.scene import Room
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.scene import Room
 from kinopt.core.status import PlanStatus
 from kinopt.core.trajectory import Trajectory
-from kinopt.core.verify import Certificate, Verifier
-from kinopt.planning.pipeline import PlanOptions, PlanResult, plan
-from kinopt.planning.replan import CurrentPlan, ReplanRequest, ReplanResult, control_window, current_plan, replan, warm_up
+from kinopt.core.verify import Verifier
+from kinopt.planning.options import PlanOptions
+from kinopt.planning.pipeline import plan
+from kinopt.planning.replan import (
+    CurrentPlan,
+    ReplanRequest,
+    ReplanResult,
+    control_window,
+    current_plan,
+    replan,
+    warm_up,
+)
+from kinopt.planning.result import PlanResult
 
 log = logging.getLogger(__name__)
 

@@ -28,8 +28,8 @@ from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from kinopt.core.errors import ErrorCode, KinoptError
 from kinopt import __version__
+from kinopt.core.errors import ErrorCode, KinoptError
 from kinopt.service.errors import ServiceError, ServiceErrorCode, error_response
 from kinopt.service.executor import Executor, LocalProcessExecutor
 from kinopt.service.jobs import JobManager

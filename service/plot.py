@@ -16,9 +16,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle, Polygon  # noqa: E402
 
-from kinopt.core.moving import MovingObstacle  # noqa: E402
+from kinopt.core.geometry.moving import MovingObstacle  # noqa: E402
+from kinopt.core.geometry.scene import Box, Cylinder, Sphere  # noqa: E402
 from kinopt.core.problem import PlanningProblem  # noqa: E402
-from kinopt.core.scene import Box, Cylinder, Sphere  # noqa: E402
 from kinopt.core.trajectory import Trajectory  # noqa: E402
 from kinopt.core.verify import Verifier  # noqa: E402
 

@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from kinopt.core.certificate import Certificate
 from kinopt.core.status import PlanStatus
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.verify import Certificate
 from kinopt.planning.replan import CurrentPlan, ReplanRequest, replan
 from kinopt.service.schemas import (
     MAX_MOVING,

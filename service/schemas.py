@@ -13,19 +13,19 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from kinopt.core.certificate import Certificate
 from kinopt.core.errors import InvalidRequestError, KinoptError
-from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.scene import Box, Cylinder, Obstacle, Room, RopePlane, Scene, Sphere
+from kinopt.core.planners.options import RRTOptions, Steering
 from kinopt.core.problem import GoalRegion, Objective, PlanningProblem
-from kinopt.core.rrt import RRTOptions
-from kinopt.core.scene import Box, Cylinder, Obstacle, Room, RopePlane, Scene, Sphere
 from kinopt.core.status import PlanStatus
 from kinopt.core.trajectory import Trajectory
-from kinopt.core.tree import Steering
 from kinopt.core.vehicle import STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
-from kinopt.core.verify import Certificate
-from kinopt.ocp.contingency import ContingencyMode, ContingencyOptions, ContingencyPlan
-from kinopt.ocp.min_time import OCPOptions
-from kinopt.planning.pipeline import OCPStage, PlannerKind, PlanOptions, PlanResult, SeedStage
+from kinopt.ocp.contingency import ContingencyPlan
+from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions, OCPSolver
+from kinopt.planning.options import PlannerKind, PlanOptions
+from kinopt.planning.result import OCPStage, PlanResult, SeedStage
 from kinopt.planning.simulation import Deviation
 from kinopt.service.store import EventRecord, JobRecord, JobState
 
@@ -218,7 +218,7 @@ class OptionsModel(_Model):
     refine: bool = True
     ocp_intervals: Annotated[int, Field(ge=4, le=400)] | None = None
     clearance_margin_m: Annotated[float, Field(ge=0, le=0.5)] = 0.01
-    ocp_solver: Literal["ipopt", "fatrop"] = "ipopt"
+    ocp_solver: OCPSolver = OCPSolver.IPOPT
     contingency: ContingencyMode = ContingencyMode.NONE
     strike_probability: Annotated[float, Field(ge=0, le=1)] = 0.1
     escape: bool | None = Field(

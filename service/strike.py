@@ -13,8 +13,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from kinopt.core.certificate import Certificate
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.verify import Certificate
 from kinopt.ocp.contingency import resolve_branch
 from kinopt.service.schemas import PlanRequestModel, StartModel, TrajectoryModel, to_problem, trajectory_model
 

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import plotly.graph_objects as go
 
-from kinopt.core.moving import MovingObstacle
-from kinopt.core.scene import Box, Cylinder, Sphere
+from kinopt.core.geometry.moving import MovingObstacle
+from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.service.schemas import PlanRequestModel, PlanResponseModel, TrajectoryModel, to_scene
 
 DIV_ID = "kinopt-view"

@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kinopt.core.certificate import Certificate
+from kinopt.core.geometry.scene import Box, Cylinder, Room, Scene, Sphere
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Box, Cylinder, Room, Scene, Sphere
 from kinopt.core.trajectory import Trajectory
-from kinopt.core.verify import Certificate, Verifier
+from kinopt.core.verify import Verifier
 
 ROOT = Path(__file__).resolve().parent.parent
 LAB_JSON = ROOT / "examples" / "lab.json"

@@ -1,6 +1,6 @@
 import numpy as np
 
-from kinopt.core.clearance import BatchedClearance
+from kinopt.core.geometry.clearance import BatchedClearance
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.vehicle import Body, Vehicle
 from tests.conftest import cluttered_problem

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from kinopt.core.errors import NoSolutionFound
-from kinopt.core.escape import EscapeOptions, EscapePlanner, hover_clear
-from kinopt.core.moving import MovingObstacle
+from kinopt.core.geometry.moving import MovingObstacle
+from kinopt.core.geometry.scene import Box, Room, Scene
+from kinopt.core.planners.escape import EscapeOptions, EscapePlanner, hover_clear
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Box, Room, Scene
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import Verifier

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from kinopt.core.grid import OccupancyGrid, lower_bound, min_time_1d, path_length
+from kinopt.core.geometry.grid import OccupancyGrid, lower_bound, min_time_1d, path_length
+from kinopt.core.geometry.scene import Box, Room, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Box, Room, Scene
 from tests.conftest import open_room_problem
 
 

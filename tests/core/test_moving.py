@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from kinopt.core.errors import InvalidSceneError
-from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.scene import Box, Room, Scene, Sphere
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Box, Room, Scene, Sphere
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import Verifier
 

@@ -3,16 +3,16 @@
 import numpy as np
 import pytest
 
-from kinopt.core.birrt import BiRRTOptions, BiRRTPlanner
-from kinopt.core.est import ESTPlanner
-from kinopt.core.guide import guide_for
-from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.scene import Room, Scene
+from kinopt.core.planners.birrt import BiRRTOptions, BiRRTPlanner
+from kinopt.core.planners.est import ESTPlanner
+from kinopt.core.planners.guide import guide_for
+from kinopt.core.planners.options import Steering, TreeOptions
+from kinopt.core.planners.rrt import RRTPlanner
+from kinopt.core.planners.steering import StateSteering, SteeringOptions, moving_margin_m
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.rrt import RRTPlanner
-from kinopt.core.scene import Room, Scene
-from kinopt.core.steering import StateSteering, SteeringOptions, moving_margin_m
 from kinopt.core.termination import Termination
-from kinopt.core.tree import Steering, TreeOptions
 from kinopt.core.verify import Verifier
 from tests.conftest import assert_verified, cluttered_problem, open_room_problem, window_wall
 
@@ -107,7 +107,7 @@ def test_est_passes_the_window_after_it_clears():
 def test_birrt_falls_back_to_the_forward_tree(forward_goal, caplog):
     pb = _window_problem()
     planner = BiRRTPlanner(TreeOptions(), BiRRTOptions(forward_goal=forward_goal))
-    with caplog.at_level("INFO", logger="kinopt.core.birrt"):
+    with caplog.at_level("INFO", logger="kinopt.core.planners.birrt"):
         res = planner.solve(pb, Termination.after(20), np.random.default_rng(0))
     assert "falling back to the forward RRT" in caplog.text
     assert res.planner == "birrt"

@@ -1,6 +1,7 @@
 import numpy as np
 
-from kinopt.core.neighbors import NearestNeighbors, StateMetric
+from kinopt.core.planners.neighbors import NearestNeighbors
+from kinopt.core.planners.options import StateMetric
 
 
 def test_incremental_kdtree_matches_brute_force(rng):

@@ -4,17 +4,17 @@ import time
 import numpy as np
 import pytest
 
-from kinopt.core.birrt import BiRRTOptions, BiRRTPlanner
 from kinopt.core.errors import PlanningStopped
-from kinopt.core.est import ESTPlanner
-from kinopt.core.guide import guide_for
+from kinopt.core.geometry.scene import Box, Room, Scene
 from kinopt.core.integrate import rollout_constant
+from kinopt.core.planners.birrt import BiRRTOptions, BiRRTPlanner
+from kinopt.core.planners.est import ESTPlanner
+from kinopt.core.planners.guide import guide_for
+from kinopt.core.planners.options import Steering, TreeOptions
+from kinopt.core.planners.rrt import RRTPlanner
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.rrt import RRTPlanner
-from kinopt.core.scene import Box, Room, Scene
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold
-from kinopt.core.tree import Steering, TreeOptions
 from tests.conftest import assert_verified, cluttered_problem, open_room_problem, sealed_goal_problem
 
 PLANNERS = [RRTPlanner, BiRRTPlanner, ESTPlanner]

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from kinopt.core.rrt import RRTPlanner
+from kinopt.core.planners.rrt import RRTPlanner
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold
 from tests.conftest import assert_verified, cluttered_problem, open_room_problem

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from kinopt.core.collision import CollisionWorld
 from kinopt.core.errors import InvalidSceneError
-from kinopt.core.scene import Box, Cylinder, Room, Scene, Sphere
+from kinopt.core.geometry.collision import CollisionWorld
+from kinopt.core.geometry.scene import Box, Cylinder, Room, Scene, Sphere
 
 
 def _scene() -> Scene:

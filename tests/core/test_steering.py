@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from kinopt.core.integrate import rollout_constant
+from kinopt.core.planners.steering import StateSteering, heading
 from kinopt.core.problem import GoalRegion
-from kinopt.core.steering import StateSteering, heading
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import Verifier
 from tests.conftest import open_room_problem

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
+from kinopt.core.geometry.scene import Cylinder, Room, Scene
 from kinopt.core.integrate import rollout_constant
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Cylinder, Room, Scene
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import Verifier
 from tests.conftest import open_room_problem
@@ -82,7 +82,7 @@ def test_forged_yaw_and_speed_are_caught():
 
 @pytest.mark.parametrize("depth", [1e-4, 1e-3, 0.01])
 def test_small_penetration_of_a_sphere_is_a_collision(depth):
-    from kinopt.core.scene import Sphere
+    from kinopt.core.geometry.scene import Sphere
 
     centre = np.array([5.0, 2.0, 1.5])
     scene = Scene(Room((0, 0, 0), (12, 4, 3)), (Sphere((5.0 + 0.7 - depth, 2.0, 1.5), 0.5),))

@@ -7,21 +7,21 @@ import dataclasses
 import numpy as np
 import pytest
 
+from kinopt.core.geometry.scene import Room, RopePlane, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Room, RopePlane, Scene
 from kinopt.core.status import PlanStatus
 from kinopt.core.vehicle import BrokenMotor, Vehicle
 from kinopt.core.verify import Verifier
 from kinopt.ocp.contingency import (
-    ContingencyMode,
     ContingencyOCP,
-    ContingencyOptions,
     ContingencyPlan,
     crossing_count,
     first_crossing_time,
     recover,
 )
-from kinopt.planning.pipeline import PlanOptions, plan
+from kinopt.ocp.options import ContingencyMode, ContingencyOptions
+from kinopt.planning.options import PlanOptions
+from kinopt.planning.pipeline import plan
 from tests.conftest import assert_verified
 
 

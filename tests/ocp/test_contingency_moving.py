@@ -5,16 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.scene import Room, RopePlane, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Room, RopePlane, Scene
 from kinopt.core.status import PlanStatus
 from kinopt.core.vehicle import Vehicle
 from kinopt.core.verify import Verifier
 from kinopt.ocp import contingency
-from kinopt.ocp.contingency import ContingencyMode, ContingencyOCP, ContingencyOptions, ContingencyPlan, recover
+from kinopt.ocp.contingency import ContingencyOCP, ContingencyPlan, recover
 from kinopt.ocp.obstacles import MovingShape, moving_shape
-from kinopt.planning.pipeline import PlanOptions, PlanResult, plan
+from kinopt.ocp.options import ContingencyMode, ContingencyOptions
+from kinopt.planning.options import PlanOptions
+from kinopt.planning.pipeline import plan
+from kinopt.planning.result import PlanResult
 
 # A ball crossing the straight corridor at x = 7.5 (y 1 -> 5 from t = 8.4 s to 10.4 s, then gone). The intact
 # drone is past x = 7.5 at t ~ 7.9 s, the broken branches (0.6 m/s from the crossing at t ~ 5.17 s) only at

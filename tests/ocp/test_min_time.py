@@ -1,12 +1,14 @@
 import numpy as np
 import pytest
 
+from kinopt.core.geometry.scene import Cylinder, Room, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Cylinder, Room, Scene
 from kinopt.core.status import PlanStatus
 from kinopt.ocp import min_time
-from kinopt.ocp.min_time import MinTimeOCP, OCPOptions
-from kinopt.planning.pipeline import PlanOptions, plan
+from kinopt.ocp.min_time import MinTimeOCP
+from kinopt.ocp.options import OCPOptions
+from kinopt.planning.options import PlanOptions
+from kinopt.planning.pipeline import plan
 from tests.conftest import assert_verified, cluttered_problem, open_room_problem
 
 
@@ -142,7 +144,7 @@ def test_guide_start_converges_where_the_sampler_has_no_seed():
 def test_thin_pillar_at_the_inner_corner_of_a_bend_is_not_cut():
     """An L-shaped route around a wall, with a 5 cm pillar just off the wall's corner, where the fastest path
     bends: the result re-flown at 5 ms keeps clear of both."""
-    from kinopt.core.scene import Box
+    from kinopt.core.geometry.scene import Box
 
     scene = Scene(
         Room((0, 0, 0), (8, 8, 3)),

@@ -6,14 +6,16 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.certificate import Certificate
+from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.scene import Box, Room, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Box, Room, Scene
 from kinopt.core.trajectory import Trajectory
-from kinopt.core.verify import Certificate, Verifier
+from kinopt.core.verify import Verifier
 from kinopt.ocp import min_time
-from kinopt.ocp.min_time import MinTimeOCP, OCPOptions, OCPResult
+from kinopt.ocp.min_time import MinTimeOCP, OCPResult
 from kinopt.ocp.obstacles import MovingShape, moving_constraint, moving_parameters, moving_shape
+from kinopt.ocp.options import OCPOptions
 from kinopt.ocp.refine import refine
 from kinopt.ocp.warm_start import guide_warm_start
 
@@ -182,7 +184,7 @@ def test_growing_obstacle_is_cleared_grown():
 
 def test_refine_keeps_moving_obstacles_even_far_from_the_warm_start():
     pb = _problem((_crossing(0.5, 0.5, radius=0.4),))
-    from kinopt.ocp.refine import RefineOptions
+    from kinopt.ocp.options import RefineOptions
 
     ref = refine(
         pb, _straight_warm(pb), "line", Verifier(pb), None, OCPOptions(), RefineOptions(active_radius_m=-1.0)

@@ -1,7 +1,7 @@
 import casadi as ca
 import numpy as np
 
-from kinopt.core.scene import Box, Cylinder, Room, Scene, Sphere
+from kinopt.core.geometry.scene import Box, Cylinder, Room, Scene, Sphere
 from kinopt.ocp.obstacles import clearance_constraints, obstacle_counts, obstacle_parameters
 
 

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from kinopt.core.grid import lower_bound
+from kinopt.core.geometry.grid import lower_bound
 from kinopt.core.verify import Verifier
-from kinopt.ocp.min_time import OCPOptions
-from kinopt.ocp.refine import RefineOptions, refine, refined_mesh
+from kinopt.ocp.options import OCPOptions, RefineOptions
+from kinopt.ocp.refine import refine, refined_mesh
 from kinopt.ocp.warm_start import guide_warm_start
 from tests.conftest import assert_verified, cluttered_problem, open_room_problem
 

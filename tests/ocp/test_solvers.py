@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from kinopt.core.grid import lower_bound
+from kinopt.core.geometry.grid import lower_bound
 from kinopt.core.verify import Verifier
 from kinopt.ocp.min_time import MinTimeOCP, OCPResult
 from kinopt.ocp.options import OCPOptions

@@ -6,12 +6,13 @@ import dataclasses
 
 import numpy as np
 
-from kinopt.core.moving import MovingObstacle
+from kinopt.core.geometry.moving import MovingObstacle
+from kinopt.core.geometry.scene import Room, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Room, Scene
 from kinopt.core.status import PlanStatus
 from kinopt.core.verify import Verifier
-from kinopt.planning.pipeline import PlanOptions, plan
+from kinopt.planning.options import PlanOptions
+from kinopt.planning.pipeline import plan
 from tests.conftest import window_wall
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from kinopt.core.errors import InvalidRequestError
-from kinopt.core.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.scene import Box, Room, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
-from kinopt.core.scene import Box, Room, Scene
 from kinopt.core.status import PlanStatus
 from kinopt.core.verify import Verifier
-from kinopt.planning.pipeline import PlanOptions, plan
+from kinopt.planning.options import PlanOptions
+from kinopt.planning.pipeline import plan
 from kinopt.planning.replan import ReplanRequest, current_plan, replan, warm_up
 from kinopt.planning.simulation import Deviation, SimulationOptions, simulate
 

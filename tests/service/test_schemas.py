@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 from pydantic import BaseModel, ValidationError
 
+from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.problem import Objective, PlanningProblem
-from kinopt.core.scene import Box, Cylinder, Sphere
 from kinopt.core.vehicle import Body, Bounds, BrokenMotor
-from kinopt.planning.pipeline import PlannerKind
+from kinopt.planning.options import PlannerKind
 from kinopt.service.schemas import (
     BoundsModel,
     BrokenMotorModel,

@@ -1,7 +1,7 @@
 """CollisionWorld: the scene in python-fcl (broad phase + exact narrow phase) for exact clearance answers.
 
 The room's walls are six slabs just outside the flight volume, so a body touching a wall collides like any
-other obstacle. Used by the verifier; the sampler uses the analytic distances of ``core.scene``.
+other obstacle. Used by the verifier; the sampler uses the analytic distances of ``core.geometry.scene``.
 """
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ from __future__ import annotations
 import fcl
 import numpy as np
 
-from kinopt.core.moving import MovingObstacle
-from kinopt.core.scene import Box, Cylinder, Obstacle, Scene, Sphere
+from kinopt.core.geometry.moving import MovingObstacle
+from kinopt.core.geometry.scene import Box, Cylinder, Obstacle, Scene, Sphere
 from kinopt.core.vehicle import Array
 
 _WALL_THICKNESS = 1.0

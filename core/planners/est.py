@@ -7,7 +7,7 @@ of the tree), times ``exp(-cost_to_go / lambda)`` when the grid guide is on, pro
 of every candidate as a new milestone. A candidate passing through the goal region ends the search; so does
 an exact steered connection into the goal ball from a milestone closer to the goal than any before it.
 
-Moving obstacles (see ``core.tree``): the bins gain a time axis (``time_bin_s``, as Hsu et al. bin
+Moving obstacles (see ``core.planners.tree``): the bins gain a time axis (``time_bin_s``, as Hsu et al. bin
 configuration x time), every expansion is checked at its times from the milestone's arrival time, and with
 probability ``wait_bias`` an expansion is a wait (brake to rest, hover) from the drawn milestone.
 """
@@ -21,7 +21,8 @@ import numpy as np
 
 from kinopt.core.errors import NoSolutionFound
 from kinopt.core.integrate import rollout_constant
-from kinopt.core.tree import Edge, Tree, TreeOptions, TreePlanner, _Context, _finite, _Found, join, path_edge
+from kinopt.core.planners.options import TreeOptions
+from kinopt.core.planners.tree import Edge, Tree, TreePlanner, _Context, _finite, _Found, join, path_edge
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinopt.core.errors import InvalidSceneError
-from kinopt.core.scene import Box, Room, Sphere, _box_sdf, rotation_rpy
+from kinopt.core.geometry.scene import Box, Room, Sphere, _box_sdf, rotation_rpy
 from kinopt.core.vehicle import Array
 
 

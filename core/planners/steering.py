@@ -34,8 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kinopt.core.clearance import BatchedClearance
-from kinopt.core.grid import min_time_1d
+from kinopt.core.geometry.clearance import BatchedClearance
+from kinopt.core.geometry.grid import min_time_1d
 from kinopt.core.integrate import rk4_step
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.vehicle import Array

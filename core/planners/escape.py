@@ -14,7 +14,7 @@ followed by straight braking to rest and hovering. Pitch and speed stay within t
 pitch rate and acceleration step by step (so a piece may saturate: the control then changes at that step).
 Braking is ``a = -sign(v) a_max`` and, on the last step, exactly what brings v to 0. Every sample is checked
 with extra clearance for the motion between samples (static: ``v_max * step / 2``; moving obstacles:
-``core.steering.moving_margin_m``); among the valid candidates the one with the largest minimum clearance is
+``core.planners.steering.moving_margin_m``); among the valid candidates the one with the largest minimum clearance is
 returned. The first sample checked is one step after the start (the start itself is the caller's).
 
 Same inputs and generator state give the same trajectory (a second batch is drawn only if the first has no
@@ -30,11 +30,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kinopt.core.clearance import BatchedClearance
 from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
+from kinopt.core.geometry.clearance import BatchedClearance
 from kinopt.core.integrate import rk4_step
+from kinopt.core.planners.steering import moving_margin_m
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.steering import moving_margin_m
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array

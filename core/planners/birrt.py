@@ -1,18 +1,18 @@
 """BiRRTPlanner: a forward tree from the start and a backward tree from the goal region, bridged exactly.
 
-The forward tree grows like :class:`core.rrt.RRTPlanner` (guided and sampled extensions). The backward tree
+The forward tree grows like :class:`core.planners.rrt.RRTPlanner` (guided and sampled extensions). The backward tree
 grows from states in the goal region (Hsu et al.'s endgame region: goal-ball positions, headings along the
 guide's approach, speeds within the goal's bound) by RK4 integration in reverse time (step ``-step_s``): its
 edges, flown forward, lead from each node to its parent and on into the goal. After every extension the new
 node is paired with the nearest node of the other tree (weighted state metric, KD-tree); within
-``connect_radius`` the gap is bridged by exact state-based steering (``core.steering``), which lands on the
+``connect_radius`` the gap is bridged by exact state-based steering (``core.planners.steering``), which lands on the
 backward node to 1e-9. The backward tree's controls are then re-flown forward from the bridge's end (same RK4
 step) and re-checked, so the result is one continuous trajectory whose states follow from its controls; the
 state jump at the junction is the steering's end error.
 
 Moving obstacles: a backward tree cannot know when its nodes will be reached (its times are times to go, not
 scene times), so its edges cannot be checked against moving obstacles. When the scene has any, the search
-**falls back to the forward RRT** (:class:`core.rrt.RRTPlanner`'s search, with the forward goal connection on
+**falls back to the forward RRT** (:class:`core.planners.rrt.RRTPlanner`'s search, with the forward goal connection on
 whatever ``forward_goal`` says; logged at INFO); the result is still reported as ``birrt``.
 """
 
@@ -27,8 +27,9 @@ import numpy as np
 
 from kinopt.core.errors import NoSolutionFound
 from kinopt.core.integrate import rollout_constant
-from kinopt.core.rrt import RRTPlanner
-from kinopt.core.tree import Edge, Tree, TreeOptions, _Context, _Found, join, path_edge
+from kinopt.core.planners.options import TreeOptions
+from kinopt.core.planners.rrt import RRTPlanner
+from kinopt.core.planners.tree import Edge, Tree, _Context, _Found, join, path_edge
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 Each iteration samples a state (the goal region with probability ``goal_bias``, a point near the grid guide's
 path with probability ``guide_bias``, else uniform), finds its nearest tree node under the weighted state metric
-(``core.neighbors``; position only for goal samples), propagates ``k`` candidate controls from it at once (one
+(``core.planners.neighbors``; position only for goal samples), propagates ``k`` candidate controls from it at once (one
 batched RK4 rollout and one batched clearance query), keeps the longest valid prefix of each, and adds the
 candidate ending closest to the sample. One candidate is a steering heuristic towards the sample; the others
 are uniform in the control box. A candidate passing through the goal region ends the search (with an exact
@@ -15,7 +15,7 @@ re-chosen through exact steering whenever that lowers their arrival time. The so
 through steering (``TreeOptions.shortcut``); with ``improve`` the search restarts until the termination and
 the shortest seed is kept.
 
-Moving obstacles (see ``core.tree``): every extension is checked at its own times from the node's arrival time;
+Moving obstacles (see ``core.planners.tree``): every extension is checked at its own times from the node's arrival time;
 with probability ``wait_bias`` an iteration is a wait (brake to rest, hover) from the node nearest a sampled
 state x time, sampled extensions pick their node in the state x time index, and a guided extension whose
 candidates are all blocked or make no progress down the guide waits instead. RRT* rewiring (``steering =
@@ -31,11 +31,10 @@ import numpy as np
 
 from kinopt.core.errors import NoSolutionFound
 from kinopt.core.integrate import rollout_constant
-from kinopt.core.tree import (
+from kinopt.core.planners.options import RRTOptions, Steering
+from kinopt.core.planners.tree import (
     Edge,
-    Steering,
     Tree,
-    TreeOptions,
     TreePlanner,
     _Context,
     _finite,
@@ -44,8 +43,6 @@ from kinopt.core.tree import (
     path_edge,
     wrap_angle,
 )
-
-RRTOptions = TreeOptions  # the RRT's options are the shared tree options
 
 __all__ = ["RRTOptions", "RRTPlanner", "wrap_angle"]
 

@@ -1,6 +1,6 @@
 """Guide: a wavefront (Dijkstra) over the occupancy grid from the goal: cost-to-go, guide path, sampling bias.
 
-The grid is :class:`core.grid.OccupancyGrid` with the body's bounding radius (plus the seed's clearance margin)
+The grid is :class:`core.geometry.grid.OccupancyGrid` with the body's bounding radius (plus the seed's clearance margin)
 as the free test at each cell centre, so a free cell is one where the body's centre may be. The wavefront
 runs once from every free cell inside the goal ball over the 26-connected graph and gives, for every cell, the
 length [m] of the shortest grid path to the goal; :meth:`Guide.cost_to_go` reads it at any point (nearest free
@@ -23,27 +23,17 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from kinopt.core.grid import OccupancyGrid, path_length
-from kinopt.core.moving import AfterLast
+from kinopt.core.geometry.grid import OccupancyGrid, path_length
+from kinopt.core.geometry.moving import AfterLast
+from kinopt.core.planners.options import GuideOptions
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.vehicle import Array
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class GuideOptions:
-    """resolution_m: grid step [m]; margin_m: clearance demanded of the body at a free cell's centre [m];
-    jitter_m: standard deviation of the samples around the guide path [m]."""
-
-    resolution_m: float = 0.2
-    margin_m: float = 0.03
-    jitter_m: float = 0.35
 
 
 class Guide:

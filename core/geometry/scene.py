@@ -2,7 +2,7 @@
 
 Obstacle types: :class:`Box` (axis-aligned, or rotated by roll-pitch-yaw), :class:`Sphere`, and
 :class:`Cylinder` (vertical axis, finite height). Signed distances are analytic (exact for these shapes) and
-vectorised over any number of points; the verifier uses FCL (``core.collision``) independently of them.
+vectorised over any number of points; the verifier uses FCL (``core.geometry.collision``) independently of them.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from kinopt.core.errors import InvalidSceneError
 from kinopt.core.vehicle import Array
 
 if TYPE_CHECKING:
-    from kinopt.core.moving import MovingObstacle
+    from kinopt.core.geometry.moving import MovingObstacle
 
 
 def _vec(values: tuple[float, ...] | list[float] | Array, n: int, fieldname: str) -> tuple[float, ...]:
@@ -203,7 +203,7 @@ class RopePlane:
 
 @dataclass(frozen=True)
 class Scene:
-    """Room, static obstacles, moving obstacles (``core.moving``; their times are this scene's clock, where the
+    """Room, static obstacles, moving obstacles (``core.geometry.moving``; their times are this scene's clock, where the
     plan starts at t = 0) and an optional rope plane.
 
     ``clearance`` and ``obstacle_distance`` are the static scene only (what the grid, the lower bound and the

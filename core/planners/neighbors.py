@@ -13,40 +13,10 @@ buffer exceeds a fraction of the indexed points, which keeps insertion amortised
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.spatial import cKDTree
 
 from kinopt.core.vehicle import Array
-
-
-@dataclass(frozen=True)
-class StateMetric:
-    """Weights of the state metric: yaw [m/rad-chord], pitch [m/rad], speed [m per m/s]."""
-
-    w_psi: float = 0.2
-    w_theta: float = 0.1
-    w_v: float = 0.2
-
-    def embed(self, states: Array, position_only: bool = False) -> Array:
-        """(..., 6) -> (..., 7) embedding (or (..., 3) positions with ``position_only``)."""
-        s = np.asarray(states, dtype=float)
-        if position_only:
-            return s[..., :3]
-        return np.concatenate(
-            [
-                s[..., :3],
-                self.w_psi * np.cos(s[..., 3:4]),
-                self.w_psi * np.sin(s[..., 3:4]),
-                self.w_theta * s[..., 4:5],
-                self.w_v * s[..., 5:6],
-            ],
-            axis=-1,
-        )
-
-    def distance(self, a: Array, b: Array, position_only: bool = False) -> Array:
-        return np.linalg.norm(self.embed(a, position_only) - self.embed(b, position_only), axis=-1)
 
 
 class NearestNeighbors:

@@ -2,7 +2,7 @@
 
 A :class:`Tree` stores states (n, 6) with, per node, its parent and the edge from the parent: a short list of
 zero-order-hold pieces (controls (m, 3), durations (m,) [s], end states (m, 6)). A propagated edge is one
-piece (one control held for a few RK4 steps); a steered edge (``core.steering``) has one piece per knot. A
+piece (one control held for a few RK4 steps); a steered edge (``core.planners.steering``) has one piece per knot. A
 backward tree (``reverse=True``) is grown in reverse time from goal states: the edge of node ``i`` leads, in
 forward time, from ``i`` to its parent.
 
@@ -16,7 +16,7 @@ steered connection that arrives earlier at the same state), the result's traject
 Moving obstacles (state x time, Hsu et al. section 6): every node carries its arrival time ``Tree.time`` on the
 scene clock (the plan starts at t = 0), and every rollout, braking segment, steered connection and wait is
 checked against the moving obstacles at its own propagated times (the node's arrival time plus the step
-offsets), with :func:`core.steering.moving_margin_m` extra clearance on top of ``clearance_margin_m`` (drone and
+offsets), with :func:`core.planners.steering.moving_margin_m` extra clearance on top of ``clearance_margin_m`` (drone and
 obstacles both move between the samples). The goal connection of a forward tree (a rollout through the goal
 ball, its braking end, steering into the ball) is checked at the times it would be flown from the node's own
 arrival time. A **wait** (``wait_edge``: brake straight to v = 0, then hover with zero controls for a random
@@ -33,20 +33,20 @@ import abc
 import logging
 import math
 import time
-from dataclasses import dataclass, field
-from enum import StrEnum
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from kinopt.core.clearance import BatchedClearance
 from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
-from kinopt.core.guide import Guide, GuideOptions, guide_for
+from kinopt.core.geometry.clearance import BatchedClearance
 from kinopt.core.integrate import rollout_constant
-from kinopt.core.neighbors import NearestNeighbors, StateMetric
+from kinopt.core.planners.guide import Guide, guide_for
+from kinopt.core.planners.neighbors import NearestNeighbors
+from kinopt.core.planners.options import StateMetric, TreeOptions
+from kinopt.core.planners.seed import SeedResult
+from kinopt.core.planners.steering import Segment, StateSteering, SteeringOptions, moving_margin_m
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.seed import SeedResult
-from kinopt.core.steering import Segment, StateSteering, SteeringOptions, moving_margin_m
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array
@@ -56,14 +56,6 @@ log = logging.getLogger(__name__)
 
 def wrap_angle(a: Array | float) -> Array:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-class Steering(StrEnum):
-    """``control``: extend by propagating sampled controls (best of k); ``state``: extend by exact
-    state-based steering towards the sample where it is admissible, and rewire new nodes through it."""
-
-    CONTROL = "control"
-    STATE = "state"
 
 
 @dataclass(frozen=True)
@@ -165,49 +157,6 @@ class Tree:
         while self.parent[out[-1]] >= 0:
             out.append(self.parent[out[-1]])
         return out[::-1]
-
-
-@dataclass(frozen=True)
-class TreeOptions:
-    """Shared by the tree planners. goal_bias: probability of a goal sample; guide_bias: probability of a
-    sample near the guide path (0 disables the guide); greedy_bias: probability of a guided extension
-    (cost-to-go-weighted node, headed down the guide, see ``RRTPlanner._greedy``); greedy_lambda_m: its
-    weight's length scale [m]; k_controls: candidate controls per extension; step_s:
-    RK4 step [s]; steps_min/steps_max: extension duration in steps; clearance_margin_m: extra clearance of the
-    seed over the body [m] (covers the gaps between checked samples; the verifier checks every 10 ms);
-    goal_steer_radius_m: nodes this close to the goal (cost-to-go) try exact steering into the goal ball;
-    shortcut: rewire the solution path through exact steering (always on with ``improve``; off by default:
-    on the benchmark it shortened seeds by under 2 % for 40-60 % more time); shortcut_budget: fraction of the
-    search time spent on it (at least 50 ms); steering: ``control`` or ``state`` (see :class:`Steering`); rewire_k:
-    neighbours re-chosen through steering per new node with ``state`` steering; improve: after the first seed,
-    keep searching (restarts pruned by the best arrival time) for ``improve_fraction`` of the time left and
-    return the shortest seed; max_nodes: per tree. Under moving obstacles only (see the module docstring):
-    wait_bias: probability of a wait extension per iteration; wait_s_min/wait_s_max: its hover time range [s];
-    time_weight: weight of the arrival time in the state x time index [m/s]."""
-
-    goal_bias: float = 0.1
-    guide_bias: float = 0.3
-    greedy_bias: float = 0.7
-    greedy_lambda_m: float = 0.5
-    k_controls: int = 16
-    step_s: float = 0.1
-    steps_min: int = 3
-    steps_max: int = 10
-    clearance_margin_m: float = 0.03
-    goal_steer_radius_m: float = 3.0
-    shortcut: bool = False
-    shortcut_budget: float = 0.5
-    steering: Steering = Steering.CONTROL
-    rewire_k: int = 6
-    improve: bool = False
-    improve_fraction: float = 0.5
-    max_nodes: int = 200_000
-    wait_bias: float = 0.1
-    wait_s_min: float = 0.5
-    wait_s_max: float = 3.0
-    time_weight: float = 0.3
-    metric: StateMetric = field(default_factory=StateMetric)
-    guide: GuideOptions = field(default_factory=GuideOptions)
 
 
 @dataclass

@@ -17,8 +17,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from kinopt.core.geometry.scene import Scene
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.scene import Scene
 from kinopt.core.vehicle import Array
 
 _OFFSETS = np.array([o for o in product((-1, 0, 1), repeat=3) if o > (0, 0, 0)])  # 13 of the 26 neighbours

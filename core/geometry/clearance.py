@@ -1,6 +1,6 @@
 """BatchedClearance: the scene's analytic signed distances with all obstacles of a type in one broadcast.
 
-``core.scene.Scene.clearance`` loops over obstacles (a few NumPy calls each); the samplers query thousands of
+``core.geometry.scene.Scene.clearance`` loops over obstacles (a few NumPy calls each); the samplers query thousands of
 points per second against tens of obstacles, where that loop dominates. This evaluates the same formulas
 (boxes: ``|R^T (p - c)| - half``, cylinders: radial and axial distance, spheres, walls) for every obstacle of
 a type at once; a test checks it against ``Scene.clearance`` to 1e-12.
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from kinopt.core.geometry.scene import Box, Cylinder, Scene, Sphere
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.scene import Box, Cylinder, Scene, Sphere
 from kinopt.core.vehicle import Array
 
 

@@ -1,0 +1,103 @@
+"""The options of the sampling planners: one frozen dataclass tree, importable without scipy (the request format
+and the SDK read it)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from kinopt.core.vehicle import Array
+
+
+class Steering(StrEnum):
+    """``control``: extend by propagating sampled controls (best of k); ``state``: extend by exact
+    state-based steering towards the sample where it is admissible, and rewire new nodes through it."""
+
+    CONTROL = "control"
+    STATE = "state"
+
+
+@dataclass(frozen=True)
+class StateMetric:
+    """Weights of the state metric: yaw [m/rad-chord], pitch [m/rad], speed [m per m/s]."""
+
+    w_psi: float = 0.2
+    w_theta: float = 0.1
+    w_v: float = 0.2
+
+    def embed(self, states: Array, position_only: bool = False) -> Array:
+        """(..., 6) -> (..., 7) embedding (or (..., 3) positions with ``position_only``)."""
+        s = np.asarray(states, dtype=float)
+        if position_only:
+            return s[..., :3]
+        return np.concatenate(
+            [
+                s[..., :3],
+                self.w_psi * np.cos(s[..., 3:4]),
+                self.w_psi * np.sin(s[..., 3:4]),
+                self.w_theta * s[..., 4:5],
+                self.w_v * s[..., 5:6],
+            ],
+            axis=-1,
+        )
+
+    def distance(self, a: Array, b: Array, position_only: bool = False) -> Array:
+        return np.linalg.norm(self.embed(a, position_only) - self.embed(b, position_only), axis=-1)
+
+
+@dataclass(frozen=True)
+class GuideOptions:
+    """resolution_m: grid step [m]; margin_m: clearance demanded of the body at a free cell's centre [m];
+    jitter_m: standard deviation of the samples around the guide path [m]."""
+
+    resolution_m: float = 0.2
+    margin_m: float = 0.03
+    jitter_m: float = 0.35
+
+
+@dataclass(frozen=True)
+class TreeOptions:
+    """Shared by the tree planners. goal_bias: probability of a goal sample; guide_bias: probability of a
+    sample near the guide path (0 disables the guide); greedy_bias: probability of a guided extension
+    (cost-to-go-weighted node, headed down the guide, see ``RRTPlanner._greedy``); greedy_lambda_m: its
+    weight's length scale [m]; k_controls: candidate controls per extension; step_s:
+    RK4 step [s]; steps_min/steps_max: extension duration in steps; clearance_margin_m: extra clearance of the
+    seed over the body [m] (covers the gaps between checked samples; the verifier checks every 10 ms);
+    goal_steer_radius_m: nodes this close to the goal (cost-to-go) try exact steering into the goal ball;
+    shortcut: rewire the solution path through exact steering (always on with ``improve``; off by default:
+    on the benchmark it shortened seeds by under 2 % for 40-60 % more time); shortcut_budget: fraction of the
+    search time spent on it (at least 50 ms); steering: ``control`` or ``state`` (see :class:`Steering`); rewire_k:
+    neighbours re-chosen through steering per new node with ``state`` steering; improve: after the first seed,
+    keep searching (restarts pruned by the best arrival time) for ``improve_fraction`` of the time left and
+    return the shortest seed; max_nodes: per tree. Under moving obstacles only (see the module docstring):
+    wait_bias: probability of a wait extension per iteration; wait_s_min/wait_s_max: its hover time range [s];
+    time_weight: weight of the arrival time in the state x time index [m/s]."""
+
+    goal_bias: float = 0.1
+    guide_bias: float = 0.3
+    greedy_bias: float = 0.7
+    greedy_lambda_m: float = 0.5
+    k_controls: int = 16
+    step_s: float = 0.1
+    steps_min: int = 3
+    steps_max: int = 10
+    clearance_margin_m: float = 0.03
+    goal_steer_radius_m: float = 3.0
+    shortcut: bool = False
+    shortcut_budget: float = 0.5
+    steering: Steering = Steering.CONTROL
+    rewire_k: int = 6
+    improve: bool = False
+    improve_fraction: float = 0.5
+    max_nodes: int = 200_000
+    wait_bias: float = 0.1
+    wait_s_min: float = 0.5
+    wait_s_max: float = 3.0
+    time_weight: float = 0.3
+    metric: StateMetric = field(default_factory=StateMetric)
+    guide: GuideOptions = field(default_factory=GuideOptions)
+
+
+RRTOptions = TreeOptions  # the RRT's options are the shared tree options
