@@ -36,8 +36,8 @@ from kinopt.ocp.contingency import ContingencyOCP, first_crossing_time
 from kinopt.ocp.min_time import MinTimeOCP
 from kinopt.ocp.options import ContingencyMode, ContingencyOptions
 from kinopt.ocp.warm_start import guide_warm_start
+from kinopt.planning.format import PlanRequestModel, to_problem
 from kinopt.planning.pipeline import plan
-from kinopt.service.schemas import PlanRequestModel, to_problem
 
 ROOM = {"min": [0.0, 0.0, 0.0], "max": [10.0, 6.0, 3.0]}
 

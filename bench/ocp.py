@@ -30,7 +30,7 @@ from kinopt.ocp import min_time
 from kinopt.ocp.options import OCPOptions
 from kinopt.ocp.refine import Refinement, refine
 from kinopt.ocp.warm_start import guide_warm_start
-from kinopt.service.schemas import PlanRequestModel, to_problem
+from kinopt.planning.format import PlanRequestModel, to_problem
 
 
 def _row(

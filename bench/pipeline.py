@@ -14,8 +14,8 @@ import statistics
 import sys
 from pathlib import Path
 
+from kinopt.planning.format import PlanRequestModel, to_problem
 from kinopt.planning.pipeline import plan
-from kinopt.service.schemas import PlanRequestModel, to_problem
 
 
 def run(path: Path, seeds: int, budget: float | None) -> list[dict[str, float | str]]:

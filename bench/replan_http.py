@@ -23,8 +23,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from kinopt.planning.format import StartModel, TrajectoryModel
 from kinopt.service.client import InvalidRequestError, KinoptClient
-from kinopt.service.schemas import StartModel, TrajectoryModel
 
 TRAFFIC = Path(__file__).resolve().parents[1] / "examples" / "traffic.json"
 

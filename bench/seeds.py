@@ -31,7 +31,7 @@ OMPL = ("ompl:RRT", "ompl:KPIECE1", "ompl:EST")
 
 
 def _problem(scene: str) -> Any:
-    from kinopt.service.schemas import PlanRequestModel, to_problem
+    from kinopt.planning.format import PlanRequestModel, to_problem
 
     return to_problem(PlanRequestModel.model_validate(SCENES[scene]()))[0]
 

@@ -6,7 +6,9 @@ offending field as a dotted path into the request (``start.position``, ``scene.o
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from enum import StrEnum
+from typing import Any
 
 
 class ErrorCode(StrEnum):
@@ -25,6 +27,25 @@ class ErrorCode(StrEnum):
     INTERNAL = "internal_error"
 
 
+@dataclass(frozen=True)
+class ErrorDetail:
+    """One error, as every layer reports it: the planner's exceptions (:attr:`KinoptError.detail`), the outcome
+    of a task that failed, a failed job in the store, and the HTTP envelope ``{"error": {code, message,
+    field}}``. code: stable machine code; message: for people; field: dotted path into the request, or None."""
+
+    code: str
+    message: str
+    field: str | None = None
+
+    def to_dict(self) -> dict[str, str | None]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ErrorDetail:
+        field = data.get("field")
+        return cls(str(data["code"]), str(data["message"]), None if field is None else str(field))
+
+
 class KinoptError(Exception):
     """Base class of every error kinopt raises on purpose."""
 
@@ -37,8 +58,12 @@ class KinoptError(Exception):
         if code is not None:
             self.code = code
 
+    @property
+    def detail(self) -> ErrorDetail:
+        return ErrorDetail(str(self.code), self.message, self.field)
+
     def to_dict(self) -> dict[str, str | None]:
-        return {"code": str(self.code), "message": self.message, "field": self.field}
+        return self.detail.to_dict()
 
     def __str__(self) -> str:
         where = f" ({self.field})" if self.field else ""

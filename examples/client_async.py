@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from kinopt.service.client import AsyncKinoptClient
-from kinopt.service.schemas import JobModel
+from kinopt.service.models import JobModel
 
 LAB = Path(__file__).resolve().parent / "lab.json"
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kinopt.planning.format import StartModel, TrajectoryModel
 from kinopt.service.client import ApiError, KinoptClient
-from kinopt.service.schemas import StartModel, TrajectoryModel
 
 TRAFFIC = Path(__file__).resolve().parent / "traffic.json"
 

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from kinopt.service.client import ApiError, KinoptClient
-from kinopt.service.schemas import JobEventModel
+from kinopt.service.models import JobEventModel
 
 LAB = Path(__file__).resolve().parent / "lab.json"
 

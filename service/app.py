@@ -30,27 +30,30 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from kinopt import __version__
 from kinopt.core.errors import ErrorCode, KinoptError
+from kinopt.planning.format import PlanRequestModel, PlanResponseModel, to_problem
 from kinopt.service.errors import ServiceError, ServiceErrorCode, error_response
 from kinopt.service.executor import Executor, LocalProcessExecutor
+from kinopt.service.job import STATE_EVENT, JobState
 from kinopt.service.jobs import JobManager
 from kinopt.service.logs import request_id_var
 from kinopt.service.metrics import Metrics
-from kinopt.service.replanning import REPLAN_TASK, ReplanRequestModel, ReplanResponseModel
-from kinopt.service.schemas import (
+from kinopt.service.models import (
     ErrorResponse,
     JobEventModel,
     JobModel,
     JobPageModel,
-    PlanRequestModel,
-    PlanResponseModel,
+    ReplanRequestModel,
+    ReplanResponseModel,
+    StrikeRequest,
+    StrikeResponse,
     job_event_model,
     job_model,
     job_summary_model,
-    to_problem,
 )
+from kinopt.service.replanning import REPLAN_TASK
 from kinopt.service.settings import Settings
-from kinopt.service.store import STATE_EVENT, JobState, JobStore, SqliteJobStore
-from kinopt.service.strike import NoContingency, StrikeRequest, StrikeResponse, resolve_answer, stored_answer
+from kinopt.service.store import JobStore, SqliteJobStore
+from kinopt.service.strike import NoContingency, resolve_answer, stored_answer
 
 log = logging.getLogger(__name__)
 access_log = logging.getLogger("kinopt.access")

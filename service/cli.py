@@ -75,8 +75,8 @@ def _input_error(exc: ValidationError | KinoptError, what: str) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
+    from kinopt.planning.format import PlanRequestModel, response_model, to_problem
     from kinopt.planning.pipeline import plan
-    from kinopt.service.schemas import PlanRequestModel, response_model, to_problem
 
     try:
         raw = json.loads(Path(args.request).read_text())
@@ -114,7 +114,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 def _cmd_plot(args: argparse.Namespace) -> int:
     """Draw a saved answer: ``kinopt plan --out`` files (answer + request), or a job document
     (``GET /v1/jobs/{id}``: request + result); ``--request`` supplies the request for a bare answer."""
-    from kinopt.service.schemas import PlanRequestModel, PlanResponseModel
+    from kinopt.planning.format import PlanRequestModel, PlanResponseModel
 
     try:
         doc = json.loads(Path(args.plan).read_text())
@@ -146,8 +146,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         import numpy as np
 
         from kinopt.core.trajectory import ControlHold, Trajectory
+        from kinopt.planning.format import TrajectoryModel, to_problem
         from kinopt.service.plot import plot_plan
-        from kinopt.service.schemas import TrajectoryModel, to_problem
 
         def traj(model: TrajectoryModel | None) -> Trajectory | None:
             if model is None:
@@ -175,8 +175,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     """Fly a plan through obstacle deviations, replanning on each (``planning.simulation``)."""
     import dataclasses
 
+    from kinopt.planning.format import PlanRequestModel, to_problem
     from kinopt.planning.simulation import SimulationOptions, simulate
-    from kinopt.service.schemas import EventsModel, PlanRequestModel, to_deviations, to_problem
+    from kinopt.planning.simulation_format import EventsModel, to_deviations
 
     try:
         raw = json.loads(Path(args.scene).read_text())
@@ -269,7 +270,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_schema(args: argparse.Namespace) -> int:
-    from kinopt.service.schemas import PlanRequestModel, SceneModel
+    from kinopt.planning.format import PlanRequestModel, SceneModel
 
     model = SceneModel if args.which == "scene" else PlanRequestModel
     sys.stdout.write(json.dumps(model.model_json_schema(), indent=2) + "\n")

@@ -1,5 +1,5 @@
 """Typed Python clients of the kinopt service, sync (:class:`KinoptClient`) and async (:class:`AsyncKinoptClient`),
-on httpx, speaking the service's own pydantic models (``service.schemas``).
+on httpx, speaking the format's and the service's own pydantic models (``planning.format``, ``service.models``).
 
     from kinopt.service.client import KinoptClient
     with KinoptClient("http://127.0.0.1:8000", api_key=None) as kc:
@@ -25,19 +25,18 @@ from typing import Any, Self
 
 import httpx
 
-from kinopt.service.replanning import ReplanRequestModel, ReplanResponseModel
-from kinopt.service.schemas import (
+from kinopt.planning.format import MovingObstacleModel, PlanRequestModel, PlanResponseModel, StartModel
+from kinopt.service.job import JobState
+from kinopt.service.models import (
     JobEventModel,
     JobModel,
     JobPageModel,
     JobSummaryModel,
-    MovingObstacleModel,
-    PlanRequestModel,
-    PlanResponseModel,
-    StartModel,
+    ReplanRequestModel,
+    ReplanResponseModel,
+    StrikeRequest,
+    StrikeResponse,
 )
-from kinopt.service.store import JobState
-from kinopt.service.strike import StrikeRequest, StrikeResponse
 
 
 def _replan_body(

@@ -23,10 +23,11 @@ from typing import Any
 
 from kinopt.service.errors import ServiceError, ServiceErrorCode
 from kinopt.service.executor import Executor, TaskOutcome
+from kinopt.service.job import JobRecord, JobState
 from kinopt.service.logs import job_id_var
 from kinopt.service.metrics import Metrics
 from kinopt.service.settings import Settings
-from kinopt.service.store import JobRecord, JobState, JobStore
+from kinopt.service.store import JobStore
 
 log = logging.getLogger(__name__)
 

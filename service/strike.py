@@ -8,36 +8,22 @@ the result under the broken dynamics.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+import dataclasses
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from kinopt.core.certificate import Certificate
-from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.ocp.contingency import resolve_branch
-from kinopt.service.schemas import PlanRequestModel, StartModel, TrajectoryModel, to_problem, trajectory_model
-
-
-class StrikeRequest(BaseModel):
-    """sign: which motor went off (+1 or -1); state: the measured state, if the drone is off the plan;
-    time_s: when the strike happened on the nominal plan's clock [s] (default: the planned crossing)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    sign: Literal[1, -1]
-    state: StartModel | None = None
-    time_s: float | None = Field(default=None, ge=0)
-
-
-class StrikeResponse(BaseModel):
-    plan_id: str
-    sign: int
-    source: Literal["stored", "resolved"]
-    trajectory: TrajectoryModel
-    certificate: Certificate
-    solver_status: str
-    solve_time_s: float
+from kinopt.planning.format import (
+    PlanRequestModel,
+    TrajectoryModel,
+    to_problem,
+    to_state,
+    to_trajectory,
+    trajectory_model,
+)
+from kinopt.service.models import StrikeRequest, StrikeResponse
 
 
 class NoContingency(Exception):
@@ -77,16 +63,8 @@ def resolve_answer(
     st = StrikeRequest.model_validate(strike)
     assert st.state is not None
     b = _branch(result, st.sign)
-    tm = b["trajectory"]
-    branch = Trajectory(
-        np.asarray(tm["times"]),
-        np.asarray(tm["states"]),
-        np.asarray(tm["controls"]),
-        ControlHold(tm["control_hold"]),
-        sign=st.sign,
-    )
-    s = st.state
-    x = np.array([*s.position, s.yaw, s.pitch, s.speed])
+    branch = dataclasses.replace(to_trajectory(b["trajectory"]), sign=st.sign)
+    x = np.array(to_state(st.state))
     rec = resolve_branch(
         problem,
         branch,
@@ -100,7 +78,7 @@ def resolve_answer(
         plan_id=plan_id,
         sign=st.sign,
         source="resolved",
-        trajectory=trajectory_model(rec.trajectory),  # type: ignore[arg-type]
+        trajectory=trajectory_model(rec.trajectory),
         certificate=rec.certificate,
         solver_status=rec.solver_status,
         solve_time_s=rec.solve_time_s,

@@ -18,7 +18,7 @@ import plotly.graph_objects as go
 
 from kinopt.core.geometry.moving import MovingObstacle
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere
-from kinopt.service.schemas import PlanRequestModel, PlanResponseModel, TrajectoryModel, to_scene
+from kinopt.planning.format import PlanRequestModel, PlanResponseModel, TrajectoryModel, to_scene
 
 DIV_ID = "kinopt-view"
 MAX_FRAMES = 150

@@ -14,11 +14,11 @@ from typing import Any
 from kinopt.core.errors import KinoptError
 from kinopt.core.progress import ProgressSink
 from kinopt.core.termination import CancelFlag
+from kinopt.planning.format import PlanRequestModel, response_model, to_problem
 from kinopt.planning.pipeline import plan
 from kinopt.planning.replan import warm_up as warm_up_replans
 from kinopt.service.executor import TaskOutcome
 from kinopt.service.replanning import REPLAN_TASK, current_plan, run_replan
-from kinopt.service.schemas import PlanRequestModel, response_model, to_problem
 
 log = logging.getLogger(__name__)
 

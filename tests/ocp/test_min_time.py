@@ -131,7 +131,7 @@ def test_goal_yaw_pitch_and_speed_bounds_hold_at_arrival():
 def test_guide_start_converges_where_the_sampler_has_no_seed():
     """A wall with one small window: the OCP from the lower bound's path succeeds even with no RRT seed."""
     from bench.scenes import wall_window
-    from kinopt.service.schemas import PlanRequestModel, to_problem
+    from kinopt.planning.format import PlanRequestModel, to_problem
 
     pb, _ = to_problem(PlanRequestModel.model_validate(wall_window()))
     res = plan(pb, PlanOptions(seed=0, budget_s=30, starts=("guide",), seed_budget_after_ocp_s=0.05))

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from kinopt.planning.format import PlanRequestModel, SceneModel
 from kinopt.service.cli import main
-from kinopt.service.schemas import PlanRequestModel, SceneModel
 from tests.conftest import LAB_JSON, lab_request, walker_request
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -10,6 +10,7 @@ from typing import Any
 import httpx
 import pytest
 
+from kinopt.planning.format import PlanResponseModel
 from kinopt.service.client import (
     ApiError,
     AsyncKinoptClient,
@@ -20,7 +21,7 @@ from kinopt.service.client import (
     NotFoundError,
     QueueFullError,
 )
-from kinopt.service.schemas import JobEventModel, JobModel, PlanResponseModel
+from kinopt.service.models import JobEventModel, JobModel
 from tests.conftest import lab_request
 from tests.service.conftest import LiveServer, walled_request
 

@@ -13,8 +13,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from kinopt import __version__
+from kinopt.planning.format import PlanResponseModel
 from kinopt.service.app import create_app
-from kinopt.service.schemas import PlanResponseModel
 from kinopt.service.settings import Settings
 from tests.conftest import lab_request
 

@@ -10,7 +10,7 @@ from typing import Any
 import httpx
 import pytest
 
-from kinopt.service.schemas import PlanRequestModel
+from kinopt.planning.format import PlanRequestModel
 from tests.conftest import lab_request
 from tests.service.conftest import LiveServer, check_viewer_page, wait_event, wait_state, walled_request
 

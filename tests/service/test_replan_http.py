@@ -6,8 +6,8 @@ import httpx
 import numpy as np
 import pytest
 
+from kinopt.planning.format import StartModel, TrajectoryModel
 from kinopt.service.client import ApiError, KinoptClient
-from kinopt.service.schemas import StartModel, TrajectoryModel
 from tests.conftest import walker_request
 from tests.service.conftest import LiveServer
 

@@ -11,8 +11,7 @@ from pydantic import BaseModel, ValidationError
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.problem import Objective, PlanningProblem
 from kinopt.core.vehicle import Body, Bounds, BrokenMotor
-from kinopt.planning.options import PlannerKind
-from kinopt.service.schemas import (
+from kinopt.planning.format import (
     BoundsModel,
     BrokenMotorModel,
     PlanRequestModel,
@@ -21,6 +20,7 @@ from kinopt.service.schemas import (
     to_problem,
     to_vehicle,
 )
+from kinopt.planning.options import PlannerKind
 from tests.conftest import lab_request
 
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "service" / "jsonschema"

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from kinopt.service.store import JobState, SqliteJobStore
+from kinopt.service.job import JobState
+from kinopt.service.store import SqliteJobStore
 
 REQ = {"scene": {"room": {"min": [0, 0, 0], "max": [1, 1, 1]}}, "options": {"budget_s": 3.0}}
 

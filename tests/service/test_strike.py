@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kinopt.planning.format import PlanRequestModel, response_model, to_problem
 from kinopt.planning.pipeline import plan
-from kinopt.service.schemas import PlanRequestModel, response_model, to_problem
-from kinopt.service.strike import NoContingency, StrikeRequest, resolve_answer, stored_answer
+from kinopt.service.models import StrikeRequest
+from kinopt.service.strike import NoContingency, resolve_answer, stored_answer
 
 ROPE = Path(__file__).resolve().parents[2] / "examples" / "rope_lab.json"
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from kinopt.planning.format import StartModel
 from kinopt.service.client import ApiError, KinoptClient
-from kinopt.service.schemas import StartModel
 from tests.conftest import lab_request
 from tests.service.conftest import LiveServer
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kinopt.planning.format import PlanRequestModel, PlanResponseModel
 from kinopt.service.cli import main
-from kinopt.service.schemas import PlanRequestModel, PlanResponseModel
 from kinopt.service.viewer import build_figure
 from tests.conftest import LAB_JSON, lab_request, walker_request
 from tests.service.conftest import check_viewer_page

@@ -1,17 +1,21 @@
-"""Pydantic models of the HTTP and file formats, and their conversion to the core types.
+"""The request and answer format: pydantic models of a plan request (the body of ``POST /v1/plan``, exactly the
+content of a request file such as ``examples/lab.json``) and of its answer, with conversions both ways between
+them and the core types.
 
-Pydantic lives here only: requests are validated at the edge (HTTP body or JSON file) and turned into frozen
-core dataclasses; answers are turned back into these models. A plan request file (``examples/lab.json``) is
-exactly the body of ``POST /v1/plan``.
+Depends on ``kinopt.core`` and the option modules only (no casadi, scipy or FCL), so the SDK and the front door
+import it cheaply. Conversions raise :class:`~kinopt.core.errors.InvalidRequestError` naming the field.
 """
 
 from __future__ import annotations
 
+import json
 import math
-from datetime import UTC, datetime
-from typing import Annotated, Any, Literal
+from collections.abc import Mapping
+from os import PathLike
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from kinopt.core.certificate import Certificate
 from kinopt.core.errors import InvalidRequestError, KinoptError
@@ -20,14 +24,17 @@ from kinopt.core.geometry.scene import Box, Cylinder, Obstacle, Room, RopePlane,
 from kinopt.core.planners.options import RRTOptions, Steering
 from kinopt.core.problem import GoalRegion, Objective, PlanningProblem
 from kinopt.core.status import PlanStatus
-from kinopt.core.trajectory import Trajectory
-from kinopt.core.vehicle import STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
-from kinopt.ocp.contingency import ContingencyPlan
+from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.vehicle import CONTROL_NAMES, STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
 from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions, OCPSolver
 from kinopt.planning.options import PlannerKind, PlanOptions
-from kinopt.planning.result import OCPStage, PlanResult, SeedStage
-from kinopt.planning.simulation import Deviation
-from kinopt.service.store import EventRecord, JobRecord, JobState
+from kinopt.planning.result import OCPStage, SeedStage
+
+if TYPE_CHECKING:
+    from kinopt.ocp.contingency import ContingencyPlan
+    from kinopt.planning.result import PlanResult
+
+State6 = tuple[float, float, float, float, float, float]
 
 MAX_OBSTACLES = 500
 MAX_MOVING = 32
@@ -248,10 +255,10 @@ class TrajectoryModel(BaseModel):
     times: list[float]
     states: list[list[float]]
     controls: list[list[float]]
-    control_hold: str
+    control_hold: ControlHold
     sign: int = 0
     state_names: list[str] = list(STATE_NAMES)
-    control_names: list[str] = ["omega", "alpha", "a"]
+    control_names: list[str] = list(CONTROL_NAMES)
 
 
 class LowerBoundStageModel(BaseModel):
@@ -282,7 +289,7 @@ class ContingencyModel(BaseModel):
     """The contingency plan: where the nominal trajectory crosses the rope plane, the three branches from there,
     and the price of robustness (nominal arrival minus the plain minimum-time plan's duration)."""
 
-    mode: str
+    mode: ContingencyMode
     strike_probability: float
     verified: bool
     reason: str
@@ -322,33 +329,42 @@ class PlanResponseModel(BaseModel):
     )
 
 
-class ErrorDetail(BaseModel):
-    code: str
-    message: str
-    field: str | None = None
-
-
-class ErrorResponse(BaseModel):
-    error: ErrorDetail
-    detail: list[dict[str, Any]] | None = None
-
-
-# --- conversions ---------------------------------------------------------------------------------------------
+# --- conversions: scene ---------------------------------------------------------------------------------------
 def _prefixed(exc: KinoptError, prefix: str) -> InvalidRequestError:
     field = f"{prefix}.{exc.field}" if exc.field else prefix
     return InvalidRequestError(exc.message, field=field, code=exc.code)
+
+
+def to_obstacle(model: BoxModel | SphereModel | CylinderModel) -> Obstacle:
+    """The core obstacle of a validated model."""
+    if isinstance(model, BoxModel):
+        return Box(model.center, model.size, model.rpy, model.name)
+    if isinstance(model, SphereModel):
+        return Sphere(model.center, model.radius, model.name)
+    return Cylinder(model.center_xy, model.radius, model.z_min, model.z_max, model.name)
+
+
+def obstacle_model(ob: Obstacle) -> BoxModel | SphereModel | CylinderModel:
+    """The model of a core obstacle."""
+    if isinstance(ob, Box):
+        return BoxModel(type="box", name=ob.name, center=ob.center, size=ob.size, rpy=ob.rpy)
+    if isinstance(ob, Sphere):
+        return SphereModel(type="sphere", name=ob.name, center=ob.center, radius=ob.radius)
+    return CylinderModel(
+        type="cylinder",
+        name=ob.name,
+        center_xy=ob.center_xy,
+        radius=ob.radius,
+        z_min=ob.z_min,
+        z_max=ob.z_max,
+    )
 
 
 def to_scene(model: SceneModel) -> Scene:
     obstacles: list[Obstacle] = []
     for i, ob in enumerate(model.obstacles):
         try:
-            if isinstance(ob, BoxModel):
-                obstacles.append(Box(ob.center, ob.size, ob.rpy, ob.name))
-            elif isinstance(ob, SphereModel):
-                obstacles.append(Sphere(ob.center, ob.radius, ob.name))
-            else:
-                obstacles.append(Cylinder(ob.center_xy, ob.radius, ob.z_min, ob.z_max, ob.name))
+            obstacles.append(to_obstacle(ob))
         except KinoptError as exc:
             raise _prefixed(exc, f"scene.obstacles.{i}") from exc
     rope = None if model.rope_plane is None else RopePlane(model.rope_plane.a, model.rope_plane.b)
@@ -357,6 +373,17 @@ def to_scene(model: SceneModel) -> Scene:
         to_moving(m, room, f"scene.moving_obstacles.{i}") for i, m in enumerate(model.moving_obstacles)
     )
     return Scene(room, tuple(obstacles), rope, moving)
+
+
+def scene_model(scene: Scene) -> SceneModel:
+    """The model of a core scene (moving obstacles in their waypoint form)."""
+    rope = scene.rope_plane
+    return SceneModel(
+        room=RoomModel(min=scene.room.lo, max=scene.room.hi),
+        obstacles=[obstacle_model(ob) for ob in scene.obstacles],
+        moving_obstacles=[moving_model(m) for m in scene.moving],
+        rope_plane=None if rope is None else RopePlaneModel(a=rope.a, b=rope.b),
+    )
 
 
 def to_moving(model: MovingObstacleModel, room: Room, prefix: str) -> MovingObstacle:
@@ -394,6 +421,7 @@ def moving_model(ob: MovingObstacle) -> MovingObstacleModel:
     )
 
 
+# --- conversions: vehicle, start, goal, options ---------------------------------------------------------------
 def to_vehicle(model: VehicleModel) -> Vehicle:
     b = model.bounds
     return Vehicle(
@@ -403,27 +431,64 @@ def to_vehicle(model: VehicleModel) -> Vehicle:
     )
 
 
-def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
-    """Core problem and options of a validated request (raises ``InvalidRequestError`` naming the field)."""
-    s = req.start
-    problem = PlanningProblem(
-        scene=to_scene(req.scene),
-        start=(*s.position, s.yaw, s.pitch, s.speed),
-        goal=GoalRegion(
-            req.goal.position,
-            req.goal.radius,
-            req.goal.speed_max,
-            req.goal.yaw,
-            req.goal.yaw_tolerance,
-            req.goal.pitch,
-            req.goal.pitch_tolerance,
+def vehicle_model(vehicle: Vehicle) -> VehicleModel:
+    b = vehicle.bounds
+    return VehicleModel(
+        bounds=BoundsModel(
+            omega_max=b.omega_max,
+            alpha_max=b.alpha_max,
+            accel_max=b.accel_max,
+            theta_max=b.theta_max,
+            speed_max=b.speed_max,
         ),
-        vehicle=to_vehicle(req.vehicle),
-        objective=req.objective,
+        body=[
+            BodySphereModel(offset=o, radius=r)
+            for o, r in zip(vehicle.body.offsets, vehicle.body.radii, strict=True)
+        ],
+        broken=BrokenMotorModel(kappa=vehicle.broken.kappa, eps_psi=vehicle.broken.eps_psi),
     )
-    o = req.options
+
+
+def to_state(model: StartModel) -> State6:
+    """The state 6-tuple (px, py, pz, psi, theta, v) of a start (or measured state) model."""
+    return (*model.position, model.yaw, model.pitch, model.speed)
+
+
+def state_model(state: Any) -> StartModel:
+    """The model of a state (any sequence of 6 numbers: px, py, pz, psi, theta, v)."""
+    x = [float(v) for v in np.asarray(state, dtype=float).reshape(6)]
+    return StartModel(position=(x[0], x[1], x[2]), yaw=x[3], pitch=x[4], speed=x[5])
+
+
+def to_goal(model: GoalModel) -> GoalRegion:
+    return GoalRegion(
+        model.position,
+        model.radius,
+        model.speed_max,
+        model.yaw,
+        model.yaw_tolerance,
+        model.pitch,
+        model.pitch_tolerance,
+    )
+
+
+def goal_model(goal: GoalRegion) -> GoalModel:
+    return GoalModel(
+        position=goal.center,
+        radius=goal.radius,
+        speed_max=goal.speed_max,
+        yaw=goal.yaw,
+        yaw_tolerance=goal.yaw_tolerance,
+        pitch=goal.pitch,
+        pitch_tolerance=goal.pitch_tolerance,
+    )
+
+
+def to_options(model: OptionsModel) -> PlanOptions:
+    """The plan options of a request's ``options`` (what the format does not carry keeps its default)."""
+    o = model
     ocp = OCPOptions(intervals=o.ocp_intervals, clearance_margin_m=o.clearance_margin_m, solver=o.ocp_solver)
-    options = PlanOptions(
+    return PlanOptions(
         planner=o.planner,
         steering=o.steering,
         improve=o.improve,
@@ -437,184 +502,121 @@ def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
         escape_horizon_s=o.escape_horizon_s,
         escape_hold_s=o.escape_hold_s,
     )
-    return problem, options
 
 
-def trajectory_model(traj: Trajectory | None) -> TrajectoryModel | None:
-    if traj is None:
-        return None
+def options_model(options: PlanOptions) -> OptionsModel:
+    """The ``options`` of a request for plan options (the fields the format carries)."""
+    return OptionsModel(
+        planner=options.planner,
+        steering=options.steering,
+        improve=options.improve,
+        seed=options.seed,
+        budget_s=options.budget_s,
+        refine=options.refine,
+        ocp_intervals=options.ocp.intervals,
+        clearance_margin_m=options.ocp.clearance_margin_m,
+        ocp_solver=options.ocp.solver,
+        contingency=options.contingency.mode,
+        strike_probability=options.contingency.strike_probability,
+        escape=options.escape,
+        escape_horizon_s=options.escape_horizon_s,
+        escape_hold_s=options.escape_hold_s,
+    )
+
+
+# --- conversions: request --------------------------------------------------------------------------------------
+def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
+    """Core problem and options of a validated request (raises ``InvalidRequestError`` naming the field)."""
+    problem = PlanningProblem(
+        scene=to_scene(req.scene),
+        start=to_state(req.start),
+        goal=to_goal(req.goal),
+        vehicle=to_vehicle(req.vehicle),
+        objective=req.objective,
+    )
+    return problem, to_options(req.options)
+
+
+def request_model(problem: PlanningProblem, options: PlanOptions | None = None) -> PlanRequestModel:
+    """The request of a core problem and options: ``to_problem(request_model(p, o))`` gives ``p`` back."""
+    return PlanRequestModel(
+        scene=scene_model(problem.scene),
+        start=state_model(problem.start),
+        goal=goal_model(problem.goal),
+        vehicle=vehicle_model(problem.vehicle),
+        objective=problem.objective,
+        options=options_model(options or PlanOptions()),
+    )
+
+
+def validation_error(exc: ValidationError, prefix: str = "") -> InvalidRequestError:
+    """The first error of a pydantic validation as an ``InvalidRequestError`` naming the field."""
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err.get("loc", ()))
+    field = f"{prefix}.{loc}" if prefix and loc else (loc or prefix or None)
+    return InvalidRequestError(str(err.get("msg", "invalid request")), field=field)
+
+
+def parse_request(data: Mapping[str, Any] | PlanRequestModel) -> PlanRequestModel:
+    """A validated request model of a JSON-like mapping (raises ``InvalidRequestError`` naming the field)."""
+    if isinstance(data, PlanRequestModel):
+        return data
+    try:
+        return PlanRequestModel.model_validate(data)
+    except ValidationError as exc:
+        raise validation_error(exc) from None
+
+
+def load_request(
+    source: str | PathLike[str] | Mapping[str, Any] | PlanRequestModel,
+) -> tuple[PlanningProblem, PlanOptions]:
+    """Problem and options of a plan request: a path to a request file (JSON, as ``examples/lab.json``), a
+    mapping of the same content, or a request model. Raises ``InvalidRequestError`` naming the field (the file
+    itself when it cannot be read or is not JSON)."""
+    if isinstance(source, (str, PathLike)):
+        try:
+            with open(source, encoding="utf-8") as fh:
+                data = json.load(fh)
+        except (OSError, ValueError) as exc:
+            raise InvalidRequestError(f"cannot read {source}: {exc}", field="file") from None
+        if not isinstance(data, dict):
+            raise InvalidRequestError(f"{source} holds no JSON object", field="file")
+        return to_problem(parse_request(data))
+    return to_problem(parse_request(source))
+
+
+# --- conversions: trajectories and answers ---------------------------------------------------------------------
+def trajectory_model(traj: Trajectory) -> TrajectoryModel:
     return TrajectoryModel(
         times=traj.times.tolist(),
         states=traj.states.tolist(),
         controls=traj.controls.tolist(),
-        control_hold=str(traj.hold),
+        control_hold=traj.hold,
         sign=traj.sign,
     )
 
 
-def response_model(result: PlanResult, start_time_s: float = 0.0) -> PlanResponseModel:
-    ocp = result.ocp_stage
-    return PlanResponseModel(
-        status=result.status,
-        reason=result.reason,
-        duration_s=result.duration_s,
-        lower_bound_s=result.lower_bound.time_s,
-        gap=result.gap,
-        trajectory=trajectory_model(result.trajectory),
-        certificate=result.certificate,
-        seed=trajectory_model(result.seed),
-        seed_certificate=result.seed_certificate,
-        stages=StagesModel(
-            lower_bound=LowerBoundStageModel(
-                time_s=result.lower_bound_time_s,
-                lower_bound_s=result.lower_bound.time_s,
-                path_length_m=result.lower_bound.path_length_m,
-                resolution_m=result.lower_bound.resolution_m,
-            ),
-            seed=result.seed_stage,
-            ocp=ocp,
-        ),
-        total_time_s=result.total_time_s,
-        contingency=contingency_model(result.contingency),
-        start_time_s=start_time_s,
-        escape_time_s=result.escape_time_s,
+def to_trajectory(model: TrajectoryModel | Mapping[str, Any]) -> Trajectory:
+    """The core trajectory of a model (or of its JSON form)."""
+    m = model if isinstance(model, TrajectoryModel) else TrajectoryModel.model_validate(model)
+    return Trajectory(
+        np.asarray(m.times, dtype=float),
+        np.asarray(m.states, dtype=float),
+        np.asarray(m.controls, dtype=float),
+        ControlHold(m.control_hold),
+        int(m.sign),
     )
 
 
-# --- simulation events (``kinopt simulate --events``) ---------------------------------------------------------
-class DeviationModel(_Model):
-    """At ``time_s`` the moving obstacle named ``obstacle`` leaves its prediction: from where it truly is it
-    moves at ``velocity`` [m/s] (until ``until_s``, then holds; without, until it has left the room), or along
-    ``waypoints`` (all later than ``time_s``) and then ``after``."""
-
-    time_s: float = Field(ge=0)
-    obstacle: str
-    velocity: Vec3 | None = None
-    until_s: float | None = None
-    waypoints: list[WaypointModel] | None = Field(default=None, min_length=1, max_length=MAX_WAYPOINTS)
-    after: Literal["hold", "leave"] = "hold"
-
-    @model_validator(mode="after")
-    def _one_motion(self) -> DeviationModel:
-        if (self.velocity is None) == (self.waypoints is None):
-            raise ValueError("give exactly one of velocity or waypoints")
-        if self.waypoints is not None:
-            ts = [w.t for w in self.waypoints]
-            if ts[0] <= self.time_s or any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
-                raise ValueError("waypoint times must increase and follow time_s")
-        if self.until_s is not None and self.until_s <= self.time_s:
-            raise ValueError("until_s must follow time_s")
-        return self
-
-
-class EventsModel(_Model):
-    """What happens during a simulated flight: obstacle deviations, and the replanning settings."""
-
-    events: list[DeviationModel] = Field(default_factory=list, max_length=100)
-    start_delay_s: float = Field(default=0.4, ge=0, le=10)
-    deadline_s: float | None = Field(default=None, gt=0, le=60)
-    retry_s: float = Field(default=1.0, gt=0, le=60)
-
-
-def to_deviations(model: EventsModel, scene: Scene) -> tuple[Deviation, ...]:
-    """Core deviations of a validated events file; an unknown obstacle name is an error naming the event."""
-    names = {ob.name for ob in scene.moving}
-    out = []
-    for i, ev in enumerate(model.events):
-        if ev.obstacle not in names:
-            raise InvalidRequestError(
-                f"no moving obstacle named {ev.obstacle!r} (names: {sorted(names)})", f"events.{i}.obstacle"
-            )
-        out.append(
-            Deviation(
-                ev.time_s,
-                ev.obstacle,
-                ev.velocity,
-                ev.until_s,
-                tuple((w.t, w.position) for w in ev.waypoints or ()),
-                AfterLast(ev.after),
-            )
-        )
-    return tuple(out)
-
-
-# --- jobs ----------------------------------------------------------------------------------------------------
-class JobSummaryModel(BaseModel):
-    """A job without its request and result (as listed). Times are UTC; ``attempts`` counts starts."""
-
-    id: str
-    state: JobState
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
-    attempts: int
-    budget_s: float
-    plan_status: PlanStatus | None
-    error: ErrorDetail | None
-
-
-class JobModel(JobSummaryModel):
-    """A job: its request, and the plan answer once it has one (``succeeded``, or ``cancelled`` after the
-    planner returned what it had)."""
-
-    request: PlanRequestModel
-    result: PlanResponseModel | None
-
-
-class JobPageModel(BaseModel):
-    """Jobs newest first; pass ``next_cursor`` as ``cursor`` for the next page (null: no more)."""
-
-    items: list[JobSummaryModel]
-    next_cursor: str | None
-
-
-class JobEventModel(BaseModel):
-    """One entry of a job's event log (the SSE ``data``). ``kind``: ``state`` (the job's state changed:
-    ``data.state``), or the planner's ``stage_started``, ``stage_finished``, ``seed_found``, ``ocp_iteration``,
-    ``final``. ``seq`` counts from 1 per job and is the SSE ``id``."""
-
-    seq: int
-    kind: str
-    stage: str
-    data: dict[str, Any]
-    wall_time: float
-
-
-def _utc(t: float | None) -> datetime | None:
-    return None if t is None else datetime.fromtimestamp(t, tz=UTC)
-
-
-def job_summary_model(rec: JobRecord) -> JobSummaryModel:
-    return JobSummaryModel(
-        id=rec.id,
-        state=rec.state,
-        created_at=datetime.fromtimestamp(rec.created_at, tz=UTC),
-        started_at=_utc(rec.started_at),
-        finished_at=_utc(rec.finished_at),
-        attempts=rec.attempts,
-        budget_s=rec.budget_s,
-        plan_status=PlanStatus(rec.plan_status) if rec.plan_status else None,
-        error=ErrorDetail.model_validate(rec.error) if rec.error else None,
-    )
-
-
-def job_model(rec: JobRecord) -> JobModel:
-    return JobModel(
-        **job_summary_model(rec).model_dump(),
-        request=PlanRequestModel.model_validate(rec.request),
-        result=PlanResponseModel.model_validate(rec.result) if rec.result else None,
-    )
-
-
-def job_event_model(ev: EventRecord) -> JobEventModel:
-    return JobEventModel(seq=ev.seq, kind=ev.kind, stage=ev.stage, data=ev.data, wall_time=ev.wall_time)
+def _optional_trajectory(traj: Trajectory | None) -> TrajectoryModel | None:
+    return None if traj is None else trajectory_model(traj)
 
 
 def contingency_model(plan: ContingencyPlan | None) -> ContingencyModel | None:
     if plan is None:
         return None
     return ContingencyModel(
-        mode=str(plan.mode),
+        mode=plan.mode,
         strike_probability=plan.strike_probability,
         verified=plan.verified,
         reason=plan.reason,
@@ -627,7 +629,7 @@ def contingency_model(plan: ContingencyPlan | None) -> ContingencyModel | None:
                 sign=b.sign,
                 duration_s=b.duration_s,
                 arrival_s=b.arrival_s,
-                trajectory=trajectory_model(b.trajectory),  # type: ignore[arg-type]
+                trajectory=trajectory_model(b.trajectory),
                 certificate=b.certificate,
             )
             for b in plan.branches
@@ -639,3 +641,37 @@ def contingency_model(plan: ContingencyPlan | None) -> ContingencyModel | None:
         solve_time_s=plan.solve_time_s,
         build_time_s=plan.build_time_s,
     )
+
+
+def response_model(result: PlanResult, start_time_s: float = 0.0) -> PlanResponseModel:
+    """The answer model of a pipeline result (``start_time_s``: where a replan's trajectory starts)."""
+    return PlanResponseModel(
+        status=result.status,
+        reason=result.reason,
+        duration_s=result.duration_s,
+        lower_bound_s=result.lower_bound.time_s,
+        gap=result.gap,
+        trajectory=_optional_trajectory(result.trajectory),
+        certificate=result.certificate,
+        seed=_optional_trajectory(result.seed),
+        seed_certificate=result.seed_certificate,
+        stages=StagesModel(
+            lower_bound=LowerBoundStageModel(
+                time_s=result.lower_bound_time_s,
+                lower_bound_s=result.lower_bound.time_s,
+                path_length_m=result.lower_bound.path_length_m,
+                resolution_m=result.lower_bound.resolution_m,
+            ),
+            seed=result.seed_stage,
+            ocp=result.ocp_stage,
+        ),
+        total_time_s=result.total_time_s,
+        contingency=contingency_model(result.contingency),
+        start_time_s=start_time_s,
+        escape_time_s=result.escape_time_s,
+    )
+
+
+def dump_result(result: PlanResult, start_time_s: float = 0.0) -> dict[str, Any]:
+    """The answer of a pipeline result as JSON-ready data (exactly the body ``POST /v1/plan`` answers)."""
+    return response_model(result, start_time_s).model_dump(mode="json")

@@ -1,0 +1,56 @@
+"""A job as the service keeps it: its state (:class:`JobState`), its stored record and its event-log entries.
+
+Plain dataclasses with no storage behind them: the store (``service.store``), the HTTP models and the SDK share
+them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+
+class JobState(StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+    @property
+    def terminal(self) -> bool:
+        return self in (JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED)
+
+
+STATE_EVENT = "state"  # the kind of the events the store writes itself (alongside core.progress.EventKind)
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    """One job. Times are ``time.time()`` [s]; ``result`` is the plan answer (JSON), ``error`` a
+    ``{code, message, field}`` dict; ``result`` is only loaded by :meth:`JobStore.get`."""
+
+    seq: int
+    id: str
+    state: JobState
+    request: dict[str, Any]
+    budget_s: float
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+    attempts: int
+    plan_status: str | None
+    error: dict[str, Any] | None
+    result: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class EventRecord:
+    """One progress or state event of a job; ``seq`` counts from 1 per job (the SSE ``id``)."""
+
+    seq: int
+    kind: str
+    stage: str
+    data: dict[str, Any]
+    wall_time: float
