@@ -16,13 +16,7 @@ Every name is imported on first use (module ``__getattr__``), so ``import kinopt
 from __future__ import annotations
 
 from importlib import import_module
-from importlib.metadata import PackageNotFoundError, version
 from typing import TYPE_CHECKING, Any
-
-try:
-    __version__ = version("kinopt")
-except PackageNotFoundError:  # a source tree that was never installed
-    __version__ = "0+unknown"
 
 # name -> module that defines it
 _EXPORTS: dict[str, str] = {
@@ -116,7 +110,21 @@ __all__ = [
 ]
 
 
+def _version() -> str:
+    """The installed distribution's version: pyproject.toml is its only source."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("kinopt")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "0+unknown"
+
+
 def __getattr__(name: str) -> Any:
+    if name == "__version__":  # looked up on demand: reading package metadata costs ~20 ms
+        value: Any = _version()
+        globals()[name] = value
+        return value
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'kinopt' has no attribute {name!r}")
@@ -130,6 +138,7 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:
+    __version__: str
     from kinopt._api import plan, replan, simulate
     from kinopt.core.certificate import Certificate
     from kinopt.core.errors import ErrorDetail, InvalidRequestError, KinoptError

@@ -46,7 +46,16 @@ Positive = Annotated[float, Field(gt=0)]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    """A request model: unknown fields and non-finite numbers are errors. Validators are built on first use
+    (``defer_build``), so importing the format stays cheap for the SDK."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, defer_build=True)
+
+
+class _Answer(BaseModel):
+    """An answer model (built on first use, as :class:`_Model`)."""
+
+    model_config = ConfigDict(defer_build=True)
 
 
 # --- scene ---------------------------------------------------------------------------------------------------
@@ -249,7 +258,7 @@ class PlanRequestModel(_Model):
 
 
 # --- response ------------------------------------------------------------------------------------------------
-class TrajectoryModel(BaseModel):
+class TrajectoryModel(_Answer):
     """times (n,) [s]; states (n, 6) as state_names; controls (n, 3) as control_names, held as control_hold."""
 
     times: list[float]
@@ -261,20 +270,20 @@ class TrajectoryModel(BaseModel):
     control_names: list[str] = list(CONTROL_NAMES)
 
 
-class LowerBoundStageModel(BaseModel):
+class LowerBoundStageModel(_Answer):
     time_s: float
     lower_bound_s: float
     path_length_m: float
     resolution_m: float
 
 
-class StagesModel(BaseModel):
+class StagesModel(_Answer):
     lower_bound: LowerBoundStageModel
     seed: SeedStage
     ocp: OCPStage | None
 
 
-class BranchModel(BaseModel):
+class BranchModel(_Answer):
     """One contingency branch from the crossing state (times from 0 at the crossing)."""
 
     name: str
@@ -285,7 +294,7 @@ class BranchModel(BaseModel):
     certificate: Certificate
 
 
-class ContingencyModel(BaseModel):
+class ContingencyModel(_Answer):
     """The contingency plan: where the nominal trajectory crosses the rope plane, the three branches from there,
     and the price of robustness (nominal arrival minus the plain minimum-time plan's duration)."""
 
@@ -305,7 +314,7 @@ class ContingencyModel(BaseModel):
     build_time_s: float
 
 
-class PlanResponseModel(BaseModel):
+class PlanResponseModel(_Answer):
     """The answer. The certificates and stage reports are the core's frozen dataclasses used as they are
     (pydantic serialises standard dataclasses), so the two layers cannot drift apart."""
 
