@@ -245,21 +245,25 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    import os
-
     import uvicorn
 
-    if args.workers is not None:
-        os.environ["KINOPT_WORKERS"] = str(args.workers)
+    from kinopt.service.app import create_app
     from kinopt.service.logs import configure_logging
     from kinopt.service.settings import Settings
 
-    settings = Settings()
+    # The flags override the KINOPT_* environment through Settings' own arguments (nothing is written back).
+    overrides = {"workers": args.workers} if args.workers is not None else {}
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        return _input_error(exc, "settings")
     configure_logging(settings.log_level, settings.log_format)
-    # log_config=None: keep kinopt's structured logging; the graceful timeout bounds how long open event
+    # A factory, so the app is built here with these settings (in the process uvicorn serves it from);
+    # log_config=None keeps kinopt's structured logging; the graceful timeout bounds how long open event
     # streams can hold up a shutdown (running jobs are then re-queued by the app's lifespan).
     uvicorn.run(
-        "kinopt.service.app:app",
+        lambda: create_app(settings),
+        factory=True,
         host=args.host,
         port=args.port,
         log_config=None,

@@ -23,21 +23,24 @@ from dataclasses import dataclass
 from multiprocessing.process import BaseProcess
 from typing import Any, Protocol
 
+from kinopt.core.errors import ErrorCode, ErrorDetail
+from kinopt.service.errors import ServiceErrorCode
+from kinopt.service.tasks import Task, TaskOutcome
+
 log = logging.getLogger(__name__)
+
+_TIMED_OUT = ErrorDetail(ErrorCode.TIMEOUT, "the plan outlived its budget and was stopped")
+_CANCELLED = ErrorDetail(ErrorCode.CANCELLED, "cancelled")
 
 
 @dataclass(frozen=True)
-class TaskOutcome:
-    """How a task ended. ``response``: the plan answer (JSON) when the planner returned; otherwise ``error``
-    ``{code, message, field}`` with the HTTP status it maps to (422 bad request, 500 bug, 503 crash, 504
-    timeout); ``killed``: the worker had to be killed (cancel grace or hard deadline passed)."""
+class WorkerConfig:
+    """What a worker process is told at start-up (from the server's ``Settings``; the worker reads no
+    environment): its logging, and whether it warms up replans while idle (``service.worker.after_task``)."""
 
-    response: dict[str, Any] | None
-    error: dict[str, Any] | None
-    http_status: int
-    elapsed_s: float
-    cancelled: bool = False
-    killed: bool = False
+    log_level: str = "INFO"
+    log_format: str = "json"
+    replan_warm_up: bool = True
 
 
 class TaskSink(Protocol):
@@ -49,16 +52,14 @@ class TaskSink(Protocol):
 
 
 class Executor(Protocol):
-    """Runs plan requests (JSON dicts) by task id; at most ``workers`` at a time."""
+    """Runs tasks (``service.tasks``) by task id; at most ``workers`` at a time."""
 
     @property
     def workers(self) -> int: ...
     def start(self, sink: TaskSink) -> None: ...
     def idle(self) -> int: ...
     def busy(self) -> int: ...
-    def submit(
-        self, task_id: str, request: dict[str, Any], hard_deadline_s: float, events: bool = True
-    ) -> bool: ...
+    def submit(self, task_id: str, task: Task, hard_deadline_s: float, events: bool = True) -> bool: ...
     def cancel(self, task_id: str) -> bool: ...
     def shutdown(self, timeout_s: float = 10.0) -> None: ...
 
@@ -95,18 +96,18 @@ def worker_main(
     tasks: mpc.Connection,
     out: mpc.Connection,
     flag_value: Any,
-    log_level: str,
-    log_format: str,
+    config: WorkerConfig,
 ) -> None:
-    """Entry point of a worker process: warm up, then plan tasks until the pipe closes or ``None`` arrives."""
-    # One thread per worker: the pool already has a process per core, so BLAS/OpenMP threads would only
-    # oversubscribe the machine. Set before numpy is first imported in this process.
+    """Entry point of a worker process: warm up, then run tasks until the pipe closes or ``None`` arrives."""
+    # Process set-up, not configuration: one thread per worker (the pool already has a process per core, so
+    # BLAS/OpenMP threads would only oversubscribe the machine). Set before numpy is first imported in this
+    # process, which is why the worker module (it imports numpy) is imported only below.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from kinopt.service.logs import configure_logging, job_id_var
     from kinopt.service.worker import after_task, run_task, warm_up
 
-    configure_logging(log_level, log_format)
+    configure_logging(config.log_level, config.log_format)
     threading.Thread(target=_watch_parent, name="watch-parent", daemon=True).start()
     flag = SharedFlag(flag_value)
     warm_up()
@@ -118,15 +119,16 @@ def worker_main(
             break
         if msg is None:
             break
-        task_id, request, want_events = msg
+        task_id, task, want_events = msg
         token = job_id_var.set(task_id)
         try:
             sink = _ThrottledEvents(out, task_id) if want_events else None
-            outcome = run_task(request, flag, sink)
+            outcome = run_task(task, flag, sink)
             if sink is not None:
                 sink.flush()
             out.send(("done", task_id, outcome))
-            after_task(request, outcome)  # idle-time work; a task sent meanwhile waits in the pipe
+            # idle-time work; a task sent meanwhile waits in the pipe
+            after_task(task, outcome, replan_warm_up=config.replan_warm_up)
         except (BrokenPipeError, OSError):
             break
         finally:
@@ -186,12 +188,10 @@ class LocalProcessExecutor:
     """:class:`Executor` on spawned local processes (spawn: workers share no threads or locks with the
     server's event loop; each imports CasADi and FCL once and keeps its NLP cache between tasks)."""
 
-    def __init__(
-        self, workers: int, cancel_grace_s: float = 0.1, log_level: str = "INFO", log_format: str = "json"
-    ) -> None:
+    def __init__(self, workers: int, cancel_grace_s: float = 0.1, config: WorkerConfig | None = None) -> None:
         self._n = workers
         self._grace = cancel_grace_s
-        self._log_level, self._log_format = log_level, log_format
+        self.config = config or WorkerConfig()
         self._ctx = multiprocessing.get_context("spawn")
         self._lock = threading.Lock()
         self._workers: list[_Worker] = []
@@ -219,7 +219,7 @@ class LocalProcessExecutor:
         self._next_id += 1
         proc = self._ctx.Process(
             target=worker_main,
-            args=(self._next_id, task_r, out_w, value, self._log_level, self._log_format),
+            args=(self._next_id, task_r, out_w, value, self.config),
             name=f"kinopt-worker-{self._next_id}",
             daemon=True,
         )
@@ -236,9 +236,7 @@ class LocalProcessExecutor:
         with self._lock:
             return sum(1 for w in self._workers if w.task_id is not None)
 
-    def submit(
-        self, task_id: str, request: dict[str, Any], hard_deadline_s: float, events: bool = True
-    ) -> bool:
+    def submit(self, task_id: str, task: Task, hard_deadline_s: float, events: bool = True) -> bool:
         """Start ``task_id`` on an idle worker now (``events``: report its progress). False if none is idle
         (or the pool is closing)."""
         with self._lock:
@@ -248,7 +246,7 @@ class LocalProcessExecutor:
                 if w.ready and not w.dead and w.task_id is None:
                     w.flag.clear()
                     try:
-                        w.tasks.send((task_id, request, events))
+                        w.tasks.send((task_id, task, events))
                     except OSError:
                         continue  # it just died; the I/O thread replaces it
                     w.task_id, w.started = task_id, time.monotonic()
@@ -353,17 +351,7 @@ class LocalProcessExecutor:
             elif kind == "done":
                 outcome: TaskOutcome = payload
                 if w.timed_out:
-                    outcome = TaskOutcome(
-                        None,
-                        {
-                            "code": "timeout",
-                            "message": "the plan outlived its budget and was stopped",
-                            "field": None,
-                        },
-                        504,
-                        outcome.elapsed_s,
-                        cancelled=True,
-                    )
+                    outcome = TaskOutcome(None, _TIMED_OUT, 504, outcome.elapsed_s, cancelled=True)
                 w.task_id, w.kill_at, w.hard_deadline = None, float("inf"), float("inf")
                 calls.append(("done", (task_id, outcome)))
                 calls.append(("capacity", None))
@@ -372,23 +360,15 @@ class LocalProcessExecutor:
         if w.task_id is not None:
             elapsed = time.monotonic() - w.started
             if w.timed_out:
-                err = {
-                    "code": "timeout",
-                    "message": "the plan outlived its budget and was stopped",
-                    "field": None,
-                }
-                outcome = TaskOutcome(None, err, 504, elapsed, cancelled=True, killed=True)
+                outcome = TaskOutcome(None, _TIMED_OUT, 504, elapsed, cancelled=True, killed=True)
             elif w.cancel_requested:
-                err = {"code": "cancelled", "message": "cancelled", "field": None}
-                outcome = TaskOutcome(None, err, 499, elapsed, cancelled=True, killed=True)
+                outcome = TaskOutcome(None, _CANCELLED, 499, elapsed, cancelled=True, killed=True)
             else:
                 code = w.process.exitcode
                 log.error("worker %d died (exit code %s) running %s", w.worker_id, code, w.task_id)
-                err = {
-                    "code": "worker_crashed",
-                    "message": f"the planning worker died (exit code {code})",
-                    "field": None,
-                }
+                err = ErrorDetail(
+                    ServiceErrorCode.WORKER_CRASHED, f"the planning worker died (exit code {code})"
+                )
                 outcome = TaskOutcome(None, err, 503, elapsed)
             calls.append(("done", (w.task_id, outcome)))
             w.task_id = None

@@ -21,13 +21,15 @@ from contextlib import asynccontextmanager, suppress
 from dataclasses import dataclass
 from typing import Any
 
+from kinopt.core.errors import ErrorDetail
 from kinopt.service.errors import ServiceError, ServiceErrorCode
-from kinopt.service.executor import Executor, TaskOutcome
+from kinopt.service.executor import Executor
 from kinopt.service.job import JobRecord, JobState
 from kinopt.service.logs import job_id_var
 from kinopt.service.metrics import Metrics
 from kinopt.service.settings import Settings
 from kinopt.service.store import JobStore
+from kinopt.service.tasks import PlanTask, StrikeTask, Task, TaskOutcome
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +39,7 @@ SYNC_PREFIX = "sync-"
 @dataclass
 class _SyncTask:
     task_id: str
-    request: dict[str, Any]
+    task: Task
     budget_s: float
     created_at: float
     future: asyncio.Future[TaskOutcome]
@@ -97,19 +99,16 @@ class JobManager:
 
     def _admit(self) -> None:
         if self._stopping:
-            raise ServiceError(
-                503, ServiceErrorCode.SHUTTING_DOWN, "the server is shutting down", None, {"Retry-After": "5"}
-            )
+            raise ServiceError(503, _SHUTTING_DOWN, {"Retry-After": "5"})
         waiting = self.pending() - self.executor.idle()
         if waiting >= self.settings.max_queue:
             retry = self.retry_after_s(waiting)
             self.metrics.rejected.labels(str(ServiceErrorCode.QUEUE_FULL)).inc()
+            message = (
+                f"{int(waiting)} plans are waiting (limit {self.settings.max_queue}); retry in {retry} s"
+            )
             raise ServiceError(
-                429,
-                ServiceErrorCode.QUEUE_FULL,
-                f"{int(waiting)} plans are waiting (limit {self.settings.max_queue}); retry in {retry} s",
-                None,
-                {"Retry-After": str(retry)},
+                429, ErrorDetail(ServiceErrorCode.QUEUE_FULL, message), {"Retry-After": str(retry)}
             )
 
     def retry_after_s(self, waiting: float) -> int:
@@ -132,7 +131,7 @@ class JobManager:
                     if sync.future.done():  # its client gave up
                         continue
                     hard = sync.budget_s + self.settings.sync_timeout_grace_s
-                    if not self.executor.submit(sync.task_id, sync.request, hard, events=False):
+                    if not self.executor.submit(sync.task_id, sync.task, hard, events=False):
                         self._sync.appendleft(sync)
                         return
                     self._sync_running[sync.task_id] = sync
@@ -142,13 +141,20 @@ class JobManager:
                 if running is None:
                     continue
                 hard = running.budget_s + self.settings.sync_timeout_grace_s
-                if not self.executor.submit(running.id, running.request, hard):
+                if not self.executor.submit(running.id, PlanTask(running.request), hard):
                     self.store.requeue(running.id, count_attempt=False)
                     return
                 log.info("job started (attempt %d)", running.attempts, extra={"job_id": running.id})
                 self._notify(running.id)
 
     # --- jobs --------------------------------------------------------------------------------------------
+    def job(self, job_id: str) -> JobRecord:
+        """The stored job (a plan id is a job id), or 404."""
+        rec = self.store.get(job_id)
+        if rec is None:
+            raise not_found(job_id)
+        return rec
+
     def submit_job(self, request: dict[str, Any], budget_s: float) -> JobRecord:
         self._admit()
         rec = self.store.create(request, budget_s)
@@ -165,11 +171,13 @@ class JobManager:
         cancel grace). Cancelling a cancelled job is a no-op; a succeeded or failed one is a 409."""
         rec = self.store.get(job_id)
         if rec is None:
-            raise _not_found(job_id)
+            raise not_found(job_id)
         if rec.state is JobState.CANCELLED:
             return rec
         if rec.state.terminal:
-            raise ServiceError(409, ServiceErrorCode.JOB_FINISHED, f"job {job_id} already {rec.state}", None)
+            raise ServiceError(
+                409, ErrorDetail(ServiceErrorCode.JOB_FINISHED, f"job {job_id} already {rec.state}")
+            )
         t0 = time.monotonic()
         with self._lock:
             if self.store.finish(job_id, JobState.CANCELLED, only_from=JobState.QUEUED):
@@ -193,12 +201,13 @@ class JobManager:
                 await self.wait_for(ev, min(0.5, max(0.0, deadline - time.monotonic())))
 
     # --- sync plans --------------------------------------------------------------------------------------
-    async def run_sync(self, request: dict[str, Any], budget_s: float) -> TaskOutcome:
-        """Plan now (queued with the jobs); 504 if no answer within budget + grace."""
+    async def run_sync(self, work: Task, budget_s: float) -> TaskOutcome:
+        """Run a task now (queued with the jobs: 429 when the queue is full); 504 if no answer within budget +
+        grace (the task is then cancelled)."""
         self._admit()
         assert self._loop is not None
         task = _SyncTask(
-            SYNC_PREFIX + uuid.uuid4().hex, request, budget_s, time.time(), self._loop.create_future()
+            SYNC_PREFIX + uuid.uuid4().hex, work, budget_s, time.time(), self._loop.create_future()
         )
         with self._lock:
             self._sync.append(task)
@@ -211,9 +220,10 @@ class JobManager:
                 if task in self._sync:
                     self._sync.remove(task)
                 self.executor.cancel(task.task_id)
-            raise ServiceError(
-                504, ServiceErrorCode.REQUEST_TIMEOUT, f"no answer within {timeout:.0f} s", "options.budget_s"
-            ) from None
+            error = ErrorDetail(
+                ServiceErrorCode.REQUEST_TIMEOUT, f"no answer within {timeout:.0f} s", "options.budget_s"
+            )
+            raise ServiceError(504, error) from None
         finally:
             if not task.future.done():
                 task.future.cancel()
@@ -235,25 +245,30 @@ class JobManager:
 
     def on_done(self, task_id: str, outcome: TaskOutcome) -> None:
         self._mean_task_s += 0.2 * (max(0.05, outcome.elapsed_s) - self._mean_task_s)
-        if outcome.response is not None:
-            self.metrics.observe_result(
-                "sync" if task_id.startswith(SYNC_PREFIX) else "job", outcome.response
-            )
-        elif outcome.error is not None:
-            kind = "sync" if task_id.startswith(SYNC_PREFIX) else "job"
-            self.metrics.plans.labels(kind, str(outcome.error.get("code"))).inc()
         if task_id.startswith(SYNC_PREFIX):
             with self._lock:
                 task = self._sync_running.pop(task_id, None)
+            self._observe("strike" if task and isinstance(task.task, StrikeTask) else "sync", outcome)
             if task is not None:
                 self._resolve(task, _shutting_down() if self._stopping and outcome.cancelled else outcome)
             return
+        self._observe("job", outcome)
         token = job_id_var.set(task_id)
         try:
             self._finish_job(task_id, outcome)
         finally:
             job_id_var.reset(token)
         self._notify(task_id)
+
+    def _observe(self, kind: str, outcome: TaskOutcome) -> None:
+        """``kinopt_plans_total`` by kind (job, sync, strike) and outcome: the plan status (a strike's solver
+        status) or the error code."""
+        if outcome.error is not None:
+            self.metrics.plans.labels(kind, str(outcome.error.code)).inc()
+        elif outcome.response is not None and kind == "strike":
+            self.metrics.plans.labels(kind, str(outcome.response.get("solver_status"))).inc()
+        elif outcome.response is not None:
+            self.metrics.observe_result(kind, outcome.response)
 
     def _finish_job(self, job_id: str, outcome: TaskOutcome) -> None:
         requested = self._cancel_requested.pop(job_id, None)
@@ -277,7 +292,7 @@ class JobManager:
                 "job %s in %.3f s%s",
                 state,
                 outcome.elapsed_s,
-                f" ({plan_status})" if plan_status else f" ({error['code']})" if error else "",
+                f" ({plan_status})" if plan_status else f" ({error.code})" if error else "",
             )
 
     def on_capacity(self) -> None:
@@ -317,14 +332,13 @@ class JobManager:
         ev.clear()
 
 
+_SHUTTING_DOWN = ErrorDetail(ServiceErrorCode.SHUTTING_DOWN, "the server is shutting down")
+
+
 def _shutting_down() -> TaskOutcome:
-    err = {
-        "code": str(ServiceErrorCode.SHUTTING_DOWN),
-        "message": "the server is shutting down",
-        "field": None,
-    }
-    return TaskOutcome(None, err, 503, 0.0, cancelled=True)
+    return TaskOutcome(None, _SHUTTING_DOWN, 503, 0.0, cancelled=True)
 
 
-def _not_found(job_id: str) -> ServiceError:
-    return ServiceError(404, ServiceErrorCode.NOT_FOUND, f"no job {job_id}", "job_id")
+def not_found(job_id: str) -> ServiceError:
+    """404 for an unknown job (or plan: a plan id is a job id)."""
+    return ServiceError(404, ErrorDetail(ServiceErrorCode.NOT_FOUND, f"no job {job_id}", "job_id"))

@@ -25,8 +25,7 @@ from kinopt.planning.format import (
 )
 from kinopt.planning.replan import CurrentPlan, ReplanRequest, replan
 from kinopt.service.models import ReplanRequestModel
-
-REPLAN_TASK = "replan"
+from kinopt.service.tasks import ReplanTask
 
 
 def current_plan(request: dict[str, Any], result: dict[str, Any]) -> CurrentPlan:
@@ -42,13 +41,13 @@ def current_plan(request: dict[str, Any], result: dict[str, Any]) -> CurrentPlan
     )
 
 
-def run_replan(task: dict[str, Any]) -> dict[str, Any]:
-    """Worker-process job. In: ``{task, plan_request, plan_result, replan}`` (JSON). Out: ``{status, replan,
-    request}``: the plan status, the replan response without its ids, and the new plan's request (updated
-    predictions, plan clock, starting where the prefix ends)."""
-    req = PlanRequestModel.model_validate(task["plan_request"])
-    body = ReplanRequestModel.model_validate(task["replan"])
-    current = current_plan(task["plan_request"], task["plan_result"])
+def run_replan(task: ReplanTask) -> dict[str, Any]:
+    """Worker-process job. Out (JSON): ``{status, replan, request}``: the plan status, the replan response
+    without its ids, and the new plan's request (updated predictions, plan clock, starting where the prefix
+    ends)."""
+    req = PlanRequestModel.model_validate(task.plan_request)
+    body = ReplanRequestModel.model_validate(task.replan)
+    current = current_plan(task.plan_request, task.plan_result)
     _, options = to_problem(req)
     room = current.problem.scene.room
     moving = None

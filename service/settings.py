@@ -1,4 +1,8 @@
-"""Service settings from ``KINOPT_*`` environment variables (pydantic-settings); the README's table lists them."""
+"""Service settings from ``KINOPT_*`` environment variables (pydantic-settings); the README's table lists them.
+
+The only place the service reads its configuration: the app, the job manager and the worker processes get a
+``Settings`` (or the values they need from it) passed in.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,8 @@ from pathlib import Path
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from kinopt.planning.format import MAX_OBSTACLES
 
 
 def _default_workers() -> int:
@@ -34,8 +40,8 @@ class Settings(BaseSettings):
     cancel_grace_s: float = Field(default=0.1, gt=0, le=5)
     """how long a cancelled planner may take to stop by itself before its worker process is killed"""
     replan_warm_up: bool = True
-    """after a plan among moving obstacles, the worker builds its replans' NLP while idle (read by the workers
-    from ``KINOPT_REPLAN_WARM_UP``)"""
+    """after a plan among moving obstacles, the worker builds its replans' NLP while idle (passed to the worker
+    processes at start-up)"""
 
     # --- limits ------------------------------------------------------------------------------------------
     max_sync_budget_s: float = Field(default=30.0, gt=0)
@@ -44,7 +50,9 @@ class Settings(BaseSettings):
     """cap on ``options.budget_s`` for ``POST /v1/jobs``"""
     max_body_bytes: int = Field(default=1_048_576, ge=1024)
     """request bodies above this are refused with 413"""
-    max_obstacles: int = Field(default=200, ge=0)
+    max_obstacles: int = Field(default=200, ge=0, le=MAX_OBSTACLES)
+    """static obstacles a request may have (422 ``too_many_obstacles`` above): the request format caps them at
+    ``MAX_OBSTACLES`` (its JSON Schema says so), a server may lower that"""
     max_ocp_intervals: int = Field(default=200, ge=4)
     sync_timeout_grace_s: float = Field(default=30.0, gt=0)
     """a synchronous plan that has not answered after budget + this is cancelled: 504"""

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from kinopt.core.errors import ErrorDetail
+from kinopt.service.errors import ServiceErrorCode
 from kinopt.service.job import STATE_EVENT, EventRecord, JobRecord, JobState
 
 SCHEMA_VERSION = 1
@@ -50,7 +52,7 @@ class JobStore(Protocol):
         state: JobState,
         plan_status: str | None = None,
         result: dict[str, Any] | None = None,
-        error: dict[str, Any] | None = None,
+        error: ErrorDetail | None = None,
         only_from: JobState | None = None,
     ) -> bool: ...
     def requeue(self, job_id: str, count_attempt: bool) -> bool: ...
@@ -267,11 +269,11 @@ class SqliteJobStore:
         state: JobState,
         plan_status: str | None = None,
         result: dict[str, Any] | None = None,
-        error: dict[str, Any] | None = None,
+        error: ErrorDetail | None = None,
         only_from: JobState | None = None,
     ) -> bool:
         """Move a job that is not yet finished (and is in ``only_from``, if given) to a terminal state.
-        False if it was not in such a state."""
+        False if it was not in such a state. ``error`` is stored as ``ErrorDetail.to_dict()``."""
         if not state.terminal:
             raise ValueError(f"{state} is not a terminal state")
         sources = [only_from] if only_from is not None else [JobState.QUEUED, JobState.RUNNING]
@@ -284,7 +286,7 @@ class SqliteJobStore:
                     time.time(),
                     plan_status,
                     dumps(result) if result is not None else None,
-                    dumps(error) if error is not None else None,
+                    dumps(error.to_dict()) if error is not None else None,
                     job_id,
                     *map(str, sources),
                 ),
@@ -295,7 +297,7 @@ class SqliteJobStore:
             if plan_status is not None:
                 extra["plan_status"] = plan_status
             if error is not None:
-                extra["error"] = error
+                extra["error"] = error.to_dict()
             self._state_event(db, job_id, state, **extra)
         return True
 
@@ -345,11 +347,9 @@ class SqliteJobStore:
         for row in rows:
             job_id, attempts = str(row[0]), int(row[1])
             if attempts >= max_attempts:
-                error = {
-                    "code": "interrupted",
-                    "message": f"the server stopped while the job ran, {attempts} times",
-                    "field": None,
-                }
+                error = ErrorDetail(
+                    ServiceErrorCode.INTERRUPTED, f"the server stopped while the job ran, {attempts} times"
+                )
                 if self.finish(job_id, JobState.FAILED, error=error):
                     failed.append(job_id)
             elif self.requeue(job_id, count_attempt=True):

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from kinopt.service.app import ApiKeyMiddleware, create_app
+from kinopt.service.app import create_app
+from kinopt.service.middleware import ApiKeyMiddleware
 from kinopt.service.settings import Settings
 
 KEYS = "alpha-key-1,beta-key-2"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from kinopt.ocp.min_time import clear_cache
-from kinopt.service.replanning import REPLAN_TASK
+from kinopt.service.tasks import PlanTask, ReplanTask
 from kinopt.service.worker import after_task, run_task
 from tests.conftest import walker_request
 
@@ -15,28 +15,24 @@ class Never:
         return False
 
 
-def _replan_task(request: dict, response: dict) -> dict:
+def _replan_task(request: dict, response: dict) -> ReplanTask:
     traj = response["trajectory"]
-    return {
-        "task": REPLAN_TASK,
-        "plan_request": request,
-        "plan_result": response,
-        "replan": {
-            "time_s": 1.0,
-            "state": {"position": traj["states"][0][:3]},  # a measured state off the plan is allowed
-            "deadline_s": 20.0,
-        },
+    replan = {
+        "time_s": 1.0,
+        "state": {"position": traj["states"][0][:3]},  # a measured state off the plan is allowed
+        "deadline_s": 20.0,
     }
+    return ReplanTask(request, response, replan)
 
 
-def test_warm_up_after_a_moving_plan_makes_the_first_replan_cached(monkeypatch: pytest.MonkeyPatch) -> None:
-    request = walker_request()
+def test_warm_up_after_a_moving_plan_makes_the_first_replan_cached() -> None:
+    request = PlanTask(walker_request())
     # Without the warm-up the first replan builds its NLP (its shape differs from the plan's).
     clear_cache()
     outcome = run_task(request, Never(), None)
     assert outcome.http_status == 200 and outcome.response is not None
     assert outcome.response["status"] == "optimal"
-    cold = run_task(_replan_task(request, outcome.response), Never(), None)
+    cold = run_task(_replan_task(request.request, outcome.response), Never(), None)
     assert cold.response is not None and cold.response["replan"]["plan"]["stages"]["ocp"]["cached"] is False
     # With it, the first replan finds the NLP built.
     clear_cache()
@@ -44,28 +40,21 @@ def test_warm_up_after_a_moving_plan_makes_the_first_replan_cached(monkeypatch: 
     assert outcome.response is not None
     took = after_task(request, outcome)
     assert took is not None and took > 0.0
-    task = _replan_task(request, outcome.response)
+    task = _replan_task(request.request, outcome.response)
     answer = run_task(task, Never(), None)
     assert answer.http_status == 200 and answer.response is not None, answer.error
     plan = answer.response["replan"]["plan"]
     assert plan["status"] in ("optimal", "seed_only")
     ocp = plan["stages"]["ocp"]
     assert ocp["cached"] is True and ocp["build_time_s"] == 0.0  # built by the warm-up, not by this replan
-    # Nothing to warm up after a replan, a static plan, or with the switch off.
+    # Nothing to warm up after a replan.
     assert after_task(task, answer) is None
-    monkeypatch.setenv("KINOPT_REPLAN_WARM_UP", "0")
-    assert after_task(request, outcome) is None
 
 
 def test_replan_task_errors_are_422_naming_the_field() -> None:
     request = walker_request()
-    outcome = run_task(request, Never(), None)
+    outcome = run_task(PlanTask(request), Never(), None)
     assert outcome.response is not None
-    task = {
-        "task": REPLAN_TASK,
-        "plan_request": request,
-        "plan_result": outcome.response,
-        "replan": {"time_s": 999.0, "state": {"position": [1, 3, 1.5]}},
-    }
+    task = ReplanTask(request, outcome.response, {"time_s": 999.0, "state": {"position": [1, 3, 1.5]}})
     answer = run_task(task, Never(), None)
-    assert answer.http_status == 422 and answer.error is not None and answer.error["field"] == "time_s"
+    assert answer.http_status == 422 and answer.error is not None and answer.error.field == "time_s"
