@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from kinopt.core.certificate import Certificate
 from kinopt.core.geometry.collision import CollisionWorld
@@ -159,28 +160,7 @@ class Verifier:
         control_viol = float(np.max(vehicle.control_violation(traj.controls)))
         max_viol = max(state_viol, control_viol)
 
-        # Two independent answers must agree that the body is clear: FCL (collide + distance) and the
-        # analytic signed distances. The clearance reported is the more pessimistic of the two.
-        body = vehicle.body
-        centers = body.sphere_centers(flown.states)  # (m, n, 3)
-        clear = np.full(len(flown.times), np.inf)
-        hit = np.zeros(len(flown.times), dtype=bool)
-        for j, r in enumerate(body.radii):
-            d, h = self.world.sphere_clearance(centers[:, j, :], r)
-            clear = np.minimum(clear, d)
-            hit |= h
-        scene_times = t0 + flown.times
-        analytic = problem.body_clearance(flown.states, scene_times)
-        if problem.scene.moving:
-            # Moving obstacles posed at every fine sample's own time. FCL is asked where the analytic distance
-            # is within 0.5 m (farther samples cannot be in contact; the analytic value stands for them).
-            moving = problem.scene.moving_distance(centers, scene_times[:, None]) - body.radii_array
-            near = np.min(moving, axis=1) < 0.5
-            for j, r in enumerate(body.radii):
-                d, h = self.world.moving_sphere_clearance(centers[:, j, :], r, scene_times, near)
-                clear = np.minimum(clear, d)
-                hit |= h
-        clear = np.where(hit, np.minimum(analytic, 0.0), np.minimum(clear, analytic))
+        clear, hit = self._clearance(flown, t0)
         i_min = int(np.argmin(clear))
         min_clear = float(clear[i_min])
         collision_free = not bool(hit.any()) and min_clear >= 0.0
@@ -194,11 +174,7 @@ class Verifier:
         goal_err = float(goal.position_error(final))
         speed_err = float(goal.speed_error(final))
         attitude_err = float(goal.attitude_error(final))
-        at_knots = flown.states[flown.knot_index]
-        deviation = float(np.max(np.linalg.norm(at_knots[:, :3] - traj.states[:, :3], axis=1)))
-        d_yaw = np.abs((at_knots[:, 3] - traj.states[:, 3] + np.pi) % (2 * np.pi) - np.pi)
-        d_rest = np.abs(at_knots[:, 4:] - traj.states[:, 4:])
-        deviation_other = float(max(np.max(d_yaw), np.max(d_rest)))
+        deviation, deviation_other = self._deviation(traj, flown)
 
         reasons = []
         if not collision_free:
@@ -238,3 +214,41 @@ class Verifier:
             violation_times_s=tuple(float(t) for t in bad_times),
         )
         return cert, flown
+
+    def _clearance(self, flown: FlownTrajectory, t0: float) -> tuple[Array, NDArray[np.bool_]]:
+        """Clearance (m,) [m] and contact flags (m,) of the body on every fine sample, ``t0`` the scene time [s]
+        of the first. Two independent answers must agree that the body is clear: FCL (collide + distance)
+        and the analytic signed distances. The clearance reported is the more pessimistic of the two (at
+        most 0 where FCL reports contact)."""
+        problem = self.problem
+        body = problem.vehicle.body
+        centers = body.sphere_centers(flown.states)  # (m, n, 3)
+        clear = np.full(len(flown.times), np.inf)
+        hit = np.zeros(len(flown.times), dtype=bool)
+        for j, r in enumerate(body.radii):
+            d, h = self.world.sphere_clearance(centers[:, j, :], r)
+            clear = np.minimum(clear, d)
+            hit |= h
+        scene_times = t0 + flown.times
+        analytic = problem.body_clearance(flown.states, scene_times)
+        if problem.scene.moving:
+            # Moving obstacles posed at every fine sample's own time. FCL is asked where the analytic distance
+            # is within 0.5 m (farther samples cannot be in contact; the analytic value stands for them).
+            moving = problem.scene.moving_distance(centers, scene_times[:, None]) - body.radii_array
+            near = np.min(moving, axis=1) < 0.5
+            for j, r in enumerate(body.radii):
+                d, h = self.world.moving_sphere_clearance(centers[:, j, :], r, scene_times, near)
+                clear = np.minimum(clear, d)
+                hit |= h
+        clear = np.where(hit, np.minimum(analytic, 0.0), np.minimum(clear, analytic))
+        return clear, hit
+
+    @staticmethod
+    def _deviation(traj: Trajectory, flown: FlownTrajectory) -> tuple[float, float]:
+        """How far the returned states lie from the re-flown ones at the knots: the largest position distance
+        [m], and the largest yaw (on the circle), pitch [rad] or speed [m/s] difference."""
+        at_knots = flown.states[flown.knot_index]
+        deviation = float(np.max(np.linalg.norm(at_knots[:, :3] - traj.states[:, :3], axis=1)))
+        d_yaw = np.abs((at_knots[:, 3] - traj.states[:, 3] + np.pi) % (2 * np.pi) - np.pi)
+        d_rest = np.abs(at_knots[:, 4:] - traj.states[:, 4:])
+        return deviation, float(max(np.max(d_yaw), np.max(d_rest)))

@@ -173,9 +173,8 @@ class BiRRTPlanner(RRTPlanner):
         self._root(ctx, bwd, rng)
         self._ctgs = [self.cost_to_go(ctx, problem.start_array)]
         self._visits = [0]
-        h = opt.step_s
+        self._best_ctg = math.inf
         iterations = 0
-        best_ctg = math.inf
         r = self.bi.connect_radius
         while len(fwd) + len(bwd) < opt.max_nodes:
             self.check_stop(ctx.termination)
@@ -183,34 +182,10 @@ class BiRRTPlanner(RRTPlanner):
             if len(bwd) == 0 or iterations % self.bi.root_every == 0:
                 self._root(ctx, bwd, rng)
             # Forward extension (guided or sampled).
-            j: int | _Found = -1
             if ctx.guide is not None and rng.random() < opt.greedy_bias:
                 j = self._greedy(ctx, fwd, rng, self._visits)
             else:
-                target, kind = self.sample_state(problem, rng, ctx.guide)
-                i = (
-                    fwd.nn_pos.nearest(target[:3])
-                    if kind == "goal"
-                    else fwd.nn_full.nearest(opt.metric.embed(target))
-                )[0]
-                x = fwd.states[i]
-                controls = self.random_controls(problem, rng, opt.k_controls)
-                controls[0] = self.towards(problem, x, target)
-                steps = int(rng.integers(opt.steps_min, opt.steps_max + 1))
-                traj = rollout_constant(problem.vehicle, x, controls, h, steps)
-                n_valid = self.valid_prefix(problem, traj)
-                usable = np.flatnonzero(n_valid > 0)
-                if usable.size:
-                    hit = self.goal_hit(problem, traj, n_valid, controls, h)
-                    if hit is not None:
-                        return _Found(join(path_edge(fwd, i), hit[1]), len(fwd) + len(bwd), iterations)
-                    ends = traj[n_valid[usable], usable]
-                    d = opt.metric.distance(ends, target[None, :])
-                    c = usable[int(np.argmin(d))]
-                    end = ends[int(np.argmin(d))].copy()
-                    j = fwd.add(end, i, Edge.constant(controls[c], float(n_valid[c]) * h, end))
-                    self._visits.append(0)
-                    self._ctgs.append(self.cost_to_go(ctx, end))
+                j = self._extend_forward(ctx, fwd, rng)
             if isinstance(j, _Found):
                 j.nodes += len(bwd)
                 j.iterations = iterations
@@ -224,9 +199,7 @@ class BiRRTPlanner(RRTPlanner):
                         if found is not None:
                             found.iterations = iterations
                             return found
-                ctg = self._ctgs[j]
-                if ctg < opt.goal_steer_radius_m and ctg < best_ctg - 0.1:
-                    best_ctg = ctg
+                if self._closer_to_goal(self._ctgs[j]):
                     e = self.steer_to_goal(ctx, xj, rng)
                     if e is not None:
                         return _Found(join(path_edge(fwd, j), e), len(fwd) + len(bwd), iterations)
@@ -241,3 +214,37 @@ class BiRRTPlanner(RRTPlanner):
                             found.iterations = iterations
                             return found
         raise NoSolutionFound(f"no trajectory found with {len(fwd) + len(bwd)} nodes")
+
+    def _extend_forward(self, ctx: _Context, fwd: Tree, rng: np.random.Generator) -> int | _Found:
+        """Sampled forward extension: like the RRT's propagation, without steering or pruning (the weighted
+        state metric picks the candidate for goal samples too). Returns the new node (-1: none) or a solution
+        through the goal (its ``nodes`` counting the forward tree only)."""
+        opt = self.options
+        problem = ctx.problem
+        h = opt.step_s
+        target, kind = self.sample_state(problem, rng, ctx.guide)
+        i = (
+            fwd.nn_pos.nearest(target[:3])
+            if kind == "goal"
+            else fwd.nn_full.nearest(opt.metric.embed(target))
+        )[0]
+        x = fwd.states[i]
+        controls = self.random_controls(problem, rng, opt.k_controls)
+        controls[0] = self.towards(problem, x, target)
+        steps = int(rng.integers(opt.steps_min, opt.steps_max + 1))
+        traj = rollout_constant(problem.vehicle, x, controls, h, steps)
+        n_valid = self.valid_prefix(problem, traj)
+        usable = np.flatnonzero(n_valid > 0)
+        if usable.size == 0:
+            return -1
+        hit = self.goal_hit(problem, traj, n_valid, controls, h)
+        if hit is not None:
+            return _Found(join(path_edge(fwd, i), hit[1]), len(fwd), 0)
+        ends = traj[n_valid[usable], usable]
+        d = opt.metric.distance(ends, target[None, :])
+        c = usable[int(np.argmin(d))]
+        end = ends[int(np.argmin(d))].copy()
+        j = fwd.add(end, i, Edge.constant(controls[c], float(n_valid[c]) * h, end))
+        self._visits.append(0)
+        self._ctgs.append(self.cost_to_go(ctx, end))
+        return j

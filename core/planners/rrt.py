@@ -56,13 +56,10 @@ class RRTPlanner(TreePlanner):
         timed = bool(problem.scene.moving)
         tree = Tree(opt.metric, time_weight=opt.time_weight if timed else None)
         tree.add_root(problem.start_array)
-        h = opt.step_s
         iterations = 0
-        best_ctg = math.inf
-        visits: list[int] = [0]
-        ctgs: list[float] = [self.cost_to_go(ctx, problem.start_array)]
-        self._ctgs = ctgs
-        self._visits = visits
+        self._best_ctg = math.inf
+        self._ctgs = [self.cost_to_go(ctx, problem.start_array)]
+        self._visits = [0]
         while len(tree) < opt.max_nodes:
             self.check_stop(ctx.termination)
             iterations += 1
@@ -71,66 +68,85 @@ class RRTPlanner(TreePlanner):
                 self._wait(ctx, tree, tree.nearest_timed(target, self.sample_time(tree, rng)), rng)
                 continue
             if ctx.guide is not None and rng.random() < opt.greedy_bias:
-                j = self._greedy(ctx, tree, rng, visits)
-                if isinstance(j, _Found):
-                    j.iterations = iterations
-                    return j
-                if j < 0:
-                    continue
-                ctg = self.cost_to_go(ctx, tree.states[j])
-                if ctg < opt.goal_steer_radius_m and ctg < best_ctg - 0.1:
-                    best_ctg = ctg
-                    e = self.steer_to_goal(ctx, tree.states[j], rng, tree.time[j])
-                    if e is not None:
-                        return _Found(join(path_edge(tree, j), e), len(tree), iterations)
-                continue
-            target, kind = self.sample_state(problem, rng, ctx.guide)
-            if kind == "goal":
-                i, _ = tree.nn_pos.nearest(target[:3])
-            elif timed:
-                i = tree.nearest_timed(target, self.sample_time(tree, rng))
+                j = self._greedy(ctx, tree, rng, self._visits)
             else:
-                i, _ = tree.nn_full.nearest(opt.metric.embed(target))
-            x = tree.states[i]
-            t0 = tree.time[i] if timed else None
-            j = -1
-            if opt.steering is Steering.STATE and kind != "goal":
-                j = self._steer_extend(ctx, tree, i, target)
+                j = self._sampled(ctx, tree, rng)
+            if isinstance(j, _Found):
+                j.iterations = iterations
+                return j
             if j < 0:
-                controls = self.random_controls(problem, rng, opt.k_controls)
-                controls[0] = self.towards(problem, x, target)
-                steps = int(rng.integers(opt.steps_min, opt.steps_max + 1))
-                traj = rollout_constant(problem.vehicle, x, controls, h, steps)  # (steps+1, k, 6)
-                n_valid = self.valid_prefix(problem, traj, t0, h)
-                usable = np.flatnonzero(n_valid > 0)
-                if usable.size == 0:
-                    continue
-                hit = self.goal_hit(problem, traj, n_valid, controls, h, t0)
-                if hit is not None:
-                    return _Found(join(path_edge(tree, i), hit[1]), len(tree) + 1, iterations)
-                ends = traj[n_valid[usable], usable]
-                if kind == "goal":
-                    d = np.linalg.norm(ends[:, :3] - target[:3], axis=1)
-                else:
-                    d = opt.metric.distance(ends, target[None, :])
-                best = int(np.argmin(d))
-                c = usable[best]
-                end = ends[best].copy()
-                if self._pruned(ctx, tree.time[i] + float(n_valid[c]) * h, self.cost_to_go(ctx, end)):
-                    continue
-                j = tree.add(end, i, Edge.constant(controls[c], float(n_valid[c]) * h, end))
-                visits.append(0)
-                ctgs.append(self.cost_to_go(ctx, end))
-                if opt.steering is Steering.STATE:
-                    self._rewire(ctx, tree, j)
-            end = tree.states[j]
-            ctg = self.cost_to_go(ctx, end)
-            if ctg < opt.goal_steer_radius_m and ctg < best_ctg - 0.1:
-                best_ctg = ctg
-                e = self.steer_to_goal(ctx, end, rng, tree.time[j])
+                continue
+            ctg = self.cost_to_go(ctx, tree.states[j])
+            if self._closer_to_goal(ctg):
+                e = self.steer_to_goal(ctx, tree.states[j], rng, tree.time[j])
                 if e is not None:
                     return _Found(join(path_edge(tree, j), e), len(tree), iterations)
         raise NoSolutionFound(f"no trajectory found with {len(tree)} nodes")
+
+    def _closer_to_goal(self, ctg_m: float) -> bool:
+        """Whether a new node at cost-to-go ctg_m is worth an exact connection into the goal: within
+        ``goal_steer_radius_m`` and 0.1 m closer than every node tried before (it becomes the one to beat)."""
+        if ctg_m < self.options.goal_steer_radius_m and ctg_m < self._best_ctg - 0.1:
+            self._best_ctg = ctg_m
+            return True
+        return False
+
+    def _sampled(self, ctx: _Context, tree: Tree, rng: np.random.Generator) -> int | _Found:
+        """Sampled extension: a sampled state, its nearest node (by position for goal samples, in state x time
+        under moving obstacles), then a steered extension (``steering = state``) or else the best of the
+        propagated candidates. Returns the new node (-1: none) or a solution."""
+        opt = self.options
+        target, kind = self.sample_state(ctx.problem, rng, ctx.guide)
+        if kind == "goal":
+            i, _ = tree.nn_pos.nearest(target[:3])
+        elif ctx.problem.scene.moving:
+            i = tree.nearest_timed(target, self.sample_time(tree, rng))
+        else:
+            i, _ = tree.nn_full.nearest(opt.metric.embed(target))
+        if opt.steering is Steering.STATE and kind != "goal":
+            j = self._steer_extend(ctx, tree, i, target)
+            if j >= 0:
+                return j
+        return self._propagate(ctx, tree, i, target, kind, rng)
+
+    def _propagate(
+        self, ctx: _Context, tree: Tree, i: int, target: np.ndarray, kind: str, rng: np.random.Generator
+    ) -> int | _Found:
+        """``k_controls`` candidates from node i (one steering heuristic towards target, the others uniform)
+        rolled out at once; the valid candidate ending closest to target is added (and rewired with ``steering =
+        state``), unless pruned. Returns the new node (-1: none) or a solution through the goal."""
+        opt = self.options
+        problem = ctx.problem
+        h = opt.step_s
+        x = tree.states[i]
+        t0 = tree.time[i] if problem.scene.moving else None
+        controls = self.random_controls(problem, rng, opt.k_controls)
+        controls[0] = self.towards(problem, x, target)
+        steps = int(rng.integers(opt.steps_min, opt.steps_max + 1))
+        traj = rollout_constant(problem.vehicle, x, controls, h, steps)  # (steps+1, k, 6)
+        n_valid = self.valid_prefix(problem, traj, t0, h)
+        usable = np.flatnonzero(n_valid > 0)
+        if usable.size == 0:
+            return -1
+        hit = self.goal_hit(problem, traj, n_valid, controls, h, t0)
+        if hit is not None:
+            return _Found(join(path_edge(tree, i), hit[1]), len(tree) + 1, 0)
+        ends = traj[n_valid[usable], usable]
+        if kind == "goal":
+            d = np.linalg.norm(ends[:, :3] - target[:3], axis=1)
+        else:
+            d = opt.metric.distance(ends, target[None, :])
+        best = int(np.argmin(d))
+        c = usable[best]
+        end = ends[best].copy()
+        if self._pruned(ctx, tree.time[i] + float(n_valid[c]) * h, self.cost_to_go(ctx, end)):
+            return -1
+        j = tree.add(end, i, Edge.constant(controls[c], float(n_valid[c]) * h, end))
+        self._visits.append(0)
+        self._ctgs.append(self.cost_to_go(ctx, end))
+        if opt.steering is Steering.STATE:
+            self._rewire(ctx, tree, j)
+        return j
 
     def _greedy(self, ctx: _Context, tree: Tree, rng: np.random.Generator, visits: list[int]) -> int | _Found:
         """Guided extension: a node drawn with weight exp(-cost_to_go / lambda) / (1 + visits)^2, candidates
