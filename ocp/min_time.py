@@ -47,7 +47,7 @@ from kinopt.core.vehicle import Array, Body
 from kinopt.ocp.bounds import ProblemData, problem_data
 from kinopt.ocp.collocation import hermite_simpson_phase
 from kinopt.ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
-from kinopt.ocp.options import OCPOptions
+from kinopt.ocp.options import OCPOptions, OCPSolver
 from kinopt.ocp.shooting import ShootingLayout, build_shooting, shooting_arrays, shooting_solution
 
 log = logging.getLogger(__name__)
@@ -68,7 +68,7 @@ class OCPResult:
     cached: bool
     intervals: int
     objective: float
-    solver: str = "ipopt"
+    solver: OCPSolver = OCPSolver.IPOPT  # the solver that produced this result (after a fallback: IPOPT)
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ class _ShapeKey:
     max_iter: int
     tol: float
     final_yaw: bool = False
-    solver: str = "ipopt"
+    solver: OCPSolver = OCPSolver.IPOPT
     moving: MovingShape = MovingShape()  # padded, so that replans with new predictions share the NLP
 
 
@@ -259,7 +259,7 @@ def _get(key: _ShapeKey, n_params: int = 0) -> tuple[_Built, bool]:
     with _CACHE_LOCK:
         if key in _CACHE:
             return _CACHE[key], True
-    built = _build_fatrop(key, n_params) if key.solver == "fatrop" else _build(key)
+    built = _build_fatrop(key, n_params) if key.solver is OCPSolver.FATROP else _build(key)
     with _CACHE_LOCK:
         _CACHE.setdefault(key, built)
     return built, False
@@ -273,6 +273,80 @@ def _hs_layout(data: ProblemData) -> tuple[Array, Array, Array]:
     w0 = np.concatenate([[data.warm_duration], data.warm_x.reshape(-1), data.warm_u.reshape(-1)])
     assert lbx.shape == (1 + 9 * (N + 1),)
     return lbx, ubx, w0
+
+
+_Arrays = tuple[Array, Array, Array, Array, Array, Array]  # lbx, ubx, w0, lbg, ubg, p
+
+
+@dataclass(frozen=True, eq=False)
+class _Solved:
+    """What one call of a cached solver returned: its solution (None when the solver raised, ``error`` then
+    says why), stats, whether the termination stopped it, the callback's iteration count, solve time [s]."""
+
+    solution: dict[str, Any] | None
+    error: str
+    stats: dict[str, Any]
+    stopped: bool
+    iterations: int
+    solve_time_s: float
+
+
+def _arrays(built: _Built, data: ProblemData, final_yaw: bool) -> _Arrays:
+    """lbx, ubx, w0, lbg, ubg and p for one solve of ``built`` (either transcription)."""
+    if built.layout is not None:
+        return shooting_arrays(data, built.layout)
+    N = data.intervals
+    lbx, ubx, w0 = _hs_layout(data)
+    lbg = np.concatenate(
+        [
+            np.zeros(built.n_g_defect),
+            np.full(2 * N, -data.theta_max),
+            np.full(2 * N, -data.speed_max),
+            np.zeros(built.n_g_obs),
+            [-np.inf],
+            [0.0] if final_yaw else [],
+        ]
+    )
+    ubg = np.concatenate(
+        [
+            np.zeros(built.n_g_defect),
+            np.full(2 * N, data.theta_max),
+            np.full(2 * N, data.speed_max),
+            np.full(built.n_g_obs, np.inf),
+            [0.0],
+            [np.inf] if final_yaw else [],
+        ]
+    )
+    return lbx, ubx, w0, lbg, ubg, data.parameters
+
+
+def _solve(
+    built: _Built,
+    arrays: _Arrays,
+    termination: Termination | None,
+    on_iteration: Callable[[int, float], None] | None,
+) -> _Solved:
+    """One solve at a time per cached solver (its callback carries this solve's termination and sink)."""
+    lbx, ubx, w0, lbg, ubg, p = arrays
+    with built.lock:
+        built.callback.termination = termination
+        built.callback.on_iteration = on_iteration
+        built.callback.iterations = 0
+        built.callback.stopped = False
+        t0 = time.perf_counter()
+        sol: dict[str, Any] | None
+        try:
+            sol = built.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=p)
+            error = ""
+        except RuntimeError as exc:  # fatrop raises on some failures instead of returning a status
+            sol, error = None, str(exc).splitlines()[-1][:200]
+        solve_time = time.perf_counter() - t0
+        stats = built.solver.stats()
+        stopped = built.callback.stopped
+        iterations = built.callback.iterations
+        built.callback.termination = None
+        built.callback.on_iteration = None
+    return _Solved(sol, error, stats, stopped, iterations, solve_time)
 
 
 class MinTimeOCP:
@@ -298,13 +372,13 @@ class MinTimeOCP:
         opt, problem = self.options, self.problem
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
         data = problem_data(problem, opt, self.sign, warm, N, mesh)
-        if opt.solver == "fatrop" and problem.objective is Objective.MIN_TIME:
-            first = self._run("fatrop", data, termination, on_iteration)
+        if opt.solver is OCPSolver.FATROP and problem.objective is Objective.MIN_TIME:
+            first = self._run(OCPSolver.FATROP, data, termination, on_iteration)
             stopped = termination is not None and termination.should_stop()
             if first.success or stopped:
                 return first
             log.info("fatrop failed (%s); falling back to IPOPT", first.solver_status)
-            second = self._run("ipopt", data, termination, on_iteration)
+            second = self._run(OCPSolver.IPOPT, data, termination, on_iteration)
             return dataclasses.replace(
                 second,
                 solver_status=f"fatrop {first.solver_status}; ipopt {second.solver_status}",
@@ -312,71 +386,47 @@ class MinTimeOCP:
                 build_time_s=first.build_time_s + second.build_time_s,
                 iterations=first.iterations + second.iterations,
             )
-        return self._run("ipopt", data, termination, on_iteration)
+        return self._run(OCPSolver.IPOPT, data, termination, on_iteration)
 
     def _run(
         self,
-        solver_name: str,
+        solver_name: OCPSolver,
         data: ProblemData,
         termination: Termination | None,
         on_iteration: Callable[[int, float], None] | None,
     ) -> OCPResult:
-        opt, problem, vehicle = self.options, self.problem, self.problem.vehicle
-        N = data.intervals
+        """One solve with ``solver_name`` (its NLP built once per shape and cached)."""
+        problem = self.problem
         key = _ShapeKey(
-            N,
+            data.intervals,
             obstacle_counts(problem.scene),
-            vehicle.body,
+            problem.vehicle.body,
             problem.objective,
-            opt.max_iter,
-            opt.tol,
+            self.options.max_iter,
+            self.options.tol,
             problem.goal.yaw is not None,
             solver_name,
             moving_shape(problem.scene),
         )
         built, cached = _get(key, len(data.parameters))
-        if built.layout is not None:
-            lbx, ubx, w0, lbg, ubg, p = shooting_arrays(data, built.layout)
-        else:
-            lbx, ubx, w0 = _hs_layout(data)
-            lbg = np.concatenate(
-                [
-                    np.zeros(built.n_g_defect),
-                    np.full(2 * N, -data.theta_max),
-                    np.full(2 * N, -data.speed_max),
-                    np.zeros(built.n_g_obs),
-                    [-np.inf],
-                    [0.0] if key.final_yaw else [],
-                ]
-            )
-            ubg = np.concatenate(
-                [
-                    np.zeros(built.n_g_defect),
-                    np.full(2 * N, data.theta_max),
-                    np.full(2 * N, data.speed_max),
-                    np.full(built.n_g_obs, np.inf),
-                    [0.0],
-                    [np.inf] if key.final_yaw else [],
-                ]
-            )
-            p = data.parameters
+        arrays = _arrays(built, data, key.final_yaw)
+        solved = _solve(built, arrays, termination, on_iteration)
+        return self._result(solved, arrays, built, data, termination, solver_name, cached)
 
-        with built.lock:  # one solve at a time per cached solver (its callback carries this solve's state)
-            built.callback.termination = termination
-            built.callback.on_iteration = on_iteration
-            built.callback.iterations = 0
-            built.callback.stopped = False
-            t0 = time.perf_counter()
-            try:
-                sol = built.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=p)
-                error = ""
-            except RuntimeError as exc:  # fatrop raises on some failures instead of returning a status
-                sol, error = None, str(exc).splitlines()[-1][:200]
-            solve_time = time.perf_counter() - t0
-            stats = built.solver.stats()
-            stopped = built.callback.stopped
-            built.callback.termination = None
-            built.callback.on_iteration = None
+    def _result(
+        self,
+        solved: _Solved,
+        arrays: _Arrays,
+        built: _Built,
+        data: ProblemData,
+        termination: Termination | None,
+        solver_name: OCPSolver,
+        cached: bool,
+    ) -> OCPResult:
+        """The OCPResult of one solve: its iterate as a trajectory, the status and the constraint violation."""
+        N = data.intervals
+        lbx, ubx, w0, lbg, ubg, _ = arrays
+        sol, stats = solved.solution, solved.stats
         if sol is None:
             w = w0
             g = np.full(len(lbg), np.nan)
@@ -403,13 +453,15 @@ class MinTimeOCP:
         times = T * np.concatenate([[0.0], np.cumsum(data.tau)])
         times[-1] = T
         traj = Trajectory(times, X, U, ControlHold.LINEAR, sign=self.sign)
-        success = bool(stats.get("success", False)) and not error
+        success = bool(stats.get("success", False)) and not solved.error
         # fatrop reports a numeric code; name success the same way for both solvers.
-        status = error or ("Solve_Succeeded" if success else str(stats.get("return_status", "unknown")))
-        if stopped:
+        status = solved.error or (
+            "Solve_Succeeded" if success else str(stats.get("return_status", "unknown"))
+        )
+        if solved.stopped:
             status = "Cancelled" if termination is not None and termination.cancelled else "Deadline_Reached"
-        success = success and not stopped
-        iters = int(stats.get("iter_count", built.callback.iterations))
+        success = success and not solved.stopped
+        iters = int(stats.get("iter_count", solved.iterations))
         log.info(
             "ocp[%s]: %s after %d iterations, T = %.3f s, violation %.2e, %.3f s",
             solver_name,
@@ -417,7 +469,7 @@ class MinTimeOCP:
             iters,
             T,
             viol,
-            solve_time,
+            solved.solve_time_s,
         )
         return OCPResult(
             trajectory=traj,
@@ -425,7 +477,7 @@ class MinTimeOCP:
             solver_status=status,
             iterations=iters,
             constraint_violation=viol,
-            solve_time_s=solve_time,
+            solve_time_s=solved.solve_time_s,
             build_time_s=0.0 if cached else built.build_time_s,
             cached=cached,
             intervals=N,

@@ -56,47 +56,64 @@ class ShootingLayout:
     speed_rows: Array
 
 
-def build_shooting(
-    N: int,
-    counts: tuple[int, int, int],
-    body: Any,
-    objective: Objective,
-    final_yaw: bool,
-    n_params: int,
-    moving: MovingShape | None = None,
-) -> tuple[dict[str, Any], list[bool], ShootingLayout]:
-    """The NLP dict (x, p, f, g), fatrop's equality flags and the layout. ``n_params`` is the length of the
-    shared parameter vector (``ocp.bounds``); x0 (6) is appended to it."""
-    n_sph = len(body.radii)
-    moving = moving or MovingShape()
-    n_obs = sum(counts) + moving.count
-    P = ca.SX.sym("p", n_params + 6)
-    # Unpack the shared parameter vector (layout of ocp.bounds.problem_data).
-    o = 0
-    goal_c = P[o : o + 3]
-    o += 3
-    goal_r = P[o]
-    o += 1
-    required = P[o : o + n_sph]
-    o += n_sph
-    yaw_bias = P[o]
-    o += 1
-    umax = P[o : o + 3]
-    o += 3
-    w_rate = P[o]
-    o += 2
-    n_op = obstacle_parameters_size(counts)
-    obs = P[o : o + n_op]
-    o += n_op
-    tau = P[o : o + N]
-    o += N
-    goal_yaw = P[o : o + 2]
-    o += 2
-    mov = P[o : o + moving.parameters_size]
-    o += moving.parameters_size
-    assert o == n_params, "parameter layout differs from ocp.bounds.problem_data"
-    x0 = P[n_params : n_params + 6]
+@dataclass(frozen=True)
+class _Parameters:
+    """The symbols of the shared parameter vector ``P`` (layout of ``ocp.bounds.problem_data``, then x0)."""
 
+    P: Any
+    goal_c: Any
+    goal_r: Any
+    required: Any
+    yaw_bias: Any
+    umax: Any
+    w_rate: Any
+    obs: Any
+    tau: Any
+    goal_yaw: Any
+    mov: Any
+    x0: Any
+
+
+def _parameters(
+    N: int, counts: tuple[int, int, int], n_sph: int, moving: MovingShape, n_params: int
+) -> _Parameters:
+    P = ca.SX.sym("p", n_params + 6)
+    sizes = {
+        "goal_c": 3,
+        "goal_r": 1,
+        "required": n_sph,
+        "yaw_bias": 1,
+        "umax": 3,
+        "weights": 2,  # control-rate weight (used), energy offset b (collocation only)
+        "obs": obstacle_parameters_size(counts),
+        "tau": N,
+        "goal_yaw": 2,
+        "mov": moving.parameters_size,
+    }
+    parts: dict[str, Any] = {}
+    o = 0
+    for name, size in sizes.items():
+        parts[name] = P[o] if name in ("goal_r", "yaw_bias") else P[o : o + size]
+        o += size
+    assert o == n_params, "parameter layout differs from ocp.bounds.problem_data"
+    return _Parameters(
+        P,
+        parts["goal_c"],
+        parts["goal_r"],
+        parts["required"],
+        parts["yaw_bias"],
+        parts["umax"],
+        parts["weights"][0],
+        parts["obs"],
+        parts["tau"],
+        parts["goal_yaw"],
+        parts["mov"],
+        P[n_params : n_params + 6],
+    )
+
+
+def _step_function(par: _Parameters) -> Any:
+    """step(z_k, r_k, h_k, P) -> (z_k+1, x_mid): two RK4 steps of h / 2 with the linear control."""
     zs = ca.SX.sym("z", NZ)
     rs = ca.SX.sym("r", NR)
     hs = ca.SX.sym("h")
@@ -104,7 +121,7 @@ def build_shooting(
     fb = ca.Function("f", [xa, ua, ba], [f_casadi(xa, ua, ba)])
 
     def f(x: Any, u: Any) -> Any:
-        return fb(x, u, yaw_bias)
+        return fb(x, u, par.yaw_bias)
 
     def rk4(x: Any, u0: Any, r: Any, h: Any) -> Any:
         k1 = f(x, u0)
@@ -116,22 +133,48 @@ def build_shooting(
     x, u, T = zs[0:6], zs[6:9], zs[9]
     x_mid = rk4(x, u, rs, hs / 2)
     x_end = rk4(x_mid, u + rs * hs / 2, rs, hs / 2)
-    step = ca.Function("step", [zs, rs, hs, P], [ca.vertcat(x_end, u + rs * hs, T), x_mid])
+    return ca.Function("step", [zs, rs, hs, par.P], [ca.vertcat(x_end, u + rs * hs, T), x_mid])
 
-    xq, tq, gq = ca.SX.sym("xq", 6), ca.SX.sym("tq"), ca.SX.sym("gq")  # point, its time, its half-gap [s]
+
+def _clearance_function(
+    par: _Parameters, counts: tuple[int, int, int], body: Any, moving: MovingShape
+) -> Any:
+    """clear(x, t, half-gap, P): every body sphere's clearance rows at a point, its time and half-gap [s]."""
+    xq, tq, gq = ca.SX.sym("xq", 6), ca.SX.sym("tq"), ca.SX.sym("gq")
     clear_parts = []
     for j, c in enumerate(body_sphere_centers(body, xq)):
-        clear_parts.extend(clearance_constraints(c, obs, counts, required[j]))
-        clear_parts.extend(moving_constraints(c, tq, gq, mov, moving, required[j]))
+        clear_parts.extend(clearance_constraints(c, par.obs, counts, par.required[j]))
+        clear_parts.extend(moving_constraints(c, tq, gq, par.mov, moving, par.required[j]))
     clear_expr = ca.vertcat(*clear_parts) if clear_parts else ca.SX(0, 1)
-    clear = ca.Function("clear", [xq, tq, gq, P], [clear_expr])
-    cum = ca.vertcat(0, ca.cumsum(tau))  # (N + 1,): knot times as fractions of T
+    return ca.Function("clear", [xq, tq, gq, par.P], [clear_expr])
 
-    w: list[Any] = []
+
+class _Constraints:
+    """The constraint rows as they are added, with fatrop's equality flags."""
+
+    def __init__(self) -> None:
+        self.g: list[Any] = []
+        self.lbg: list[float] = []
+        self.ubg: list[float] = []
+        self.eq: list[bool] = []
+
+    def add(self, expr: Any, lo: float, hi: float, equality: bool) -> int:
+        """Append rows; returns the index of the first."""
+        self.g.append(expr)
+        m = int(expr.shape[0])
+        self.lbg.extend([lo] * m)
+        self.ubg.extend([hi] * m)
+        self.eq.extend([equality] * m)
+        return len(self.lbg) - m
+
+
+def _stage_variables(N: int) -> tuple[list[Any], list[Any], list[Any], Array, Array]:
+    """Z_k (N + 1) and R_k (N), w in stage order (z0, r0, z1, r1, ..., zN) and their index maps."""
     z_index = np.zeros((N + 1, NZ), dtype=int)
     r_index = np.zeros((N, NR), dtype=int)
     Z = [ca.SX.sym(f"z{k}", NZ) for k in range(N + 1)]
     R = [ca.SX.sym(f"r{k}", NR) for k in range(N)]
+    w: list[Any] = []
     n = 0
     for k in range(N + 1):
         w.append(Z[k])
@@ -141,58 +184,74 @@ def build_shooting(
             w.append(R[k])
             r_index[k] = np.arange(n, n + NR)
             n += NR
+    return Z, R, w, z_index, r_index
 
-    g: list[Any] = []
-    lbg: list[float] = []
-    ubg: list[float] = []
-    eq: list[bool] = []
+
+def build_shooting(
+    N: int,
+    counts: tuple[int, int, int],
+    body: Any,
+    objective: Objective,
+    final_yaw: bool,
+    n_params: int,
+    moving: MovingShape | None = None,
+) -> tuple[dict[str, Any], list[bool], ShootingLayout]:
+    """The NLP dict (x, p, f, g), fatrop's equality flags and the layout. ``n_params`` is the length of the
+    shared parameter vector (``ocp.bounds``); x0 (6) is appended to it."""
+    if objective is Objective.TIME_ENERGY:
+        raise ValueError("the shooting transcription serves min_time only")
+    moving = moving or MovingShape()
+    n_obs = sum(counts) + moving.count
+    par = _parameters(N, counts, len(body.radii), moving, n_params)
+    P, tau = par.P, par.tau
+    step = _step_function(par)
+    clear = _clearance_function(par, counts, body, moving)
+    cum = ca.vertcat(0, ca.cumsum(tau))  # (N + 1,): knot times as fractions of T
+    Z, R, w, z_index, r_index = _stage_variables(N)
+    rows = _Constraints()
     theta_rows: list[int] = []
     speed_rows: list[int] = []
-
-    def add(expr: Any, lo: float, hi: float, equality: bool) -> int:
-        g.append(expr)
-        m = int(expr.shape[0])
-        lbg.extend([lo] * m)
-        ubg.extend([hi] * m)
-        eq.extend([equality] * m)
-        return len(lbg) - m
-
     J: Any = 0
     for k in range(N):
         h = Z[k][9] * tau[k]
         z_next, xm = step(Z[k], R[k], h, P)
-        add(Z[k + 1] - z_next, 0.0, 0.0, True)
+        rows.add(Z[k + 1] - z_next, 0.0, 0.0, True)
         if k == 0:
-            add(Z[0][0:6] - x0, 0.0, 0.0, True)
+            rows.add(Z[0][0:6] - par.x0, 0.0, 0.0, True)
         # Midpoint pitch and speed +- their bulge (see ocp.collocation): du = r h over the interval.
         b_th = ca.sqrt((R[k][1] * h) ** 2 + 1e-8) * h / 8
         b_v = ca.sqrt((R[k][2] * h) ** 2 + 1e-8) * h / 8
         for expr in (xm[4] + b_th, xm[4] - b_th):
-            theta_rows.append(add(expr, 0.0, 0.0, False))
+            theta_rows.append(rows.add(expr, 0.0, 0.0, False))
         for expr in (xm[5] + b_v, xm[5] - b_v):
-            speed_rows.append(add(expr, 0.0, 0.0, False))
+            speed_rows.append(rows.add(expr, 0.0, 0.0, False))
         if n_obs:
             Tk = Z[k][9]
-            add(clear(xm, Tk * (cum[k] + 0.5 * tau[k]), 0.5 * h, P), 0.0, np.inf, False)
+            rows.add(clear(xm, Tk * (cum[k] + 0.5 * tau[k]), 0.5 * h, P), 0.0, np.inf, False)
             if k > 0:
                 gap = 0.5 * Tk * ca.fmax(tau[k - 1], tau[k])
-                add(clear(Z[k][0:6], Tk * cum[k], gap, P), 0.0, np.inf, False)
-        J += w_rate * ca.sumsqr(R[k] * h / umax)
-        if k == N - 1:
-            if n_obs:
-                add(clear(Z[N][0:6], Z[N][9], 0.5 * Z[N][9] * tau[N - 1], P), 0.0, np.inf, False)
-            dg = Z[N][0:3] - goal_c
-            add(ca.dot(dg, dg) - goal_r**2, -np.inf, 0.0, False)
-            if final_yaw:
-                add(ca.cos(Z[N][3] - goal_yaw[0]) - goal_yaw[1], 0.0, np.inf, False)
-    if objective is Objective.TIME_ENERGY:
-        raise ValueError("the shooting transcription serves min_time only")
+                rows.add(clear(Z[k][0:6], Tk * cum[k], gap, P), 0.0, np.inf, False)
+        J += par.w_rate * ca.sumsqr(R[k] * h / par.umax)
+    # The last stage: clearance at the final knot, the goal ball (and final yaw).
+    if n_obs:
+        rows.add(clear(Z[N][0:6], Z[N][9], 0.5 * Z[N][9] * tau[N - 1], P), 0.0, np.inf, False)
+    dg = Z[N][0:3] - par.goal_c
+    rows.add(ca.dot(dg, dg) - par.goal_r**2, -np.inf, 0.0, False)
+    if final_yaw:
+        rows.add(ca.cos(Z[N][3] - par.goal_yaw[0]) - par.goal_yaw[1], 0.0, np.inf, False)
     J += Z[0][9]
-    nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*g)}
+    nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*rows.g)}
+    n_w = int(z_index.size + r_index.size)
     layout = ShootingLayout(
-        n, z_index, r_index, np.asarray(lbg), np.asarray(ubg), np.asarray(theta_rows), np.asarray(speed_rows)
+        n_w,
+        z_index,
+        r_index,
+        np.asarray(rows.lbg),
+        np.asarray(rows.ubg),
+        np.asarray(theta_rows),
+        np.asarray(speed_rows),
     )
-    return nlp, eq, layout
+    return nlp, rows.eq, layout
 
 
 def shooting_arrays(
