@@ -16,15 +16,15 @@ themselves near-minimum-time); ``worst_case`` - the largest arrival (an epigraph
 ``(1 - p) T_intact + p/2 (T_plus + T_minus)``. One NLP serves all three modes: the mode's weights are parameters.
 
 Warm start: phase 0 and the intact branch from the plain minimum-time plan split at its crossing; the broken
-branches from the lower bound's taut path from the crossing point, flown at ``kappa * v_max`` (``guide``).
-Every branch is verified under its own dynamics from the crossing state (RK4 at <= 10 ms, bounds with the
+branches from the lower bound's taut path from the crossing point, flown at ``kappa * v_max`` (``guide``), or
+from trajectories the caller gives by sign (the pipeline's sampler seeds, ``planning.contingency``). Every branch is verified under its own dynamics from the crossing state (RK4 at <= 10 ms, bounds with the
 broken speed bound, FCL clearance, goal), and the nominal trajectory from the start.
 
 Moving obstacles (``core.geometry.moving``): every phase is constrained against them at each knot and midpoint at its
 own scene time (phase 0 from t = 0, every branch from the free crossing time ``T0``); their padded shape joins
 the NLP cache key and their waypoints the parameters (last), as in ``ocp.min_time``. Branches are verified at
-scene time ``crossing time + branch time``, sampler seeds for the branches are grown on the scene's clock
-shifted to the warm start's crossing, and a re-solve from a measured state (:func:`resolve_branch`) plans and
+scene time ``crossing time + branch time`` (given branch warm starts are expected on the scene's clock shifted
+to the warm start's crossing, :meth:`ContingencyOCP.branch_start`), and a re-solve from a measured state (:func:`resolve_branch`) plans and
 verifies on the clock shifted to the strike time. The guide warm start ignores time.
 """
 
@@ -34,6 +34,7 @@ import dataclasses
 import logging
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -48,7 +49,7 @@ from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import Verifier
-from kinopt.ocp.bounds import _body_speed, problem_data
+from kinopt.ocp.bounds import ProblemData, _body_speed, problem_data
 from kinopt.ocp.collocation import hermite_simpson_phase
 from kinopt.ocp.min_time import IterationCallback
 from kinopt.ocp.obstacles import (
@@ -59,7 +60,7 @@ from kinopt.ocp.obstacles import (
     obstacle_parameters,
     obstacle_parameters_size,
 )
-from kinopt.ocp.options import BranchWarmStart, ContingencyMode, ContingencyOptions, OCPOptions
+from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions
 from kinopt.ocp.warm_start import guide_warm_start
 
 log = logging.getLogger(__name__)
@@ -156,7 +157,66 @@ _CACHE: dict[_Key, _Built] = {}
 _CACHE_LOCK = threading.Lock()
 
 
+class _Rows:
+    """The NLP's constraints as they are added: expressions, bounds and a tag per row (the rows whose limits
+    are set per solve: ``speed_0``, ``speed_intact``, ``speed_broken``, ``theta_0``, ``theta_b``)."""
+
+    def __init__(self) -> None:
+        self.g: list[Any] = []
+        self.lo: list[float] = []
+        self.hi: list[float] = []
+        self.tags: list[str] = []
+
+    def add(self, expr: Any, a: float, b: float, tag: str = "") -> None:
+        m = int(expr.shape[0])
+        self.g.append(expr)
+        self.lo.extend([a] * m)
+        self.hi.extend([b] * m)
+        self.tags.extend([tag] * m)
+
+    def add_phase(self, ph: Any, speed_tag: str, theta_tag: str) -> None:
+        """A phase's defects, midpoint pitch and speed rows (tagged), and clearance blocks."""
+        self.add(ph.defects, 0.0, 0.0)
+        n = int(ph.x_mid.shape[1])
+        self.add(ph.g_mid[: 2 * n], 0.0, 0.0, theta_tag)
+        self.add(ph.g_mid[2 * n :], 0.0, 0.0, speed_tag)
+        for blk in ph.g_obs:
+            self.add(blk, 0.0, np.inf)
+
+    def rows(self, tag: str) -> np.ndarray:
+        return np.flatnonzero(np.asarray(self.tags) == tag)
+
+
+def _side(plane_a: Any, plane_n: Any, points: Any) -> Any:
+    """(6, M) -> (M, 1): signed distance of the points to the plane through ``plane_a`` with normal ``plane_n``."""
+    return ca.vec(ca.mtimes(plane_n.T, points[0:2, :] - ca.repmat(plane_a, 1, int(points.shape[1]))).T)
+
+
+def _nlpsol(nlp: dict[str, Any], callback: IterationCallback, key: _Key) -> Any:
+    return ca.nlpsol(
+        "contingency",
+        "ipopt",
+        nlp,
+        {
+            "print_time": False,
+            "iteration_callback": callback,
+            "ipopt": {
+                "print_level": 0,
+                "sb": "yes",
+                "mu_strategy": "monotone",
+                "mu_init": 1e-2,
+                "max_iter": key.max_iter,
+                "tol": key.tol,
+                "linear_solver": "mumps",
+            },
+        },
+    )
+
+
 def _build(key: _Key) -> _Built:
+    """Transcribe the multi-phase NLP of one shape (see the module docstring). It stays one function, longer
+    than most, because the transcription reads best in one place: the parameter vector's layout, phase 0, then
+    the three branches sharing its crossing state, each constraint next to the variables it binds."""
     t0 = time.perf_counter()
     N0, Nb, body, counts = key.n0, key.nb, key.body, key.counts
     n_sph = len(body.radii)
@@ -195,36 +255,15 @@ def _build(key: _Key) -> _Built:
     U0 = ca.SX.sym("U0", 3, N0 + 1)
     z = ca.SX.sym("z")
     w: list[Any] = [T0, ca.vec(X0), ca.vec(U0)]
-    g: list[Any] = []
-    lo: list[float] = []
-    hi: list[float] = []
-    tags: list[str] = []
-
-    def add(expr: Any, a: float, b: float, tag: str = "") -> None:
-        m = int(expr.shape[0])
-        g.append(expr)
-        lo.extend([a] * m)
-        hi.extend([b] * m)
-        tags.extend([tag] * m)
-
-    def side(points: Any) -> Any:  # (6, M) -> (M, 1) signed distance to the plane
-        return ca.vec(ca.mtimes(plane_n.T, points[0:2, :] - ca.repmat(plane_a, 1, int(points.shape[1]))).T)
-
-    def add_phase(ph: Any, speed_tag: str, theta_tag: str) -> None:
-        add(ph.defects, 0.0, 0.0)
-        n = int(ph.x_mid.shape[1])
-        add(ph.g_mid[: 2 * n], 0.0, 0.0, theta_tag)
-        add(ph.g_mid[2 * n :], 0.0, 0.0, speed_tag)
-        for blk in ph.g_obs:
-            add(blk, 0.0, np.inf)
+    rows = _Rows()
 
     ph0 = hermite_simpson_phase(
         X0, U0, T0, tau0, 0.0, umax, obs, counts, body, required, mshape, mov0, t_offset=0.0
     )
-    add_phase(ph0, "speed_0", "theta_0")
+    rows.add_phase(ph0, "speed_0", "theta_0")
     # Phase 0 stays on the start's side and ends on the plane.
-    add(side0 * side(ca.horzcat(X0[:, 1:N0], ph0.x_mid)), 0.0, np.inf)
-    add(side(X0[:, N0 : N0 + 1]), 0.0, 0.0)
+    rows.add(side0 * _side(plane_a, plane_n, ca.horzcat(X0[:, 1:N0], ph0.x_mid)), 0.0, np.inf)
+    rows.add(_side(plane_a, plane_n, X0[:, N0 : N0 + 1]), 0.0, 0.0)
     J = coef[4] * z + coef[0] * T0 + w_rate * ph0.reg
     for bi, (name, sign) in enumerate(BRANCHES):
         Tb = ca.SX.sym(f"T_{name}")
@@ -236,59 +275,29 @@ def _build(key: _Key) -> _Built:
         Ub = ca.horzcat(U0[:, N0], Ur)
         w.extend([Tb, ca.vec(Xr), ca.vec(Ur)])
         # The branch starts at the crossing, scene time T0 (free): its moving obstacles are posed from there.
+        mov = mov0 if sign == 0 else movb
         ph = hermite_simpson_phase(
-            Xb,
-            Ub,
-            Tb,
-            taub,
-            sign * eps,
-            umax,
-            obs,
-            counts,
-            body,
-            required,
-            mshape,
-            mov0 if sign == 0 else movb,
-            t_offset=T0,
+            Xb, Ub, Tb, taub, sign * eps, umax, obs, counts, body, required, mshape, mov, t_offset=T0
         )
-        add_phase(ph, "speed_intact" if sign == 0 else "speed_broken", "theta_b")
-        add(-side0 * side(ca.horzcat(Xr, ph.x_mid)), 0.0, np.inf)
+        rows.add_phase(ph, "speed_intact" if sign == 0 else "speed_broken", "theta_b")
+        rows.add(-side0 * _side(plane_a, plane_n, ca.horzcat(Xr, ph.x_mid)), 0.0, np.inf)
         dg = Xb[0:3, Nb] - goal_c
-        add(ca.dot(dg, dg) - goal_r**2, -np.inf, 0.0)
-        add(z - T0 - Tb, 0.0, np.inf)
+        rows.add(ca.dot(dg, dg) - goal_r**2, -np.inf, 0.0)
+        rows.add(z - T0 - Tb, 0.0, np.inf)
         J += coef[1 + bi] * Tb + w_rate * ph.reg
     w.append(z)
-    nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*g)}
+    nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*rows.g)}
     callback = IterationCallback(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(P.shape[0]))
-    solver = ca.nlpsol(
-        "contingency",
-        "ipopt",
-        nlp,
-        {
-            "print_time": False,
-            "iteration_callback": callback,
-            "ipopt": {
-                "print_level": 0,
-                "sb": "yes",
-                "mu_strategy": "monotone",
-                "mu_init": 1e-2,
-                "max_iter": key.max_iter,
-                "tol": key.tol,
-                "linear_solver": "mumps",
-            },
-        },
-    )
-    t = np.asarray(tags)
     return _Built(
-        solver,
+        _nlpsol(nlp, callback, key),
         int(nlp["x"].shape[0]),
-        np.asarray(lo),
-        np.asarray(hi),
-        np.flatnonzero(t == "speed_0"),
-        np.flatnonzero(t == "speed_intact"),
-        np.flatnonzero(t == "speed_broken"),
-        np.flatnonzero(t == "theta_0"),
-        np.flatnonzero(t == "theta_b"),
+        np.asarray(rows.lo),
+        np.asarray(rows.hi),
+        rows.rows("speed_0"),
+        rows.rows("speed_intact"),
+        rows.rows("speed_broken"),
+        rows.rows("theta_0"),
+        rows.rows("theta_b"),
         time.perf_counter() - t0,
         threading.Lock(),
         callback,
@@ -310,56 +319,149 @@ def _resample(traj: Trajectory, n: int) -> tuple[Array, Array]:
     return traj.state_at(t), traj.control_at(t)
 
 
+@dataclass(frozen=True, eq=False)
+class _WarmStart:
+    """The NLP's warm start: the plain plan split at its crossing (time ``tc`` [s], state ``xc`` (6,)) into
+    phase 0 (``x0``, ``u0`` at the ``n0 + 1`` knots ``t0``) and the intact branch (``xi``, ``ui``, ``nb + 1``
+    knots); the broken branches' (states, controls, duration [s]) by sign; ``guide``: the taut path from the
+    crossing at kappa * v_max (also the broken branches' bounds template)."""
+
+    tc: float
+    xc: Array
+    n0: int
+    nb: int
+    t0: Array
+    x0: Array
+    u0: Array
+    xi: Array
+    ui: Array
+    guide: Trajectory
+    broken: dict[int, tuple[Array, Array, float]]
+
+
+@dataclass(frozen=True, eq=False)
+class _Limits:
+    """The per-knot limits of ``ocp.bounds`` for phase 0 (``intact``), the intact branch (``intact_b``) and the
+    broken branches (``broken``)."""
+
+    intact: ProblemData
+    intact_b: ProblemData
+    broken: ProblemData
+
+
+def _constraint_limits(built: _Built, limits: _Limits) -> tuple[Array, Array]:
+    """lbg, ubg: pitch and speed limits between knots depend on each phase's interval length (the bulge
+    back-off), so they are set per solve."""
+    intact, intact_b, broken = limits.intact, limits.intact_b, limits.broken
+    lbg, ubg = built.lbg.copy(), built.ubg.copy()
+    lbg[built.theta_rows_0], ubg[built.theta_rows_0] = -intact.theta_max, intact.theta_max
+    lbg[built.theta_rows_b], ubg[built.theta_rows_b] = -broken.theta_max, broken.theta_max
+    lbg[built.speed_rows_0], ubg[built.speed_rows_0] = -intact.speed_max, intact.speed_max
+    lbg[built.speed_rows_intact], ubg[built.speed_rows_intact] = -intact_b.speed_max, intact_b.speed_max
+    lbg[built.speed_rows_broken], ubg[built.speed_rows_broken] = -broken.speed_max, broken.speed_max
+    return lbg, ubg
+
+
+def _solve_nlp(
+    built: _Built,
+    arrays: tuple[Array, Array, Array, Array, Array, Array],
+    termination: Termination | None,
+) -> tuple[Array, dict[str, Any], float]:
+    """One solve of a cached NLP from (w0, lbx, ubx, lbg, ubg, p): the solution vector, the solver's stats (a
+    stop on ``termination`` reported as ``Cancelled`` or ``Deadline_Reached``) and the solve time [s]."""
+    w0, lbx, ubx, lbg, ubg, p = arrays
+    with built.lock:
+        built.callback.termination = termination
+        built.callback.iterations = 0
+        built.callback.stopped = False
+        t_solve = time.perf_counter()
+        sol = built.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=p)
+        solve_time = time.perf_counter() - t_solve
+        stats = dict(built.solver.stats())
+        if built.callback.stopped:
+            stats["success"] = False
+            stats["return_status"] = (
+                "Cancelled" if termination and termination.cancelled else "Deadline_Reached"
+            )
+        built.callback.termination = None
+    return np.asarray(sol["x"]).reshape(-1), stats, solve_time
+
+
 class ContingencyOCP:
     """Plans the contingency for ``problem`` (which must have a rope plane with start and goal on opposite
-    sides) from a plain minimum-time trajectory ``plain`` (verified, intact)."""
+    sides) from a plain minimum-time trajectory (verified, intact), posed by ``options`` and transcribed with
+    ``ocp`` (the plan's OCP options: intervals, margins, tolerances)."""
 
-    def __init__(self, problem: PlanningProblem, options: ContingencyOptions) -> None:
+    def __init__(self, problem: PlanningProblem, options: ContingencyOptions, ocp: OCPOptions) -> None:
         if problem.scene.rope_plane is None:
             raise ValueError("the scene has no rope plane")
         self.problem = problem
         self.options = options
+        self.ocp = ocp
         self.plane = problem.scene.rope_plane
 
-    def _sampler_seed(self, start: Array, sign: int, t0: float = 0.0) -> Trajectory | None:
-        """An RRT seed from the crossing state flown with the broken dynamics (a vehicle whose default mode is
-        the strike ``sign``; the mini-project's switch variable), or None within the budget. ``t0``: the scene
-        time of the crossing [s]; the seed is grown among the moving obstacles on the clock shifted by it."""
-        from kinopt.core.errors import KinoptError
-        from kinopt.core.planners.rrt import RRTPlanner
+    def branch_start(self, plain: Trajectory) -> tuple[float, Array]:
+        """Where the branches start on ``plain``: its first crossing time [s] and the state (6,) there with the
+        speed clipped to the broken bound (the start of the broken branches' warm starts)."""
+        tc, xc = self._crossing(plain, Verifier(self.problem))
+        return tc, self._broken_start(xc)
 
-        problem = self.problem
-        broken = dataclasses.replace(problem.vehicle, mode_sign=sign)
-        sub = dataclasses.replace(problem, start=cast(State6, tuple(float(v) for v in start)), vehicle=broken)
-        if problem.scene.moving:
-            sub = dataclasses.replace(sub, scene=problem.scene.shifted(t0))
-        try:
-            res = RRTPlanner().solve(
-                sub,
-                Termination.after(self.options.sampler_budget_s),
-                np.random.default_rng(self.options.seed + (sign > 0)),
-            )
-        except KinoptError:
-            return None
-        t = res.trajectory
-        return Trajectory(t.times, t.states, t.controls, t.hold, sign=sign)
-
-    def solve(self, plain: Trajectory, termination: Termination | None = None) -> ContingencyPlan:
-        problem, opt, plane = self.problem, self.options.ocp, self.plane
-        vehicle = problem.vehicle
-        verifier = Verifier(problem)
+    def _crossing(self, plain: Trajectory, verifier: Verifier) -> tuple[float, Array]:
         flown = verifier.fly(plain)
-        tc = first_crossing_time(plane, flown.times, flown.states)
+        tc = first_crossing_time(self.plane, flown.times, flown.states)
         if tc is None:
             raise ValueError("the plain trajectory does not cross the rope plane")
-        xc = plain.state_at(np.array([tc]))[0]
-        # Warm starts: the plain plan split at its crossing; broken branches along the taut path at kappa v_max.
+        return tc, plain.state_at(np.array([tc]))[0]
+
+    def _broken_start(self, xc: Array) -> Array:
+        v_max = self.problem.vehicle.speed_max(1)
+        start_b = xc.copy()
+        start_b[5] = float(np.clip(start_b[5], -v_max, v_max))
+        return start_b
+
+    def solve(
+        self,
+        plain: Trajectory,
+        termination: Termination | None = None,
+        branch_warm_starts: Mapping[int, Trajectory] | None = None,
+    ) -> ContingencyPlan:
+        """Solve warm-started from ``plain``; the broken branch of sign s from ``branch_warm_starts[s]`` when
+        given (a trajectory from :meth:`branch_start`'s state, times from 0), else from the guide."""
+        problem, opt = self.problem, self.ocp
+        verifier = Verifier(problem)
+        warm = self._warm_start(plain, verifier, branch_warm_starts or {})
+        mshape = moving_shape(problem.scene)
+        key = _Key(
+            warm.n0,
+            warm.nb,
+            obstacle_counts(problem.scene),
+            problem.vehicle.body,
+            opt.max_iter,
+            opt.tol,
+            mshape,
+        )
+        built, cached = _get(key)
+        limits = self._limits(warm)
+        lbx, ubx, w0 = self._variables(warm, limits, plain)
+        assert lbx.shape == (built.n_w,)
+        lbg, ubg = _constraint_limits(built, limits)
+        p = self._parameters(warm, limits, mshape)
+        wv, stats, solve_time = _solve_nlp(built, (w0, lbx, ubx, lbg, ubg, p), termination)
+        return self._assemble(
+            wv, stats, warm.n0, warm.nb, solve_time, 0.0 if cached else built.build_time_s, plain, verifier
+        )
+
+    def _warm_start(
+        self, plain: Trajectory, verifier: Verifier, branch_warm_starts: Mapping[int, Trajectory]
+    ) -> _WarmStart:
+        """The plain plan split at its crossing; broken branches along the taut path at kappa v_max unless given."""
+        problem, opt = self.problem, self.ocp
+        vehicle = problem.vehicle
+        tc, xc = self._crossing(plain, verifier)
         n0 = opt.intervals_for(tc)
         nb = opt.intervals_for(max(plain.duration - tc, 1.0) / vehicle.broken.kappa)
         t0s = np.linspace(0.0, tc, n0 + 1)
-        x0w, u0w = plain.state_at(t0s), plain.control_at(t0s)
         tis = np.linspace(tc, plain.duration, nb + 1)
-        xiw, uiw = plain.state_at(tis), plain.control_at(tis)
         broken_vehicle = dataclasses.replace(
             vehicle, bounds=dataclasses.replace(vehicle.bounds, speed_max=vehicle.speed_max(1))
         )
@@ -370,67 +472,80 @@ class ContingencyOCP:
         path = grid.shortest_path(xc[:3], problem.goal.center_array)
         if path is None:
             path = np.stack([xc[:3], problem.goal.center_array])
-        start_b = xc.copy()
-        start_b[5] = float(np.clip(start_b[5], -vehicle.speed_max(1), vehicle.speed_max(1)))
+        start_b = self._broken_start(xc)
         guide = guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
-        warm_b: dict[int, tuple[Array, Array, float]] = {}
+        broken: dict[int, tuple[Array, Array, float]] = {}
         for s in (1, -1):
-            seed = (
-                self._sampler_seed(start_b, s, tc)
-                if self.options.branch_warm_start is BranchWarmStart.SAMPLER
-                else None
-            )
-            src = guide if seed is None else seed
+            given = branch_warm_starts.get(s)
+            src = guide if given is None else given
             xw_s, uw_s = _resample(src, nb)
-            warm_b[s] = (xw_s, uw_s, src.duration)
+            broken[s] = (xw_s, uw_s, src.duration)
+        return _WarmStart(
+            tc,
+            xc,
+            n0,
+            nb,
+            t0s,
+            plain.state_at(t0s),
+            plain.control_at(t0s),
+            plain.state_at(tis),
+            plain.control_at(tis),
+            guide,
+            broken,
+        )
 
-        mshape = moving_shape(problem.scene)
-        key = _Key(n0, nb, obstacle_counts(problem.scene), vehicle.body, opt.max_iter, opt.tol, mshape)
-        built, cached = _get(key)
-        # Bounds: the shared per-knot limits of ocp.bounds, once for the intact and once for the broken vehicle.
-        intact = problem_data(problem, opt, 0, Trajectory(t0s, x0w, u0w, ControlHold.LINEAR), n0, None)
-        broken = problem_data(problem, opt, 1, guide, nb, None)
-        intact_b = problem_data(problem, opt, 0, guide, nb, None)
+    def _limits(self, warm: _WarmStart) -> _Limits:
+        """The shared per-knot limits of ocp.bounds, once for the intact and once for the broken vehicle."""
+        problem, opt = self.problem, self.ocp
+        phase0 = Trajectory(warm.t0, warm.x0, warm.u0, ControlHold.LINEAR)
+        return _Limits(
+            intact=problem_data(problem, opt, 0, phase0, warm.n0, None),
+            intact_b=problem_data(problem, opt, 0, warm.guide, warm.nb, None),
+            broken=problem_data(problem, opt, 1, warm.guide, warm.nb, None),
+        )
+
+    def _variables(self, warm: _WarmStart, limits: _Limits, plain: Trajectory) -> tuple[Array, Array, Array]:
+        """lbx, ubx and w0 for w = [T0, X0, U0, (T_b, X_b, U_b) per branch, z]."""
+        intact, broken, intact_b = limits.intact, limits.broken, limits.intact_b
+        n0, tc = warm.n0, warm.tc
         x_lo0, x_hi0 = intact.x_lo.copy(), intact.x_hi.copy()
         x_lo0[n0, 5], x_hi0[n0, 5] = -broken.speed_max, broken.speed_max  # the crossing: broken bound
         lbx: list[Array] = [np.array([1e-3]), x_lo0.reshape(-1), intact.u_lo.reshape(-1)]
         ubx: list[Array] = [np.array([intact.t_max]), x_hi0.reshape(-1), intact.u_hi.reshape(-1)]
         w0: list[Array] = [
             np.array([tc]),
-            x0w.reshape(-1),
-            np.clip(u0w, intact.u_lo, intact.u_hi).reshape(-1),
+            warm.x0.reshape(-1),
+            np.clip(warm.u0, intact.u_lo, intact.u_hi).reshape(-1),
         ]
-        t_max_b = max(10.0 * max(guide.duration, *(w[2] for w in warm_b.values())), 1.0)
+        t_max_b = max(10.0 * max(warm.guide.duration, *(w[2] for w in warm.broken.values())), 1.0)
         for _name, sign in BRANCHES:
             d = intact_b if sign == 0 else broken
             xl, xh = d.x_lo[1:], d.x_hi[1:]
             ul, uh = d.u_lo[1:], d.u_hi[1:]
-            xw = xiw[1:] if sign == 0 else warm_b[sign][0][1:]
-            uw = uiw[1:] if sign == 0 else warm_b[sign][1][1:]
-            dur = plain.duration - tc if sign == 0 else warm_b[sign][2]
+            xw = warm.xi[1:] if sign == 0 else warm.broken[sign][0][1:]
+            uw = warm.ui[1:] if sign == 0 else warm.broken[sign][1][1:]
+            dur = plain.duration - tc if sign == 0 else warm.broken[sign][2]
             lbx += [np.array([1e-3]), xl.reshape(-1), ul.reshape(-1)]
             ubx += [np.array([t_max_b]), xh.reshape(-1), uh.reshape(-1)]
             w0 += [np.array([dur]), xw.reshape(-1), np.clip(uw, ul, uh).reshape(-1)]
         lbx.append(np.array([0.0]))
         ubx.append(np.array([np.inf]))
-        w0.append(np.array([plain.duration / vehicle.broken.kappa]))
-        LBX, UBX, W0 = np.concatenate(lbx), np.concatenate(ubx), np.concatenate(w0)
-        assert LBX.shape == (built.n_w,)
-        lbg, ubg = built.lbg.copy(), built.ubg.copy()
-        # Pitch and speed limits between knots depend on each phase's interval length (the bulge back-off).
-        lbg[built.theta_rows_0], ubg[built.theta_rows_0] = -intact.theta_max, intact.theta_max
-        lbg[built.theta_rows_b], ubg[built.theta_rows_b] = -broken.theta_max, broken.theta_max
-        lbg[built.speed_rows_0], ubg[built.speed_rows_0] = -intact.speed_max, intact.speed_max
-        lbg[built.speed_rows_intact], ubg[built.speed_rows_intact] = -intact_b.speed_max, intact_b.speed_max
-        lbg[built.speed_rows_broken], ubg[built.speed_rows_broken] = -broken.speed_max, broken.speed_max
+        w0.append(np.array([plain.duration / self.problem.vehicle.broken.kappa]))
+        return np.concatenate(lbx), np.concatenate(ubx), np.concatenate(w0)
+
+    def _parameters(self, warm: _WarmStart, limits: _Limits, mshape: MovingShape) -> Array:
+        """The parameter vector (layout of ``_build``)."""
+        problem, opt, plane = self.problem, self.ocp, self.plane
+        vehicle, goal = problem.vehicle, problem.goal
+        n0, nb = warm.n0, warm.nb
         side0 = float(np.sign(plane.side(problem.start_array)))
-        goal = problem.goal
-        p = np.concatenate(
+        umax = vehicle.bounds.control_max
+        return np.concatenate(
             [
                 goal.center_array,
                 [max(goal.radius - opt.goal_margin_m, 0.5 * goal.radius)],
                 vehicle.body.radii_array + opt.clearance_margin_m,
-                vehicle.bounds.control_max,
+                umax,
                 [opt.control_rate_weight, vehicle.broken.eps_psi],
                 obstacle_parameters(problem.scene),
                 np.full(n0, 1.0 / n0),
@@ -441,34 +556,12 @@ class ContingencyOCP:
                 self.options.weights(),
                 # As ocp.bounds.problem_data: the fastest a body sphere moves, intact and broken.
                 moving_parameters(
-                    problem.scene,
-                    mshape,
-                    _body_speed(vehicle.body, intact.speed_max, vehicle.bounds.control_max),
+                    problem.scene, mshape, _body_speed(vehicle.body, limits.intact.speed_max, umax)
                 ),
                 moving_parameters(
-                    problem.scene,
-                    mshape,
-                    _body_speed(vehicle.body, broken.speed_max, vehicle.bounds.control_max),
+                    problem.scene, mshape, _body_speed(vehicle.body, limits.broken.speed_max, umax)
                 ),
             ]
-        )
-        with built.lock:
-            built.callback.termination = termination
-            built.callback.iterations = 0
-            built.callback.stopped = False
-            t_solve = time.perf_counter()
-            sol = built.solver(x0=W0, lbx=LBX, ubx=UBX, lbg=lbg, ubg=ubg, p=p)
-            solve_time = time.perf_counter() - t_solve
-            stats = dict(built.solver.stats())
-            if built.callback.stopped:
-                stats["success"] = False
-                stats["return_status"] = (
-                    "Cancelled" if termination and termination.cancelled else "Deadline_Reached"
-                )
-            built.callback.termination = None
-        wv = np.asarray(sol["x"]).reshape(-1)
-        return self._assemble(
-            wv, stats, n0, nb, solve_time, 0.0 if cached else built.build_time_s, plain, verifier
         )
 
     def _assemble(

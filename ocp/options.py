@@ -5,7 +5,7 @@ the request format and the SDK import these."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import StrEnum
 
 
@@ -19,12 +19,22 @@ class OCPSolver(StrEnum):
 
 @dataclass(frozen=True)
 class OCPOptions:
-    """intervals: number of collocation intervals (None: from the seed duration, ``seconds_per_interval``);
-    clearance_margin_m: clearance demanded beyond the body [m]; goal_margin_m: goal ball shrink [m];
-    bound_backoff: relative tightening of pitch/speed bounds; control_rate_weight: regularisation weight;
-    energy_offset_b: Hsu's b in the time_energy cost; max_iter, tol: solver settings; solver: ``ipopt``
-    (Hermite-Simpson collocation, the default) or ``fatrop`` (stage-structured multiple shooting, falling back
-    to IPOPT when it fails)."""
+    """How the minimum-time OCP is transcribed and solved (shared by the refinement and the contingency OCP).
+
+    intervals: number of intervals (None: the warm start's duration / seconds_per_interval, see intervals_for)
+    seconds_per_interval: warm-start duration per interval when ``intervals`` is None [s]
+    min_intervals: fewest intervals chosen from the duration
+    max_intervals: most intervals chosen from the duration (and the refinement's cap)
+    clearance_margin_m: clearance demanded beyond the body, every obstacle [m]
+    goal_margin_m: how much the goal ball is shrunk [m]
+    bound_backoff: relative tightening of the pitch and speed bounds
+    control_rate_weight: weight of the control-rate regularisation
+    energy_offset_b: Hsu's b in the ``time_energy`` cost
+    attitude_margin_rad: how much the final yaw and pitch tolerances are shrunk [rad]
+    max_iter: solver iteration limit
+    tol: solver convergence tolerance
+    solver: ``ipopt`` (Hermite-Simpson collocation) or ``fatrop`` (multiple shooting, IPOPT fallback)
+    """
 
     intervals: int | None = None
     seconds_per_interval: float = 0.3
@@ -44,6 +54,8 @@ class OCPOptions:
         object.__setattr__(self, "solver", OCPSolver(self.solver))  # raises ValueError for an unknown name
 
     def intervals_for(self, duration_s: float) -> int:
+        """The intervals for a warm start of ``duration_s`` [s]: ``intervals``, or the duration over
+        ``seconds_per_interval`` rounded up to a multiple of 10, within [min_intervals, max_intervals]."""
         if self.intervals is not None:
             return self.intervals
         # Rounded up to a multiple of 10 so that similar requests share one cached NLP.
@@ -53,8 +65,13 @@ class OCPOptions:
 
 @dataclass(frozen=True)
 class RefineOptions:
-    """active_radius_m: obstacles within this distance of the warm start enter the NLP [m];
-    max_rounds: solves per warm start; refine_width_s: width of the mesh refinement around a violation [s]."""
+    """How one warm start is refined until its result verifies (``ocp.refine``).
+
+    active_radius_m: obstacles within this distance of the warm start enter the first NLP [m]
+    max_rounds: solves per warm start
+    refine_width_s: width of the mesh refinement around a violation [s]
+    refine_gain: how much denser the mesh gets at a violation (1 + gain times the density)
+    """
 
     active_radius_m: float = 1.0
     max_rounds: int = 3
@@ -72,6 +89,10 @@ class BranchWarmStart(StrEnum):
 
 
 class ContingencyMode(StrEnum):
+    """The contingency plan's objective: ``none``, no contingency plan; ``nominal``, the intact arrival with the
+    broken branches only required to reach the goal; ``worst_case``, the latest arrival of the three branches;
+    ``expected``, the expected arrival with the strike probability."""
+
     NONE = "none"
     NOMINAL = "nominal"
     WORST_CASE = "worst_case"
@@ -80,18 +101,25 @@ class ContingencyMode(StrEnum):
 
 @dataclass(frozen=True)
 class ContingencyOptions:
-    """mode; strike_probability p for ``expected``; broken_weight: weight of the broken branches' durations in
-    ``nominal`` mode; ocp: transcription options (intervals, margins, tolerances); branch_warm_start: ``guide``
-    (the taut path from the crossing at kappa * v_max) or ``sampler`` (RRT seeds from the crossing state under
-    the broken dynamics, ``sampler_budget_s`` each, falling back to the guide)."""
+    """How the contingency plan for a rope plane is posed (``ocp.contingency``); its transcription takes the
+    plan's :class:`OCPOptions` and its random seed the plan's seed.
+
+    mode: the objective (``none``: no contingency plan)
+    strike_probability: p in the ``expected`` objective
+    broken_weight: weight of the broken branches' durations in the ``nominal`` objective
+    branch_warm_start: the broken branches' warm start (``guide``: retried from ``sampler`` seeds on failure)
+    sampler_budget_s: budget of each broken branch's sampler seed [s]
+    """
 
     mode: ContingencyMode = ContingencyMode.NONE
     strike_probability: float = 0.1
     broken_weight: float = 0.01
-    ocp: OCPOptions = field(default_factory=OCPOptions)
     branch_warm_start: BranchWarmStart = BranchWarmStart.GUIDE
     sampler_budget_s: float = 3.0
-    seed: int = 0
+
+    def __post_init__(self) -> None:  # raises ValueError for an unknown name
+        object.__setattr__(self, "mode", ContingencyMode(self.mode))
+        object.__setattr__(self, "branch_warm_start", BranchWarmStart(self.branch_warm_start))
 
     def weights(self) -> tuple[float, float, float, float, float]:
         """(c0, c_intact, c_plus, c_minus, c_worst) on T0, the branch durations and the epigraph variable."""

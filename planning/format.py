@@ -506,7 +506,7 @@ def to_options(model: OptionsModel) -> PlanOptions:
         refine=o.refine,
         rrt=RRTOptions(),
         ocp=ocp,
-        contingency=ContingencyOptions(o.contingency, o.strike_probability, ocp=ocp),
+        contingency=ContingencyOptions(o.contingency, o.strike_probability),
         escape=o.escape,
         escape_horizon_s=o.escape_horizon_s,
         escape_hold_s=o.escape_hold_s,

@@ -19,7 +19,8 @@ from kinopt.ocp.contingency import (
     first_crossing_time,
     recover,
 )
-from kinopt.ocp.options import ContingencyMode, ContingencyOptions
+from kinopt.ocp.options import BranchWarmStart, ContingencyMode, ContingencyOptions, OCPOptions
+from kinopt.planning.contingency import sampler_seeds
 from kinopt.planning.options import PlanOptions
 from kinopt.planning.pipeline import plan
 from tests.conftest import assert_verified
@@ -43,7 +44,7 @@ def plain():
 @pytest.fixture(scope="module")
 def nominal(plain) -> ContingencyPlan:
     pb, traj = plain
-    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL)).solve(traj)
+    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions()).solve(traj)
     assert c.verified, c.reason
     return c
 
@@ -81,7 +82,7 @@ def test_without_a_motor_penalty_the_three_branches_coincide():
     veh = Vehicle(broken=BrokenMotor(kappa=1.0, eps_psi=0.0))
     pb = rope_problem(veh)
     base = plan(pb, PlanOptions(seed=0, budget_s=30, seed_budget_after_ocp_s=0.5)).trajectory
-    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.WORST_CASE)).solve(base)
+    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.WORST_CASE), OCPOptions()).solve(base)
     assert c.verified, c.reason
     arrivals = [b.arrival_s for b in c.branches]
     assert max(arrivals) - min(arrivals) < 1e-3
@@ -105,7 +106,7 @@ def test_the_plain_plan_is_unrecoverable_where_the_contingency_plan_is_not(plain
 
 def test_modes_trade_nominal_time_against_the_worst_case(plain, nominal):
     pb, traj = plain
-    worst = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.WORST_CASE)).solve(traj)
+    worst = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.WORST_CASE), OCPOptions()).solve(traj)
     assert worst.verified, worst.reason
     assert max(b.arrival_s for b in worst.branches) <= max(b.arrival_s for b in nominal.branches) + 1e-2
     assert nominal.branch(0).arrival_s <= worst.branch(0).arrival_s + 1e-2
@@ -149,18 +150,22 @@ def test_pipeline_returns_the_contingency_plan_with_its_branches():
     assert plain_res.status is PlanStatus.OPTIMAL and plain_res.contingency is None
 
 
-def test_branches_can_start_from_sampler_seeds_under_broken_dynamics(plain):
+def test_branches_can_start_from_given_sampler_seeds_under_broken_dynamics(plain):
     pb, traj = plain
-    opts = ContingencyOptions(ContingencyMode.NOMINAL, branch_warm_start="sampler", sampler_budget_s=10.0)
-    ocp = ContingencyOCP(pb, opts)
-    xc = np.array([5.0, 3.0, 1.5, 0.0, 0.0, 0.6])
-    for sign in (1, -1):
-        seed = ocp._sampler_seed(xc, sign)
-        assert seed is not None and seed.sign == sign
+    opts = ContingencyOptions(ContingencyMode.NOMINAL, branch_warm_start="sampler", sampler_budget_s=30.0)
+    assert opts.branch_warm_start is BranchWarmStart.SAMPLER  # names become enums
+    ocp = ContingencyOCP(pb, opts, OCPOptions())
+    tc, xc = ocp.branch_start(traj)
+    assert abs(pb.scene.rope_plane.side(xc)) < 1e-6 and abs(xc[5]) <= pb.vehicle.speed_max(1) + 1e-12
+    seeds = sampler_seeds(ocp, traj, seed=0)
+    assert set(seeds) == {1, -1}
+    for sign, seed in seeds.items():
+        assert seed.sign == sign
+        np.testing.assert_allclose(seed.states[0], xc)
         # The seed follows the broken dynamics: the verifier, flying it with its sign, accepts it.
         sub = PlanningProblem(pb.scene, tuple(xc), pb.goal, pb.vehicle)
         cert = Verifier(sub).verify(seed)
         assert cert.passed, cert.reason
-    c = ocp.solve(traj)
+    c = ocp.solve(traj, branch_warm_starts=seeds)
     assert c.verified, c.reason
     assert all(b.certificate.passed for b in c.branches)

@@ -14,7 +14,7 @@ from kinopt.core.verify import Verifier
 from kinopt.ocp import contingency
 from kinopt.ocp.contingency import ContingencyOCP, ContingencyPlan, recover
 from kinopt.ocp.obstacles import MovingShape, moving_shape
-from kinopt.ocp.options import ContingencyMode, ContingencyOptions
+from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions
 from kinopt.planning.options import PlanOptions
 from kinopt.planning.pipeline import plan
 from kinopt.planning.result import PlanResult
@@ -81,7 +81,7 @@ def test_a_static_rope_scene_plans_exactly_as_before():
     assert res.status is PlanStatus.OPTIMAL and res.trajectory is not None
     assert res.trajectory.duration == pytest.approx(STATIC_PLAIN_S, abs=1e-9)
     for mode, (crossing, durations, nominal) in STATIC.items():
-        c = ContingencyOCP(pb, ContingencyOptions(mode)).solve(res.trajectory)
+        c = ContingencyOCP(pb, ContingencyOptions(mode), OCPOptions()).solve(res.trajectory)
         assert c.verified, c.reason
         assert c.crossing_time_s == pytest.approx(crossing, abs=1e-9)
         for b, d in zip(c.branches, durations, strict=True):

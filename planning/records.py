@@ -1,0 +1,125 @@
+"""The pipeline's stage records: what each stage of ``planning.stages`` (and ``planning.contingency``) found, as
+small frozen dataclasses, and the :class:`Outcome` that ``planning.decision.decide`` chooses from them.
+
+The records hold observations only (results, certificates, times, whether the cancel flag was up when the stage
+ended); every choice between them is the decision's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import TYPE_CHECKING
+
+from kinopt.core.certificate import Certificate
+from kinopt.core.status import PlanStatus
+from kinopt.core.trajectory import Trajectory
+from kinopt.planning.result import OCPStage, SeedStage
+
+if TYPE_CHECKING:
+    from kinopt.core.geometry.grid import LowerBound
+    from kinopt.core.verify import FlownTrajectory
+    from kinopt.ocp.contingency import ContingencyPlan
+    from kinopt.ocp.refine import Refinement
+
+
+@dataclass(frozen=True, eq=False)
+class BoundRecord:
+    """The lower bound (its taut path is the ``guide`` warm start) and the time it took [s]."""
+
+    bound: LowerBound
+    time_s: float
+
+
+@dataclass(frozen=True, eq=False)
+class EscapeRecord:
+    """The escape planner's candidate (not yet verified; None: none found, ``why_not`` says why) and the time
+    it took [s]."""
+
+    candidate: Trajectory | None
+    time_s: float
+    why_not: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class EscapeCheck:
+    """The escape candidate's verification: its certificate when accepted, else None and why not."""
+
+    certificate: Certificate | None
+    why_not: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class SeedRecord:
+    """The seed search: the first seed that passed the verifier (None: none), its certificate and flight (the
+    OCP warm start from the seed), the stage report, why the search stopped without a seed, whether the planner
+    stopped on the cancel flag, and whether the cancel flag was up when the stage ended."""
+
+    trajectory: Trajectory | None
+    certificate: Certificate | None
+    flight: FlownTrajectory | None
+    stage: SeedStage
+    stop_reason: str = ""
+    planner_cancelled: bool = False
+    cancelled: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class OCPRecord:
+    """The OCP stages: every refinement in the order tried (the given warm starts, the guide, then the seed);
+    enabled: refinement was asked for; from_seed: the OCP from the seed ran; cancelled: the cancel flag once the
+    OCP from the seed was over (or skipped)."""
+
+    refinements: tuple[Refinement, ...]
+    enabled: bool = True
+    from_seed: bool = False
+    cancelled: bool = False
+
+
+class ContingencyCase(StrEnum):
+    """What the contingency stage did: ``not_needed``, start and goal on the same side of the rope plane and the
+    plain plan never crosses it; ``same_side_crossing``, same side but the plain plan crosses; ``no_budget``,
+    the budget ran out before it; ``solved``, the contingency OCP ran (see its plan)."""
+
+    NOT_NEEDED = "not_needed"
+    SAME_SIDE_CROSSING = "same_side_crossing"
+    NO_BUDGET = "no_budget"
+    SOLVED = "solved"
+
+
+@dataclass(frozen=True, eq=False)
+class ContingencyRecord:
+    """The contingency stage: its case, the (last) contingency plan solved, how many solves (2: retried from
+    sampler seeds), and whether the cancel flag was up when it ended."""
+
+    case: ContingencyCase
+    plan: ContingencyPlan | None = None
+    attempts: int = 0
+    cancelled: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class Records:
+    """Everything the stages of one plan recorded; ``escape``: None when the escape motion was not enabled;
+    ``escape_check``: None unless the decision needs it (``planning.decision.escape_wanted``);
+    ``contingency``: None unless the contingency stage ran."""
+
+    bound: BoundRecord
+    escape: EscapeRecord | None
+    seed: SeedRecord
+    ocp: OCPRecord
+    escape_check: EscapeCheck | None = None
+    contingency: ContingencyRecord | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Outcome:
+    """The decision: status and reason, the chosen trajectory and its certificate (both None exactly when the
+    status carries no trajectory), the OCP stage reported, and the contingency plan (when one was solved)."""
+
+    status: PlanStatus
+    reason: str
+    trajectory: Trajectory | None
+    certificate: Certificate | None
+    ocp_stage: OCPStage | None
+    contingency: ContingencyPlan | None = None

@@ -1,0 +1,237 @@
+"""The plain pipeline's stages: lower bound, escape motion, OCP from each warm start, seed search, escape check.
+
+Each stage takes what it needs (problem, options, the shared verifier and termination, the progress sink),
+emits its progress events and returns a small frozen record (``planning.records``); it makes no choice beyond
+its own work. ``planning.decision.decide`` chooses between them, ``planning.pipeline`` runs them in order.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from kinopt.core.certificate import Certificate
+from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
+from kinopt.core.geometry.grid import lower_bound, straight_lower_bound
+from kinopt.core.planners.birrt import BiRRTPlanner
+from kinopt.core.planners.escape import EscapeOptions, EscapePlanner
+from kinopt.core.planners.est import ESTPlanner
+from kinopt.core.planners.rrt import RRTPlanner
+from kinopt.core.planners.seed import SeedPlanner, SeedResult
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.progress import EventKind, ProgressSink, emit
+from kinopt.core.termination import Termination
+from kinopt.core.trajectory import Trajectory
+from kinopt.core.verify import FlownTrajectory, Verifier
+from kinopt.ocp.refine import Refinement, refine
+from kinopt.planning.options import LowerBoundKind, PlannerKind, PlanOptions
+from kinopt.planning.records import BoundRecord, EscapeCheck, EscapeRecord, SeedRecord
+from kinopt.planning.result import SeedStage
+
+log = logging.getLogger(__name__)
+
+
+def make_planner(kind: PlannerKind, options: PlanOptions) -> SeedPlanner:
+    tree = replace(options.rrt, steering=options.steering, improve=options.improve)
+    if kind in (PlannerKind.RRT, PlannerKind.AUTO):
+        return RRTPlanner(tree)
+    if kind is PlannerKind.BIRRT:
+        return BiRRTPlanner(tree)
+    if kind is PlannerKind.EST:
+        return ESTPlanner(tree)
+    raise ValueError(f"unknown planner {kind}")
+
+
+def bound_stage(problem: PlanningProblem, options: PlanOptions, progress: ProgressSink | None) -> BoundRecord:
+    """The lower bound on the flight time: the occupancy-grid bound (also the ``guide`` start) or the
+    straight-line bound."""
+    t0 = time.perf_counter()
+    emit(progress, EventKind.STAGE_STARTED, "lower_bound")
+    bound = (
+        straight_lower_bound(problem)
+        if options.lower_bound is LowerBoundKind.STRAIGHT
+        else lower_bound(problem)
+    )
+    lb_time = time.perf_counter() - t0
+    emit(progress, EventKind.STAGE_FINISHED, "lower_bound", time_s=lb_time, lower_bound_s=bound.time_s)
+    return BoundRecord(bound, lb_time)
+
+
+def escape_stage(
+    problem: PlanningProblem, options: PlanOptions, termination: Termination, progress: ProgressSink | None
+) -> EscapeRecord:
+    """Safe mode (Hsu et al. 7.2): the escape candidate (a few milliseconds, within ``escape_budget_fraction`` of
+    the budget), so that a fallback exists whenever the search runs out of time; it is verified only if it is
+    to be returned (:func:`escape_check_stage`)."""
+    t0 = time.perf_counter()
+    emit(progress, EventKind.STAGE_STARTED, "escape")
+    candidate, why_not = escape_candidate(
+        problem,
+        termination.sub(options.escape_budget_fraction * options.budget_s),
+        np.random.default_rng([options.seed, 1]),
+        options.escape_horizon_s,
+        options.escape_hold_s,
+    )
+    escape_time = time.perf_counter() - t0
+    emit(progress, EventKind.STAGE_FINISHED, "escape", time_s=escape_time, found=candidate is not None)
+    if candidate is None:
+        log.info("no escape motion: %s", why_not)
+    return EscapeRecord(candidate, escape_time, why_not)
+
+
+def ocp_stage(
+    problem: PlanningProblem,
+    starts: Sequence[tuple[str, Trajectory]],
+    options: PlanOptions,
+    verifier: Verifier,
+    termination: Termination,
+    progress: ProgressSink | None,
+) -> tuple[Refinement, ...]:
+    """The OCP refined and verified from each named warm start in turn (``ocp.refine``), while the termination
+    allows: one :class:`Refinement` per start tried."""
+    on_iteration: Callable[[int, float], None] | None = None
+    if progress is not None:
+
+        def on_iteration(k: int, objective: float) -> None:
+            emit(progress, EventKind.OCP_ITERATION, "ocp", iteration=k, objective=objective)
+
+    tried: list[Refinement] = []
+    for name, warm in starts:
+        if termination.should_stop():
+            break
+        emit(progress, EventKind.STAGE_STARTED, "ocp", start=name)
+        ref = refine(
+            problem,
+            warm,
+            name,
+            verifier,
+            termination,
+            options.ocp,
+            options.refine_options,
+            on_iteration,
+        )
+        tried.append(ref)
+        emit(
+            progress,
+            EventKind.STAGE_FINISHED,
+            "ocp",
+            start=name,
+            time_s=ref.solve_time_s,
+            status=ref.result.solver_status,
+            verified=ref.verified,
+            duration_s=ref.result.trajectory.duration,
+        )
+    return tuple(tried)
+
+
+def seed_stage(
+    problem: PlanningProblem,
+    options: PlanOptions,
+    verifier: Verifier,
+    termination: Termination,
+    progress: ProgressSink | None,
+    after_ocp: bool = False,
+) -> SeedRecord:
+    """Sample until a seed passes the verifier (the sampler checks coarser than the verifier). ``after_ocp``:
+    a verified refinement exists, so the seed only serves as a second start and gets
+    ``seed_budget_after_ocp_s``."""
+    seed_term = termination.sub(options.seed_budget_after_ocp_s) if after_ocp else termination
+    planner = make_planner(options.planner, options)
+    rng = np.random.default_rng(options.seed)
+    found: tuple[SeedResult, Certificate, FlownTrajectory] | None = None
+    attempts, nodes, iterations = 0, 0, 0
+    stop_reason = ""
+    planner_cancelled = False
+    t0 = time.perf_counter()
+    emit(progress, EventKind.STAGE_STARTED, "seed", planner=planner.name)
+    while not seed_term.should_stop():
+        attempts += 1
+        try:
+            res = planner.solve(problem, seed_term, rng)
+        except PlanningStopped as exc:
+            stop_reason = exc.message
+            planner_cancelled = exc.code is ErrorCode.CANCELLED
+            break
+        except NoSolutionFound as exc:
+            stop_reason = exc.message
+            break
+        nodes += res.nodes
+        iterations += res.iterations
+        cert, fl = verifier.check(res.trajectory)
+        if cert.passed:
+            found = (res, cert, fl)
+            emit(progress, EventKind.SEED_FOUND, "seed", duration_s=res.trajectory.duration, nodes=res.nodes)
+            break
+        log.warning("seed attempt %d failed verification: %s", attempts, cert.reason)
+        stop_reason = f"seeds failed verification: {cert.reason}"
+    seed_time = time.perf_counter() - t0
+    emit(progress, EventKind.STAGE_FINISHED, "seed", time_s=seed_time, found=found is not None)
+    duration = found[0].trajectory.duration if found else None
+    stage = SeedStage(planner.name, seed_time, attempts, nodes, iterations, duration)
+    return SeedRecord(
+        found[0].trajectory if found else None,
+        found[1] if found else None,
+        found[2] if found else None,
+        stage,
+        stop_reason,
+        planner_cancelled,
+        termination.cancelled,
+    )
+
+
+def seed_warm_start(seed: SeedRecord) -> Trajectory | None:
+    """The OCP warm start from the seed: the re-flown seed on its fine time grid, controls as the seed holds
+    them (None without a seed)."""
+    if seed.trajectory is None or seed.flight is None:
+        return None
+    times = seed.flight.times
+    return Trajectory(times, seed.flight.states, seed.trajectory.control_at(times), seed.trajectory.hold)
+
+
+def escape_check_stage(
+    problem: PlanningProblem, verifier: Verifier, escape: EscapeRecord, options: PlanOptions
+) -> EscapeCheck:
+    """Verify the escape candidate (see :func:`verify_escape`)."""
+    if escape.candidate is None:
+        return EscapeCheck(None, escape.why_not)
+    cert, why_not = verify_escape(
+        problem, verifier, escape.candidate, options.escape_horizon_s, options.escape_hold_s
+    )
+    return EscapeCheck(cert, why_not)
+
+
+def escape_candidate(
+    problem: PlanningProblem,
+    termination: Termination,
+    rng: np.random.Generator,
+    horizon_s: float,
+    hold_s: float,
+) -> tuple[Trajectory | None, str]:
+    """The escape planner's candidate (not yet verified), or None and why not."""
+    try:
+        return EscapePlanner(EscapeOptions(hold_s=hold_s)).solve(problem, termination, rng, horizon_s), ""
+    except (NoSolutionFound, PlanningStopped) as exc:
+        return None, exc.message
+
+
+def verify_escape(
+    problem: PlanningProblem, verifier: Verifier, traj: Trajectory, horizon_s: float, hold_s: float
+) -> tuple[Certificate | None, str]:
+    """Accept an escape candidate only after two independent checks: the verifier (everything but the goal),
+    and the hover that follows it: the body held still at the final position must stay clear of every obstacle
+    at every verifier step for ``hold_s`` after the end (or until ``scene.horizon_s``, after which nothing
+    moves any more, if that comes first)."""
+    cert = verifier.verify(traj, require_goal=False)
+    if not cert.passed:
+        return None, f"escape candidate failed verification: {cert.reason}"
+    final = traj.states[-1]
+    if abs(final[5]) > 1e-6 or traj.duration < horizon_s - 1e-9:
+        return None, "escape candidate does not stop or is shorter than the horizon"
+    until = max(traj.duration, min(problem.scene.horizon_s, traj.duration + hold_s))
+    if not verifier.hover_clear(final, traj.duration, until):
+        return None, f"the escape's resting point is hit by a moving obstacle within {hold_s:.1f} s"
+    return cert, ""
