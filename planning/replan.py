@@ -208,6 +208,60 @@ def warm_up(current: CurrentPlan, options: PlanOptions | None = None, delay_s: f
     return time.perf_counter() - t0
 
 
+def replan_options(
+    current: CurrentPlan, request: ReplanRequest, options: PlanOptions, spent_s: float
+) -> PlanOptions:
+    """The plan options of a replan that has already spent ``spent_s`` [s]: the current plan's NLP shape, the
+    budget left (minus the headroom), the straight-line bound, the OCP from the rest of the current plan and
+    then from the seed, and the escape motion."""
+    # One NLP shape for every replan of a flight (the cache answers in microseconds, a build takes seconds):
+    # the current plan's intervals, and every static obstacle active (their count no longer depends on
+    # where the warm start runs).
+    ocp = dataclasses.replace(
+        options.ocp,
+        intervals=current.intervals
+        if current.intervals is not None
+        else replan_intervals(current.trajectory.duration, options),
+    )
+    return dataclasses.replace(
+        options,
+        ocp=ocp,
+        refine_options=dataclasses.replace(options.refine_options, active_radius_m=math.inf),
+        # Headroom for what follows the planner's own deadline (the last verification, the answer).
+        budget_s=max(request.budget_s - spent_s - REPLAN_HEADROOM_S, 1e-3),
+        lower_bound=LowerBoundKind.STRAIGHT,
+        starts=(WarmStart.SEED,),
+        escape=True,
+        # Once the rest of the current plan refines to a verified plan, answer at once: latency matters more
+        # than the few per cent a second start might win.
+        seed_budget_after_ocp_s=0.0,
+    )
+
+
+def _plan_from(
+    problem: PlanningProblem,
+    options: PlanOptions,
+    cancel: CancelFlag | None,
+    warm: Trajectory | None,
+    t_start: float,
+) -> PlanResult:
+    """The plain plan of the shifted problem, from the rest of the current plan (``warm``) first; a start in
+    collision is reported as the committed prefix running into the updated predictions."""
+    try:
+        return plan_plain(
+            problem, options, cancel, warm_starts=(("previous", warm),) if warm is not None else ()
+        )
+    except InvalidRequestError as exc:
+        if exc.code is ErrorCode.START_IN_COLLISION:
+            raise InvalidRequestError(
+                f"the state predicted at t = {t_start:.3f} s (end of the committed prefix) collides with the "
+                f"updated predictions: {exc.message}",
+                field="moving_obstacles",
+                code=ErrorCode.START_IN_COLLISION,
+            ) from exc
+        raise
+
+
 def replan(
     current: CurrentPlan,
     request: ReplanRequest,
@@ -234,42 +288,8 @@ def replan(
     x_start = prefix.states[-1].copy()
     problem = dataclasses.replace(base, scene=scene.shifted(t_start), start=_state6(x_start))
     warm = remainder(current, t_start, x_start) if current.reaches_goal else None
-    spent = time.perf_counter() - t_wall
-    # One NLP shape for every replan of a flight (the cache answers in microseconds, a build takes seconds):
-    # the current plan's intervals, and every static obstacle active (their count no longer depends on
-    # where the warm start runs).
-    ocp = dataclasses.replace(
-        options.ocp,
-        intervals=current.intervals
-        if current.intervals is not None
-        else replan_intervals(current.trajectory.duration, options),
-    )
-    plan_options = dataclasses.replace(
-        options,
-        ocp=ocp,
-        refine_options=dataclasses.replace(options.refine_options, active_radius_m=math.inf),
-        # Headroom for what follows the planner's own deadline (the last verification, the answer).
-        budget_s=max(request.budget_s - spent - REPLAN_HEADROOM_S, 1e-3),
-        lower_bound=LowerBoundKind.STRAIGHT,
-        starts=(WarmStart.SEED,),
-        escape=True,
-        # Once the rest of the current plan refines to a verified plan, answer at once: latency matters more
-        # than the few per cent a second start might win.
-        seed_budget_after_ocp_s=0.0,
-    )
-    try:
-        result = plan_plain(
-            problem, plan_options, cancel, warm_starts=(("previous", warm),) if warm is not None else ()
-        )
-    except InvalidRequestError as exc:
-        if exc.code is ErrorCode.START_IN_COLLISION:
-            raise InvalidRequestError(
-                f"the state predicted at t = {t_start:.3f} s (end of the committed prefix) collides with the "
-                f"updated predictions: {exc.message}",
-                field="moving_obstacles",
-                code=ErrorCode.START_IN_COLLISION,
-            ) from exc
-        raise
+    plan_options = replan_options(current, request, options, time.perf_counter() - t_wall)
+    result = _plan_from(problem, plan_options, cancel, warm, t_start)
     latency = time.perf_counter() - t_wall
     nxt = None
     if result.trajectory is not None:
@@ -278,7 +298,7 @@ def replan(
             result.trajectory,
             t_start,
             reaches_goal=result.status is not PlanStatus.ESCAPE,
-            intervals=ocp.intervals,
+            intervals=plan_options.ocp.intervals,
         )
     log.info(
         "replan at %.3f s: %s, new plan from %.3f s, latency %.3f s (delay %.3f s)",

@@ -175,6 +175,166 @@ def _piece(cur: CurrentPlan, a: float, b: float) -> Trajectory:
     return Trajectory(k - k[0], np.zeros((len(k), 6)), u, cur.trajectory.hold, cur.trajectory.sign)
 
 
+class _Flight:
+    """The drone flying through the simulation: the plan it follows, the plan clock, its true state (RK4 from
+    the start), and the pieces flown so far ((from, to, plan) on the plan clock)."""
+
+    def __init__(self, problem: PlanningProblem, current: CurrentPlan, step_s: float) -> None:
+        self.current = current
+        self.t_now = 0.0
+        self.state = problem.start_array.copy()
+        self.pieces: list[tuple[float, float, CurrentPlan]] = []
+        self._verifier = Verifier(problem, step_s=step_s)
+
+    def advance(self, to_s: float) -> None:
+        """Fly the current plan from t_now to to_s (the true state follows by RK4). A plan to the goal ends
+        there; an escape ends at rest and is held (hovering) past its end."""
+        current = self.current
+        if current.reaches_goal:
+            to_s = min(to_s, current.end_time_s)
+        if to_s <= self.t_now + 1e-9:
+            return
+        self.state = self._verifier.fly(_piece(current, self.t_now, to_s), self.state).states[-1].copy()
+        self.pieces.append((self.t_now, to_s, current))
+        self.t_now = to_s
+
+
+@dataclass
+class _Truth:
+    """The world's true motions by obstacle name (no growth; updated as deviations happen), and the growth
+    rate each prediction carries."""
+
+    motions: dict[str, MovingObstacle]
+    growth: dict[str, float]
+
+
+def _truth(problem: PlanningProblem, deviations: tuple[Deviation, ...]) -> _Truth:
+    """The truth is where the obstacles really are: the predicted paths without the planner's growth (the
+    uncertainty the planner allows for, not a property of the world)."""
+    motions = {
+        ob.name or f"#{i}": dataclasses.replace(ob, growth_rate=0.0)
+        for i, ob in enumerate(problem.scene.moving)
+    }
+    growth = {ob.name or f"#{i}": ob.growth_rate for i, ob in enumerate(problem.scene.moving)}
+    for dev in deviations:
+        if dev.obstacle not in motions:
+            raise ValueError(f"deviation names an unknown obstacle {dev.obstacle!r}")
+    return _Truth(motions, growth)
+
+
+def _try_replan(
+    flight: _Flight, truth: _Truth, cause: str, options: PlanOptions, sim: SimulationOptions
+) -> tuple[ReplanResult | None, ReplanRecord]:
+    """Replan from the drone's true state with the predictions as observed now, and its record."""
+    t_now, state = flight.t_now, flight.state
+    predictions = tuple(prediction_from(ob, t_now, truth.growth[name]) for name, ob in truth.motions.items())
+    x = (
+        float(state[0]),
+        float(state[1]),
+        float(state[2]),
+        float(state[3]),
+        float(state[4]),
+        float(state[5]),
+    )
+    req = ReplanRequest(t_now, x, predictions, sim.start_delay_s, sim.deadline_s)
+    try:
+        rr = replan(flight.current, req, options)
+    except Exception as exc:  # a refused replan (e.g. the predicted start collides): keep flying, report
+        log.warning("replan at %.2f s refused: %s", t_now, exc)
+        # (a predicted start in collision means the committed prefix runs into the new prediction)
+        return None, ReplanRecord(t_now, cause, "refused", 0.0, False, False, t_now, str(exc), False)
+    record = ReplanRecord(
+        t_now,
+        cause,
+        str(rr.result.status),
+        rr.latency_s,
+        rr.on_time,
+        rr.on_time and rr.current is not None,
+        rr.start_time_s,
+        rr.result.reason,
+        rr.prefix_certificate.collision_free,
+    )
+    return rr, record
+
+
+def _fly(
+    problem: PlanningProblem,
+    deviations: tuple[Deviation, ...],
+    first: PlanResult,
+    truth: _Truth,
+    options: PlanOptions,
+    sim: SimulationOptions,
+) -> tuple[_Flight, list[tuple[float, Trajectory, str]], list[ReplanRecord], float]:
+    """Fly the first plan through the deviations, replanning on each (see the module docstring): the flight,
+    the adopted plans, the replan records and the warm-up time [s]. Updates ``truth`` as the world deviates."""
+    assert first.trajectory is not None
+    current = current_plan(problem, first, options)
+    warm_up_s = warm_up(current, options, sim.start_delay_s) if sim.warm_up and deviations else 0.0
+    flight = _Flight(problem, current, sim.step_s)
+    plans: list[tuple[float, Trajectory, str]] = [(0.0, first.trajectory, str(first.status))]
+    records: list[ReplanRecord] = []
+    room = problem.scene.room
+    queue: list[tuple[float, str, Deviation | None]] = [(d.time_s, "deviation", d) for d in deviations]
+    while queue and len(records) < sim.max_replans:
+        queue.sort(key=lambda e: e[0])
+        t_e, cause, deviation = queue.pop(0)
+        if flight.current.reaches_goal and t_e + sim.start_delay_s >= flight.current.end_time_s - 1e-9:
+            break  # arrived (or committed to the last start delay of the plan) before it happened
+        flight.advance(t_e)
+        if deviation is not None:
+            name = deviation.obstacle
+            truth.motions[name] = deviate(truth.motions[name], deviation, room)
+        rr, record = _try_replan(flight, truth, cause, options, sim)
+        records.append(record)
+        if rr is None:
+            continue
+        if not rr.on_time:
+            queue.append((flight.t_now + rr.latency_s, "late", None))
+            continue
+        if rr.current is None:
+            queue.append((flight.t_now + sim.retry_s, "retry", None))
+            continue
+        flight.advance(rr.start_time_s)  # the committed prefix, on the old plan
+        flight.current = rr.current
+        plans.append((rr.start_time_s, rr.current.trajectory, record.status))
+        if rr.result.status is PlanStatus.ESCAPE:
+            queue.append((flight.t_now + sim.retry_s, "retry", None))
+    # Fly the last plan to its end.
+    flight.advance(flight.current.end_time_s)
+    return flight, plans, records, warm_up_s
+
+
+def _check(
+    problem: PlanningProblem, truth_problem: PlanningProblem, flight: _Flight, step_s: float
+) -> tuple[np.ndarray, np.ndarray, list[Certificate], np.ndarray]:
+    """Re-fly every piece from the start and verify it against the truth (the final truth holds every
+    deviation; each changes the motion only after its own time): times, states, certificates, clearances."""
+    checker = Verifier(truth_problem, step_s=step_s)
+    x0 = problem.start_array.copy()
+    times, states = [np.zeros(1)], [x0[None, :]]
+    certs: list[Certificate] = []
+    for a, b, cur in flight.pieces:
+        shell = _piece(cur, a, b)
+        fl = checker.fly(shell, x0)
+        piece = dataclasses.replace(shell, states=fl.states[fl.knot_index])
+        certs.append(checker.verify(piece, x0, t0=a, require_goal=False))
+        times.append(a + fl.times[1:])
+        states.append(fl.states[1:])
+        x0 = fl.states[-1].copy()
+    t_all, x_all = np.concatenate(times), np.vstack(states)
+    return t_all, x_all, certs, truth_problem.body_clearance(x_all, t_all)
+
+
+def _contacts(t_all: np.ndarray, clear: np.ndarray, certs: list[Certificate]) -> tuple[float, ...]:
+    """The times at which separate contacts begin (clearance below 0, or FCL's verdict)."""
+    contact = clear < 0.0
+    for c in certs:  # FCL's verdict counts too
+        if not c.collision_free and not contact.any():
+            contact[np.argmin(np.abs(t_all - c.min_clearance_time_s))] = True
+    starts = np.flatnonzero(np.concatenate([contact[:1], contact[1:] & ~contact[:-1]]))
+    return tuple(float(t) for t in t_all[starts])
+
+
 def simulate(
     problem: PlanningProblem,
     deviations: tuple[Deviation, ...],
@@ -191,130 +351,24 @@ def simulate(
         first = plan(problem, options)
     if first.trajectory is None:
         raise RuntimeError(f"the initial plan failed: {first.status}: {first.reason}")
-    room = problem.scene.room
-    # The truth is where the obstacles really are: the predicted paths without the planner's growth (the
-    # uncertainty the planner allows for, not a property of the world).
-    truth = {
-        ob.name or f"#{i}": dataclasses.replace(ob, growth_rate=0.0)
-        for i, ob in enumerate(problem.scene.moving)
-    }
-    growth = {ob.name or f"#{i}": ob.growth_rate for i, ob in enumerate(problem.scene.moving)}
-    for dev in deviations:
-        if dev.obstacle not in truth:
-            raise ValueError(f"deviation names an unknown obstacle {dev.obstacle!r}")
-    current = current_plan(problem, first, options)
-    warm_up_s = warm_up(current, options, sim.start_delay_s) if sim.warm_up and deviations else 0.0
-    flown_pieces: list[tuple[float, float, CurrentPlan]] = []
-    plans: list[tuple[float, Trajectory, str]] = [(0.0, first.trajectory, str(first.status))]
-    records: list[ReplanRecord] = []
-    t_now = 0.0
-    state = problem.start_array.copy()
-    fly_verifier = Verifier(problem, step_s=sim.step_s)
-
-    def advance(to_s: float) -> None:
-        """Fly the current plan from t_now to to_s (the true state follows by RK4). A plan to the goal ends
-        there; an escape ends at rest and is held (hovering) past its end."""
-        nonlocal t_now, state
-        if current.reaches_goal:
-            to_s = min(to_s, current.end_time_s)
-        if to_s <= t_now + 1e-9:
-            return
-        state = fly_verifier.fly(_piece(current, t_now, to_s), state).states[-1].copy()
-        flown_pieces.append((t_now, to_s, current))
-        t_now = to_s
-
-    queue: list[tuple[float, str, Deviation | None]] = [(d.time_s, "deviation", d) for d in deviations]
-    while queue and len(records) < sim.max_replans:
-        queue.sort(key=lambda e: e[0])
-        t_e, cause, deviation = queue.pop(0)
-        if current.reaches_goal and t_e + sim.start_delay_s >= current.end_time_s - 1e-9:
-            break  # arrived (or committed to the last start delay of the plan) before it happened
-        advance(t_e)
-        if deviation is not None:
-            truth[deviation.obstacle] = deviate(truth[deviation.obstacle], deviation, room)
-        predictions = tuple(prediction_from(ob, t_now, growth[name]) for name, ob in truth.items())
-        x = (
-            float(state[0]),
-            float(state[1]),
-            float(state[2]),
-            float(state[3]),
-            float(state[4]),
-            float(state[5]),
-        )
-        req = ReplanRequest(t_now, x, predictions, sim.start_delay_s, sim.deadline_s)
-        try:
-            rr: ReplanResult | None = replan(current, req, options)
-        except Exception as exc:  # a refused replan (e.g. the predicted start collides): keep flying, report
-            log.warning("replan at %.2f s refused: %s", t_now, exc)
-            # (a predicted start in collision means the committed prefix runs into the new prediction)
-            records.append(ReplanRecord(t_now, cause, "refused", 0.0, False, False, t_now, str(exc), False))
-            rr = None
-        if rr is None:
-            continue
-        status = str(rr.result.status)
-        adopted = rr.on_time and rr.current is not None
-        records.append(
-            ReplanRecord(
-                t_now,
-                cause,
-                status,
-                rr.latency_s,
-                rr.on_time,
-                adopted,
-                rr.start_time_s,
-                rr.result.reason,
-                rr.prefix_certificate.collision_free,
-            )
-        )
-        if not rr.on_time:
-            queue.append((t_now + rr.latency_s, "late", None))
-            continue
-        if rr.current is None:
-            queue.append((t_now + sim.retry_s, "retry", None))
-            continue
-        advance(rr.start_time_s)  # the committed prefix, on the old plan
-        current = rr.current
-        plans.append((rr.start_time_s, rr.current.trajectory, status))
-        if rr.result.status is PlanStatus.ESCAPE:
-            queue.append((t_now + sim.retry_s, "retry", None))
-    # Fly the last plan to its end, then re-fly every piece from the start and verify it against the truth (the
-    # final truth holds every deviation; each changes the motion only after its own time).
-    advance(current.end_time_s)
-    truth_scene = dataclasses.replace(problem.scene, moving=tuple(truth.values()))
+    truth = _truth(problem, deviations)
+    flight, plans, records, warm_up_s = _fly(problem, deviations, first, truth, options, sim)
+    truth_scene = dataclasses.replace(problem.scene, moving=tuple(truth.motions.values()))
     truth_problem = dataclasses.replace(problem, scene=truth_scene)
-    checker = Verifier(truth_problem, step_s=sim.step_s)
-    x0 = problem.start_array.copy()
-    times, states = [np.zeros(1)], [x0[None, :]]
-    certs: list[Certificate] = []
-    for a, b, cur in flown_pieces:
-        shell = _piece(cur, a, b)
-        fl = checker.fly(shell, x0)
-        piece = dataclasses.replace(shell, states=fl.states[fl.knot_index])
-        certs.append(checker.verify(piece, x0, t0=a, require_goal=False))
-        times.append(a + fl.times[1:])
-        states.append(fl.states[1:])
-        x0 = fl.states[-1].copy()
-    t_all, x_all = np.concatenate(times), np.vstack(states)
-    clear = truth_problem.body_clearance(x_all, t_all)
-    contact = clear < 0.0
-    for c in certs:  # FCL's verdict counts too
-        if not c.collision_free and not contact.any():
-            contact[np.argmin(np.abs(t_all - c.min_clearance_time_s))] = True
-    starts = np.flatnonzero(np.concatenate([contact[:1], contact[1:] & ~contact[:-1]]))
-    collisions = int(starts.size)
-    contacts = tuple(float(t) for t in t_all[starts])
-    arrived = current.reaches_goal and bool(problem.goal.contains(x_all[-1]))
+    t_all, x_all, certs, clear = _check(problem, truth_problem, flight, sim.step_s)
+    contacts = _contacts(t_all, clear, certs)
+    arrived = flight.current.reaches_goal and bool(problem.goal.contains(x_all[-1]))
     return SimulationResult(
         t_all,
         x_all,
         certs,
-        tuple(truth.values()),
+        tuple(truth.motions.values()),
         truth_problem,
         first,
         tuple(plans),
         tuple(records),
         float(t_all[-1]) if arrived else None,
-        collisions,
+        len(contacts),
         contacts,
         float(np.min(clear)),
         max((c.max_bound_violation for c in certs), default=0.0),
