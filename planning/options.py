@@ -39,16 +39,27 @@ class LowerBoundKind(StrEnum):
 
 @dataclass(frozen=True)
 class PlanOptions:
-    """planner: seed planner; seed: random seed; budget_s: wall-clock budget of the whole pipeline [s];
-    steering: the seed planners' extension (``control`` or ``state``, see ``core.planners.tree.Steering``); improve:
-    keep the seed search going until its budget and keep the shortest seed; refine: run the OCP; verify_step_s: verifier's RK4 step (<= 10 ms); starts: OCP warm starts to try
-    (``guide``: the lower bound's taut path; ``seed``: the sampler's seed); seed_budget_after_ocp_s: seed
-    search budget once a verified refinement exists [s]; lower_bound: ``grid`` (the occupancy-grid bound, which
-    also gives the ``guide`` start) or ``straight`` (free, for replans on a deadline); escape: compute a safe
-    escape motion alongside the search (``None``: when the scene has moving obstacles or the start moves),
-    returned with status ``escape`` when no plan to the goal is found in the budget; escape_horizon_s: how long
-    the escape motion lasts at least [s]; escape_hold_s: how long its resting point must stay clear after it
-    [s] (time for the next replan); escape_budget_fraction: share of the budget it may use."""
+    """The options of one plan: the root of the options tree.
+
+    planner: the seed planner (see :class:`PlannerKind`)
+    seed: random seed of every random choice (seed search, escape motion, contingency sampler seeds)
+    budget_s: wall-clock budget of the whole pipeline [s]
+    refine: run the OCP (False: the verified seed is the answer)
+    verify_step_s: the verifier's RK4 step [s] (<= 0.01)
+    rrt: the tree planners' options (``steering`` and ``improve`` below override theirs)
+    steering: the seed planners' extension, ``control`` or ``state`` (see ``core.planners.options.Steering``)
+    improve: keep the seed search going until its budget and keep the shortest seed
+    ocp: the OCP's transcription and solver, for the refinement and the contingency plan alike
+    refine_options: how each warm start is refined until it verifies
+    starts: the OCP warm starts to try, in order (see :class:`WarmStart`)
+    seed_budget_after_ocp_s: the seed search's budget once a verified refinement exists [s]
+    contingency: the contingency plan for a rope plane (mode ``none``: none)
+    lower_bound: ``grid`` or ``straight`` (see :class:`LowerBoundKind`)
+    escape: compute a safe escape motion alongside the search (None: when the scene moves or the start does)
+    escape_horizon_s: the escape motion's least duration [s]
+    escape_hold_s: how long its resting point must stay clear after it [s] (time for the next replan)
+    escape_budget_fraction: share of ``budget_s`` the escape motion may use
+    """
 
     planner: PlannerKind = PlannerKind.RRT
     seed: int = 0
@@ -69,7 +80,14 @@ class PlanOptions:
     escape_hold_s: float = 2.0
     escape_budget_fraction: float = 0.15
 
+    def __post_init__(self) -> None:  # raises ValueError for an unknown name
+        object.__setattr__(self, "planner", PlannerKind(self.planner))
+        object.__setattr__(self, "steering", Steering(self.steering))
+        object.__setattr__(self, "lower_bound", LowerBoundKind(self.lower_bound))
+        object.__setattr__(self, "starts", tuple(WarmStart(s) for s in self.starts))
+
     def escape_enabled(self, problem: PlanningProblem) -> bool:
+        """Whether the escape motion is computed for ``problem`` (see ``escape``)."""
         if self.escape is not None:
             return self.escape
         return bool(problem.scene.moving) or abs(problem.start[5]) > 1e-9

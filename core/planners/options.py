@@ -59,21 +59,35 @@ class GuideOptions:
 
 @dataclass(frozen=True)
 class TreeOptions:
-    """Shared by the tree planners. goal_bias: probability of a goal sample; guide_bias: probability of a
-    sample near the guide path (0 disables the guide); greedy_bias: probability of a guided extension
-    (cost-to-go-weighted node, headed down the guide, see ``RRTPlanner._greedy``); greedy_lambda_m: its
-    weight's length scale [m]; k_controls: candidate controls per extension; step_s:
-    RK4 step [s]; steps_min/steps_max: extension duration in steps; clearance_margin_m: extra clearance of the
-    seed over the body [m] (covers the gaps between checked samples; the verifier checks every 10 ms);
-    goal_steer_radius_m: nodes this close to the goal (cost-to-go) try exact steering into the goal ball;
-    shortcut: rewire the solution path through exact steering (always on with ``improve``; off by default:
-    on the benchmark it shortened seeds by under 2 % for 40-60 % more time); shortcut_budget: fraction of the
-    search time spent on it (at least 50 ms); steering: ``control`` or ``state`` (see :class:`Steering`); rewire_k:
-    neighbours re-chosen through steering per new node with ``state`` steering; improve: after the first seed,
-    keep searching (restarts pruned by the best arrival time) for ``improve_fraction`` of the time left and
-    return the shortest seed; max_nodes: per tree. Under moving obstacles only (see the module docstring):
-    wait_bias: probability of a wait extension per iteration; wait_s_min/wait_s_max: its hover time range [s];
-    time_weight: weight of the arrival time in the state x time index [m/s]."""
+    """The tree planners' options (RRT, BiRRT, EST; see ``core.planners.tree``).
+
+    goal_bias: probability of a goal sample
+    guide_bias: probability of a sample near the guide path (0 disables the guide)
+    greedy_bias: probability of a guided extension (cost-to-go-weighted node, headed down the guide)
+    greedy_lambda_m: length scale of the guided extension's node weight [m]
+    k_controls: candidate controls per extension (best of k)
+    step_s: RK4 step of the propagation [s]
+    steps_min: shortest extension [steps]
+    steps_max: longest extension [steps]
+    clearance_margin_m: extra clearance of the seed over the body [m] (covers the gaps between checked samples)
+    goal_steer_radius_m: nodes this close to the goal (cost-to-go) try exact steering into the goal ball [m]
+    shortcut: rewire the solution path through exact steering (always on with ``improve``)
+    shortcut_budget: share of the search time spent on the shortcut (at least 50 ms)
+    steering: the extension, ``control`` or ``state`` (see :class:`Steering`)
+    rewire_k: neighbours re-chosen through steering per new node with ``state`` steering
+    improve: after the first seed, keep searching (restarts pruned by the best arrival) and keep the shortest
+    improve_fraction: share of the time left spent improving
+    max_nodes: most nodes per tree
+    wait_bias: probability of a wait (hover) extension per iteration, under moving obstacles only
+    wait_s_min: shortest wait, under moving obstacles only [s]
+    wait_s_max: longest wait, under moving obstacles only [s]
+    time_weight: weight of the arrival time in the state x time index, under moving obstacles only [m/s]
+    metric: the state metric's weights (see :class:`StateMetric`)
+    guide: the guide path's grid (see :class:`GuideOptions`)
+
+    ``shortcut`` is off by default: on the benchmark it shortened seeds by under 2 % for 40-60 % more time. The
+    guided extension is ``RRTPlanner._greedy``; the seed margin matters because the verifier checks every 10 ms.
+    """
 
     goal_bias: float = 0.1
     guide_bias: float = 0.3
