@@ -25,6 +25,7 @@ from typing import Any, Self
 
 import httpx
 
+from kinopt.core.errors import ErrorDetail
 from kinopt.planning.format import MovingObstacleModel, PlanRequestModel, PlanResponseModel, StartModel
 from kinopt.service.job import JobState
 from kinopt.service.models import (
@@ -135,12 +136,11 @@ def _retry_after(r: httpx.Response) -> float | None:
 
 def error_from_response(r: httpx.Response) -> ApiError:
     try:
-        err = r.json()["error"]
-        code, message, field = str(err["code"]), str(err["message"]), err.get("field")
-    except (ValueError, KeyError, TypeError):
-        code, message, field = f"http_{r.status_code}", r.text[:200] or r.reason_phrase, None
+        error = ErrorDetail.from_dict(r.json()["error"])
+    except (ValueError, KeyError, TypeError, AttributeError):  # not the service's envelope (a proxy's page)
+        error = ErrorDetail(f"http_{r.status_code}", r.text[:200] or r.reason_phrase)
     cls = _BY_STATUS.get(r.status_code, ServerError if r.status_code >= 500 else ApiError)
-    return cls(r.status_code, code, message, field, _retry_after(r))
+    return cls(r.status_code, error.code, error.message, error.field, _retry_after(r))
 
 
 def _body(request: Request) -> dict[str, Any]:

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from kinopt.core.certificate import Certificate
+from kinopt.core.errors import KinoptError
 from kinopt.ocp.contingency import resolve_branch
 from kinopt.planning.format import (
     PlanRequestModel,
@@ -65,15 +66,21 @@ def resolve_answer(
     b = _branch(result, st.sign)
     branch = dataclasses.replace(to_trajectory(b["trajectory"]), sign=st.sign)
     x = np.array(to_state(st.state))
-    rec = resolve_branch(
-        problem,
-        branch,
-        float(result["contingency"]["crossing_time_s"]),
-        st.sign,
-        x,
-        st.time_s,
-        ocp=options.ocp,
-    )
+    try:
+        rec = resolve_branch(
+            problem,
+            branch,
+            float(result["contingency"]["crossing_time_s"]),
+            st.sign,
+            x,
+            st.time_s,
+            ocp=options.ocp,
+        )
+    except KinoptError as exc:
+        # The measured state is the re-solve's start: name it as the strike body does (``state...``).
+        if exc.field is not None and exc.field.split(".")[0] == "start":
+            exc.field = "state" + exc.field[len("start") :]
+        raise
     resp = StrikeResponse(
         plan_id=plan_id,
         sign=st.sign,

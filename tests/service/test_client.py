@@ -23,7 +23,7 @@ from kinopt.service.client import (
 )
 from kinopt.service.models import JobEventModel, JobModel
 from tests.conftest import lab_request
-from tests.service.conftest import LiveServer, walled_request
+from tests.service.conftest import LiveServer, wait_state, walled_request
 
 
 def test_sync_plan_and_job(live: LiveServer) -> None:
@@ -101,25 +101,54 @@ def _finished_job(kc: KinoptClient) -> str:
     return page.items[0].id
 
 
+class _SignalsQueueFull(httpx.BaseTransport):
+    """The real HTTP transport, setting ``queue_full`` when an answer is a 429."""
+
+    def __init__(self) -> None:
+        self.inner = httpx.HTTPTransport()
+        self.queue_full = threading.Event()
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        response = self.inner.handle_request(request)
+        if response.status_code == 429:
+            self.queue_full.set()
+        return response
+
+    def close(self) -> None:
+        self.inner.close()
+
+
 def test_429_raises_after_retries_then_succeeds_with_back_off(live: LiveServer) -> None:
     with KinoptClient(live.url, max_retries=0) as kc:
-        blockers = [kc.submit(walled_request(30.0)) for _ in range(3)]  # 1 running + 2 waiting: full
+        # 1 running + 2 waiting fill the queue. The first must have been taken by the worker before the
+        # others are sent (on a loaded machine the worker may still be starting up): a queued first job
+        # would leave no room for the third.
+        blockers = [kc.submit(walled_request(30.0))]
         try:
+            wait_state(live.url, blockers[0].id, {"running"})
+            blockers += [kc.submit(walled_request(30.0)) for _ in range(2)]
+            assert [kc.get(b.id).state for b in blockers[1:]] == ["queued", "queued"]
             with pytest.raises(QueueFullError) as exc:
                 kc.submit(lab_request())
             assert exc.value.code == "queue_full" and exc.value.retry_after_s is not None
 
-            # With retries, the client backs off until there is room: free it from another thread.
+            # With retries, the client backs off until there is room: freed from another thread once the
+            # patient client has been refused at least once.
+            transport = _SignalsQueueFull()
+
             def free() -> None:
-                time.sleep(1.0)
-                for b in blockers:
+                assert transport.queue_full.wait(60.0), "the patient client was never refused"
+                for b in reversed(blockers):  # the queued ones first: the worker takes none of them
                     httpx.delete(f"{live.url}/v1/jobs/{b.id}", timeout=10.0)
 
             t = threading.Thread(target=free)
             t.start()
-            with KinoptClient(live.url, max_retries=8, backoff_s=0.2, max_backoff_s=0.5) as patient:
+            with KinoptClient(
+                live.url, max_retries=50, backoff_s=0.2, max_backoff_s=0.5, transport=transport
+            ) as patient:
                 job = patient.submit(lab_request())
             t.join()
+            assert transport.queue_full.is_set()  # it was refused, then got in
             assert job.state in ("queued", "running")
             assert kc.wait(job.id, timeout_s=120).state == "succeeded"
         finally:

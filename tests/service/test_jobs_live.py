@@ -123,8 +123,9 @@ def test_cancel_stops_a_long_job(live: LiveServer) -> None:
     r = httpx.post(f"{live.url}/v1/jobs", json=walled_request(30.0), timeout=10.0)
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
-    wait_event(live.url, job_id, "stage_started", "seed")  # sampling: it would go on for 30 s
-    time.sleep(0.3)
+    # The worker sends this event as the sampler starts: from here it samples (and polls the cancel flag)
+    # until its 30 s budget runs out.
+    wait_event(live.url, job_id, "stage_started", "seed")
     stopped_s, answered_s = _cancel(live.url, job_id)
     assert stopped_s < CANCEL_BOUND_S, stopped_s
     assert answered_s < CANCEL_BOUND_S + HTTP_SLACK_S, answered_s
@@ -247,14 +248,8 @@ def test_structured_logs_carry_request_and_job_ids(live: LiveServer, lab_job: di
     assert r.headers["x-request-id"] == "probe-42"
     assert len(httpx.get(f"{live.url}/healthz", timeout=5.0).headers["x-request-id"]) == 32  # generated
     job_id = lab_job["accepted"]["id"]
-    time.sleep(0.2)
-    records = []
-    for line in live.log_path.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    assert records, live.log_text()
+    # The server writes its log lines asynchronously to the file: read until the probe's access line is in.
+    records = _log_records(live, lambda rec: rec.get("request_id") == "probe-42")
     assert all({"ts", "level", "logger", "msg", "request_id", "job_id"} <= set(rec) for rec in records)
     access = [rec for rec in records if rec["logger"] == "kinopt.access" and rec["request_id"] == "probe-42"]
     assert access and access[0]["route"] == "/healthz" and access[0]["status"] == 200
@@ -264,6 +259,22 @@ def test_structured_logs_carry_request_and_job_ids(live: LiveServer, lab_job: di
     assert loggers - {"kinopt.service.jobs"}, loggers  # and the planner's own lines, from the worker process
     accepted = [rec for rec in job_lines if rec["msg"].startswith("job accepted")]
     assert accepted and accepted[0]["request_id"] is not None
+
+
+def _log_records(live: LiveServer, until: Any, timeout_s: float = 30.0) -> list[dict[str, Any]]:
+    """The server log's JSON records, re-read until one satisfies ``until`` (bounded by a deadline)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        records = []
+        for line in live.log_path.read_text().splitlines():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        if any(until(rec) for rec in records):
+            return records
+        assert time.monotonic() < deadline, live.log_text()
+        time.sleep(0.05)
 
 
 def test_viewer_route_in_chromium(live: LiveServer, lab_job: dict[str, Any]) -> None:

@@ -12,6 +12,8 @@ from kinopt.planning.format import PlanRequestModel, response_model, to_problem
 from kinopt.planning.pipeline import plan
 from kinopt.service.models import StrikeRequest
 from kinopt.service.strike import NoContingency, resolve_answer, stored_answer
+from kinopt.service.tasks import StrikeTask
+from kinopt.service.worker import run_task
 
 ROPE = Path(__file__).resolve().parents[2] / "examples" / "rope_lab.json"
 
@@ -60,3 +62,27 @@ def test_plans_without_branches_are_refused():
         stored_answer("p2", {"status": "optimal", "contingency": None}, 1)
     with pytest.raises(ValueError):
         StrikeRequest.model_validate({"sign": 0})
+
+
+class Never:
+    def is_set(self) -> bool:
+        return False
+
+
+def test_strike_task_through_the_worker(rope_plan):
+    request, result = rope_plan
+    xc = result["contingency"]["crossing_state"]
+    state = {"position": [xc[0] - 0.1, xc[1] + 0.1, xc[2]], "yaw": xc[3], "pitch": xc[4], "speed": 0.4}
+    task = StrikeTask("p3", request, result, {"sign": -1, "state": state})
+    outcome = run_task(task, Never(), None)
+    assert (outcome.http_status, outcome.error) == (200, None), outcome.error
+    ans = outcome.response
+    assert ans is not None and (ans["plan_id"], ans["sign"], ans["source"]) == ("p3", -1, "resolved")
+    assert ans["certificate"]["passed"], ans["certificate"]["reason"]
+    np.testing.assert_allclose(ans["trajectory"]["states"][0][:3], state["position"])
+    # A measured state outside the room is bad input: a 422 naming the field, not a dead worker.
+    off = {**state, "position": [-5.0, xc[1], xc[2]]}
+    refused = run_task(StrikeTask("p3", request, result, {"sign": -1, "state": off}), Never(), None)
+    assert refused.response is None and refused.http_status == 422, refused.error
+    assert refused.error is not None
+    assert (refused.error.code, refused.error.field) == ("start_out_of_bounds", "state.position")

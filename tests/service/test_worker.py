@@ -1,13 +1,17 @@
-"""The planning worker's tasks in-process: plan, replan, and the idle-time replan warm-up."""
+"""The planning worker's typed tasks in-process through ``run_task``: plan, replan (strike: test_strike), and the
+idle-time replan warm-up with its setting."""
 
 from __future__ import annotations
 
+import pickle
+
 import pytest
 
+from kinopt.core.errors import ErrorDetail
 from kinopt.ocp.min_time import clear_cache
-from kinopt.service.tasks import PlanTask, ReplanTask
+from kinopt.service.tasks import PlanTask, ReplanTask, StrikeTask, TaskOutcome
 from kinopt.service.worker import after_task, run_task
-from tests.conftest import walker_request
+from tests.conftest import lab_request, walker_request
 
 
 class Never:
@@ -58,3 +62,51 @@ def test_replan_task_errors_are_422_naming_the_field() -> None:
     task = ReplanTask(request, outcome.response, {"time_s": 999.0, "state": {"position": [1, 3, 1.5]}})
     answer = run_task(task, Never(), None)
     assert answer.http_status == 422 and answer.error is not None and answer.error.field == "time_s"
+
+
+class Always:
+    def is_set(self) -> bool:
+        return True
+
+
+def test_plan_task_answers_or_names_the_field() -> None:
+    outcome = run_task(PlanTask(lab_request()), Never(), None)
+    assert (outcome.http_status, outcome.error) == (200, None) and outcome.response is not None
+    assert outcome.response["status"] == "optimal"
+    assert outcome.response["duration_s"] >= outcome.response["lower_bound_s"] > 0.0
+    bad = lab_request()
+    bad["start"]["position"] = [2.5, 2.0, 1.0]  # inside pillar-a
+    refused = run_task(PlanTask(bad), Never(), None)
+    assert refused.http_status == 422 and refused.response is None
+    assert refused.error == ErrorDetail("start_in_collision", refused.error.message, "start.position")
+    cancelled = run_task(PlanTask(lab_request()), Always(), None)
+    assert (cancelled.http_status, cancelled.cancelled) == (499, True)
+    assert cancelled.error is not None and cancelled.error.code == "cancelled"
+
+
+def test_tasks_and_outcomes_pickle_across_the_pipes() -> None:
+    tasks = [
+        PlanTask(lab_request()),
+        ReplanTask(lab_request(), {"status": "optimal"}, {"time_s": 1.0}),
+        StrikeTask("p1", lab_request(), {"status": "optimal"}, {"sign": 1}),
+    ]
+    for task in tasks:
+        assert pickle.loads(pickle.dumps(task)) == task
+    outcome = TaskOutcome(None, ErrorDetail("timeout", "stopped"), 504, 1.5, cancelled=True)
+    assert pickle.loads(pickle.dumps(outcome)) == outcome
+
+
+def test_warm_up_follows_the_setting(monkeypatch: pytest.MonkeyPatch) -> None:
+    import kinopt.service.worker as worker
+
+    built: list[object] = []
+    monkeypatch.setattr(worker, "current_plan", lambda request, response: "the plan")
+    monkeypatch.setattr(worker, "warm_up_replans", lambda plan, options: built.append(plan) or 0.25)
+    task = PlanTask(walker_request())  # moving obstacles: there are replans to warm up for
+    outcome = TaskOutcome({"status": "optimal", "trajectory": {"times": [0.0]}}, None, 200, 1.0)
+    assert after_task(task, outcome, replan_warm_up=False) is None
+    assert built == []  # nothing built with the setting off
+    assert after_task(task, outcome, replan_warm_up=True) == 0.25
+    assert built == ["the plan"]
+    static = PlanTask(lab_request())
+    assert after_task(static, outcome, replan_warm_up=True) is None and len(built) == 1
