@@ -1,4 +1,4 @@
-"""Service settings from ``KINOPT_*`` environment variables (pydantic-settings); the README's table lists them.
+"""Service settings from ``KINOPT_*`` environment variables (pydantic-settings); docs/service.md lists them.
 
 The only place the service reads its configuration: the app, the job manager and the worker processes get a
 ``Settings`` (or the values they need from it) passed in.

@@ -89,3 +89,16 @@ def test_plan_from_a_request_file_is_optimal_and_dumps_as_the_http_answer() -> N
     answer = kinopt.dump_result(result)
     assert json.loads(json.dumps(answer))["status"] == "optimal"
     assert answer["duration_s"] == pytest.approx(result.duration_s)
+
+
+def test_every_package_folder_is_listed_for_the_wheel() -> None:
+    import tomllib
+
+    setup = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = {name: Path(path) for name, path in setup["package-dir"].items()}
+    found = set()
+    for name, folder in folders.items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            rel = init.parent.relative_to(ROOT / folder).parts
+            found.add(".".join((name, *rel)))
+    assert set(setup["packages"]) == found
