@@ -28,8 +28,9 @@ STATE_EVENT = "state"  # the kind of the events the store writes itself (alongsi
 
 @dataclass(frozen=True)
 class JobRecord:
-    """One job. Times are ``time.time()`` [s]; ``result`` is the plan answer (JSON), ``error`` a
-    ``{code, message, field}`` dict; ``result`` is only loaded by :meth:`JobStore.get`."""
+    """One job. Times are ``time.time()`` [s]; ``result`` is the plan answer (JSON), ``error`` as stored
+    (``ErrorDetail.to_dict()``: read it back with ``ErrorDetail.from_dict``); ``result`` is only loaded by
+    :meth:`JobStore.get`."""
 
     seq: int
     id: str

@@ -36,6 +36,10 @@ def _no_contingency(message: str) -> ServiceError:
     responses={
         **JOB_ERRORS,
         409: {"model": ErrorResponse, "description": "the plan has no verified contingency branches"},
+        # a re-solve (with a state) waits in the plans' queue and runs in a worker, like a synchronous plan
+        429: ERRORS[429],
+        503: ERRORS[503],
+        **TIMEOUT,
     },
 )
 async def strike(plan_id: str, body: StrikeRequest, settings: SettingsDep, manager: ManagerDep) -> Any:

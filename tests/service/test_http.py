@@ -382,6 +382,11 @@ def test_openapi_operation_ids(client: TestClient) -> None:
     }
     submit = doc["paths"]["/v1/jobs"]["post"]
     assert set(submit["responses"]) >= {"202", "401", "413", "422", "429"}
+    # A strike with a measured state is re-solved through the plans' queue: it may be refused like a plan.
+    strike = doc["paths"]["/v1/plans/{plan_id}/strike"]["post"]
+    assert strike["operationId"] == "strike"
+    assert set(strike["responses"]) >= {"200", "401", "404", "409", "429", "503", "504"}
+    assert doc["paths"]["/v1/plans/{plan_id}/replan"]["post"]["operationId"] == "replan"
 
 
 def test_job_that_cannot_be_planned_is_refused_at_submission(client: TestClient) -> None:
