@@ -56,17 +56,17 @@ def plan(
     Without a contingency mode (or rope plane) this is the plain plan of :func:`plan_plain`. With one, the plain
     plan is the warm start of the switched-dynamics OCP (``planning.contingency``); the answer is then
     ``optimal`` with the nominal trajectory and its branches when every branch verifies, else ``no_solution``
-    with the reason (the failed attempt is kept in ``contingency``)."""
+    with the reason (the failed attempt is kept in ``contingency``). The ``final`` progress event is sent for the
+    plain outcome, and once more for the contingency outcome when the contingency OCP ran to its end."""
     options = options or PlanOptions()
     t_start = time.perf_counter()
     guarded = options.contingency.mode is not ContingencyMode.NONE and problem.scene.rope_plane is not None
     records = plain_records(problem, options, cancel, progress)
     outcome = decide(records)
     _log(records, outcome)
-    if not guarded:
-        _final(progress, outcome)
-        return _result(records, outcome, t_start)
-    if outcome.trajectory is None:
+    # The plain outcome's final event, also when a contingency plan follows (which sends its own).
+    _final(progress, outcome)
+    if not guarded or outcome.trajectory is None:
         return _result(records, outcome, t_start)
     contingency = contingency_stage(problem, options, outcome.trajectory, t_start, cancel, progress)
     records = dataclasses.replace(records, contingency=contingency)
