@@ -1,4 +1,4 @@
-"""Shared fixtures and problem factories."""
+"""Shared fixtures and problem factories; the ``live`` marker set from the fixtures a test uses."""
 
 from __future__ import annotations
 
@@ -111,3 +111,16 @@ def assert_verified(problem: PlanningProblem, traj: Trajectory, step_s: float = 
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+# Fixtures that start a real ``kinopt serve`` process (tests/service/conftest.py and test_schemathesis.py): a test
+# using any of them, directly or through another fixture, is ``live``. Tests that spawn processes themselves
+# (interpreter subprocesses, a browser) carry an explicit ``@pytest.mark.live``.
+LIVE_FIXTURES = frozenset({"live", "make_server", "fuzz_server"})
+
+
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` deselects by marker
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if LIVE_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.live)

@@ -34,6 +34,7 @@ def _loaded_after(statement: str) -> set[str]:
 @pytest.mark.parametrize(
     "statement", ["import kinopt", "import kinopt.service.client", "import kinopt.planning.format"]
 )
+@pytest.mark.live
 def test_light_imports_load_no_solver_collision_or_scipy(statement: str) -> None:
     loaded = _loaded_after(statement)
     heavy = {"casadi", "fcl", "scipy", "fastapi", "uvicorn"} & loaded
@@ -42,6 +43,7 @@ def test_light_imports_load_no_solver_collision_or_scipy(statement: str) -> None
         assert "sqlite3" not in loaded
 
 
+@pytest.mark.live
 def test_the_layer_folders_are_not_top_level_packages() -> None:
     for layer in LAYERS:
         r = subprocess.run([sys.executable, "-c", f"import {layer}"], capture_output=True, text=True, cwd="/")
@@ -82,6 +84,7 @@ def test_load_request_names_the_field_and_the_file(tmp_path: Path) -> None:
     assert exc.value.field == "file"
 
 
+@pytest.mark.slow
 def test_plan_from_a_request_file_is_optimal_and_dumps_as_the_http_answer() -> None:
     result = kinopt.plan(LAB_JSON)
     assert result.status is kinopt.PlanStatus.OPTIMAL

@@ -150,6 +150,7 @@ def test_pipeline_returns_the_contingency_plan_with_its_branches():
     assert plain_res.status is PlanStatus.OPTIMAL and plain_res.contingency is None
 
 
+@pytest.mark.slow
 def test_branches_can_start_from_given_sampler_seeds_under_broken_dynamics(plain):
     pb, traj = plain
     opts = ContingencyOptions(ContingencyMode.NOMINAL, branch_warm_start="sampler", sampler_budget_s=30.0)

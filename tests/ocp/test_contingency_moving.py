@@ -19,6 +19,8 @@ from kinopt.planning.options import PlanOptions
 from kinopt.planning.pipeline import plan
 from kinopt.planning.result import PlanResult
 
+pytestmark = pytest.mark.slow
+
 # A ball crossing the straight corridor at x = 7.5 (y 1 -> 5 from t = 8.4 s to 10.4 s, then gone). The intact
 # drone is past x = 7.5 at t ~ 7.9 s, the broken branches (0.6 m/s from the crossing at t ~ 5.17 s) only at
 # t ~ 9.4 s: right when the ball is there.

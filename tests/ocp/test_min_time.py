@@ -29,6 +29,7 @@ def test_straight_line_closed_form(speed_max, extra):
         assert abs(res.trajectory.states[-1, 5]) <= 1e-9
 
 
+@pytest.mark.slow
 def test_refined_trajectory_beats_its_seed_and_verifies():
     pb = cluttered_problem()
     for seed in range(3):
@@ -42,6 +43,7 @@ def test_refined_trajectory_beats_its_seed_and_verifies():
         assert res.ocp_stage is not None and res.ocp_stage.verified
 
 
+@pytest.mark.slow
 def test_cached_solver_gives_the_cold_answer():
     pb = cluttered_problem()
     first = plan(pb, PlanOptions(seed=4, budget_s=30, seed_budget_after_ocp_s=30))
@@ -61,6 +63,7 @@ def test_cached_solver_gives_the_cold_answer():
     assert cached.trajectory.duration == pytest.approx(cold.trajectory.duration, abs=1e-9)
 
 
+@pytest.mark.slow
 def test_time_energy_objective_is_slower_but_gentler():
     pb = cluttered_problem()
     fast = plan(pb, PlanOptions(seed=0, budget_s=30))
@@ -108,6 +111,7 @@ def test_ocp_stops_at_its_deadline():
     assert res.iterations <= 2
 
 
+@pytest.mark.slow
 def test_goal_yaw_pitch_and_speed_bounds_hold_at_arrival():
     import math
     from dataclasses import replace

@@ -116,6 +116,7 @@ def test_fatrop_handles_moving_obstacles_like_ipopt():
     assert b.trajectory.duration == pytest.approx(a.trajectory.duration, rel=2e-3)
 
 
+@pytest.mark.slow
 def test_window_blocked_until_six_seconds_is_passed_after_the_plug_has_left():
     plug = MovingObstacle((0.0, 6.0), ((5.0, 3.0, 1.5),) * 2, size=(0.3, 1.0, 1.0), after=AfterLast.LEAVE)
     open_res, open_cert = _solve(_problem((), WALL))
@@ -132,6 +133,7 @@ def test_window_blocked_until_six_seconds_is_passed_after_the_plug_has_left():
     assert res.trajectory.duration < open_res.trajectory.duration + 2.5
 
 
+@pytest.mark.slow
 def test_padding_reuses_the_cached_nlp_and_matches_a_cold_solve():
     # One sphere with 3 waypoints, or three spheres with 4 waypoints: both pad to 4 spheres x 4 waypoints.
     a = MovingObstacle((0.0, 3.0, 6.0), ((5.0, 0.5, 1.5), (5.0, 2.0, 1.5), (5.0, 6.5, 1.5)), radius=0.4)

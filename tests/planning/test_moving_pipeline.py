@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from kinopt.core.geometry.moving import MovingObstacle
 from kinopt.core.geometry.scene import Room, Scene
@@ -14,6 +15,8 @@ from kinopt.core.verify import Verifier
 from kinopt.planning.options import PlanOptions
 from kinopt.planning.pipeline import plan
 from tests.conftest import window_wall
+
+pytestmark = pytest.mark.slow
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
 WALL = window_wall(1.2, 0.9, 2.1)

@@ -83,6 +83,7 @@ def test_replan_avoids_an_updated_prediction(first: tuple[PlanningProblem, objec
     assert cert.passed, cert.reason
 
 
+@pytest.mark.slow
 def test_escape_when_the_goal_stays_blocked_past_the_deadline() -> None:
     # A box parked on the goal until t = 100 s: no plan to the goal can exist within the budget.
     parked = MovingObstacle(
@@ -115,6 +116,7 @@ def test_replan_refuses_a_time_outside_the_plan(first: tuple[PlanningProblem, ob
     assert err.value.field == "state"
 
 
+@pytest.mark.slow
 def test_simulation_replans_on_each_deviation_without_collisions() -> None:
     problem = open_problem(far_sphere("walker"), far_sphere("runner"))
     devs = (

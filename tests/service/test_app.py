@@ -151,6 +151,7 @@ def _wait_job(client: TestClient, job_id: str, timeout_s: float = 180.0) -> dict
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_replan_warm_up_off_reaches_the_workers(tmp_path: Path) -> None:
     # With the warm-up on, the worker builds the replans' NLP while idle after a plan among moving obstacles
     # (test_worker: the first replan then finds it cached). Off in the Settings given to create_app, the

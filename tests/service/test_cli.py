@@ -19,6 +19,7 @@ def _write(path: Path, body: dict) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_plan_lab_writes_answer_and_picture(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out, png = tmp_path / "plan.json", tmp_path / "plan.png"
     code = main(["plan", str(LAB_JSON), "--out", str(out), "--plot", str(png), "--budget", "10"])
@@ -92,6 +93,7 @@ def test_unknown_schema_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> 
     assert "invalid choice" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_simulate_replans_reports_and_animates(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     scene = walker_request()
     scene["options"]["budget_s"] = 20.0

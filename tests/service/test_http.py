@@ -67,6 +67,7 @@ def test_version(client: TestClient) -> None:
 
 
 # --- planning -----------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_plan_lab_is_optimal_and_verified(lab_answer: dict[str, Any]) -> None:
     PlanResponseModel.model_validate(lab_answer)  # the answer has the documented shape
     assert lab_answer["status"] == "optimal", lab_answer["reason"]
@@ -95,6 +96,7 @@ def test_plan_lab_is_optimal_and_verified(lab_answer: dict[str, Any]) -> None:
     assert lab_answer["seed_certificate"]["passed"] is True
 
 
+@pytest.mark.slow
 def test_plan_lab_trajectory_shape(lab_answer: dict[str, Any]) -> None:
     req = lab_request()
     traj = lab_answer["trajectory"]

@@ -29,6 +29,7 @@ def rope_plan() -> tuple[dict, dict]:
     return req.model_dump(mode="json"), result
 
 
+@pytest.mark.slow
 def test_stored_branch_matches_the_sign(rope_plan):
     _, result = rope_plan
     for sign in (1, -1):
@@ -38,6 +39,7 @@ def test_stored_branch_matches_the_sign(rope_plan):
         assert ans.trajectory.states == branch["trajectory"]["states"]
 
 
+@pytest.mark.slow
 def test_a_measured_state_is_resolved_and_verified(rope_plan):
     request, result = rope_plan
     xc = result["contingency"]["crossing_state"]

@@ -28,6 +28,7 @@ def test_plan_file_carries_its_request(plan_file: Path) -> None:
     PlanResponseModel.model_validate(doc)
 
 
+@pytest.mark.live
 def test_plot_html_draws_in_chromium(
     plan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -71,6 +72,7 @@ ROPE_PLAN = (
 )  # `kinopt plan examples/rope_lab.json --out`
 
 
+@pytest.mark.live
 def test_rope_plane_and_branches_drawn_in_chromium(tmp_path: Path) -> None:
     doc = json.loads(ROPE_PLAN.read_text())
     request, answer = PlanRequestModel.model_validate(doc["request"]), PlanResponseModel.model_validate(doc)
@@ -84,6 +86,7 @@ def test_rope_plane_and_branches_drawn_in_chromium(tmp_path: Path) -> None:
     check_viewer_page(html.as_uri(), expect_traces=len(names))
 
 
+@pytest.mark.live
 def test_moving_obstacles_move_with_the_slider(tmp_path: Path) -> None:
     out = tmp_path / "walker.json"
     assert main(["plan", str(_write_request(tmp_path)), "--out", str(out)]) == 0

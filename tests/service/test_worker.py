@@ -29,6 +29,7 @@ def _replan_task(request: dict, response: dict) -> ReplanTask:
     return ReplanTask(request, response, replan)
 
 
+@pytest.mark.slow
 def test_warm_up_after_a_moving_plan_makes_the_first_replan_cached() -> None:
     request = PlanTask(walker_request())
     # Without the warm-up the first replan builds its NLP (its shape differs from the plan's).
@@ -69,6 +70,7 @@ class Always:
         return True
 
 
+@pytest.mark.slow
 def test_plan_task_answers_or_names_the_field() -> None:
     outcome = run_task(PlanTask(lab_request()), Never(), None)
     assert (outcome.http_status, outcome.error) == (200, None) and outcome.response is not None
