@@ -4,6 +4,7 @@ own OCP options, and reports the solver that answered."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from kinopt.core.geometry.scene import Cylinder, Room, RopePlane, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
@@ -25,6 +26,7 @@ def pillar_rope_problem() -> PlanningProblem:
     return PlanningProblem(scene, (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((9.0, 3.0, 1.5), 0.3))
 
 
+@pytest.mark.slow
 def test_the_plans_clearance_margin_reaches_the_contingency_plan() -> None:
     pb = pillar_rope_problem()
     opts = PlanOptions(
