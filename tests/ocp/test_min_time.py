@@ -132,6 +132,7 @@ def test_goal_yaw_pitch_and_speed_bounds_hold_at_arrival():
     assert cert.final_attitude_error_rad == 0.0
 
 
+@pytest.mark.slow
 def test_guide_start_converges_where_the_sampler_has_no_seed():
     """A wall with one small window: the OCP from the lower bound's path succeeds even with no RRT seed."""
     from bench.scenes import wall_window

@@ -71,6 +71,7 @@ class Never:
         return False
 
 
+@pytest.mark.slow
 def test_strike_task_through_the_worker(rope_plan):
     request, result = rope_plan
     xc = result["contingency"]["crossing_state"]

@@ -22,6 +22,7 @@ def plan_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_plan_file_carries_its_request(plan_file: Path) -> None:
     doc = json.loads(plan_file.read_text())
     assert doc["request"] == PlanRequestModel.model_validate(lab_request()).model_dump(mode="json")
@@ -45,6 +46,7 @@ def test_plot_html_draws_in_chromium(
     assert info["vehicle_at_end"] == pytest.approx(final[:3], abs=1e-6)
 
 
+@pytest.mark.slow
 def test_plot_bare_answer_needs_the_request(
     plan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
