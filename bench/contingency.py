@@ -148,7 +148,9 @@ def run(seeds: int) -> list[dict[str, Any]]:
             )
             for mode in (ContingencyMode.NOMINAL, ContingencyMode.WORST_CASE, ContingencyMode.EXPECTED):
                 t0 = time.perf_counter()
-                c = ContingencyOCP(problem, ContingencyOptions(mode, 0.2), options.ocp).solve(plain.trajectory)
+                c = ContingencyOCP(problem, ContingencyOptions(mode, 0.2), options.ocp).solve(
+                    plain.trajectory
+                )
                 dt = time.perf_counter() - t0
                 rows.append(
                     {
