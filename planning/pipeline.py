@@ -56,23 +56,20 @@ def plan(
     Without a contingency mode (or rope plane) this is the plain plan of :func:`plan_plain`. With one, the plain
     plan is the warm start of the switched-dynamics OCP (``planning.contingency``); the answer is then
     ``optimal`` with the nominal trajectory and its branches when every branch verifies, else ``no_solution``
-    with the reason (the failed attempt is kept in ``contingency``). The ``final`` progress event is sent for the
-    plain outcome, and once more for the contingency outcome when the contingency OCP ran to its end."""
+    with the reason (the failed attempt is kept in ``contingency``). The ``final`` progress event is sent once, last,
+    with the answer's status."""
     options = options or PlanOptions()
     t_start = time.perf_counter()
     guarded = options.contingency.mode is not ContingencyMode.NONE and problem.scene.rope_plane is not None
     records = plain_records(problem, options, cancel, progress)
     outcome = decide(records)
     _log(records, outcome)
-    # The plain outcome's final event, also when a contingency plan follows (which sends its own).
+    if guarded and outcome.trajectory is not None:
+        contingency = contingency_stage(problem, options, outcome.trajectory, t_start, cancel, progress)
+        records = dataclasses.replace(records, contingency=contingency)
+        outcome = decide(records)
+    # One final event per plan, the last one: the outcome the caller gets.
     _final(progress, outcome)
-    if not guarded or outcome.trajectory is None:
-        return _result(records, outcome, t_start)
-    contingency = contingency_stage(problem, options, outcome.trajectory, t_start, cancel, progress)
-    records = dataclasses.replace(records, contingency=contingency)
-    outcome = decide(records)
-    if contingency.plan is not None and not contingency.cancelled:
-        _final(progress, outcome)
     return _result(records, outcome, t_start)
 
 

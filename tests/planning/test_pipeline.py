@@ -20,3 +20,18 @@ def test_the_ocp_stage_names_the_solver_that_answered(solver: OCPSolver) -> None
     assert res.ocp_stage is not None and res.ocp_stage.solver == str(solver)
     assert res.trajectory is not None and res.duration_s == pytest.approx((d - r) + 1.0, rel=0.005, abs=0.011)
     assert_verified(pb, res.trajectory)
+
+
+@pytest.mark.slow
+def test_a_contingency_plan_sends_one_final_event_last_with_the_answer_status() -> None:
+    from kinopt.core.progress import EventKind, ProgressEvent
+    from kinopt.planning.format import load_request
+    from tests.conftest import ROOT
+
+    problem, options = load_request(ROOT / "examples" / "rope_lab.json")
+    events: list[ProgressEvent] = []
+    res = plan(problem, options, progress=events.append)
+    kinds = [e.kind for e in events]
+    assert kinds.count(EventKind.FINAL) == 1 and kinds[-1] is EventKind.FINAL
+    assert "contingency" in {e.stage for e in events}
+    assert events[-1].data["status"] == str(res.status) and res.contingency is not None
