@@ -15,7 +15,17 @@ from os import PathLike
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictBool,
+    ValidationError,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError, PydanticKnownError
 
 from kinopt.core.certificate import Certificate
 from kinopt.core.errors import InvalidRequestError, KinoptError
@@ -39,15 +49,74 @@ State6 = tuple[float, float, float, float, float, float]
 MAX_OBSTACLES = 500
 MAX_MOVING = 32
 MAX_WAYPOINTS = 64
+NAME_MAX_LENGTH = 64
+"""Longest obstacle name: a name is a label a person gives an obstacle so that replans and simulation events
+can address it, and errors and logs quote it; 64 characters hold any such label (``cart``, ``drone-2``,
+``shelf-left-3``) and bound what names add to a request (500 obstacles: at most 32 000 characters)."""
 
-Vec3 = tuple[float, float, float]
-Vec2 = tuple[float, float]
-Positive = Annotated[float, Field(gt=0)]
+
+def _not_text_or_bool(value: object) -> object:
+    """A JSON number, never a string or a boolean (which lax validation would turn into one). Integral floats
+    such as ``2.0`` stay accepted: JSON Schema counts them as integers, and so did the format before."""
+    if isinstance(value, str | bytes | bytearray | bool):
+        raise PydanticKnownError("int_type")
+    return value
+
+
+Num = Annotated[float, Strict()]
+"""A JSON number [unit of the field]: ints are fine where floats belong; strings and booleans are errors."""
+NO_TEXT_OR_BOOL = BeforeValidator(_not_text_or_bool)
+"""Last in an ``Annotated`` integer (after its ``Field`` bounds, so that they reach the JSON Schema): a JSON
+integer (``2.0`` too, as JSON Schema has it); strings, booleans and fractions are errors."""
+Bool = StrictBool
+"""``true`` or ``false`` only (no ``1``, ``"yes"`` or ``"true"``)."""
+Name = Annotated[
+    str,
+    Field(
+        max_length=NAME_MAX_LENGTH,
+        description=f"label that replans and simulation events address the obstacle by (at most "
+        f"{NAME_MAX_LENGTH} characters; empty: unnamed)",
+    ),
+]
+
+Vec3 = tuple[Num, Num, Num]
+Vec2 = tuple[Num, Num]
+Positive = Annotated[float, Strict(), Field(gt=0)]
+
+RULES_BEYOND_SCHEMA: dict[str, str] = {
+    "room_order": "scene.room: max exceeds min in every component",
+    "cylinder_height": "a cylinder's z_max exceeds its z_min",
+    "waypoint_order": "waypoint times strictly increase (a deviation's: all after its time_s)",
+    "until_order": "until_s is later than the motion's t0 (a deviation's: than its time_s)",
+    "rope_points": "the rope plane's two points differ",
+}
+"""The request rules JSON Schema cannot express (they relate two fields), by the pydantic error type a
+violation raises: the published schemas accept such requests, the models refuse them with these types, and
+each rule is stated in its field's description. Every other refusal of a schema-valid request is the
+planner's (start or goal outside the room or in collision, the start beyond the bounds) or a server's limit,
+each with its own error code."""
+
+
+def _beyond_schema(kind: str, message: str) -> PydanticCustomError:
+    """The error of a rule the schema cannot express (``kind`` in :data:`RULES_BEYOND_SCHEMA`)."""
+    if kind not in RULES_BEYOND_SCHEMA:
+        raise KeyError(kind)
+    return PydanticCustomError(kind, message)
+
+
+def _one_of(*fields: str) -> dict[str, Any]:
+    """JSON Schema for "exactly one of ``fields`` is given (not null)": each branch requires one of them with a
+    value (null for the others stays allowed, as model dumps carry it)."""
+    return {
+        "oneOf": [{"required": [name], "properties": {name: {"not": {"type": "null"}}}} for name in fields]
+    }
 
 
 class _Model(BaseModel):
-    """A request model: unknown fields and non-finite numbers are errors. Validators are built on first use
-    (``defer_build``), so importing the format stays cheap for the SDK."""
+    """A request model: unknown fields and non-finite numbers are errors, and so are strings or booleans where
+    numbers belong (fields typed :data:`Num`, ``Strict``, :data:`NO_TEXT_OR_BOOL`) and anything but a boolean
+    where one belongs (:data:`Bool`). Validators are built on first use (``defer_build``), so importing the
+    format stays cheap for the SDK."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, defer_build=True)
 
@@ -62,13 +131,15 @@ class _Answer(BaseModel):
 class RoomModel(_Model):
     """The flight volume: an axis-aligned box [m]."""
 
-    min: Vec3
-    max: Vec3
+    min: Vec3 = Field(description="lowest corner [m]")
+    max: Vec3 = Field(
+        description="highest corner [m]: above min in every component (not expressible in JSON Schema)"
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> RoomModel:
         if any(hi <= lo for lo, hi in zip(self.min, self.max, strict=True)):
-            raise ValueError("room.max must exceed room.min in every component")
+            raise _beyond_schema("room_order", "room.max must exceed room.min in every component")
         return self
 
 
@@ -76,7 +147,7 @@ class BoxModel(_Model):
     """A box: centre [m], full size [m], roll-pitch-yaw [rad] (omit for axis-aligned)."""
 
     type: Literal["box"]
-    name: str = ""
+    name: Name = ""
     center: Vec3
     size: tuple[Positive, Positive, Positive]
     rpy: Vec3 = (0.0, 0.0, 0.0)
@@ -84,7 +155,7 @@ class BoxModel(_Model):
 
 class SphereModel(_Model):
     type: Literal["sphere"]
-    name: str = ""
+    name: Name = ""
     center: Vec3
     radius: Positive
 
@@ -93,16 +164,16 @@ class CylinderModel(_Model):
     """A vertical cylinder from z_min to z_max [m]."""
 
     type: Literal["cylinder"]
-    name: str = ""
+    name: Name = ""
     center_xy: Vec2
     radius: Positive
-    z_min: float
-    z_max: float
+    z_min: Num
+    z_max: Num = Field(description="top [m]: above z_min (not expressible in JSON Schema)")
 
     @model_validator(mode="after")
     def _height(self) -> CylinderModel:
         if self.z_max <= self.z_min:
-            raise ValueError("z_max must exceed z_min")
+            raise _beyond_schema("cylinder_height", "z_max must exceed z_min")
         return self
 
 
@@ -113,14 +184,30 @@ class RopePlaneModel(_Model):
     """The vertical plane through two x-y points [m], full height; ropes hang somewhere on it."""
 
     a: Vec2
-    b: Vec2
+    b: Vec2 = Field(description="second point [m]: not a (not expressible in JSON Schema)")
+
+    @model_validator(mode="after")
+    def _distinct(self) -> RopePlaneModel:
+        if math.dist(self.a, self.b) < 1e-6:  # the core's own tolerance (RopePlane)
+            raise _beyond_schema("rope_points", "the rope plane's points a and b must differ")
+        return self
 
 
 class WaypointModel(_Model):
     """Where a moving obstacle's centre is [m] at time t [s] (the plan's clock: the start is t = 0)."""
 
-    t: float
+    t: Num
     position: Vec3
+
+
+def _increasing(times: list[float]) -> bool:
+    return all(b > a for a, b in zip(times, times[1:], strict=False))
+
+
+WAYPOINTS_DESCRIPTION = (
+    "the centre's positions in time, times strictly increasing (not expressible in JSON Schema); give exactly "
+    "one of waypoints and motion"
+)
 
 
 class VelocityModel(_Model):
@@ -129,46 +216,78 @@ class VelocityModel(_Model):
 
     position: Vec3
     velocity: Vec3
-    t0: float = 0.0
-    until_s: float | None = None
+    t0: Num = 0.0
+    until_s: Num | None = Field(
+        default=None, description="when it stops [s]: later than t0 (not expressible in JSON Schema)"
+    )
+
+    @model_validator(mode="after")
+    def _until_later(self) -> VelocityModel:
+        if self.until_s is not None and not self.until_s > self.t0:
+            raise _beyond_schema("until_order", "until_s must be later than t0")
+        return self
 
 
-class MovingObstacleModel(_Model):
-    """A sphere (``radius``) or box (``size``, fixed ``rpy``) on known piecewise-linear waypoints in time, or on
-    the constant-velocity shorthand ``motion``. It waits at its first waypoint before it, then ``hold``s at
-    the last one for ever or ``leave``s the room. ``growth_rate`` xi grows it by xi * (path length covered since
-    its first waypoint), i.e. xi * speed * t at constant velocity (Hsu et al. 7.2)."""
+class _MovingModel(_Model):
+    """What moving spheres and boxes share: the path (``waypoints`` or ``motion``, exactly one), growth, and what
+    happens after the last waypoint."""
 
-    type: Literal["sphere", "box"]
-    name: str = ""
-    radius: Positive | None = None
-    size: tuple[Positive, Positive, Positive] | None = None
-    rpy: Vec3 = (0.0, 0.0, 0.0)
-    waypoints: list[WaypointModel] | None = Field(default=None, min_length=1, max_length=MAX_WAYPOINTS)
+    # Exactly one of waypoints and motion: the JSON Schema says so too (oneOf).
+    model_config = ConfigDict(json_schema_extra=_one_of("waypoints", "motion"))
+
+    name: Name = ""
+    waypoints: list[WaypointModel] | None = Field(
+        default=None, min_length=1, max_length=MAX_WAYPOINTS, description=WAYPOINTS_DESCRIPTION
+    )
     motion: VelocityModel | None = None
-    growth_rate: float = Field(default=0.0, ge=0.0, le=10.0)
+    growth_rate: Annotated[float, Strict(), Field(ge=0.0, le=10.0)] = 0.0
     after: Literal["hold", "leave"] = "hold"
 
     @model_validator(mode="after")
-    def _shape_and_path(self) -> MovingObstacleModel:
-        if self.type == "sphere" and (self.radius is None or self.size is not None):
-            raise ValueError("a moving sphere needs radius (and no size)")
-        if self.type == "box" and (self.size is None or self.radius is not None):
-            raise ValueError("a moving box needs size (and no radius)")
+    def _path(self) -> _MovingModel:
         if (self.waypoints is None) == (self.motion is None):
             raise ValueError("give exactly one of waypoints or motion")
-        if self.waypoints is not None:
-            ts = [w.t for w in self.waypoints]
-            if any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
-                raise ValueError("waypoint times must be strictly increasing")
+        if self.waypoints is not None and not _increasing([w.t for w in self.waypoints]):
+            raise _beyond_schema("waypoint_order", "waypoint times must be strictly increasing")
         return self
+
+
+class MovingSphereModel(_MovingModel):
+    """A sphere of ``radius`` [m] on known piecewise-linear waypoints in time, or on the constant-velocity
+    shorthand ``motion``. It waits at its first waypoint before it, then ``hold``s at the last one for ever or
+    ``leave``s the room. ``growth_rate`` xi grows it by xi * (path length covered since its first waypoint),
+    i.e. xi * speed * t at constant velocity (Hsu et al. 7.2)."""
+
+    type: Literal["sphere"]
+    radius: Positive
+    size: None = Field(default=None, description="a sphere has none (null is accepted)")
+    rpy: Vec3 = Field(default=(0.0, 0.0, 0.0), description="unused for a sphere")
+
+
+class MovingBoxModel(_MovingModel):
+    """A box of full ``size`` [m] at fixed roll-pitch-yaw ``rpy`` [rad] on known piecewise-linear waypoints in
+    time, or on the constant-velocity shorthand ``motion``; otherwise as :class:`MovingSphereModel`."""
+
+    type: Literal["box"]
+    size: tuple[Positive, Positive, Positive]
+    radius: None = Field(default=None, description="a box has none (null is accepted)")
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+
+
+MovingObstacleModel = Annotated[MovingSphereModel | MovingBoxModel, Field(discriminator="type")]
+"""A moving obstacle: a sphere (``radius``) or a box (``size``), told apart by ``type``."""
 
 
 class SceneModel(_Model):
     """A room, its static obstacles, moving obstacles with known trajectories and an optional rope plane."""
 
     room: RoomModel
-    obstacles: list[ObstacleModel] = Field(default_factory=list, max_length=MAX_OBSTACLES)
+    obstacles: list[ObstacleModel] = Field(
+        default_factory=list,
+        max_length=MAX_OBSTACLES,
+        description=f"static obstacles (at most {MAX_OBSTACLES}; a server may plan with fewer: 422 "
+        "too_many_obstacles)",
+    )
     moving_obstacles: list[MovingObstacleModel] = Field(default_factory=list, max_length=MAX_MOVING)
     rope_plane: RopePlaneModel | None = None
 
@@ -180,7 +299,7 @@ class BoundsModel(_Model):
     omega_max: Positive = math.pi / 6
     alpha_max: Positive = math.pi / 6
     accel_max: Positive = 0.5
-    theta_max: Annotated[float, Field(gt=0, lt=math.pi / 2)] = math.pi / 3
+    theta_max: Annotated[float, Strict(), Field(gt=0, lt=math.pi / 2)] = math.pi / 3
     speed_max: Positive = 1.0
 
 
@@ -190,8 +309,8 @@ class BodySphereModel(_Model):
 
 
 class BrokenMotorModel(_Model):
-    kappa: Annotated[float, Field(gt=0, le=1)] = 0.6
-    eps_psi: Annotated[float, Field(ge=0)] = 0.2
+    kappa: Annotated[float, Strict(), Field(gt=0, le=1)] = 0.6
+    eps_psi: Annotated[float, Strict(), Field(ge=0)] = 0.2
 
 
 class VehicleModel(_Model):
@@ -206,44 +325,66 @@ class VehicleModel(_Model):
 class StartModel(_Model):
     """Start state: position [m], yaw [rad], pitch [rad], speed along the heading [m/s]."""
 
-    position: Vec3
-    yaw: float = 0.0
-    pitch: float = 0.0
-    speed: float = 0.0
+    position: Vec3 = Field(
+        description="[m]; a plan's start must lie in the room with the body clear of every obstacle at t = 0 "
+        "(not expressible in JSON Schema: 422 start_out_of_bounds or start_in_collision)"
+    )
+    yaw: Num = 0.0
+    pitch: Num = Field(
+        default=0.0,
+        description="[rad]; at most vehicle.bounds.theta_max in magnitude (not expressible in JSON Schema: 422 "
+        "start_violates_bounds)",
+    )
+    speed: Num = Field(
+        default=0.0,
+        description="[m/s]; at most vehicle.bounds.speed_max in magnitude (not expressible in JSON Schema: 422 "
+        "start_violates_bounds)",
+    )
 
 
 class GoalModel(_Model):
     """Goal region: a ball of positions; ``speed_max`` bounds the final speed (0 = land/hover); ``yaw`` and
     ``pitch`` [rad], when given, bound the final attitude within their tolerances [rad]."""
 
-    position: Vec3
+    position: Vec3 = Field(
+        description="centre of the goal ball [m]: in the room, with a collision-free body position inside the "
+        "ball (not expressible in JSON Schema: 422 goal_out_of_bounds or goal_in_collision)"
+    )
     radius: Positive = 0.3
-    speed_max: Annotated[float, Field(ge=0)] | None = None
-    yaw: float | None = None
-    yaw_tolerance: Annotated[float, Field(gt=0, le=math.pi)] = 0.1
-    pitch: float | None = None
-    pitch_tolerance: Annotated[float, Field(gt=0, le=math.pi)] = 0.1
+    speed_max: Annotated[float, Strict(), Field(ge=0)] | None = None
+    yaw: Num | None = None
+    yaw_tolerance: Annotated[float, Strict(), Field(gt=0, le=math.pi)] = 0.1
+    pitch: Num | None = None
+    pitch_tolerance: Annotated[float, Strict(), Field(gt=0, le=math.pi)] = 0.1
 
 
 class OptionsModel(_Model):
     planner: PlannerKind = PlannerKind.RRT
     steering: Steering = Steering.CONTROL
-    improve: bool = False
-    seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
-    budget_s: Annotated[float, Field(gt=0, le=600)] = 10.0
-    refine: bool = True
-    ocp_intervals: Annotated[int, Field(ge=4, le=400)] | None = None
-    clearance_margin_m: Annotated[float, Field(ge=0, le=0.5)] = 0.01
+    improve: Bool = False
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1), NO_TEXT_OR_BOOL] = 0
+    budget_s: Annotated[float, Strict(), Field(gt=0, le=600)] = Field(
+        default=10.0,
+        description="wall-clock budget of the whole pipeline [s]; a server caps it lower (synchronous plans and "
+        "jobs each; not expressible in the schema: 422 budget_too_large)",
+    )
+    refine: Bool = True
+    ocp_intervals: Annotated[int, Field(ge=4, le=400), NO_TEXT_OR_BOOL] | None = Field(
+        default=None,
+        description="OCP intervals (null: from the warm start's duration); a server may solve with fewer (422 "
+        "ocp_resolution_too_large)",
+    )
+    clearance_margin_m: Annotated[float, Strict(), Field(ge=0, le=0.5)] = 0.01
     ocp_solver: OCPSolver = OCPSolver.IPOPT
     contingency: ContingencyMode = ContingencyMode.NONE
-    strike_probability: Annotated[float, Field(ge=0, le=1)] = 0.1
-    escape: bool | None = Field(
+    strike_probability: Annotated[float, Strict(), Field(ge=0, le=1)] = 0.1
+    escape: Bool | None = Field(
         default=None,
         description="compute a safe escape motion alongside the search, returned with status escape when no "
         "plan to the goal is found (default: when the scene has moving obstacles or the start moves)",
     )
-    escape_horizon_s: Annotated[float, Field(gt=0, le=60)] = 2.0
-    escape_hold_s: Annotated[float, Field(ge=0, le=60)] = Field(
+    escape_horizon_s: Annotated[float, Strict(), Field(gt=0, le=60)] = 2.0
+    escape_hold_s: Annotated[float, Strict(), Field(ge=0, le=60)] = Field(
         default=2.0, description="how long the escape's resting point must stay clear after it [s]"
     )
 
@@ -395,7 +536,7 @@ def scene_model(scene: Scene) -> SceneModel:
     )
 
 
-def to_moving(model: MovingObstacleModel, room: Room, prefix: str) -> MovingObstacle:
+def to_moving(model: MovingSphereModel | MovingBoxModel, room: Room, prefix: str) -> MovingObstacle:
     """Core moving obstacle of a validated model (errors name the field under ``prefix``)."""
     shape: dict[str, Any] = {"radius": model.radius, "size": model.size, "rpy": model.rpy}
     shape.update(growth_rate=model.growth_rate, name=model.name)
@@ -416,18 +557,19 @@ def to_moving(model: MovingObstacleModel, room: Room, prefix: str) -> MovingObst
         raise _prefixed(exc, prefix) from exc
 
 
-def moving_model(ob: MovingObstacle) -> MovingObstacleModel:
+def moving_model(ob: MovingObstacle) -> MovingSphereModel | MovingBoxModel:
     """The waypoint form of a core moving obstacle (what a replan response echoes)."""
-    return MovingObstacleModel(
-        type="sphere" if ob.radius is not None else "box",
-        name=ob.name,
-        radius=ob.radius,
-        size=ob.size,
-        rpy=ob.rpy,
-        waypoints=[WaypointModel(t=t, position=p) for t, p in zip(ob.times, ob.positions, strict=True)],
-        growth_rate=ob.growth_rate,
-        after=ob.after.value,
-    )
+    path: dict[str, Any] = {
+        "name": ob.name,
+        "rpy": ob.rpy,
+        "waypoints": [WaypointModel(t=t, position=p) for t, p in zip(ob.times, ob.positions, strict=True)],
+        "growth_rate": ob.growth_rate,
+        "after": ob.after.value,
+    }
+    if ob.radius is not None:
+        return MovingSphereModel(type="sphere", radius=ob.radius, **path)
+    assert ob.size is not None  # the core obstacle has exactly one of radius and size
+    return MovingBoxModel(type="box", size=ob.size, **path)
 
 
 # --- conversions: vehicle, start, goal, options ---------------------------------------------------------------

@@ -7,15 +7,16 @@ Light on purpose: the SDK imports this module (no casadi, FCL, scipy or sqlite3)
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, Strict
 
 from kinopt.core.certificate import Certificate
 from kinopt.core.errors import ErrorDetail
 from kinopt.core.status import PlanStatus
 from kinopt.planning.format import (
     MAX_MOVING,
+    NO_TEXT_OR_BOOL,
     MovingObstacleModel,
     PlanRequestModel,
     PlanResponseModel,
@@ -108,16 +109,19 @@ class ReplanRequestModel(BaseModel):
     moving_obstacles: the updated predictions of every moving obstacle on the plan clock (omit to keep the
     current ones); start_delay_s: the new plan starts from the state predicted this far ahead along the current
     plan, which the drone keeps flying meanwhile [s]; deadline_s: planning budget (default: the start delay) [s];
-    seed: random seed of the search."""
+    seed: random seed of the search. Numbers are strict as in the plan request (no strings or booleans)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    time_s: float = Field(ge=0)
+    time_s: Annotated[float, Strict(), Field(ge=0)] = Field(
+        description="now on the plan clock [s]: within the current plan (not expressible in JSON Schema: 422 "
+        "naming time_s)"
+    )
     state: StartModel
     moving_obstacles: list[MovingObstacleModel] | None = Field(default=None, max_length=MAX_MOVING)
-    start_delay_s: float = Field(default=0.4, ge=0, le=10)
-    deadline_s: float | None = Field(default=None, gt=0, le=60)
-    seed: int = Field(default=0, ge=0, le=2**32 - 1)
+    start_delay_s: Annotated[float, Strict(), Field(ge=0, le=10)] = 0.4
+    deadline_s: Annotated[float, Strict(), Field(gt=0, le=60)] | None = None
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1), NO_TEXT_OR_BOOL] = 0
 
 
 class ReplanResponseModel(BaseModel):
@@ -140,13 +144,14 @@ class ReplanResponseModel(BaseModel):
 
 class StrikeRequest(BaseModel):
     """sign: which motor went off (+1 or -1); state: the measured state, if the drone is off the plan;
-    time_s: when the strike happened on the nominal plan's clock [s] (default: the planned crossing)."""
+    time_s: when the strike happened on the nominal plan's clock [s] (default: the planned crossing). Numbers are
+    strict as in the plan request (``true`` is no sign)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    sign: Literal[1, -1]
+    sign: Annotated[Literal[1, -1], NO_TEXT_OR_BOOL]
     state: StartModel | None = None
-    time_s: float | None = Field(default=None, ge=0)
+    time_s: Annotated[float, Strict(), Field(ge=0)] | None = None
 
 
 class StrikeResponse(BaseModel):

@@ -1,10 +1,16 @@
-"""Committed JSON Schema files, the request round trip to core types, and schema defaults against core."""
+"""Committed JSON Schema files, the request round trip to core types, and schema defaults against core; what
+the schema says is valid against what the models accept (strict numbers, name limits, tagged moving obstacles,
+the rules the schema cannot express), and the committed examples and factories validating as before."""
 
 from __future__ import annotations
 
+import copy
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+import jsonschema
 import pytest
 from pydantic import BaseModel, ValidationError
 
@@ -12,16 +18,29 @@ from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.problem import Objective, PlanningProblem
 from kinopt.core.vehicle import Body, Bounds, BrokenMotor
 from kinopt.planning.format import (
+    NAME_MAX_LENGTH,
+    RULES_BEYOND_SCHEMA,
     BoundsModel,
     BrokenMotorModel,
     PlanRequestModel,
     SceneModel,
     VehicleModel,
+    request_model,
     to_problem,
     to_vehicle,
 )
 from kinopt.planning.options import PlannerKind
-from tests.conftest import lab_request
+from kinopt.planning.simulation_format import EventsModel
+from kinopt.service.models import ReplanRequestModel, StrikeRequest
+from tests.conftest import (
+    ROOT,
+    cluttered_problem,
+    lab_request,
+    open_room_problem,
+    sealed_goal_problem,
+    walker_request,
+)
+from tests.service.conftest import walled_request
 
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "service" / "jsonschema"
 
@@ -142,26 +161,46 @@ def test_moving_obstacles_convert_to_core() -> None:
 
 
 @pytest.mark.parametrize(
-    ("moving", "message"),
+    ("moving", "loc", "kind"),
     [
-        ({"type": "sphere", "waypoints": [{"t": 0, "position": [1, 1, 1]}]}, "needs radius"),
-        ({"type": "box", "radius": 0.3, "waypoints": [{"t": 0, "position": [1, 1, 1]}]}, "needs size"),
-        ({"type": "sphere", "radius": 0.3}, "exactly one of waypoints or motion"),
+        # the shape is the schema's (a union tagged by type): pydantic puts the tag into the location
+        ({"type": "sphere", "waypoints": [{"t": 0, "position": [1, 1, 1]}]}, ("sphere", "radius"), "missing"),
+        (
+            {"type": "box", "radius": 0.3, "size": [1, 1, 1], "waypoints": [{"t": 0, "position": [1, 1, 1]}]},
+            ("box", "radius"),
+            "none_required",
+        ),
+        (
+            {"type": "box", "radius": 0.3, "waypoints": [{"t": 0, "position": [1, 1, 1]}]},
+            ("box", "size"),
+            "missing",
+        ),
+        ({"type": "sphere", "radius": 0.3}, ("sphere",), "value_error"),
         (
             {
                 "type": "sphere",
                 "radius": 0.3,
                 "waypoints": [{"t": 1, "position": [1, 1, 1]}, {"t": 1, "position": [2, 1, 1]}],
             },
-            "strictly increasing",
+            ("sphere",),
+            "waypoint_order",
+        ),
+        (
+            {
+                "type": "sphere",
+                "radius": 0.3,
+                "motion": {"position": [1, 1, 1], "velocity": [1, 0, 0], "until_s": 0},
+            },
+            ("sphere", "motion"),
+            "until_order",
         ),
     ],
 )
-def test_bad_moving_obstacles_name_the_field(moving: dict, message: str) -> None:
+def test_bad_moving_obstacles_name_the_field(moving: dict, loc: tuple, kind: str) -> None:
     with pytest.raises(ValidationError) as err:
         PlanRequestModel.model_validate(_with_moving(moving))
     e = err.value.errors()[0]
-    assert e["loc"][:3] == ("scene", "moving_obstacles", 0) and message in e["msg"]
+    assert e["loc"] == ("scene", "moving_obstacles", 0, *loc) and e["type"] == kind, e
 
 
 def test_contingency_with_moving_obstacles_converts() -> None:
@@ -173,3 +212,289 @@ def test_contingency_with_moving_obstacles_converts() -> None:
     problem, options = to_problem(PlanRequestModel.model_validate(req))
     assert problem.scene.moving and problem.scene.rope_plane is not None
     assert options.contingency.mode == "nominal"
+
+
+# --- the format before and after: every committed request validates as it did --------------------------------
+GOLDEN = json.loads((Path(__file__).parent / "data" / "format_golden.json").read_text())
+
+
+def _sources() -> dict[str, tuple[type[BaseModel], Callable[[], dict[str, Any]]]]:
+    def file(path: Path, key: str | None = None) -> Callable[[], dict[str, Any]]:
+        return lambda: json.loads(path.read_text()) if key is None else json.loads(path.read_text())[key]
+
+    out: dict[str, tuple[type[BaseModel], Callable[[], dict[str, Any]]]] = {}
+    for path in sorted((ROOT / "examples").glob("*.json")):
+        model: type[BaseModel] = EventsModel if path.name.endswith("_events.json") else PlanRequestModel
+        out[f"examples/{path.name}"] = (model, file(path))
+    rope = ROOT / "tests" / "service" / "data" / "rope_plan.json"
+    out["tests/service/data/rope_plan.json:request"] = (PlanRequestModel, file(rope, "request"))
+    for name, factory in [("lab_request()", lab_request), ("walker_request()", walker_request)]:
+        out[name] = (PlanRequestModel, factory)
+    out["walled_request()"] = (PlanRequestModel, walled_request)
+    for name, problem in [
+        ("open_room_problem()", open_room_problem),
+        ("cluttered_problem()", cluttered_problem),
+        ("sealed_goal_problem()", sealed_goal_problem),
+    ]:
+        out[f"request_model({name})"] = (
+            PlanRequestModel,
+            lambda problem=problem: request_model(problem()).model_dump(mode="json"),
+        )
+    return out
+
+
+SOURCES = _sources()
+
+
+def test_every_example_and_factory_is_in_the_golden_file() -> None:
+    assert set(SOURCES) == set(GOLDEN) - {"_about"}
+
+
+@pytest.mark.parametrize("name", sorted(SOURCES))
+def test_examples_and_factories_validate_as_before(name: str) -> None:
+    model, source = SOURCES[name]
+    raw = source()
+    # The same values as the format before strict numbers and the moving-obstacle union gave (golden file).
+    assert model.model_validate(raw).model_dump(mode="json") == GOLDEN[name]
+    # ... and the published schema calls the request valid.
+    schema = (
+        json.loads((SCHEMA_DIR / "plan_request.schema.json").read_text())
+        if model is PlanRequestModel
+        else model.model_json_schema()
+    )
+    jsonschema.Draft202012Validator(schema).validate(raw)
+
+
+# --- strict numbers and booleans -------------------------------------------------------------------------------
+def _set(body: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
+    body = copy.deepcopy(body)
+    *parents, last = [int(p) if p.isdigit() else p for p in path.split(".")]
+    node: Any = body
+    for key in parents:
+        node = node[key]
+    node[last] = value
+    return body
+
+
+def _first_error(model: type[BaseModel], body: dict[str, Any]) -> dict[str, Any]:
+    with pytest.raises(ValidationError) as exc:
+        model.model_validate(body)
+    return dict(exc.value.errors()[0])
+
+
+NUMBER_FIELDS = [
+    "scene.room.min.0",
+    "scene.obstacles.0.radius",  # the lab's first obstacle, a cylinder
+    "scene.obstacles.0.z_min",
+    "start.position.2",
+    "start.yaw",
+    "goal.radius",
+    "options.budget_s",
+    "options.clearance_margin_m",
+]
+
+
+@pytest.mark.parametrize("path", NUMBER_FIELDS)
+@pytest.mark.parametrize("value", ["0.5", True, False, "NaN"])
+def test_strings_and_booleans_are_no_numbers(path: str, value: Any) -> None:
+    err = _first_error(PlanRequestModel, _set(lab_request(), path, value))
+    loc = ".".join(str(p) for p in err["loc"] if p not in ("cylinder",))  # the union's tag
+    assert loc == path and err["type"] == "float_type", err
+
+
+@pytest.mark.parametrize("path", ["options.seed", "options.ocp_intervals"])
+@pytest.mark.parametrize("value", ["8", True])
+def test_strings_and_booleans_are_no_integers(path: str, value: Any) -> None:
+    err = _first_error(PlanRequestModel, _set(lab_request(), path, value))
+    assert err["loc"] == tuple(path.split(".")) and err["type"] == "int_type", err
+
+
+def test_ints_serve_where_floats_belong_and_integral_floats_where_ints_do() -> None:
+    body = _set(_set(lab_request(), "start.yaw", 1), "options.budget_s", 2)
+    body = _set(_set(body, "options.seed", 7.0), "options.ocp_intervals", 40.0)  # JSON Schema integers too
+    req = PlanRequestModel.model_validate(body)
+    assert req.start.yaw == 1.0 and isinstance(req.start.yaw, float) and req.options.budget_s == 2.0
+    assert req.options.seed == 7 and isinstance(req.options.seed, int) and req.options.ocp_intervals == 40
+
+
+@pytest.mark.parametrize("path", ["options.refine", "options.improve", "options.escape"])
+@pytest.mark.parametrize("value", [1, 0, "true", "yes"])
+def test_booleans_stay_booleans(path: str, value: Any) -> None:
+    err = _first_error(PlanRequestModel, _set(lab_request(), path, value))
+    assert err["loc"] == tuple(path.split(".")) and err["type"] == "bool_type", err
+    options = PlanRequestModel.model_validate(_set(lab_request(), path, False)).options
+    assert getattr(options, path.split(".")[1]) is False
+
+
+@pytest.mark.parametrize(
+    ("body", "loc", "kind"),
+    [
+        ({"sign": True}, ("sign",), "int_type"),
+        ({"sign": "1"}, ("sign",), "int_type"),
+        ({"sign": 1, "time_s": "2"}, ("time_s",), "float_type"),
+        ({"sign": -1, "state": {"position": [1, "1", 1]}}, ("state", "position", 1), "float_type"),
+    ],
+)
+def test_strike_numbers_are_strict(body: dict[str, Any], loc: tuple[Any, ...], kind: str) -> None:
+    err = _first_error(StrikeRequest, body)
+    assert err["loc"] == loc and err["type"] == kind, err
+    assert StrikeRequest.model_validate({"sign": 1.0}).sign == 1  # JSON Schema's enum counts 1.0 as 1
+
+
+REPLAN = {"time_s": 1.0, "state": {"position": [1, 1, 1]}}
+
+
+@pytest.mark.parametrize(
+    ("change", "loc", "kind"),
+    [
+        ({"time_s": "1"}, ("time_s",), "float_type"),
+        ({"seed": True}, ("seed",), "int_type"),
+        ({"start_delay_s": False}, ("start_delay_s",), "float_type"),
+        ({"deadline_s": "2"}, ("deadline_s",), "float_type"),
+    ],
+)
+def test_replan_numbers_are_strict(change: dict[str, Any], loc: tuple[Any, ...], kind: str) -> None:
+    err = _first_error(ReplanRequestModel, {**REPLAN, **change})
+    assert err["loc"] == loc and err["type"] == kind, err
+
+
+# --- names -----------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("path", "tag"),
+    [("scene.obstacles.0.name", "cylinder"), ("scene.moving_obstacles.0.name", "sphere")],
+)
+def test_names_are_at_most_64_characters(path: str, tag: str) -> None:
+    body = walker_request()
+    body["scene"]["obstacles"] = [
+        {"type": "cylinder", "center_xy": [2.5, 2], "radius": 0.3, "z_min": 0, "z_max": 3}
+    ]
+    assert PlanRequestModel.model_validate(_set(body, path, "n" * NAME_MAX_LENGTH))
+    for name in ("n" * (NAME_MAX_LENGTH + 1), "x" * 500_000):  # the issue's 500 KB name
+        err = _first_error(PlanRequestModel, _set(body, path, name))
+        *head, last = path.split(".")
+        assert err["loc"] == (*[int(p) if p.isdigit() else p for p in head], tag, last), err
+        assert err["type"] == "string_too_long"
+
+
+def test_event_obstacle_names_are_1_to_64_characters() -> None:
+    event = {"time_s": 1.0, "obstacle": "cart", "velocity": [0, 0, 0]}
+    assert EventsModel.model_validate({"events": [event]})
+    for name, kind in (("", "string_too_short"), ("c" * (NAME_MAX_LENGTH + 1), "string_too_long")):
+        err = _first_error(EventsModel, {"events": [{**event, "obstacle": name}]})
+        assert err["loc"] == ("events", 0, "obstacle") and err["type"] == kind
+
+
+# --- the schema says what is valid -----------------------------------------------------------------------------
+def _request_schema() -> jsonschema.Draft202012Validator:
+    return jsonschema.Draft202012Validator(json.loads((SCHEMA_DIR / "plan_request.schema.json").read_text()))
+
+
+MOVING_PATH = {"waypoints": [{"t": 0, "position": [5, 3, 1]}]}
+
+
+@pytest.mark.parametrize(
+    "moving",
+    [
+        {"type": "box", "radius": 0.3, **MOVING_PATH},  # a box needs size
+        {"type": "sphere", "size": [1, 1, 1], **MOVING_PATH},  # a sphere needs radius
+        {"type": "sphere", "radius": 0.3, "size": [1, 1, 1], **MOVING_PATH},
+        {"type": "sphere", "radius": 0.3},  # neither waypoints nor motion
+        {"type": "sphere", "radius": 0.3, "motion": None, "waypoints": None},
+        {
+            "type": "sphere",
+            "radius": 0.3,
+            "motion": {"position": [1, 1, 1], "velocity": [0, 0, 0]},
+            **MOVING_PATH,
+        },
+        {"type": "torus", "radius": 0.3, **MOVING_PATH},
+    ],
+)
+def test_schema_refuses_what_the_models_refuse(moving: dict[str, Any]) -> None:
+    body = _with_moving(moving)
+    assert not _request_schema().is_valid(body)
+    with pytest.raises(ValidationError):
+        PlanRequestModel.model_validate(body)
+
+
+@pytest.mark.parametrize(
+    "moving",
+    [
+        {"type": "sphere", "radius": 0.3, "size": None, "motion": None, **MOVING_PATH},  # as models dump them
+        {
+            "type": "box",
+            "size": [1, 1, 1],
+            "radius": None,
+            "waypoints": None,
+            "motion": {"position": [1, 1, 1], "velocity": [0, 0, 0]},
+        },
+    ],
+)
+def test_schema_and_models_accept_dumped_moving_obstacles(moving: dict[str, Any]) -> None:
+    body = _with_moving(moving)
+    assert _request_schema().is_valid(body)
+    assert PlanRequestModel.model_validate(body).scene.moving_obstacles[0].type == moving["type"]
+
+
+# One request per rule the schema cannot express: valid by the schema, refused by the model with the rule's
+# type, and the rule said in the field's description in the committed schema.
+BEYOND = {
+    "room_order": (lambda b: _set(b, "scene.room.max.1", 0), "RoomModel", "max"),
+    "cylinder_height": (lambda b: _set(b, "scene.obstacles.0.z_max", -1), "CylinderModel", "z_max"),
+    "rope_points": (
+        lambda b: {**b, "scene": {**b["scene"], "rope_plane": {"a": [5, 0], "b": [5, 0]}}},
+        "RopePlaneModel",
+        "b",
+    ),
+    "waypoint_order": (
+        lambda b: _with_moving(
+            {
+                "type": "sphere",
+                "radius": 0.3,
+                "waypoints": [{"t": 2, "position": [1, 1, 1]}, {"t": 1, "position": [2, 2, 1]}],
+            }
+        ),
+        "MovingSphereModel",
+        "waypoints",
+    ),
+    "until_order": (
+        lambda b: _with_moving(
+            {
+                "type": "box",
+                "size": [1, 1, 1],
+                "motion": {"position": [1, 1, 1], "velocity": [1, 0, 0], "t0": 3, "until_s": 2},
+            }
+        ),
+        "VelocityModel",
+        "until_s",
+    ),
+}
+
+
+def test_every_rule_beyond_the_schema_has_a_case() -> None:
+    assert set(BEYOND) == set(RULES_BEYOND_SCHEMA)
+
+
+@pytest.mark.parametrize("kind", sorted(BEYOND))
+def test_rules_beyond_the_schema_are_described(kind: str) -> None:
+    make, model_name, field = BEYOND[kind]
+    body = make(lab_request())
+    assert _request_schema().is_valid(body)  # JSON Schema cannot tell
+    err = _first_error(PlanRequestModel, body)
+    assert err["type"] == kind and err["loc"][0] == "scene", err
+    schema = json.loads((SCHEMA_DIR / "plan_request.schema.json").read_text())
+    assert "not expressible in JSON Schema" in schema["$defs"][model_name]["properties"][field]["description"]
+
+
+def test_event_rules_beyond_the_schema() -> None:
+    schema = jsonschema.Draft202012Validator(EventsModel.model_json_schema())
+    late = {"time_s": 3.0, "obstacle": "cart", "waypoints": [{"t": 2, "position": [1, 1, 1]}]}
+    early_stop = {"time_s": 3.0, "obstacle": "cart", "velocity": [1, 0, 0], "until_s": 3.0}
+    for event, kind in ((late, "waypoint_order"), (early_stop, "until_order")):
+        assert schema.is_valid({"events": [event]})
+        assert _first_error(EventsModel, {"events": [event]})["type"] == kind
+    both = {**late, "waypoints": [{"t": 4, "position": [1, 1, 1]}], "velocity": [1, 0, 0]}
+    neither = {"time_s": 3.0, "obstacle": "cart"}
+    for event in (both, neither):
+        assert not schema.is_valid({"events": [event]})
+        with pytest.raises(ValidationError):
+            EventsModel.model_validate({"events": [event]})
