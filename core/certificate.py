@@ -12,7 +12,9 @@ from dataclasses import asdict, dataclass
 class Certificate:
     """What the verifier established about one trajectory.
 
-    min_clearance_m: smallest signed distance body-to-scene over the fine samples (FCL) [m];
+    min_clearance_m: smallest signed distance body-to-scene over the fine samples (FCL and analytic) [m];
+    required_clearance_m: the clearance the answer promised beyond the body (the plan's
+    ``clearance_margin_m``) [m]; ``passed`` is False when ``min_clearance_m`` is below it;
     max_bound_violation: largest excess over any state or control bound, in that bound's unit;
     goal_error_m: distance of the final position outside the goal ball [m];
     final_speed_error: excess of the final speed over the goal's bound [m/s];
@@ -36,7 +38,8 @@ class Certificate:
     reason: str
     violation_times_s: tuple[
         float, ...
-    ] = ()  # fine-sample times of clearance or state-bound violations (<= 50)
+    ] = ()  # fine-sample times of clearance (below the required) or state-bound violations (<= 50)
+    required_clearance_m: float = 0.0
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)

@@ -6,22 +6,77 @@ fine sample: pitch and speed bounds, control bounds, clearance of every body sph
 wall through FCL, and against every moving obstacle posed at that sample's time (analytic and FCL); at the end:
 the goal region. The states the planner returned are compared with the re-flown
 ones, so a trajectory whose states do not follow from its controls is caught too.
+
+The clearance promised is ``required_clearance_m`` beyond the body (the plan's ``clearance_margin_m``): a
+trajectory closer than that to anything fails, collision or not. What a planner that checks only some points
+must demand at them for the body to keep that clearance in between is :func:`gap_allowance_m`.
+
+A verification can be bounded by a termination (``check(..., termination=)``): it then stops with
+``PlanningStopped`` instead of running past the deadline; :meth:`Verifier.cost_s` estimates its cost
+beforehand (learned from this verifier's own checks), so that a stage can stop early enough to verify.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from kinopt.core.certificate import Certificate
+from kinopt.core.errors import ErrorCode, PlanningStopped
 from kinopt.core.geometry.collision import CollisionWorld
 from kinopt.core.integrate import rk4_step_scalar
 from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.vehicle import Array
+from kinopt.core.vehicle import Array, Vehicle
+
+# A first guess of the verifier's cost per fine sample and body sphere [s], before it has timed a check of its
+# own: about three times what a check costs on the 2-core development machine (20-25 us per sample).
+DEFAULT_COST_PER_SAMPLE_S = 6e-5
+_CHUNK = 256  # fine samples between two looks at the termination
+
+
+def gap_allowance_m(
+    vehicle: Vehicle,
+    gap_s: float,
+    clearance_m: float,
+    sign: int = 0,
+    rate_interval_s: float | None = None,
+) -> float:
+    """Extra clearance [m] to demand at checked points ``gap_s`` apart in time so that every body sphere keeps
+    ``clearance_m`` beyond its radius in between, against any obstacle (sharp edges included).
+
+    Between two checked points a sphere centre moves along a curve whose chord is at most ``L = V gap`` long
+    and which strays from the chord by at most ``sag = A gap^2 / 8`` (the interpolation error of a curve whose
+    acceleration is at most A). Every point of the chord is at least sqrt(R^2 - L^2/4) from any point that lies
+    at least R from both of its ends; so ends at least ``sqrt((D + sag)^2 + L^2 / 4)`` from an obstacle (D =
+    radius + clearance_m) keep the chord D + sag away, and the curve D. V is the speed bound plus the turn of
+    the sphere's offset; A bounds ``|p''| <= sqrt(a^2 + v^2 |Omega|^2)`` (the heading turns at
+    ``|Omega| = |(psi', theta')|``) plus the offset's ``(|Omega|^2 + |Omega'|) |offset|``, where the angular
+    acceleration is the controls' rate: zero within a zero-order-hold piece (``rate_interval_s`` None: the
+    controls are held constant between the checked points), ``2 u_max / h`` for controls linear over intervals
+    of ``rate_interval_s = h``. ``sign``: the dynamics (broken motors turn faster by eps_psi and fly slower).
+    The largest allowance over the body's spheres is returned."""
+    b = vehicle.bounds
+    v = vehicle.speed_max(sign)
+    w_yaw = b.omega_max + vehicle.eps_psi(sign)
+    omega = math.hypot(w_yaw, b.alpha_max)
+    omega_dot = w_yaw * b.alpha_max
+    if rate_interval_s is not None:
+        omega_dot += 2.0 * (b.omega_max + b.alpha_max) / max(rate_interval_s, 1e-9)
+    accel = math.hypot(b.accel_max, v * omega)
+    out = 0.0
+    body = vehicle.body
+    for offset, r in zip(np.linalg.norm(body.offsets_array, axis=1), body.radii, strict=True):
+        length = (v + float(offset) * omega) * gap_s
+        sag = (accel + float(offset) * (omega * omega + omega_dot)) * gap_s * gap_s / 8.0
+        d = float(r) + clearance_m
+        out = max(out, math.sqrt((d + sag) ** 2 + 0.25 * length * length) - d)
+    return out
 
 
 @dataclass(frozen=True)
@@ -45,18 +100,46 @@ class Verifier:
         goal_tol: float = 1e-6,
         deviation_tol_m: float = 0.02,
         world: CollisionWorld | None = None,
+        required_clearance_m: float = 0.0,
     ) -> None:
+        """``required_clearance_m``: the clearance beyond the body below which a trajectory fails [m]."""
         if not (0 < step_s <= 0.01):
             raise ValueError("the verification step must be in (0, 0.01] s")
+        if not (math.isfinite(required_clearance_m) and required_clearance_m >= 0.0):
+            raise ValueError("the required clearance must be finite and >= 0 m")
         self.problem = problem
         self.step_s = step_s
         self.bound_tol = bound_tol
         self.goal_tol = goal_tol
         self.deviation_tol_m = deviation_tol_m
+        self.required_clearance_m = required_clearance_m
         self.world = world if world is not None else CollisionWorld(problem.scene)
+        # Seconds per fine sample of this verifier's checks (body spheres and moving obstacles included).
+        self._cost_per_sample_s = DEFAULT_COST_PER_SAMPLE_S * len(problem.vehicle.body.radii)
 
-    def fly(self, traj: Trajectory, start: Array | None = None) -> FlownTrajectory:
-        """Re-integrate traj's controls from ``start`` (default: the problem's start) at <= step_s."""
+    def samples(self, duration_s: float) -> int:
+        """About how many fine samples a trajectory of ``duration_s`` [s] is checked at."""
+        return int(math.ceil(max(duration_s, 0.0) / self.step_s)) + 2
+
+    def cost_s(self, duration_s: float) -> float:
+        """Estimated wall time [s] of :meth:`check` on a trajectory of ``duration_s`` [s]: proportional to its
+        fine samples, at the rate this verifier's own checks took (a first guess before any)."""
+        return self.samples(duration_s) * self._cost_per_sample_s
+
+    def _learn_cost(self, samples: int, elapsed_s: float) -> None:
+        """Track the cost per sample: up at once when a check was slower, down slowly when it was faster (a
+        budget reserve that errs on the long side)."""
+        if samples < 100:
+            return
+        rate = elapsed_s / samples
+        old = self._cost_per_sample_s
+        self._cost_per_sample_s = rate if rate > old else 0.8 * old + 0.2 * rate
+
+    def fly(
+        self, traj: Trajectory, start: Array | None = None, termination: Termination | None = None
+    ) -> FlownTrajectory:
+        """Re-integrate traj's controls from ``start`` (default: the problem's start) at <= step_s; raises
+        ``PlanningStopped`` when ``termination`` says stop (looked at every few hundred steps)."""
         vehicle = self.problem.vehicle
         x0 = np.asarray(self.problem.start if start is None else start, dtype=float)
         x = tuple(float(v) for v in x0)
@@ -92,13 +175,17 @@ class Verifier:
                 times[m] = t_knots[k] + (i + 1) * h
                 states[m] = x
                 m += 1
+                if termination is not None and m % _CHUNK == 0:
+                    _check(termination)
             knots.append(m - 1)
         return FlownTrajectory(times, states, controls, np.asarray(knots))
 
     def hover_clear(self, state: Array, t_from: float, t_to: float) -> bool:
-        """Whether the body held still in ``state`` (6,) (v = 0: the position is fixed) is clear of everything
-        at every step from scene time t_from to t_to [s] (at least at t_from): the static scene and the walls
-        once (FCL and analytic), the moving obstacles at every step (analytic, and FCL within 0.5 m)."""
+        """Whether the body held still in ``state`` (6,) (v = 0: the position is fixed) keeps the required
+        clearance from everything at every step from scene time t_from to t_to [s] (at least at t_from): the
+        static scene and the walls once (FCL and analytic), the moving obstacles at every step (analytic, and
+        FCL within 0.5 m)."""
+        need = self.required_clearance_m
         n = max(1, math.ceil(max(t_to - t_from, 0.0) / self.step_s - 1e-9) + 1)
         times = t_from + self.step_s * np.arange(n, dtype=float)
         x = np.asarray(state, dtype=float)
@@ -106,20 +193,20 @@ class Verifier:
         centers = body.sphere_centers(x)  # (s, 3)
         for j, r in enumerate(body.radii):
             d, hit = self.world.sphere_clearance(centers[j : j + 1], r)
-            if hit[0] or d[0] < 0.0:
+            if hit[0] or d[0] < need:
                 return False
         states = np.broadcast_to(x, (n, 6))
-        if np.any(self.problem.body_clearance(states, times) < 0.0):
+        if np.any(self.problem.body_clearance(states, times) < need):
             return False
         if self.problem.scene.moving:
             pts = np.broadcast_to(centers, (n,) + centers.shape)
             near = (
                 np.min(self.problem.scene.moving_distance(pts, times[:, None]) - body.radii_array, axis=1)
-                < 0.5
+                < 0.5 + need
             )
             for j, r in enumerate(body.radii):
                 d, hit = self.world.moving_sphere_clearance(pts[:, j, :], r, times, near)
-                if hit.any() or np.any(d < 0.0):
+                if hit.any() or np.any(d < need):
                     return False
         return True
 
@@ -130,11 +217,13 @@ class Verifier:
         goal: GoalRegion | None = None,
         t0: float = 0.0,
         require_goal: bool = True,
+        termination: Termination | None = None,
     ) -> Certificate:
         """Re-fly and check traj; ``start``/``goal`` override the problem's (for contingency branches); ``t0``
         is the scene time [s] at which traj begins (moving obstacles are checked at t0 + its times);
-        ``require_goal=False`` checks everything but the goal (escape trajectories)."""
-        return self.check(traj, start, goal, t0, require_goal)[0]
+        ``require_goal=False`` checks everything but the goal (escape trajectories); ``termination``: stop
+        with ``PlanningStopped`` rather than run past it."""
+        return self.check(traj, start, goal, t0, require_goal, termination)[0]
 
     def check(
         self,
@@ -143,12 +232,14 @@ class Verifier:
         goal: GoalRegion | None = None,
         t0: float = 0.0,
         require_goal: bool = True,
+        termination: Termination | None = None,
     ) -> tuple[Certificate, FlownTrajectory]:
         """Like :meth:`verify`, also returning the re-flown trajectory."""
+        t_begin = time.perf_counter()
         problem, vehicle = self.problem, self.problem.vehicle
         goal = problem.goal if goal is None else goal
         start_arr = problem.start_array if start is None else np.asarray(start, dtype=float)
-        flown = self.fly(traj, start_arr)
+        flown = self.fly(traj, start_arr, termination)
         sign = traj.sign
 
         state_viol = float(
@@ -160,12 +251,13 @@ class Verifier:
         control_viol = float(np.max(vehicle.control_violation(traj.controls)))
         max_viol = max(state_viol, control_viol)
 
-        clear, hit = self._clearance(flown, t0)
+        clear, hit = self._clearance(flown, t0, termination)
         i_min = int(np.argmin(clear))
         min_clear = float(clear[i_min])
         collision_free = not bool(hit.any()) and min_clear >= 0.0
+        required = self.required_clearance_m
 
-        bad = hit | (clear < 0.0) | (vehicle.state_violation(flown.states, sign) > self.bound_tol)
+        bad = hit | (clear < required) | (vehicle.state_violation(flown.states, sign) > self.bound_tol)
         bad_times = flown.times[bad]
         if bad_times.size > 50:
             bad_times = bad_times[np.linspace(0, bad_times.size - 1, 50).astype(int)]
@@ -179,6 +271,11 @@ class Verifier:
         reasons = []
         if not collision_free:
             reasons.append(f"collision at t = {flown.times[i_min]:.3f} s (clearance {min_clear:.4f} m)")
+        elif min_clear < required:
+            reasons.append(
+                f"clearance {min_clear:.4f} m at t = {flown.times[i_min]:.3f} s is below the required "
+                f"{required:.4f} m"
+            )
         if max_viol > self.bound_tol:
             reasons.append(f"bound violated by {max_viol:.3g}")
         if require_goal and goal_err > self.goal_tol:
@@ -212,34 +309,44 @@ class Verifier:
             sign=sign,
             reason="; ".join(reasons),
             violation_times_s=tuple(float(t) for t in bad_times),
+            required_clearance_m=required,
         )
+        self._learn_cost(len(flown.times), time.perf_counter() - t_begin)
         return cert, flown
 
-    def _clearance(self, flown: FlownTrajectory, t0: float) -> tuple[Array, NDArray[np.bool_]]:
+    def _clearance(
+        self, flown: FlownTrajectory, t0: float, termination: Termination | None = None
+    ) -> tuple[Array, NDArray[np.bool_]]:
         """Clearance (m,) [m] and contact flags (m,) of the body on every fine sample, ``t0`` the scene time [s]
         of the first. Two independent answers must agree that the body is clear: FCL (collide + distance)
         and the analytic signed distances. The clearance reported is the more pessimistic of the two (at
-        most 0 where FCL reports contact)."""
+        most 0 where FCL reports contact). FCL is asked in chunks, the termination looked at between them."""
         problem = self.problem
         body = problem.vehicle.body
         centers = body.sphere_centers(flown.states)  # (m, n, 3)
-        clear = np.full(len(flown.times), np.inf)
-        hit = np.zeros(len(flown.times), dtype=bool)
-        for j, r in enumerate(body.radii):
-            d, h = self.world.sphere_clearance(centers[:, j, :], r)
-            clear = np.minimum(clear, d)
-            hit |= h
+        m = len(flown.times)
+        clear = np.full(m, np.inf)
+        hit = np.zeros(m, dtype=bool)
         scene_times = t0 + flown.times
         analytic = problem.body_clearance(flown.states, scene_times)
+        near = None
         if problem.scene.moving:
             # Moving obstacles posed at every fine sample's own time. FCL is asked where the analytic distance
             # is within 0.5 m (farther samples cannot be in contact; the analytic value stands for them).
             moving = problem.scene.moving_distance(centers, scene_times[:, None]) - body.radii_array
             near = np.min(moving, axis=1) < 0.5
+        for lo in range(0, m, _CHUNK):
+            if termination is not None:
+                _check(termination)
+            sl = slice(lo, min(lo + _CHUNK, m))
             for j, r in enumerate(body.radii):
-                d, h = self.world.moving_sphere_clearance(centers[:, j, :], r, scene_times, near)
-                clear = np.minimum(clear, d)
-                hit |= h
+                d, h = self.world.sphere_clearance(centers[sl, j, :], r)
+                clear[sl] = np.minimum(clear[sl], d)
+                hit[sl] |= h
+                if near is not None:
+                    d, h = self.world.moving_sphere_clearance(centers[sl, j, :], r, scene_times[sl], near[sl])
+                    clear[sl] = np.minimum(clear[sl], d)
+                    hit[sl] |= h
         clear = np.where(hit, np.minimum(analytic, 0.0), np.minimum(clear, analytic))
         return clear, hit
 
@@ -252,3 +359,10 @@ class Verifier:
         d_yaw = np.abs((at_knots[:, 3] - traj.states[:, 3] + np.pi) % (2 * np.pi) - np.pi)
         d_rest = np.abs(at_knots[:, 4:] - traj.states[:, 4:])
         return deviation, float(max(np.max(d_yaw), np.max(d_rest)))
+
+
+def _check(termination: Termination) -> None:
+    if termination.should_stop():
+        code = ErrorCode.CANCELLED if termination.cancelled else ErrorCode.TIMEOUT
+        what = "cancelled" if termination.cancelled else "stopped at the deadline"
+        raise PlanningStopped(f"verification {what}", code=code)

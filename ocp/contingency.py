@@ -48,7 +48,7 @@ from kinopt.core.problem import PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
-from kinopt.core.verify import Verifier
+from kinopt.core.verify import Verifier, gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, _body_speed, problem_data
 from kinopt.ocp.collocation import hermite_simpson_phase
 from kinopt.ocp.min_time import IterationCallback
@@ -342,11 +342,13 @@ class _WarmStart:
 @dataclass(frozen=True, eq=False)
 class _Limits:
     """The per-knot limits of ``ocp.bounds`` for phase 0 (``intact``), the intact branch (``intact_b``) and the
-    broken branches (``broken``)."""
+    broken branches (``broken``), and the OCP options they were posed with (``posed``: the clearance margin
+    plus the between-points allowance of the phase that needs the most, ``core.verify.gap_allowance_m``)."""
 
     intact: ProblemData
     intact_b: ProblemData
     broken: ProblemData
+    posed: OCPOptions
 
 
 def _constraint_limits(built: _Built, limits: _Limits) -> tuple[Array, Array]:
@@ -428,7 +430,7 @@ class ContingencyOCP:
         """Solve warm-started from ``plain``; the broken branch of sign s from ``branch_warm_starts[s]`` when
         given (a trajectory from :meth:`branch_start`'s state, times from 0), else from the guide."""
         problem, opt = self.problem, self.ocp
-        verifier = Verifier(problem)
+        verifier = Verifier(problem, required_clearance_m=opt.clearance_margin_m)
         warm = self._warm_start(plain, verifier, branch_warm_starts or {})
         mshape = moving_shape(problem.scene)
         key = _Key(
@@ -441,7 +443,7 @@ class ContingencyOCP:
             mshape,
         )
         built, cached = _get(key)
-        limits = self._limits(warm)
+        limits = self._limits(warm, plain)
         lbx, ubx, w0 = self._variables(warm, limits, plain)
         assert lbx.shape == (built.n_w,)
         lbg, ubg = _constraint_limits(built, limits)
@@ -494,15 +496,35 @@ class ContingencyOCP:
             broken,
         )
 
-    def _limits(self, warm: _WarmStart) -> _Limits:
+    def _limits(self, warm: _WarmStart, plain: Trajectory) -> _Limits:
         """The shared per-knot limits of ocp.bounds, once for the intact and once for the broken vehicle."""
-        problem, opt = self.problem, self.ocp
+        problem = self.problem
+        opt = self._posed(warm, plain)
         phase0 = Trajectory(warm.t0, warm.x0, warm.u0, ControlHold.LINEAR)
         return _Limits(
             intact=problem_data(problem, opt, 0, phase0, warm.n0, None),
             intact_b=problem_data(problem, opt, 0, warm.guide, warm.nb, None),
             broken=problem_data(problem, opt, 1, warm.guide, warm.nb, None),
+            posed=opt,
         )
+
+    def _posed(self, warm: _WarmStart, plain: Trajectory) -> OCPOptions:
+        """The plan's OCP options with the clearance the NLP demands at its points: the margin plus the largest
+        between-points allowance of the phases (one ``required`` parameter serves them all), each phase's
+        duration from its warm start."""
+        problem, opt = self.problem, self.ocp
+        vehicle = problem.vehicle
+        broken_s = max(w[2] for w in warm.broken.values())
+        # Uniform meshes: the allowance of a phase's (equal) intervals, half an interval between checked points.
+        extra = max(
+            gap_allowance_m(vehicle, 0.5 * d / n, opt.clearance_margin_m, sign, rate_interval_s=d / n)
+            for sign, d, n in (
+                (0, warm.tc, warm.n0),
+                (0, plain.duration - warm.tc, warm.nb),
+                (1, broken_s, warm.nb),
+            )
+        )
+        return dataclasses.replace(opt, clearance_margin_m=opt.clearance_margin_m + extra)
 
     def _variables(self, warm: _WarmStart, limits: _Limits, plain: Trajectory) -> tuple[Array, Array, Array]:
         """lbx, ubx and w0 for w = [T0, X0, U0, (T_b, X_b, U_b) per branch, z]."""
@@ -535,7 +557,7 @@ class ContingencyOCP:
 
     def _parameters(self, warm: _WarmStart, limits: _Limits, mshape: MovingShape) -> Array:
         """The parameter vector (layout of ``_build``)."""
-        problem, opt, plane = self.problem, self.ocp, self.plane
+        problem, opt, plane = self.problem, limits.posed, self.plane
         vehicle, goal = problem.vehicle, problem.goal
         n0, nb = warm.n0, warm.nb
         side0 = float(np.sign(plane.side(problem.start_array)))
@@ -722,7 +744,10 @@ def resolve_branch(
     states = bt.state_at(t)
     states[0] = x
     warm = Trajectory(t - offset, states, bt.control_at(t), ControlHold.LINEAR, sign=sign)
-    res = MinTimeOCP(sub, ocp or OCPOptions(), sign=sign).solve(warm, termination)
-    cert = Verifier(problem).verify(res.trajectory, start=x, t0=t_strike)
+    ocp = ocp or OCPOptions()
+    res = MinTimeOCP(sub, ocp, sign=sign).solve(warm, termination)
+    cert = Verifier(problem, required_clearance_m=ocp.clearance_margin_m).verify(
+        res.trajectory, start=x, t0=t_strike
+    )
     status = res.solver_status if res.success else f"failed: {res.solver_status}"
     return Recovery(sign, "resolved", res.trajectory, cert, status, res.solve_time_s)

@@ -11,8 +11,10 @@ hold the verifier re-integrates. Hermite-Simpson defects (separated form, midpoi
 Constraints: start state fixed; positions inside the room shrunk by the body's bounding radius; pitch and
 speed bounds at knots and midpoints (backed off by ``bound_backoff`` relative, because the quadratic state
 between them may bulge slightly); control bounds at knots (linear interpolation keeps them in between);
-clearance of every body sphere to every obstacle at every knot and midpoint (``ocp.obstacles``, with a margin
-for the chord between samples); clearance to every moving obstacle at every knot and midpoint, posed at that
+clearance of every body sphere to every obstacle at every knot and midpoint (``ocp.obstacles``): the body's
+radius plus ``clearance_margin_m`` plus :func:`clearance_allowance_m`, what the points must keep for the body to
+keep the margin between them (the verifier samples every 10 ms, the checked points are half an interval apart);
+clearance to every moving obstacle at every knot and midpoint, posed at that
 point's own time ``T * sum(tau)`` (a function of the free final time) and with an allowance for the relative
 motion between the points (``ocp.obstacles.moving_constraint``); final position in the goal ball shrunk by ``goal_margin_m``; optional final
 speed bound.
@@ -44,6 +46,7 @@ from kinopt.core.problem import Objective, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
+from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
 from kinopt.ocp.collocation import hermite_simpson_phase
 from kinopt.ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
@@ -349,6 +352,46 @@ def _solve(
     return _Solved(sol, error, stats, stopped, iterations, solve_time)
 
 
+def clearance_allowance_m(
+    problem: PlanningProblem, options: OCPOptions, sign: int, warm: Trajectory, tau: Array
+) -> float:
+    """The clearance the OCP adds to ``clearance_margin_m`` at its checked points (every knot and midpoint) [m]:
+    ``core.verify.gap_allowance_m`` for checked points half an interval apart, controls linear over it, for
+    the longest interval that needs it.
+
+    The intervals are ``T * tau`` with T free; the warm start's duration stands for T (the refinement
+    re-estimates it from each result: a solution much longer than its warm start may dip below the margin
+    between points, the verifier then fails it and the next round plans from it). On a uniform mesh every
+    interval is alike. A refined mesh (denser where the last result failed) has long intervals too: one counts
+    only if the warm start (then the last result) comes within the margin plus the longest interval's allowance
+    of an obstacle or wall on it; far from everything a long interval needs none, and should the solution
+    still dip there, the verifier fails it and the next mesh is dense there too."""
+    T = max(warm.duration, 1e-3)
+    h = T * np.asarray(tau, dtype=float)
+    margin = options.clearance_margin_m
+    need = np.array(
+        [gap_allowance_m(problem.vehicle, 0.5 * hk, margin, sign, rate_interval_s=hk) for hk in h]
+    )
+    if float(np.ptp(h)) <= 1e-9 * T:
+        return float(need.max())
+    knots = np.concatenate([[0.0], np.cumsum(h)])
+    knots[-1] = warm.duration
+    times = np.sort(np.concatenate([knots, 0.5 * (knots[1:] + knots[:-1])]))
+    clear = problem.body_clearance(warm.state_at(times), times)  # knot, mid, knot, mid, ...
+    per_interval = np.minimum(np.minimum(clear[0:-1:2], clear[1::2]), clear[2::2])
+    near = per_interval < margin + float(need.max())
+    return float(need[near].max()) if near.any() else 0.0
+
+
+def planning_options(
+    problem: PlanningProblem, options: OCPOptions, sign: int, warm: Trajectory, tau: Array
+) -> OCPOptions:
+    """``options`` with the clearance the NLP demands at its points: the margin plus the between-points
+    allowance (:func:`clearance_allowance_m`)."""
+    extra = clearance_allowance_m(problem, options, sign, warm, tau)
+    return dataclasses.replace(options, clearance_margin_m=options.clearance_margin_m + extra)
+
+
 class MinTimeOCP:
     """Refines a feasible trajectory of ``problem`` to (locally) minimum time. ``sign`` selects the dynamics
     (0 intact, +-1 broken motor with its speed bound and yaw bias)."""
@@ -371,7 +414,9 @@ class MinTimeOCP:
         failed fatrop solve falls back to IPOPT; the result's ``solver`` says which one answered."""
         opt, problem = self.options, self.problem
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
-        data = problem_data(problem, opt, self.sign, warm, N, mesh)
+        tau = np.full(N, 1.0 / N) if mesh is None else np.asarray(mesh, dtype=float) / float(np.sum(mesh))
+        posed = planning_options(problem, opt, self.sign, warm, tau)
+        data = problem_data(problem, posed, self.sign, warm, N, mesh)
         if opt.solver is OCPSolver.FATROP and problem.objective is Objective.MIN_TIME:
             first = self._run(OCPSolver.FATROP, data, termination, on_iteration)
             stopped = termination is not None and termination.should_stop()

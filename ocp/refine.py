@@ -3,10 +3,12 @@
 Round 0 solves with the obstacles near the warm start only (within ``active_radius_m`` of any of its
 samples): far obstacles cannot become active without the trajectory moving a long way, and leaving them out
 makes the NLP much smaller. After each round the verifier re-flies the result at <= 10 ms against the full
-scene. If a bound or clearance is violated, the next round (warm-started from the result) adds the obstacles
-near the result, concentrates mesh intervals around the times of the violations (the mesh is an NLP
-parameter, so this reuses the cached solver), and, from the second refinement on, adds intervals. A bounded
-number of rounds; the last verified result or the reason is returned.
+scene. If a bound is violated, or the clearance falls below the plan's margin (the verifier's
+``required_clearance_m``; the NLP demands the margin plus a between-points allowance at its points, but that
+allowance assumes the warm start's duration and a mesh that may be refined), the next round (warm-started from
+the result) adds the obstacles near the result, concentrates mesh intervals around the times of the violations
+(the mesh is an NLP parameter, so this reuses the cached solver), and, from the second refinement on, adds
+intervals. A bounded number of rounds; the last verified result or the reason is returned.
 
 Moving obstacles are always in the NLP: where they are matters at the time the trajectory gets there, which
 nearness to the warm start says nothing about (and their padded shape keeps the NLP cached anyway).
@@ -108,7 +110,7 @@ def refine(
         solve_t += result.solve_time_s
         build_t += result.build_time_s
         iterations += max(result.iterations, 0)
-        cert = verifier.verify(result.trajectory)
+        cert, flown = verifier.check(result.trajectory)
         log.info(
             "refine[%s] round %d: %s, %d obstacles, T = %.3f s, verified %s (%.3f s)",
             start,
@@ -126,7 +128,7 @@ def refine(
         # Refine: more obstacles, a denser mesh where it failed, more intervals after the first retry.
         # At least every obstacle the result came within reach of (the ones it may have hit).
         reach = max(options.active_radius_m, problem.vehicle.body.bounding_radius + 0.3)
-        active |= _near(obstacles, verifier.fly(result.trajectory).states[:, :3], reach)
+        active |= _near(obstacles, flown.states[:, :3], reach)
         if rnd >= 1:
             n_intervals = min(ocp_options.max_intervals, n_intervals + 10)
         mesh = refined_mesh(

@@ -15,6 +15,7 @@ import dataclasses
 import logging
 import time
 
+from kinopt.core.errors import ErrorCode, InvalidRequestError
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import CancelFlag, Termination
@@ -108,9 +109,11 @@ def plain_records(
     search (given a shorter budget once a verified OCP answer exists); OCP from the seed; the escape check
     when the decision will need it."""
     problem.validate()
+    margin = options.ocp.clearance_margin_m
+    check_start_clearance(problem, margin)
     termination = Termination.after(options.budget_s, cancel)
     bound = bound_stage(problem, options, progress)
-    verifier = Verifier(problem, step_s=options.verify_step_s)
+    verifier = Verifier(problem, step_s=options.verify_step_s, required_clearance_m=margin)
     escape = (
         escape_stage(problem, options, termination, progress) if options.escape_enabled(problem) else None
     )
@@ -142,6 +145,19 @@ def plain_records(
             records, escape_check=escape_check_stage(problem, verifier, escape, options)
         )
     return records
+
+
+def check_start_clearance(problem: PlanningProblem, margin_m: float) -> None:
+    """Refuse a start closer to an obstacle or wall than the clearance every answer must keep (a trajectory from
+    there could only fail verification at t = 0)."""
+    clear = float(problem.body_clearance(problem.start_array, 0.0))
+    if clear < margin_m:
+        raise InvalidRequestError(
+            f"the body at the start is {clear:.4f} m from an obstacle or wall, closer than the clearance every "
+            f"answer keeps (options.clearance_margin_m = {margin_m:.4f} m)",
+            "start.position",
+            ErrorCode.START_IN_COLLISION,
+        )
 
 
 def _log(records: Records, outcome: Outcome) -> None:

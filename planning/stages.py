@@ -26,7 +26,7 @@ from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import Trajectory
-from kinopt.core.verify import FlownTrajectory, Verifier
+from kinopt.core.verify import FlownTrajectory, Verifier, gap_allowance_m
 from kinopt.ocp.refine import Refinement, refine
 from kinopt.planning.options import LowerBoundKind, PlannerKind, PlanOptions
 from kinopt.planning.records import BoundRecord, EscapeCheck, EscapeRecord, SeedRecord
@@ -35,8 +35,23 @@ from kinopt.planning.result import SeedStage
 log = logging.getLogger(__name__)
 
 
-def make_planner(kind: PlannerKind, options: PlanOptions) -> SeedPlanner:
+def seed_margin_m(problem: PlanningProblem, options: PlanOptions) -> float:
+    """The clearance the tree planners demand at their samples (``step_s`` apart, controls held) [m]: their own
+    margin, or more when the plan's ``clearance_margin_m`` plus what the body may lose between two samples
+    (``core.verify.gap_allowance_m``) needs more, so that their seeds keep the margin the verifier asks for."""
+    margin = options.ocp.clearance_margin_m
+    need = margin + gap_allowance_m(problem.vehicle, options.rrt.step_s, margin, problem.vehicle.mode_sign)
+    return max(options.rrt.clearance_margin_m, need)
+
+
+def make_planner(
+    kind: PlannerKind, options: PlanOptions, problem: PlanningProblem | None = None
+) -> SeedPlanner:
+    """The seed planner ``kind`` with the plan's tree options (and, given the problem, the seed margin of
+    :func:`seed_margin_m`)."""
     tree = replace(options.rrt, steering=options.steering, improve=options.improve)
+    if problem is not None:
+        tree = replace(tree, clearance_margin_m=seed_margin_m(problem, options))
     if kind in (PlannerKind.RRT, PlannerKind.AUTO):
         return RRTPlanner(tree)
     if kind is PlannerKind.BIRRT:
@@ -75,6 +90,7 @@ def escape_stage(
         np.random.default_rng([options.seed, 1]),
         options.escape_horizon_s,
         options.escape_hold_s,
+        options.ocp.clearance_margin_m,
     )
     escape_time = time.perf_counter() - t0
     emit(progress, EventKind.STAGE_FINISHED, "escape", time_s=escape_time, found=candidate is not None)
@@ -140,7 +156,7 @@ def seed_stage(
     a verified refinement exists, so the seed only serves as a second start and gets
     ``seed_budget_after_ocp_s``."""
     seed_term = termination.sub(options.seed_budget_after_ocp_s) if after_ocp else termination
-    planner = make_planner(options.planner, options)
+    planner = make_planner(options.planner, options, problem)
     rng = np.random.default_rng(options.seed)
     found: tuple[SeedResult, Certificate, FlownTrajectory] | None = None
     attempts, nodes, iterations = 0, 0, 0
@@ -210,10 +226,19 @@ def escape_candidate(
     rng: np.random.Generator,
     horizon_s: float,
     hold_s: float,
+    clearance_m: float = 0.0,
 ) -> tuple[Trajectory | None, str]:
-    """The escape planner's candidate (not yet verified), or None and why not."""
+    """The escape planner's candidate (not yet verified), or None and why not. ``clearance_m``: the clearance
+    the verifier will demand [m]; the escape planner's own margin is raised to cover it between its samples
+    (it already adds ``v_max * step / 2`` for them)."""
+    base = EscapeOptions(hold_s=hold_s)
+    h = base.step_s
+    need = (
+        clearance_m + gap_allowance_m(problem.vehicle, h, clearance_m) - problem.vehicle.speed_max() * h / 2
+    )
+    opts = replace(base, clearance_margin_m=max(base.clearance_margin_m, need))
     try:
-        return EscapePlanner(EscapeOptions(hold_s=hold_s)).solve(problem, termination, rng, horizon_s), ""
+        return EscapePlanner(opts).solve(problem, termination, rng, horizon_s), ""
     except (NoSolutionFound, PlanningStopped) as exc:
         return None, exc.message
 

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from kinopt.core.geometry.scene import Cylinder, Room, Scene
+from kinopt.core.geometry.scene import Box, Cylinder, Room, Scene
 from kinopt.core.integrate import rollout_constant
 from kinopt.core.problem import GoalRegion, PlanningProblem
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.verify import Verifier
+from kinopt.core.verify import Verifier, gap_allowance_m
 from tests.conftest import open_room_problem
 
 
@@ -93,3 +93,60 @@ def test_small_penetration_of_a_sphere_is_a_collision(depth):
     cert = Verifier(pb).verify(hover)
     assert not cert.collision_free and not cert.passed
     assert cert.min_clearance_m == pytest.approx(-depth, abs=1e-9)
+
+
+def _beside_pillar(gap_m: float) -> PlanningProblem:
+    """The straight-line problem with a pillar whose surface passes ``gap_m`` beside the body at x = 4."""
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    pillar = Cylinder((4.0, 2.0 + 0.2 + 0.3 + gap_m), 0.3, 0.0, 3.0)
+    return PlanningProblem(Scene(pb.scene.room, (pillar,)), pb.start, pb.goal)
+
+
+def test_a_trajectory_closer_than_the_required_clearance_fails_though_it_touches_nothing():
+    pb = _beside_pillar(0.005)
+    traj = _straight(pb, 2.0, 4.75)
+    free = Verifier(pb).verify(traj)
+    assert free.passed and free.collision_free and free.required_clearance_m == 0.0
+    assert free.min_clearance_m == pytest.approx(0.005, abs=1e-6)
+    close = Verifier(pb, required_clearance_m=0.01).verify(traj)
+    assert close.collision_free and not close.passed
+    assert close.required_clearance_m == 0.01
+    assert "below the required 0.0100 m" in close.reason
+    # The samples below the margin are the violation times the refinement concentrates its mesh on.
+    assert close.violation_times_s and all(2.0 < t < 5.0 for t in close.violation_times_s)
+    assert Verifier(pb, required_clearance_m=0.004).verify(traj).passed
+    with pytest.raises(ValueError):
+        Verifier(pb, required_clearance_m=-0.01)
+
+
+def test_the_hover_check_keeps_the_required_clearance():
+    pb = _beside_pillar(0.005)
+    at_pillar = np.array([4.0, 2.0, 1.5, 0.0, 0.0, 0.0])
+    assert Verifier(pb).hover_clear(at_pillar, 0.0, 1.0)
+    assert not Verifier(pb, required_clearance_m=0.01).hover_clear(at_pillar, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.01, 0.05])
+def test_the_gap_allowance_bounds_what_the_body_loses_between_checked_samples(margin):
+    """Constant-control pieces at full speed flown past a box's vertical edge (the worst case, a sharp corner),
+    checked every 0.1 s like the seed planners: wherever those samples all keep margin + allowance, every
+    10 ms sample keeps the margin; and the allowance is not idle (the fine samples dip by most of it)."""
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    scene = Scene(pb.scene.room, (Box((4.0, 2.0, 1.5), (0.6, 0.6, 0.6)),))  # an edge at (4.3, 2.3)
+    veh = pb.vehicle
+    rng = np.random.default_rng(5)
+    need = margin + gap_allowance_m(veh, 0.1, margin)
+    k = 300
+    x0 = np.zeros((k, 6))
+    x0[:, 0] = 3.0 + rng.uniform(0.0, 0.1, k)
+    x0[:, 1] = 2.3 + 0.2 + margin + rng.uniform(0.0, 0.03, k)
+    x0[:, 2], x0[:, 3], x0[:, 5] = 1.5, rng.uniform(-0.3, 0.3, k), 1.0
+    u = np.zeros((k, 3))
+    u[:, 0] = rng.uniform(-1.0, 1.0, k) * veh.bounds.omega_max
+    u[:, 2] = rng.uniform(-0.5, 0.5, k)
+    states = rollout_constant(veh, x0, u, 0.01, 200)  # (201, k, 6): 2 s at 10 ms
+    clear = scene.clearance(states[..., :3]) - veh.body.radii[0]
+    kept = np.min(clear[::10], axis=0) >= need  # every 0.1 s sample keeps margin + allowance
+    assert np.all(np.min(clear[:, kept], axis=0) >= margin)
+    dips = np.min(clear[::10, kept], axis=0) - np.min(clear[:, kept], axis=0)
+    assert kept.sum() > 50 and np.max(dips) > 0.5 * (need - margin)

@@ -27,18 +27,20 @@ pytestmark = pytest.mark.slow
 BALL = MovingObstacle((8.4, 10.4), ((7.5, 1.0, 1.5), (7.5, 5.0, 1.5)), radius=0.4, after=AfterLast.LEAVE)
 
 # The static rope plan before moving obstacles reached ContingencyOCP (recorded with ocp/contingency.py of
-# commit 53df7e8), from the guide-only plain plan (no sampler: no dependence on the wall clock).
+# commit 53df7e8), from the guide-only plain plan (no sampler: no dependence on the wall clock). Re-recorded when
+# the NLP's clearance gained the between-points allowance (the room walls moved in by it; the branches changed
+# by under 2e-8 s).
 STATIC_PLAIN_S = 8.72344955038464
 STATIC = {  # mode: crossing time, branch durations (intact, plus, minus), nominal duration [s]
     ContingencyMode.NOMINAL: (
-        5.172615685891388,
-        (3.928766879368757, 6.244983604062985, 6.24498360406291),
-        9.101382565260145,
+        5.172615685891365,
+        (3.9287668793687702, 6.2449836069671285, 6.244983606967052),
+        9.101382565260135,
     ),
     ContingencyMode.WORST_CASE: (
-        5.17261488893097,
-        (4.02481294930077, 6.201549954669474, 6.201549954669474),
-        9.19742783823174,
+        5.172614888930965,
+        (4.024812968065645, 6.20154995467091, 6.20154995467091),
+        9.19742785699661,
     ),
 }
 
@@ -114,9 +116,10 @@ def test_every_phase_keeps_clear_of_the_ball_at_its_own_scene_time(moving_pb, mo
         assert b.certificate.min_clearance_m == pytest.approx(cert.min_clearance_m, abs=1e-12)
     for sign in (1, -1):
         b = c.branch(sign)
-        # The ball is what limits the broken branches: they wait for it, just clear, 0.37 s later than without.
-        assert 0.0 <= b.certificate.min_clearance_m < 0.05
-        assert b.duration_s == pytest.approx(6.62, abs=0.02)
+        # The ball is what limits the broken branches: they wait for it, just clear (by the margin, the moving
+        # allowance and the between-points one), about 0.4 s later than without.
+        assert 0.01 <= b.certificate.min_clearance_m < 0.05
+        assert b.duration_s == pytest.approx(6.65, abs=0.03)
         assert b.duration_s > STATIC[ContingencyMode.NOMINAL][1][1] + 0.3
 
 

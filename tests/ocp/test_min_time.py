@@ -169,3 +169,30 @@ def _flown_xy(pb: PlanningProblem, traj) -> np.ndarray:
     from kinopt.core.verify import Verifier
 
     return Verifier(pb, step_s=0.005).fly(traj).states[:, :2]
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.01, 0.05])
+def test_the_ocp_keeps_the_margin_between_its_points(margin):
+    """A small ball on the straight line: the OCP's points (knots and midpoints, 0.1 s apart here) hug it at
+    the body radius + margin + the between-points allowance, so that the 10 ms re-flight keeps the margin
+    everywhere; without the allowance the re-flight cuts in below the margin (by about 1 cm, into the ball at
+    margin 0), without the margin term it keeps only the allowance."""
+    from kinopt.core.geometry.grid import lower_bound
+    from kinopt.core.geometry.scene import Sphere
+    from kinopt.core.verify import Verifier
+    from kinopt.ocp.warm_start import guide_warm_start
+
+    scene = Scene(Room((0, 0, 0), (8, 6, 3)), (Sphere((4.0, 3.0, 1.5), 0.05),))
+    pb = PlanningProblem(scene, (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((7.0, 3.0, 1.5), 0.3))
+    warm = guide_warm_start(pb, lower_bound(pb).path)
+    opts = OCPOptions(clearance_margin_m=margin)
+    res = MinTimeOCP(pb, opts).solve(warm)
+    assert res.success, res.solver_status
+    cert = Verifier(pb, required_clearance_m=margin).verify(res.trajectory)
+    assert cert.passed, cert.reason
+    assert cert.required_clearance_m == margin
+    assert margin <= cert.min_clearance_m < margin + 0.02  # the constraint is active: it hugs the ball
+    allowance = min_time.clearance_allowance_m(pb, opts, 0, warm, np.full(res.intervals, 1 / res.intervals))
+    assert 0.005 < allowance < 0.02
+    posed = min_time.planning_options(pb, opts, 0, warm, np.full(res.intervals, 1 / res.intervals))
+    assert posed.clearance_margin_m == pytest.approx(margin + allowance)

@@ -1,0 +1,65 @@
+"""The answer keeps its promises: the clearance margin, the budget, stage timings on one clock, the search
+counters, and a start already in the goal."""
+
+from __future__ import annotations
+
+import pytest
+
+from kinopt.core.errors import ErrorCode, InvalidRequestError
+from kinopt.core.geometry.scene import Cylinder, Room, Scene, Sphere
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.status import PlanStatus
+from kinopt.core.verify import Verifier
+from kinopt.ocp.options import OCPOptions
+from kinopt.planning.options import PlanOptions
+from kinopt.planning.pipeline import plan
+from tests.conftest import window_wall
+
+
+def pillar_row() -> PlanningProblem:
+    """Five pillars across the 10 x 6 x 3 room at x = 5, 0.75 m apart (gaps of 0.45 m for a 0.4 m body)."""
+    pillars = tuple(Cylinder((5.0 + 0.3 * (i % 2), 0.75 + 1.125 * i), 0.15, 0.0, 3.0) for i in range(5))
+    scene = Scene(Room((0, 0, 0), (10, 6, 3)), pillars)
+    return PlanningProblem(scene, (1.0, 2.4, 1.5, 0.0, 0.0, 0.0), GoalRegion((9.0, 3.6, 1.5), 0.3))
+
+
+def narrow_window() -> PlanningProblem:
+    """A wall at x = 5 with a 0.6 m window (0.1 m either side of the body), off the straight line."""
+    scene = Scene(Room((0, 0, 0), (10, 6, 3)), window_wall(0.6, 1.2, 1.8))
+    return PlanningProblem(scene, (1.0, 1.5, 1.0, 0.0, 0.0, 0.0), GoalRegion((9.0, 4.5, 2.0), 0.3))
+
+
+def hanging_lamps() -> PlanningProblem:
+    """Three balls near the straight line: exact (unsmoothed) distances, so the OCP's points hug them closely
+    and the margin between the points rests on the between-points allowance alone (without it the answer
+    cuts below the margin and the refinement cannot repair it: seed_only)."""
+    lamps = (Sphere((3.5, 2.9, 1.5), 0.1), Sphere((5.5, 3.25, 1.6), 0.25), Sphere((7.0, 2.8, 1.4), 0.15))
+    scene = Scene(Room((0, 0, 0), (10, 6, 3)), lamps)
+    return PlanningProblem(scene, (1.0, 3.0, 1.5, 0.0, 0.0, 0.0), GoalRegion((9.0, 3.0, 1.5), 0.3))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("margin", [0.01, 0.05])
+@pytest.mark.parametrize(
+    "make", [pillar_row, narrow_window, hanging_lamps], ids=["pillars", "window", "lamps"]
+)
+def test_answers_keep_the_clearance_margin(make, margin) -> None:
+    pb = make()
+    res = plan(pb, PlanOptions(seed=0, budget_s=20, ocp=OCPOptions(clearance_margin_m=margin)))
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    assert res.certificate is not None and res.certificate.passed
+    assert res.certificate.required_clearance_m == margin
+    assert res.certificate.min_clearance_m >= margin - 1e-6
+    # Independently: re-verified with the margin, and the seed keeps it too.
+    assert res.trajectory is not None
+    assert Verifier(pb, required_clearance_m=margin).verify(res.trajectory).passed
+    assert res.seed_certificate is None or res.seed_certificate.min_clearance_m >= margin - 1e-6
+
+
+def test_a_start_closer_than_the_margin_is_refused_naming_the_start() -> None:
+    pb = pillar_row()
+    near = PlanningProblem(pb.scene, (5.0, 0.75 - 0.15 - 0.2 - 0.03, 1.5, 0.0, 0.0, 0.0), pb.goal)
+    with pytest.raises(InvalidRequestError) as err:
+        plan(near, PlanOptions(budget_s=1, ocp=OCPOptions(clearance_margin_m=0.05)))
+    assert err.value.field == "start.position" and err.value.code is ErrorCode.START_IN_COLLISION
+    assert "clearance_margin_m" in err.value.message
