@@ -21,6 +21,7 @@ class ErrorCode(StrEnum):
     GOAL_OUT_OF_BOUNDS = "goal_out_of_bounds"
     START_VIOLATES_BOUNDS = "start_violates_bounds"
     BUDGET_TOO_LARGE = "budget_too_large"
+    RESOURCE_LIMIT = "resource_limit"  # the request would allocate or run more than the limits allow
     NO_SOLUTION = "no_solution"
     CANCELLED = "cancelled"
     TIMEOUT = "timeout"
@@ -82,6 +83,13 @@ class InvalidBoundsError(InvalidRequestError):
 
 class InvalidSceneError(InvalidRequestError):
     code = ErrorCode.INVALID_SCENE
+
+
+class ResourceLimitError(InvalidRequestError):
+    """The request would need more memory or work than the resource limits allow (``planning.resources``), or a
+    physical quantity is outside the range a plan can cover; ``field`` names what drives it."""
+
+    code = ErrorCode.RESOURCE_LIMIT
 
 
 class PlanningStopped(KinoptError):

@@ -50,8 +50,10 @@ from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import Verifier, gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, _body_speed, problem_data
+from kinopt.ocp.cache import NLP_CACHE, KeyView, check_fits
 from kinopt.ocp.collocation import hermite_simpson_phase
 from kinopt.ocp.min_time import IterationCallback
+from kinopt.ocp.nlp_size import NLPShape, solver_bytes
 from kinopt.ocp.obstacles import (
     MovingShape,
     moving_parameters,
@@ -153,8 +155,8 @@ class _Built:
     callback: IterationCallback
 
 
-_CACHE: dict[_Key, _Built] = {}
-_CACHE_LOCK = threading.Lock()
+# This module's entries of the process's bounded NLP cache (``ocp.cache``: least recently used first out).
+_CACHE = KeyView(NLP_CACHE, _Key)
 
 
 class _Rows:
@@ -304,14 +306,30 @@ def _build(key: _Key) -> _Built:
     )
 
 
+def _shape(key: _Key) -> NLPShape:
+    """The size model's view of a key (``ocp.nlp_size``): phase 0 and three branches, one collocation each."""
+    m, body = key.moving, key.body
+    return NLPShape(
+        key.n0 + 3 * key.nb,
+        key.counts,
+        m.spheres,
+        m.boxes,
+        m.waypoints,
+        len(body.radii),
+        body.is_single_centered_sphere,
+        phases=4,
+    )
+
+
 def _get(key: _Key) -> tuple[_Built, bool]:
-    with _CACHE_LOCK:
-        if key in _CACHE:
-            return _CACHE[key], True
+    """The NLP of ``key`` and True when it was cached, else built now (refused when it would not fit the
+    cache at all, ``ocp.cache.check_fits``) and stored with its estimated size."""
+    hit = NLP_CACHE.get(key)
+    if isinstance(hit, _Built):
+        return hit, True
+    check_fits(_shape(key), "the contingency NLP")
     built = _build(key)
-    with _CACHE_LOCK:
-        _CACHE.setdefault(key, built)
-    return built, False
+    return cast(_Built, NLP_CACHE.put(key, built, solver_bytes(built.solver))), False
 
 
 def _resample(traj: Trajectory, n: int) -> tuple[Array, Array]:

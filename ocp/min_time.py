@@ -37,7 +37,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import casadi as ca
 import numpy as np
@@ -48,7 +48,9 @@ from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
+from kinopt.ocp.cache import NLP_CACHE, KeyView, check_fits
 from kinopt.ocp.collocation import hermite_simpson_phase
+from kinopt.ocp.nlp_size import NLPShape, solver_bytes
 from kinopt.ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
 from kinopt.ocp.options import OCPOptions, OCPSolver
 from kinopt.ocp.shooting import ShootingLayout, build_shooting, shooting_arrays, shooting_solution
@@ -145,13 +147,13 @@ class _Built:
     layout: ShootingLayout | None = None
 
 
-_CACHE: dict[_ShapeKey, _Built] = {}
-_CACHE_LOCK = threading.Lock()
+# This module's entries of the process's bounded NLP cache (``ocp.cache``: least recently used first out).
+_CACHE = KeyView(NLP_CACHE, _ShapeKey)
 
 
 def clear_cache() -> None:
-    with _CACHE_LOCK:
-        _CACHE.clear()
+    """Forget this module's built NLPs (benchmarks and tests charge a build to a run this way)."""
+    NLP_CACHE.discard(lambda k: isinstance(k, _ShapeKey))
 
 
 def _build(key: _ShapeKey) -> _Built:
@@ -258,14 +260,26 @@ def _build_fatrop(key: _ShapeKey, n_params: int) -> _Built:
     )
 
 
+def _shape(key: _ShapeKey) -> NLPShape:
+    """The size model's view of a key (``ocp.nlp_size``)."""
+    m = key.moving
+    body = key.body
+    fatrop = key.solver is OCPSolver.FATROP
+    centred = body.is_single_centered_sphere
+    return NLPShape(
+        key.intervals, key.counts, m.spheres, m.boxes, m.waypoints, len(body.radii), centred, fatrop
+    )
+
+
 def _get(key: _ShapeKey, n_params: int = 0) -> tuple[_Built, bool]:
-    with _CACHE_LOCK:
-        if key in _CACHE:
-            return _CACHE[key], True
+    """The NLP of ``key`` and True when it was cached, else built now (refused when it would not fit the
+    cache at all, ``ocp.cache.check_fits``) and stored with its estimated size."""
+    hit = NLP_CACHE.get(key)
+    if isinstance(hit, _Built):
+        return hit, True
+    check_fits(_shape(key), "the minimum-time NLP")
     built = _build_fatrop(key, n_params) if key.solver is OCPSolver.FATROP else _build(key)
-    with _CACHE_LOCK:
-        _CACHE.setdefault(key, built)
-    return built, False
+    return cast(_Built, NLP_CACHE.put(key, built, solver_bytes(built.solver))), False
 
 
 def _hs_layout(data: ProblemData) -> tuple[Array, Array, Array]:

@@ -11,6 +11,7 @@ from enum import StrEnum
 from kinopt.core.planners.options import RRTOptions, Steering
 from kinopt.core.problem import PlanningProblem
 from kinopt.ocp.options import ContingencyOptions, OCPOptions, RefineOptions
+from kinopt.planning.resources import ResourceLimits
 
 
 class PlannerKind(StrEnum):
@@ -59,6 +60,7 @@ class PlanOptions:
     escape_horizon_s: the escape motion's least duration [s]
     escape_hold_s: how long its resting point must stay clear after it [s] (time for the next replan)
     escape_budget_fraction: share of ``budget_s`` the escape motion may use
+    resources: what the plan may allocate and run (``planning.resources``), checked before any work
     """
 
     planner: PlannerKind = PlannerKind.RRT
@@ -79,6 +81,7 @@ class PlanOptions:
     escape_horizon_s: float = 2.0
     escape_hold_s: float = 2.0
     escape_budget_fraction: float = 0.15
+    resources: ResourceLimits = field(default_factory=ResourceLimits)
 
     def __post_init__(self) -> None:  # raises ValueError for an unknown name
         object.__setattr__(self, "planner", PlannerKind(self.planner))

@@ -28,6 +28,7 @@ from kinopt.planning.contingency import contingency_stage
 from kinopt.planning.decision import decide, escape_wanted
 from kinopt.planning.options import PlanOptions, WarmStart
 from kinopt.planning.records import OCPRecord, Outcome, Records
+from kinopt.planning.resources import check_resources
 from kinopt.planning.result import PlanResult
 from kinopt.planning.stages import (
     bound_stage,
@@ -109,6 +110,7 @@ def plain_records(
     search (given a shorter budget once a verified OCP answer exists); OCP from the seed; the escape check
     when the decision will need it."""
     problem.validate()
+    check_resources(problem, options)  # every allocation bounded before any work (planning.resources)
     margin = options.ocp.clearance_margin_m
     check_start_clearance(problem, margin)
     termination = Termination.after(options.budget_s, cancel)

@@ -17,11 +17,32 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from kinopt.core.errors import InvalidSceneError, ResourceLimitError
+from kinopt.core.geometry.lattice import HARD_CELL_LIMIT, LOWER_BOUND_CELLS, auto_resolution, lattice_shape
 from kinopt.core.geometry.scene import Scene
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.vehicle import Array
 
 _OFFSETS = np.array([o for o in product((-1, 0, 1), repeat=3) if o > (0, 0, 0)])  # 13 of the 26 neighbours
+_SEGMENT_POINTS = 1 << 18  # most points one free test samples at once (6 MB per coordinate)
+
+
+def _checked_shape(size: list[float], resolution_m: float) -> tuple[int, int, int]:
+    """The lattice shape, or a typed error naming the room: a non-finite room or step (a room of 1e308 m
+    overflows to infinity and NaN, which crashed NumPy's grid code), or more cells than ``HARD_CELL_LIMIT`` (the
+    resource model, ``planning.resources``, refuses such requests before planning; this is the last guard for
+    callers that bypass it)."""
+    try:
+        shape = lattice_shape(size, resolution_m)
+    except ValueError as exc:
+        raise InvalidSceneError(f"cannot lay a grid over the room: {exc}", field="scene.room") from None
+    cells = math.prod(shape)
+    if cells > HARD_CELL_LIMIT:
+        raise ResourceLimitError(
+            f"a {resolution_m:.3g} m grid over the room has {cells:.3g} cells, more than {HARD_CELL_LIMIT}",
+            field="scene.room",
+        )
+    return shape
 
 
 def min_time_1d(length_m: float, v0: float, v_final_max: float | None, v_max: float, a_max: float) -> float:
@@ -66,15 +87,19 @@ class OccupancyGrid:
     """
 
     def __init__(
-        self, scene: Scene, inflate_m: float, resolution_m: float | None = None, max_cells: int = 60_000
+        self,
+        scene: Scene,
+        inflate_m: float,
+        resolution_m: float | None = None,
+        max_cells: int = LOWER_BOUND_CELLS,
     ):
         size = scene.room.size
         if resolution_m is None:
-            resolution_m = max(0.05, float((np.prod(size) / max_cells) ** (1 / 3)))
+            resolution_m = auto_resolution(size.tolist(), max_cells)
         self.scene = scene
         self.inflate_m = inflate_m
         self.resolution = resolution_m
-        self.shape = tuple(int(max(1, math.floor(s / resolution_m))) for s in size)
+        self.shape = _checked_shape(size.tolist(), resolution_m)
         # Centre the lattice in the room.
         self.origin = scene.room.lo_array + 0.5 * (size - (np.array(self.shape) - 1) * resolution_m)
         self.half_diag = 0.5 * math.sqrt(3) * resolution_m
@@ -99,8 +124,15 @@ class OccupancyGrid:
         length = np.linalg.norm(b - a, axis=1).max(initial=0.0)
         n = max(2, int(math.ceil(length / (0.25 * self.resolution))) + 1)
         s = np.linspace(0.0, 1.0, n)[None, :, None]
-        pts = a[:, None, :] + s * (b - a)[:, None, :]
-        return np.all(self.scene.clearance(pts) >= self.threshold, axis=1)
+        # In chunks of segments: m long segments at a fine step would otherwise sample m * n points at once
+        # (gigabytes in a long room), while the answer needs only one row at a time.
+        rows = max(1, _SEGMENT_POINTS // n)
+        out = np.empty(len(a), dtype=bool)
+        for i in range(0, len(a), rows):
+            aa, bb = a[i : i + rows], b[i : i + rows]
+            pts = aa[:, None, :] + s * (bb - aa)[:, None, :]
+            out[i : i + rows] = np.all(self.scene.clearance(pts) >= self.threshold, axis=1)
+        return out
 
     def _graph(self) -> tuple[coo_matrix, np.ndarray]:
         flat_free = self.free.reshape(-1)

@@ -1,0 +1,118 @@
+"""How large an NLP is before it is built, and how much memory a built one holds.
+
+CasADi reports no byte size. What a built solver holds grows with its SX instructions (the expression graphs of
+the objective, the constraints and their first and second derivatives): measured as RSS growth per build with
+CasADi 3.8 (IPOPT, ``ocp.min_time`` and ``ocp.contingency``, from 20 to 150 intervals, 0 to 30 static obstacles,
+up to 8 moving obstacles of 64 waypoints), 42 to 79 bytes per instruction, 70 for the obstacle-laden ones.
+:func:`solver_bytes` counts a built solver's instructions; :func:`nlp_instructions` predicts them from the shape
+alone (fitted to the same builds; never below the measured count, at most 1.5 times it), so that a request can
+be refused before anything is built (``planning.resources``) and an NLP too large for the cache is never built
+(``ocp.min_time``, ``ocp.contingency``).
+
+The Hermite-Simpson transcription checks clearance at ``2 N + 1`` points (knots and midpoints) for every body
+sphere against every obstacle in the NLP, and moving obstacles through their padded waypoint interpolation
+(``ocp.obstacles.moving_shape``: counts padded to multiples of 4, waypoints to 4, 8, 16, ... so that replans
+share an NLP); the instructions are a sum over those terms. No casadi here: the request format imports it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+BYTES_PER_INSTRUCTION = 70  # measured (see the module docstring)
+
+# Instructions, fitted on IPOPT builds of ocp.min_time. A body of one sphere at its centre is cheaper (its
+# centre is the position); for other bodies the per-sphere cost of a two-sphere body is used.
+PER_INTERVAL = 1750  # dynamics, defects, bounds, objective
+PER_STATIC = {"sphere": 255, "box": 1910, "cylinder": 860}  # per checked point, body sphere and obstacle
+PER_STATIC_CENTRED = {"sphere": 175, "box": 1445, "cylinder": 635}
+PER_MOVING = {"sphere": 580, "box": 2340}  # per checked point, body sphere and (padded) moving obstacle
+PER_MOVING_CENTRED = {"sphere": 465, "box": 1820}
+PER_MOVING_SEGMENT = 152  # per checked point, body sphere, moving obstacle and waypoint segment
+FATROP_FACTOR = 2.1  # fatrop's multiple shooting (two RK4 steps per interval) over IPOPT's collocation
+# The contingency NLP (ocp.contingency: four phases, the branches' moving obstacles posed from a free crossing
+# time, the plane's side rows) over the same intervals and obstacles in one phase: 1.02-1.11 x with this factor.
+CONTINGENCY_FACTOR = 1.15
+
+WAYPOINT_PADS = (4, 8, 16, 32, 64)  # as ocp.obstacles.WAYPOINT_PADS (a test keeps them equal)
+MOVING_COUNT_PAD = 4  # as ocp.obstacles.MOVING_COUNT_PAD
+
+
+@dataclass(frozen=True)
+class NLPShape:
+    """What an NLP's size depends on: intervals (all phases together), static obstacles (spheres, boxes,
+    cylinders), moving obstacles padded as the NLP pads them (spheres, boxes, waypoints each), body spheres
+    (``centred``: the body is one sphere at its centre), whether fatrop's shooting transcription is built
+    (IPOPT's collocation otherwise), and the phases (4: the contingency NLP, ``ocp.contingency``)."""
+
+    intervals: int
+    statics: tuple[int, int, int] = (0, 0, 0)
+    moving_spheres: int = 0
+    moving_boxes: int = 0
+    waypoints: int = 0
+    body_spheres: int = 1
+    centred: bool = True
+    fatrop: bool = False
+    phases: int = 1
+
+    @property
+    def points(self) -> int:
+        """Checked points: knots and midpoints of every phase."""
+        return 2 * self.intervals + self.phases
+
+    def interval_part(self) -> float:
+        return PER_INTERVAL * self.intervals
+
+    def static_part(self) -> float:
+        s, b, c = self.statics
+        k = PER_STATIC_CENTRED if self.centred else PER_STATIC
+        per = s * k["sphere"] + b * k["box"] + c * k["cylinder"]
+        return self.points * self.body_spheres * per
+
+    def moving_part(self) -> float:
+        segments = max(self.waypoints - 1, 0)
+        k = PER_MOVING_CENTRED if self.centred else PER_MOVING
+        per = (
+            self.moving_spheres * k["sphere"]
+            + self.moving_boxes * k["box"]
+            + (self.moving_spheres + self.moving_boxes) * segments * PER_MOVING_SEGMENT
+        )
+        return self.points * self.body_spheres * per
+
+    @property
+    def instructions(self) -> int:
+        total = self.interval_part() + self.static_part() + self.moving_part()
+        factor = (FATROP_FACTOR if self.fatrop else 1.0) * (CONTINGENCY_FACTOR if self.phases > 1 else 1.0)
+        return math.ceil(total * factor)
+
+    @property
+    def bytes(self) -> int:
+        """Estimated memory of the built solver [bytes]."""
+        return self.instructions * BYTES_PER_INSTRUCTION
+
+
+def pad_moving_count(n: int) -> int:
+    return MOVING_COUNT_PAD * math.ceil(n / MOVING_COUNT_PAD)
+
+
+def pad_waypoints(k: int) -> int:
+    """Waypoints per moving obstacle as the NLP holds them, for an obstacle with ``k``."""
+    k = max(k, 2)
+    return next((p for p in WAYPOINT_PADS if p >= k), 1 << (k - 1).bit_length())
+
+
+def solver_instructions(solver: Any) -> int:
+    """SX instructions of a built ``casadi.nlpsol`` (its NLP functions and their derivatives)."""
+    total = 0
+    for name in solver.get_function():
+        fn = solver.get_function(name)
+        if fn.is_a("SXFunction"):
+            total += int(fn.n_instructions())
+    return total
+
+
+def solver_bytes(solver: Any) -> int:
+    """Estimated memory held by a built ``casadi.nlpsol`` [bytes] (see the module docstring)."""
+    return solver_instructions(solver) * BYTES_PER_INSTRUCTION
