@@ -21,7 +21,7 @@ from kinopt.core.planners.birrt import BiRRTPlanner
 from kinopt.core.planners.escape import EscapeOptions, EscapePlanner
 from kinopt.core.planners.est import ESTPlanner
 from kinopt.core.planners.rrt import RRTPlanner
-from kinopt.core.planners.seed import SeedPlanner, SeedResult
+from kinopt.core.planners.seed import SearchExhausted, SearchStopped, SeedPlanner, SeedResult
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import Termination
@@ -169,10 +169,12 @@ def seed_stage(
         try:
             res = planner.solve(problem, seed_term, rng)
         except PlanningStopped as exc:
+            nodes, iterations = nodes + _nodes(exc), iterations + _iterations(exc)
             stop_reason = exc.message
             planner_cancelled = exc.code is ErrorCode.CANCELLED
             break
         except NoSolutionFound as exc:
+            nodes, iterations = nodes + _nodes(exc), iterations + _iterations(exc)
             stop_reason = exc.message
             break
         nodes += res.nodes
@@ -197,6 +199,15 @@ def seed_stage(
         planner_cancelled,
         termination.cancelled,
     )
+
+
+def _nodes(exc: Exception) -> int:
+    """The tree nodes a failed search used (the tree planners' errors carry them; others count none)."""
+    return exc.nodes if isinstance(exc, SearchStopped | SearchExhausted) else 0
+
+
+def _iterations(exc: Exception) -> int:
+    return exc.iterations if isinstance(exc, SearchStopped | SearchExhausted) else 0
 
 
 def seed_warm_start(seed: SeedRecord) -> Trajectory | None:

@@ -170,6 +170,7 @@ class BiRRTPlanner(RRTPlanner):
         fwd = Tree(opt.metric)
         fwd.add_root(problem.start_array)
         bwd = Tree(opt.metric, reverse=True)
+        ctx.trees, ctx.iterations = (fwd, bwd), 0
         self._root(ctx, bwd, rng)
         self._ctgs = [self.cost_to_go(ctx, problem.start_array)]
         self._visits = [0]
@@ -179,6 +180,7 @@ class BiRRTPlanner(RRTPlanner):
         while len(fwd) + len(bwd) < opt.max_nodes:
             self.check_stop(ctx.termination)
             iterations += 1
+            ctx.iterations = iterations
             if len(bwd) == 0 or iterations % self.bi.root_every == 0:
                 self._root(ctx, bwd, rng)
             # Forward extension (guided or sampled).

@@ -56,6 +56,7 @@ class ESTPlanner(TreePlanner):
         problem = ctx.problem
         tree = Tree(opt.metric)
         tree.add_root(problem.start_array)
+        ctx.trees, ctx.iterations = (tree,), 0
         timed = bool(problem.scene.moving)
         counts: dict[tuple[int, ...], int] = {}
         bins: list[tuple[int, ...]] = []
@@ -78,6 +79,7 @@ class ESTPlanner(TreePlanner):
         while len(tree) < opt.max_nodes:
             self.check_stop(ctx.termination)
             iterations += 1
+            ctx.iterations = iterations
             density = np.array([counts[k] for k in bins], dtype=float)
             c = _finite(np.asarray(ctgs))
             w = np.exp(-(c - c.min()) / eo.lambda_m) / density

@@ -56,6 +56,7 @@ class RRTPlanner(TreePlanner):
         timed = bool(problem.scene.moving)
         tree = Tree(opt.metric, time_weight=opt.time_weight if timed else None)
         tree.add_root(problem.start_array)
+        ctx.trees, ctx.iterations = (tree,), 0
         iterations = 0
         self._best_ctg = math.inf
         self._ctgs = [self.cost_to_go(ctx, problem.start_array)]
@@ -63,6 +64,7 @@ class RRTPlanner(TreePlanner):
         while len(tree) < opt.max_nodes:
             self.check_stop(ctx.termination)
             iterations += 1
+            ctx.iterations = iterations
             if timed and rng.random() < opt.wait_bias:
                 target, _ = self.sample_state(problem, rng, ctx.guide)
                 self._wait(ctx, tree, tree.nearest_timed(target, self.sample_time(tree, rng)), rng)
@@ -222,7 +224,10 @@ class RRTPlanner(TreePlanner):
         return j
 
     def _pruned(self, ctx: _Context, arrival_s: float, ctg_m: float) -> bool:
-        """Whether a node reached at arrival_s with cost-to-go ctg_m cannot beat the bound (improve)."""
+        """Whether a node reached at arrival_s with cost-to-go ctg_m cannot beat the bound (improve). Without a
+        bound nothing is pruned (a node the guide's grid cuts off, cost-to-go inf, may still lead somewhere)."""
+        if not math.isfinite(self._bound):
+            return False
         return arrival_s + ctg_m / ctx.problem.vehicle.speed_max() >= self._bound
 
     @staticmethod

@@ -44,7 +44,7 @@ from kinopt.core.integrate import rollout_constant
 from kinopt.core.planners.guide import Guide, guide_for
 from kinopt.core.planners.neighbors import NearestNeighbors
 from kinopt.core.planners.options import StateMetric, TreeOptions
-from kinopt.core.planners.seed import SeedResult
+from kinopt.core.planners.seed import SearchExhausted, SearchStopped, SeedResult
 from kinopt.core.planners.steering import Segment, StateSteering, SteeringOptions, moving_margin_m
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.termination import Termination
@@ -196,7 +196,7 @@ class TreePlanner(abc.ABC):
             clearance,
         )
         ctx = _Context(problem, termination, guide, steering)
-        best = self._search(ctx, rng)
+        best = self._first(ctx, rng)
         found_at = time.perf_counter() - t0
         if opt.shortcut or opt.improve:
             best = self._shortcut(ctx, best, rng, t0)
@@ -221,7 +221,7 @@ class TreePlanner(abc.ABC):
                 if cand.edge.duration < best.edge.duration:
                     best = _Found(cand.edge, best.nodes, best.iterations)
         if termination.cancelled:
-            raise PlanningStopped("seed search cancelled", code=ErrorCode.CANCELLED)
+            raise SearchStopped("seed search cancelled", best.nodes, best.iterations, ErrorCode.CANCELLED)
         traj = self._trajectory(problem, best.edge)
         elapsed = time.perf_counter() - t0
         log.info(
@@ -237,9 +237,19 @@ class TreePlanner(abc.ABC):
         )
         return SeedResult(traj, self.name, best.nodes, best.iterations, elapsed)
 
+    def _first(self, ctx: _Context, rng: np.random.Generator) -> _Found:
+        """The first search; a stop or an exhausted search re-raised with the nodes and iterations it used."""
+        try:
+            return self._search(ctx, rng)
+        except PlanningStopped as exc:
+            raise SearchStopped(exc.message, ctx.nodes, ctx.iterations, exc.code) from exc
+        except NoSolutionFound as exc:
+            raise SearchExhausted(exc.message, ctx.nodes, ctx.iterations) from exc
+
     @abc.abstractmethod
     def _search(self, ctx: _Context, rng: np.random.Generator) -> _Found:
-        """One search until the first solution (each planner's own expansion)."""
+        """One search until the first solution (each planner's own expansion; it registers its trees and
+        counts its iterations on ``ctx``, so that a failed search reports what it used)."""
 
     # -- shared pieces ----------------------------------------------------------------------------------------
     @staticmethod
@@ -549,7 +559,15 @@ def path_edge(tree: Tree, leaf: int) -> Edge:
 
 @dataclass
 class _Context:
+    """What one search works with, and its counters: the trees it grows and the iterations so far."""
+
     problem: PlanningProblem
     termination: Termination
     guide: Guide | None
     steering: StateSteering
+    trees: tuple[Tree, ...] = ()
+    iterations: int = 0
+
+    @property
+    def nodes(self) -> int:
+        return sum(len(t) for t in self.trees)

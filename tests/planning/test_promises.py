@@ -63,3 +63,14 @@ def test_a_start_closer_than_the_margin_is_refused_naming_the_start() -> None:
         plan(near, PlanOptions(budget_s=1, ocp=OCPOptions(clearance_margin_m=0.05)))
     assert err.value.field == "start.position" and err.value.code is ErrorCode.START_IN_COLLISION
     assert "clearance_margin_m" in err.value.message
+
+
+def test_a_failed_seed_search_reports_the_nodes_and_iterations_it_used() -> None:
+    from kinopt.core.planners.options import TreeOptions
+    from tests.conftest import sealed_goal_problem
+
+    res = plan(sealed_goal_problem(), PlanOptions(budget_s=30, refine=False, rrt=TreeOptions(max_nodes=80)))
+    assert res.status is PlanStatus.NO_SOLUTION and "no trajectory found" in res.reason
+    stage = res.seed_stage
+    assert stage.attempts == 1 and stage.nodes >= 80 and stage.iterations >= 79
+    assert stage.duration_s is None
