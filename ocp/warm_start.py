@@ -43,6 +43,10 @@ def guide_warm_start(problem: PlanningProblem, path: Array, step_s: float = 0.05
     length = max(length - max(problem.goal.radius - 0.02, 0.0), 0.5 * length)
     vf = problem.goal.speed_max
     total = min_time_1d(length, float(abs(start[5])), vf, b.speed_max, b.accel_max)
+    if length <= 1e-6:
+        # The start is at the goal's centre: no path to follow, only the speed, yaw and pitch to bring within
+        # the goal's bounds (which is why it is planned at all).
+        return _in_place(problem, max(total, _attitude_time(problem), 4 * step_s), step_s)
     n = max(int(np.ceil(total / step_s)), 4)
     t = np.linspace(0.0, total, n + 1)
     s = _speed_profile(length, float(abs(start[5])), vf, b.speed_max, b.accel_max, t)
@@ -61,4 +65,36 @@ def guide_warm_start(problem: PlanningProblem, path: Array, step_s: float = 0.05
     umax = b.control_max
     controls = np.column_stack([np.gradient(psi, t), np.gradient(theta, t), np.gradient(v, t)])
     controls = np.clip(controls, -umax, umax)
+    return Trajectory(t, states, controls, ControlHold.LINEAR)
+
+
+def _attitude_time(problem: PlanningProblem) -> float:
+    """Least time [s] to turn the start's yaw and pitch into the goal's tolerances at the rate bounds."""
+    b, g, x = problem.vehicle.bounds, problem.goal, problem.start_array
+    t = 0.0
+    if g.yaw is not None:
+        off = abs((x[3] - g.yaw + np.pi) % (2 * np.pi) - np.pi)
+        t = max(t, (off - g.yaw_tolerance) / b.omega_max)
+    if g.pitch is not None:
+        t = max(t, (abs(x[4] - g.pitch) - g.pitch_tolerance) / b.alpha_max)
+    return max(t, 0.0)
+
+
+def _in_place(problem: PlanningProblem, total: float, step_s: float) -> Trajectory:
+    """A warm start that stays at the start position for ``total`` [s] while yaw, pitch and speed go linearly to
+    the goal's targets (its yaw and pitch, the speed bound; the start's own where the goal has none)."""
+    g, x = problem.goal, problem.start_array
+    n = max(int(np.ceil(total / step_s)), 4)
+    t = np.linspace(0.0, total, n + 1)
+    psi_end = x[3] if g.yaw is None else x[3] + (g.yaw - x[3] + np.pi) % (2 * np.pi) - np.pi
+    theta_end = x[4] if g.pitch is None else g.pitch
+    v_end = x[5] if g.speed_max is None else float(np.clip(x[5], -g.speed_max, g.speed_max))
+    frac = t / total
+    states = np.tile(x, (n + 1, 1))
+    states[:, 3] = x[3] + (psi_end - x[3]) * frac
+    states[:, 4] = x[4] + (theta_end - x[4]) * frac
+    states[:, 5] = x[5] + (v_end - x[5]) * frac
+    rates = np.array([psi_end - x[3], theta_end - x[4], v_end - x[5]]) / total
+    umax = problem.vehicle.bounds.control_max
+    controls = np.tile(np.clip(rates, -umax, umax), (n + 1, 1))
     return Trajectory(t, states, controls, ControlHold.LINEAR)

@@ -3,6 +3,8 @@
 :func:`decide` is pure: it reads the records and nothing else (no solver, no verifier, no clock, no cancel
 flag; whatever the stages observed is in their records). The order of its rules:
 
+0. the start already meets the goal and holding it for one verifier step verified -> ``optimal`` (nothing is
+   faster; no OCP ran);
 1. cancelled (during the seed search, or during the OCP from the seed) -> ``cancelled``;
 2. the fastest verified refinement -> ``optimal``, unless the verified seed is faster (``seed_only``);
 3. no seed: the fastest refinement whose last iterate verified although the solver had not converged ->
@@ -109,9 +111,11 @@ def _failures(tried: tuple[Refinement, ...]) -> str:
 
 
 def _plain(records: Records) -> Outcome:
-    """Rules 1-4 of the module docstring."""
+    """Rules 0-4 of the module docstring."""
     seed, ocp = records.seed, records.ocp
     tried = ocp.refinements
+    if records.at_goal is not None and records.at_goal.certificate.passed:
+        return Outcome(PlanStatus.OPTIMAL, "", records.at_goal.trajectory, records.at_goal.certificate, None)
     if seed.cancelled:
         return Outcome(
             PlanStatus.CANCELLED,

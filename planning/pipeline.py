@@ -16,6 +16,7 @@ import logging
 import time
 
 from kinopt.core.errors import ErrorCode, InvalidRequestError
+from kinopt.core.geometry.grid import straight_lower_bound
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import CancelFlag, Termination
@@ -27,14 +28,15 @@ from kinopt.ocp.warm_start import guide_warm_start
 from kinopt.planning.contingency import contingency_stage
 from kinopt.planning.decision import decide, escape_wanted
 from kinopt.planning.options import PlanOptions, WarmStart
-from kinopt.planning.records import OCPRecord, Outcome, Records
+from kinopt.planning.records import BoundRecord, GoalRecord, OCPRecord, Outcome, Records, SeedRecord
 from kinopt.planning.resources import check_resources
-from kinopt.planning.result import PlanResult
+from kinopt.planning.result import PlanResult, SeedStage
 from kinopt.planning.stages import (
     bound_stage,
     escape_candidate,
     escape_check_stage,
     escape_stage,
+    goal_stage,
     make_planner,
     ocp_stage,
     seed_stage,
@@ -114,8 +116,11 @@ def plain_records(
     margin = options.ocp.clearance_margin_m
     check_start_clearance(problem, margin)
     termination = Termination.after(options.budget_s, cancel)
-    bound = bound_stage(problem, options, progress)
     verifier = Verifier(problem, step_s=options.verify_step_s, required_clearance_m=margin)
+    at_goal = goal_stage(problem, verifier)
+    if at_goal is not None and at_goal.certificate.passed:
+        return _at_goal_records(problem, options, at_goal)
+    bound = bound_stage(problem, options, progress)
     escape = (
         escape_stage(problem, options, termination, progress) if options.escape_enabled(problem) else None
     )
@@ -147,6 +152,16 @@ def plain_records(
             records, escape_check=escape_check_stage(problem, verifier, escape, options)
         )
     return records
+
+
+def _at_goal_records(problem: PlanningProblem, options: PlanOptions, at_goal: GoalRecord) -> Records:
+    """The records of a plan whose start already meets the goal: the free straight-line bound (0 unless the
+    goal bounds the speed), no search, no OCP."""
+    bound = BoundRecord(straight_lower_bound(problem), 0.0)
+    stage = SeedStage(make_planner(options.planner, options).name, 0.0, 0, 0, 0, None)
+    return Records(
+        bound, None, SeedRecord(None, None, None, stage), OCPRecord((), options.refine), at_goal=at_goal
+    )
 
 
 def check_start_clearance(problem: PlanningProblem, margin_m: float) -> None:

@@ -99,10 +99,20 @@ class ContingencyRecord:
 
 
 @dataclass(frozen=True, eq=False)
+class GoalRecord:
+    """The start already meets the goal (ball, speed, attitude): the shortest trajectory there is, zero controls
+    held for one verifier step, and its certificate (it may fail, for instance a moving obstacle arriving)."""
+
+    trajectory: Trajectory
+    certificate: Certificate
+
+
+@dataclass(frozen=True, eq=False)
 class Records:
     """Everything the stages of one plan recorded; ``escape``: None when the escape motion was not enabled;
     ``escape_check``: None unless the decision needs it (``planning.decision.escape_wanted``);
-    ``contingency``: None unless the contingency stage ran."""
+    ``contingency``: None unless the contingency stage ran; ``at_goal``: None unless the start meets the
+    goal."""
 
     bound: BoundRecord
     escape: EscapeRecord | None
@@ -110,6 +120,7 @@ class Records:
     ocp: OCPRecord
     escape_check: EscapeCheck | None = None
     contingency: ContingencyRecord | None = None
+    at_goal: GoalRecord | None = None
 
 
 @dataclass(frozen=True, eq=False)

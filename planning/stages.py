@@ -25,11 +25,11 @@ from kinopt.core.planners.seed import SearchExhausted, SearchStopped, SeedPlanne
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import Termination
-from kinopt.core.trajectory import Trajectory
+from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import FlownTrajectory, Verifier, gap_allowance_m
 from kinopt.ocp.refine import Refinement, refine
 from kinopt.planning.options import LowerBoundKind, PlannerKind, PlanOptions
-from kinopt.planning.records import BoundRecord, EscapeCheck, EscapeRecord, SeedRecord
+from kinopt.planning.records import BoundRecord, EscapeCheck, EscapeRecord, GoalRecord, SeedRecord
 from kinopt.planning.result import SeedStage
 
 log = logging.getLogger(__name__)
@@ -74,6 +74,20 @@ def bound_stage(problem: PlanningProblem, options: PlanOptions, progress: Progre
     lb_time = time.perf_counter() - t0
     emit(progress, EventKind.STAGE_FINISHED, "lower_bound", time_s=lb_time, lower_bound_s=bound.time_s)
     return BoundRecord(bound, lb_time)
+
+
+def goal_stage(problem: PlanningProblem, verifier: Verifier) -> GoalRecord | None:
+    """When the start already meets the goal (ball, speed, yaw and pitch), the answer is to stay: zero controls
+    held for one verifier step (a trajectory needs two knots), verified like any answer; None otherwise."""
+    start = problem.start_array
+    if not bool(problem.goal.contains(start)):
+        return None
+    step = verifier.step_s
+    zero = np.zeros((2, 3))
+    shell = Trajectory(np.array([0.0, step]), np.vstack([start, start]), zero, ControlHold.ZERO_ORDER)
+    flown = verifier.fly(shell)
+    hold = Trajectory(shell.times, flown.states[flown.knot_index], zero, ControlHold.ZERO_ORDER)
+    return GoalRecord(hold, verifier.verify(hold))
 
 
 def escape_stage(

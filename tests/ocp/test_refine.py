@@ -44,3 +44,20 @@ def test_refinement_adds_obstacles_it_first_left_out():
     assert ref.rounds >= 2 and ref.active_obstacles >= 1
     assert ref.verified, ref.certificate.reason
     assert_verified(pb, ref.result.trajectory)
+
+
+def test_guide_warm_start_from_the_goal_centre_turns_in_place():
+    """A start at the goal's centre (zero path length) facing away from the goal's yaw: the warm start stays
+    put and turns for as long as the rate bound needs."""
+    import math
+    from dataclasses import replace
+
+    from kinopt.core.problem import GoalRegion
+
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    pb = replace(pb, goal=GoalRegion(pb.start[:3], 0.3, yaw=math.pi / 2, yaw_tolerance=0.1))
+    warm = guide_warm_start(pb, np.stack([pb.start_array[:3], pb.goal.center_array]))
+    assert warm.duration == pytest.approx((math.pi / 2 - 0.1) / pb.vehicle.bounds.omega_max)
+    np.testing.assert_allclose(warm.states[:, :3], np.tile(pb.start_array[:3], (len(warm.times), 1)))
+    assert warm.states[-1, 3] == pytest.approx(math.pi / 2)
+    assert np.max(np.abs(warm.controls) - pb.vehicle.bounds.control_max) <= 1e-12

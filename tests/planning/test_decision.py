@@ -362,3 +362,14 @@ def test_the_ocp_stage_names_the_solver_that_answered_and_sums_the_starts() -> N
     assert stage.start == "guide" and [s.start for s in stage.starts] == ["guide", "seed"]
     assert stage.solve_time_s == pytest.approx(1.0) and stage.build_time_s == pytest.approx(0.2)
     assert ocp_stage_report(FROM_SEED, (FROM_SEED,)).solver == "ipopt"
+
+
+def test_a_start_that_meets_the_goal_is_optimal_when_its_hold_verifies() -> None:
+    from kinopt.planning.records import GoalRecord
+
+    hold = trajectory(0.01)
+    verified = dataclasses.replace(records(seed=False), at_goal=GoalRecord(hold, certificate()))
+    out = decide(verified)
+    assert out.status is PlanStatus.OPTIMAL and out.trajectory is hold and out.ocp_stage is None
+    failed = dataclasses.replace(records(), at_goal=GoalRecord(hold, certificate(False, "hit")))
+    assert decide(failed).trajectory is SEED  # a hold that fails verification is planned like any start

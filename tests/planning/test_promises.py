@@ -74,3 +74,72 @@ def test_a_failed_seed_search_reports_the_nodes_and_iterations_it_used() -> None
     stage = res.seed_stage
     assert stage.attempts == 1 and stage.nodes >= 80 and stage.iterations >= 79
     assert stage.duration_s is None
+
+
+def _lab_spot(speed: float = 0.0, yaw: float = 0.0, goal: GoalRegion | None = None) -> PlanningProblem:
+    scene = Scene(Room((0, 0, 0), (10, 6, 3)), (Cylinder((5.0, 1.0), 0.3, 0.0, 3.0),))
+    return PlanningProblem(scene, (3.0, 3.0, 1.5, yaw, 0.0, speed), goal or GoalRegion((3.0, 3.0, 1.5), 0.3))
+
+
+def test_a_start_at_the_goal_centre_at_rest_is_the_one_step_hold() -> None:
+    from kinopt.planning.format import dump_result
+
+    pb = _lab_spot()
+    res = plan(pb, PlanOptions(budget_s=5))
+    assert res.status is PlanStatus.OPTIMAL and res.reason == ""
+    traj = res.trajectory
+    assert traj is not None and len(traj.times) == 2 and traj.duration == pytest.approx(0.01)
+    assert not traj.controls.any() and res.certificate is not None and res.certificate.passed
+    assert res.ocp_stage is None and res.seed is None and res.seed_stage.attempts == 0
+    assert res.lower_bound.time_s == 0.0 and res.gap is None
+    answer = dump_result(res)
+    assert answer["status"] == "optimal" and answer["duration_s"] == pytest.approx(0.01)
+
+
+def test_a_moving_start_inside_the_goal_without_a_speed_bound_holds_too() -> None:
+    pb = _lab_spot(speed=0.4)
+    res = plan(pb, PlanOptions(budget_s=5))
+    assert res.status is PlanStatus.OPTIMAL and res.trajectory is not None
+    assert res.trajectory.duration == pytest.approx(0.01)
+    assert res.trajectory.states[-1, 0] == pytest.approx(3.004, abs=1e-6)  # flown on for 10 ms
+
+
+@pytest.mark.slow
+def test_a_start_in_the_goal_too_fast_for_its_speed_bound_brakes() -> None:
+    goal = GoalRegion((3.0, 3.0, 1.5), 0.5, speed_max=0.1)
+    pb = _lab_spot(speed=0.5, goal=goal)
+    res = plan(pb, PlanOptions(budget_s=20))
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    braking = (0.5 - 0.1) / pb.vehicle.bounds.accel_max  # 0.8 s, the lower bound too
+    assert res.lower_bound.time_s == pytest.approx(braking)
+    assert res.duration_s == pytest.approx(braking, rel=0.01)
+    assert res.trajectory is not None and abs(res.trajectory.states[-1, 5]) <= 0.1 + 1e-6
+    assert res.certificate is not None and res.certificate.passed
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("planner", ["rrt", "birrt", "est"])
+def test_a_start_in_the_goal_facing_the_wrong_way_turns(planner) -> None:
+    import math
+
+    from kinopt.core.planners.options import TreeOptions
+
+    goal = GoalRegion((3.0, 3.0, 1.5), 0.3, yaw=math.pi / 2, yaw_tolerance=0.1)
+    pb = _lab_spot(goal=goal)
+    turn = (math.pi / 2 - 0.1) / pb.vehicle.bounds.omega_max  # 2.81 s turning in place at the rate bound
+    res = plan(pb, PlanOptions(budget_s=20, planner=planner, rrt=TreeOptions(max_nodes=50_000)))
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    assert res.lower_bound.time_s == 0.0 and res.gap is None
+    assert turn - 1e-6 <= res.duration_s <= turn + 0.05
+    assert (
+        res.certificate is not None
+        and res.certificate.passed
+        and res.certificate.final_attitude_error_rad == 0
+    )
+    # The seed planners alone find a turn too (the guide has no path to follow: zero length).
+    seeded = plan(
+        pb, PlanOptions(budget_s=20, planner=planner, refine=False, rrt=TreeOptions(max_nodes=50_000))
+    )
+    assert (
+        seeded.status is PlanStatus.SEED_ONLY and seeded.certificate is not None and seeded.certificate.passed
+    )
