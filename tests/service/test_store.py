@@ -1,14 +1,19 @@
-"""The SQLite job store on its own: states, event log, pagination, recovery after a crash, persistence."""
+"""The SQLite job store on its own: states, event log, pagination, recovery after a crash, persistence,
+deletion and retention, its faults (a lock held elsewhere, a damaged file) and the retrying writer."""
 
 from __future__ import annotations
 
+import logging
 import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from kinopt.service.job import JobState
-from kinopt.service.store import SqliteJobStore
+from kinopt.service.store import SqliteJobStore, StoreUnavailable, StoreWriter
 
 REQ = {"scene": {"room": {"min": [0, 0, 0], "max": [1, 1, 1]}}, "options": {"budget_s": 3.0}}
 
@@ -141,3 +146,142 @@ def test_newer_schema_is_refused(tmp_path: Path) -> None:
     db.close()
     with pytest.raises(RuntimeError, match="newer"):
         SqliteJobStore(path)
+
+
+# --- deletion, retention, faults ----------------------------------------------------------------------------
+def test_delete_only_finished_jobs_with_their_events(store: SqliteJobStore) -> None:
+    done, active = store.create(REQ, 1.0), store.create(REQ, 1.0)
+    store.append_event(done.id, "stage_started", "seed", {}, 1.0)
+    store.finish(done.id, JobState.FAILED)
+    assert not store.delete(active.id)  # queued: kept
+    assert store.delete(done.id)
+    assert store.get(done.id) is None and store.events(done.id) == [] and store.state(done.id) is None
+    assert not store.delete(done.id)
+    assert store.state(active.id) is JobState.QUEUED
+    assert store.append_events(done.id, [{"kind": "k", "stage": "s", "data": {}, "wall_time": 1.0}]) == 0
+
+
+def test_purge_removes_finished_jobs_older_than_the_cutoff(store: SqliteJobStore, tmp_path: Path) -> None:
+    import sqlite3
+
+    old_done, new_done, old_queued = (store.create(REQ, 1.0) for _ in range(3))
+    for job in (old_done, new_done):
+        store.finish(job.id, JobState.SUCCEEDED, plan_status="optimal", result={"status": "optimal"})
+    db = sqlite3.connect(store.path)  # age two of them by 10 days
+    with db:
+        db.execute("UPDATE jobs SET finished_at = ? WHERE id = ?", (time.time() - 10 * 86400, old_done.id))
+        db.execute("UPDATE jobs SET created_at = ? WHERE id = ?", (time.time() - 10 * 86400, old_queued.id))
+    db.close()
+    assert store.purge(time.time() - 86400) == 1
+    assert store.get(old_done.id) is None and store.events(old_done.id) == []
+    assert store.get(new_done.id) is not None and store.get(old_queued.id) is not None  # not finished
+
+
+def test_purge_in_batches_removes_every_match(store: SqliteJobStore, monkeypatch: pytest.MonkeyPatch) -> None:
+    import kinopt.service.store as module
+
+    monkeypatch.setattr(module, "PURGE_BATCH", 2)
+    ids = [store.create(REQ, 1.0).id for _ in range(5)]
+    for job_id in ids:
+        store.finish(job_id, JobState.CANCELLED)
+    assert store.purge(time.time() + 1.0) == 5
+    assert store.list_jobs(10) == []
+
+
+@contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """Another connection holding the write lock (BEGIN EXCLUSIVE), as another process would."""
+    import sqlite3
+
+    other = sqlite3.connect(path, isolation_level=None)
+    other.execute("BEGIN EXCLUSIVE")
+    try:
+        yield
+    finally:
+        other.execute("ROLLBACK")
+        other.close()
+
+
+def test_a_lock_held_elsewhere_is_store_unavailable_for_writes_only(tmp_path: Path) -> None:
+    store = SqliteJobStore(tmp_path / "jobs.db", busy_timeout_s=0.05)
+    job = store.create(REQ, 1.0)
+    with _locked(store.path):
+        with pytest.raises(StoreUnavailable) as exc:
+            store.create(REQ, 1.0)
+        assert exc.value.reason == "the job store is locked by another process"
+        assert "locked" in str(exc.value.__cause__)  # the SQLite text, for the log
+        with pytest.raises(StoreUnavailable):
+            store.check()  # readiness sees it
+        assert store.get(job.id) is not None  # WAL: reads go on
+    store.check()
+    assert store.create(REQ, 1.0).state is JobState.QUEUED  # and writes again once released
+
+
+def test_a_damaged_file_is_store_unavailable(tmp_path: Path) -> None:
+    store = SqliteJobStore(tmp_path / "jobs.db")
+    job = store.create(REQ, 1.0)
+    _damage(store.path)
+    for call in (lambda: store.get(job.id), lambda: store.create(REQ, 1.0), store.check):
+        with pytest.raises(StoreUnavailable) as exc:
+            call()
+        assert exc.value.reason == "the job store file is damaged"
+
+
+def _damage(path: Path) -> None:
+    """Overwrite the database file, after another connection's write (so every connection re-reads it)."""
+    import os
+    import sqlite3
+
+    other = sqlite3.connect(path, isolation_level=None)
+    other.execute("CREATE TABLE IF NOT EXISTS probe (x)")
+    other.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    other.close()
+    path.write_bytes(os.urandom(path.stat().st_size))
+
+
+def test_bugs_are_not_store_faults(store: SqliteJobStore) -> None:
+    import sqlite3
+
+    job = store.create(REQ, 1.0)
+    with pytest.raises(sqlite3.IntegrityError):  # an event for a job that does not exist
+        store.append_event("no-such-job", "k", "s", {}, 1.0)
+    assert store.get(job.id) is not None
+
+
+def test_writer_retries_through_store_faults_in_order() -> None:
+    written: list[str] = []
+    failures = {"a": 2}
+    applied: list[str] = []
+
+    def write(name: str) -> None:
+        if failures.get(name, 0) > 0:
+            failures[name] -= 1
+            raise StoreUnavailable("the job store is locked by another process")
+        applied.append(name)
+
+    writer = StoreWriter(written.append, backoff_s=0.001, max_backoff_s=0.002)
+    writer.start()
+    for name in ("a", "b"):
+        writer.put(f"job-{name}", name, lambda name=name: write(name))
+    writer.stop(timeout_s=30.0)
+    assert applied == ["a", "b"]  # "b" waited for "a": the order of a job's events and outcome is kept
+    assert written == ["job-a", "job-b"] and writer.retries == 2
+
+
+def test_writer_logs_what_it_could_not_write(caplog: pytest.LogCaptureFixture) -> None:
+    def locked() -> None:
+        raise StoreUnavailable("the job store is locked by another process")
+
+    writer = StoreWriter(lambda job_id: None, backoff_s=0.001, max_backoff_s=0.002)
+    writer.start()
+    writer.put("job-1", "the job's outcome", locked)
+    writer.put("job-2", "3 events", locked)
+    deadline = time.monotonic() + 30.0
+    while writer.retries == 0:  # the first write has failed at least once (and is being retried)
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    with caplog.at_level(logging.WARNING, logger="kinopt.service.store"):
+        writer.stop(timeout_s=0.05)
+    errors = [(r.job_id, r.getMessage()) for r in caplog.records if r.levelno == logging.ERROR]  # type: ignore[attr-defined]
+    assert ("job-1", "the job's outcome not written: the server stopped first") in errors
+    assert ("job-2", "3 events not written: the server stopped first") in errors
