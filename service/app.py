@@ -6,12 +6,13 @@ There is no module-level app: ``kinopt serve`` hands uvicorn a factory (``create
 built), so importing this module starts nothing and reads no environment.
 
 Errors are ``{"error": {"code", "message", "field"}}``: 401 no or bad API key, 404 unknown job, 409 job
-already finished, 413 body too large, 422 bad input, 429 queue full (Retry-After), 503 shutting down or a
-worker died, 504 no answer in time.
+already finished (or not yet, for a delete), 413 body too large, 422 bad input, 429 queue full (Retry-After),
+503 shutting down, a worker died or the job store is unavailable (Retry-After), 504 no answer in time.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
@@ -25,6 +26,7 @@ from kinopt.service.jobs import JobManager
 from kinopt.service.metrics import Metrics
 from kinopt.service.middleware import middleware_stack
 from kinopt.service.routers import jobs, meta, plan, plans
+from kinopt.service.routers.docs import docs_router
 from kinopt.service.settings import Settings
 from kinopt.service.store import JobStore, SqliteJobStore
 
@@ -45,11 +47,16 @@ def create_app(
         lifespan=_lifespan(settings, metrics, store, executor),
         exception_handlers=EXCEPTION_HANDLERS,
         middleware=middleware_stack(settings, metrics),
+        # FastAPI's pages load their scripts from a CDN: /docs is served from the installed package instead
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.metrics = metrics
     for module in (meta, plan, jobs, plans):
         app.include_router(module.router)
+    if settings.docs:
+        app.include_router(docs_router(app.openapi_url or "/openapi.json", app.title))
     return app
 
 
@@ -58,11 +65,15 @@ def _lifespan(
 ) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        job_store = store or SqliteJobStore(settings.db_path)
+        job_store: JobStore = (
+            store
+            if store is not None
+            else await asyncio.to_thread(SqliteJobStore, settings.db_path, settings.store_busy_timeout_s)
+        )
         pool = executor or LocalProcessExecutor(
             settings.workers,
             settings.cancel_grace_s,
-            WorkerConfig(settings.log_level, settings.log_format, settings.replan_warm_up),
+            WorkerConfig.from_settings(settings),
         )
         manager = JobManager(job_store, pool, settings, metrics)
         app.state.manager = manager

@@ -7,6 +7,7 @@ on httpx, speaking the format's and the service's own pydantic models (``plannin
         job = kc.submit(request)                        # JobModel, state queued/running
         done = kc.wait(job.id, progress=print)          # JobModel once finished; progress gets JobEventModel
         kc.cancel(job.id)                               # JobModel, planner stopped
+        kc.delete(done.id)                              # the finished job and its events are gone
 
 429 (queue full) and 503 (restarting, worker died) are retried with exponential back-off, honouring the
 server's ``Retry-After``; other error answers raise :class:`ApiError` subclasses carrying the server's
@@ -141,6 +142,15 @@ def error_from_response(r: httpx.Response) -> ApiError:
         error = ErrorDetail(f"http_{r.status_code}", r.text[:200] or r.reason_phrase)
     cls = _BY_STATUS.get(r.status_code, ServerError if r.status_code >= 500 else ApiError)
     return cls(r.status_code, error.code, error.message, error.field, _retry_after(r))
+
+
+def _deleted(job_id: str, r: httpx.Response) -> None:
+    """A DELETE's answer: 204 deleted. A 200 is a server that still cancels active jobs on DELETE
+    (deprecated): the job was not finished, so it is not deleted; say so like a server that answers 409."""
+    if r.status_code == 204:
+        return
+    message = f"job {job_id} was not finished: the server cancelled it instead (delete it now that it is)"
+    raise ConflictError(409, "job_not_finished", message, "job_id")
 
 
 def _body(request: Request) -> dict[str, Any]:
@@ -279,8 +289,14 @@ class KinoptClient(_Base):
             cursor = page.next_cursor
 
     def cancel(self, job_id: str) -> JobModel:
-        """Cancel (``DELETE``); returns once the planner stopped."""
-        return JobModel.model_validate(self._request("DELETE", f"/v1/jobs/{job_id}").json())
+        """Cancel (``POST /v1/jobs/{id}/cancel``); returns once the planner stopped."""
+        return JobModel.model_validate(self._request("POST", f"/v1/jobs/{job_id}/cancel").json())
+
+    def delete(self, job_id: str) -> None:
+        """Delete a finished job and its events (``DELETE /v1/jobs/{id}``). A queued or running job raises
+        :class:`ConflictError` ``job_not_finished`` (a server that still cancels on DELETE has cancelled it:
+        delete it again)."""
+        _deleted(job_id, self._request("DELETE", f"/v1/jobs/{job_id}"))
 
     def strike(
         self, plan_id: str, sign: int, state: StartModel | None = None, time_s: float | None = None
@@ -435,7 +451,10 @@ class AsyncKinoptClient(_Base):
         return JobPageModel.model_validate((await self._request("GET", "/v1/jobs", params=params)).json())
 
     async def cancel(self, job_id: str) -> JobModel:
-        return JobModel.model_validate((await self._request("DELETE", f"/v1/jobs/{job_id}")).json())
+        return JobModel.model_validate((await self._request("POST", f"/v1/jobs/{job_id}/cancel")).json())
+
+    async def delete(self, job_id: str) -> None:
+        _deleted(job_id, await self._request("DELETE", f"/v1/jobs/{job_id}"))
 
     async def strike(
         self, plan_id: str, sign: int, state: StartModel | None = None, time_s: float | None = None

@@ -22,6 +22,7 @@ class ServiceErrorCode(StrEnum):
     NOT_FOUND = "not_found"  # 404
     METHOD_NOT_ALLOWED = "method_not_allowed"  # 405
     JOB_FINISHED = "job_finished"  # 409: cancelling a job that already succeeded or failed
+    JOB_NOT_FINISHED = "job_not_finished"  # 409: deleting a job that is still queued or running
     NO_CONTINGENCY = "no_contingency"  # 409: a strike on a plan without verified contingency branches
     NO_TRAJECTORY = "no_trajectory"  # 409: a replan from a plan without a trajectory
     PAYLOAD_TOO_LARGE = "payload_too_large"  # 413
@@ -30,6 +31,7 @@ class ServiceErrorCode(StrEnum):
     QUEUE_FULL = "queue_full"  # 429
     WORKER_CRASHED = "worker_crashed"  # 503 (sync) / job failure reason
     SHUTTING_DOWN = "shutting_down"  # 503
+    STORE_UNAVAILABLE = "store_unavailable"  # 503: the job store is locked, damaged or unreadable
     REQUEST_TIMEOUT = "request_timeout"  # 504
     INTERRUPTED = "interrupted"  # job failure: the server stopped while it ran, too many times
     INTERNAL = "internal_error"  # 500
@@ -58,6 +60,14 @@ def error_response(
     if detail is not None:
         body["detail"] = detail
     return JSONResponse(status_code=status, content=jsonable_encoder(body), headers=headers)
+
+
+def internal_error(reference: str) -> ErrorDetail:
+    """What a client is told of a bug: nothing of the exception (its type and text may reveal internals or be
+    huge), only a reference that the server's log line carries with the details."""
+    return ErrorDetail(
+        ServiceErrorCode.INTERNAL, f"internal error (reference {reference}); the details are in the server log"
+    )
 
 
 # What a failed task's status may be answered as; anything else (a cancel, 499) means the server gave up on

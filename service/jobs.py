@@ -3,37 +3,52 @@
 It owns the one queue of plans waiting for a worker: asynchronous jobs (in the store, so they survive a
 restart) and synchronous plans (in memory, someone is waiting on the connection), served oldest first. It turns
 the executor's reports into job state changes and event-log entries, wakes the coroutines waiting on a job
-(SSE streams, ``DELETE``), applies back-pressure (:class:`~service.errors.ServiceError` 429 with Retry-After)
-and, on shutdown, puts interrupted jobs back in the queue for the next start.
+(SSE streams, cancels), applies back-pressure (:class:`~service.errors.ServiceError` 429 with Retry-After),
+purges finished jobs past their retention and, on shutdown, puts interrupted jobs back in the queue for the
+next start.
+
+The store blocks (a lock held by another process, a slow disk), so the event loop never calls it: the
+coroutines here run every store call in a small thread pool (:meth:`JobManager.io`), dispatching runs in that
+pool too, and the executor's reports are written by a :class:`~service.store.StoreWriter` thread that retries
+through store faults. A fault reaches the routes as :class:`~service.store.StoreUnavailable` (503).
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import contextvars
+import functools
 import logging
 import math
 import threading
 import time
 import uuid
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager, suppress
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from kinopt.core.errors import ErrorDetail
 from kinopt.service.errors import ServiceError, ServiceErrorCode
-from kinopt.service.executor import Executor
-from kinopt.service.job import JobRecord, JobState
+from kinopt.service.executor import Executor, PoolStats
+from kinopt.service.job import EventRecord, JobRecord, JobState
 from kinopt.service.logs import job_id_var
 from kinopt.service.metrics import Metrics
 from kinopt.service.settings import Settings
-from kinopt.service.store import JobStore
+from kinopt.service.store import JobStore, StoreUnavailable, StoreWriter
 from kinopt.service.tasks import PlanTask, StrikeTask, Task, TaskOutcome
 
 log = logging.getLogger(__name__)
 
 SYNC_PREFIX = "sync-"
+# Threads for the store calls of requests and dispatching: enough that a few calls waiting out a busy
+# timeout do not hold up the others (SQLite readers run side by side; writers queue on the store's lock).
+STORE_THREADS = 8
+STARTUP_STORE_WAIT_S = 30.0  # start-up's recovery waits this long for a locked store before giving up
+
+_R = TypeVar("_R")
 
 
 @dataclass
@@ -45,24 +60,66 @@ class _SyncTask:
     future: asyncio.Future[TaskOutcome]
 
 
+@dataclass(frozen=True)
+class Readiness:
+    """Whether the service can take work: its store answers reads and writes, a worker is up, it is not
+    stopping. ``store`` / ``workers``: "ok" or what is wrong."""
+
+    ready: bool
+    store: str
+    workers: str
+    workers_up: int
+    workers_expected: int
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    """What a finished task does to its job, decided once when the executor reports it (a retried write
+    applies the same decision)."""
+
+    requeue: bool
+    state: JobState
+    plan_status: str | None
+    result: dict[str, Any] | None
+    error: ErrorDetail | None
+    cancel_requested_at: float | None
+    elapsed_s: float
+    crashed: bool = False  # its worker died: queued again while it has attempts left (``_retry_crash``)
+
+
+def purge_interval_s(retention_s: float) -> float:
+    """How often finished jobs are purged: a tenth of the retention, between 1 s and an hour."""
+    return max(1.0, min(3600.0, retention_s / 10.0))
+
+
 class JobManager:
-    """Implements :class:`~service.executor.TaskSink`; called from the event loop and the executor's thread."""
+    """Implements :class:`~service.executor.TaskSink`; called from the event loop (coroutines), the store
+    threads and the executor's I/O thread."""
 
     def __init__(self, store: JobStore, executor: Executor, settings: Settings, metrics: Metrics) -> None:
         self.store, self.executor, self.settings, self.metrics = store, executor, settings, metrics
-        self._lock = threading.RLock()  # dispatch: queue -> worker, and cancel of a running task
+        self._lock = (
+            threading.RLock()
+        )  # dispatch: queue -> worker, and cancel of a running task (store threads)
+        self._sync_lock = threading.Lock()  # the sync deques only; never held across a store call
         self._sync: collections.deque[_SyncTask] = collections.deque()
         self._sync_running: dict[str, _SyncTask] = {}
         self._cancel_requested: dict[str, float] = {}  # job id -> monotonic time of the request
         self._waiters: dict[str, set[asyncio.Event]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
+        self._stopped = asyncio.Event()
         self._mean_task_s = 2.0  # running mean of task durations, for Retry-After
+        self._queued_seen = 0  # the last queued-job count read, for when the store cannot be read
+        self._pool = ThreadPoolExecutor(max_workers=STORE_THREADS, thread_name_prefix="kinopt-store")
+        self._writer = StoreWriter(self._notify)
+        self._maintenance: asyncio.Task[None] | None = None
 
     # --- life cycle --------------------------------------------------------------------------------------
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
-        recovery = self.store.recover(self.settings.max_attempts)
+        self._writer.start()
+        recovery = await self._startup_call(self.store.recover, self.settings.max_attempts)
         if recovery.requeued or recovery.failed:
             log.warning(
                 "recovered jobs left by the previous run: %d re-queued, %d failed as interrupted",
@@ -70,20 +127,43 @@ class JobManager:
                 len(recovery.failed),
                 extra={"requeued": recovery.requeued, "failed": recovery.failed},
             )
+        if self.settings.job_retention_s > 0:
+            await self._startup_call(self.purge)
         self.metrics.bind(self.pending, lambda: float(self.executor.busy()), self.executor.workers)
         self.executor.start(self)
-        self.kick()
+        self.request_kick()
+        self._maintenance = asyncio.create_task(self._maintain(), name="kinopt-maintenance")
+
+    async def _startup_call(self, fn: Callable[..., _R], *args: Any) -> _R:
+        """A store call at start-up, retried while the store is unavailable (nothing is served yet)."""
+        deadline = time.monotonic() + STARTUP_STORE_WAIT_S
+        while True:
+            try:
+                return await self.io(fn, *args)
+            except StoreUnavailable as exc:
+                if time.monotonic() >= deadline:
+                    raise
+                log.warning("job store unavailable at start-up (%s): retrying", exc.reason)
+                await asyncio.sleep(self.settings.store_busy_timeout_s)
 
     async def stop(self) -> None:
         """Stop taking work; running jobs are cancelled and re-queued (attempt not counted), waiting sync plans
-        get 503; then the workers stop."""
+        get 503; then the workers stop and the pending store writes are flushed."""
         self._stopping = True
-        with self._lock:
+        self._stopped.set()
+        with self._sync_lock:
             waiting = list(self._sync)
             self._sync.clear()
         for task in waiting:
             self._resolve(task, _shutting_down())
+        if self._maintenance is not None:
+            self._maintenance.cancel()
+            with suppress(asyncio.CancelledError):
+                await self._maintenance
         await asyncio.to_thread(self.executor.shutdown)
+        # the executor's last reports (jobs re-queued) are in the writer's queue: write them before closing
+        await asyncio.to_thread(self._writer.stop, max(5.0, 3 * self.settings.store_busy_timeout_s))
+        self._pool.shutdown(wait=False, cancel_futures=True)
         for events in self._waiters.values():
             for ev in events:
                 ev.set()
@@ -92,12 +172,61 @@ class JobManager:
     def stopping(self) -> bool:
         return self._stopping
 
+    async def io(self, fn: Callable[..., _R], *args: Any) -> _R:
+        """Run a blocking (store) call in the store threads, with the caller's context (request and job ids
+        in the log lines)."""
+        loop = asyncio.get_running_loop()
+        ctx = contextvars.copy_context()
+        return await loop.run_in_executor(self._pool, functools.partial(ctx.run, fn, *args))
+
+    async def _maintain(self) -> None:
+        """Purge finished jobs past their retention, every :func:`purge_interval_s` (also run at start-up)."""
+        retention = self.settings.job_retention_s
+        if retention <= 0:
+            return
+        while not self._stopping:
+            with suppress(TimeoutError):
+                await asyncio.wait_for(self._stopped.wait(), purge_interval_s(retention))
+            if self._stopping:
+                return
+            try:
+                await self.io(self.purge)
+            except StoreUnavailable as exc:
+                log.warning("retention purge skipped: %s", exc.reason)
+
+    def purge(self) -> int:
+        """Remove the jobs that finished more than ``job_retention_s`` ago, with their events (store thread)."""
+        removed = self.store.purge(time.time() - self.settings.job_retention_s)
+        if removed:
+            log.info("purged %d finished jobs older than %.0f s", removed, self.settings.job_retention_s)
+        return removed
+
+    async def readiness(self) -> Readiness:
+        """The store (a read and a write transaction, within the busy timeout) and the workers."""
+        store = "ok"
+        try:
+            await self.io(self.store.check)
+        except StoreUnavailable as exc:
+            log.warning("not ready: %s (%s)", exc.reason, exc.__cause__)
+            store = exc.reason
+        expected = self.executor.workers
+        up = await asyncio.to_thread(lambda: self.executor.idle() + self.executor.busy())
+        workers = "ok" if up > 0 else f"no planning worker is up (0 of {expected})"
+        if self._stopping:
+            workers = "the server is shutting down"
+        return Readiness(store == "ok" and workers == "ok", store, workers, up, expected)
+
     # --- queue -------------------------------------------------------------------------------------------
     def pending(self) -> float:
-        """Plans waiting for a worker."""
-        return float(self.store.count(JobState.QUEUED) + len(self._sync))
+        """Plans waiting for a worker (store thread). When the store cannot be read, the last count read."""
+        with suppress(StoreUnavailable):
+            self._queued_seen = self.store.count(JobState.QUEUED)
+        with self._sync_lock:
+            waiting = len(self._sync)
+        return float(self._queued_seen + waiting)
 
     def _admit(self) -> None:
+        """429 when the queue is full, 503 while stopping (store thread: it counts the queued jobs)."""
         if self._stopping:
             raise ServiceError(503, _SHUTTING_DOWN, {"Retry-After": "5"})
         waiting = self.pending() - self.executor.idle()
@@ -116,46 +245,113 @@ class JobManager:
         est = self._mean_task_s * (waiting + 1) / max(1, self.executor.workers)
         return int(min(120, max(1, math.ceil(est))))
 
-    def kick(self) -> None:
-        """Hand waiting plans to idle workers, oldest first."""
+    def request_kick(self) -> None:
+        """Dispatch waiting plans soon, in a store thread (callable from any thread; never blocks)."""
         if self._stopping:
             return
+        with suppress(RuntimeError):  # the pool is shut down: the server is stopping
+            self._pool.submit(self._kick_or_retry)
+
+    def _kick_or_retry(self) -> None:
+        try:
+            self.kick()
+        except StoreUnavailable as exc:
+            log.warning("dispatch waits for the job store: %s", exc.reason)
+            self._kick_later(self.settings.store_busy_timeout_s)
+        except Exception:  # a bug must not leave the queue stalled for good
+            log.exception("dispatch failed")
+            self._kick_later(1.0)
+
+    def _kick_later(self, delay_s: float) -> None:
+        loop = self._loop
+        if loop is None or self._stopping:
+            return
+        with suppress(RuntimeError):  # the loop closed meanwhile
+            loop.call_soon_threadsafe(loop.call_later, delay_s, self.request_kick)
+
+    def kick(self) -> None:
+        """Hand waiting plans to idle workers, oldest first (store thread). Synchronous plans go on even when
+        the store cannot be read; the jobs then wait (StoreUnavailable, and the caller retries)."""
+        if self._stopping:
+            return
+        store_fault: StoreUnavailable | None = None
         with self._lock:
             while self.executor.idle() > 0:
-                job = self.store.oldest_queued()
-                sync = self._sync[0] if self._sync else None
+                job: JobRecord | None = None
+                if store_fault is None:
+                    try:
+                        job = self.store.oldest_queued()
+                    except StoreUnavailable as exc:
+                        store_fault = exc
+                with self._sync_lock:
+                    sync = self._sync[0] if self._sync else None
                 if job is None and sync is None:
-                    return
+                    break
                 if sync is not None and (job is None or sync.created_at <= job.created_at):
-                    self._sync.popleft()
-                    if sync.future.done():  # its client gave up
-                        continue
-                    hard = sync.budget_s + self.settings.sync_timeout_grace_s
-                    if not self.executor.submit(sync.task_id, sync.task, hard, events=False):
-                        self._sync.appendleft(sync)
-                        return
-                    self._sync_running[sync.task_id] = sync
+                    if not self._start_sync(sync):
+                        break
                     continue
                 assert job is not None
-                running = self.store.mark_running(job.id)
-                if running is None:
-                    continue
-                hard = running.budget_s + self.settings.sync_timeout_grace_s
-                if not self.executor.submit(running.id, PlanTask(running.request), hard):
-                    self.store.requeue(running.id, count_attempt=False)
-                    return
-                log.info("job started (attempt %d)", running.attempts, extra={"job_id": running.id})
-                self._notify(running.id)
+                if not self._start_job(job):
+                    break
+        if store_fault is not None:
+            raise store_fault
+
+    def _start_sync(self, sync: _SyncTask) -> bool:
+        with self._sync_lock:
+            if not self._sync or self._sync[0] is not sync:
+                return True  # given up meanwhile: look again
+            self._sync.popleft()
+        if sync.future.done():  # its client gave up
+            return True
+        hard = sync.budget_s + self.settings.sync_timeout_grace_s
+        with self._sync_lock:
+            self._sync_running[sync.task_id] = sync
+        if not self.executor.submit(sync.task_id, sync.task, hard, events=False):
+            with self._sync_lock:
+                self._sync_running.pop(sync.task_id, None)
+                self._sync.appendleft(sync)
+            return False
+        return True
+
+    def _start_job(self, job: JobRecord) -> bool:
+        running = self.store.mark_running(job.id)
+        if running is None:
+            return True
+        hard = running.budget_s + self.settings.sync_timeout_grace_s
+        if not self.executor.submit(running.id, PlanTask(running.request), hard):
+            self.store.requeue(running.id, count_attempt=False)
+            return False
+        log.info("job started (attempt %d)", running.attempts, extra={"job_id": running.id})
+        self._notify(running.id)
+        return True
 
     # --- jobs --------------------------------------------------------------------------------------------
-    def job(self, job_id: str) -> JobRecord:
+    async def job(self, job_id: str) -> JobRecord:
         """The stored job (a plan id is a job id), or 404."""
-        rec = self.store.get(job_id)
+        rec = await self.io(self.store.get, job_id)
         if rec is None:
             raise not_found(job_id)
         return rec
 
-    def submit_job(self, request: dict[str, Any], budget_s: float) -> JobRecord:
+    async def list_jobs(self, limit: int, before_seq: int | None, state: JobState | None) -> list[JobRecord]:
+        return await self.io(self.store.list_jobs, limit, before_seq, state)
+
+    async def events(self, job_id: str, after_seq: int) -> list[EventRecord]:
+        return await self.io(self.store.events, job_id, after_seq)
+
+    async def state(self, job_id: str) -> JobState | None:
+        return await self.io(self.store.state, job_id)
+
+    async def create_finished(
+        self, request: dict[str, Any], budget_s: float, plan_status: str, result: dict[str, Any]
+    ) -> JobRecord:
+        return await self.io(self.store.create_finished, request, budget_s, plan_status, result)
+
+    async def submit_job(self, request: dict[str, Any], budget_s: float) -> JobRecord:
+        return await self.io(self._submit_job, request, budget_s)
+
+    def _submit_job(self, request: dict[str, Any], budget_s: float) -> JobRecord:
         self._admit()
         rec = self.store.create(request, budget_s)
         token = job_id_var.set(rec.id)
@@ -163,17 +359,25 @@ class JobManager:
             log.info("job accepted (budget %.1f s)", budget_s)
         finally:
             job_id_var.reset(token)
-        self.kick()
-        return self.store.get(rec.id) or rec
+        self.request_kick()
+        return rec
 
     async def cancel_job(self, job_id: str) -> JobRecord:
         """Cancel a queued or running job and return it once the planner has stopped (within the executor's
         cancel grace). Cancelling a cancelled job is a no-op; a succeeded or failed one is a 409."""
+        rec, waiting = await self.io(self._cancel, job_id)
+        if not waiting:
+            return rec
+        done = await self.wait_terminal(job_id, timeout_s=self.settings.cancel_grace_s + 5.0)
+        return done or rec
+
+    def _cancel(self, job_id: str) -> tuple[JobRecord, bool]:
+        """(the job, whether the planner has to be waited for) (store thread)."""
         rec = self.store.get(job_id)
         if rec is None:
             raise not_found(job_id)
         if rec.state is JobState.CANCELLED:
-            return rec
+            return rec, False
         if rec.state.terminal:
             raise ServiceError(
                 409, ErrorDetail(ServiceErrorCode.JOB_FINISHED, f"job {job_id} already {rec.state}")
@@ -185,17 +389,33 @@ class JobManager:
                 self.metrics.cancel_latency.observe(time.monotonic() - t0)
                 log.info("job cancelled while queued", extra={"job_id": job_id})
                 self._notify(job_id)
-            else:
-                self._cancel_requested[job_id] = t0
-                self.executor.cancel(job_id)
-        done = await self.wait_terminal(job_id, timeout_s=self.settings.cancel_grace_s + 5.0)
-        return done or rec
+                return self.store.get(job_id) or rec, False
+            self._cancel_requested[job_id] = t0
+            self.executor.cancel(job_id)
+        return rec, True
+
+    async def delete_job(self, job_id: str) -> JobRecord | None:
+        """Remove a finished job and its events (None). A queued or running job: the record as it is (the
+        caller decides: 409, or the deprecated cancel). 404 if there is no such job."""
+        return await self.io(self._delete, job_id)
+
+    def _delete(self, job_id: str) -> JobRecord | None:
+        if self.store.delete(job_id):
+            log.info("job deleted", extra={"job_id": job_id})
+            self._notify(job_id)
+            return None
+        rec = self.store.get(job_id)
+        if rec is None:
+            raise not_found(job_id)
+        if rec.state.terminal:  # it finished between the two calls
+            return self._delete(job_id)
+        return rec
 
     async def wait_terminal(self, job_id: str, timeout_s: float) -> JobRecord | None:
         deadline = time.monotonic() + timeout_s
         async with self.subscribe(job_id) as ev:
             while True:
-                rec = self.store.get(job_id)
+                rec = await self.io(self.store.get, job_id)
                 if rec is None or rec.state.terminal or time.monotonic() >= deadline:
                     return rec
                 await self.wait_for(ev, min(0.5, max(0.0, deadline - time.monotonic())))
@@ -204,22 +424,19 @@ class JobManager:
     async def run_sync(self, work: Task, budget_s: float) -> TaskOutcome:
         """Run a task now (queued with the jobs: 429 when the queue is full); 504 if no answer within budget +
         grace (the task is then cancelled)."""
-        self._admit()
+        await self.io(self._admit)
         assert self._loop is not None
         task = _SyncTask(
             SYNC_PREFIX + uuid.uuid4().hex, work, budget_s, time.time(), self._loop.create_future()
         )
-        with self._lock:
+        with self._sync_lock:
             self._sync.append(task)
-        self.kick()
+        self.request_kick()
         timeout = budget_s + self.settings.sync_timeout_grace_s
         try:
             return await asyncio.wait_for(asyncio.shield(task.future), timeout)
         except TimeoutError:
-            with self._lock:
-                if task in self._sync:
-                    self._sync.remove(task)
-                self.executor.cancel(task.task_id)
+            await self.io(self._abandon_sync, task)
             error = ErrorDetail(
                 ServiceErrorCode.REQUEST_TIMEOUT, f"no answer within {timeout:.0f} s", "options.budget_s"
             )
@@ -228,37 +445,42 @@ class JobManager:
             if not task.future.done():
                 task.future.cancel()
 
+    def _abandon_sync(self, task: _SyncTask) -> None:
+        """A synchronous plan's client gave up: out of the queue, or stopped (store thread: under the dispatch
+        lock, so it is not being handed to a worker meanwhile)."""
+        with self._lock:
+            with self._sync_lock:
+                if task in self._sync:
+                    self._sync.remove(task)
+            self.executor.cancel(task.task_id)
+
     def _resolve(self, task: _SyncTask, outcome: TaskOutcome) -> None:
         def set_result() -> None:
             if not task.future.done():
                 task.future.set_result(outcome)
 
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(set_result)
+            with suppress(RuntimeError):  # the loop closed meanwhile
+                self._loop.call_soon_threadsafe(set_result)
 
-    # --- TaskSink (executor I/O thread) ------------------------------------------------------------------
+    # --- TaskSink (executor I/O thread: must not wait for the store) -------------------------------------
     def on_events(self, task_id: str, events: list[dict[str, Any]]) -> None:
         if task_id.startswith(SYNC_PREFIX) or not events:
             return
-        self.store.append_events(task_id, events)
-        self._notify(task_id)
+        self._writer.put(task_id, f"{len(events)} events", lambda: self.store.append_events(task_id, events))
 
     def on_done(self, task_id: str, outcome: TaskOutcome) -> None:
         self._mean_task_s += 0.2 * (max(0.05, outcome.elapsed_s) - self._mean_task_s)
         if task_id.startswith(SYNC_PREFIX):
-            with self._lock:
+            with self._sync_lock:
                 task = self._sync_running.pop(task_id, None)
             self._observe("strike" if task and isinstance(task.task, StrikeTask) else "sync", outcome)
             if task is not None:
                 self._resolve(task, _shutting_down() if self._stopping and outcome.cancelled else outcome)
             return
         self._observe("job", outcome)
-        token = job_id_var.set(task_id)
-        try:
-            self._finish_job(task_id, outcome)
-        finally:
-            job_id_var.reset(token)
-        self._notify(task_id)
+        decided = self._decide(task_id, outcome)
+        self._writer.put(task_id, "the job's outcome", lambda: self._record(task_id, decided))
 
     def _observe(self, kind: str, outcome: TaskOutcome) -> None:
         """``kinopt_plans_total`` by kind (job, sync, strike) and outcome: the plan status (a strike's solver
@@ -270,33 +492,69 @@ class JobManager:
         elif outcome.response is not None:
             self.metrics.observe_result(kind, outcome.response)
 
-    def _finish_job(self, job_id: str, outcome: TaskOutcome) -> None:
+    def _decide(self, job_id: str, outcome: TaskOutcome) -> _Outcome:
         requested = self._cancel_requested.pop(job_id, None)
         response = outcome.response
         plan_status = str(response["status"]) if response is not None else None
-        if requested is not None:
-            self.metrics.cancel_latency.observe(time.monotonic() - requested)
-            state = JobState.CANCELLED
-            error = None
+        requeue = False
+        if requested is not None and (outcome.cancelled or response is None):
+            state, error = JobState.CANCELLED, None
         elif self._stopping and outcome.cancelled:
-            if self.store.requeue(job_id, count_attempt=False):
-                log.info("job interrupted by shutdown: re-queued for the next start")
-            return
-        elif response is not None:
+            state, error, requeue = JobState.QUEUED, None, True
+        elif response is not None:  # also when a cancel came too late: the plan had finished
             state, error = JobState.SUCCEEDED, None
         else:
             state, error = JobState.FAILED, outcome.error
-        if self.store.finish(job_id, state, plan_status=plan_status, result=response, error=error):
-            self.metrics.jobs.labels(str(state)).inc()
-            log.info(
-                "job %s in %.3f s%s",
-                state,
-                outcome.elapsed_s,
-                f" ({plan_status})" if plan_status else f" ({error.code})" if error else "",
-            )
+        crashed = error is not None and error.code == ServiceErrorCode.WORKER_CRASHED and not self._stopping
+        return _Outcome(requeue, state, plan_status, response, error, requested, outcome.elapsed_s, crashed)
+
+    def _record(self, job_id: str, out: _Outcome) -> None:
+        """Apply a decided outcome to the store (writer thread; retried as a whole on a store fault)."""
+        token = job_id_var.set(job_id)
+        try:
+            if out.requeue:
+                if self.store.requeue(job_id, count_attempt=False):
+                    log.info("job interrupted by shutdown: re-queued for the next start")
+                return
+            if out.crashed and self._retry_crash(job_id, out):
+                return
+            if self.store.finish(
+                job_id, out.state, plan_status=out.plan_status, result=out.result, error=out.error
+            ):
+                self.metrics.jobs.labels(str(out.state)).inc()
+                if out.cancel_requested_at is not None:
+                    self.metrics.cancel_latency.observe(time.monotonic() - out.cancel_requested_at)
+                detail = out.plan_status or (out.error.code if out.error else "")
+                log.info("job %s in %.3f s%s", out.state, out.elapsed_s, f" ({detail})" if detail else "")
+        finally:
+            job_id_var.reset(token)
+
+    def _retry_crash(self, job_id: str, out: _Outcome) -> bool:
+        """A job whose worker died is queued again (the attempt counts) until it has been started
+        ``max_attempts`` times; then it fails with ``worker_crashed``, so a request that kills every worker
+        that takes it is not retried for ever. (A crash may be the machine's, the kernel's OOM killer, as well
+        as the request's: hence the retries.) Writer thread."""
+        rec = self.store.get(job_id)
+        if rec is None or rec.attempts >= self.settings.max_attempts:
+            return False
+        if not self.store.requeue(job_id, count_attempt=True):
+            return False
+        self.metrics.jobs_retried.labels(str(ServiceErrorCode.WORKER_CRASHED)).inc()
+        message = out.error.message if out.error else ""
+        log.warning(
+            "job's worker died on attempt %d of %d (%s): queued again",
+            rec.attempts,
+            self.settings.max_attempts,
+            message,
+        )
+        self.request_kick()
+        return True
 
     def on_capacity(self) -> None:
-        self.kick()
+        self.request_kick()
+
+    def on_pool(self, stats: PoolStats) -> None:
+        self.metrics.observe_pool(stats)
 
     # --- waking waiters ----------------------------------------------------------------------------------
     def _notify(self, job_id: str) -> None:

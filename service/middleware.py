@@ -1,5 +1,6 @@
 """The HTTP middleware, pure ASGI (so they also see 404s, and bodies before routing): request context (ids, access
-log, request metrics), CORS, API keys, body limit; :func:`middleware_stack` puts them in order."""
+log, request metrics, the last resort for bugs), security headers, CORS, API keys, body limit;
+:func:`middleware_stack` puts them in order."""
 
 from __future__ import annotations
 
@@ -14,13 +15,18 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from kinopt.core.errors import ErrorDetail
 from kinopt.service.errors import ServiceErrorCode, error_response
+from kinopt.service.handlers import internal_error_response
 from kinopt.service.logs import request_id_var
 from kinopt.service.metrics import Metrics
 from kinopt.service.settings import Settings
 
 access_log = logging.getLogger("kinopt.access")
 
-PUBLIC_PATHS = frozenset({"/healthz", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"})
+PUBLIC_PATHS = frozenset({"/healthz", "/readyz", "/openapi.json", "/docs"})
+PUBLIC_PREFIXES = ("/docs/static/",)  # Swagger UI's own files (``service.routers.docs``)
+# Every answer is JSON or plain text unless a route sets its own policy (the viewer and docs pages): nothing
+# may be loaded, run or framed from it.
+API_CSP = "default-src 'none'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
 _UNAUTHORIZED = ErrorDetail(
     ServiceErrorCode.UNAUTHORIZED,
     "a valid API key is required (Authorization: Bearer <key> or X-API-Key)",
@@ -29,7 +35,10 @@ _UNAUTHORIZED = ErrorDetail(
 
 
 class RequestContextMiddleware:
-    """Request id (``X-Request-ID`` in, or generated; always echoed), access log line, request metrics."""
+    """Request id (``X-Request-ID`` in, or generated; always echoed), access log line, request metrics. An
+    exception that no handler took (a bug) is answered here as the generic 500 naming the request id: let
+    through, the server would log it again and close the connection, so a keep-alive client's next request
+    would fail too."""
 
     def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         self.app, self.metrics = app, metrics
@@ -53,8 +62,20 @@ class RequestContextMiddleware:
                 message["headers"] = [*message["headers"], (b"x-request-id", rid.encode("latin-1"))]
             await send(message)
 
+        started = False
+
+        async def send_tracked(message: Message) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send_with_id(message)
+
         try:
-            await self.app(scope, receive, send_with_id)
+            await self.app(scope, receive, send_tracked)
+        except Exception as exc:
+            if started:  # too late for a 500: the answer is cut short (logged with the traceback)
+                access_log.error("error after the answer started", exc_info=exc)
+            else:
+                await internal_error_response(exc)(scope, receive, send_with_id)
         finally:
             elapsed = time.perf_counter() - t0
             route = getattr(scope.get("route"), "path", None) or "unmatched"
@@ -70,6 +91,32 @@ class RequestContextMiddleware:
                 extra={"route": route, "status": status, "duration_ms": round(1000 * elapsed, 2)},
             )
             request_id_var.reset(token)
+
+
+class SecurityHeadersMiddleware:
+    """``X-Content-Type-Options: nosniff`` on every answer, and :data:`API_CSP` on those without their own
+    ``Content-Security-Policy``."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                names = {name.lower() for name, _ in headers}
+                if b"x-content-type-options" not in names:
+                    headers.append((b"x-content-type-options", b"nosniff"))
+                if b"content-security-policy" not in names:
+                    headers.append((b"content-security-policy", API_CSP.encode()))
+                message["headers"] = headers
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
 
 
 class BodyLimitMiddleware:
@@ -131,7 +178,9 @@ class ApiKeyMiddleware:
         return ok
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope.get("path") in PUBLIC_PATHS or scope.get("method") == "OPTIONS":
+        path = str(scope.get("path", ""))
+        public = path in PUBLIC_PATHS or path.startswith(PUBLIC_PREFIXES)
+        if scope["type"] != "http" or public or scope.get("method") == "OPTIONS":
             await self.app(scope, receive, send)
             return
         headers = dict(scope.get("headers") or [])
@@ -147,9 +196,10 @@ class ApiKeyMiddleware:
 
 
 def middleware_stack(settings: Settings, metrics: Metrics) -> list[Middleware]:
-    """Outermost first: the request context (ids, logs, metrics) sees everything, then CORS, then the key check
-    (before any body is read, so unauthenticated clients learn nothing about limits), then the body limit."""
-    stack = [Middleware(RequestContextMiddleware, metrics=metrics)]
+    """Outermost first: the request context (ids, logs, metrics) sees everything, then the security headers (on
+    every answer, refusals included), then CORS, then the key check (before any body is read, so
+    unauthenticated clients learn nothing about limits), then the body limit."""
+    stack = [Middleware(RequestContextMiddleware, metrics=metrics), Middleware(SecurityHeadersMiddleware)]
     if settings.cors_origin_list:
         stack.append(
             Middleware(

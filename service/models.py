@@ -103,6 +103,17 @@ def job_event_model(ev: EventRecord) -> JobEventModel:
     return JobEventModel(seq=ev.seq, kind=ev.kind, stage=ev.stage, data=ev.data, wall_time=ev.wall_time)
 
 
+class ReadinessModel(BaseModel):
+    """``GET /readyz``: ``status`` ``ready`` (200) or ``not_ready`` (503); ``store`` and ``workers`` are "ok"
+    or say what is wrong; ``workers_up`` of ``workers_expected`` planning workers are up."""
+
+    status: Literal["ready", "not_ready"]
+    store: str
+    workers: str
+    workers_up: int
+    workers_expected: int
+
+
 # --- replans and strikes ---------------------------------------------------------------------------------
 class ReplanRequestModel(BaseModel):
     """time_s: now on the plan clock (t = 0 at the first plan's start) [s]; state: the measured state now;

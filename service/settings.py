@@ -43,6 +43,17 @@ class Settings(BaseSettings):
     """after a plan among moving obstacles, the worker builds its replans' NLP while idle (passed to the worker
     processes at start-up)"""
 
+    # --- job store ---------------------------------------------------------------------------------------
+    store_busy_timeout_s: float = Field(default=1.0, gt=0, le=30)
+    """how long a store call waits for a lock another connection or process holds before the request is
+    answered 503 ``store_unavailable`` (a write of this server takes milliseconds)"""
+    job_retention_s: float = Field(default=30 * 86400.0, ge=0)
+    """finished jobs older than this (since they finished) are deleted with their events, at start-up and
+    every tenth of it (at most hourly); 0: kept until deleted"""
+    legacy_delete_cancels: bool = True
+    """``DELETE /v1/jobs/{id}`` on a queued or running job cancels it (deprecated, with a ``Deprecation``
+    header); false: 409 ``job_not_finished`` (cancel with ``POST /v1/jobs/{id}/cancel``)"""
+
     # --- limits ------------------------------------------------------------------------------------------
     max_sync_budget_s: float = Field(default=30.0, gt=0)
     """cap on ``options.budget_s`` for ``POST /v1/plan``"""
@@ -63,6 +74,9 @@ class Settings(BaseSettings):
     ``X-API-Key: <key>``"""
     cors_origins: str = ""
     """comma-separated origins allowed by CORS; empty: no CORS headers at all"""
+    docs: bool = True
+    """serve the interactive API docs at ``/docs`` (Swagger UI from the installed package, nothing fetched
+    from the internet); false: 404"""
 
     # --- logging -----------------------------------------------------------------------------------------
     log_level: str = "INFO"

@@ -222,8 +222,12 @@ class SqliteJobStore:
                 str(self.path), check_same_thread=False, isolation_level=None, timeout=self.busy_timeout_s
             )
             db.row_factory = sqlite3.Row
-            db.execute("PRAGMA synchronous=NORMAL")
-            db.execute("PRAGMA foreign_keys=ON")  # per connection: the events of a deleted job go with it
+            try:
+                db.execute("PRAGMA synchronous=NORMAL")
+                db.execute("PRAGMA foreign_keys=ON")  # per connection: the events of a deleted job go with it
+            except sqlite3.Error:
+                db.close()
+                raise
             with self._connections_lock:
                 self._connections.append(db)
             self._local.db = db

@@ -10,7 +10,10 @@ written by ``kinopt plot plan.json --html view.html``. Kept apart from the algor
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import html
+import re
 from typing import Any
 
 import numpy as np
@@ -278,3 +281,21 @@ def _title(response: PlanResponseModel | None) -> str:
     if response.reason:
         t += f" - {response.reason}"
     return t
+
+
+_INLINE_SCRIPT = re.compile(r"<script\b[^>]*>(.*?)</script>", re.DOTALL)
+
+
+def content_security_policy(page: str) -> str:
+    """The ``Content-Security-Policy`` of a :func:`render_html` page served over HTTP: only its own inline
+    scripts run (each by its hash: an injected one does not), inline styles (plotly sets them) and data:/blob:
+    images (its image export) are allowed, and nothing may be fetched, framed or submitted."""
+    hashes = " ".join(
+        "'sha256-" + base64.b64encode(hashlib.sha256(body.encode()).digest()).decode() + "'"
+        for body in _INLINE_SCRIPT.findall(page)
+        if body.strip()
+    )
+    return (
+        f"default-src 'none'; script-src {hashes}; style-src 'unsafe-inline'; img-src data: blob:; "
+        "connect-src 'none'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
+    )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
+import uuid
 from typing import assert_never
 
 from kinopt.core.errors import ErrorCode, ErrorDetail, KinoptError
@@ -53,9 +54,11 @@ def run_task(task: Task, cancel: CancelFlag, progress: ProgressSink | None) -> T
                 assert_never(task)
     except KinoptError as exc:
         return TaskOutcome(None, exc.detail, 422, time.perf_counter() - t0)
-    except Exception as exc:  # a bug, not bad input: log it, answer a typed error rather than a dead worker
-        log.exception("task failed")
-        err = ErrorDetail(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+    except Exception:  # a bug, not bad input: log it, answer a typed error rather than a dead worker
+        # the client gets a reference to this log line, not the exception (its text may be huge or internal)
+        ref = uuid.uuid4().hex[:12]
+        log.exception("task failed (error reference %s)", ref, extra={"error_ref": ref})
+        err = ErrorDetail(ErrorCode.INTERNAL, f"internal error (reference {ref}); details in the server log")
         return TaskOutcome(None, err, 500, time.perf_counter() - t0)
     return TaskOutcome(response, None, 200, time.perf_counter() - t0, cancelled=cancel.is_set())
 

@@ -1,17 +1,22 @@
-"""``/v1/jobs``: submit, list, get and cancel asynchronous plans; follow their events (SSE); view them."""
+"""``/v1/jobs``: submit, list, get, cancel and delete asynchronous plans; follow their events (SSE); view them.
+
+Every store call goes through the job manager's store threads (``JobManager.io``), never the event loop."""
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, Query, Response
-from fastapi.responses import HTMLResponse, StreamingResponse
+from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 
+from kinopt.core.errors import ErrorCode, ErrorDetail
 from kinopt.planning.format import PlanRequestModel
 from kinopt.service.deps import ManagerDep, SettingsDep
+from kinopt.service.errors import ServiceError, ServiceErrorCode
 from kinopt.service.job import STATE_EVENT, JobState
 from kinopt.service.jobs import JobManager
 from kinopt.service.limits import check_limits, validate_problem
@@ -25,10 +30,16 @@ from kinopt.service.models import (
     job_summary_model,
 )
 from kinopt.service.routers.openapi import ERRORS, JOB_ERRORS, PLAN_EXAMPLES, TEXT_ROUTE_ERRORS
+from kinopt.service.store import StoreUnavailable
+
+log = logging.getLogger(__name__)
 
 router = APIRouter(tags=["jobs"])
 
 SSE_KEEPALIVE_S = 15.0
+MAX_EVENT_ID = 2**62  # the largest cursor (``after`` / ``Last-Event-ID``): far above any job's event count
+# RFC 9745: when DELETE stopped being the way to cancel (2026-12-15T00:00:00Z)
+DELETE_CANCEL_DEPRECATED = "@1797292800"
 
 
 @router.post(
@@ -45,7 +56,7 @@ async def submit_job(
     # The planner's own checks now, so that a job that cannot be planned is a 422 rather than an accepted job
     # that fails; in a thread: they build the scene's collision objects.
     await asyncio.to_thread(validate_problem, request)
-    rec = manager.submit_job(request.model_dump(mode="json"), request.options.budget_s)
+    rec = await manager.submit_job(request.model_dump(mode="json"), request.options.budget_s)
     response.headers["Location"] = f"/v1/jobs/{rec.id}"
     return job_model(rec)
 
@@ -65,7 +76,7 @@ async def list_jobs(
     state: JobState | None = None,
 ) -> JobPageModel:
     """Jobs newest first, ``limit`` per page."""
-    recs = manager.store.list_jobs(limit + 1, int(cursor) if cursor else None, state)
+    recs = await manager.list_jobs(limit + 1, int(cursor) if cursor else None, state)
     more = len(recs) > limit
     recs = recs[:limit]
     return JobPageModel(
@@ -76,22 +87,63 @@ async def list_jobs(
 
 @router.get("/v1/jobs/{job_id}", operation_id="get_job", response_model=JobModel, responses=JOB_ERRORS)
 async def get_job(job_id: str, manager: ManagerDep) -> JobModel:
-    return job_model(manager.job(job_id))
+    return job_model(await manager.job(job_id))
 
 
-@router.delete(
-    "/v1/jobs/{job_id}",
-    operation_id="cancel_job",
+@router.post(
+    "/v1/jobs/{job_id}/cancel",
+    operation_id="cancel_job_v2",
     response_model=JobModel,
     responses={
         **JOB_ERRORS,
         409: {"model": ErrorResponse, "description": "the job already succeeded or failed"},
     },
 )
-async def cancel_job(job_id: str, manager: ManagerDep) -> JobModel:
+async def cancel_job_v2(job_id: str, manager: ManagerDep) -> JobModel:
     """Cancel: answers once the planner has stopped (within ``KINOPT_CANCEL_GRACE_S``, else its worker is
-    killed). State ``cancelled``, or what it reached first if it finished meanwhile."""
+    killed). State ``cancelled``, or what it reached first if it finished meanwhile; cancelling a cancelled
+    job answers it as it is."""
     return job_model(await manager.cancel_job(job_id))
+
+
+@router.delete(
+    "/v1/jobs/{job_id}",
+    operation_id="cancel_job",  # its id since 0.1, when DELETE cancelled: kept stable
+    status_code=204,
+    response_class=Response,
+    responses={
+        200: {
+            "model": JobModel,
+            "description": "deprecated: the job was queued or running and has been cancelled instead "
+            "(``Deprecation`` header; use ``POST /v1/jobs/{job_id}/cancel``)",
+        },
+        204: {"description": "the finished job and its events are deleted"},
+        **JOB_ERRORS,
+        409: {
+            "model": ErrorResponse,
+            "description": "the job is queued or running (when the server no longer cancels on DELETE)",
+        },
+    },
+)
+async def delete_job(job_id: str, settings: SettingsDep, manager: ManagerDep) -> Response:
+    """Delete a finished job (succeeded, failed or cancelled) and its event log: 204, then 404. A queued or
+    running job is cancelled instead, as before (deprecated: answered 200 with the job, a ``Deprecation``
+    header and a ``Link`` to the cancel route), unless ``KINOPT_LEGACY_DELETE_CANCELS`` is off: then 409
+    ``job_not_finished``."""
+    active = await manager.delete_job(job_id)
+    if active is None:
+        return Response(status_code=204)
+    if not settings.legacy_delete_cancels:
+        message = (
+            f"job {job_id} is {active.state}: cancel it (POST /v1/jobs/{job_id}/cancel) before deleting it"
+        )
+        raise ServiceError(409, ErrorDetail(ServiceErrorCode.JOB_NOT_FINISHED, message, "job_id"))
+    job = job_model(await manager.cancel_job(job_id))
+    headers = {
+        "Deprecation": DELETE_CANCEL_DEPRECATED,
+        "Link": f'</v1/jobs/{job_id}/cancel>; rel="successor-version"',
+    }
+    return JSONResponse(job.model_dump(mode="json"), headers=headers)
 
 
 def _sse(ev: JobEventModel) -> bytes:
@@ -99,24 +151,49 @@ def _sse(ev: JobEventModel) -> bytes:
 
 
 async def _event_stream(manager: JobManager, job_id: str, after: int) -> AsyncIterator[bytes]:
-    """The job's events after seq ``after``, then each new one as it is stored, until the event announcing a
-    terminal state (or the server stops); a comment line now and then keeps idle proxies from closing it."""
+    """The job's events after seq ``after``, then each new one as it is stored, until the job is finished and
+    every event after the cursor is sent (at once if the cursor is at or past its last event), the job is
+    deleted, or the server stops. A comment line now and then keeps idle proxies from closing it. A store
+    fault ends the stream (the client resumes with ``Last-Event-ID``): nothing can be answered mid-stream."""
     seen = after
     last_sent = time.monotonic()
-    async with manager.subscribe(job_id) as ev:
-        while True:
-            for rec in manager.store.events(job_id, seen):
-                seen = rec.seq
-                yield _sse(job_event_model(rec))
-                last_sent = time.monotonic()
-                if rec.kind == STATE_EVENT and JobState(rec.data["state"]).terminal:
+    try:
+        async with manager.subscribe(job_id) as ev:
+            while True:
+                for rec in await manager.events(job_id, seen):
+                    seen = rec.seq
+                    yield _sse(job_event_model(rec))
+                    last_sent = time.monotonic()
+                    if rec.kind == STATE_EVENT and JobState(rec.data["state"]).terminal:
+                        return
+                state = await manager.state(job_id)
+                if state is None or state.terminal:
+                    # Its terminal event was written with the state: either it is at or before the cursor, or
+                    # it was stored since the read above.
+                    for rec in await manager.events(job_id, seen):
+                        yield _sse(job_event_model(rec))
                     return
-            if manager.stopping:
-                return
-            if time.monotonic() - last_sent >= SSE_KEEPALIVE_S:
-                yield b": keep-alive\n\n"
-                last_sent = time.monotonic()
-            await manager.wait_for(ev, 1.0)
+                if manager.stopping:
+                    return
+                if time.monotonic() - last_sent >= SSE_KEEPALIVE_S:
+                    yield b": keep-alive\n\n"
+                    last_sent = time.monotonic()
+                # woken by every stored event of the job; else the keep-alive is due
+                await manager.wait_for(ev, max(0.0, SSE_KEEPALIVE_S - (time.monotonic() - last_sent)))
+    except StoreUnavailable as exc:
+        log.warning("event stream of job %s ended: %s (%s)", job_id, exc.reason, exc.__cause__)
+
+
+def _cursor(last_event_id: str | None, after: int) -> int:
+    """Where a stream resumes: ``Last-Event-ID`` (a decimal seq, 0 to ``MAX_EVENT_ID``) if sent, else
+    ``after``. A malformed header is a 422 naming it."""
+    if last_event_id is None:
+        return after
+    value = last_event_id.strip()
+    if not (value.isascii() and value.isdigit()) or len(value) > 19 or int(value) > MAX_EVENT_ID:
+        message = f"Last-Event-ID must be an event seq, a whole number from 0 to {MAX_EVENT_ID}"
+        raise ServiceError(422, ErrorDetail(ErrorCode.VALIDATION_ERROR, message, "Last-Event-ID"))
+    return int(value)
 
 
 @router.get(
@@ -134,13 +211,14 @@ async def _event_stream(manager: JobManager, job_id: str, after: int) -> AsyncIt
 async def job_events(
     job_id: str,
     manager: ManagerDep,
-    after: Annotated[int, Query(ge=0, le=2**62, description="only events after this seq")] = 0,
+    after: Annotated[int, Query(ge=0, le=MAX_EVENT_ID, description="only events after this seq")] = 0,
     last_event_id: Annotated[str | None, Header(include_in_schema=False)] = None,
 ) -> StreamingResponse:
-    """The job's event log as it grows; the stream ends after the event announcing a terminal state.
-    Reconnect with ``Last-Event-ID`` (or ``after``) to resume."""
-    manager.job(job_id)  # 404 before the stream starts
-    start = int(last_event_id) if last_event_id and last_event_id.isdigit() else after
+    """The job's event log as it grows; the stream ends after the event announcing a terminal state, or at
+    once, after what follows the cursor, for a finished job. Reconnect with ``Last-Event-ID`` (or ``after``)
+    to resume; a malformed cursor is a 422."""
+    start = _cursor(last_event_id, after)
+    await manager.job(job_id)  # 404 before the stream starts
     return StreamingResponse(
         _event_stream(manager, job_id, start),
         media_type="text/event-stream",
@@ -159,13 +237,13 @@ async def job_events(
 )
 async def view_job(job_id: str, manager: ManagerDep) -> HTMLResponse:
     """An interactive 3-D page of the scene, seed and trajectory with a time slider (nothing fetched)."""
-    from kinopt.service.viewer import render_html  # plotly: loaded on the first view only
+    from kinopt.service.viewer import content_security_policy, render_html  # plotly: on the first view only
 
-    job = job_model(manager.job(job_id))
+    job = job_model(await manager.job(job_id))
     title = f"kinopt job {job.id}: {job.state}"
     if job.result is not None:
         title += f", {job.result.status}"
         if job.result.duration_s is not None:
             title += f" {job.result.duration_s:.2f} s (lower bound {job.result.lower_bound_s:.2f} s)"
     page = await asyncio.to_thread(render_html, job.request, job.result, title)
-    return HTMLResponse(page)
+    return HTMLResponse(page, headers={"Content-Security-Policy": content_security_policy(page)})

@@ -3,7 +3,6 @@ replan's ``plan_id``); both go through the job manager's queue to a planning wor
 
 from __future__ import annotations
 
-import asyncio
 from typing import Any
 
 from fastapi import APIRouter
@@ -11,6 +10,7 @@ from fastapi import APIRouter
 from kinopt.core.errors import ErrorDetail
 from kinopt.service.deps import ManagerDep, SettingsDep
 from kinopt.service.errors import ServiceError, ServiceErrorCode, outcome_response
+from kinopt.service.limits import check_replan_limits, check_strike_limits
 from kinopt.service.models import (
     ErrorResponse,
     ReplanRequestModel,
@@ -46,7 +46,7 @@ async def strike(plan_id: str, body: StrikeRequest, settings: SettingsDep, manag
     """A rope struck: the stored branch for the motor ``sign`` at once, or, given the measured ``state``, the
     broken-motor plan re-solved from it (in a worker process, queued with the plans: 429 when the queue is
     full) and verified. The plan id is the job id of a contingency plan (``options.contingency``)."""
-    rec = manager.job(plan_id)
+    rec = await manager.job(plan_id)
     if rec.result is None:
         raise _no_contingency("the plan has no result yet")
     try:
@@ -55,6 +55,7 @@ async def strike(plan_id: str, body: StrikeRequest, settings: SettingsDep, manag
         raise _no_contingency(str(exc)) from None
     if body.state is None:
         return stored
+    check_strike_limits(rec.request, body, settings)  # before it is queued (service.limits)
     task = StrikeTask(plan_id, rec.request, rec.result, body.model_dump(mode="json"))
     # A re-solve is one OCP from a warm start: bounded like a synchronous plan.
     outcome = await manager.run_sync(task, settings.max_sync_budget_s)
@@ -74,23 +75,22 @@ async def strike(plan_id: str, body: StrikeRequest, settings: SettingsDep, manag
         **TIMEOUT,
     },
 )
-async def replan(plan_id: str, body: ReplanRequestModel, manager: ManagerDep) -> Any:
+async def replan(plan_id: str, body: ReplanRequestModel, settings: SettingsDep, manager: ManagerDep) -> Any:
     """Replan on the fly: from the state predicted ``start_delay_s`` ahead along the plan ``plan_id`` (a job
     id or an earlier replan's ``plan_id``), which the drone keeps flying meanwhile, with the updated
     obstacle predictions, within ``deadline_s``. Without a plan to the goal by then the answer is a verified
     escape motion (status ``escape``). The new plan is stored (a finished job): replan from its id next."""
-    rec = manager.job(plan_id)
+    rec = await manager.job(plan_id)
     result = rec.result
     if result is None or result.get("trajectory") is None:
         message = "the plan has no trajectory to replan from"
         raise ServiceError(409, ErrorDetail(ServiceErrorCode.NO_TRAJECTORY, message, "plan_id"))
+    check_replan_limits(rec.request, result, body, settings)  # before it is queued (service.limits)
     budget = body.deadline_s if body.deadline_s is not None else body.start_delay_s
     outcome = await manager.run_sync(ReplanTask(rec.request, result, body.model_dump(mode="json")), budget)
     if outcome.response is None:
         return outcome_response(outcome)
     out = outcome.response
     plan = out["replan"]["plan"]
-    new = await asyncio.to_thread(
-        manager.store.create_finished, out["request"], budget, str(out["status"]), plan
-    )
+    new = await manager.create_finished(out["request"], budget, str(out["status"]), plan)
     return ReplanResponseModel.model_validate({**out["replan"], "plan_id": new.id, "parent_id": plan_id})

@@ -209,9 +209,13 @@ def require_chromium() -> None:
     pytest.skip(f"{CHROMIUM} not installed (apt-get install chromium)")
 
 
-def check_viewer_page(url: str, expect_traces: int) -> dict[str, Any]:
+def check_viewer_page(
+    url: str, expect_traces: int, serve: tuple[str, dict[str, str]] | None = None
+) -> dict[str, Any]:
     """Open ``url`` in headless chromium: the plotly figure must draw (a WebGL canvas, the expected traces, a
-    time slider), moving the slider must redraw, and the page must log no errors and fetch nothing else."""
+    time slider), moving the slider must redraw, and the page must log no errors (a Content-Security-Policy
+    violation is one) and fetch nothing else. ``serve``: answer ``url`` with this page and these headers
+    (the browser applies them as if a server had sent them)."""
     from playwright.sync_api import sync_playwright
 
     require_chromium()
@@ -224,6 +228,9 @@ def check_viewer_page(url: str, expect_traces: int) -> dict[str, Any]:
             page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.on("request", lambda r: requests.append(r.url))
+            if serve is not None:
+                body, headers = serve
+                page.route(url, lambda route: route.fulfill(status=200, body=body, headers=headers))
             page.goto(url, wait_until="load", timeout=60_000)
             page.wait_for_selector("#kinopt-view .gl-container canvas", timeout=30_000)
             info = page.evaluate(

@@ -32,6 +32,7 @@ def secured(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
         ("GET", "/v1/jobs"),
         ("GET", "/v1/jobs/x"),
         ("DELETE", "/v1/jobs/x"),
+        ("POST", "/v1/jobs/x/cancel"),
         ("GET", "/v1/jobs/x/events"),
         ("GET", "/v1/jobs/x/view"),
         ("POST", "/v1/plan"),
@@ -78,7 +79,10 @@ def test_valid_key_passes(secured: TestClient, headers: dict[str, str]) -> None:
 
 def test_health_and_openapi_are_public(secured: TestClient) -> None:
     assert secured.get("/healthz").status_code == 200
+    assert secured.get("/readyz").status_code == 200  # load balancers probe without a key
     assert secured.get("/openapi.json").status_code == 200
+    assert secured.get("/docs").status_code == 200
+    assert secured.get("/docs/static/swagger-ui-bundle.js").status_code == 200
 
 
 def test_key_checked_before_the_body_is_read(secured: TestClient) -> None:

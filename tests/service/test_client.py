@@ -139,7 +139,7 @@ def test_429_raises_after_retries_then_succeeds_with_back_off(live: LiveServer) 
             def free() -> None:
                 assert transport.queue_full.wait(60.0), "the patient client was never refused"
                 for b in reversed(blockers):  # the queued ones first: the worker takes none of them
-                    httpx.delete(f"{live.url}/v1/jobs/{b.id}", timeout=10.0)
+                    httpx.post(f"{live.url}/v1/jobs/{b.id}/cancel", timeout=10.0)
 
             t = threading.Thread(target=free)
             t.start()
@@ -153,7 +153,7 @@ def test_429_raises_after_retries_then_succeeds_with_back_off(live: LiveServer) 
             assert kc.wait(job.id, timeout_s=120).state == "succeeded"
         finally:
             for b in blockers:
-                httpx.delete(f"{live.url}/v1/jobs/{b.id}", timeout=10.0)
+                httpx.post(f"{live.url}/v1/jobs/{b.id}/cancel", timeout=10.0)
 
 
 def test_retries_honour_503_then_give_up() -> None:

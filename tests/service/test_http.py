@@ -355,7 +355,7 @@ def test_job_budget_cap_is_separate_from_sync_cap(client: TestClient) -> None:
     r = client.post("/v1/jobs", json=body)
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
-    assert client.delete(f"/v1/jobs/{job_id}").json()["state"] == "cancelled"
+    assert client.post(f"/v1/jobs/{job_id}/cancel").json()["state"] == "cancelled"
 
 
 def test_cors_is_off_by_default(client: TestClient) -> None:
@@ -372,6 +372,7 @@ def test_openapi_operation_ids(client: TestClient) -> None:
     ops = {op["operationId"] for path in doc["paths"].values() for op in path.values()}
     assert ops >= {
         "healthz",
+        "readyz",
         "version",
         "metrics",
         "plan",
@@ -379,6 +380,7 @@ def test_openapi_operation_ids(client: TestClient) -> None:
         "list_jobs",
         "get_job",
         "cancel_job",
+        "cancel_job_v2",
         "job_events",
         "view_job",
     }

@@ -20,11 +20,11 @@ HTTP_SLACK_S = 0.3  # the request's own way in and out, on a machine whose two c
 
 
 def _cancel(url: str, job_id: str) -> tuple[float, float]:
-    """DELETE the job; (seconds until the server recorded the planner stopped, seconds until the answer).
+    """Cancel the job; (seconds until the server recorded the planner stopped, seconds until the answer).
     The stop time is the wall time of the job's ``cancelled`` state event, written when the worker reported
     the planner stopped or was killed."""
     t0 = time.time()
-    r = httpx.delete(f"{url}/v1/jobs/{job_id}", timeout=10.0)
+    r = httpx.post(f"{url}/v1/jobs/{job_id}/cancel", timeout=10.0)
     answered = time.time() - t0
     assert r.status_code == 200, r.text
     assert r.json()["state"] == "cancelled"
@@ -131,7 +131,7 @@ def test_cancel_stops_a_long_job(live: LiveServer) -> None:
     assert answered_s < CANCEL_BOUND_S + HTTP_SLACK_S, answered_s
     assert _busy(live.url) == 0.0  # the worker is free: the planner has stopped
     # cancelling again is a no-op
-    again = httpx.delete(f"{live.url}/v1/jobs/{job_id}", timeout=10.0)
+    again = httpx.post(f"{live.url}/v1/jobs/{job_id}/cancel", timeout=10.0)
     assert again.status_code == 200 and again.json()["state"] == "cancelled"
 
 
@@ -148,13 +148,36 @@ def test_cancel_early_is_as_fast(live: LiveServer) -> None:
 
 
 def test_cancel_finished_job_is_a_conflict(live: LiveServer, lab_job: dict[str, Any]) -> None:
-    r = httpx.delete(f"{live.url}/v1/jobs/{lab_job['accepted']['id']}", timeout=10.0)
+    r = httpx.post(f"{live.url}/v1/jobs/{lab_job['accepted']['id']}/cancel", timeout=10.0)
     assert r.status_code == 409
     assert r.json()["error"]["code"] == "job_finished"
 
 
+def test_delete_removes_a_finished_job_and_cancels_an_active_one_deprecated(live: LiveServer) -> None:
+    url = live.url
+    job_id = httpx.post(f"{url}/v1/jobs", json=walled_request(30.0), timeout=10.0).json()["id"]
+    wait_state(url, job_id, {"running"})
+    # Old clients cancel with DELETE: still done, once more, with the deprecation said in the headers.
+    r = httpx.delete(f"{url}/v1/jobs/{job_id}", timeout=10.0)
+    assert r.status_code == 200 and r.json()["state"] == "cancelled", r.text
+    assert r.headers["deprecation"].startswith("@")
+    assert r.headers["link"] == f'</v1/jobs/{job_id}/cancel>; rel="successor-version"'
+    # On the finished job it deletes: 204, then the job and its events are gone.
+    r = httpx.delete(f"{url}/v1/jobs/{job_id}", timeout=10.0)
+    assert r.status_code == 204 and r.content == b""
+    for path in ("", "/events", "/view"):
+        assert httpx.get(f"{url}/v1/jobs/{job_id}{path}", timeout=10.0).status_code == 404
+    assert httpx.delete(f"{url}/v1/jobs/{job_id}", timeout=10.0).status_code == 404
+
+
 def test_unknown_job(live: LiveServer) -> None:
-    for method, path in (("GET", ""), ("DELETE", ""), ("GET", "/events"), ("GET", "/view")):
+    for method, path in (
+        ("GET", ""),
+        ("DELETE", ""),
+        ("POST", "/cancel"),
+        ("GET", "/events"),
+        ("GET", "/view"),
+    ):
         r = httpx.request(method, f"{live.url}/v1/jobs/no-such-job{path}", timeout=10.0)
         assert r.status_code == 404, (method, path, r.text)
         assert r.json()["error"] == {"code": "not_found", "message": "no job no-such-job", "field": "job_id"}
@@ -184,7 +207,8 @@ def test_queue_full_is_429_with_retry_after(live: LiveServer) -> None:
         assert _metric(live.url, rejected) == rejected_before + 2
     finally:
         for job_id in reversed(ids):
-            assert httpx.delete(f"{live.url}/v1/jobs/{job_id}", timeout=10.0).json()["state"] == "cancelled"
+            r = httpx.post(f"{live.url}/v1/jobs/{job_id}/cancel", timeout=10.0)
+            assert r.json()["state"] == "cancelled"
     # queued jobs were cancelled without ever running
     for job_id in ids[1:]:
         job = httpx.get(f"{live.url}/v1/jobs/{job_id}", timeout=10.0).json()

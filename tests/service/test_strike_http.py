@@ -88,7 +88,8 @@ def test_a_resolve_waits_in_the_queue_stored_branches_do_not(live: LiveServer, r
         assert stored.status_code == 200 and stored.json()["source"] == "stored"
     finally:
         for job_id in reversed(ids):
-            assert httpx.delete(f"{url}/v1/jobs/{job_id}", timeout=10.0).json()["state"] == "cancelled"
+            r = httpx.post(f"{url}/v1/jobs/{job_id}/cancel", timeout=10.0)
+            assert r.json()["state"] == "cancelled"
     assert _metric(url, resolved) == resolved_before  # the refused re-solve never ran
     # With room again, the re-solve runs in the worker, through the job manager (which counts it).
     r = httpx.post(strike, json=resolve, timeout=120.0)
