@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from kinopt.core.errors import KinoptError
+from kinopt.core.errors import InvalidRequestError, KinoptError
 
 log = logging.getLogger("kinopt")
 
@@ -197,6 +197,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     sim = SimulationOptions(ev.start_delay_s, ev.deadline_s, ev.retry_s)
     try:
         res = simulate(problem, deviations, options, sim)
+    except InvalidRequestError as exc:  # refused as posed (over the resource limits too): bad input, exit 2
+        return _input_error(exc, "input")
     except (RuntimeError, KinoptError) as exc:
         sys.stderr.write(f"kinopt: {exc}\n")
         return 1

@@ -19,13 +19,18 @@ import multiprocessing.connection as mpc
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing.process import BaseProcess
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from kinopt.core.errors import ErrorCode, ErrorDetail
+from kinopt.ocp.cache import DEFAULT_MAX_BYTES, DEFAULT_MAX_ENTRIES, CacheStats
+from kinopt.planning.resources import ResourceLimits
 from kinopt.service.errors import ServiceErrorCode
 from kinopt.service.tasks import Task, TaskOutcome
+
+if TYPE_CHECKING:
+    from kinopt.service.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -36,11 +41,43 @@ _CANCELLED = ErrorDetail(ErrorCode.CANCELLED, "cancelled")
 @dataclass(frozen=True)
 class WorkerConfig:
     """What a worker process is told at start-up (from the server's ``Settings``; the worker reads no
-    environment): its logging, and whether it warms up replans while idle (``service.worker.after_task``)."""
+    environment): its logging, whether it warms up replans while idle (``service.worker.after_task``), the
+    resource limits its plans are checked against (``planning.resources``) and its NLP cache's bounds
+    (``ocp.cache``)."""
 
     log_level: str = "INFO"
     log_format: str = "json"
     replan_warm_up: bool = True
+    resources: ResourceLimits = field(default_factory=ResourceLimits)
+    nlp_cache_entries: int = DEFAULT_MAX_ENTRIES
+    nlp_cache_bytes: int = DEFAULT_MAX_BYTES
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> WorkerConfig:
+        return cls(
+            settings.log_level,
+            settings.log_format,
+            settings.replan_warm_up,
+            settings.resource_limits(),
+            settings.nlp_cache_entries,
+            settings.nlp_cache_bytes,
+        )
+
+
+@dataclass(frozen=True)
+class PoolStats:
+    """What the pool reports for ``/metrics``: the NLP caches of the live workers (entries and estimated bytes
+    now, summed), the caches' hits, misses (builds), evictions and rejections since the pool started (a
+    replaced worker's counts are kept), and the worker processes that died on their own (not killed on
+    purpose after a cancel or a deadline)."""
+
+    nlp_entries: int = 0
+    nlp_bytes: int = 0
+    nlp_hits: int = 0
+    nlp_misses: int = 0
+    nlp_evictions: int = 0
+    nlp_rejected: int = 0
+    worker_crashes: int = 0
 
 
 class TaskSink(Protocol):
@@ -49,6 +86,7 @@ class TaskSink(Protocol):
     def on_events(self, task_id: str, events: list[dict[str, Any]]) -> None: ...
     def on_done(self, task_id: str, outcome: TaskOutcome) -> None: ...
     def on_capacity(self) -> None: ...
+    def on_pool(self, stats: PoolStats) -> None: ...
 
 
 class Executor(Protocol):
@@ -105,12 +143,12 @@ def worker_main(
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from kinopt.service.logs import configure_logging, job_id_var
-    from kinopt.service.worker import after_task, run_task, warm_up
+    from kinopt.service.worker import after_task, cache_stats, run_task, warm_up
 
     configure_logging(config.log_level, config.log_format)
     threading.Thread(target=_watch_parent, name="watch-parent", daemon=True).start()
     flag = SharedFlag(flag_value)
-    warm_up()
+    warm_up(config.nlp_cache_entries, config.nlp_cache_bytes)
     out.send(("ready", None, None))
     while True:
         try:
@@ -123,12 +161,15 @@ def worker_main(
         token = job_id_var.set(task_id)
         try:
             sink = _ThrottledEvents(out, task_id) if want_events else None
-            outcome = run_task(task, flag, sink)
+            outcome = run_task(task, flag, sink, config.resources)
             if sink is not None:
                 sink.flush()
+            # The cache as the task left it, before its answer: /metrics is current once the answer is in.
+            out.send(("stats", task_id, cache_stats()))
             out.send(("done", task_id, outcome))
             # idle-time work; a task sent meanwhile waits in the pipe
-            after_task(task, outcome, replan_warm_up=config.replan_warm_up)
+            if after_task(task, outcome, replan_warm_up=config.replan_warm_up) is not None:
+                out.send(("stats", None, cache_stats()))
         except (BrokenPipeError, OSError):
             break
         finally:
@@ -182,6 +223,7 @@ class _Worker:
     timed_out: bool = False
     cancel_requested: bool = False
     dead: bool = False
+    cache: CacheStats | None = None  # its NLP cache as last reported
 
 
 class LocalProcessExecutor:
@@ -200,6 +242,10 @@ class LocalProcessExecutor:
         self._thread: threading.Thread | None = None
         self._wake_r, self._wake_w = self._ctx.Pipe(duplex=False)
         self._next_id = 0
+        # Counts of the workers' caches and of crashes since the pool started: what a worker adds is kept when
+        # it is replaced (a fresh process starts from zero), so these only grow.
+        self._cache_totals = {"hits": 0, "misses": 0, "evictions": 0, "rejected": 0}
+        self._crashes = 0
 
     @property
     def workers(self) -> int:
@@ -348,6 +394,9 @@ class LocalProcessExecutor:
                 calls.append(("capacity", None))
             elif kind == "event":
                 calls.append(("event", (task_id, payload)))
+            elif kind == "stats":
+                self._count_cache(w, payload)
+                calls.append(("pool", None))
             elif kind == "done":
                 outcome: TaskOutcome = payload
                 if w.timed_out:
@@ -355,6 +404,28 @@ class LocalProcessExecutor:
                 w.task_id, w.kill_at, w.hard_deadline = None, float("inf"), float("inf")
                 calls.append(("done", (task_id, outcome)))
                 calls.append(("capacity", None))
+
+    def _count_cache(self, w: _Worker, stats: CacheStats) -> None:
+        """Add what a worker's cache counted since its last report to the pool's totals (the lock is held)."""
+        last = w.cache
+        for name in self._cache_totals:
+            self._cache_totals[name] += max(0, getattr(stats, name) - (getattr(last, name) if last else 0))
+        w.cache = stats
+
+    def pool_stats(self) -> PoolStats:
+        """The live workers' NLP caches and the pool's counts (see :class:`PoolStats`)."""
+        with self._lock:
+            live = [w.cache for w in self._workers if not w.dead and w.cache is not None]
+            t = self._cache_totals
+            return PoolStats(
+                sum(c.entries for c in live),
+                sum(c.bytes for c in live),
+                t["hits"],
+                t["misses"],
+                t["evictions"],
+                t["rejected"],
+                self._crashes,
+            )
 
     def _replace(self, i: int, w: _Worker, calls: list[tuple[str, Any]], crashed: bool) -> None:
         if w.task_id is not None:
@@ -365,6 +436,8 @@ class LocalProcessExecutor:
                 outcome = TaskOutcome(None, _CANCELLED, 499, elapsed, cancelled=True, killed=True)
             else:
                 code = w.process.exitcode
+                self._crashes += 1
+                calls.append(("pool", None))
                 log.error("worker %d died (exit code %s) running %s", w.worker_id, code, w.task_id)
                 err = ErrorDetail(
                     ServiceErrorCode.WORKER_CRASHED, f"the planning worker died (exit code {code})"
@@ -373,6 +446,8 @@ class LocalProcessExecutor:
             calls.append(("done", (w.task_id, outcome)))
             w.task_id = None
         elif crashed and not self._closing:
+            self._crashes += 1
+            calls.append(("pool", None))
             log.error("idle worker %d died (exit code %s)", w.worker_id, w.process.exitcode)
         for conn in (w.tasks, w.out):
             conn.close()
@@ -405,6 +480,8 @@ class LocalProcessExecutor:
                     continue
                 if kind == "done":
                     sink.on_done(*payload)
+                elif kind == "pool":  # in order: a task's cache report and a crash before its outcome
+                    sink.on_pool(self.pool_stats())
                 else:
                     capacity = True
             except Exception:  # a sink bug must not kill the I/O thread

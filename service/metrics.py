@@ -62,6 +62,33 @@ class Metrics:
         )
         self.busy = Gauge("kinopt_workers_busy", "Planning workers running a plan", registry=r)
         self.workers = Gauge("kinopt_workers", "Planning worker processes", registry=r)
+        self.worker_crashes = Counter(
+            "kinopt_worker_crashes",
+            "Planning worker processes that died on their own (not killed)",
+            registry=r,
+        )
+        self.jobs_retried = Counter(
+            "kinopt_jobs_retried",
+            "Jobs queued again after their worker died, by reason",
+            ["reason"],
+            registry=r,
+        )
+        self.nlp_cache_entries = Gauge(
+            "kinopt_nlp_cache_entries",
+            "Built NLPs held by the workers' caches (sum over workers)",
+            registry=r,
+        )
+        self.nlp_cache_bytes = Gauge(
+            "kinopt_nlp_cache_bytes", "Estimated memory of the workers' NLP caches (sum) [bytes]", registry=r
+        )
+        self.nlp_cache_events = Counter(
+            "kinopt_nlp_cache",
+            "NLP cache events in the workers: hit, miss (a build), eviction (least recently used dropped), "
+            "rejected (larger than the cache alone)",
+            ["event"],
+            registry=r,
+        )
+        self._pool_seen: dict[str, int] = {}
 
     def bind(self, queue_depth: Callable[[], float], busy: Callable[[], float], workers: int) -> None:
         self.queue_depth.set_function(queue_depth)
@@ -84,6 +111,24 @@ class Metrics:
         ):
             if isinstance(value, int | float):
                 self.stage.labels(name).observe(float(value))
+
+    def observe_pool(self, stats: Any) -> None:
+        """The worker pool's report (``service.executor.PoolStats``): cache gauges set, counters advanced by
+        what grew since the last report (the pool's counts only grow)."""
+        self.nlp_cache_entries.set(stats.nlp_entries)
+        self.nlp_cache_bytes.set(stats.nlp_bytes)
+        counts = {
+            "hit": stats.nlp_hits,
+            "miss": stats.nlp_misses,
+            "eviction": stats.nlp_evictions,
+            "rejected": stats.nlp_rejected,
+            "crash": stats.worker_crashes,
+        }
+        for name, total in counts.items():
+            grown = total - self._pool_seen.get(name, 0)
+            if grown > 0:
+                (self.worker_crashes if name == "crash" else self.nlp_cache_events.labels(name)).inc(grown)
+                self._pool_seen[name] = total
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -24,6 +24,7 @@ from kinopt.planning.format import (
     trajectory_model,
 )
 from kinopt.planning.replan import CurrentPlan, ReplanRequest, replan
+from kinopt.planning.resources import ResourceLimits
 from kinopt.service.models import ReplanRequestModel
 from kinopt.service.tasks import ReplanTask
 
@@ -41,10 +42,10 @@ def current_plan(request: dict[str, Any], result: dict[str, Any]) -> CurrentPlan
     )
 
 
-def run_replan(task: ReplanTask) -> dict[str, Any]:
+def run_replan(task: ReplanTask, limits: ResourceLimits | None = None) -> dict[str, Any]:
     """Worker-process job. Out (JSON): ``{status, replan, request}``: the plan status, the replan response
     without its ids, and the new plan's request (updated predictions, plan clock, starting where the prefix
-    ends)."""
+    ends). ``limits``: the server's resource limits (None: the library's)."""
     req = PlanRequestModel.model_validate(task.plan_request)
     body = ReplanRequestModel.model_validate(task.replan)
     current = current_plan(task.plan_request, task.plan_result)
@@ -62,7 +63,8 @@ def run_replan(task: ReplanTask) -> dict[str, Any]:
         body.start_delay_s,
         body.deadline_s,
     )
-    out = replan(current, rq, dataclasses.replace(options, seed=body.seed))
+    options = dataclasses.replace(options, seed=body.seed, resources=limits or options.resources)
+    out = replan(current, rq, options)
     new_request = req.model_copy(deep=True)
     if moving is not None:
         new_request.scene.moving_obstacles = [moving_model(m) for m in moving]

@@ -9,10 +9,15 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from kinopt.core.geometry.lattice import HARD_CELL_LIMIT
+from kinopt.ocp.cache import DEFAULT_MAX_BYTES, DEFAULT_MAX_ENTRIES
 from kinopt.planning.format import MAX_OBSTACLES
+from kinopt.planning.resources import ResourceLimits
+
+_LIMITS = ResourceLimits()  # the library's defaults are the server's
 
 
 def _default_workers() -> int:
@@ -36,7 +41,9 @@ class Settings(BaseSettings):
     max_queue: int = Field(default=64, ge=0)
     """accepted-but-not-started plans (jobs and synchronous plans together); beyond it: 429"""
     max_attempts: int = Field(default=3, ge=1)
-    """start-ups that may find a job running (crashes) before it is failed as ``interrupted``"""
+    """starts of a job before a crash fails it: a job found running at start-up (the server died) is failed as
+    ``interrupted``, a job whose worker died as ``worker_crashed``, once it has been started this many times;
+    before that it is queued again"""
     cancel_grace_s: float = Field(default=0.1, gt=0, le=5)
     """how long a cancelled planner may take to stop by itself before its worker process is killed"""
     replan_warm_up: bool = True
@@ -65,6 +72,29 @@ class Settings(BaseSettings):
     """static obstacles a request may have (422 ``too_many_obstacles`` above): the request format caps them at
     ``MAX_OBSTACLES`` (its JSON Schema says so), a server may lower that"""
     max_ocp_intervals: int = Field(default=200, ge=4)
+    """cap on ``options.ocp_intervals`` (422 ``ocp_resolution_too_large``) and on any OCP phase's intervals"""
+
+    # --- resource limits (``kinopt.planning.resources.ResourceLimits``; above: 422 ``resource_limit``) -----
+    max_room_side_m: float = Field(default=_LIMITS.max_room_side_m, gt=0)
+    """longest side of the room [m]"""
+    max_flight_s: float = Field(default=_LIMITS.max_flight_s, gt=0)
+    """longest shortest-possible flight (straight line at the speed and acceleration bounds) [s]"""
+    max_grid_cells: int = Field(default=_LIMITS.max_grid_cells, ge=1, le=HARD_CELL_LIMIT)
+    """cells of any occupancy grid (lower bound, guide)"""
+    max_nlp_bytes: int = Field(default=_LIMITS.max_nlp_bytes, ge=1)
+    """estimated memory of the NLP every solve of a request must build [bytes]; at most ``nlp_cache_bytes``"""
+    max_tree_nodes: int = Field(default=_LIMITS.max_tree_nodes, ge=1)
+    """nodes of the seed planners' trees"""
+    max_verify_samples: int = Field(default=_LIMITS.max_verify_samples, ge=1)
+    """the verifier's fine samples for the shortest possible flight"""
+    max_escape_samples: int = Field(default=_LIMITS.max_escape_samples, ge=1)
+    """states the escape planner simulates at once"""
+    max_clearance_terms: int = Field(default=_LIMITS.max_clearance_terms, ge=1)
+    """point-obstacle pairs of one batched clearance check"""
+    nlp_cache_entries: int = Field(default=DEFAULT_MAX_ENTRIES, ge=1)
+    """built NLPs each worker process keeps (least recently used dropped first; passed to the workers)"""
+    nlp_cache_bytes: int = Field(default=DEFAULT_MAX_BYTES, ge=1)
+    """estimated memory each worker's NLP cache may hold [bytes]; no larger NLP is built"""
     sync_timeout_grace_s: float = Field(default=30.0, gt=0)
     """a synchronous plan that has not answered after budget + this is cancelled: 504"""
 
@@ -81,6 +111,26 @@ class Settings(BaseSettings):
     # --- logging -----------------------------------------------------------------------------------------
     log_level: str = "INFO"
     log_format: str = Field(default="json", pattern="^(json|text)$")
+
+    @model_validator(mode="after")
+    def _nlp_fits_cache(self) -> Settings:
+        if self.max_nlp_bytes > self.nlp_cache_bytes:
+            raise ValueError("max_nlp_bytes must not exceed nlp_cache_bytes (no larger NLP is ever built)")
+        return self
+
+    def resource_limits(self) -> ResourceLimits:
+        """The limits every plan of this server is checked against (``kinopt.planning.resources``)."""
+        return ResourceLimits(
+            max_room_side_m=self.max_room_side_m,
+            max_flight_s=self.max_flight_s,
+            max_grid_cells=self.max_grid_cells,
+            max_ocp_intervals=self.max_ocp_intervals,
+            max_nlp_bytes=self.max_nlp_bytes,
+            max_tree_nodes=self.max_tree_nodes,
+            max_verify_samples=self.max_verify_samples,
+            max_escape_samples=self.max_escape_samples,
+            max_clearance_terms=self.max_clearance_terms,
+        )
 
     @property
     def api_key_list(self) -> list[str]:

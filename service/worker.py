@@ -7,6 +7,7 @@ this module reads no environment.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 import uuid
@@ -15,9 +16,11 @@ from typing import assert_never
 from kinopt.core.errors import ErrorCode, ErrorDetail, KinoptError
 from kinopt.core.progress import ProgressSink
 from kinopt.core.termination import CancelFlag
+from kinopt.ocp.cache import CacheStats, configure_nlp_cache, nlp_cache_stats
 from kinopt.planning.format import PlanRequestModel, response_model, to_problem
 from kinopt.planning.pipeline import plan
 from kinopt.planning.replan import warm_up as warm_up_replans
+from kinopt.planning.resources import ResourceLimits
 from kinopt.service.replanning import current_plan, run_replan
 from kinopt.service.strike import resolve_answer
 from kinopt.service.tasks import PlanTask, ReplanTask, StrikeTask, Task, TaskOutcome
@@ -27,16 +30,28 @@ log = logging.getLogger(__name__)
 _CANCELLED_BEFORE = ErrorDetail(ErrorCode.CANCELLED, "cancelled before it started")
 
 
-def warm_up() -> None:
-    """Import the heavy modules (casadi, fcl) once per worker process, before the first request."""
+def warm_up(nlp_cache_entries: int | None = None, nlp_cache_bytes: int | None = None) -> None:
+    """Import the heavy modules (casadi, fcl) once per worker process, before the first request, and bound its
+    NLP cache (``ocp.cache``; None keeps the library's bound)."""
     import casadi  # noqa: F401
     import fcl  # noqa: F401
 
+    stats = nlp_cache_stats()
+    configure_nlp_cache(nlp_cache_entries or stats.max_entries, nlp_cache_bytes or stats.max_bytes)
 
-def run_task(task: Task, cancel: CancelFlag, progress: ProgressSink | None) -> TaskOutcome:
+
+def cache_stats() -> CacheStats:
+    """This process's NLP cache (entries, estimated bytes, hits, misses, evictions), for ``/metrics``."""
+    return nlp_cache_stats()
+
+
+def run_task(
+    task: Task, cancel: CancelFlag, progress: ProgressSink | None, limits: ResourceLimits | None = None
+) -> TaskOutcome:
     """Run one task: plan a request (already schema-checked by the server, checked again here), replan along a
-    stored plan (``service.replanning``) or re-solve after a strike (``service.strike``). Never raises: bad
-    input is a 422 outcome naming the field, a bug a 500."""
+    stored plan (``service.replanning``) or re-solve after a strike (``service.strike``). ``limits``: the
+    server's resource limits (``planning.resources``; None: the library's). Never raises: bad input (a request
+    over the limits too) is a 422 outcome naming the field, a bug a 500."""
     t0 = time.perf_counter()
     if cancel.is_set():
         return TaskOutcome(None, _CANCELLED_BEFORE, 499, 0.0, cancelled=True)
@@ -44,10 +59,12 @@ def run_task(task: Task, cancel: CancelFlag, progress: ProgressSink | None) -> T
         match task:
             case PlanTask(request=request):
                 problem, options = to_problem(PlanRequestModel.model_validate(request))
+                if limits is not None:
+                    options = dataclasses.replace(options, resources=limits)
                 result = plan(problem, options, cancel=cancel, progress=progress)
                 response = response_model(result).model_dump(mode="json")
             case ReplanTask():
-                response = run_replan(task)
+                response = run_replan(task, limits)
             case StrikeTask(plan_id=plan_id, plan_request=request, plan_result=result_, strike=strike):
                 response = resolve_answer(plan_id, request, result_, strike)
             case _:
