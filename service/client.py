@@ -354,7 +354,10 @@ class KinoptClient(_Base):
                 time.sleep(self._delay(attempt, None))
                 attempt += 1
                 continue
-            # the stream ended without a terminal state (server shutting down): resume after the last event
+            # The stream ended without a terminal state: the job finished at or before the cursor (nothing
+            # left to send), or the server is shutting down (resume after the last event).
+            if self.get(job_id).state.terminal:
+                return
             if attempt >= self.max_retries:
                 raise TransportError(
                     0, "stream_ended", "the event stream ended before the job finished", None
@@ -513,6 +516,8 @@ class AsyncKinoptClient(_Base):
                 await asyncio.sleep(self._delay(attempt, None))
                 attempt += 1
                 continue
+            if (await self.get(job_id)).state.terminal:  # finished at or before the cursor
+                return
             if attempt >= self.max_retries:
                 raise TransportError(
                     0, "stream_ended", "the event stream ended before the job finished", None
