@@ -208,3 +208,57 @@ def test_auth_error_is_typed(make_server: Any) -> None:
     with KinoptClient(srv.url, api_key="s3cret") as kc:
         assert kc.list().items == []
         assert kc.plan(lab_request()).status == "optimal"
+
+
+def test_cancel_and_delete_use_their_routes() -> None:
+    seen: list[tuple[str, str]] = []
+    job = {
+        "id": "j1",
+        "state": "cancelled",
+        "created_at": "2026-12-15T00:00:00Z",
+        "started_at": None,
+        "finished_at": "2026-12-15T00:00:01Z",
+        "attempts": 0,
+        "budget_s": 5.0,
+        "plan_status": None,
+        "error": None,
+        "request": lab_request(),
+        "result": None,
+    }
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append((request.method, request.url.path))
+        if request.method == "POST":
+            return httpx.Response(200, json=job)
+        if request.url.path.endswith("/active"):  # a server that still cancels on DELETE (deprecated)
+            return httpx.Response(200, json=job, headers={"Deprecation": "@1797292800"})
+        return httpx.Response(204)
+
+    async def run_async() -> None:
+        async with AsyncKinoptClient("http://kinopt.test", transport=httpx.MockTransport(handler)) as kc:
+            assert (await kc.cancel("j1")).state == "cancelled"
+            assert await kc.delete("j1") is None
+            with pytest.raises(ConflictError) as exc:
+                await kc.delete("active")
+            assert exc.value.code == "job_not_finished"
+
+    with KinoptClient("http://kinopt.test", transport=httpx.MockTransport(handler)) as kc:
+        assert kc.cancel("j1").state == "cancelled"
+        assert kc.delete("j1") is None
+        with pytest.raises(ConflictError) as exc:
+            kc.delete("active")
+        assert (exc.value.status, exc.value.code, exc.value.field) == (409, "job_not_finished", "job_id")
+    asyncio.run(run_async())
+    expected = [("POST", "/v1/jobs/j1/cancel"), ("DELETE", "/v1/jobs/j1"), ("DELETE", "/v1/jobs/active")]
+    assert seen == expected * 2
+
+
+def test_delete_a_finished_job(live: LiveServer) -> None:
+    with KinoptClient(live.url) as kc:
+        job = kc.submit(walled_request(30.0))
+        assert kc.cancel(job.id).state == "cancelled"
+        kc.delete(job.id)
+        with pytest.raises(NotFoundError):
+            kc.get(job.id)
+        with pytest.raises(NotFoundError):
+            kc.delete(job.id)

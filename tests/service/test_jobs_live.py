@@ -314,3 +314,32 @@ def test_viewer_route_in_chromium(live: LiveServer, lab_job: dict[str, Any]) -> 
     final = lab_job["final"]["result"]["trajectory"]["states"][-1]
     assert info["vehicle_at_end"] == pytest.approx(final[:3], abs=1e-6)
     assert "succeeded" in info["title"]
+
+
+def test_docs_render_offline_in_chromium(live: LiveServer) -> None:
+    # Swagger UI from the server alone (the lab may have no internet), under the page's own policy: every
+    # request the page makes goes to the server, and nothing logs an error (a policy violation would).
+    from playwright.sync_api import sync_playwright
+
+    from tests.service.conftest import CHROMIUM, CHROMIUM_ARGS, require_chromium
+
+    require_chromium()
+    errors: list[str] = []
+    requests: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page()
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("request", lambda r: requests.append(r.url))
+            page.goto(f"{live.url}/docs", wait_until="load", timeout=60_000)
+            page.wait_for_selector(".swagger-ui .opblock-summary-path", timeout=30_000)
+            paths = page.eval_on_selector_all(
+                ".swagger-ui .opblock-summary-path", "nodes => nodes.map(n => n.textContent)"
+            )
+        finally:
+            browser.close()
+    assert not errors, errors
+    assert requests and all(r.startswith(live.url) or r.startswith("data:") for r in requests), requests
+    assert any("/v1/jobs/{job_id}/cancel" in path for path in paths), paths

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -112,3 +113,73 @@ def _write_request(tmp_path: Path) -> Path:
     path = tmp_path / "walker_request.json"
     path.write_text(json.dumps(walker_request()))
     return path
+
+
+def _rope_page() -> tuple[str, int]:
+    from kinopt.service.viewer import render_html
+
+    doc = json.loads(ROPE_PLAN.read_text())
+    request, answer = PlanRequestModel.model_validate(doc["request"]), PlanResponseModel.model_validate(doc)
+    return render_html(request, answer), len(build_figure(request, answer).data)
+
+
+def test_the_viewer_policy_allows_only_its_own_scripts_and_no_fetch() -> None:
+    from kinopt.service.viewer import content_security_policy
+
+    page, _ = _rope_page()
+    csp = content_security_policy(page)
+    directives = dict(d.strip().split(" ", 1) for d in csp.split(";"))
+    assert directives["default-src"] == "'none'" and directives["connect-src"] == "'none'"
+    assert directives["frame-ancestors"] == "'none'"
+    scripts = directives["script-src"].split()
+    assert len(scripts) >= 2 and all(s.startswith("'sha256-") for s in scripts)  # no 'unsafe-inline'
+
+
+@pytest.mark.live
+def test_the_viewer_draws_under_its_content_security_policy_in_chromium() -> None:
+    # As GET /v1/jobs/{id}/view serves it: the page with its policy header. A violation is a console error,
+    # which check_viewer_page fails on.
+    from kinopt.service.viewer import content_security_policy
+
+    page, traces = _rope_page()
+    headers = {
+        "content-type": "text/html; charset=utf-8",
+        "content-security-policy": content_security_policy(page),
+    }
+    info = check_viewer_page("http://kinopt.test/v1/jobs/rope/view", traces, serve=(page, headers))
+    assert info["sliders"] == 1 and info["frames"] >= 50
+
+
+@pytest.mark.live
+def test_the_viewer_policy_stops_an_injected_script_in_chromium() -> None:
+    from playwright.sync_api import sync_playwright
+
+    from kinopt.service.viewer import content_security_policy
+    from tests.service.conftest import CHROMIUM, CHROMIUM_ARGS, require_chromium
+
+    require_chromium()
+    page, _ = _rope_page()
+    csp = content_security_policy(page)
+    # e.g. a scene name that escaped into the page: its script is not one of the page's own hashes
+    tampered = page.replace("</body>", "<script>document.title = 'injected'</script></body>", 1)
+    titles = {}
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            for label, headers in (("with", {"content-security-policy": csp}), ("without", {})):
+                tab = browser.new_page()
+                url = f"http://kinopt.test/{label}"
+                tab.route(url, _fulfil(tampered, headers))
+                tab.goto(url, wait_until="load", timeout=60_000)
+                titles[label] = tab.title()
+        finally:
+            browser.close()
+    assert titles["without"] == "injected"  # the injection works on a page without the policy
+    assert titles["with"] != "injected"
+
+
+def _fulfil(body: str, headers: dict[str, str]) -> Any:
+    def handle(route: Any) -> None:
+        route.fulfill(status=200, body=body, headers={"content-type": "text/html", **headers})
+
+    return handle

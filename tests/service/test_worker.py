@@ -112,3 +112,24 @@ def test_warm_up_follows_the_setting(monkeypatch: pytest.MonkeyPatch) -> None:
     assert built == ["the plan"]
     static = PlanTask(lab_request())
     assert after_task(static, outcome, replan_warm_up=True) is None and len(built) == 1
+
+
+def test_an_internal_error_is_answered_by_reference_and_logged_in_full(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    import logging
+
+    import kinopt.service.worker as worker
+
+    def explode(*args: object, **kwargs: object) -> None:
+        raise MemoryError("Unable to allocate 380. GiB for an array with shape (1000000, 51000)")
+
+    monkeypatch.setattr(worker, "plan", explode)
+    with caplog.at_level(logging.ERROR, logger="kinopt.service.worker"):
+        outcome = run_task(PlanTask(lab_request()), Never(), None)
+    assert outcome.http_status == 500 and outcome.error is not None and outcome.error.code == "internal_error"
+    assert "GiB" not in outcome.error.message and "MemoryError" not in outcome.error.message
+    (record,) = [r for r in caplog.records if r.name == "kinopt.service.worker"]
+    ref = record.error_ref  # type: ignore[attr-defined]
+    assert f"reference {ref}" in outcome.error.message and ref in record.getMessage()
+    assert record.exc_info is not None and "380. GiB" in str(record.exc_info[1])
