@@ -32,6 +32,9 @@ RUN pip install --no-deps . && python -c "import kinopt.service.app, casadi, fcl
 USER kinopt
 EXPOSE 8000
 VOLUME ["/data"]
+# Liveness (/healthz: the process answers HTTP, nothing else), what a restart policy should act on; a locked
+# or damaged job store or a missing worker is readiness (/readyz, 503), for a load balancer to route around:
+# restarting would not fix it.
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
   CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status == 200 else 1)"]
 CMD ["kinopt", "serve", "--host", "0.0.0.0", "--port", "8000"]
