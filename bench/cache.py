@@ -1,15 +1,13 @@
 """NLP cache benchmark: a worker process's memory while it meets many distinct NLP shapes.
 
-    python -m bench.cache [--shapes 100] [--batch 10] [--entries 16] [--mib 768] [--csv out.csv]
+    python -m bench.cache [--shapes 100] [--batch 10] [--entries 16] [--mib 768] [--unbounded] [--csv out.csv]
 
 Drives ``--shapes`` distinct minimum-time NLP shapes (intervals 20, 21, ...; every second half of them with one
 more obstacle) through one process, each solved once from a straight-line warm start (5 IPOPT iterations: the
 build is what is measured), and prints the process's resident memory after each batch of ``--batch`` shapes,
 with the NLP cache's entries, estimated size and evictions. With the bounded cache (``kinopt.ocp.cache``) the
-resident memory levels off once the cache is full; on a checkout before it (``ocp.min_time`` kept every shape)
-it grows with every shape: run the same file there (it falls back to the old module names), e.g.
-
-    cd /tmp/baseline && .venv/bin/python /work/main/bench/cache.py --shapes 100
+resident memory levels off once the cache is full; with ``--unbounded`` (bounds no shape reaches: what
+``ocp.min_time`` did before, keeping every shape) it grows with every shape.
 
 Resident memory is read from ``/proc/self/statm`` after ``gc.collect()`` and glibc's ``malloc_trim(0)`` (which
 returns freed heap pages to the system, so that what is measured is what is held).
@@ -24,28 +22,16 @@ import ctypes
 import gc
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-try:  # this checkout: one package, kinopt
-    from kinopt.core.geometry.scene import Box, Cylinder, Room, Scene
-    from kinopt.core.problem import GoalRegion, PlanningProblem
-    from kinopt.ocp import cache as nlp_cache
-    from kinopt.ocp.min_time import MinTimeOCP
-    from kinopt.ocp.options import OCPOptions
-    from kinopt.ocp.warm_start import guide_warm_start
-except ImportError:  # a checkout before the package (the baseline): top-level core and ocp, no bounded cache
-    sys.path.insert(0, str(Path.cwd()))
-    from core.scene import Box, Cylinder, Room, Scene  # type: ignore[no-redef]
-
-    from core.problem import GoalRegion, PlanningProblem  # type: ignore[no-redef]
-    from ocp.min_time import MinTimeOCP  # type: ignore[no-redef]
-    from ocp.options import OCPOptions  # type: ignore[no-redef]
-    from ocp.warm_start import guide_warm_start  # type: ignore[no-redef]
-
-    nlp_cache = None  # type: ignore[assignment]
+from kinopt.core.geometry.scene import Box, Cylinder, Room, Scene
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.ocp import cache as nlp_cache
+from kinopt.ocp.min_time import MinTimeOCP
+from kinopt.ocp.options import OCPOptions
+from kinopt.ocp.warm_start import guide_warm_start
 
 PAGE = 4096
 MiB = 1 << 20
@@ -79,8 +65,6 @@ def shapes(n: int) -> list[tuple[int, bool]]:
 
 
 def cache_row() -> tuple[str, str, str]:
-    if nlp_cache is None:
-        return "-", "-", "-"
     st = nlp_cache.nlp_cache_stats()
     return str(st.entries), f"{st.bytes / MiB:.0f}", str(st.evictions)
 
@@ -91,17 +75,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=10)
     ap.add_argument("--entries", type=int, default=None, help="NLP cache entries (default: the library's)")
     ap.add_argument("--mib", type=float, default=None, help="NLP cache bound [MiB] (default: the library's)")
+    ap.add_argument("--unbounded", action="store_true", help="no bound any shape reaches (as before)")
     ap.add_argument("--csv", default=None)
     args = ap.parse_args(argv)
-    if nlp_cache is not None:
-        st = nlp_cache.nlp_cache_stats()
-        nlp_cache.configure_nlp_cache(
-            args.entries or st.max_entries, int(args.mib * MiB) if args.mib else st.max_bytes
-        )
-        st = nlp_cache.nlp_cache_stats()
-        bound = f"bounded: {st.max_entries} entries, {st.max_bytes / MiB:.0f} MiB"
+    st = nlp_cache.nlp_cache_stats()
+    if args.unbounded:
+        nlp_cache.configure_nlp_cache(1 << 30, 1 << 50)
     else:
-        bound = "unbounded (no ocp.cache in this checkout)"
+        entries = args.entries or st.max_entries
+        nlp_cache.configure_nlp_cache(entries, int(args.mib * MiB) if args.mib else st.max_bytes)
+    st = nlp_cache.nlp_cache_stats()
+    bound = (
+        "unbounded" if args.unbounded else f"bounded: {st.max_entries} entries, {st.max_bytes / MiB:.0f} MiB"
+    )
     problems = {False: problem(False), True: problem(True)}
     warms = {k: guide_warm_start(p, np.array([p.start[:3], p.goal.center])) for k, p in problems.items()}
     options = OCPOptions(max_iter=5)

@@ -22,6 +22,7 @@ imports the options.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -135,6 +136,16 @@ class ResourceEstimate:
     @property
     def first_over(self) -> Usage | None:
         return next((u for u in self.usages if u.over), None)
+
+
+def within_limits(options: PlanOptions, limits: ResourceLimits) -> PlanOptions:
+    """``options`` with what the library chooses by itself kept within ``limits``: the OCP's most intervals
+    (``ocp.max_intervals``, which no request sets) clamped to ``max_ocp_intervals``. A server plans with these,
+    so that a lower interval cap bounds its plans instead of refusing every request."""
+    ocp = options.ocp
+    if ocp.max_intervals <= limits.max_ocp_intervals:
+        return options
+    return dataclasses.replace(options, ocp=dataclasses.replace(ocp, max_intervals=limits.max_ocp_intervals))
 
 
 def check_resources(

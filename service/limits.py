@@ -3,7 +3,8 @@
 Besides the caps of the HTTP layer (budget, obstacles, OCP intervals), every plan, replan and strike re-solve is
 run through the resource model (``kinopt.planning.resources``) with the server's limits
 (``Settings.resource_limits``): arithmetic on the request, well under a millisecond, so a request that would
-exhaust a worker is a 422 ``resource_limit`` naming the field before any planning starts.
+exhaust a worker is a 422 ``resource_limit`` naming the field before any planning starts. What the library
+chooses by itself is kept within them (``within_limits``: the OCP's most intervals), as the workers plan it.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from kinopt.core.problem import PlanningProblem
 from kinopt.ocp.options import ContingencyMode
 from kinopt.planning.format import PlanRequestModel, to_moving, to_problem, to_state
 from kinopt.planning.options import PlanOptions
-from kinopt.planning.resources import check_resources
+from kinopt.planning.resources import check_resources, within_limits
 from kinopt.service.errors import ServiceError, ServiceErrorCode
 from kinopt.service.models import ReplanRequestModel, StrikeRequest
 from kinopt.service.settings import Settings
@@ -86,8 +87,9 @@ def check_strike_limits(plan_request: dict[str, Any], body: StrikeRequest, setti
         contingency=dataclasses.replace(options.contingency, mode=ContingencyMode.NONE),
         refine_options=dataclasses.replace(options.refine_options, active_radius_m=float("inf")),
     )
+    limits = settings.resource_limits()
     try:
-        check_resources(problem, options, settings.resource_limits())
+        check_resources(problem, within_limits(options, limits), limits)
     except KinoptError as exc:
         raise ServiceError(422, _as_state(exc.detail)) from None
 
@@ -115,8 +117,9 @@ def _check(
     settings: Settings,
     moving_field: str = "scene.moving_obstacles",
 ) -> None:
+    limits = settings.resource_limits()
     try:
-        check_resources(problem, options, settings.resource_limits(), moving_field)
+        check_resources(problem, within_limits(options, limits), limits, moving_field)
     except KinoptError as exc:
         raise ServiceError(422, exc.detail) from None
 

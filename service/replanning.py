@@ -24,7 +24,7 @@ from kinopt.planning.format import (
     trajectory_model,
 )
 from kinopt.planning.replan import CurrentPlan, ReplanRequest, replan
-from kinopt.planning.resources import ResourceLimits
+from kinopt.planning.resources import ResourceLimits, within_limits
 from kinopt.service.models import ReplanRequestModel
 from kinopt.service.tasks import ReplanTask
 
@@ -64,6 +64,7 @@ def run_replan(task: ReplanTask, limits: ResourceLimits | None = None) -> dict[s
         body.deadline_s,
     )
     options = dataclasses.replace(options, seed=body.seed, resources=limits or options.resources)
+    options = within_limits(options, options.resources)
     out = replan(current, rq, options)
     new_request = req.model_copy(deep=True)
     if moving is not None:

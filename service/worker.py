@@ -20,7 +20,7 @@ from kinopt.ocp.cache import CacheStats, configure_nlp_cache, nlp_cache_stats
 from kinopt.planning.format import PlanRequestModel, response_model, to_problem
 from kinopt.planning.pipeline import plan
 from kinopt.planning.replan import warm_up as warm_up_replans
-from kinopt.planning.resources import ResourceLimits
+from kinopt.planning.resources import ResourceLimits, within_limits
 from kinopt.service.replanning import current_plan, run_replan
 from kinopt.service.strike import resolve_answer
 from kinopt.service.tasks import PlanTask, ReplanTask, StrikeTask, Task, TaskOutcome
@@ -60,7 +60,7 @@ def run_task(
             case PlanTask(request=request):
                 problem, options = to_problem(PlanRequestModel.model_validate(request))
                 if limits is not None:
-                    options = dataclasses.replace(options, resources=limits)
+                    options = within_limits(dataclasses.replace(options, resources=limits), limits)
                 result = plan(problem, options, cancel=cancel, progress=progress)
                 response = response_model(result).model_dump(mode="json")
             case ReplanTask():

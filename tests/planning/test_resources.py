@@ -40,6 +40,7 @@ from kinopt.planning.resources import (
     ResourceLimits,
     check_resources,
     estimate_resources,
+    within_limits,
 )
 from tests.conftest import ROOT, cluttered_problem, lab_request, open_room_problem, walker_request
 
@@ -149,6 +150,19 @@ def test_too_many_intervals_name_the_interval_fields() -> None:
     assert _refused(problem, many).field == "options.ocp_intervals"
     cap = dataclasses.replace(options, ocp=OCPOptions(max_intervals=1000))
     assert _refused(problem, cap).field == "options.ocp.max_intervals"
+
+
+def test_a_lower_interval_cap_clamps_what_the_library_chooses() -> None:
+    # A server capping intervals at 100 plans default requests with at most 100 (their duration's count would
+    # reach max_intervals = 150) rather than refusing every one of them.
+    problem, options = load_request(lab_request())
+    limits = ResourceLimits(max_ocp_intervals=100)
+    with pytest.raises(ResourceLimitError):
+        check_resources(problem, options, limits)
+    clamped = within_limits(options, limits)
+    assert clamped.ocp.max_intervals == 100 and clamped.ocp.intervals_for(1e3) == 100
+    assert check_resources(problem, clamped, limits)["ocp_intervals"].amount == 100
+    assert within_limits(options, ResourceLimits()) is options
 
 
 def test_the_interval_count_includes_the_refinements_growth() -> None:
