@@ -35,8 +35,8 @@ from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Vehicle
 
 # A first guess of the verifier's cost per fine sample and body sphere [s], before it has timed a check of its
-# own: about three times what a check costs on the 2-core development machine (20-25 us per sample).
-DEFAULT_COST_PER_SAMPLE_S = 6e-5
+# own: about 1.5 times what a check costs on the 2-core development machine (17-23 us per sample).
+DEFAULT_COST_PER_SAMPLE_S = 3.5e-5
 _CHUNK = 256  # fine samples between two looks at the termination
 
 

@@ -391,9 +391,7 @@ def _solve_nlp(
     stop on ``termination`` reported as ``Cancelled`` or ``Deadline_Reached``) and the solve time [s]."""
     w0, lbx, ubx, lbg, ubg, p = arrays
     with built.lock:
-        built.callback.termination = termination
-        built.callback.iterations = 0
-        built.callback.stopped = False
+        built.callback.begin(termination, None)
         t_solve = time.perf_counter()
         sol = built.solver(x0=w0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=p)
         solve_time = time.perf_counter() - t_solve

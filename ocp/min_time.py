@@ -91,7 +91,13 @@ class _ShapeKey:
 
 class IterationCallback(ca.Callback):
     """IPOPT's per-iteration callback: counts iterations and stops the solve when the current termination
-    object (deadline or cancel) says so. ``termination`` is swapped in for each solve."""
+    object (deadline or cancel) says so, or when the next iteration would end past its deadline (predicted by
+    the longest iteration of this solve so far). ``termination`` is swapped in for each solve.
+
+    ``first_s``: how long the last solve of this NLP took to its first iteration (the solver's set-up and one
+    iteration), the least a new solve needs; a solve with less time left is not started (``_solve``).
+    ``iteration_s``: the longest iteration (set-up excluded) of the last solve that had two, the prediction
+    until the current solve has measured one of its own."""
 
     def __init__(self, nx: int, ng: int, npar: int) -> None:
         ca.Callback.__init__(self)
@@ -107,7 +113,21 @@ class IterationCallback(ca.Callback):
         self.on_iteration: Callable[[int, float], None] | None = None
         self.iterations = 0
         self.stopped = False
+        self.first_s = 0.0
+        self.iteration_s = 0.0
+        self._started = 0.0  # time.monotonic() when this solve began
+        self._last = 0.0  # time.monotonic() at the previous iteration
+        self._longest_s = 0.0  # this solve's longest iteration so far [s]
         self.construct("kinopt_stop", {})
+
+    def begin(
+        self, termination: Termination | None, on_iteration: Callable[[int, float], None] | None
+    ) -> None:
+        """Prepare for one solve."""
+        self.termination, self.on_iteration = termination, on_iteration
+        self.iterations, self.stopped = 0, False
+        self._started = self._last = time.monotonic()
+        self._longest_s = 0.0
 
     def get_n_in(self) -> int:
         return int(ca.nlpsol_n_out())
@@ -125,10 +145,21 @@ class IterationCallback(ca.Callback):
         return ca.Sparsity.dense(*self._shapes[str(ca.nlpsol_out(i))])
 
     def eval(self, args: Any) -> list[int]:
+        now = time.monotonic()
+        if self.iterations == 0:
+            self.first_s = now - self._started
+            # The last solve's iterations, else this one's set-up and first iteration (on the long side).
+            self._longest_s = self.iteration_s if self.iteration_s > 0.0 else self.first_s
+        else:
+            step = now - self._last
+            self._longest_s = step if self.iterations == 1 else max(self._longest_s, step)
+            self.iteration_s = self._longest_s
+        self._last = now
         self.iterations += 1
         if self.on_iteration is not None:
             self.on_iteration(self.iterations, float(args[1]))
-        if self.termination is not None and self.termination.should_stop():
+        term = self.termination
+        if term is not None and (term.should_stop() or term.deadline - now < 1.5 * self._longest_s):
             self.stopped = True
             return [1]  # non-zero asks IPOPT to stop
         return [0]
@@ -282,6 +313,22 @@ def _get(key: _ShapeKey, n_params: int = 0) -> tuple[_Built, bool]:
     return cast(_Built, NLP_CACHE.put(key, built, solver_bytes(built.solver))), False
 
 
+# Building an NLP costs a fixed part plus its instructions (``ocp.nlp_size``) times a rate: on the 2-core
+# development machine 0.14-0.6 s for 35 000-140 000 instructions, 1.0-1.7 us each above 200 000 (4.3 s for
+# 2.9 million). The rate starts on the long side of that and follows this process's own builds (up at once
+# when one was slower, down slowly).
+BUILD_OVERHEAD_S = 0.1
+_BUILD_RATE = [2e-6]  # s per instruction (a list: updated in place)
+
+
+def _learn_build_rate(build_time_s: float, instructions: int) -> None:
+    if instructions <= 0 or build_time_s <= 0.0:
+        return
+    rate = max(build_time_s - BUILD_OVERHEAD_S, 0.0) / instructions
+    old = _BUILD_RATE[0]
+    _BUILD_RATE[0] = rate if rate > old else 0.8 * old + 0.2 * rate
+
+
 def _hs_layout(data: ProblemData) -> tuple[Array, Array, Array]:
     """Variable bounds and warm start for w = [T, vec(X), vec(U)] (knot-major)."""
     N = data.intervals
@@ -346,10 +393,13 @@ def _solve(
     """One solve at a time per cached solver (its callback carries this solve's termination and sink)."""
     lbx, ubx, w0, lbg, ubg, p = arrays
     with built.lock:
-        built.callback.termination = termination
-        built.callback.on_iteration = on_iteration
-        built.callback.iterations = 0
-        built.callback.stopped = False
+        if termination is not None and (
+            termination.should_stop() or termination.remaining() < built.callback.first_s
+        ):
+            # Less time than this NLP took to its first iteration last time: it would only end past the
+            # deadline. Not started (the warm start stands as the iterate, "stopped").
+            return _Solved(None, "", {}, True, 0, 0.0)
+        built.callback.begin(termination, on_iteration)
         t0 = time.perf_counter()
         sol: dict[str, Any] | None
         try:
@@ -447,17 +497,11 @@ class MinTimeOCP:
             )
         return self._run(OCPSolver.IPOPT, data, termination, on_iteration)
 
-    def _run(
-        self,
-        solver_name: OCPSolver,
-        data: ProblemData,
-        termination: Termination | None,
-        on_iteration: Callable[[int, float], None] | None,
-    ) -> OCPResult:
-        """One solve with ``solver_name`` (its NLP built once per shape and cached)."""
+    def _key(self, solver_name: OCPSolver, intervals: int) -> _ShapeKey:
+        """The cache key of this problem's NLP with ``intervals`` for ``solver_name``."""
         problem = self.problem
-        key = _ShapeKey(
-            data.intervals,
+        return _ShapeKey(
+            intervals,
             obstacle_counts(problem.scene),
             problem.vehicle.body,
             problem.objective,
@@ -467,7 +511,35 @@ class MinTimeOCP:
             solver_name,
             moving_shape(problem.scene),
         )
+
+    def build_cost_s(self, warm: Trajectory, intervals: int | None = None) -> float:
+        """Estimated wall time [s] to build the NLPs a solve from ``warm`` would need (0 when they are cached):
+        the NLP's predicted instructions (``ocp.nlp_size``) at this process's build rate (fatrop: its NLP and
+        the IPOPT fallback's). A build cannot be stopped, so a stage with less time left does not start it."""
+        opt = self.options
+        N = intervals if intervals is not None else opt.intervals_for(warm.duration)
+        solvers = [OCPSolver.IPOPT]
+        if opt.solver is OCPSolver.FATROP and self.problem.objective is Objective.MIN_TIME:
+            solvers.insert(0, OCPSolver.FATROP)
+        total = 0.0
+        for name in solvers:
+            key = self._key(name, N)
+            if key not in _CACHE:
+                total += BUILD_OVERHEAD_S + _BUILD_RATE[0] * _shape(key).instructions
+        return total
+
+    def _run(
+        self,
+        solver_name: OCPSolver,
+        data: ProblemData,
+        termination: Termination | None,
+        on_iteration: Callable[[int, float], None] | None,
+    ) -> OCPResult:
+        """One solve with ``solver_name`` (its NLP built once per shape and cached)."""
+        key = self._key(solver_name, data.intervals)
         built, cached = _get(key, len(data.parameters))
+        if not cached:
+            _learn_build_rate(built.build_time_s, _shape(key).instructions)
         arrays = _arrays(built, data, key.final_yaw)
         solved = _solve(built, arrays, termination, on_iteration)
         return self._result(solved, arrays, built, data, termination, solver_name, cached)

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinopt.core.certificate import Certificate
+from kinopt.core.errors import PlanningStopped
 from kinopt.core.geometry.scene import Obstacle, Scene
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.termination import Termination
@@ -36,11 +37,14 @@ from kinopt.ocp.options import OCPOptions, RefineOptions
 
 log = logging.getLogger(__name__)
 
+MIN_SOLVE_S = 0.02  # a round is worth starting only with time for a couple of solver iterations [s]
+VERIFY_LENGTH_FACTOR = 1.5  # a result may be this much longer than its warm start (the guide is at the bound)
+
 
 @dataclass(frozen=True)
 class Refinement:
     """The outcome for one warm start: the last OCP result, its certificate, the number of rounds, total solve
-    and build time [s], and the number of obstacles in the last NLP."""
+    and build time [s], the number of obstacles in the last NLP, and when it ran."""
 
     start: str
     result: OCPResult
@@ -50,6 +54,11 @@ class Refinement:
     build_time_s: float
     iterations: int
     active_obstacles: int
+    # When it began and ended, and when its first verified result existed (None: none), on the clock the
+    # caller gave (the plan's clock in the pipeline) [s].
+    started_s: float = 0.0
+    finished_s: float = 0.0
+    feasible_s: float | None = None
 
     @property
     def verified(self) -> bool:
@@ -78,6 +87,62 @@ def refined_mesh(times: Array, violation_times: tuple[float, ...], width_s: floa
     return np.maximum(tau, 1e-6)
 
 
+def _sub_problem(problem: PlanningProblem, active: set[int]) -> PlanningProblem:
+    """The problem with only the ``active`` static obstacles (moving ones all kept)."""
+    statics = tuple(problem.scene.obstacles[i] for i in sorted(active))
+    return dataclasses.replace(problem, scene=Scene(problem.scene.room, statics, moving=problem.scene.moving))
+
+
+def round_cost_s(ocp: MinTimeOCP, warm: Trajectory, intervals: int, verifier: Verifier) -> float:
+    """The least wall time [s] one round from ``warm`` needs: building its NLP (0 when cached; a build cannot
+    be stopped), a couple of solver iterations, and verifying a result up to ``VERIFY_LENGTH_FACTOR`` times as
+    long as the warm start (the verifier's cost is proportional to the duration)."""
+    return (
+        ocp.build_cost_s(warm, intervals)
+        + MIN_SOLVE_S
+        + verifier.cost_s(VERIFY_LENGTH_FACTOR * warm.duration)
+    )
+
+
+def affordable(
+    problem: PlanningProblem,
+    warm: Trajectory,
+    verifier: Verifier,
+    termination: Termination | None,
+    ocp_options: OCPOptions,
+    options: RefineOptions | None = None,
+) -> bool:
+    """Whether the time ``termination`` leaves pays for the first round from ``warm`` (:func:`round_cost_s`)."""
+    if termination is None:
+        return True
+    options = options or RefineOptions()
+    sub = _sub_problem(problem, _near(problem.scene.obstacles, warm.states[:, :3], options.active_radius_m))
+    ocp = MinTimeOCP(sub, ocp_options)
+    need = round_cost_s(ocp, warm, ocp_options.intervals_for(warm.duration), verifier)
+    return termination.remaining() >= need and not termination.should_stop()
+
+
+def _unverified(verifier: Verifier, reason: str) -> Certificate:
+    """The certificate of a result that was not verified (``reason``): nothing established, not passed."""
+    return Certificate(
+        False,
+        False,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        verifier.step_s,
+        0,
+        0,
+        reason,
+        (),
+        verifier.required_clearance_m,
+    )
+
+
 def refine(
     problem: PlanningProblem,
     warm: Trajectory,
@@ -87,8 +152,16 @@ def refine(
     ocp_options: OCPOptions,
     options: RefineOptions | None = None,
     on_iteration: Callable[[int, float], None] | None = None,
+    now: Callable[[], float] = time.monotonic,
 ) -> Refinement:
-    """Solve and verify from ``warm`` (see the module docstring)."""
+    """Solve and verify from ``warm`` (see the module docstring).
+
+    Within ``termination``: each solve stops early enough for its result's verification (reserved at the
+    verifier's cost for a result ``VERIFY_LENGTH_FACTOR`` times as long as its warm start), the verification
+    itself stops at the deadline (the result then counts as unverified), and a further round starts only when
+    the time left pays for it (:func:`round_cost_s`). ``now``: the clock of the refinement's ``started_s``,
+    ``finished_s`` and ``feasible_s`` (the pipeline passes the plan's)."""
+    started = now()
     options = options or RefineOptions()
     obstacles = problem.scene.obstacles
     active = _near(obstacles, warm.states[:, :3], options.active_radius_m)
@@ -98,19 +171,43 @@ def refine(
     iterations = 0
     result: OCPResult | None = None
     cert: Certificate | None = None
+    feasible: float | None = None
+    rounds = 0
     for rnd in range(options.max_rounds):
-        statics = tuple(obstacles[i] for i in sorted(active))
-        sub = dataclasses.replace(
-            problem, scene=Scene(problem.scene.room, statics, moving=problem.scene.moving)
-        )
+        ocp = MinTimeOCP(_sub_problem(problem, active), ocp_options)
+        if (
+            rnd
+            and termination is not None
+            and termination.remaining() < round_cost_s(ocp, warm, n_intervals, verifier)
+        ):
+            log.info("refine[%s]: no time left for round %d", start, rnd + 1)
+            break
         t0 = time.perf_counter()
-        result = MinTimeOCP(sub, ocp_options).solve(
-            warm, termination, intervals=n_intervals, on_iteration=on_iteration, mesh=mesh
+        solve_term = (
+            None
+            if termination is None
+            else Termination(
+                termination.deadline - verifier.cost_s(VERIFY_LENGTH_FACTOR * warm.duration),
+                termination.cancel,
+            )
         )
+        result = ocp.solve(warm, solve_term, intervals=n_intervals, on_iteration=on_iteration, mesh=mesh)
+        rounds += 1
         solve_t += result.solve_time_s
         build_t += result.build_time_s
         iterations += max(result.iterations, 0)
-        cert, flown = verifier.check(result.trajectory)
+        if result.iterations <= 0 and not result.success:
+            cert = _unverified(
+                verifier, f"the solver stopped before its first iteration ({result.solver_status})"
+            )
+            break
+        try:
+            cert, flown = verifier.check(result.trajectory, termination=termination)
+        except PlanningStopped as exc:
+            cert = _unverified(verifier, exc.message)
+            break
+        if cert.passed and feasible is None:
+            feasible = now()
         log.info(
             "refine[%s] round %d: %s, %d obstacles, T = %.3f s, verified %s (%.3f s)",
             start,
@@ -139,4 +236,16 @@ def refine(
         )
         warm = result.trajectory
     assert result is not None and cert is not None
-    return Refinement(start, result, cert, rnd + 1, solve_t, build_t, iterations, len(active))
+    return Refinement(
+        start,
+        result,
+        cert,
+        rounds,
+        solve_t,
+        build_t,
+        iterations,
+        len(active),
+        started_s=started,
+        finished_s=now(),
+        feasible_s=feasible,
+    )

@@ -32,7 +32,7 @@ from kinopt.planning.records import (
     Records,
     SeedRecord,
 )
-from kinopt.planning.result import OCPStage, StartReport
+from kinopt.planning.result import OCPStage, StageTiming, StartReport
 
 if TYPE_CHECKING:
     from kinopt.ocp.refine import Refinement
@@ -64,9 +64,44 @@ def escape_wanted(seed: SeedRecord, ocp: OCPRecord, escape: EscapeRecord | None)
     )
 
 
+def timeline(records: Records) -> tuple[StageTiming, ...]:
+    """Every stage that ran, in the order it started, on the plan's clock."""
+    out: list[StageTiming] = []
+    if records.at_goal is not None:
+        out.append(StageTiming("at_goal", records.at_goal.started_s, records.at_goal.finished_s))
+    if records.at_goal is None or not records.at_goal.certificate.passed:
+        out.append(StageTiming("lower_bound", records.bound.started_s, records.bound.finished_s))
+    if records.escape is not None:
+        out.append(StageTiming("escape", records.escape.started_s, records.escape.finished_s))
+    out += [StageTiming("ocp", r.started_s, r.finished_s, r.start) for r in records.ocp.refinements]
+    stage = records.seed.stage
+    if stage.attempts:
+        out.append(StageTiming("seed", stage.started_s, stage.finished_s))
+    if records.escape_check is not None:
+        check = records.escape_check
+        out.append(StageTiming("escape_check", check.started_s, check.finished_s))
+    if records.contingency is not None:
+        c = records.contingency
+        out.append(StageTiming("contingency", c.started_s, c.finished_s))
+    return tuple(sorted(out, key=lambda t: t.started_s))
+
+
+def first_feasible_s(records: Records) -> float | None:
+    """When the first verified trajectory to the goal existed [s, plan clock]: the start's hold in the goal, a
+    refinement's first verified result (converged or not), or the verified seed (at the end of its stage,
+    right after its verification); None when none did."""
+    times: list[float] = []
+    if records.at_goal is not None and records.at_goal.certificate.passed:
+        times.append(records.at_goal.finished_s)
+    times += [r.feasible_s for r in records.ocp.refinements if r.feasible_s is not None]
+    if records.seed.trajectory is not None:
+        times.append(records.seed.stage.finished_s)
+    return min(times) if times else None
+
+
 def ocp_stage_report(best: Refinement, tried: tuple[Refinement, ...]) -> OCPStage:
     """The OCP stage of the answer: the refinement that produced it (its solver, as it answered), with every
-    start tried and their summed build and solve times."""
+    start tried, their summed build and solve times, and when the first began and the last ended."""
     res = best.result
     return OCPStage(
         solver=str(res.solver),
@@ -84,6 +119,8 @@ def ocp_stage_report(best: Refinement, tried: tuple[Refinement, ...]) -> OCPStag
         duration_s=res.trajectory.duration,
         verified=best.certificate.passed,
         starts=tuple(_start_report(r) for r in tried),
+        started_s=min(r.started_s for r in tried),
+        finished_s=max(r.finished_s for r in tried),
     )
 
 
@@ -97,6 +134,9 @@ def _start_report(r: Refinement) -> StartReport:
         r.build_time_s,
         r.iterations,
         r.rounds,
+        r.started_s,
+        r.finished_s,
+        r.feasible_s,
     )
 
 

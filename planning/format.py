@@ -38,7 +38,7 @@ from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import CONTROL_NAMES, STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
 from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions, OCPSolver
 from kinopt.planning.options import PlannerKind, PlanOptions
-from kinopt.planning.result import OCPStage, SeedStage
+from kinopt.planning.result import OCPStage, SeedStage, StageTiming
 
 if TYPE_CHECKING:
     from kinopt.ocp.contingency import ContingencyPlan
@@ -374,7 +374,12 @@ class OptionsModel(_Model):
         description="OCP intervals (null: from the warm start's duration); a server may solve with fewer (422 "
         "ocp_resolution_too_large)",
     )
-    clearance_margin_m: Annotated[float, Strict(), Field(ge=0, le=0.5)] = 0.01
+    clearance_margin_m: Annotated[float, Strict(), Field(ge=0, le=0.5)] = Field(
+        default=0.01,
+        description="clearance every answer keeps beyond the body, between the body's spheres and every "
+        "obstacle and wall, on every 10 ms sample [m]; the certificate fails below it (required_clearance_m) "
+        "and a start closer than it is refused (422 start_in_collision)",
+    )
     ocp_solver: OCPSolver = OCPSolver.IPOPT
     contingency: ContingencyMode = ContingencyMode.NONE
     strike_probability: Annotated[float, Strict(), Field(ge=0, le=1)] = 0.1
@@ -412,16 +417,25 @@ class TrajectoryModel(_Answer):
 
 
 class LowerBoundStageModel(_Answer):
+    """The lower bound stage: its time [s], the bound [s], the path it measured [m], the grid step [m] (0: the
+    straight-line bound), and when it ran on the plan's clock [s] (0 = the call's start)."""
+
     time_s: float
     lower_bound_s: float
     path_length_m: float
     resolution_m: float
+    started_s: float = 0.0
+    finished_s: float = 0.0
 
 
 class StagesModel(_Answer):
+    """What each stage did. Every ``started_s`` / ``finished_s`` is on the plan's clock: seconds since the call
+    started, the clock ``options.budget_s`` is counted on; ``timeline``: every stage that ran, in order."""
+
     lower_bound: LowerBoundStageModel
     seed: SeedStage
     ocp: OCPStage | None
+    timeline: list[StageTiming] = Field(default_factory=list)
 
 
 class BranchModel(_Answer):
@@ -476,6 +490,11 @@ class PlanResponseModel(_Answer):
     )
     escape_time_s: float | None = Field(
         default=None, description="time spent computing the escape motion [s], when one was computed"
+    )
+    first_feasible_s: float | None = Field(
+        default=None,
+        description="when the first verified trajectory to the goal existed, on the plan's clock [s]: a "
+        "verified OCP result or seed (null: none)",
     )
 
 
@@ -807,19 +826,28 @@ def response_model(result: PlanResult, start_time_s: float = 0.0) -> PlanRespons
         seed=_optional_trajectory(result.seed),
         seed_certificate=result.seed_certificate,
         stages=StagesModel(
-            lower_bound=LowerBoundStageModel(
-                time_s=result.lower_bound_time_s,
-                lower_bound_s=result.lower_bound.time_s,
-                path_length_m=result.lower_bound.path_length_m,
-                resolution_m=result.lower_bound.resolution_m,
-            ),
+            lower_bound=_bound_stage_model(result),
             seed=result.seed_stage,
             ocp=result.ocp_stage,
+            timeline=list(result.timeline),
         ),
         total_time_s=result.total_time_s,
         contingency=contingency_model(result.contingency),
         start_time_s=start_time_s,
         escape_time_s=result.escape_time_s,
+        first_feasible_s=result.first_feasible_s,
+    )
+
+
+def _bound_stage_model(result: PlanResult) -> LowerBoundStageModel:
+    ran = next((t for t in result.timeline if t.stage == "lower_bound"), None)
+    return LowerBoundStageModel(
+        time_s=result.lower_bound_time_s,
+        lower_bound_s=result.lower_bound.time_s,
+        path_length_m=result.lower_bound.path_length_m,
+        resolution_m=result.lower_bound.resolution_m,
+        started_s=ran.started_s if ran is not None else 0.0,
+        finished_s=ran.finished_s if ran is not None else 0.0,
     )
 
 

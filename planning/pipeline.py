@@ -21,19 +21,20 @@ from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import CancelFlag, Termination
 from kinopt.core.trajectory import Trajectory
-from kinopt.core.verify import Verifier
+from kinopt.core.verify import DEFAULT_COST_PER_SAMPLE_S, Verifier
 from kinopt.ocp.options import ContingencyMode
 from kinopt.ocp.refine import Refinement
 from kinopt.ocp.warm_start import guide_warm_start
 from kinopt.planning.contingency import contingency_stage
-from kinopt.planning.decision import decide, escape_wanted
+from kinopt.planning.decision import decide, escape_wanted, first_feasible_s, timeline
 from kinopt.planning.options import PlanOptions, WarmStart
-from kinopt.planning.records import BoundRecord, GoalRecord, OCPRecord, Outcome, Records, SeedRecord
+from kinopt.planning.records import BoundRecord, Clock, GoalRecord, OCPRecord, Outcome, Records, SeedRecord
 from kinopt.planning.resources import check_resources
 from kinopt.planning.result import PlanResult, SeedStage
 from kinopt.planning.stages import (
     bound_stage,
     escape_candidate,
+    escape_check_cost_s,
     escape_check_stage,
     escape_stage,
     goal_stage,
@@ -49,6 +50,11 @@ __all__ = ["escape_candidate", "make_planner", "plan", "plan_plain", "verify_esc
 log = logging.getLogger(__name__)
 
 
+# What follows the last stage (the decision, the answer's assembly, logging and the final event) and a GC pause
+# or two: kept back from every stage's deadline [s].
+FINISH_RESERVE_S = 0.01
+
+
 def plan(
     problem: PlanningProblem,
     options: PlanOptions | None = None,
@@ -61,20 +67,46 @@ def plan(
     plan is the warm start of the switched-dynamics OCP (``planning.contingency``); the answer is then
     ``optimal`` with the nominal trajectory and its branches when every branch verifies, else ``no_solution``
     with the reason (the failed attempt is kept in ``contingency``). The ``final`` progress event is sent once, last,
-    with the answer's status."""
+    with the answer's status. ``options.budget_s`` counts from this call (see :func:`plain_records`)."""
+    clock = Clock.start()
     options = options or PlanOptions()
-    t_start = time.perf_counter()
+    termination = _termination(clock, options.budget_s, cancel)
     guarded = options.contingency.mode is not ContingencyMode.NONE and problem.scene.rope_plane is not None
-    records = plain_records(problem, options, cancel, progress)
+    records = plain_records(problem, options, cancel, progress, termination=termination, clock=clock)
     outcome = decide(records)
     _log(records, outcome)
     if guarded and outcome.trajectory is not None:
-        contingency = contingency_stage(problem, options, outcome.trajectory, t_start, cancel, progress)
+        started = clock.now()
+        contingency = contingency_stage(
+            problem,
+            _contingency_options(problem, options, outcome.trajectory),
+            outcome.trajectory,
+            time.perf_counter() - started,  # the call's start on perf_counter
+            cancel,
+            progress,
+        )
+        contingency = dataclasses.replace(contingency, started_s=started, finished_s=clock.now())
         records = dataclasses.replace(records, contingency=contingency)
         outcome = decide(records)
     # One final event per plan, the last one: the outcome the caller gets.
     _final(progress, outcome)
-    return _result(records, outcome, t_start)
+    return _result(records, outcome, clock)
+
+
+def _contingency_options(problem: PlanningProblem, options: PlanOptions, plain: Trajectory) -> PlanOptions:
+    """The options the contingency stage gets: the budget less what verifying its plan costs after its solve
+    (the nominal trajectory, then the three branches, each up to 1 / kappa slower, re-flown once more for the
+    crossings; at the verifier's first-guess cost per sample) and :data:`FINISH_RESERVE_S`."""
+    kappa = problem.vehicle.broken.kappa
+    samples = (plain.duration + 3 * 1.5 * plain.duration / kappa) / options.verify_step_s
+    verify_s = samples * DEFAULT_COST_PER_SAMPLE_S * len(problem.vehicle.body.radii)
+    return dataclasses.replace(options, budget_s=max(options.budget_s - verify_s - FINISH_RESERVE_S, 0.0))
+
+
+def _termination(clock: Clock, budget_s: float, cancel: CancelFlag | None) -> Termination:
+    """The plan's one termination: ``budget_s`` [s] from the clock's start, and the cancel flag."""
+    deadline = clock.deadline(budget_s)
+    return Termination(deadline) if cancel is None else Termination(deadline, cancel)
 
 
 def plan_plain(
@@ -87,15 +119,15 @@ def plan_plain(
 ) -> PlanResult:
     """The plain pipeline (no contingency plan), as :func:`plain_records` then the decision; ``final_event``:
     emit the ``final`` progress event. Raises ``InvalidRequestError`` for requests that cannot be planned as
-    posed."""
+    posed. ``options.budget_s`` counts from this call."""
+    clock = Clock.start()
     options = options or PlanOptions()
-    t_start = time.perf_counter()
-    records = plain_records(problem, options, cancel, progress, warm_starts)
+    records = plain_records(problem, options, cancel, progress, warm_starts, clock=clock)
     outcome = decide(records)
     _log(records, outcome)
     if final_event:
         _final(progress, outcome)
-    return _result(records, outcome, t_start)
+    return _result(records, outcome, clock)
 
 
 def plain_records(
@@ -104,28 +136,42 @@ def plain_records(
     cancel: CancelFlag | None = None,
     progress: ProgressSink | None = None,
     warm_starts: tuple[tuple[str, Trajectory], ...] = (),
+    termination: Termination | None = None,
+    clock: Clock | None = None,
 ) -> Records:
     """Run the plain pipeline's stages and return their records.
 
     Stages: lower bound (its taut path is also the ``guide`` warm start); the escape motion when enabled; OCP
     from each given warm start (a replan passes the rest of the current plan), then from the guide; seed
     search (given a shorter budget once a verified OCP answer exists); OCP from the seed; the escape check
-    when the decision will need it."""
+    when the decision will need it.
+
+    The budget is a hard limit: one termination (``termination``, default ``options.budget_s`` from ``clock``'s
+    start, default now) bounds every stage. The stages whose work cannot be stopped (the grid bound, an NLP
+    build) start only when their estimated cost fits; every search and solve stops early enough for the
+    verification of what it found (estimated from the verifier's cost per sample and the trajectory's
+    duration), every verification stops at the deadline, and the escape check and :data:`FINISH_RESERVE_S`
+    are kept back from the stages before them."""
+    clock = clock or Clock.start()
     problem.validate()
     check_resources(problem, options)  # every allocation bounded before any work (planning.resources)
     margin = options.ocp.clearance_margin_m
     check_start_clearance(problem, margin)
-    termination = Termination.after(options.budget_s, cancel)
+    if termination is None:
+        termination = _termination(clock, options.budget_s, cancel)
     verifier = Verifier(problem, step_s=options.verify_step_s, required_clearance_m=margin)
-    at_goal = goal_stage(problem, verifier)
+    at_goal = goal_stage(problem, verifier, clock)
     if at_goal is not None and at_goal.certificate.passed:
-        return _at_goal_records(problem, options, at_goal)
-    bound = bound_stage(problem, options, progress)
+        return _at_goal_records(problem, options, at_goal, clock)
+    work = _until(termination, FINISH_RESERVE_S)
+    bound = bound_stage(problem, options, progress, clock, work)
     escape = (
-        escape_stage(problem, options, termination, progress) if options.escape_enabled(problem) else None
+        escape_stage(problem, options, work, progress, clock) if options.escape_enabled(problem) else None
     )
+    if escape is not None:  # keep back the escape check, which the decision may need at the end
+        work = _until(work, escape_check_cost_s(verifier, escape, options))
     early = ocp_stage(
-        problem, warm_starts if options.refine else (), options, verifier, termination, progress
+        problem, warm_starts if options.refine else (), options, verifier, work, progress, clock
     )
     # The guide needs a free grid path; without one (the grid separates start and goal) it would only lead the
     # OCP through walls.
@@ -133,32 +179,48 @@ def plain_records(
         options.refine
         and WarmStart.GUIDE in options.starts
         and bound.bound.connected
-        and not termination.should_stop()
+        and not work.should_stop()
     ):
         guide = guide_warm_start(problem, bound.bound.path)
-        early += ocp_stage(problem, (("guide", guide),), options, verifier, termination, progress)
+        early += ocp_stage(problem, (("guide", guide),), options, verifier, work, progress, clock)
     seed = seed_stage(
-        problem, options, verifier, termination, progress, after_ocp=any(r.verified for r in early)
+        problem,
+        options,
+        verifier,
+        work,
+        progress,
+        after_ocp=any(r.verified for r in early),
+        clock=clock,
+        expected_s=bound.bound.time_s,
     )
     warm = seed_warm_start(seed)
     late: tuple[Refinement, ...] = ()
     if not seed.cancelled and options.refine and WarmStart.SEED in options.starts and warm is not None:
-        late = ocp_stage(problem, (("seed", warm),), options, verifier, termination, progress)
+        late = ocp_stage(problem, (("seed", warm),), options, verifier, work, progress, clock)
     ocp = OCPRecord(early + late, options.refine, bool(late), termination.cancelled)
     records = Records(bound, escape, seed, ocp)
     if escape_wanted(seed, ocp, escape):
         assert escape is not None
-        records = dataclasses.replace(
-            records, escape_check=escape_check_stage(problem, verifier, escape, options)
+        check = escape_check_stage(
+            problem, verifier, escape, options, clock, _until(termination, FINISH_RESERVE_S)
         )
+        records = dataclasses.replace(records, escape_check=check)
     return records
 
 
-def _at_goal_records(problem: PlanningProblem, options: PlanOptions, at_goal: GoalRecord) -> Records:
+def _until(termination: Termination, reserve_s: float) -> Termination:
+    """``termination`` ending ``reserve_s`` [s] earlier (the same cancel flag)."""
+    return Termination(termination.deadline - reserve_s, termination.cancel)
+
+
+def _at_goal_records(
+    problem: PlanningProblem, options: PlanOptions, at_goal: GoalRecord, clock: Clock
+) -> Records:
     """The records of a plan whose start already meets the goal: the free straight-line bound (0 unless the
     goal bounds the speed), no search, no OCP."""
-    bound = BoundRecord(straight_lower_bound(problem), 0.0)
-    stage = SeedStage(make_planner(options.planner, options).name, 0.0, 0, 0, 0, None)
+    now = clock.now()
+    bound = BoundRecord(straight_lower_bound(problem), 0.0, now, now)
+    stage = SeedStage(make_planner(options.planner, options).name, 0.0, 0, 0, 0, None, now, now)
     return Records(
         bound, None, SeedRecord(None, None, None, stage), OCPRecord((), options.refine), at_goal=at_goal
     )
@@ -199,7 +261,7 @@ def _final(progress: ProgressSink | None, outcome: Outcome) -> None:
     )
 
 
-def _result(records: Records, outcome: Outcome, t_start: float) -> PlanResult:
+def _result(records: Records, outcome: Outcome, clock: Clock) -> PlanResult:
     """The answer, assembled once from the records and the outcome."""
     return PlanResult(
         outcome.status,
@@ -212,7 +274,9 @@ def _result(records: Records, outcome: Outcome, t_start: float) -> PlanResult:
         records.seed.stage,
         outcome.ocp_stage,
         records.bound.time_s,
-        time.perf_counter() - t_start,
+        clock.now(),
         contingency=outcome.contingency,
         escape_time_s=records.escape.time_s if records.escape is not None else None,
+        timeline=timeline(records),
+        first_feasible_s=first_feasible_s(records),
     )

@@ -7,6 +7,7 @@ ended); every choice between them is the decision's.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import TYPE_CHECKING
@@ -23,12 +24,36 @@ if TYPE_CHECKING:
     from kinopt.ocp.refine import Refinement
 
 
+@dataclass(frozen=True)
+class Clock:
+    """The plan's clock: seconds since the call started (``origin``, a ``time.monotonic()`` instant, the clock
+    of ``core.termination``). Every stage record's ``started_s`` / ``finished_s`` is on it."""
+
+    origin: float
+
+    @classmethod
+    def start(cls) -> Clock:
+        return cls(time.monotonic())
+
+    def now(self) -> float:
+        return time.monotonic() - self.origin
+
+    def deadline(self, budget_s: float) -> float:
+        """The ``time.monotonic()`` instant ``budget_s`` [s] after the start."""
+        return self.origin + budget_s
+
+
 @dataclass(frozen=True, eq=False)
 class BoundRecord:
-    """The lower bound (its taut path is the ``guide`` warm start) and the time it took [s]."""
+    """The lower bound (its taut path is the ``guide`` warm start), the time it took [s] and when it ran [s,
+    plan clock]; ``grid``: whether the grid bound ran (False: the straight-line one, asked for or because the
+    budget left could not pay for the grid)."""
 
     bound: LowerBound
     time_s: float
+    started_s: float = 0.0
+    finished_s: float = 0.0
+    grid: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,14 +64,19 @@ class EscapeRecord:
     candidate: Trajectory | None
     time_s: float
     why_not: str = ""
+    started_s: float = 0.0
+    finished_s: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
 class EscapeCheck:
-    """The escape candidate's verification: its certificate when accepted, else None and why not."""
+    """The escape candidate's verification: its certificate when accepted, else None and why not; when it ran
+    [s, plan clock]."""
 
     certificate: Certificate | None
     why_not: str = ""
+    started_s: float = 0.0
+    finished_s: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,9 +96,9 @@ class SeedRecord:
 
 @dataclass(frozen=True, eq=False)
 class OCPRecord:
-    """The OCP stages: every refinement in the order tried (the given warm starts, the guide, then the seed);
-    enabled: refinement was asked for; from_seed: the OCP from the seed ran; cancelled: the cancel flag once the
-    OCP from the seed was over (or skipped)."""
+    """The OCP stages: every refinement in the order tried (the given warm starts, the guide, then the seed;
+    each with when it ran, ``Refinement.started_s`` ...); enabled: refinement was asked for; from_seed: the OCP
+    from the seed ran; cancelled: the cancel flag once the OCP from the seed was over (or skipped)."""
 
     refinements: tuple[Refinement, ...]
     enabled: bool = True
@@ -96,15 +126,20 @@ class ContingencyRecord:
     plan: ContingencyPlan | None = None
     attempts: int = 0
     cancelled: bool = False
+    started_s: float = 0.0
+    finished_s: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
 class GoalRecord:
     """The start already meets the goal (ball, speed, attitude): the shortest trajectory there is, zero controls
-    held for one verifier step, and its certificate (it may fail, for instance a moving obstacle arriving)."""
+    held for one verifier step, and its certificate (it may fail, for instance a moving obstacle arriving);
+    when it ran [s, plan clock]."""
 
     trajectory: Trajectory
     certificate: Certificate
+    started_s: float = 0.0
+    finished_s: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)

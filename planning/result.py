@@ -1,5 +1,9 @@
 """PlanResult: the pipeline's answer, and the stage records it carries (:class:`SeedStage`, :class:`OCPStage`,
-:class:`StartReport`). Plain frozen dataclasses: the answer format serialises them as they are."""
+:class:`StartReport`, :class:`StageTiming`). Plain frozen dataclasses: the answer format serialises them as they
+are.
+
+Every ``started_s`` / ``finished_s`` is on the plan's clock: seconds since the call started (``kinopt.plan``,
+``plan_plain``), the clock the budget is counted on."""
 
 from __future__ import annotations
 
@@ -17,17 +21,23 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class SeedStage:
+    """The seed search: planner, time spent [s], attempts, tree nodes and iterations used (found or not), the
+    seed's duration [s] (None: none), and when the stage ran [s, plan clock]."""
+
     planner: str
     time_s: float
     attempts: int
     nodes: int
     iterations: int
     duration_s: float | None
+    started_s: float = 0.0
+    finished_s: float = 0.0
 
 
 @dataclass(frozen=True)
 class OCPStage:
-    """The refinement that produced the answer (``start``: ``guide`` or ``seed``), with every start tried."""
+    """The refinement that produced the answer (``start``: ``guide`` or ``seed``), with every start tried;
+    ``started_s`` / ``finished_s``: when the first start tried began and the last one ended [s, plan clock]."""
 
     solver: str
     start: str
@@ -44,11 +54,14 @@ class OCPStage:
     duration_s: float
     verified: bool
     starts: tuple[StartReport, ...] = ()
+    started_s: float = 0.0
+    finished_s: float = 0.0
 
 
 @dataclass(frozen=True)
 class StartReport:
-    """One warm start's outcome: converged and verified, duration [s], solve time [s], iterations, rounds."""
+    """One warm start's outcome: converged and verified, duration [s], solve time [s], iterations, rounds, when
+    it ran and when its first verified result existed (None: none) [s, plan clock]."""
 
     start: str
     verified: bool
@@ -58,6 +71,20 @@ class StartReport:
     build_time_s: float
     iterations: int
     rounds: int
+    started_s: float = 0.0
+    finished_s: float = 0.0
+    feasible_s: float | None = None
+
+
+@dataclass(frozen=True)
+class StageTiming:
+    """One stage as it ran: its name (``at_goal``, ``lower_bound``, ``escape``, ``ocp``, ``seed``,
+    ``escape_check``, ``contingency``), the warm start for an OCP stage, start and end [s, plan clock]."""
+
+    stage: str
+    started_s: float
+    finished_s: float
+    start: str = ""
 
 
 @dataclass(frozen=True)
@@ -77,6 +104,10 @@ class PlanResult:
     total_time_s: float
     contingency: ContingencyPlan | None = None
     escape_time_s: float | None = None  # time spent computing the escape motion, when one was computed
+    # Every stage that ran, in order, on the plan's clock; when the first verified trajectory to the goal
+    # existed (a verified OCP result or seed, or the start already in the goal) [s], None: never.
+    timeline: tuple[StageTiming, ...] = ()
+    first_feasible_s: float | None = None
 
     @property
     def duration_s(self) -> float | None:

@@ -27,12 +27,15 @@ from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import FlownTrajectory, Verifier, gap_allowance_m
-from kinopt.ocp.refine import Refinement, refine
+from kinopt.ocp.refine import Refinement, affordable, refine
 from kinopt.planning.options import LowerBoundKind, PlannerKind, PlanOptions
-from kinopt.planning.records import BoundRecord, EscapeCheck, EscapeRecord, GoalRecord, SeedRecord
+from kinopt.planning.records import BoundRecord, Clock, EscapeCheck, EscapeRecord, GoalRecord, SeedRecord
 from kinopt.planning.result import SeedStage
 
 log = logging.getLogger(__name__)
+
+
+SEED_LENGTH_FACTOR = 2.0  # seeds run up to about this many times the lower bound (1.3-1.6 x on the benchmark)
 
 
 def seed_margin_m(problem: PlanningProblem, options: PlanOptions) -> float:
@@ -61,24 +64,64 @@ def make_planner(
     raise ValueError(f"unknown planner {kind}")
 
 
-def bound_stage(problem: PlanningProblem, options: PlanOptions, progress: ProgressSink | None) -> BoundRecord:
+# The grid bound's cost is not bounded by a termination (one grid, one Dijkstra, then the taut pulling), so it
+# runs only when its estimate leaves half the budget left to the rest: cells x (a base per cell + a part per
+# obstacle), on the long side of the development machine's 12-440 ms for 56 000 cells and 0-20 obstacles, and
+# then scaled by what this process's own grid bounds took (up at once, down slowly).
+GRID_S_PER_CELL = 8e-6
+GRID_S_PER_CELL_OBSTACLE = 5e-7
+GRID_SHARE = 0.5
+_GRID_SCALE = [1.0]
+
+
+def grid_bound_cost_s(problem: PlanningProblem) -> float:
+    """Estimated wall time [s] of the grid lower bound of ``problem`` (see ``GRID_S_PER_CELL``)."""
+    size = problem.scene.room.hi_array - problem.scene.room.lo_array
+    cells = min(float(np.prod(size)) / 0.05**3, 60_000.0)  # as OccupancyGrid sizes its cells
+    n = len(problem.scene.obstacles)
+    return _GRID_SCALE[0] * cells * (GRID_S_PER_CELL + GRID_S_PER_CELL_OBSTACLE * n)
+
+
+def _learn_grid_cost(estimate_s: float, took_s: float) -> None:
+    ratio = took_s / max(estimate_s, 1e-9) * _GRID_SCALE[0]
+    old = _GRID_SCALE[0]
+    _GRID_SCALE[0] = ratio if ratio > old else 0.8 * old + 0.2 * ratio
+
+
+def bound_stage(
+    problem: PlanningProblem,
+    options: PlanOptions,
+    progress: ProgressSink | None,
+    clock: Clock | None = None,
+    termination: Termination | None = None,
+) -> BoundRecord:
     """The lower bound on the flight time: the occupancy-grid bound (also the ``guide`` start) or the
-    straight-line bound."""
+    straight-line bound: asked for, or when the grid's estimated cost (:func:`grid_bound_cost_s`) is more than
+    ``GRID_SHARE`` of the time ``termination`` leaves (the grid cannot be stopped once started)."""
+    clock = clock or Clock.start()
+    started = clock.now()
     t0 = time.perf_counter()
     emit(progress, EventKind.STAGE_STARTED, "lower_bound")
-    bound = (
-        straight_lower_bound(problem)
-        if options.lower_bound is LowerBoundKind.STRAIGHT
-        else lower_bound(problem)
-    )
+    grid = options.lower_bound is LowerBoundKind.GRID
+    estimate = grid_bound_cost_s(problem)
+    if grid and termination is not None and estimate > GRID_SHARE * termination.remaining():
+        log.info(
+            "lower bound: the grid (about %.3f s) does not fit the budget; the straight-line bound", estimate
+        )
+        grid = False
+    bound = lower_bound(problem) if grid else straight_lower_bound(problem)
     lb_time = time.perf_counter() - t0
+    if grid:
+        _learn_grid_cost(estimate, lb_time)
     emit(progress, EventKind.STAGE_FINISHED, "lower_bound", time_s=lb_time, lower_bound_s=bound.time_s)
-    return BoundRecord(bound, lb_time)
+    return BoundRecord(bound, lb_time, started, clock.now(), grid)
 
 
-def goal_stage(problem: PlanningProblem, verifier: Verifier) -> GoalRecord | None:
+def goal_stage(problem: PlanningProblem, verifier: Verifier, clock: Clock | None = None) -> GoalRecord | None:
     """When the start already meets the goal (ball, speed, yaw and pitch), the answer is to stay: zero controls
     held for one verifier step (a trajectory needs two knots), verified like any answer; None otherwise."""
+    clock = clock or Clock.start()
+    started = clock.now()
     start = problem.start_array
     if not bool(problem.goal.contains(start)):
         return None
@@ -87,15 +130,22 @@ def goal_stage(problem: PlanningProblem, verifier: Verifier) -> GoalRecord | Non
     shell = Trajectory(np.array([0.0, step]), np.vstack([start, start]), zero, ControlHold.ZERO_ORDER)
     flown = verifier.fly(shell)
     hold = Trajectory(shell.times, flown.states[flown.knot_index], zero, ControlHold.ZERO_ORDER)
-    return GoalRecord(hold, verifier.verify(hold))
+    cert = verifier.verify(hold)
+    return GoalRecord(hold, cert, started, clock.now())
 
 
 def escape_stage(
-    problem: PlanningProblem, options: PlanOptions, termination: Termination, progress: ProgressSink | None
+    problem: PlanningProblem,
+    options: PlanOptions,
+    termination: Termination,
+    progress: ProgressSink | None,
+    clock: Clock | None = None,
 ) -> EscapeRecord:
     """Safe mode (Hsu et al. 7.2): the escape candidate (a few milliseconds, within ``escape_budget_fraction`` of
     the budget), so that a fallback exists whenever the search runs out of time; it is verified only if it is
     to be returned (:func:`escape_check_stage`)."""
+    clock = clock or Clock.start()
+    started = clock.now()
     t0 = time.perf_counter()
     emit(progress, EventKind.STAGE_STARTED, "escape")
     candidate, why_not = escape_candidate(
@@ -110,7 +160,7 @@ def escape_stage(
     emit(progress, EventKind.STAGE_FINISHED, "escape", time_s=escape_time, found=candidate is not None)
     if candidate is None:
         log.info("no escape motion: %s", why_not)
-    return EscapeRecord(candidate, escape_time, why_not)
+    return EscapeRecord(candidate, escape_time, why_not, started, clock.now())
 
 
 def ocp_stage(
@@ -120,9 +170,13 @@ def ocp_stage(
     verifier: Verifier,
     termination: Termination,
     progress: ProgressSink | None,
+    clock: Clock | None = None,
 ) -> tuple[Refinement, ...]:
     """The OCP refined and verified from each named warm start in turn (``ocp.refine``), while the termination
-    allows: one :class:`Refinement` per start tried."""
+    allows: one :class:`Refinement` per start tried (with when it ran, on ``clock``). A start is tried only when
+    the time left pays for its first round (``ocp.refine.affordable``: an NLP build cannot be stopped, and its
+    result must still be verified)."""
+    clock = clock or Clock.start()
     on_iteration: Callable[[int, float], None] | None = None
     if progress is not None:
 
@@ -133,6 +187,9 @@ def ocp_stage(
     for name, warm in starts:
         if termination.should_stop():
             break
+        if not affordable(problem, warm, verifier, termination, options.ocp, options.refine_options):
+            log.info("OCP from %s: not started, too little time left (%.3f s)", name, termination.remaining())
+            continue
         emit(progress, EventKind.STAGE_STARTED, "ocp", start=name)
         ref = refine(
             problem,
@@ -143,6 +200,7 @@ def ocp_stage(
             options.ocp,
             options.refine_options,
             on_iteration,
+            clock.now,
         )
         tried.append(ref)
         emit(
@@ -165,11 +223,21 @@ def seed_stage(
     termination: Termination,
     progress: ProgressSink | None,
     after_ocp: bool = False,
+    clock: Clock | None = None,
+    expected_s: float = 10.0,
 ) -> SeedRecord:
     """Sample until a seed passes the verifier (the sampler checks coarser than the verifier). ``after_ocp``:
     a verified refinement exists, so the seed only serves as a second start and gets
-    ``seed_budget_after_ocp_s``."""
+    ``seed_budget_after_ocp_s``.
+
+    The search stops early enough for its seed's verification: the verifier's cost for a seed
+    ``SEED_LENGTH_FACTOR`` times ``expected_s`` (the lower bound [s]) is kept back; the verification itself
+    stops at ``termination`` (a seed it could not finish is not returned)."""
+    clock = clock or Clock.start()
+    started = clock.now()
     seed_term = termination.sub(options.seed_budget_after_ocp_s) if after_ocp else termination
+    reserve = verifier.cost_s(SEED_LENGTH_FACTOR * max(expected_s, 1.0))
+    seed_term = Termination(seed_term.deadline - reserve, seed_term.cancel)
     planner = make_planner(options.planner, options, problem)
     rng = np.random.default_rng(options.seed)
     found: tuple[SeedResult, Certificate, FlownTrajectory] | None = None
@@ -193,7 +261,11 @@ def seed_stage(
             break
         nodes += res.nodes
         iterations += res.iterations
-        cert, fl = verifier.check(res.trajectory)
+        try:
+            cert, fl = verifier.check(res.trajectory, termination=termination)
+        except PlanningStopped as exc:
+            stop_reason = f"a seed was found but its {exc.message}"
+            break
         if cert.passed:
             found = (res, cert, fl)
             emit(progress, EventKind.SEED_FOUND, "seed", duration_s=res.trajectory.duration, nodes=res.nodes)
@@ -203,7 +275,7 @@ def seed_stage(
     seed_time = time.perf_counter() - t0
     emit(progress, EventKind.STAGE_FINISHED, "seed", time_s=seed_time, found=found is not None)
     duration = found[0].trajectory.duration if found else None
-    stage = SeedStage(planner.name, seed_time, attempts, nodes, iterations, duration)
+    stage = SeedStage(planner.name, seed_time, attempts, nodes, iterations, duration, started, clock.now())
     return SeedRecord(
         found[0].trajectory if found else None,
         found[1] if found else None,
@@ -234,15 +306,33 @@ def seed_warm_start(seed: SeedRecord) -> Trajectory | None:
 
 
 def escape_check_stage(
-    problem: PlanningProblem, verifier: Verifier, escape: EscapeRecord, options: PlanOptions
+    problem: PlanningProblem,
+    verifier: Verifier,
+    escape: EscapeRecord,
+    options: PlanOptions,
+    clock: Clock | None = None,
+    termination: Termination | None = None,
 ) -> EscapeCheck:
-    """Verify the escape candidate (see :func:`verify_escape`)."""
+    """Verify the escape candidate (see :func:`verify_escape`), within ``termination``."""
+    clock = clock or Clock.start()
+    started = clock.now()
     if escape.candidate is None:
-        return EscapeCheck(None, escape.why_not)
-    cert, why_not = verify_escape(
-        problem, verifier, escape.candidate, options.escape_horizon_s, options.escape_hold_s
-    )
-    return EscapeCheck(cert, why_not)
+        return EscapeCheck(None, escape.why_not, started, started)
+    try:
+        cert, why_not = verify_escape(
+            problem, verifier, escape.candidate, options.escape_horizon_s, options.escape_hold_s, termination
+        )
+    except PlanningStopped as exc:
+        cert, why_not = None, f"escape candidate: {exc.message}"
+    return EscapeCheck(cert, why_not, started, clock.now())
+
+
+def escape_check_cost_s(verifier: Verifier, escape: EscapeRecord, options: PlanOptions) -> float:
+    """Estimated wall time [s] of :func:`escape_check_stage`: the candidate's verification and its hover check
+    (about one fine sample per step of the hold), 0 without a candidate."""
+    if escape.candidate is None:
+        return 0.0
+    return verifier.cost_s(escape.candidate.duration + options.escape_hold_s)
 
 
 def escape_candidate(
@@ -269,13 +359,18 @@ def escape_candidate(
 
 
 def verify_escape(
-    problem: PlanningProblem, verifier: Verifier, traj: Trajectory, horizon_s: float, hold_s: float
+    problem: PlanningProblem,
+    verifier: Verifier,
+    traj: Trajectory,
+    horizon_s: float,
+    hold_s: float,
+    termination: Termination | None = None,
 ) -> tuple[Certificate | None, str]:
     """Accept an escape candidate only after two independent checks: the verifier (everything but the goal),
     and the hover that follows it: the body held still at the final position must stay clear of every obstacle
     at every verifier step for ``hold_s`` after the end (or until ``scene.horizon_s``, after which nothing
-    moves any more, if that comes first)."""
-    cert = verifier.verify(traj, require_goal=False)
+    moves any more, if that comes first). The verification stops at ``termination`` (``PlanningStopped``)."""
+    cert = verifier.verify(traj, require_goal=False, termination=termination)
     if not cert.passed:
         return None, f"escape candidate failed verification: {cert.reason}"
     final = traj.states[-1]

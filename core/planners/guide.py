@@ -183,19 +183,35 @@ def _with_parked(problem: PlanningProblem) -> PlanningProblem:
     return dataclasses.replace(problem, scene=dataclasses.replace(scene, obstacles=static, moving=()))
 
 
+def _key(problem: PlanningProblem, options: GuideOptions) -> tuple[object, ...]:
+    g = problem.goal
+    return (problem.scene, problem.vehicle.body, g.center, g.radius, tuple(problem.start[:3]), options)
+
+
+# A guide costs about its cells times (a base + a part per obstacle): 33-104 ms for 22 500 cells and 0-20
+# obstacles on the 2-core development machine; these are on the long side of that. It cannot be stopped once
+# started, so a search with less time left goes without (``guide_affordable``).
+GUIDE_S_PER_CELL = 3e-6
+GUIDE_S_PER_CELL_OBSTACLE = 3e-7
+
+
+def guide_cost_s(problem: PlanningProblem, options: GuideOptions | None = None) -> float:
+    """Estimated wall time [s] to build ``problem``'s guide; 0 when it is cached."""
+    options = options or GuideOptions()
+    problem = _with_parked(problem)
+    with _LOCK:
+        if _key(problem, options) in _CACHE:
+            return 0.0
+    size = problem.scene.room.hi_array - problem.scene.room.lo_array
+    cells = float(np.prod(np.maximum(np.floor(size / options.resolution_m), 1.0)))
+    return cells * (GUIDE_S_PER_CELL + GUIDE_S_PER_CELL_OBSTACLE * len(problem.scene.obstacles))
+
+
 def guide_for(problem: PlanningProblem, options: GuideOptions | None = None) -> Guide:
     """The cached guide of ``problem``'s scene, body, goal ball and start (built on first use)."""
     options = options or GuideOptions()
     problem = _with_parked(problem)
-    g = problem.goal
-    key = (
-        problem.scene,
-        problem.vehicle.body,
-        g.center,
-        g.radius,
-        tuple(problem.start[:3]),
-        options,
-    )
+    key = _key(problem, options)
     with _LOCK:
         hit = _CACHE.get(key)
         if hit is not None:

@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
 from kinopt.core.geometry.clearance import BatchedClearance
 from kinopt.core.integrate import rollout_constant
-from kinopt.core.planners.guide import Guide, guide_for
+from kinopt.core.planners.guide import Guide, guide_cost_s, guide_for
 from kinopt.core.planners.neighbors import NearestNeighbors
 from kinopt.core.planners.options import StateMetric, TreeOptions
 from kinopt.core.planners.seed import SearchExhausted, SearchStopped, SeedResult
@@ -186,7 +186,19 @@ class TreePlanner(abc.ABC):
     ) -> SeedResult:
         t0 = time.perf_counter()
         opt = self.options
-        guide = guide_for(problem, opt.guide) if opt.guide_bias > 0 else None
+        guide = None
+        if opt.guide_bias > 0:
+            cost = guide_cost_s(problem, opt.guide)
+            # Half the time left at most: the guide's grid cannot be stopped once started.
+            if cost <= 0.5 * termination.remaining():
+                guide = guide_for(problem, opt.guide)
+            else:
+                log.info(
+                    "%s: no guide (about %.3f s to build, %.3f s left)",
+                    self.name,
+                    cost,
+                    termination.remaining(),
+                )
         if guide is not None and not guide.reachable:
             guide = None  # the grid cuts the goal off: plain sampling (the grid may be too coarse)
         clearance = self.clearance_of(problem)

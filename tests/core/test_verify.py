@@ -150,3 +150,31 @@ def test_the_gap_allowance_bounds_what_the_body_loses_between_checked_samples(ma
     assert np.all(np.min(clear[:, kept], axis=0) >= margin)
     dips = np.min(clear[::10, kept], axis=0) - np.min(clear[:, kept], axis=0)
     assert kept.sum() > 50 and np.max(dips) > 0.5 * (need - margin)
+
+
+class _UpAfter:
+    """A cancel flag that comes up after ``n`` looks (a stop after a fixed amount of work, not of time)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def is_set(self) -> bool:
+        self.n -= 1
+        return self.n < 0
+
+
+def test_a_verification_stops_at_its_termination_and_estimates_its_cost():
+    from kinopt.core.errors import ErrorCode, PlanningStopped
+    from kinopt.core.termination import Termination
+
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    traj = _straight(pb, 2.0, 4.75)  # 676 fine samples: the termination is looked at a few times
+    verifier = Verifier(pb)
+    with pytest.raises(PlanningStopped) as err:
+        verifier.check(traj, termination=Termination(cancel=_UpAfter(1)))
+    assert err.value.code is ErrorCode.CANCELLED and "verification cancelled" in err.value.message
+    assert verifier.verify(traj, termination=Termination(cancel=_UpAfter(100))).passed
+    # The cost estimate is proportional to the samples (duration / step) at this verifier's own rate.
+    assert verifier.samples(6.75) == 677
+    assert verifier.cost_s(20.0) == pytest.approx(verifier.cost_s(10.0) * 2002 / 1002)
+    assert verifier.cost_s(10.0) > 0.0

@@ -196,3 +196,28 @@ def test_the_ocp_keeps_the_margin_between_its_points(margin):
     assert 0.005 < allowance < 0.02
     posed = min_time.planning_options(pb, opts, 0, warm, np.full(res.intervals, 1 / res.intervals))
     assert posed.clearance_margin_m == pytest.approx(margin + allowance)
+
+
+def test_a_solve_without_the_time_its_nlp_needs_to_a_first_iteration_is_not_started():
+    """After a solve the callback knows how long this NLP takes to its first iteration; a solve with less time
+    than that left is not started (it could only end past the deadline): the warm start stands, stopped."""
+    import time
+
+    from kinopt.core.geometry.grid import lower_bound
+    from kinopt.core.termination import Termination
+    from kinopt.ocp.warm_start import guide_warm_start
+
+    pb = cluttered_problem()
+    warm = guide_warm_start(pb, lower_bound(pb).path)
+    ocp = MinTimeOCP(pb, OCPOptions(intervals=30))
+    first = ocp.solve(warm)
+    assert first.success
+    assert ocp.build_cost_s(warm, 30) == 0.0  # cached now
+    assert ocp.build_cost_s(warm, 37) > 0.0  # a shape never built
+    key = ocp._key(OCPOptions().solver, 30)
+    built = min_time.NLP_CACHE.get(key)
+    assert built is not None and built.callback.first_s > 0.0
+    short = Termination(time.monotonic() + 0.5 * built.callback.first_s)
+    res = ocp.solve(warm, short)
+    assert not res.success and res.solver_status == "Deadline_Reached" and res.iterations == 0
+    np.testing.assert_allclose(res.trajectory.duration, warm.duration)

@@ -3,6 +3,8 @@ counters, and a start already in the goal."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from kinopt.core.errors import ErrorCode, InvalidRequestError
@@ -143,3 +145,145 @@ def test_a_start_in_the_goal_facing_the_wrong_way_turns(planner) -> None:
     assert (
         seeded.status is PlanStatus.SEED_ONLY and seeded.certificate is not None and seeded.certificate.passed
     )
+
+
+# -- the budget: a hard limit --------------------------------------------------------------------------------
+# The issue's bound: the answer within budget + 50 ms of wall clock from the call. Every stage takes its
+# deadline from the one termination made at the call's start and keeps back its estimate of what must still
+# follow (verifying what it found, the escape check, the answer's assembly); what cannot be stopped (the grid
+# bound, an NLP build) starts only when its estimate fits. The 50 ms cover what no estimate sees: the last
+# solver iteration or search step in flight, a verifier chunk, scheduling on a loaded 2-core machine.
+BUDGET_SLACK_S = 0.05
+
+
+def walled_lab() -> tuple[PlanningProblem, PlanOptions]:
+    """The lab with a wall across the whole room between start and goal: no seed exists, so the search runs
+    for the whole budget (as ``tests/service/conftest.walled_request``)."""
+    from kinopt.planning.format import load_request
+    from tests.conftest import lab_request
+
+    body = lab_request()
+    body["scene"]["obstacles"].append(
+        {"type": "box", "name": "wall", "center": [4.3, 3.0, 1.5], "size": [0.2, 6.0, 3.0]}
+    )
+    return load_request(body)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("budget", [0.5, 1.0, 2.0])
+def test_a_search_that_finds_nothing_answers_within_its_budget(budget) -> None:
+    import time
+
+    pb, options = walled_lab()
+    t0 = time.monotonic()
+    res = plan(pb, dataclasses.replace(options, budget_s=budget))
+    elapsed = time.monotonic() - t0
+    assert res.status is PlanStatus.NO_SOLUTION, res.reason
+    assert elapsed <= budget + BUDGET_SLACK_S, elapsed
+    assert res.total_time_s <= budget + BUDGET_SLACK_S
+    # It searched (the nodes and iterations it used are reported), and stopped on the budget's clock.
+    assert res.seed_stage.iterations > 0 and res.seed_stage.nodes > 1
+    assert res.seed_stage.finished_s <= budget
+
+
+@pytest.mark.slow
+def test_a_plan_whose_ocp_the_deadline_stops_answers_within_its_budget() -> None:
+    """A replan-like plan (``plan_plain`` from a given warm start, the straight-line bound): its OCP has 400
+    intervals, a solve of about 2.5 s here, so the deadline stops it at every budget."""
+    import time
+
+    from kinopt.core.geometry.grid import lower_bound
+    from kinopt.ocp.warm_start import guide_warm_start
+    from kinopt.planning.options import LowerBoundKind
+    from kinopt.planning.pipeline import plan_plain
+    from tests.conftest import cluttered_problem
+
+    pb = cluttered_problem()
+    previous = (("previous", guide_warm_start(pb, lower_bound(pb).path)),)
+    options = PlanOptions(
+        seed=0, ocp=OCPOptions(intervals=400), starts=(), lower_bound=LowerBoundKind.STRAIGHT
+    )
+    # Build (and cache) the NLP first: a build that does not fit the budget is not started, and this test is
+    # about a solve that the deadline stops.
+    warm_up = dataclasses.replace(options, budget_s=60, seed_budget_after_ocp_s=0.0)
+    plan_plain(pb, warm_up, warm_starts=previous)
+    stopped = 0
+    for budget in (0.5, 1.0, 2.0):
+        t0 = time.monotonic()
+        res = plan_plain(pb, dataclasses.replace(options, budget_s=budget), warm_starts=previous)
+        elapsed = time.monotonic() - t0
+        assert elapsed <= budget + BUDGET_SLACK_S, (budget, elapsed)
+        assert res.ocp_stage is not None and res.ocp_stage.starts[0].start == "previous"
+        stopped += res.ocp_stage.starts[0].status == "Deadline_Reached"
+    assert stopped >= 2  # at 0.5 and 1 s a 2.5 s solve is cut short, at 2 s most likely too
+
+
+# -- stage timings on one clock ------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_every_stage_reports_when_it_ran_on_the_plans_clock_and_the_first_feasible_time() -> None:
+    from kinopt.planning.format import PlanResponseModel, dump_result
+    from kinopt.planning.options import WarmStart
+    from tests.conftest import cluttered_problem
+
+    pb = cluttered_problem()
+    res = plan(pb, PlanOptions(seed=0, budget_s=30, starts=(WarmStart.GUIDE, WarmStart.SEED)))
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    names = [t.stage for t in res.timeline]
+    assert names[0] == "lower_bound" and "seed" in names and names.count("ocp") == 2
+    previous_end = 0.0
+    for t in res.timeline:  # in order, one after the other, within the call
+        assert previous_end - 1e-9 <= t.started_s <= t.finished_s <= res.total_time_s
+        previous_end = t.finished_s
+    seed = res.seed_stage
+    assert next(t for t in res.timeline if t.stage == "seed") == type(res.timeline[0])(
+        "seed", seed.started_s, seed.finished_s
+    )
+    assert res.ocp_stage is not None
+    starts = {s.start: s for s in res.ocp_stage.starts}
+    guide = starts["guide"]
+    assert guide.verified and guide.feasible_s is not None
+    assert guide.started_s < guide.feasible_s <= guide.finished_s <= seed.started_s
+    # The guide's verified result existed before the seed: that is the first feasible trajectory.
+    assert res.first_feasible_s == guide.feasible_s
+    assert res.ocp_stage.started_s == guide.started_s
+    assert res.ocp_stage.finished_s == starts["seed"].finished_s
+    # In the answer, and back through the format.
+    answer = dump_result(res)
+    assert answer["first_feasible_s"] == res.first_feasible_s
+    assert answer["stages"]["lower_bound"]["started_s"] == res.timeline[0].started_s
+    assert [t["stage"] for t in answer["stages"]["timeline"]] == names
+    parsed = PlanResponseModel.model_validate(answer)
+    assert parsed.first_feasible_s == res.first_feasible_s and parsed.stages.seed.started_s == seed.started_s
+
+
+def test_without_the_guide_the_first_feasible_time_is_the_seeds() -> None:
+    pb = pillar_row()
+    res = plan(pb, PlanOptions(seed=0, budget_s=30, refine=False))
+    assert res.status is PlanStatus.SEED_ONLY
+    assert res.first_feasible_s == res.seed_stage.finished_s
+    assert [t.stage for t in res.timeline] == ["lower_bound", "seed"]
+
+
+def test_without_time_for_the_grid_the_bound_is_the_straight_lines_and_an_ocp_is_not_started() -> None:
+    """What cannot be stopped once started is started only when it fits: the grid bound (its estimate over half
+    the time left gives the straight-line bound), and a refinement's first round (``ocp.refine.affordable``)."""
+    import time
+
+    from kinopt.core.termination import Termination
+    from kinopt.ocp.refine import affordable
+    from kinopt.ocp.warm_start import guide_warm_start
+    from kinopt.planning.stages import bound_stage, grid_bound_cost_s
+
+    pb = pillar_row()
+    opts = PlanOptions()
+    cost = grid_bound_cost_s(pb)
+    assert cost > 0.0
+    tight = Termination(time.monotonic() + 0.5 * cost)
+    rec = bound_stage(pb, opts, None, termination=tight)
+    assert not rec.grid and rec.bound.resolution_m == 0.0 and not rec.bound.connected
+    roomy = bound_stage(pb, opts, None, termination=Termination())
+    assert roomy.grid and roomy.bound.connected
+    warm = guide_warm_start(pb, roomy.bound.path)
+    verifier = Verifier(pb)
+    assert affordable(pb, warm, verifier, Termination(), opts.ocp)
+    assert not affordable(pb, warm, verifier, Termination(time.monotonic() + 1e-3), opts.ocp)
