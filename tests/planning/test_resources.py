@@ -77,17 +77,32 @@ def _refused(source: Any, options: PlanOptions | None = None) -> ResourceLimitEr
 
 # --- the crash requests of the issue ----------------------------------------------------------------------------
 @pytest.mark.parametrize(
-    ("room", "field"),
+    ("lo", "hi"),
     [
-        ({"min": [0, 0, 0], "max": [1e308, 1e308, 1e308]}, "scene.room"),  # segfaulted the grid code
-        ({"min": [-1e308] * 3, "max": [1e308] * 3}, "scene.room"),  # "cannot convert float NaN to integer"
-        ({"min": [0, 0, 0], "max": [1e6, 1e6, 1e6]}, "scene.room"),  # "broadcast dimensions too large"
+        ((0.0, 0.0, 0.0), (1e308, 1e308, 1e308)),  # segfaulted the grid code
+        ((-1e308,) * 3, (1e308,) * 3),  # "cannot convert float NaN to integer"
+        ((0.0, 0.0, 0.0), (1e6, 1e6, 1e6)),  # "broadcast dimensions too large"
     ],
 )
-def test_absurd_rooms_are_refused_naming_the_room(room: dict[str, Any], field: str) -> None:
-    err = _refused(_request(scene__room=room))
-    assert err.field == field
+def test_absurd_rooms_are_refused_naming_the_room(lo: tuple[float, ...], hi: tuple[float, ...]) -> None:
+    # Built in code (the request format may refuse such numbers at its edge already).
+    problem = PlanningProblem(
+        Scene(Room(lo, hi)), (1.0, 1.0, 1.0, 0.0, 0.0, 0.0), GoalRegion((9.0, 5.0, 1.5), 0.3)
+    )
+    err = _refused(problem)
+    assert err.field == "scene.room"
     assert "warehouse" in err.message
+
+
+@pytest.mark.parametrize("hi", [1e308, 1e6])
+def test_absurd_rooms_in_a_request_are_refused_naming_the_room(hi: float) -> None:
+    body = _request(scene__room={"min": [0, 0, 0], "max": [hi] * 3})
+    try:
+        problem, options = load_request(body)
+    except InvalidRequestError as exc:  # the format's own range on numbers
+        assert exc.field is not None and exc.field.startswith("scene.room"), exc
+        return
+    assert _refused(problem, options).field == "scene.room"
 
 
 def test_a_room_larger_than_a_warehouse_is_refused_and_one_within_is_not() -> None:

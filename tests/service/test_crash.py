@@ -131,6 +131,15 @@ def _post(client: TestClient, url: str, body: dict[str, Any]) -> tuple[httpx.Res
     return r, time.perf_counter() - t0
 
 
+def _names(err: dict[str, Any], field: str) -> None:
+    """The error refuses the request for a resource naming ``field``, or, for numbers beyond the request
+    format's own range (rooms of 1e308 m), as a schema error naming a field under it."""
+    if err["code"] == "validation_error" and field == "scene.room":
+        assert err["field"].startswith("scene.room."), err
+    else:
+        assert (err["code"], err["field"]) == ("resource_limit", field), err
+
+
 # The issue asks for the refusal within 100 ms. Measured in-process here: 2-6 ms (the check is arithmetic on
 # the request). The assertion allows 1 s: a 2-core machine shared with other test runs can stall any request
 # by a few hundred milliseconds, and a refusal after planning had started would take seconds (a grid build
@@ -148,8 +157,7 @@ def test_requests_over_a_limit_are_422_before_anything_is_queued(
     tasks, jobs = len(executor.tasks), len(store.list_jobs(1000))
     r, took = _post(client, route, body)
     assert r.status_code == 422, r.text
-    err = r.json()["error"]
-    assert (err["code"], err["field"]) == ("resource_limit", field), err
+    _names(r.json()["error"], field)
     assert len(executor.tasks) == tasks, "a worker was given the request"
     assert len(store.list_jobs(1000)) == jobs, "the request was stored as a job"
     assert took < REFUSAL_BOUND_S, took
@@ -256,7 +264,8 @@ def test_kinopt_plan_exits_2_naming_the_field(
     path.write_text(json.dumps(body))
     assert main(["plan", str(path)]) == 2
     err = capsys.readouterr().err
-    assert "resource_limit" in err and f"({field})" in err, err
+    # "kinopt: resource_limit: ... (scene.room)", or the format's range: "kinopt: invalid request: scene.room.max.0"
+    assert f"({field})" in err or f"invalid request: {field}." in err, err
 
 
 def test_kinopt_simulate_exits_2_on_a_request_over_a_limit(
@@ -375,7 +384,8 @@ def test_crash_requests_leave_the_workers_alive_and_the_cache_is_reported(make_s
     for name, (body, field) in CRASHES.items():
         for route in ("/v1/plan", "/v1/jobs"):
             r = httpx.post(f"{srv.url}{route}", json=body, timeout=10.0)
-            assert r.status_code == 422 and r.json()["error"]["field"] == field, (name, r.text)
+            assert r.status_code == 422, (name, r.text)
+            _names(r.json()["error"], field)
     assert httpx.get(f"{srv.url}/v1/jobs", timeout=5.0).json()["items"] == []
     assert worker_pids(srv) == pids
     # Two plans of different NLP shapes through a cache of one entry: one build each, one eviction.
