@@ -176,7 +176,7 @@ def test_replan_warm_up_off_reaches_the_workers(tmp_path: Path) -> None:
         assert ocp["cached"] is False and ocp["build_time_s"] > 0.0
 
 
-# --- the store off the event loop, its faults, deletion, retention, headers (no worker processes) ------------
+# --- the store off the event loop, its faults, deletion, retention, headers (no worker processes) -----------
 ROPE_PLAN = json.loads((Path(__file__).resolve().parent / "data" / "rope_plan.json").read_text())
 ROPE_REQUEST = ROPE_PLAN.pop("request")  # what remains is the answer, as a job stores it
 
@@ -486,9 +486,7 @@ def _seqs(stream: str) -> list[int]:
     return [int(line[3:]) for line in stream.splitlines() if line.startswith("id:")]
 
 
-@pytest.mark.parametrize(
-    "value", ["abc", "-1", "1.5", "", " 7x", str(2**62 + 1), str(2**63 + 5), "9" * 40]
-)
+@pytest.mark.parametrize("value", ["abc", "-1", "1.5", "", " 7x", str(2**62 + 1), str(2**63 + 5), "9" * 40])
 def test_a_malformed_last_event_id_is_a_422_naming_it(tmp_path: Path, value: str) -> None:
     app, _ = _app(tmp_path, "cursor")
     with TestClient(app) as client:
