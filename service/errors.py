@@ -66,7 +66,8 @@ def internal_error(reference: str) -> ErrorDetail:
     """What a client is told of a bug: nothing of the exception (its type and text may reveal internals or be
     huge), only a reference that the server's log line carries with the details."""
     return ErrorDetail(
-        ServiceErrorCode.INTERNAL, f"internal error (reference {reference}); the details are in the server log"
+        ServiceErrorCode.INTERNAL,
+        f"internal error (reference {reference}); the details are in the server log",
     )
 
 
