@@ -79,7 +79,8 @@ def test_valid_key_passes(secured: TestClient, headers: dict[str, str]) -> None:
 
 def test_health_and_openapi_are_public(secured: TestClient) -> None:
     assert secured.get("/healthz").status_code == 200
-    assert secured.get("/readyz").status_code == 200  # load balancers probe without a key
+    ready = secured.get("/readyz")  # load balancers probe without a key (503 while the worker starts)
+    assert ready.status_code in (200, 503) and ready.json()["status"] in ("ready", "not_ready")
     assert secured.get("/openapi.json").status_code == 200
     assert secured.get("/docs").status_code == 200
     assert secured.get("/docs/static/swagger-ui-bundle.js").status_code == 200
