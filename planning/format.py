@@ -63,8 +63,16 @@ def _not_text_or_bool(value: object) -> object:
     return value
 
 
-Num = Annotated[float, Strict()]
-"""A JSON number [unit of the field]: ints are fine where floats belong; strings and booleans are errors."""
+MAX_MAGNITUDE = 1e6
+"""Largest magnitude of any number in a request, in its SI unit (m, s, rad, m/s, m/s^2, rad/s). No quantity of an
+indoor flight comes near it (a room side is metres, a flight minutes, a speed metres per second); beyond it the
+geometry's derived values (rotated bounding volumes, positions along a motion, squared distances) stop being
+exact to a micrometre in float64 and, near 1e308, overflow: FCL then crashes the worker. The JSON Schema says
+so (minimum/maximum)."""
+
+Num = Annotated[float, Strict(), Field(ge=-MAX_MAGNITUDE, le=MAX_MAGNITUDE)]
+"""A JSON number [unit of the field] of magnitude at most :data:`MAX_MAGNITUDE`: ints are fine where floats
+belong; strings and booleans are errors."""
 NO_TEXT_OR_BOOL = BeforeValidator(_not_text_or_bool)
 """Last in an ``Annotated`` integer (after its ``Field`` bounds, so that they reach the JSON Schema): a JSON
 integer (``2.0`` too, as JSON Schema has it); strings, booleans and fractions are errors."""
@@ -81,7 +89,7 @@ Name = Annotated[
 
 Vec3 = tuple[Num, Num, Num]
 Vec2 = tuple[Num, Num]
-Positive = Annotated[float, Strict(), Field(gt=0)]
+Positive = Annotated[float, Strict(), Field(gt=0, le=MAX_MAGNITUDE)]
 
 RULES_BEYOND_SCHEMA: dict[str, str] = {
     "room_order": "scene.room: max exceeds min in every component",
@@ -310,7 +318,7 @@ class BodySphereModel(_Model):
 
 class BrokenMotorModel(_Model):
     kappa: Annotated[float, Strict(), Field(gt=0, le=1)] = 0.6
-    eps_psi: Annotated[float, Strict(), Field(ge=0)] = 0.2
+    eps_psi: Annotated[float, Strict(), Field(ge=0, le=MAX_MAGNITUDE)] = 0.2
 
 
 class VehicleModel(_Model):
@@ -351,7 +359,7 @@ class GoalModel(_Model):
         "ball (not expressible in JSON Schema: 422 goal_out_of_bounds or goal_in_collision)"
     )
     radius: Positive = 0.3
-    speed_max: Annotated[float, Strict(), Field(ge=0)] | None = None
+    speed_max: Annotated[float, Strict(), Field(ge=0, le=MAX_MAGNITUDE)] | None = None
     yaw: Num | None = None
     yaw_tolerance: Annotated[float, Strict(), Field(gt=0, le=math.pi)] = 0.1
     pitch: Num | None = None

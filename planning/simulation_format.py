@@ -11,6 +11,7 @@ from kinopt.core.errors import InvalidRequestError
 from kinopt.core.geometry.moving import AfterLast
 from kinopt.core.geometry.scene import Scene
 from kinopt.planning.format import (
+    MAX_MAGNITUDE,
     MAX_WAYPOINTS,
     NAME_MAX_LENGTH,
     Num,
@@ -34,7 +35,7 @@ class DeviationModel(_Model):
     # Exactly one of velocity and waypoints: the JSON Schema says so too (oneOf).
     model_config = ConfigDict(json_schema_extra=_one_of("velocity", "waypoints"))
 
-    time_s: Annotated[float, Strict(), Field(ge=0)]
+    time_s: Annotated[float, Strict(), Field(ge=0, le=MAX_MAGNITUDE)]
     obstacle: str = Field(
         min_length=1,
         max_length=NAME_MAX_LENGTH,

@@ -15,6 +15,7 @@ from kinopt.core.certificate import Certificate
 from kinopt.core.errors import ErrorDetail
 from kinopt.core.status import PlanStatus
 from kinopt.planning.format import (
+    MAX_MAGNITUDE,
     MAX_MOVING,
     NO_TEXT_OR_BOOL,
     MovingObstacleModel,
@@ -124,7 +125,7 @@ class ReplanRequestModel(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    time_s: Annotated[float, Strict(), Field(ge=0)] = Field(
+    time_s: Annotated[float, Strict(), Field(ge=0, le=MAX_MAGNITUDE)] = Field(
         description="now on the plan clock [s]: within the current plan (not expressible in JSON Schema: 422 "
         "naming time_s)"
     )
@@ -162,7 +163,7 @@ class StrikeRequest(BaseModel):
 
     sign: Annotated[Literal[1, -1], NO_TEXT_OR_BOOL]
     state: StartModel | None = None
-    time_s: Annotated[float, Strict(), Field(ge=0)] | None = None
+    time_s: Annotated[float, Strict(), Field(ge=0, le=MAX_MAGNITUDE)] | None = None
 
 
 class StrikeResponse(BaseModel):

@@ -18,6 +18,7 @@ from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.problem import Objective, PlanningProblem
 from kinopt.core.vehicle import Body, Bounds, BrokenMotor
 from kinopt.planning.format import (
+    MAX_MAGNITUDE,
     NAME_MAX_LENGTH,
     RULES_BEYOND_SCHEMA,
     BoundsModel,
@@ -498,3 +499,43 @@ def test_event_rules_beyond_the_schema() -> None:
         assert not schema.is_valid({"events": [event]})
         with pytest.raises(ValidationError):
             EventsModel.model_validate({"events": [event]})
+
+
+# --- magnitudes ------------------------------------------------------------------------------------------------
+def _number_nodes(node: Any, path: str = "") -> Any:
+    if isinstance(node, dict):
+        if node.get("type") in ("number", "integer"):
+            yield path, node
+        for key, value in node.items():
+            yield from _number_nodes(value, f"{path}/{key}")
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            yield from _number_nodes(value, f"{path}/{i}")
+
+
+@pytest.mark.parametrize("filename", ["plan_request.schema.json", "scene.schema.json"])
+def test_every_number_in_the_schema_is_bounded(filename: str) -> None:
+    # A number without bounds lets a request reach the geometry with values that overflow (FCL crashed the
+    # worker on a box of size 1e307); every one is bounded, by its own range or by MAX_MAGNITUDE.
+    nodes = list(_number_nodes(json.loads((SCHEMA_DIR / filename).read_text())))
+    assert len(nodes) > 20
+    for path, node in nodes:
+        low = node.get("minimum", node.get("exclusiveMinimum"))
+        high = node.get("maximum", node.get("exclusiveMaximum"))
+        assert low is not None and high is not None, path
+        assert low >= -MAX_MAGNITUDE and high <= max(MAX_MAGNITUDE, 2**32 - 1), path  # the seed is an integer
+
+
+@pytest.mark.parametrize(
+    "path",
+    ["scene.obstacles.3.size.0", "scene.obstacles.0.center_xy.1", "start.yaw", "goal.radius", "options.seed"],
+)
+def test_magnitudes_beyond_the_bound_are_refused(path: str) -> None:
+    big = 2**32 if path == "options.seed" else 1e307  # 1e307: the box size that crashed the worker in FCL
+    body = _set(lab_request(), path, big)
+    assert not _request_schema().is_valid(body)
+    err = _first_error(PlanRequestModel, body)
+    assert err["type"] == "less_than_equal" and str(err["loc"][-1]) == path.split(".")[-1], err
+    edge = _set(body, path, 2**32 - 1 if path == "options.seed" else MAX_MAGNITUDE)
+    assert _request_schema().is_valid(edge)
+    PlanRequestModel.model_validate(edge)
