@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from os import PathLike
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
@@ -727,10 +727,26 @@ def request_model(problem: PlanningProblem, options: PlanOptions | None = None) 
     )
 
 
+# The ``type`` tags of the tagged unions (obstacles, moving obstacles): pydantic puts the chosen member's tag in
+# an error's location, after the list index; the request has no such field, so the path leaves it out.
+UNION_TAGS = frozenset({"box", "sphere", "cylinder"})
+
+
+def field_path(loc: Sequence[str | int]) -> str:
+    """The dotted request path of a pydantic error location (``scene.obstacles.6.radius``, not
+    ``scene.obstacles.6.cylinder.radius``)."""
+    parts: list[str] = []
+    for i, part in enumerate(loc):
+        if isinstance(part, str) and part in UNION_TAGS and i > 0 and isinstance(loc[i - 1], int):
+            continue
+        parts.append(str(part))
+    return ".".join(parts)
+
+
 def validation_error(exc: ValidationError, prefix: str = "") -> InvalidRequestError:
     """The first error of a pydantic validation as an ``InvalidRequestError`` naming the field."""
     err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err.get("loc", ()))
+    loc = field_path(err.get("loc", ()))
     field = f"{prefix}.{loc}" if prefix and loc else (loc or prefix or None)
     return InvalidRequestError(str(err.get("msg", "invalid request")), field=field)
 

@@ -17,6 +17,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Match
 
 from kinopt.core.errors import ErrorCode, ErrorDetail
+from kinopt.planning.format import field_path
 from kinopt.service.errors import ServiceError, ServiceErrorCode, error_response, internal_error
 from kinopt.service.logs import request_id_var
 from kinopt.service.store import StoreUnavailable
@@ -39,8 +40,8 @@ async def validation_error(_: Request, exc: RequestValidationError) -> JSONRespo
         for e in exc.errors()
     ]
     first = errors[0] if errors else {"loc": [], "msg": "invalid request", "type": ""}
-    loc = [str(p) for p in first["loc"] if p not in ("body", "query", "path", "header")]
-    field = None if first["type"] == "json_invalid" else (".".join(loc) or None)
+    loc = [p for p in first["loc"] if p not in ("body", "query", "path", "header")]
+    field = None if first["type"] == "json_invalid" else (field_path(loc) or None)
     return error_response(422, ErrorDetail(ErrorCode.VALIDATION_ERROR, str(first["msg"]), field), errors)
 
 

@@ -147,10 +147,9 @@ def test_negative_obstacle_radius(client: TestClient) -> None:
     body["scene"]["obstacles"][0]["radius"] = -0.3  # pillar-a, a cylinder
     err = _error(client, body)
     assert err["code"] == "validation_error"
-    # pydantic puts the discriminator tag into the location: scene.obstacles.0.cylinder.radius
-    assert err["field"].startswith("scene.obstacles.0")
-    assert err["field"].endswith("radius")
-    assert err["field"] in ("scene.obstacles.0.radius", "scene.obstacles.0.cylinder.radius")
+    # pydantic puts the union's tag into the location (scene.obstacles.0.cylinder.radius); the answer names the
+    # request's own path
+    assert err["field"] == "scene.obstacles.0.radius"
 
 
 def test_negative_sphere_radius_names_its_index(client: TestClient) -> None:
