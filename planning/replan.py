@@ -197,13 +197,17 @@ def current_plan(
     )
 
 
-def warm_up(current: CurrentPlan, options: PlanOptions | None = None, delay_s: float = 0.4) -> float:
+def warm_up(
+    current: CurrentPlan, options: PlanOptions | None = None, delay_s: float = 0.4, deadline_s: float = 5.0
+) -> float:
     """Build (and cache, in this process) the NLP that replans of ``current`` will use, by replanning once at its
-    start with a generous deadline; returns the time it took [s]. A flight stack calls this right after the
-    first plan, so that the first real replan meets its deadline."""
+    start; returns the time it took [s]. A flight stack calls this right after the first plan, so that the first
+    real replan meets its deadline. The NLP build itself cannot be interrupted (it is what is wanted); the solve
+    that follows stops at ``deadline_s`` [s], so a worker warming up is never held for long (an NLP that
+    diverges would otherwise iterate for its whole iteration budget)."""
     t0 = time.perf_counter()
     x = current.trajectory.states[0]
-    request = ReplanRequest(current.start_time_s, _state6(x), None, delay_s, deadline_s=60.0)
+    request = ReplanRequest(current.start_time_s, _state6(x), None, delay_s, deadline_s=deadline_s)
     replan(current, request, options)
     return time.perf_counter() - t0
 
