@@ -17,6 +17,7 @@ from kinopt.planning.options import PlanOptions
 from kinopt.planning.pipeline import plan
 from kinopt.planning.replan import ReplanRequest, current_plan, replan, warm_up
 from kinopt.planning.simulation import Deviation, SimulationOptions, simulate
+from tests.conftest import open_room_problem
 
 ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
 START = (1.0, 3.0, 1.5, 0.0, 0.0, 0.0)
@@ -133,3 +134,14 @@ def test_simulation_replans_on_each_deviation_without_collisions() -> None:
     runner = next(ob for ob in res.truth if ob.name == "runner")
     np.testing.assert_allclose(runner.center_at(20.0), (6.5, 3.0, 1.5))
     assert all(c.collision_free for c in res.certificates)
+
+
+def test_warm_up_bounds_its_solve_by_a_short_deadline(monkeypatch) -> None:
+    import kinopt.planning.replan as rp
+    from kinopt.core.trajectory import ControlHold, Trajectory
+
+    seen = []
+    monkeypatch.setattr(rp, "replan", lambda current, request, options=None: seen.append(request))
+    traj = Trajectory(np.array([0.0, 1.0]), np.zeros((2, 6)), np.zeros((2, 3)), ControlHold.LINEAR)
+    rp.warm_up(rp.CurrentPlan(open_room_problem(), traj), None)
+    assert len(seen) == 1 and seen[0].budget_s == 5.0 and seen[0].deadline_s == 5.0
