@@ -27,13 +27,19 @@ from kinopt.planning.format import (
 from kinopt.service.job import EventRecord, JobRecord, JobState
 
 
-class ErrorResponse(BaseModel):
+class _Answer(BaseModel):
+    """An answer model; its validators are built on first use, so that importing the SDK stays fast."""
+
+    model_config = ConfigDict(defer_build=True)
+
+
+class ErrorResponse(_Answer):
     error: ErrorDetail
     detail: list[dict[str, Any]] | None = None
 
 
 # --- jobs ----------------------------------------------------------------------------------------------------
-class JobSummaryModel(BaseModel):
+class JobSummaryModel(_Answer):
     """A job without its request and result (as listed). Times are UTC; ``attempts`` counts starts."""
 
     id: str
@@ -55,14 +61,14 @@ class JobModel(JobSummaryModel):
     result: PlanResponseModel | None
 
 
-class JobPageModel(BaseModel):
+class JobPageModel(_Answer):
     """Jobs newest first; pass ``next_cursor`` as ``cursor`` for the next page (null: no more)."""
 
     items: list[JobSummaryModel]
     next_cursor: str | None
 
 
-class JobEventModel(BaseModel):
+class JobEventModel(_Answer):
     """One entry of a job's event log (the SSE ``data``). ``kind``: ``state`` (the job's state changed:
     ``data.state``), or the planner's ``stage_started``, ``stage_finished``, ``seed_found``, ``ocp_iteration``,
     ``final``. ``seq`` counts from 1 per job and is the SSE ``id``."""
@@ -104,7 +110,7 @@ def job_event_model(ev: EventRecord) -> JobEventModel:
     return JobEventModel(seq=ev.seq, kind=ev.kind, stage=ev.stage, data=ev.data, wall_time=ev.wall_time)
 
 
-class ReadinessModel(BaseModel):
+class ReadinessModel(_Answer):
     """``GET /readyz``: ``status`` ``ready`` (200) or ``not_ready`` (503); ``store`` and ``workers`` are "ok"
     or say what is wrong; ``workers_up`` of ``workers_expected`` planning workers are up."""
 
@@ -123,7 +129,7 @@ class ReplanRequestModel(BaseModel):
     plan, which the drone keeps flying meanwhile [s]; deadline_s: planning budget (default: the start delay) [s];
     seed: random seed of the search. Numbers are strict as in the plan request (no strings or booleans)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, defer_build=True)
 
     time_s: Annotated[float, Strict(), Field(ge=0, le=MAX_MAGNITUDE)] = Field(
         description="now on the plan clock [s]: within the current plan (not expressible in JSON Schema: 422 "
@@ -136,7 +142,7 @@ class ReplanRequestModel(BaseModel):
     seed: Annotated[int, Field(ge=0, le=2**32 - 1), NO_TEXT_OR_BOOL] = 0
 
 
-class ReplanResponseModel(BaseModel):
+class ReplanResponseModel(_Answer):
     """plan_id: the new plan (replan from it next); start_time_s: where its trajectory begins on the plan clock;
     prefix: the committed motion from time_s to start_time_s (times from 0), flown from the measured state, and
     its certificate against the updated predictions; latency_s: planning wall time in the worker; on_time:
@@ -159,14 +165,14 @@ class StrikeRequest(BaseModel):
     time_s: when the strike happened on the nominal plan's clock [s] (default: the planned crossing). Numbers are
     strict as in the plan request (``true`` is no sign)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, defer_build=True)
 
     sign: Annotated[Literal[1, -1], NO_TEXT_OR_BOOL]
     state: StartModel | None = None
     time_s: Annotated[float, Strict(), Field(ge=0, le=MAX_MAGNITUDE)] | None = None
 
 
-class StrikeResponse(BaseModel):
+class StrikeResponse(_Answer):
     plan_id: str
     sign: int
     source: Literal["stored", "resolved"]
