@@ -1,7 +1,7 @@
 """Bounded load test of the HTTP service on loopback.
 
     python -m bench.load [--requests 200] [--concurrency 16] [--workers 2] [--mode jobs|sync]
-                         [--single 10] [--url URL] [--request examples/lab.json]
+                         [--single 10] [--url URL] [--request examples/lab.json] [--queue N] [--retries N]
 
 Without ``--url`` it starts its own ``kinopt serve`` on a free loopback port (fresh SQLite file, ``--workers``
 planning processes, a queue long enough for every client) and stops it at the end. Phases:
@@ -69,6 +69,8 @@ class Report:
     load_after: float = 0.0
     server_cpu_s: float | None = None  # the server process alone (not its workers), during the load phase
     client_cpu_s: float = 0.0  # this process, during the load phase
+    queue_full: int = 0  # 429 answers the clients received (and retried after)
+    queue_full_with_retry_after: int = 0
 
     def table(self) -> str:
         lat = np.array([o.latency_s for o in self.outcomes])
@@ -114,6 +116,7 @@ class Report:
             ("machine load average before / after", f"{self.load_before:.2f} / {self.load_after:.2f}"),
             ("errors", f"{len(errors)}" + (f" ({errors[0].detail})" if errors else "")),
             ("lost jobs", str(self.lost) if self.mode == "jobs" else "n/a"),
+            ("429 answers (with Retry-After)", f"{self.queue_full} ({self.queue_full_with_retry_after})"),
         ]
         width = max(len(k) for k, _ in rows)
         lines = [f"| {'figure':<{width}} | value |", f"|{'-' * (width + 2)}|-------|"]
@@ -210,9 +213,26 @@ async def one(client: AsyncKinoptClient, mode: str, body: dict[str, Any]) -> Out
         return Outcome(time.perf_counter() - t0, False, f"{type(exc).__name__}: {exc}")
 
 
+class CountingTransport(httpx.AsyncHTTPTransport):
+    """Counts the 429 answers (the SDK retries them) and how many of them carried Retry-After."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.queue_full = 0
+        self.with_retry_after = 0
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        response = await super().handle_async_request(request)
+        if response.status_code == 429:
+            self.queue_full += 1
+            self.with_retry_after += "retry-after" in response.headers
+        return response
+
+
 async def run(args: argparse.Namespace, url: str, request: dict[str, Any], server_pid: int | None) -> Report:
+    transport = CountingTransport()
     async with AsyncKinoptClient(
-        url, timeout_s=120.0, max_retries=20, backoff_s=0.2, max_backoff_s=2.0
+        url, timeout_s=120.0, max_retries=args.retries, backoff_s=0.2, max_backoff_s=2.0, transport=transport
     ) as client:
         warm = await asyncio.gather(
             *(one(client, "sync", with_seed(request, s)) for s in range(args.workers))
@@ -277,6 +297,8 @@ async def run(args: argparse.Namespace, url: str, request: dict[str, Any], serve
         os.getloadavg()[0],
         server_cpu,
         client_cpu,
+        transport.queue_full,
+        transport.with_retry_after,
     )
 
 
@@ -294,6 +316,13 @@ def main() -> int:
     )
     parser.add_argument("--request", default=str(ROOT / "examples" / "lab.json"))
     parser.add_argument("--json", default=None, help="also write the raw figures here")
+    parser.add_argument(
+        "--queue",
+        type=int,
+        default=None,
+        help="the server's KINOPT_MAX_QUEUE (default: room for every client; smaller: a burst that meets 429s)",
+    )
+    parser.add_argument("--retries", type=int, default=20, help="the SDK's retries of 429/503 per request")
     args = parser.parse_args()
     request = json.loads(Path(args.request).read_text())
 
@@ -302,7 +331,10 @@ def main() -> int:
     try:
         if args.url is None:
             proc, url = start_server(
-                args.workers, args.concurrency + 4, Path(tmp.name) / "jobs.db", Path(tmp.name) / "server.log"
+                args.workers,
+                args.queue if args.queue is not None else args.concurrency + 4,
+                Path(tmp.name) / "jobs.db",
+                Path(tmp.name) / "server.log",
             )
         else:
             url = args.url
