@@ -13,7 +13,7 @@ must demand at them for the body to keep that clearance in between is :func:`gap
 
 A verification can be bounded by a termination (``check(..., termination=)``): it then stops with
 ``PlanningStopped`` instead of running past the deadline; :meth:`Verifier.cost_s` estimates its cost
-beforehand (learned from this verifier's own checks), so that a stage can stop early enough to verify.
+beforehand (learned from this process's checks), so that a stage can stop early enough to verify.
 """
 
 from __future__ import annotations
@@ -37,6 +37,9 @@ from kinopt.core.vehicle import Array, Vehicle
 # A first guess of the verifier's cost per fine sample and body sphere [s], before it has timed a check of its
 # own: about 1.5 times what a check costs on the 2-core development machine (17-23 us per sample).
 DEFAULT_COST_PER_SAMPLE_S = 3.5e-5
+# What this process's checks took per fine sample and body sphere [s] (a list: updated in place by every
+# verifier, so that a new plan's first estimate is already its machine's).
+_COST_PER_SAMPLE_S = [DEFAULT_COST_PER_SAMPLE_S]
 _CHUNK = 256  # fine samples between two looks at the termination
 
 
@@ -114,8 +117,7 @@ class Verifier:
         self.deviation_tol_m = deviation_tol_m
         self.required_clearance_m = required_clearance_m
         self.world = world if world is not None else CollisionWorld(problem.scene)
-        # Seconds per fine sample of this verifier's checks (body spheres and moving obstacles included).
-        self._cost_per_sample_s = DEFAULT_COST_PER_SAMPLE_S * len(problem.vehicle.body.radii)
+        self._spheres = len(problem.vehicle.body.radii)
 
     def samples(self, duration_s: float) -> int:
         """About how many fine samples a trajectory of ``duration_s`` [s] is checked at."""
@@ -123,17 +125,17 @@ class Verifier:
 
     def cost_s(self, duration_s: float) -> float:
         """Estimated wall time [s] of :meth:`check` on a trajectory of ``duration_s`` [s]: proportional to its
-        fine samples, at the rate this verifier's own checks took (a first guess before any)."""
-        return self.samples(duration_s) * self._cost_per_sample_s
+        fine samples and body spheres, at the rate this process's checks took (a first guess before any)."""
+        return self.samples(duration_s) * self._spheres * _COST_PER_SAMPLE_S[0]
 
     def _learn_cost(self, samples: int, elapsed_s: float) -> None:
-        """Track the cost per sample: up at once when a check was slower, down slowly when it was faster (a
-        budget reserve that errs on the long side)."""
+        """Track the cost per sample and sphere: up at once when a check was slower, down slowly when it was
+        faster (a budget reserve that errs on the long side)."""
         if samples < 100:
             return
-        rate = elapsed_s / samples
-        old = self._cost_per_sample_s
-        self._cost_per_sample_s = rate if rate > old else 0.8 * old + 0.2 * rate
+        rate = elapsed_s / (samples * self._spheres)
+        old = _COST_PER_SAMPLE_S[0]
+        _COST_PER_SAMPLE_S[0] = rate if rate > old else 0.8 * old + 0.2 * rate
 
     def fly(
         self, traj: Trajectory, start: Array | None = None, termination: Termination | None = None
