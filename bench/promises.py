@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import importlib
 import json
 import sys
 import time
@@ -28,8 +29,10 @@ WALL = {"type": "box", "name": "wall", "center": [4.3, 3.0, 1.5], "size": [0.2, 
 
 def _planner(old: bool) -> Any:
     if old:
-        from ocp.pipeline import plan  # type: ignore[import-not-found]
-        from service.schemas import PlanRequestModel, to_problem  # type: ignore[import-not-found]
+        # A checkout from before the package, by name at run time: nothing here depends on those names.
+        plan = importlib.import_module("ocp.pipeline").plan
+        schemas = importlib.import_module("service.schemas")
+        PlanRequestModel, to_problem = schemas.PlanRequestModel, schemas.to_problem
     else:
         from kinopt.planning.format import PlanRequestModel, to_problem
         from kinopt.planning.pipeline import plan
