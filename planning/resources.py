@@ -68,7 +68,9 @@ class ResourceLimits:
         (``ocp.nlp_size``: about 70 bytes per SX instruction, measured); 512 MiB. Keep it within the NLP
         cache's bound (``ocp.cache``), which refuses to build anything larger than itself.
     max_tree_nodes: nodes of the seed planners' trees [nodes] (``rrt.max_nodes``; BiRRT grows two trees).
-        About 1.3 KB per node (states, edges, three KD indices; measured): 200 000 nodes are about 260 MB.
+        About 1.3 KB per node (states, edges, three KD indices; measured). The default admits every planner's
+        default configuration, BiRRT's two trees of ``TreeOptions().max_nodes`` each: 400 000 nodes, about
+        520 MB.
     max_verify_samples: the verifier's fine samples for the shortest possible flight [samples] (its duration
         over ``verify_step_s``): each is an RK4 step and an FCL query per body sphere, about 25 us; 100 000 is
         2.5 s. (With the default 10 ms step this is ``max_flight_s`` again; a finer step is what it catches.)
@@ -85,7 +87,7 @@ class ResourceLimits:
     max_grid_cells: int = 1_000_000
     max_ocp_intervals: int = 400
     max_nlp_bytes: int = 512 * MiB
-    max_tree_nodes: int = 200_000
+    max_tree_nodes: int = 2 * TreeOptions().max_nodes
     max_verify_samples: int = 100_000
     max_escape_samples: int = 200_000
     max_clearance_terms: int = 4_000_000

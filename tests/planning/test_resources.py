@@ -245,10 +245,18 @@ def test_tree_nodes_over_the_limit_name_max_nodes() -> None:
     assert _refused(problem, big).field == "options.rrt.max_nodes"
     # BiRRT grows two trees.
     two = dataclasses.replace(
-        options, planner=PlannerKind.BIRRT, rrt=dataclasses.replace(options.rrt, max_nodes=150_000)
+        options, planner=PlannerKind.BIRRT, rrt=dataclasses.replace(options.rrt, max_nodes=250_000)
     )
-    check_resources(problem, dataclasses.replace(two, planner=PlannerKind.RRT))  # one tree of 150 000
+    check_resources(problem, dataclasses.replace(two, planner=PlannerKind.RRT))  # one tree of 250 000
     assert _refused(problem, two).field == "options.rrt.max_nodes"
+
+
+@pytest.mark.parametrize("planner", list(PlannerKind))
+def test_every_planner_in_its_default_configuration_is_within_the_default_limits(
+    planner: PlannerKind,
+) -> None:
+    problem, options = load_request(lab_request())
+    check_resources(problem, dataclasses.replace(options, planner=planner))
 
 
 @pytest.mark.parametrize("step", [1e-6, 0.02, 0.0])
