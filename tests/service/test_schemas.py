@@ -545,6 +545,8 @@ def test_field_paths_leave_out_the_union_tags() -> None:
     from kinopt.planning.format import field_path
 
     assert field_path(("scene", "obstacles", 6, "cylinder", "radius")) == "scene.obstacles.6.radius"
-    assert field_path(("scene", "moving_obstacles", 0, "sphere", "radius")) == "scene.moving_obstacles.0.radius"
+    assert (
+        field_path(("scene", "moving_obstacles", 0, "sphere", "radius")) == "scene.moving_obstacles.0.radius"
+    )
     assert field_path(("scene", "obstacles", 2, "box", "size", 2)) == "scene.obstacles.2.size.2"
     assert field_path(("goal", "speed_max")) == "goal.speed_max"
