@@ -27,7 +27,12 @@ COPY service ./service
 COPY planning ./planning
 COPY kinopt ./kinopt
 COPY examples ./examples
-RUN pip install --no-deps . && python -c "import kinopt.service.app, casadi, fcl"
+# The import check runs outside /app: there the source folder kinopt/ (the front door alone) would shadow the
+# installed package.
+RUN pip install --no-deps . && cd / && python -c "import kinopt.service.app, casadi, fcl"
+
+# Run from the data folder, not the source tree, for the same reason.
+WORKDIR /data
 
 USER kinopt
 EXPOSE 8000
