@@ -16,7 +16,6 @@ import json
 import os
 import re
 import signal
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -36,11 +35,9 @@ from kinopt.service.executor import PoolStats
 from kinopt.service.metrics import Metrics
 from kinopt.service.settings import Settings
 from kinopt.service.store import SqliteJobStore
-from kinopt.service.tasks import Task, TaskOutcome
 from tests.conftest import ROOT, lab_request
 from tests.service.conftest import LiveServer, walled_request
-
-CANNED = {"canned": True}
+from tests.service.fakes import CANNED, AnsweringExecutor
 
 
 def _lab(**changes: Any) -> dict[str, Any]:
@@ -81,44 +78,14 @@ CRASHES: dict[str, tuple[dict[str, Any], str]] = {
 
 
 # --- in-process: the app before any queue ------------------------------------------------------------------------
-class RecordingExecutor:
-    """An executor without processes that records every task and answers ``CANNED``."""
-
-    workers = 1
-
-    def __init__(self) -> None:
-        self.tasks: list[Task] = []
-        self.sink: Any = None
-
-    def start(self, sink: Any) -> None:
-        self.sink = sink
-        sink.on_capacity()
-
-    def idle(self) -> int:
-        return 1
-
-    def busy(self) -> int:
-        return 0
-
-    def submit(self, task_id: str, task: Task, hard_deadline_s: float, events: bool = True) -> bool:
-        self.tasks.append(task)
-        outcome = TaskOutcome(dict(CANNED), None, 200, 0.01)
-        threading.Thread(target=self.sink.on_done, args=(task_id, outcome)).start()
-        return True
-
-    def cancel(self, task_id: str) -> bool:
-        return False
-
-    def shutdown(self, timeout_s: float = 10.0) -> None:
-        pass
 
 
 @pytest.fixture(scope="module")
 def app(
     tmp_path_factory: pytest.TempPathFactory,
-) -> Iterator[tuple[TestClient, RecordingExecutor, SqliteJobStore]]:
+) -> Iterator[tuple[TestClient, AnsweringExecutor, SqliteJobStore]]:
     d = tmp_path_factory.mktemp("crash")
-    executor = RecordingExecutor()
+    executor = AnsweringExecutor()
     store = SqliteJobStore(d / "jobs.db")
     settings = Settings(db_path=d / "jobs.db", workers=1, max_flight_s=60.0)
     with TestClient(create_app(settings, store, executor)) as client:
@@ -150,7 +117,7 @@ REFUSAL_BOUND_S = 1.0
 @pytest.mark.parametrize("name", list(CRASHES))
 @pytest.mark.parametrize("route", ["/v1/plan", "/v1/jobs"])
 def test_requests_over_a_limit_are_422_before_anything_is_queued(
-    app: tuple[TestClient, RecordingExecutor, SqliteJobStore], route: str, name: str
+    app: tuple[TestClient, AnsweringExecutor, SqliteJobStore], route: str, name: str
 ) -> None:
     client, executor, store = app
     body, field = CRASHES[name]
@@ -164,7 +131,7 @@ def test_requests_over_a_limit_are_422_before_anything_is_queued(
 
 
 def test_a_request_within_the_limits_is_still_planned(
-    app: tuple[TestClient, RecordingExecutor, SqliteJobStore],
+    app: tuple[TestClient, AnsweringExecutor, SqliteJobStore],
 ) -> None:
     client, executor, _ = app
     tasks = len(executor.tasks)
@@ -194,7 +161,7 @@ def _stored_plan(request: dict[str, Any], contingency: bool = False) -> dict[str
 
 
 def test_a_replan_over_a_limit_is_422_naming_its_own_field(
-    app: tuple[TestClient, RecordingExecutor, SqliteJobStore],
+    app: tuple[TestClient, AnsweringExecutor, SqliteJobStore],
 ) -> None:
     client, executor, store = app
     rec = store.create_finished(lab_request(), 10.0, "optimal", _stored_plan(lab_request()))
@@ -214,7 +181,7 @@ def test_a_replan_over_a_limit_is_422_naming_its_own_field(
 
 
 def test_a_strike_resolve_over_a_limit_is_422_before_it_is_queued(
-    app: tuple[TestClient, RecordingExecutor, SqliteJobStore],
+    app: tuple[TestClient, AnsweringExecutor, SqliteJobStore],
 ) -> None:
     client, executor, store = app
     rope = json.loads((ROOT / "examples" / "rope_lab.json").read_text())
