@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,6 +22,18 @@ LAB_JSON = ROOT / "examples" / "lab.json"
 
 def lab_request() -> dict:
     return json.loads(LAB_JSON.read_text())
+
+
+def lab_request_with(**changes: Any) -> dict[str, Any]:
+    """The lab request with dotted-path changes, ``__`` between keys (``vehicle__bounds__speed_max=1e-9``)."""
+    body = copy.deepcopy(lab_request())
+    for path, value in changes.items():
+        node = body
+        keys = path.split("__")
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+        node[keys[-1]] = value
+    return body
 
 
 def walker_request() -> dict:

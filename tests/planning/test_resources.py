@@ -10,7 +10,6 @@ cannot build with a typed error instead of crashing.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import math
@@ -42,21 +41,19 @@ from kinopt.planning.resources import (
     estimate_resources,
     within_limits,
 )
-from tests.conftest import ROOT, cluttered_problem, lab_request, open_room_problem, walker_request
+from tests.conftest import (
+    ROOT,
+    cluttered_problem,
+    lab_request,
+    lab_request_with,
+    open_room_problem,
+    walker_request,
+)
 
 ROPE_JSON = ROOT / "examples" / "rope_lab.json"
 
 
-def _request(**changes: Any) -> dict[str, Any]:
-    """The lab request with dotted-path changes (``vehicle__bounds__speed_max=...``)."""
-    body = copy.deepcopy(lab_request())
-    for path, value in changes.items():
-        node = body
-        keys = path.split("__")
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-        node[keys[-1]] = value
-    return body
+_request = lab_request_with
 
 
 def _refused(source: Any, options: PlanOptions | None = None) -> ResourceLimitError:

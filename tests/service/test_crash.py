@@ -11,7 +11,6 @@ retried for ever; the crash requests leave the workers alive; the workers report
 
 from __future__ import annotations
 
-import copy
 import json
 import os
 import re
@@ -35,20 +34,11 @@ from kinopt.service.executor import PoolStats
 from kinopt.service.metrics import Metrics
 from kinopt.service.settings import Settings
 from kinopt.service.store import SqliteJobStore
-from tests.conftest import ROOT, lab_request
+from tests.conftest import ROOT, lab_request, lab_request_with
 from tests.service.conftest import LiveServer, walled_request
 from tests.service.fakes import CANNED, AnsweringExecutor
 
-
-def _lab(**changes: Any) -> dict[str, Any]:
-    body = copy.deepcopy(lab_request())
-    for path, value in changes.items():
-        node = body
-        keys = path.split("__")
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-        node[keys[-1]] = value
-    return body
+_lab = lab_request_with
 
 
 def _moving_boxes(n: int, waypoints: list[int]) -> list[dict[str, Any]]:
