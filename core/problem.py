@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -17,6 +18,11 @@ from kinopt.core.vehicle import Array, Vehicle
 class Objective(StrEnum):
     MIN_TIME = "min_time"
     TIME_ENERGY = "time_energy"
+
+
+# How far back across the rope plane a trajectory that must keep to the goal's side may dip [m]: round-off, not
+# room for a second strike (a rope hangs in the plane; the body's centre on it is what struck the first one).
+PLANE_TOL_M = 1e-3
 
 
 @dataclass(frozen=True)
@@ -122,6 +128,23 @@ class PlanningProblem:
             t = np.broadcast_to(np.asarray(times, dtype=float), np.shape(states)[:-1])[..., None]
             d = self.scene.clearance_at(centers, t)
         return np.min(d - body.radii_array, axis=-1)
+
+    def starting_at(self, state: Array) -> PlanningProblem:
+        """This problem from another start state (6,) (a measured state, a branch's crossing)."""
+        x = np.asarray(state, dtype=float).reshape(6)
+        return dataclasses.replace(self, start=(x[0], x[1], x[2], x[3], x[4], x[5]))
+
+    def behind_plane_m(self, states: Array, start: Array) -> Array:
+        """How far [m] each position (..., >= 2) lies back across the scene's rope plane (on the side away from
+        the goal) beyond where ``start`` (>= 2,) lies: 0 in front of it, and everywhere without a plane. After
+        a strike, a trajectory whose values stay 0 never crosses the plane again."""
+        plane = self.scene.rope_plane
+        pts = np.asarray(states, dtype=float)
+        if plane is None:
+            return np.zeros(pts.shape[:-1])
+        goal_side = 1.0 if float(plane.side(self.goal.center_array)) >= 0.0 else -1.0
+        floor = min(0.0, goal_side * float(plane.side(np.asarray(start, dtype=float))))
+        return np.maximum(floor - goal_side * plane.side(pts), 0.0)
 
     def validate(self) -> None:
         """Reject requests that cannot be planned: start/goal outside the room or in collision, bad start state."""

@@ -208,12 +208,35 @@ class Vehicle:
         s = self._sign(sign)
         return dynamics(x, u, float(s), self.eps_psi(s))
 
-    def state_violation(self, states: Array, sign: int | None = None) -> Array:
-        """How far each state exceeds the pitch and speed bounds (0 when inside). (..., 6) -> (...)."""
+    def speed_limit(self, t: Array, entry_speed: float, sign: int | None = None) -> Array:
+        """Speed bound [m/s] at times ``t`` (...) [s] after the start of a trajectory that begins at speed
+        ``entry_speed`` [m/s].
+
+        Intact: ``v_max``. Broken: ``kappa v_max``, except that a drone faster than that when its motor goes
+        (a strike at speed) cannot shed the excess at once: the bound starts at its speed (at most ``v_max``) and
+        comes down at the full deceleration, ``max(kappa v_max, min(|entry|, v_max) - accel_max t)``. Since
+        ``v' = a`` with ``|a| <= accel_max``, that is the fastest any control can slow it: the only feasible
+        speed profile above ``kappa v_max`` is full braking. From at or below ``kappa v_max`` (every planned
+        branch) the bound is ``kappa v_max`` throughout. The OCP (``ocp.recovery``), the escape planner and the
+        verifier all use this rule."""
+        t = np.asarray(t, dtype=float)
+        v_sustained = self.speed_max(sign)
+        if not self._sign(sign):
+            return np.full(t.shape, v_sustained)
+        entry = min(abs(float(entry_speed)), self.bounds.speed_max)
+        return np.maximum(v_sustained, entry - self.bounds.accel_max * np.maximum(t, 0.0))
+
+    def state_violation(
+        self, states: Array, sign: int | None = None, speed_max: Array | float | None = None
+    ) -> Array:
+        """How far each state exceeds the pitch and speed bounds (0 when inside). (..., 6) -> (...).
+        ``speed_max``: the speed bound per state (broadcast; default :meth:`speed_max` of the sign), for the
+        time-varying bound of :meth:`speed_limit`."""
         sign = self._sign(sign)
         states = np.asarray(states, dtype=float)
         th = np.abs(states[..., 4]) - self.bounds.theta_max
-        sp = np.abs(states[..., 5]) - self.speed_max(sign)
+        limit = self.speed_max(sign) if speed_max is None else speed_max
+        sp = np.abs(states[..., 5]) - limit
         return np.maximum(np.maximum(th, sp), 0.0)
 
     def control_violation(self, controls: Array) -> Array:

@@ -29,7 +29,7 @@ from kinopt.core.certificate import Certificate
 from kinopt.core.errors import ErrorCode, PlanningStopped
 from kinopt.core.geometry.collision import CollisionWorld
 from kinopt.core.integrate import rk4_step_scalar
-from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.problem import PLANE_TOL_M, GoalRegion, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Vehicle
@@ -220,12 +220,17 @@ class Verifier:
         t0: float = 0.0,
         require_goal: bool = True,
         termination: Termination | None = None,
+        keep_goal_side: bool = False,
     ) -> Certificate:
         """Re-fly and check traj; ``start``/``goal`` override the problem's (for contingency branches); ``t0``
         is the scene time [s] at which traj begins (moving obstacles are checked at t0 + its times);
         ``require_goal=False`` checks everything but the goal (escape trajectories); ``termination``: stop
-        with ``PlanningStopped`` rather than run past it."""
-        return self.check(traj, start, goal, t0, require_goal, termination)[0]
+        with ``PlanningStopped`` rather than run past it; ``keep_goal_side``: the trajectory must not cross the
+        scene's rope plane back towards the start (:data:`PLANE_TOL_M`), as after a strike.
+
+        A broken-motor trajectory (``traj.sign`` != 0) is held to ``Vehicle.speed_limit`` from its start
+        speed: ``kappa v_max``, or full braking down to it from a faster start."""
+        return self.check(traj, start, goal, t0, require_goal, termination, keep_goal_side)[0]
 
     def check(
         self,
@@ -235,6 +240,7 @@ class Verifier:
         t0: float = 0.0,
         require_goal: bool = True,
         termination: Termination | None = None,
+        keep_goal_side: bool = False,
     ) -> tuple[Certificate, FlownTrajectory]:
         """Like :meth:`verify`, also returning the re-flown trajectory."""
         t_begin = time.perf_counter()
@@ -243,11 +249,16 @@ class Verifier:
         start_arr = problem.start_array if start is None else np.asarray(start, dtype=float)
         flown = self.fly(traj, start_arr, termination)
         sign = traj.sign
+        entry = float(start_arr[5])
+        t_first = float(traj.times[0])
+        flown_limit = vehicle.speed_limit(flown.times - t_first, entry, sign)
+        flown_viol = vehicle.state_violation(flown.states, sign, flown_limit)
+        knot_limit = vehicle.speed_limit(traj.times - t_first, entry, sign)
 
         state_viol = float(
             max(
-                np.max(vehicle.state_violation(flown.states, sign)),
-                np.max(vehicle.state_violation(traj.states, sign)),
+                np.max(flown_viol),
+                np.max(vehicle.state_violation(traj.states, sign, knot_limit)),
             )
         )
         control_viol = float(np.max(vehicle.control_violation(traj.controls)))
@@ -259,7 +270,8 @@ class Verifier:
         collision_free = not bool(hit.any()) and min_clear >= 0.0
         required = self.required_clearance_m
 
-        bad = hit | (clear < required) | (vehicle.state_violation(flown.states, sign) > self.bound_tol)
+        bad = hit | (clear < required) | (flown_viol > self.bound_tol)
+        back_m = float(np.max(problem.behind_plane_m(flown.states, start_arr))) if keep_goal_side else 0.0
         bad_times = flown.times[bad]
         if bad_times.size > 50:
             bad_times = bad_times[np.linspace(0, bad_times.size - 1, 50).astype(int)]
@@ -280,6 +292,8 @@ class Verifier:
             )
         if max_viol > self.bound_tol:
             reasons.append(f"bound violated by {max_viol:.3g}")
+        if back_m > PLANE_TOL_M:
+            reasons.append(f"crosses back over the rope plane by {back_m:.4f} m")
         if require_goal and goal_err > self.goal_tol:
             reasons.append(f"final position {goal_err:.4f} m outside the goal ball")
         if require_goal and speed_err > self.goal_tol:

@@ -60,6 +60,10 @@ _EXPORTS: dict[str, str] = {
     "Deviation": "kinopt.planning.simulation",
     "SimulationOptions": "kinopt.planning.simulation",
     "SimulationResult": "kinopt.planning.simulation",
+    # after a rope strike
+    "recover": "kinopt.planning.recovery",
+    "resolve_branch": "kinopt.planning.recovery",
+    "Recovery": "kinopt.planning.recovery",
     # errors
     "KinoptError": "kinopt.core.errors",
     "InvalidRequestError": "kinopt.core.errors",
@@ -104,6 +108,9 @@ __all__ = [
     "Deviation",
     "SimulationOptions",
     "SimulationResult",
+    "recover",
+    "resolve_branch",
+    "Recovery",
     "KinoptError",
     "InvalidRequestError",
     "ErrorDetail",
@@ -152,6 +159,7 @@ if TYPE_CHECKING:
     from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions
     from kinopt.planning.format import dump_result, load_request
     from kinopt.planning.options import PlannerKind, PlanOptions
+    from kinopt.planning.recovery import Recovery, recover, resolve_branch
     from kinopt.planning.replan import CurrentPlan, ReplanRequest, ReplanResult
     from kinopt.planning.result import PlanResult
     from kinopt.planning.simulation import Deviation, SimulationOptions, SimulationResult

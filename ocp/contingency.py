@@ -24,8 +24,8 @@ Moving obstacles (``core.geometry.moving``): every phase is constrained against 
 own scene time (phase 0 from t = 0, every branch from the free crossing time ``T0``); their padded shape joins
 the NLP cache key and their waypoints the parameters (last), as in ``ocp.min_time``. Branches are verified at
 scene time ``crossing time + branch time`` (given branch warm starts are expected on the scene's clock shifted
-to the warm start's crossing, :meth:`ContingencyOCP.branch_start`), and a re-solve from a measured state (:func:`resolve_branch`) plans and
-verifies on the clock shifted to the strike time. The guide warm start ignores time.
+to the warm start's crossing, :meth:`ContingencyOCP.branch_start`), and a re-solve from a measured state (``planning.recovery``, with
+``ocp.recovery``) plans and verifies on the clock shifted to the strike time. The guide warm start ignores time.
 """
 
 from __future__ import annotations
@@ -613,7 +613,7 @@ class ContingencyOCP:
         plain: Trajectory,
         verifier: Verifier,
     ) -> ContingencyPlan:
-        problem, plane = self.problem, self.plane
+        plane = self.plane
         o = 0
         T0 = float(wv[o])
         o += 1
@@ -636,7 +636,8 @@ class ContingencyOCP:
             Ub = np.vstack([U0[n0], Ur])
             tb = np.linspace(0.0, Tb, nb + 1)
             traj = Trajectory(tb, Xb, Ub, ControlHold.LINEAR, sign=sign)
-            cert = verifier.verify(traj, start=xc, t0=T0)  # moving obstacles at crossing time + branch time
+            # Moving obstacles at crossing time + branch time; no branch may cross back over the plane.
+            cert = verifier.verify(traj, start=xc, t0=T0, keep_goal_side=True)
             if sign == 0:
                 nominal = Trajectory(
                     np.concatenate([t0, T0 + tb[1:]]),
@@ -655,13 +656,9 @@ class ContingencyOCP:
             reasons.append(f"nominal: {nominal_cert.reason}")
         if crossings != 1:
             reasons.append(f"the nominal trajectory crosses the rope plane {crossings} times")
-        goal_side = -np.sign(plane.side(problem.start_array))
         for b in branches:
             if not b.certificate.passed:
                 reasons.append(f"{b.name} branch: {b.certificate.reason}")
-            fb = verifier.fly(b.trajectory, start=xc)
-            if np.min(goal_side * plane.side(fb.states[1:])) < -1e-3:
-                reasons.append(f"{b.name} branch crosses back over the rope plane")
         intact = branches[0]
         return ContingencyPlan(
             mode=self.options.mode,
@@ -681,89 +678,3 @@ class ContingencyOCP:
             plain_duration_s=plain.duration,
             price_of_robustness_s=intact.arrival_s - plain.duration,
         )
-
-
-@dataclass(frozen=True)
-class Recovery:
-    """The plan after a strike: ``source`` is ``stored`` (the branch as planned) or ``resolved`` (a broken-motor
-    OCP from the measured state, warm-started from the branch)."""
-
-    sign: int
-    source: str
-    trajectory: Trajectory
-    certificate: Certificate
-    solver_status: str
-    solve_time_s: float
-
-
-def recover(
-    problem: PlanningProblem,
-    plan: ContingencyPlan,
-    sign: int,
-    measured_state: Array | None = None,
-    measured_time_s: float | None = None,
-    termination: Termination | None = None,
-    ocp: OCPOptions | None = None,
-) -> Recovery:
-    """The broken-motor plan after a strike with motor sign ``sign`` (+1 or -1).
-
-    Without a measured state, the stored branch is returned at once. With one (and optionally the time of the
-    strike on the nominal plan, default the planned crossing), the broken-motor minimum-time OCP is solved
-    from it, warm-started from the rest of the branch after that time, and verified under the broken dynamics."""
-    if sign not in (1, -1):
-        raise ValueError("sign must be +1 or -1")
-    branch = plan.branch(sign)
-    if measured_state is None:
-        return Recovery(sign, "stored", branch.trajectory, branch.certificate, "stored", 0.0)
-    return resolve_branch(
-        problem,
-        branch.trajectory,
-        plan.crossing_time_s,
-        sign,
-        measured_state,
-        measured_time_s,
-        termination,
-        ocp,
-    )
-
-
-def resolve_branch(
-    problem: PlanningProblem,
-    branch: Trajectory,
-    crossing_time_s: float,
-    sign: int,
-    measured_state: Array,
-    measured_time_s: float | None = None,
-    termination: Termination | None = None,
-    ocp: OCPOptions | None = None,
-) -> Recovery:
-    """The broken-motor minimum-time plan from a measured state, warm-started from the rest of ``branch`` (a
-    trajectory from the crossing, as stored) after ``measured_time_s`` (default: the crossing).
-
-    ``measured_time_s`` is the strike's scene time (the nominal plan's clock, which starts at 0): the re-solve
-    poses the moving obstacles from there (the scene shifted by it), and its trajectory (times from 0 at the
-    strike) is verified against the unshifted scene with ``t0`` = that time."""
-    from kinopt.ocp.min_time import MinTimeOCP
-
-    if sign not in (1, -1):
-        raise ValueError("sign must be +1 or -1")
-    x = np.asarray(measured_state, dtype=float).reshape(6)
-    sub = dataclasses.replace(problem, start=cast(State6, tuple(float(v) for v in x)))
-    t_strike = crossing_time_s if measured_time_s is None else float(measured_time_s)
-    if problem.scene.moving:
-        sub = dataclasses.replace(sub, scene=problem.scene.shifted(t_strike))
-    sub.validate()
-    offset = 0.0 if measured_time_s is None else max(0.0, measured_time_s - crossing_time_s)
-    bt = branch
-    offset = min(offset, 0.9 * bt.duration)
-    t = np.linspace(offset, bt.duration, max(len(bt.times), 8))
-    states = bt.state_at(t)
-    states[0] = x
-    warm = Trajectory(t - offset, states, bt.control_at(t), ControlHold.LINEAR, sign=sign)
-    ocp = ocp or OCPOptions()
-    res = MinTimeOCP(sub, ocp, sign=sign).solve(warm, termination)
-    cert = Verifier(problem, required_clearance_m=ocp.clearance_margin_m).verify(
-        res.trajectory, start=x, t0=t_strike
-    )
-    status = res.solver_status if res.success else f"failed: {res.solver_status}"
-    return Recovery(sign, "resolved", res.trajectory, cert, status, res.solve_time_s)

@@ -71,7 +71,7 @@ def check_replan_limits(
 
 
 def check_strike_limits(plan_request: dict[str, Any], body: StrikeRequest, settings: Settings) -> None:
-    """The resource model on a strike re-solve (``ocp.contingency.resolve_branch``): the broken-motor
+    """The resource model on a strike re-solve (``planning.recovery.resolve_branch``): the broken-motor
     minimum-time OCP from the measured state, every static obstacle in its NLP, no escape, no contingency."""
     if body.state is None:
         return

@@ -173,10 +173,23 @@ class StrikeRequest(BaseModel):
 
 
 class StrikeResponse(_Answer):
+    """The plan after a strike (``planning.recovery``). ``status`` follows the certificate: ``optimal`` (verified,
+    the solver converged), ``seed_only`` (verified, the solver stopped short), ``escape`` (no verified plan to
+    the goal; a verified escape to hover instead) or ``no_solution`` (nothing verified: no trajectory);
+    ``reason`` says why it is not ``optimal``. ``solver_status`` is the OCP's own status, reported as such.
+    ``brake_s``: how long the drone brakes at full deceleration to come down to the broken bound [s];
+    ``required_clearance_m``: the clearance the certificate demanded (less than the plan's margin only when
+    the measured state was already closer to something) [m]."""
+
     plan_id: str
     sign: int
-    source: Literal["stored", "resolved"]
-    trajectory: TrajectoryModel
-    certificate: Certificate
+    source: Literal["stored", "resolved", "escape", "none"]
+    status: PlanStatus
+    reason: str = ""
+    trajectory: TrajectoryModel | None
+    certificate: Certificate | None
     solver_status: str
     solve_time_s: float
+    iterations: int = 0
+    brake_s: float = 0.0
+    required_clearance_m: float = 0.0

@@ -2,8 +2,8 @@
 
 ``POST /v1/plans/{id}/strike`` (the plan id is the job id) with the motor sign answers with the stored branch at
 once; given the measured state (and optionally the time of the strike on the nominal plan) it re-solves the
-broken-motor minimum-time OCP from that state, warm-started from the branch, in a worker process, and verifies
-the result under the broken dynamics.
+broken-motor minimum-time OCP from that state in a worker process (``planning.recovery``: any speed, the plane
+kept, an escape to hover when no recovery verifies), and the answer's ``status`` follows the certificate.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 
 from kinopt.core.certificate import Certificate
 from kinopt.core.errors import KinoptError
-from kinopt.ocp.contingency import resolve_branch
+from kinopt.core.status import PlanStatus
 from kinopt.planning.format import (
     PlanRequestModel,
     TrajectoryModel,
@@ -24,6 +24,7 @@ from kinopt.planning.format import (
     to_trajectory,
     trajectory_model,
 )
+from kinopt.planning.recovery import resolve_branch
 from kinopt.service.models import StrikeRequest, StrikeResponse
 
 
@@ -44,14 +45,18 @@ def _branch(result: dict[str, Any], sign: int) -> dict[str, Any]:
 def stored_answer(plan_id: str, result: dict[str, Any], sign: int) -> StrikeResponse:
     """The stored branch for ``sign``, at once."""
     b = _branch(result, sign)
+    cert = Certificate(**b["certificate"])
     return StrikeResponse(
         plan_id=plan_id,
         sign=sign,
         source="stored",
+        status=PlanStatus.OPTIMAL if cert.passed else PlanStatus.NO_SOLUTION,
+        reason=cert.reason,
         trajectory=TrajectoryModel.model_validate(b["trajectory"]),
-        certificate=Certificate(**b["certificate"]),
+        certificate=cert,
         solver_status="stored",
         solve_time_s=0.0,
+        required_clearance_m=cert.required_clearance_m,
     )
 
 
@@ -84,10 +89,15 @@ def resolve_answer(
     resp = StrikeResponse(
         plan_id=plan_id,
         sign=st.sign,
-        source="resolved",
-        trajectory=trajectory_model(rec.trajectory),
+        source=rec.source,
+        status=rec.status,
+        reason=rec.reason,
+        trajectory=None if rec.trajectory is None else trajectory_model(rec.trajectory),
         certificate=rec.certificate,
         solver_status=rec.solver_status,
         solve_time_s=rec.solve_time_s,
+        iterations=rec.iterations,
+        brake_s=rec.brake_s,
+        required_clearance_m=rec.required_clearance_m,
     )
     return resp.model_dump(mode="json")

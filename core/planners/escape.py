@@ -34,7 +34,7 @@ from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
 from kinopt.core.geometry.clearance import BatchedClearance
 from kinopt.core.integrate import rk4_step
 from kinopt.core.planners.steering import moving_margin_m
-from kinopt.core.problem import PlanningProblem
+from kinopt.core.problem import PLANE_TOL_M, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array
@@ -124,10 +124,13 @@ class EscapePlanner:
         rng: np.random.Generator,
         horizon_s: float,
         t0: float = 0.0,
+        keep_goal_side: bool = False,
     ) -> Trajectory:
         """An escape trajectory from problem.start lasting >= horizon_s [s], its times from 0 (the scene time
         at its start is t0 [s]); raises NoSolutionFound when no candidate is valid, PlanningStopped when
-        cancelled."""
+        cancelled. ``keep_goal_side``: never back across the rope plane (``PlanningProblem.behind_plane_m``),
+        as after a strike. The vehicle's ``mode_sign`` gives the dynamics; a broken one is held to
+        ``Vehicle.speed_limit`` from the start's speed (full braking from above ``kappa v_max``)."""
         if termination.cancelled:
             raise PlanningStopped("escape cancelled", code=ErrorCode.CANCELLED)
         started = time.perf_counter()
@@ -137,7 +140,7 @@ class EscapePlanner:
         for batch in range(opt.batches):
             if batch > 0 and termination.should_stop():
                 break
-            found = self._batch(problem, rng, horizon_s, t0, include_brake=batch == 0)
+            found = self._batch(problem, rng, horizon_s, t0, batch == 0, keep_goal_side)
             if found is not None:
                 traj, clear, n_valid = found
                 log.info(
@@ -175,15 +178,22 @@ class EscapePlanner:
         horizon_s: float,
         t0: float,
         include_brake: bool,
+        keep_goal_side: bool = False,
     ) -> tuple[Trajectory, float, int] | None:
         opt = self.options
         veh = problem.vehicle
         b = veh.bounds
         h = opt.step_s
-        vmax, amax = veh.speed_max() * (1 - 1e-9), b.accel_max
+        amax = b.accel_max
+        entry = float(problem.start[5])
         th_max = b.theta_max * (1 - 1e-9)
         steps_h = max(1, math.ceil(horizon_s / h - 1e-9))
-        steps_total = steps_h + math.ceil(veh.speed_max() / amax / h) + 1
+        v_top = max(veh.speed_max(), min(abs(entry), b.speed_max))
+        steps_total = steps_h + math.ceil(v_top / amax / h) + 1
+        # The speed bound at the end of every step (Vehicle.speed_limit: constant unless braking from above a
+        # broken motor's bound), backed off for round-off.
+        step_ends: Array = h * np.arange(1, steps_total + 1, dtype=np.float64)
+        limits = veh.speed_limit(step_ends, entry) * (1 - 1e-9)
         u_pc, ends = self._pieces(problem, rng, opt.candidates, steps_h)
         if include_brake:
             u_pc = np.concatenate([np.zeros((1,) + u_pc.shape[1:]), u_pc])
@@ -202,6 +212,7 @@ class EscapePlanner:
             u = np.zeros((k, 3))
             u[flying] = u_pc[rows[flying], piece[flying]]
             v, th = x[:, 5], x[:, 4]
+            vmax = limits[s]
             # Keep pitch and speed inside their bounds at the end of the step (both are pure integrators).
             u[:, 1] = np.clip(u[:, 1], (-th_max - th) / h, (th_max - th) / h)
             a_fly = np.clip(u[:, 2], (-vmax - v) / h, (vmax - v) / h)
@@ -213,7 +224,10 @@ class EscapePlanner:
             x[stopped, 5] = 0.0  # the last braking step lands on rest exactly
             states[s + 1] = x
             controls[s] = u
-        valid, score, stop = self._check(problem, states, t0, steps_h)
+        valid, score, stop = self._check(problem, states, t0, steps_h, limits)
+        if keep_goal_side:
+            behind = problem.behind_plane_m(states[1:, :, :3], problem.start_array)  # (S, k)
+            valid = valid & (np.max(behind, axis=0) <= 0.5 * PLANE_TOL_M)
         n_valid = int(np.count_nonzero(valid))
         if n_valid == 0:
             return None
@@ -223,9 +237,10 @@ class EscapePlanner:
         return traj, float(score[best]), n_valid
 
     def _check(
-        self, problem: PlanningProblem, states: Array, t0: float, steps_h: int
+        self, problem: PlanningProblem, states: Array, t0: float, steps_h: int, limits: Array
     ) -> tuple[Array, Array, Array]:
-        """(k,) valid, min clearance [m] and stop step of candidates states (S+1, k, 6)."""
+        """(k,) valid, min clearance [m] and stop step of candidates states (S+1, k, 6); ``limits`` (S,):
+        the speed bound at each step's end [m/s]."""
         opt = self.options
         veh = problem.vehicle
         h = opt.step_s
@@ -233,8 +248,10 @@ class EscapePlanner:
         traj = states[1:]
         steps = traj.shape[0]
         static = self._clearance.body_clearance(problem, traj)  # (S, k)
-        valid = np.all(static >= opt.clearance_margin_m + veh.speed_max() * h / 2, axis=0)
-        valid &= np.all(veh.state_violation(traj) <= 1e-9, axis=0)
+        # Between samples the body moves at most (fastest speed) * h / 2 from the nearer one.
+        v_top = float(max(np.max(limits), abs(float(problem.start[5]))))
+        valid = np.all(static >= opt.clearance_margin_m + v_top * h / 2, axis=0)
+        valid &= np.all(veh.state_violation(traj, speed_max=limits[:, None] / (1 - 1e-9)) <= 1e-9, axis=0)
         score = np.min(static, axis=0)
         t = t0 + h * np.arange(1, steps + 1)
         if problem.scene.moving:
@@ -242,7 +259,8 @@ class EscapePlanner:
             centers = body.sphere_centers(traj)
             mov = problem.scene.moving_distance(centers, t[:, None, None]) - body.radii_array
             mov = np.min(mov, axis=-1)
-            valid &= np.all(mov >= opt.clearance_margin_m + moving_margin_m(problem, h), axis=0)
+            margin = opt.clearance_margin_m + moving_margin_m(problem, h, drone_speed=v_top)
+            valid &= np.all(mov >= margin, axis=0)
             score = np.minimum(score, np.min(mov, axis=0))
         rest = states[:, :, 5] == 0.0
         # Stop step: the first step from which the candidate stays at rest (it must be at rest at the end).

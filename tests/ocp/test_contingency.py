@@ -17,12 +17,12 @@ from kinopt.ocp.contingency import (
     ContingencyPlan,
     crossing_count,
     first_crossing_time,
-    recover,
 )
 from kinopt.ocp.options import BranchWarmStart, ContingencyMode, ContingencyOptions, OCPOptions
 from kinopt.planning.contingency import sampler_seeds
 from kinopt.planning.options import PlanOptions
 from kinopt.planning.pipeline import plan
+from kinopt.planning.recovery import recover
 from tests.conftest import assert_verified
 
 

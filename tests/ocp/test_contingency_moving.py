@@ -12,11 +12,12 @@ from kinopt.core.status import PlanStatus
 from kinopt.core.vehicle import Vehicle
 from kinopt.core.verify import Verifier
 from kinopt.ocp import contingency
-from kinopt.ocp.contingency import ContingencyOCP, ContingencyPlan, recover
+from kinopt.ocp.contingency import ContingencyOCP, ContingencyPlan
 from kinopt.ocp.obstacles import MovingShape, moving_shape
 from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions
 from kinopt.planning.options import PlanOptions
 from kinopt.planning.pipeline import plan
+from kinopt.planning.recovery import recover
 from kinopt.planning.result import PlanResult
 
 pytestmark = pytest.mark.slow

@@ -36,6 +36,7 @@ def test_stored_branch_matches_the_sign(rope_plan):
         ans = stored_answer("p1", result, sign)
         branch = next(b for b in result["contingency"]["branches"] if b["sign"] == sign)
         assert ans.source == "stored" and ans.sign == sign and ans.certificate.passed
+        assert ans.status == "optimal" and ans.reason == ""
         assert ans.trajectory.states == branch["trajectory"]["states"]
 
 
@@ -55,6 +56,7 @@ def test_a_measured_state_is_resolved_and_verified(rope_plan):
     }
     ans = resolve_answer("p1", request, result, strike)
     assert ans["source"] == "resolved" and ans["certificate"]["passed"], ans["certificate"]["reason"]
+    assert ans["status"] == "optimal" and ans["solver_status"] == "Solve_Succeeded"
     np.testing.assert_allclose(ans["trajectory"]["states"][0][:3], strike["state"]["position"])
     assert ans["trajectory"]["sign"] == 1
 
@@ -89,3 +91,37 @@ def test_strike_task_through_the_worker(rope_plan):
     assert refused.response is None and refused.http_status == 422, refused.error
     assert refused.error is not None
     assert (refused.error.code, refused.error.field) == ("start_out_of_bounds", "state.position")
+
+
+@pytest.mark.slow
+def test_a_strike_at_full_speed_is_resolved_with_braking_and_its_status_follows_the_certificate(rope_plan):
+    """Struck at 1 m/s (the intact bound, above kappa v_max = 0.6): the answer brakes for 0.8 s and verifies."""
+    request, result = rope_plan
+    xc = result["contingency"]["crossing_state"]
+    state = {"position": list(xc[:3]), "yaw": xc[3], "pitch": xc[4], "speed": 1.0}
+    ans = resolve_answer("p4", request, result, {"sign": 1, "state": state})
+    assert ans["status"] == "optimal" and ans["certificate"]["passed"], ans["reason"]
+    assert ans["brake_s"] == pytest.approx(0.8)
+    assert ans["trajectory"]["states"][0][5] == 1.0
+
+
+@pytest.mark.slow
+def test_a_strike_with_no_verified_recovery_answers_no_solution_or_escape(rope_plan):
+    """Flying back at the plane at full speed from 5 cm past it: every motion crosses it again, so the answer
+    is an escape (with the reason) or nothing, never a solver success."""
+    request, result = rope_plan
+    xc = result["contingency"]["crossing_state"]
+    plane = result["contingency"]
+    assert plane["verified"]
+    # The rope lab's plane: the start's side is where the plan came from; head back that way.
+    start = request["start"]["position"]
+    back = np.arctan2(start[1] - xc[1], start[0] - xc[0])
+    ahead = np.array(xc[:2]) - 0.05 * np.array([np.cos(back), np.sin(back)])
+    state = {"position": [*ahead.tolist(), xc[2]], "yaw": float(back), "pitch": 0.0, "speed": 1.0}
+    ans = resolve_answer("p5", request, result, {"sign": -1, "state": state})
+    assert ans["status"] in ("escape", "no_solution"), ans
+    assert ans["status"] != "optimal" and ans["reason"]
+    if ans["status"] == "escape":
+        assert ans["certificate"]["passed"] and ans["trajectory"] is not None
+    else:
+        assert ans["trajectory"] is None
