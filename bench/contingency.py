@@ -2,15 +2,14 @@
 
     python -m bench.contingency [--seeds 20] [--csv out.csv] [--md out.md]
 
-For each scene and random seed: the plain plan (mode ``none``), then the contingency OCP in the three modes
-warm-started from it (as the pipeline does). Reported per mode: success (verified: nominal and all three
-branches), solve time, arrival times per branch, the price of robustness (nominal arrival minus the plain
-duration). The naive approach: take the plain plan, strike at its crossing, and try to recover with the
-broken motor: (strict) the broken speed bound holds from the strike on, so a crossing faster than
-kappa * v_max is unrecoverable; (braking) the drone first brakes straight at full deceleration down to
-kappa * v_max, cancelling the yaw drift, and that segment must be collision-free, then the broken-motor
-minimum-time OCP must reach the goal from there and verify. A naive plan counts as recovered only if both
-strike signs recover.
+For each scene and random seed: the plain plan (mode ``none``), then the pipeline's contingency stage in the
+three modes from it (``planning.contingency``: the contingency OCP from the guide, once more from sampler seeds
+if that fails to verify). Reported per mode: success (verified: nominal and all three branches), the whole
+contingency answer's time as a multiple of the plain plan's (plain + contingency stage over plain; median and
+p95 of the per-seed ratio), IPOPT iterations, arrival times per branch, the price of robustness (nominal
+arrival minus the plain duration). And a strike on the *plain* plan: the drone flies the plain plan, is struck
+at its crossing (at up to 1 m/s, above kappa * v_max), and recovers from that measured state
+(``planning.recovery``); counted are the recoveries, over both signs, whose status is ``optimal``.
 """
 
 from __future__ import annotations
@@ -18,7 +17,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import math
 import statistics
 import sys
 import time
@@ -27,17 +25,15 @@ from typing import Any
 
 import numpy as np
 
-from kinopt.core.geometry.grid import OccupancyGrid
-from kinopt.core.integrate import rollout_constant
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.trajectory import Trajectory
 from kinopt.core.verify import Verifier
-from kinopt.ocp.contingency import ContingencyOCP, first_crossing_time
-from kinopt.ocp.min_time import MinTimeOCP
+from kinopt.ocp.contingency import first_crossing_time
 from kinopt.ocp.options import ContingencyMode, ContingencyOptions
-from kinopt.ocp.warm_start import guide_warm_start
+from kinopt.planning.contingency import contingency_stage
 from kinopt.planning.format import PlanRequestModel, to_problem
 from kinopt.planning.pipeline import plan
+from kinopt.planning.recovery import recover
 
 ROOM = {"min": [0.0, 0.0, 0.0], "max": [10.0, 6.0, 3.0]}
 
@@ -72,49 +68,55 @@ def crossing_before_turn() -> dict[str, Any]:
     return _req(boxes, ([5.6, 0.0], [5.6, 6.0]), [1.0, 5.0, 1.5], [9.0, 5.0, 1.5])
 
 
+def window_in_a_wall() -> dict[str, Any]:
+    """A wall along the plane with one window (y 2.4..3.6, z 1.0..2.0): every plan crosses the plane there."""
+    boxes = [
+        {"type": "box", "center": [4.8, 1.2, 1.5], "size": [0.2, 2.4, 3.0]},
+        {"type": "box", "center": [4.8, 4.8, 1.5], "size": [0.2, 2.4, 3.0]},
+        {"type": "box", "center": [4.8, 3.0, 0.5], "size": [0.2, 1.2, 1.0]},
+        {"type": "box", "center": [4.8, 3.0, 2.5], "size": [0.2, 1.2, 1.0]},
+    ]
+    return _req(boxes, ([5.2, 0.0], [5.2, 6.0]), [1.0, 1.0, 1.2], [9.0, 5.0, 1.5])
+
+
+def pillars_past_the_plane() -> dict[str, Any]:
+    """A diagonal plane, then a forest of pillars to weave through with the broken motor."""
+    pillars = [
+        {"type": "cylinder", "center_xy": [x, y], "radius": 0.25, "z_min": 0.0, "z_max": 3.0}
+        for x, y in ((6.0, 2.0), (6.5, 3.6), (7.2, 1.2), (7.5, 2.8), (8.0, 4.3), (8.4, 2.0))
+    ]
+    return _req(pillars, ([4.0, 0.0], [6.0, 6.0]), [1.0, 4.0, 1.5], [9.2, 3.0, 1.5])
+
+
+def climb_across() -> dict[str, Any]:
+    """Start low, goal high on the far side, a table past the plane: the crossing comes while climbing."""
+    boxes = [{"type": "box", "center": [6.5, 3.0, 0.6], "size": [1.6, 2.0, 1.2]}]
+    return _req(boxes, ([5.0, 0.0], [5.0, 6.0]), [1.5, 3.0, 0.5], [8.5, 3.0, 2.4])
+
+
 SCENES = {
     "open_crossing": open_crossing,
     "crossing_near_wall": crossing_near_wall,
     "crossing_before_turn": crossing_before_turn,
+    "window_in_a_wall": window_in_a_wall,
+    "pillars_past_the_plane": pillars_past_the_plane,
+    "climb_across": climb_across,
 }
 
 
-def naive_recovery(problem: PlanningProblem, plain: Trajectory, sign: int) -> tuple[bool, bool]:
-    """(strict, braking) recoverability of a strike with ``sign`` at the plain plan's crossing."""
+def strike_recovery(problem: PlanningProblem, plain: Trajectory, cplan: Any, sign: int) -> tuple[str, float]:
+    """A strike on the *plain* plan at its crossing (at its speed, up to v_max): the recovery from that
+    measured state (``planning.recovery``), its status and wall time [s]."""
     plane = problem.scene.rope_plane
     assert plane is not None
-    verifier = Verifier(problem)
-    flown = verifier.fly(plain)
+    flown = Verifier(problem).fly(plain)
     tc = first_crossing_time(plane, flown.times, flown.states)
     if tc is None:
-        return True, True
+        return "no crossing", 0.0
     xc = plain.state_at(np.array([tc]))[0]
-    vehicle = problem.vehicle
-    vb = vehicle.speed_max(sign)
-    strict = abs(xc[5]) <= vb
-    x = xc.copy()
-    if abs(x[5]) > vb:
-        dt = (abs(x[5]) - vb) / vehicle.bounds.accel_max
-        steps = max(1, math.ceil(dt / 0.01))
-        u = np.array([-sign * vehicle.broken.eps_psi, 0.0, -math.copysign(vehicle.bounds.accel_max, x[5])])
-        seg = rollout_constant(vehicle, x, u[None, :], dt / steps, steps, sign)[:, 0]
-        if np.min(problem.body_clearance(seg)) < 0:
-            return strict, False
-        x = seg[-1].copy()
-        x[5] = math.copysign(vb, x[5])
-    sub = dataclasses.replace(problem, start=tuple(float(v) for v in x))  # type: ignore[arg-type]
-    grid = OccupancyGrid(problem.scene, vehicle.body.inner_radius)
-    path = grid.shortest_path(x[:3], problem.goal.center_array)
-    if path is None:
-        return strict, False
-    slow = dataclasses.replace(
-        sub, vehicle=dataclasses.replace(vehicle, bounds=dataclasses.replace(vehicle.bounds, speed_max=vb))
-    )
-    warm = guide_warm_start(slow, path)
-    warm = Trajectory(warm.times, warm.states, warm.controls, ControlHold.LINEAR, sign=sign)
-    res = MinTimeOCP(sub, sign=sign).solve(warm)
-    ok = res.success and Verifier(sub).verify(res.trajectory).passed
-    return strict, ok
+    t0 = time.perf_counter()
+    rec = recover(problem, cplan, sign, measured_state=xc, measured_time_s=tc)
+    return str(rec.status), time.perf_counter() - t0
 
 
 def run(seeds: int) -> list[dict[str, Any]]:
@@ -129,11 +131,6 @@ def run(seeds: int) -> list[dict[str, Any]]:
             if plain.trajectory is None:
                 rows.append({"scene": name, "seed": s, "mode": "none", "verified": False, "solve_s": t_plain})
                 continue
-            strict = braking = True
-            for sign in (1, -1):
-                st, br = naive_recovery(problem, plain.trajectory, sign)
-                strict &= st
-                braking &= br
             rows.append(
                 {
                     "scene": name,
@@ -141,31 +138,37 @@ def run(seeds: int) -> list[dict[str, Any]]:
                     "mode": "none",
                     "verified": True,
                     "solve_s": t_plain,
+                    "iterations": plain.ocp_stage.iterations if plain.ocp_stage else 0,
                     "arrival_intact_s": plain.trajectory.duration,
-                    "naive_strict": strict,
-                    "naive_braking": braking,
                 }
             )
             for mode in (ContingencyMode.NOMINAL, ContingencyMode.WORST_CASE, ContingencyMode.EXPECTED):
+                copts = dataclasses.replace(opts, contingency=ContingencyOptions(mode, 0.2))
                 t0 = time.perf_counter()
-                c = ContingencyOCP(problem, ContingencyOptions(mode, 0.2), options.ocp).solve(
-                    plain.trajectory
-                )
+                rec = contingency_stage(problem, copts, plain.trajectory, t0, None, None)
                 dt = time.perf_counter() - t0
-                rows.append(
-                    {
-                        "scene": name,
-                        "seed": s,
-                        "mode": str(mode),
-                        "verified": c.verified,
-                        "solve_s": dt,
-                        "plain_s": t_plain,
-                        **{f"arrival_{b.name}_s": b.arrival_s for b in c.branches},
-                        "price_s": c.price_of_robustness_s,
-                        "crossing_speed": c.crossing_state[5],
-                        "reason": c.reason[:120],
-                    }
-                )
+                c = rec.plan
+                assert c is not None, rec.case
+                row: dict[str, Any] = {
+                    "scene": name,
+                    "seed": s,
+                    "mode": str(mode),
+                    "verified": c.verified,
+                    "solve_s": dt,
+                    "plain_s": t_plain,
+                    "iterations": c.iterations,
+                    "attempts": rec.attempts,
+                    **{f"arrival_{b.name}_s": b.arrival_s for b in c.branches},
+                    "price_s": c.price_of_robustness_s,
+                    "crossing_speed": c.crossing_state[5],
+                    "reason": c.reason[:120],
+                }
+                if mode is ContingencyMode.NOMINAL and c.verified:
+                    for sign in (1, -1):
+                        row[f"strike_{sign:+d}"], row[f"strike_{sign:+d}_s"] = strike_recovery(
+                            problem, plain.trajectory, c, sign
+                        )
+                rows.append(row)
         sys.stderr.write(f"{name} done\n")
     return rows
 
@@ -175,11 +178,19 @@ def _med(vals: list[float]) -> float:
     return statistics.median(vals) if vals else float("nan")
 
 
+def _p95(vals: list[float]) -> float:
+    vals = [v for v in vals if v == v]
+    return float(np.percentile(vals, 95)) if vals else float("nan")
+
+
 def table(rows: list[dict[str, Any]]) -> str:
+    """Per scene and mode: the whole contingency answer's time against the plain plan's (median and p95 of the
+    per-seed ratio; targets 2x and 3x), iterations, arrivals, the price of robustness, and strikes on the plain
+    plan at its crossing recovered from the measured state."""
     out = [
-        "| scene | mode | runs | verified | solve s (median) | x plain solve | arrival intact / plus / minus s "
-        "| price of robustness s | naive unrecoverable (strict / braking) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| scene | mode | runs | verified | solve s (median) | x plain (median / p95) | iterations (median / max) "
+        "| arrival intact / plus / minus s | price of robustness s | strike on the plain plan: optimal recoveries |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for scene in SCENES:
         for mode in ("none", "nominal", "worst_case", "expected"):
@@ -188,23 +199,26 @@ def table(rows: list[dict[str, Any]]) -> str:
                 continue
             ok = [r for r in rs if r["verified"]]
             solve = _med([r["solve_s"] for r in rs])
+            its = [float(r.get("iterations", float("nan"))) for r in rs]
+            it_txt = f"{_med(its):.0f} / {max(its):.0f}"
             if mode == "none":
-                strict = sum(not r.get("naive_strict", True) for r in ok)
-                braking = sum(not r.get("naive_braking", True) for r in ok)
                 out.append(
-                    f"| {scene} | none | {len(rs)} | {len(ok)} | {solve:.2f} | 1.00 | "
-                    f"{_med([r['arrival_intact_s'] for r in ok]):.2f} / - / - | 0 | "
-                    f"{strict}/{len(ok)} / {braking}/{len(ok)} |"
+                    f"| {scene} | none | {len(rs)} | {len(ok)} | {solve:.2f} | 1.00 | {it_txt} | "
+                    f"{_med([r['arrival_intact_s'] for r in ok]):.2f} / - / - | 0 | - |"
                 )
                 continue
-            ratio = _med([r["solve_s"] / r["plain_s"] for r in rs])
+            ratios = [1 + r["solve_s"] / r["plain_s"] for r in rs]
             arr = " / ".join(
                 f"{_med([r.get(f'arrival_{b}_s', float('nan')) for r in ok]):.2f}"
                 for b in ("intact", "plus", "minus")
             )
+            strikes = "-"
+            if mode == "nominal":
+                got = [r[k] for r in ok for k in ("strike_+1", "strike_-1") if k in r]
+                strikes = f"{sum(g == 'optimal' for g in got)}/{len(got)}"
             out.append(
-                f"| {scene} | {mode} | {len(rs)} | {len(ok)} | {solve:.2f} | {1 + ratio:.2f} | {arr} | "
-                f"{_med([r['price_s'] for r in ok]):+.2f} | - |"
+                f"| {scene} | {mode} | {len(rs)} | {len(ok)} | {solve:.2f} | {_med(ratios):.2f} / "
+                f"{_p95(ratios):.2f} | {it_txt} | {arr} | {_med([r['price_s'] for r in ok]):+.2f} | {strikes} |"
             )
     return "\n".join(out)
 

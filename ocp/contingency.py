@@ -477,7 +477,7 @@ class ContingencyOCP:
         vehicle = problem.vehicle
         tc, xc = self._crossing(plain, verifier)
         n0 = opt.intervals_for(tc)
-        nb = opt.intervals_for(max(plain.duration - tc, 1.0) / vehicle.broken.kappa)
+        nb = opt.intervals_for(max(plain.duration - tc, 1.0))
         t0s = np.linspace(0.0, tc, n0 + 1)
         tis = np.linspace(tc, plain.duration, nb + 1)
         broken_vehicle = dataclasses.replace(
@@ -486,7 +486,7 @@ class ContingencyOCP:
         crossing_problem = dataclasses.replace(
             problem, start=tuple(np.clip(xc, -1e9, 1e9)), vehicle=broken_vehicle
         )
-        grid = OccupancyGrid(problem.scene, vehicle.body.inner_radius)
+        grid = OccupancyGrid.shared(problem.scene, vehicle.body.inner_radius)
         path = grid.shortest_path(xc[:3], problem.goal.center_array)
         if path is None:
             path = np.stack([xc[:3], problem.goal.center_array])

@@ -122,7 +122,7 @@ def _rest_warm_starts(
     x[5] = float(np.clip(x[5], -kb, kb))
     slow = dataclasses.replace(vehicle, bounds=dataclasses.replace(vehicle.bounds, speed_max=kb))
     from_x = dataclasses.replace(problem.starting_at(x), vehicle=slow)
-    path = OccupancyGrid(problem.scene, vehicle.body.inner_radius).shortest_path(
+    path = OccupancyGrid.shared(problem.scene, vehicle.body.inner_radius).shortest_path(
         x[:3], problem.goal.center_array
     )
     if path is None:

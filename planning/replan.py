@@ -15,6 +15,13 @@ t = 0 at the first plan's start) with the measured state and updated obstacle pr
 
 If the current plan ends before ``time_s + start_delay_s`` the drone is assumed to hold its final state, which
 is only possible when it ends at rest (an escape or a landing); otherwise the replan is refused.
+
+A contingency plan (rope plane, ``options.contingency.mode`` not ``none``) keeps its branches: while the plane
+is still ahead of the new start, the contingency OCP is solved again from the new plain plan, within what is
+left of the deadline, its broken branches warm-started from the current ones; the answer is then the new
+nominal trajectory with its verified branches. When they cannot be kept (no time left, or they do not verify)
+the answer is the plain replan and its ``reason`` says why not (the failed attempt is in ``contingency``); once
+the plane is behind the drone, no branches are needed.
 """
 
 from __future__ import annotations
@@ -33,9 +40,11 @@ from kinopt.core.geometry.moving import MovingObstacle
 from kinopt.core.geometry.scene import Scene
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.status import PlanStatus
-from kinopt.core.termination import CancelFlag
+from kinopt.core.termination import CancelFlag, Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import Verifier
+from kinopt.ocp.contingency import ContingencyOCP
+from kinopt.ocp.options import ContingencyMode
 from kinopt.planning.options import LowerBoundKind, PlanOptions, WarmStart
 from kinopt.planning.pipeline import plan_plain
 from kinopt.planning.result import PlanResult
@@ -53,6 +62,8 @@ class CurrentPlan:
     start_time_s: float = 0.0
     reaches_goal: bool = True  # False for an escape motion
     intervals: int | None = None  # the OCP intervals it was refined with (replans keep them: cached NLP)
+    # A contingency plan's verified broken branches, by sign (times from 0 at its crossing): kept by replans.
+    branches: tuple[tuple[int, Trajectory], ...] = ()
 
     @property
     def end_time_s(self) -> float:
@@ -194,6 +205,63 @@ def current_plan(
         0.0,
         reaches_goal=result.status is not PlanStatus.ESCAPE,
         intervals=replan_intervals(result.trajectory.duration, options),
+        branches=verified_branches(result),
+    )
+
+
+def verified_branches(result: PlanResult) -> tuple[tuple[int, Trajectory], ...]:
+    """The broken branches of a result's verified contingency plan, by sign (none without one)."""
+    c = result.contingency
+    if c is None or not c.verified:
+        return ()
+    return tuple((b.sign, b.trajectory) for b in c.branches if b.sign != 0)
+
+
+def _keep_branches(
+    current: CurrentPlan,
+    problem: PlanningProblem,
+    options: PlanOptions,
+    result: PlanResult,
+    deadline: float,
+    cancel: CancelFlag | None,
+) -> PlanResult:
+    """The replan with its contingency branches re-solved (module docstring), or the plain replan saying why
+    not. ``deadline``: a ``time.monotonic()`` instant."""
+    plane = problem.scene.rope_plane
+    if (
+        options.contingency.mode is ContingencyMode.NONE
+        or plane is None
+        or not current.branches
+        or result.trajectory is None
+        or result.status is PlanStatus.ESCAPE
+    ):
+        return result
+    goal_side = np.sign(plane.side(problem.goal.center_array))
+    if np.sign(plane.side(problem.start_array)) == goal_side:
+        return result  # the plane is behind: a strike there is over, no branches are needed
+    termination = Termination(deadline) if cancel is None else Termination(deadline, cancel)
+    why = "no time left within the deadline"
+    cplan = None
+    if not termination.should_stop():
+        ocp = ContingencyOCP(problem, options.contingency, options.ocp)
+        try:
+            cplan = ocp.solve(result.trajectory, termination, branch_warm_starts=dict(current.branches))
+        except ValueError as exc:  # the new plan does not cross the plane (it ends before it)
+            why = str(exc)
+        else:
+            if cplan.verified:
+                return dataclasses.replace(
+                    result,
+                    trajectory=cplan.nominal,
+                    certificate=cplan.nominal_certificate,
+                    contingency=cplan,
+                    status=PlanStatus.OPTIMAL,
+                )
+            why = cplan.reason
+    log.info("replan: contingency branches not kept: %s", why)
+    note = f"contingency branches not kept ({why}): the plain replan, without branches"
+    return dataclasses.replace(
+        result, reason="; ".join(r for r in (result.reason, note) if r), contingency=cplan
     )
 
 
@@ -294,6 +362,8 @@ def replan(
     warm = remainder(current, t_start, x_start) if current.reaches_goal else None
     plan_options = replan_options(current, request, options, time.perf_counter() - t_wall)
     result = _plan_from(problem, plan_options, cancel, warm, t_start)
+    deadline = time.monotonic() + request.budget_s - (time.perf_counter() - t_wall) - REPLAN_HEADROOM_S
+    result = _keep_branches(current, problem, plan_options, result, deadline, cancel)
     latency = time.perf_counter() - t_wall
     nxt = None
     if result.trajectory is not None:
@@ -303,6 +373,7 @@ def replan(
             t_start,
             reaches_goal=result.status is not PlanStatus.ESCAPE,
             intervals=plan_options.ocp.intervals,
+            branches=verified_branches(result) or current.branches,
         )
     log.info(
         "replan at %.3f s: %s, new plan from %.3f s, latency %.3f s (delay %.3f s)",

@@ -34,11 +34,18 @@ def current_plan(request: dict[str, Any], result: dict[str, Any]) -> CurrentPlan
     req = PlanRequestModel.model_validate(request)
     problem, _ = to_problem(req)
     status = PlanStatus(result["status"])
+    cont = result.get("contingency") or {}
+    branches = tuple(
+        (int(b["sign"]), dataclasses.replace(to_trajectory(b["trajectory"]), sign=int(b["sign"])))
+        for b in (cont.get("branches") or [])
+        if cont.get("verified") and int(b["sign"]) != 0
+    )
     return CurrentPlan(
         problem,
         to_trajectory(result["trajectory"]),
         float(result.get("start_time_s") or 0.0),
         reaches_goal=status is not PlanStatus.ESCAPE,
+        branches=branches,
     )
 
 

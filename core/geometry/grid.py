@@ -10,8 +10,11 @@ the speed bound and adding the time lost accelerating (and braking) gives :func:
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from itertools import product
+from typing import Any
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -25,6 +28,10 @@ from kinopt.core.vehicle import Array
 
 _OFFSETS = np.array([o for o in product((-1, 0, 1), repeat=3) if o > (0, 0, 0)])  # 13 of the 26 neighbours
 _SEGMENT_POINTS = 1 << 18  # most points one free test samples at once (6 MB per coordinate)
+# Grids of the static scenes planned in lately (OccupancyGrid.shared): a known lab is planned in many times.
+SHARED_GRIDS = 8
+_SHARED: OrderedDict[tuple[Any, ...], OccupancyGrid] = OrderedDict()
+_SHARED_LOCK = threading.Lock()
 
 
 def _checked_shape(size: list[float], resolution_m: float) -> tuple[int, int, int]:
@@ -108,6 +115,30 @@ class OccupancyGrid:
         self.centers = centers
         self.free = scene.clearance(centers) >= self.threshold
 
+    @classmethod
+    def shared(
+        cls,
+        scene: Scene,
+        inflate_m: float,
+        resolution_m: float | None = None,
+        max_cells: int = LOWER_BOUND_CELLS,
+    ) -> OccupancyGrid:
+        """The grid of ``scene``'s static part (room and obstacles: a grid never sees moving obstacles or the rope
+        plane), built once per process and reused by every request in the same lab, whatever its start, goal or
+        moving obstacles; the :data:`SHARED_GRIDS` used last are kept. Treat it as read-only."""
+        key = (scene.room, scene.obstacles, float(inflate_m), resolution_m, max_cells)
+        with _SHARED_LOCK:
+            hit = _SHARED.get(key)
+            if hit is not None:
+                _SHARED.move_to_end(key)
+                return hit
+        grid = cls(scene, inflate_m, resolution_m, max_cells)
+        with _SHARED_LOCK:
+            _SHARED[key] = grid
+            while len(_SHARED) > SHARED_GRIDS:
+                _SHARED.popitem(last=False)
+        return grid
+
     @property
     def threshold(self) -> float:
         """Clearance below which a point is blocked for the conservative test [m]."""
@@ -135,6 +166,14 @@ class OccupancyGrid:
         return out
 
     def _graph(self) -> tuple[coo_matrix, np.ndarray]:
+        """The free cells' neighbour graph (built once per grid) and the cell ids."""
+        cached: tuple[coo_matrix, np.ndarray] | None = getattr(self, "_graph_cache", None)
+        if cached is None:
+            cached = self._build_graph()
+            self._graph_cache = cached
+        return cached
+
+    def _build_graph(self) -> tuple[coo_matrix, np.ndarray]:
         flat_free = self.free.reshape(-1)
         ids = np.arange(flat_free.size).reshape(self.shape)
         rows, cols, w = [], [], []
@@ -226,7 +265,7 @@ def lower_bound(problem: PlanningProblem, grid: OccupancyGrid | None = None) -> 
     vehicle, goal = problem.vehicle, problem.goal
     if grid is None:
         # The inner radius, not the bounding one: an elongated body fits where its bounding sphere does not.
-        grid = OccupancyGrid(problem.scene, vehicle.body.inner_radius)
+        grid = OccupancyGrid.shared(problem.scene, vehicle.body.inner_radius)
     start = problem.start_array
     straight = max(0.0, float(np.linalg.norm(goal.center_array - start[:3])) - goal.radius)
     path = grid.shortest_path(start[:3], goal.center_array)

@@ -47,7 +47,7 @@ class Guide:
         radius = problem.vehicle.body.bounding_radius + options.margin_m
         # OccupancyGrid frees a cell when clearance >= inflate - half_diag: choose inflate so that the test is
         # "clearance at the centre >= radius".
-        self.grid = OccupancyGrid(problem.scene, radius + 0.5 * math.sqrt(3) * res, resolution_m=res)
+        self.grid = OccupancyGrid.shared(problem.scene, radius + 0.5 * math.sqrt(3) * res, resolution_m=res)
         g = self.grid
         graph, ids = g._graph()
         centers = g.centers.reshape(-1, 3)

@@ -70,3 +70,23 @@ def test_lower_bound_lets_an_elongated_body_through_a_slot():
     assert body.inner_radius == 0.0 and body.bounding_radius == pytest.approx(0.4)
     # Flying straight through the slot from rest: 2.7 m in 3.7 s.
     assert lower_bound(pb).time_s <= 3.7 + 1e-9
+
+
+def test_shared_grids_are_per_static_scene():
+    """One grid per room, obstacles and inflation: moving obstacles and the rope plane do not change it, an
+    obstacle does, and its graph is built once."""
+    from kinopt.core.geometry.moving import MovingObstacle
+    from kinopt.core.geometry.scene import RopePlane
+
+    room = Room((0, 0, 0), (6, 4, 3))
+    wall = Box((3.0, 1.5, 1.5), (0.2, 3.0, 3.0))
+    base = Scene(room, (wall,))
+    ball = MovingObstacle.constant_velocity((1.0, 1.0, 1.0), (0.3, 0.0, 0.0), room, radius=0.3)
+    busy = Scene(room, (wall,), RopePlane((2.0, 0.0), (2.0, 4.0)), (ball,))
+    g = OccupancyGrid.shared(base, 0.2)
+    assert OccupancyGrid.shared(busy, 0.2) is g
+    assert OccupancyGrid.shared(base, 0.25) is not g
+    other = OccupancyGrid.shared(Scene(room, (Box((3.0, 2.5, 1.5), (0.2, 3.0, 3.0)),)), 0.2)
+    assert other is not g and not np.array_equal(other.free, g.free)
+    np.testing.assert_array_equal(g.free, OccupancyGrid(base, 0.2).free)
+    assert g._graph() is g._graph()

@@ -30,18 +30,19 @@ BALL = MovingObstacle((8.4, 10.4), ((7.5, 1.0, 1.5), (7.5, 5.0, 1.5)), radius=0.
 # The static rope plan before moving obstacles reached ContingencyOCP (recorded with ocp/contingency.py of
 # commit 53df7e8), from the guide-only plain plan (no sampler: no dependence on the wall clock). Re-recorded when
 # the NLP's clearance gained the between-points allowance (the room walls moved in by it; the branches changed
-# by under 2e-8 s).
+# by under 2e-8 s), and again when the broken branches got the plain plan's spatial resolution (intervals from
+# their distance, not their slower time: the NLP 27 % smaller; arrivals within 0.4 %).
 STATIC_PLAIN_S = 8.72344955038464
 STATIC = {  # mode: crossing time, branch durations (intact, plus, minus), nominal duration [s]
     ContingencyMode.NOMINAL: (
-        5.172615685891365,
-        (3.9287668793687702, 6.2449836069671285, 6.244983606967052),
-        9.101382565260135,
+        5.211435156754644,
+        (3.9194955356826835, 6.1967034302242405, 6.196703430224176),
+        9.130930692437328,
     ),
     ContingencyMode.WORST_CASE: (
-        5.172614888930965,
-        (4.024812968065645, 6.20154995467091, 6.20154995467091),
-        9.19742785699661,
+        5.1726134332941305,
+        (4.061164096916685, 6.216585350071827, 6.216585350071827),
+        9.233777530210816,
     ),
 }
 
@@ -105,10 +106,10 @@ def test_every_phase_keeps_clear_of_the_ball_at_its_own_scene_time(moving_pb, mo
     assert any(k.moving == MovingShape(4, 0, 4) for k in contingency._CACHE)
     verifier = Verifier(moving_pb)
     xc = np.asarray(c.crossing_state)
-    assert c.crossing_time_s == pytest.approx(5.1727, abs=2e-3)
+    assert c.crossing_time_s == pytest.approx(STATIC[ContingencyMode.NOMINAL][0], abs=2e-3)
     nominal = verifier.verify(c.nominal, t0=0.0)
     assert nominal.passed, nominal.reason
-    assert nominal.min_clearance_m == pytest.approx(0.749, abs=5e-3)  # the ball is 2 m off when it passes
+    assert nominal.min_clearance_m == pytest.approx(0.723, abs=5e-3)  # the ball is 2 m off when it passes
     assert c.nominal.duration == pytest.approx(STATIC[ContingencyMode.NOMINAL][2], abs=1e-3)
     for b in c.branches:
         # The branch's own certificate is the one at scene time crossing + branch time; re-check independently.
@@ -120,7 +121,7 @@ def test_every_phase_keeps_clear_of_the_ball_at_its_own_scene_time(moving_pb, mo
         # The ball is what limits the broken branches: they wait for it, just clear (by the margin, the moving
         # allowance and the between-points one), about 0.4 s later than without.
         assert 0.01 <= b.certificate.min_clearance_m < 0.05
-        assert b.duration_s == pytest.approx(6.65, abs=0.03)
+        assert b.duration_s == pytest.approx(6.60, abs=0.03)
         assert b.duration_s > STATIC[ContingencyMode.NOMINAL][1][1] + 0.3
 
 

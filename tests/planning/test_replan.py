@@ -145,3 +145,64 @@ def test_warm_up_bounds_its_solve_by_a_short_deadline(monkeypatch) -> None:
     traj = Trajectory(np.array([0.0, 1.0]), np.zeros((2, 6)), np.zeros((2, 3)), ControlHold.LINEAR)
     rp.warm_up(rp.CurrentPlan(open_room_problem(), traj), None)
     assert len(seen) == 1 and seen[0].budget_s == 5.0 and seen[0].deadline_s == 5.0
+
+
+@pytest.fixture(scope="module")
+def guarded():
+    """A contingency plan across a rope plane (x = 5) and its CurrentPlan."""
+    from kinopt.core.geometry.scene import RopePlane
+    from kinopt.ocp.options import ContingencyMode, ContingencyOptions
+
+    scene = Scene(Room((0, 0, 0), (10, 6, 3)), (), RopePlane((5.0, 0.0), (5.0, 6.0)))
+    pb = PlanningProblem(scene, (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((9.0, 3.0, 1.5), 0.3))
+    options = PlanOptions(seed=0, budget_s=30, contingency=ContingencyOptions(ContingencyMode.NOMINAL))
+    res = plan(pb, options)
+    assert res.status is PlanStatus.OPTIMAL and res.contingency is not None and res.contingency.verified
+    return pb, options, res, current_plan(pb, res, options)
+
+
+@pytest.mark.slow
+def test_a_replan_of_a_contingency_plan_keeps_its_branches(guarded) -> None:
+    pb, options, res, cur = guarded
+    assert sorted(s for s, _ in cur.branches) == [-1, 1]
+    x = res.trajectory.state_at(np.array([1.0]))[0]
+    # A generous deadline: this first replan also builds the NLPs of the replans' shape.
+    out = replan(cur, ReplanRequest(1.0, tuple(x), None, 0.4, deadline_s=20.0), options)
+    c = out.result.contingency
+    assert out.result.status is PlanStatus.OPTIMAL and c is not None and c.verified, out.result.reason
+    assert out.result.trajectory is c.nominal and out.result.reason == ""
+    np.testing.assert_allclose(c.nominal.states[0], out.prefix.states[-1])
+    assert sorted(b.sign for b in c.branches) == [-1, 0, 1] and all(b.certificate.passed for b in c.branches)
+    # The crossing is the same place in time (plan clock) as the first plan's, within a few tenths of a second.
+    assert out.start_time_s + c.crossing_time_s == pytest.approx(res.contingency.crossing_time_s, abs=0.3)
+    assert out.current is not None and sorted(s for s, _ in out.current.branches) == [-1, 1]
+
+
+@pytest.mark.slow
+def test_a_replan_without_time_for_the_branches_says_why_not(guarded) -> None:
+    """Past its deadline the replan keeps the plain plan (the drone still has one) and says why no branches."""
+    import time
+
+    from kinopt.planning.replan import _keep_branches
+
+    pb, options, _, cur = guarded
+    plain = plan(
+        pb, dataclasses.replace(options, contingency=dataclasses.replace(options.contingency, mode="none"))
+    )
+    out = _keep_branches(cur, pb, options, plain, time.monotonic() - 1.0, None)
+    assert out.status is PlanStatus.OPTIMAL and out.trajectory is plain.trajectory
+    assert out.contingency is None
+    assert (
+        out.reason
+        == "contingency branches not kept (no time left within the deadline): the plain replan, without branches"
+    )
+
+
+@pytest.mark.slow
+def test_past_the_plane_a_replan_needs_no_branches(guarded) -> None:
+    pb, options, res, cur = guarded
+    t = res.contingency.crossing_time_s + 1.0
+    x = res.trajectory.state_at(np.array([t]))[0]
+    out = replan(cur, ReplanRequest(t, tuple(x), None, 0.4, deadline_s=5.0), options)
+    assert out.result.status is PlanStatus.OPTIMAL and out.result.contingency is None
+    assert "contingency" not in out.result.reason

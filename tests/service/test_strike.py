@@ -125,3 +125,25 @@ def test_a_strike_with_no_verified_recovery_answers_no_solution_or_escape(rope_p
         assert ans["certificate"]["passed"] and ans["trajectory"] is not None
     else:
         assert ans["trajectory"] is None
+
+
+@pytest.mark.slow
+def test_a_replan_of_the_stored_contingency_plan_keeps_its_branches(rope_plan):
+    """Through the worker's replan task: the stored branches are the warm start, the answer carries new ones."""
+    from kinopt.service.replanning import current_plan, run_replan
+    from kinopt.service.tasks import ReplanTask
+
+    request, result = rope_plan
+    cur = current_plan(request, result)
+    assert sorted(s for s, _ in cur.branches) == [-1, 1]
+    times = result["trajectory"]["times"]
+    states = result["trajectory"]["states"]
+    k = next(i for i, t in enumerate(times) if t >= 1.0)
+    x = states[k]
+    state = {"position": x[:3], "yaw": x[3], "pitch": x[4], "speed": x[5]}
+    body = {"time_s": times[k], "state": state, "deadline_s": 20.0}
+    out = run_replan(ReplanTask(request, result, body))
+    plan_answer = out["replan"]["plan"]
+    assert plan_answer["status"] == "optimal", plan_answer["reason"]
+    cont = plan_answer["contingency"]
+    assert cont is not None and cont["verified"] and len(cont["branches"]) == 3
