@@ -7,10 +7,11 @@ same control three times, a linear hold passes the interpolated values. Both are
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Vehicle, derivative_terms
 
 
@@ -69,3 +70,58 @@ def rollout_constant(
         x = rk4_step(vehicle, x, u, u, u, h, sign)
         out[i + 1] = x
     return out
+
+
+def fine_steps(times: Array, step_s: float) -> list[int]:
+    """RK4 steps per control interval of knot ``times`` (n,) [s]: each interval split evenly into steps of at
+    most ``step_s`` [s], so that every step lies inside one interval (where the hold is smooth)."""
+    return [max(1, math.ceil((times[k + 1] - times[k]) / step_s - 1e-9)) for k in range(len(times) - 1)]
+
+
+def fly_hold(
+    vehicle: Vehicle,
+    traj: Trajectory,
+    x0: Array,
+    step_s: float,
+    tick: Callable[[int], None] | None = None,
+) -> tuple[Array, Array, Array, Array]:
+    """Re-integrate ``traj``'s controls from ``x0`` (6,) exactly as held (zero-order or linear), with RK4 steps of
+    at most ``step_s`` [s] (:func:`fine_steps`), under ``traj.sign``'s dynamics: the verifier's flight.
+
+    Returns times (m,) [s], states (m, 6), the controls (m, 3) applied at the end of each step (the first row:
+    the first knot's), and the fine index (n,) of every knot. ``tick(m)`` is called after every step (the
+    verifier looks at its termination there)."""
+    x = tuple(float(v) for v in x0)
+    t_knots, u_knots = traj.times, traj.controls
+    n_steps = fine_steps(t_knots, step_s)
+    total = sum(n_steps) + 1
+    times = np.empty(total)
+    states = np.empty((total, 6))
+    controls = np.empty((total, 3))
+    knots = [0]
+    times[0], states[0], controls[0] = t_knots[0], x0, u_knots[0]
+    linear = traj.hold is ControlHold.LINEAR
+    m = 1
+    for k, n in enumerate(n_steps):
+        dt = t_knots[k + 1] - t_knots[k]
+        h = dt / n
+        ua, ub = u_knots[k], (u_knots[k + 1] if linear else u_knots[k])
+        for i in range(n):
+            if linear:
+                s0, s1 = i / n, (i + 1) / n
+                u0 = ua + (ub - ua) * s0
+                um = ua + (ub - ua) * (0.5 * (s0 + s1))
+                u1 = ua + (ub - ua) * s1
+                x = rk4_step_scalar(vehicle, x, u0.tolist(), um.tolist(), u1.tolist(), h, traj.sign)
+                controls[m] = u1
+            else:
+                uz = ua.tolist()
+                x = rk4_step_scalar(vehicle, x, uz, uz, uz, h, traj.sign)
+                controls[m] = ua
+            times[m] = t_knots[k] + (i + 1) * h
+            states[m] = x
+            m += 1
+            if tick is not None:
+                tick(m)
+        knots.append(m - 1)
+    return times, states, controls, np.asarray(knots)

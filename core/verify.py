@@ -28,10 +28,10 @@ from numpy.typing import NDArray
 from kinopt.core.certificate import Certificate
 from kinopt.core.errors import ErrorCode, PlanningStopped
 from kinopt.core.geometry.collision import CollisionWorld
-from kinopt.core.integrate import rk4_step_scalar
+from kinopt.core.integrate import fly_hold
 from kinopt.core.problem import GoalRegion, PlanningProblem
 from kinopt.core.termination import Termination
-from kinopt.core.trajectory import ControlHold, Trajectory
+from kinopt.core.trajectory import Trajectory
 from kinopt.core.vehicle import Array, Vehicle
 
 # A first guess of the verifier's cost per fine sample and body sphere [s], before it has timed a check of its
@@ -142,45 +142,14 @@ class Verifier:
     ) -> FlownTrajectory:
         """Re-integrate traj's controls from ``start`` (default: the problem's start) at <= step_s; raises
         ``PlanningStopped`` when ``termination`` says stop (looked at every few hundred steps)."""
-        vehicle = self.problem.vehicle
         x0 = np.asarray(self.problem.start if start is None else start, dtype=float)
-        x = tuple(float(v) for v in x0)
-        t_knots, u_knots = traj.times, traj.controls
-        n_steps = [
-            max(1, math.ceil((t_knots[k + 1] - t_knots[k]) / self.step_s - 1e-9))
-            for k in range(len(t_knots) - 1)
-        ]
-        total = sum(n_steps) + 1
-        times = np.empty(total)
-        states = np.empty((total, 6))
-        controls = np.empty((total, 3))
-        knots = [0]
-        times[0], states[0], controls[0] = t_knots[0], x0, u_knots[0]
-        linear = traj.hold is ControlHold.LINEAR
-        m = 1
-        for k, n in enumerate(n_steps):
-            dt = t_knots[k + 1] - t_knots[k]
-            h = dt / n
-            ua, ub = u_knots[k], (u_knots[k + 1] if linear else u_knots[k])
-            for i in range(n):
-                if linear:
-                    s0, s1 = i / n, (i + 1) / n
-                    u0 = ua + (ub - ua) * s0
-                    um = ua + (ub - ua) * (0.5 * (s0 + s1))
-                    u1 = ua + (ub - ua) * s1
-                    x = rk4_step_scalar(vehicle, x, u0.tolist(), um.tolist(), u1.tolist(), h, traj.sign)
-                    controls[m] = u1
-                else:
-                    uz = ua.tolist()
-                    x = rk4_step_scalar(vehicle, x, uz, uz, uz, h, traj.sign)
-                    controls[m] = ua
-                times[m] = t_knots[k] + (i + 1) * h
-                states[m] = x
-                m += 1
-                if termination is not None and m % _CHUNK == 0:
-                    _check(termination)
-            knots.append(m - 1)
-        return FlownTrajectory(times, states, controls, np.asarray(knots))
+
+        def tick(m: int) -> None:
+            if termination is not None and m % _CHUNK == 0:
+                _check(termination)
+
+        times, states, controls, knots = fly_hold(self.problem.vehicle, traj, x0, self.step_s, tick)
+        return FlownTrajectory(times, states, controls, knots)
 
     def hover_clear(self, state: Array, t_from: float, t_to: float) -> bool:
         """Whether the body held still in ``state`` (6,) (v = 0: the position is fixed) keeps the required
