@@ -22,6 +22,7 @@ class ErrorCode(StrEnum):
     START_VIOLATES_BOUNDS = "start_violates_bounds"
     BUDGET_TOO_LARGE = "budget_too_large"
     RESOURCE_LIMIT = "resource_limit"  # the request would allocate or run more than the limits allow
+    UNSUPPORTED_FRAME = "unsupported_frame"  # a setpoint format asked in a frame it is not defined in
     NO_SOLUTION = "no_solution"
     CANCELLED = "cancelled"
     TIMEOUT = "timeout"

@@ -1,5 +1,5 @@
-"""The ``kinopt`` command: ``plan`` a request file, ``simulate`` a flight with replanning, ``serve`` the HTTP
-API, print the JSON ``schema``."""
+"""The ``kinopt`` command: ``plan`` a request file, ``export`` its setpoints, ``simulate`` a flight with
+replanning, ``serve`` the HTTP API, print the JSON ``schema``."""
 
 from __future__ import annotations
 
@@ -246,6 +246,73 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0 if res.collisions == 0 and res.arrival_s is not None else 1
 
 
+def _origin(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError("give x,y,z in metres, e.g. 1.5,0,0")
+    try:
+        x, y, z = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError("give x,y,z in metres, e.g. 1.5,0,0") from None
+    return x, y, z
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError("give HOST:PORT, e.g. 127.0.0.1:14540")
+    return host, int(port)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    """Setpoints of a saved plan in a flight stack's format (``planning.export``)."""
+    import math
+
+    from kinopt.planning.export import FORMAT_FRAMES, ExportFormat, check_frame, setpoints, text_chunks
+
+    fmt = ExportFormat(args.format)
+    frame = args.frame or FORMAT_FRAMES.get(fmt, ("lab",))[-1]
+    try:
+        check_frame(fmt, frame)
+        sp = setpoints(
+            args.plan,
+            args.rate,
+            frame,
+            part=args.part,
+            origin_m=args.origin,
+            rotation_rad=math.radians(args.rotation_deg),
+        )
+    except KinoptError as exc:
+        return _input_error(exc, "input")
+    what = f"{len(sp)} setpoints ({args.part}, {sp.frame}, {sp.rate_hz:g} Hz, t = {sp.times[0]:.3f}..{sp.times[-1]:.3f} s)"
+    if fmt is ExportFormat.MAVLINK:
+        from kinopt.planning import mavlink
+
+        if not args.out and not args.send:
+            sys.stderr.write("kinopt: mavlink is binary: give --out FILE.tlog and/or --send HOST:PORT\n")
+            return 2
+        msgs = mavlink.messages(sp, waypoints=args.waypoints)
+        if args.out:
+            mavlink.write_tlog(msgs, args.out)
+            sys.stderr.write(f"wrote {len(msgs)} MAVLink messages of {what} to {args.out}\n")
+        if args.send:
+            host, port = args.send
+            n = mavlink.send_udp(msgs, host, port, realtime=not args.burst)
+            sys.stderr.write(f"sent {n} MAVLink messages to {host}:{port}\n")
+        return 0
+    if args.send or args.waypoints:
+        sys.stderr.write("kinopt: --send and --waypoints are for --format mavlink\n")
+        return 2
+    chunks = text_chunks(sp, fmt)
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as fh:
+            fh.writelines(chunks)
+        sys.stderr.write(f"wrote {what} to {args.out}\n")
+    else:
+        sys.stdout.writelines(chunks)
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -309,6 +376,46 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--out", default=None, help="write a JSON report (replans, flight) here")
     m.add_argument("--gif", default=None, help="write an animated top view (GIF) here")
     m.set_defaults(func=_cmd_simulate)
+    e = sub.add_parser("export", help="setpoints of a saved plan for a flight stack (PX4, MAVLink, ROS, CSV)")
+    e.add_argument("plan", help="a `kinopt plan --out` file, a job document, an answer or a replan answer")
+    e.add_argument("--format", default="px4", choices=["px4", "csv", "mavlink", "ros", "json"])
+    e.add_argument("--rate", type=float, default=50.0, help="samples per second, at most 1000 (default 50)")
+    e.add_argument(
+        "--frame",
+        default=None,
+        choices=["lab", "enu", "ned"],
+        help="default: the format's own (px4, mavlink: ned; ros: enu; csv, json: lab)",
+    )
+    e.add_argument(
+        "--part",
+        default="trajectory",
+        choices=["trajectory", "seed", "intact", "plus", "minus", "prefix"],
+        help="which trajectory: the answer's, its seed, a contingency branch, a replan's committed prefix",
+    )
+    e.add_argument(
+        "--origin",
+        type=_origin,
+        default=(0.0, 0.0, 0.0),
+        metavar="X,Y,Z",
+        help="the autopilot's local origin in lab coordinates [m] (default 0,0,0)",
+    )
+    e.add_argument(
+        "--rotation-deg",
+        type=float,
+        default=0.0,
+        help="angle from the local frame's east axis to the lab's x axis, counter-clockwise [deg]",
+    )
+    e.add_argument("--out", default=None, help="write here (default: standard output; mavlink: a .tlog)")
+    e.add_argument(
+        "--send", type=_host_port, default=None, metavar="HOST:PORT", help="mavlink: send over UDP"
+    )
+    e.add_argument("--burst", action="store_true", help="mavlink --send: all at once, not at the rate")
+    e.add_argument(
+        "--waypoints",
+        action="store_true",
+        help="mavlink: TRAJECTORY_REPRESENTATION_WAYPOINTS (5 per message) instead of position targets",
+    )
+    e.set_defaults(func=_cmd_export)
     s = sub.add_parser("serve", help="run the HTTP service")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
