@@ -8,6 +8,7 @@ The front door of the library::
     result = kinopt.plan(problem, options)          # or kinopt.plan("examples/lab.json")
     print(result.status, result.duration_s, result.certificate.min_clearance_m)
     answer = kinopt.dump_result(result)              # the JSON the HTTP service answers
+    sp = kinopt.setpoints(result, rate_hz=50, frame="ned")  # what a flight stack consumes (kinopt export)
 
 Every name is imported on first use (module ``__getattr__``), so ``import kinopt`` and the SDK
 (``kinopt.service.client``) stay light: casadi and FCL load only when something plans.
@@ -26,6 +27,7 @@ _EXPORTS: dict[str, str] = {
     "simulate": "kinopt._api",
     "load_request": "kinopt.planning.format",
     "dump_result": "kinopt.planning.format",
+    "setpoints": "kinopt.planning.export",
     # the problem
     "PlanningProblem": "kinopt.core.problem",
     "GoalRegion": "kinopt.core.problem",
@@ -53,6 +55,11 @@ _EXPORTS: dict[str, str] = {
     "PlanStatus": "kinopt.core.status",
     "Trajectory": "kinopt.core.trajectory",
     "Certificate": "kinopt.core.certificate",
+    # flying it: setpoints for a flight stack
+    "Setpoints": "kinopt.core.setpoints",
+    "Frame": "kinopt.core.frames",
+    "FrameTransform": "kinopt.core.frames",
+    "ExportFormat": "kinopt.planning.export",
     # replanning and simulation
     "CurrentPlan": "kinopt.planning.replan",
     "ReplanRequest": "kinopt.planning.replan",
@@ -74,6 +81,7 @@ __all__ = [
     "simulate",
     "load_request",
     "dump_result",
+    "setpoints",
     "PlanningProblem",
     "GoalRegion",
     "Objective",
@@ -98,6 +106,10 @@ __all__ = [
     "PlanStatus",
     "Trajectory",
     "Certificate",
+    "Setpoints",
+    "Frame",
+    "FrameTransform",
+    "ExportFormat",
     "CurrentPlan",
     "ReplanRequest",
     "ReplanResult",
@@ -142,14 +154,17 @@ if TYPE_CHECKING:
     from kinopt._api import plan, replan, simulate
     from kinopt.core.certificate import Certificate
     from kinopt.core.errors import ErrorDetail, InvalidRequestError, KinoptError
+    from kinopt.core.frames import Frame, FrameTransform
     from kinopt.core.geometry.moving import MovingObstacle
     from kinopt.core.geometry.scene import Box, Cylinder, Room, RopePlane, Scene, Sphere
     from kinopt.core.problem import GoalRegion, Objective, PlanningProblem
+    from kinopt.core.setpoints import Setpoints
     from kinopt.core.status import PlanStatus
     from kinopt.core.termination import CancelFlag
     from kinopt.core.trajectory import Trajectory
     from kinopt.core.vehicle import Body, Bounds, BrokenMotor, Vehicle
     from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions
+    from kinopt.planning.export import ExportFormat, setpoints
     from kinopt.planning.format import dump_result, load_request
     from kinopt.planning.options import PlannerKind, PlanOptions
     from kinopt.planning.replan import CurrentPlan, ReplanRequest, ReplanResult

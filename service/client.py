@@ -6,6 +6,7 @@ on httpx, speaking the format's and the service's own pydantic models (``plannin
         answer = kc.plan(request)                       # PlanResponseModel (sync endpoint)
         job = kc.submit(request)                        # JobModel, state queued/running
         done = kc.wait(job.id, progress=print)          # JobModel once finished; progress gets JobEventModel
+        sp = kc.setpoints(done.id, rate_hz=50, frame="ned")  # Setpoints: NumPy arrays (times, position, ...)
         kc.cancel(job.id)                               # JobModel, planner stopped
         kc.delete(done.id)                              # the finished job and its events are gone
 
@@ -27,6 +28,7 @@ from typing import Any, Self
 import httpx
 
 from kinopt.core.errors import ErrorDetail
+from kinopt.core.setpoints import Setpoints
 from kinopt.planning.format import MovingObstacleModel, PlanRequestModel, PlanResponseModel, StartModel
 from kinopt.service.job import JobState
 from kinopt.service.models import (
@@ -61,6 +63,22 @@ def _replan_body(
         }
     )
     return body.model_dump(mode="json")
+
+
+def _setpoints_params(
+    rate_hz: float, frame: str, part: str, origin_m: Sequence[float], rotation_deg: float
+) -> dict[str, Any]:
+    x, y, z = (float(v) for v in origin_m)
+    return {
+        "rate_hz": rate_hz,
+        "frame": frame,
+        "format": "json",
+        "part": part,
+        "origin_x_m": x,
+        "origin_y_m": y,
+        "origin_z_m": z,
+        "rotation_deg": rotation_deg,
+    }
 
 
 RETRY_STATUSES = frozenset({429, 503})
@@ -307,6 +325,22 @@ class KinoptClient(_Base):
         resp = self._request("POST", f"/v1/plans/{plan_id}/strike", json=body.model_dump(mode="json"))
         return StrikeResponse.model_validate(resp.json())
 
+    def setpoints(
+        self,
+        job_id: str,
+        rate_hz: float = 50.0,
+        frame: str = "lab",
+        part: str = "trajectory",
+        origin_m: Sequence[float] = (0.0, 0.0, 0.0),
+        rotation_deg: float = 0.0,
+    ) -> Setpoints:
+        """The job's verified trajectory (or seed, or contingency branch ``part``) sampled at ``rate_hz`` in
+        ``frame`` (``lab``, ``enu``, ``ned``; the autopilot's local origin at ``origin_m`` in lab coordinates):
+        :class:`~kinopt.core.setpoints.Setpoints`, NumPy arrays on the plan clock."""
+        params = _setpoints_params(rate_hz, frame, part, origin_m, rotation_deg)
+        resp = self._request("GET", f"/v1/jobs/{job_id}/setpoints", params=params)
+        return Setpoints.from_dict(resp.json())
+
     def replan(
         self,
         plan_id: str,
@@ -465,6 +499,20 @@ class AsyncKinoptClient(_Base):
         body = StrikeRequest(sign=sign, state=state, time_s=time_s)  # type: ignore[arg-type]
         resp = await self._request("POST", f"/v1/plans/{plan_id}/strike", json=body.model_dump(mode="json"))
         return StrikeResponse.model_validate(resp.json())
+
+    async def setpoints(
+        self,
+        job_id: str,
+        rate_hz: float = 50.0,
+        frame: str = "lab",
+        part: str = "trajectory",
+        origin_m: Sequence[float] = (0.0, 0.0, 0.0),
+        rotation_deg: float = 0.0,
+    ) -> Setpoints:
+        """As :meth:`KinoptClient.setpoints`."""
+        params = _setpoints_params(rate_hz, frame, part, origin_m, rotation_deg)
+        resp = await self._request("GET", f"/v1/jobs/{job_id}/setpoints", params=params)
+        return Setpoints.from_dict(resp.json())
 
     async def replan(
         self,

@@ -95,6 +95,9 @@ class Settings(BaseSettings):
     """built NLPs each worker process keeps (least recently used dropped first; passed to the workers)"""
     nlp_cache_bytes: int = Field(default=DEFAULT_MAX_BYTES, ge=1)
     """estimated memory each worker's NLP cache may hold [bytes]; no larger NLP is built"""
+    max_setpoints: int = Field(default=600_000, ge=1)
+    """samples one ``GET /v1/jobs/{id}/setpoints`` may produce (duration x rate: 10 min at 1 kHz; above: 422
+    ``resource_limit`` naming ``rate_hz``)"""
     sync_timeout_grace_s: float = Field(default=30.0, gt=0)
     """a synchronous plan that has not answered after budget + this is cancelled: 504"""
 

@@ -14,7 +14,9 @@ from fastapi import APIRouter, Body, Header, Query, Response
 from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 
 from kinopt.core.errors import ErrorCode, ErrorDetail
-from kinopt.planning.format import PlanRequestModel
+from kinopt.core.frames import Frame
+from kinopt.planning.export import ExportFormat, Part
+from kinopt.planning.format import MAX_MAGNITUDE, PlanRequestModel
 from kinopt.service.deps import ManagerDep, SettingsDep
 from kinopt.service.errors import ServiceError, ServiceErrorCode
 from kinopt.service.job import STATE_EVENT, JobState
@@ -30,6 +32,7 @@ from kinopt.service.models import (
     job_summary_model,
 )
 from kinopt.service.routers.openapi import ERRORS, JOB_ERRORS, PLAN_EXAMPLES, TEXT_ROUTE_ERRORS
+from kinopt.service.setpoints import MEDIA_TYPES, body_chunks, job_setpoints, resolve_frame
 from kinopt.service.store import StoreUnavailable
 
 log = logging.getLogger(__name__)
@@ -247,3 +250,59 @@ async def view_job(job_id: str, manager: ManagerDep) -> HTMLResponse:
             title += f" {job.result.duration_s:.2f} s (lower bound {job.result.lower_bound_s:.2f} s)"
     page = await asyncio.to_thread(render_html, job.request, job.result, title)
     return HTMLResponse(page, headers={"Content-Security-Policy": content_security_policy(page)})
+
+
+Coordinate = Annotated[float, Query(ge=-MAX_MAGNITUDE, le=MAX_MAGNITUDE)]
+
+
+@router.get(
+    "/v1/jobs/{job_id}/setpoints",
+    operation_id="job_setpoints",
+    response_class=StreamingResponse,
+    responses={
+        200: {
+            "content": {media: {} for media in dict.fromkeys(MEDIA_TYPES.values())},
+            "description": "the setpoints: json (arrays), csv, px4 (JSON lines of TrajectorySetpoint), ros "
+            "(MultiDOFJointTrajectory and Path as JSON), mavlink (a .tlog of SET_POSITION_TARGET_LOCAL_NED)",
+        },
+        **TEXT_ROUTE_ERRORS,
+        409: {
+            "description": "the job has no plan yet, or no verified trajectory of that part",
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorResponse"}}},
+        },
+    },
+)
+async def job_setpoints_route(
+    job_id: str,
+    manager: ManagerDep,
+    settings: SettingsDep,
+    rate_hz: Annotated[float, Query(gt=0, le=1000, description="samples per second [Hz]")] = 50.0,
+    frame: Annotated[
+        Frame | None,
+        Query(description="lab, enu or ned (default: the format's own; px4 and mavlink are ned, ros enu)"),
+    ] = None,
+    export_format: Annotated[ExportFormat, Query(alias="format")] = ExportFormat.JSON,
+    part: Annotated[Part, Query(description="trajectory, seed, or a contingency branch")] = Part.TRAJECTORY,
+    origin_x_m: Coordinate = 0.0,
+    origin_y_m: Coordinate = 0.0,
+    origin_z_m: Coordinate = 0.0,
+    rotation_deg: Annotated[
+        float, Query(ge=-360, le=360, description="local east axis -> lab x axis, counter-clockwise [deg]")
+    ] = 0.0,
+) -> StreamingResponse:
+    """The job's verified trajectory sampled at ``rate_hz`` in ``frame`` (the autopilot's local origin at
+    ``origin_*_m`` in lab coordinates), written in ``format`` as it streams: the numbers of ``kinopt export``
+    and of ``kinopt.planning.export.setpoints``. 422 ``resource_limit`` when duration x rate exceeds the
+    server's ``max_setpoints``; 422 ``unsupported_frame`` for px4 or mavlink outside ned, ros in ned."""
+    chosen = resolve_frame(export_format, frame)
+    job = await manager.job(job_id)
+    origin = (origin_x_m, origin_y_m, origin_z_m)
+    sp = await asyncio.to_thread(
+        job_setpoints, job, rate_hz, chosen, part, origin, rotation_deg, settings.max_setpoints
+    )
+    headers = {}
+    if export_format is ExportFormat.MAVLINK:
+        headers["Content-Disposition"] = f'attachment; filename="{job.id}-{part}.tlog"'
+    return StreamingResponse(
+        body_chunks(sp, export_format), media_type=MEDIA_TYPES[export_format], headers=headers
+    )
