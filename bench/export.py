@@ -95,16 +95,20 @@ def export_times(runs: int = 5) -> list[tuple[str, float, int]]:
     return rows
 
 
+def out(line: str = "") -> None:
+    sys.stdout.write(line + "\n")
+
+
 def main() -> None:
-    print("round trip: fly the exported setpoints' controls back through the model")
-    print(f"{'plan':<15} {'part':<24} {'rate':>6} {'max deviation':>14} {'min clearance':>14}")
+    out("round trip: fly the exported setpoints' controls back through the model")
+    out(f"{'plan':<15} {'part':<24} {'rate':>6} {'max deviation':>14} {'min clearance':>14}")
     for path in ("examples/lab.json", "examples/rope_lab.json"):
         for name, part, rate, dev, clear in round_trip(path):
-            print(f"{name:<15} {part:<24} {rate:>4.0f} Hz {1000 * dev:>11.3f} mm {clear:>12.4f} m")
-    print()
-    print("export of a 60 s trajectory at 1 kHz (60 001 samples), median of 5")
+            out(f"{name:<15} {part:<24} {rate:>4.0f} Hz {1000 * dev:>11.3f} mm {clear:>12.4f} m")
+    out()
+    out("export of a 60 s trajectory at 1 kHz (60 001 samples), median of 5")
     for what, t, size in export_times():
-        print(f"{what:<38} {t:>7.3f} s   {size:>10} {'samples' if what.startswith('sample') else 'bytes'}")
+        out(f"{what:<38} {t:>7.3f} s   {size:>10} {'samples' if what.startswith('sample') else 'bytes'}")
 
 
 if __name__ == "__main__":
