@@ -173,7 +173,7 @@ def test_mavlink_log_decodes_to_the_csv(tmp_path: Path) -> None:
 
 
 def test_mavlink_over_udp_to_loopback() -> None:
-    # 10 Hz: 82 datagrams, well inside a socket's receive queue (a burst of hundreds can overflow it: a real
+    # 10 Hz: 83 datagrams, well inside a socket's receive queue (a burst of hundreds can overflow it: a real
     # stream is paced, realtime=True)
     sp = exported(10.0, "plus")
     msgs = mavlink.messages(sp)

@@ -120,3 +120,48 @@ def test_simulate_replans_reports_and_animates(tmp_path: Path, capsys: pytest.Ca
     bad = {"events": [{"time_s": 1.0, "obstacle": "nobody", "velocity": [0, 0, 0]}]}
     assert main(["simulate", args[1], "--events", str(_write(tmp_path / "b.json", bad))]) == 2
     assert "events.0.obstacle" in capsys.readouterr().err
+
+
+# --- export ---------------------------------------------------------------------------------------------------
+ROPE_PLAN = Path(__file__).resolve().parent / "data" / "rope_plan.json"
+
+
+def test_export_prints_px4_setpoints_of_the_library(capsys: pytest.CaptureFixture[str]) -> None:
+    from kinopt.planning.export import setpoints
+
+    assert main(["export", str(ROPE_PLAN), "--format", "px4", "--frame", "ned"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    lib = setpoints(json.loads(ROPE_PLAN.read_text()), 50.0, "ned")
+    assert len(lines) == len(lib) == 541
+    assert [m["position"] for m in lines] == lib.position.tolist()
+    assert [m["yaw"] for m in lines] == lib.yaw.tolist()
+
+
+def test_export_formats_origin_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from kinopt.planning import mavlink
+
+    out = tmp_path / "branch.csv"
+    argv = ["export", str(ROPE_PLAN), "--format", "csv", "--part", "minus", "--rate", "10", "--out", str(out)]
+    assert main([*argv, "--frame", "ned", "--origin", "1,2,0", "--rotation-deg", "90"]) == 0
+    assert "wrote 83 setpoints (minus, ned, 10 Hz" in capsys.readouterr().err
+    rows = out.read_text().splitlines()
+    assert rows[0].startswith("time_s,x_m,y_m,z_m,") and len(rows) == 84
+    assert main([*argv, "--frame", "lab"]) == 0
+    lab = out.read_text().splitlines()
+    # lab x points north and the origin is at lab (1, 2, 0): north = x - 1, east = -(y - 2), down = -z
+    (t, n, e, d), (_, x, y, z) = ([float(v) for v in r.split(",")[:4]] for r in (rows[1], lab[1]))
+    assert (n, e, d) == pytest.approx((x - 1.0, -(y - 2.0), -z), abs=1e-8)
+    assert t == pytest.approx(json.loads(ROPE_PLAN.read_text())["contingency"]["crossing_time_s"])
+    capsys.readouterr()
+
+    tlog = tmp_path / "plan.tlog"
+    assert main(["export", str(ROPE_PLAN), "--format", "mavlink", "--out", str(tlog)]) == 0
+    assert len(mavlink.read_tlog(tlog)) == 541
+    assert main(["export", str(ROPE_PLAN), "--format", "mavlink"]) == 2  # binary: a file or a socket
+    assert "--out" in capsys.readouterr().err
+    assert main(["export", str(ROPE_PLAN), "--format", "px4", "--frame", "lab"]) == 2
+    assert "unsupported_frame" in capsys.readouterr().err
+    assert main(["export", str(ROPE_PLAN), "--rate", "0"]) == 2
+    assert "(rate_hz)" in capsys.readouterr().err
+    assert main(["export", str(tmp_path / "missing.json")]) == 2
+    assert "cannot read" in capsys.readouterr().err
