@@ -309,7 +309,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
             fh.writelines(chunks)
         sys.stderr.write(f"wrote {what} to {args.out}\n")
     else:
-        sys.stdout.writelines(chunks)
+        try:
+            sys.stdout.writelines(chunks)
+            sys.stdout.flush()
+        except BrokenPipeError:  # `kinopt export ... | head`: the reader has what it wanted
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 
