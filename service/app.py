@@ -28,7 +28,7 @@ from kinopt.service.middleware import middleware_stack
 from kinopt.service.routers import jobs, meta, plan, plans
 from kinopt.service.routers.docs import docs_router
 from kinopt.service.settings import Settings
-from kinopt.service.store import JobStore, SqliteJobStore
+from kinopt.service.store import JobStore, open_store
 
 log = logging.getLogger(__name__)
 
@@ -68,17 +68,21 @@ def _lifespan(
         job_store: JobStore = (
             store
             if store is not None
-            else await asyncio.to_thread(SqliteJobStore, settings.db_path, settings.store_busy_timeout_s)
+            else await asyncio.to_thread(
+                open_store, settings.store_url, settings.store_busy_timeout_s, settings.replica_lease_s
+            )
         )
-        pool = executor or LocalProcessExecutor(
-            settings.workers,
-            settings.cancel_grace_s,
-            WorkerConfig.from_settings(settings),
-        )
+        pool = executor or _executor(settings)
         manager = JobManager(job_store, pool, settings, metrics)
         app.state.manager = manager
         await manager.start()
-        log.info("kinopt %s: %d planning workers, jobs in %s", __version__, pool.workers, settings.db_path)
+        log.info(
+            "kinopt %s: %d planning workers (%s), jobs in %s",
+            __version__,
+            pool.workers,
+            settings.executor,
+            _redacted(settings.store_url),
+        )
         try:
             yield
         finally:
@@ -87,3 +91,22 @@ def _lifespan(
             log.info("kinopt stopped")
 
     return lifespan
+
+
+def _executor(settings: Settings) -> Executor:
+    """The executor ``settings.executor`` names: the local process pool, or planner actors on Ray."""
+    config = WorkerConfig.from_settings(settings)
+    if settings.executor == "ray":
+        from kinopt.service.ray_executor import RayExecutor  # ray: only when asked for
+
+        return RayExecutor(settings.workers, settings.cancel_grace_s, config, settings.ray_address)
+    return LocalProcessExecutor(settings.workers, settings.cancel_grace_s, config)
+
+
+def _redacted(url: str) -> str:
+    """A store URL for the log: without a password."""
+    scheme, sep, rest = url.partition("://")
+    if "@" in rest and ":" in rest.split("@", 1)[0]:
+        user = rest.split("@", 1)[0].split(":", 1)[0]
+        rest = f"{user}:***@{rest.split('@', 1)[1]}"
+    return scheme + sep + rest

@@ -114,25 +114,81 @@ class JobManager:
         self._pool = ThreadPoolExecutor(max_workers=STORE_THREADS, thread_name_prefix="kinopt-store")
         self._writer = StoreWriter(self._notify)
         self._maintenance: asyncio.Task[None] | None = None
+        self._coordination: asyncio.Task[None] | None = None
 
     # --- life cycle --------------------------------------------------------------------------------------
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._writer.start()
+        if self.store.shared:  # alive before it claims anything: no other replica takes its jobs for lost
+            await self._startup_call(self.store.heartbeat)
         recovery = await self._startup_call(self.store.recover, self.settings.max_attempts)
-        if recovery.requeued or recovery.failed:
-            log.warning(
-                "recovered jobs left by the previous run: %d re-queued, %d failed as interrupted",
-                len(recovery.requeued),
-                len(recovery.failed),
-                extra={"requeued": recovery.requeued, "failed": recovery.failed},
-            )
+        self._log_recovery(recovery.requeued, recovery.failed)
         if self.settings.job_retention_s > 0:
             await self._startup_call(self.purge)
         self.metrics.bind(self.pending, lambda: float(self.executor.busy()), self.executor.workers)
         self.executor.start(self)
         self.request_kick()
         self._maintenance = asyncio.create_task(self._maintain(), name="kinopt-maintenance")
+        if self.store.shared:
+            self._coordination = asyncio.create_task(self._coordinate(), name="kinopt-coordination")
+
+    @staticmethod
+    def _log_recovery(requeued: list[str], failed: list[str]) -> None:
+        if requeued or failed:
+            log.warning(
+                "recovered jobs left by the previous run: %d re-queued, %d failed as interrupted",
+                len(requeued),
+                len(failed),
+                extra={"requeued": requeued, "failed": failed},
+            )
+
+    async def _coordinate(self) -> None:
+        """With a shared store (several replicas): every ``dispatch_poll_s``, look for jobs submitted to
+        another replica while a worker here is idle and wake the event streams and cancels waiting here (the
+        other replicas' writes are not announced to this one); every quarter of ``replica_lease_s`` (every
+        poll while a job runs here), heartbeat and cancel the jobs here whose cancel another replica asked
+        for; every quarter of the lease, recover the running jobs of replicas whose lease lapsed."""
+        poll = self.settings.dispatch_poll_s
+        beat = self.settings.replica_lease_s / 4
+        next_beat = time.monotonic() + beat
+        while not self._stopping:
+            with suppress(TimeoutError):
+                await asyncio.wait_for(self._stopped.wait(), poll)
+            if self._stopping:
+                return
+            # while a job runs here, every poll: a cancel sent to another replica then waits one poll
+            due = time.monotonic() >= next_beat
+            if due or self.executor.busy() > 0:
+                if due:
+                    next_beat = time.monotonic() + beat
+                try:
+                    await self.io(self._beat, due)
+                except StoreUnavailable as exc:
+                    log.warning("heartbeat skipped: %s", exc.reason)
+                except Exception:  # a bug must not end the coordination for good
+                    log.exception("heartbeat failed")
+            if self.executor.idle() > 0:
+                self.request_kick()
+            for events in list(self._waiters.values()):
+                for ev in events:
+                    ev.set()
+
+    def _beat(self, recover: bool) -> None:
+        """One heartbeat (store thread): cancels asked for elsewhere, then recovery of lapsed replicas."""
+        for job_id in self.store.heartbeat():
+            with self._lock:
+                if job_id in self._cancel_requested:
+                    continue
+                if self.executor.cancel(job_id):
+                    self._cancel_requested[job_id] = time.monotonic()
+                    log.info("job cancelled through another replica", extra={"job_id": job_id})
+        if not recover:
+            return
+        recovery = self.store.recover(self.settings.max_attempts)
+        self._log_recovery(recovery.requeued, recovery.failed)
+        if recovery.requeued:
+            self.request_kick()
 
     async def _startup_call(self, fn: Callable[..., _R], *args: Any) -> _R:
         """A store call at start-up, retried while the store is unavailable (nothing is served yet)."""
@@ -156,10 +212,11 @@ class JobManager:
             self._sync.clear()
         for task in waiting:
             self._resolve(task, _shutting_down())
-        if self._maintenance is not None:
-            self._maintenance.cancel()
-            with suppress(asyncio.CancelledError):
-                await self._maintenance
+        for loop_task in (self._maintenance, self._coordination):
+            if loop_task is not None:
+                loop_task.cancel()
+                with suppress(asyncio.CancelledError):
+                    await loop_task
         await asyncio.to_thread(self.executor.shutdown)
         # the executor's last reports (jobs re-queued) are in the writer's queue: write them before closing
         await asyncio.to_thread(self._writer.stop, max(5.0, 3 * self.settings.store_busy_timeout_s))
@@ -291,8 +348,7 @@ class JobManager:
                     if not self._start_sync(sync):
                         break
                     continue
-                assert job is not None
-                if not self._start_job(job):
+                if not self._start_next_job():
                     break
         if store_fault is not None:
             raise store_fault
@@ -314,10 +370,12 @@ class JobManager:
             return False
         return True
 
-    def _start_job(self, job: JobRecord) -> bool:
-        running = self.store.mark_running(job.id)
+    def _start_next_job(self) -> bool:
+        """Claim the oldest queued job (with a shared store: one no other replica is claiming) and start it.
+        False if there was none left to claim or no worker took it (it is queued again)."""
+        running = self.store.claim_next()
         if running is None:
-            return True
+            return False
         hard = running.budget_s + self.settings.sync_timeout_grace_s
         if not self.executor.submit(running.id, PlanTask(running.request), hard):
             self.store.requeue(running.id, count_attempt=False)
@@ -391,7 +449,9 @@ class JobManager:
                 self._notify(job_id)
                 return self.store.get(job_id) or rec, False
             self._cancel_requested[job_id] = t0
-            self.executor.cancel(job_id)
+            if not self.executor.cancel(job_id) and self.store.request_cancel(job_id):
+                # running on another replica: it cancels with its next heartbeat; this one only waits
+                self._cancel_requested.pop(job_id, None)
         return rec, True
 
     async def delete_job(self, job_id: str) -> JobRecord | None:

@@ -37,7 +37,22 @@ class Settings(BaseSettings):
     workers: int = Field(default_factory=_default_workers, ge=1, le=64)
     """planning worker processes"""
     db_path: Path = Field(default_factory=_default_db_path)
-    """SQLite file holding jobs, their events and results"""
+    """SQLite file holding jobs, their events and results (when ``db_url`` is not set)"""
+    db_url: str = Field(default="", pattern=r"^(|sqlite:///.*|postgres(ql)?://.*)$")
+    """the job store: ``sqlite:///path/jobs.db`` (embedded, one server) or ``postgresql://user@host/db``
+    (shared by several replicas); empty: SQLite at ``db_path``"""
+    replica_lease_s: float = Field(default=10.0, ge=1.0, le=600.0)
+    """shared store only: a replica that has not heartbeated for this long is taken for dead, and its running
+    jobs are re-queued (or failed as ``interrupted``) by another; it heartbeats every quarter of it"""
+    dispatch_poll_s: float = Field(default=0.2, gt=0, le=5.0)
+    """shared store only: how often a replica with an idle worker looks for jobs submitted to another, and
+    wakes its event streams (the other replicas' writes are not announced to it)"""
+    executor: str = Field(default="local", pattern="^(local|ray)$")
+    """where plans run: ``local`` (a pool of processes on this machine) or ``ray`` (planner actors on a Ray
+    cluster, ``service.ray_executor``; ``pip install 'kinopt[ray]'``)"""
+    ray_address: str = "auto"
+    """the Ray cluster to join (``ray.init(address=...)``): ``auto`` (a cluster started on this machine),
+    ``ray://host:10001`` or ``host:6379``; with ``executor=ray``, ``workers`` is the number of planner actors"""
     max_queue: int = Field(default=64, ge=0)
     """accepted-but-not-started plans (jobs and synchronous plans together); beyond it: 429"""
     max_attempts: int = Field(default=3, ge=1)
@@ -131,6 +146,11 @@ class Settings(BaseSettings):
             max_escape_samples=self.max_escape_samples,
             max_clearance_terms=self.max_clearance_terms,
         )
+
+    @property
+    def store_url(self) -> str:
+        """The job store's URL: ``db_url``, else SQLite at ``db_path``."""
+        return self.db_url or f"sqlite:///{self.db_path}"
 
     @property
     def api_key_list(self) -> list[str]:

@@ -98,6 +98,12 @@ class JobStore(Protocol):
     of the storage raise :class:`StoreUnavailable`. A distributed deployment swaps this for a shared
     database."""
 
+    @property
+    def shared(self) -> bool:
+        """Whether other processes (replicas) serve the same jobs: the job manager then heartbeats, recovers
+        the jobs of replicas that died and forwards cancels (``service.postgres_store``)."""
+        ...
+
     def create(self, request: dict[str, Any], budget_s: float) -> JobRecord: ...
     def create_finished(
         self, request: dict[str, Any], budget_s: float, plan_status: str, result: dict[str, Any]
@@ -109,6 +115,7 @@ class JobStore(Protocol):
     def count(self, state: JobState) -> int: ...
     def oldest_queued(self) -> JobRecord | None: ...
     def mark_running(self, job_id: str) -> JobRecord | None: ...
+    def claim_next(self) -> JobRecord | None: ...
     def finish(
         self,
         job_id: str,
@@ -125,6 +132,8 @@ class JobStore(Protocol):
     def append_events(self, job_id: str, events: list[dict[str, Any]]) -> int: ...
     def events(self, job_id: str, after_seq: int = 0) -> list[EventRecord]: ...
     def recover(self, max_attempts: int) -> Recovery: ...
+    def heartbeat(self) -> list[str]: ...
+    def request_cancel(self, job_id: str) -> bool: ...
     def state(self, job_id: str) -> JobState | None: ...
     def delete(self, job_id: str) -> bool: ...
     def purge(self, finished_before: float) -> int: ...
@@ -188,7 +197,12 @@ class SqliteJobStore:
     One connection per thread, so reads run side by side (WAL readers do not wait for a writer) and a read
     answers even while another process holds the write lock. Writes are serialised by a lock in this process
     and by SQLite's own across processes; each waits at most ``busy_timeout_s`` for either, then raises
-    :class:`StoreUnavailable` (the service answers 503 rather than hold a request for the whole lock)."""
+    :class:`StoreUnavailable` (the service answers 503 rather than hold a request for the whole lock).
+
+    One server process owns the file's jobs (``shared`` is false): start-up recovery takes over every job
+    left running, and there is no other replica to heartbeat to or forward a cancel to."""
+
+    shared = False
 
     def __init__(self, path: str | Path, busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S) -> None:
         if str(path) == ":memory:":
@@ -368,6 +382,32 @@ class SqliteJobStore:
             row = db.execute(f"SELECT {_SUMMARY_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
             self._state_event(db, job_id, JobState.RUNNING, attempt=int(row["attempts"]))
         return self._record(row, with_result=False)
+
+    @_faults
+    def claim_next(self) -> JobRecord | None:
+        """The oldest queued job, moved to running (one transaction); None when nothing is queued."""
+        with self._tx() as db:
+            row = db.execute(
+                "SELECT id FROM jobs WHERE state = ? ORDER BY seq LIMIT 1", (str(JobState.QUEUED),)
+            ).fetchone()
+            if row is None:
+                return None
+            job_id = str(row[0])
+            db.execute(
+                "UPDATE jobs SET state = ?, started_at = ?, attempts = attempts + 1 WHERE id = ?",
+                (str(JobState.RUNNING), time.time(), job_id),
+            )
+            row = db.execute(f"SELECT {_SUMMARY_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            self._state_event(db, job_id, JobState.RUNNING, attempt=int(row["attempts"]))
+        return self._record(row, with_result=False)
+
+    def heartbeat(self) -> list[str]:
+        """Nothing to do: no other process serves these jobs (no cancel can come from elsewhere)."""
+        return []
+
+    def request_cancel(self, job_id: str) -> bool:
+        """No other process runs this store's jobs: nothing to forward."""
+        return False
 
     @_faults
     def finish(
@@ -554,6 +594,18 @@ class _Transaction:
                 self._db.execute("ROLLBACK")
             except sqlite3.Error:
                 log.warning("job store rollback failed", exc_info=True)
+
+
+def open_store(url: str, busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S, lease_s: float = 10.0) -> JobStore:
+    """The store a URL names: ``sqlite:///path/jobs.db`` (the embedded default) or ``postgresql://...`` (the
+    shared one, ``service.postgres_store``; ``lease_s`` as there). Anything else is a ``ValueError``."""
+    if url.startswith("sqlite:///"):
+        return SqliteJobStore(url.removeprefix("sqlite:///") or "jobs.db", busy_timeout_s)
+    if url.startswith(("postgresql://", "postgres://")):
+        from kinopt.service.postgres_store import PostgresJobStore  # psycopg: only for the shared store
+
+        return PostgresJobStore(url, busy_timeout_s, lease_s=lease_s)
+    raise ValueError(f"KINOPT_DB_URL must start with sqlite:/// or postgresql:// (got {url.split(':')[0]!r})")
 
 
 class StoreWriter:

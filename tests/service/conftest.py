@@ -18,6 +18,7 @@ import httpx
 import pytest
 
 from tests.conftest import lab_request
+from tests.service.pgserver import PostgresServer
 
 REPO = Path(__file__).resolve().parents[2]
 STARTUP_TIMEOUT_S = 60.0
@@ -183,6 +184,21 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     srv.start()
     yield srv
     srv.stop()
+
+
+@pytest.fixture(scope="session")
+def postgres_server() -> Iterator[PostgresServer]:
+    """One real PostgreSQL server for the session (skipped, or failed under KINOPT_REQUIRE_POSTGRES=1, when
+    its binaries are missing)."""
+    server = PostgresServer().start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def pg_url(postgres_server: PostgresServer) -> str:
+    """A fresh empty database on the session's PostgreSQL server."""
+    return postgres_server.new_database()
 
 
 CHROMIUM = Path("/usr/bin/chromium")
