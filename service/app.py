@@ -69,7 +69,11 @@ def _lifespan(
             store
             if store is not None
             else await asyncio.to_thread(
-                open_store, settings.store_url, settings.store_busy_timeout_s, settings.replica_lease_s
+                open_store,
+                settings.store_url,
+                settings.store_busy_timeout_s,
+                settings.replica_lease_s,
+                settings.replica_id,
             )
         )
         pool = executor or _executor(settings)

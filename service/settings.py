@@ -28,6 +28,13 @@ def _default_db_path() -> Path:
     return Path(os.environ.get("XDG_DATA_HOME", Path.home() / ".local" / "share")) / "kinopt" / "jobs.db"
 
 
+def _default_replica_id() -> str:
+    import socket
+    import uuid
+
+    return f"{socket.gethostname()[:40]}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
 class Settings(BaseSettings):
     """Every field is read from ``KINOPT_<FIELD>`` (e.g. ``KINOPT_WORKERS=2``). Times in seconds."""
 
@@ -44,6 +51,9 @@ class Settings(BaseSettings):
     replica_lease_s: float = Field(default=10.0, ge=1.0, le=600.0)
     """shared store only: a replica that has not heartbeated for this long is taken for dead, and its running
     jobs are re-queued (or failed as ``interrupted``) by another; it heartbeats every quarter of it"""
+    replica_id: str = Field(default_factory=_default_replica_id, pattern=r"^[A-Za-z0-9_.:-]{1,64}$")
+    """shared store only: this replica's name in the store (the running jobs' ``owner``); unique per process
+    (default: host name, process id and a random suffix)"""
     dispatch_poll_s: float = Field(default=0.2, gt=0, le=5.0)
     """shared store only: how often a replica with an idle worker looks for jobs submitted to another, and
     wakes its event streams (the other replicas' writes are not announced to it)"""

@@ -596,15 +596,18 @@ class _Transaction:
                 log.warning("job store rollback failed", exc_info=True)
 
 
-def open_store(url: str, busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S, lease_s: float = 10.0) -> JobStore:
+def open_store(
+    url: str, busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S, lease_s: float = 10.0, owner: str | None = None
+) -> JobStore:
     """The store a URL names: ``sqlite:///path/jobs.db`` (the embedded default) or ``postgresql://...`` (the
-    shared one, ``service.postgres_store``; ``lease_s`` as there). Anything else is a ``ValueError``."""
+    shared one, ``service.postgres_store``; ``lease_s`` and ``owner`` as there). Anything else is a
+    ``ValueError``."""
     if url.startswith("sqlite:///"):
         return SqliteJobStore(url.removeprefix("sqlite:///") or "jobs.db", busy_timeout_s)
     if url.startswith(("postgresql://", "postgres://")):
         from kinopt.service.postgres_store import PostgresJobStore  # psycopg: only for the shared store
 
-        return PostgresJobStore(url, busy_timeout_s, lease_s=lease_s)
+        return PostgresJobStore(url, busy_timeout_s, owner=owner, lease_s=lease_s)
     raise ValueError(f"KINOPT_DB_URL must start with sqlite:/// or postgresql:// (got {url.split(':')[0]!r})")
 
 
