@@ -160,7 +160,7 @@ def worker_main(
         task_id, task, want_events = msg
         token = job_id_var.set(task_id)
         try:
-            sink = _ThrottledEvents(out, task_id) if want_events else None
+            sink = ThrottledEvents(out, task_id) if want_events else None
             outcome = run_task(task, flag, sink, config.resources)
             if sink is not None:
                 sink.flush()
@@ -176,14 +176,20 @@ def worker_main(
             job_id_var.reset(token)
 
 
-class _ThrottledEvents:
+class MessageOut(Protocol):
+    """Where a worker's messages go: its pipe here, the task's stream in a Ray actor (``service.ray_executor``)."""
+
+    def send(self, obj: Any) -> None: ...
+
+
+class ThrottledEvents:
     """The progress sink of one task: sends every event to the server, except that OCP iterations (dozens per
     second) are coalesced to at most one per ``ITERATION_PERIOD_S``, the latest; a pending iteration is sent
     before the next event of another kind, so the order is kept."""
 
     ITERATION_PERIOD_S = 0.1
 
-    def __init__(self, out: mpc.Connection, task_id: str) -> None:
+    def __init__(self, out: MessageOut, task_id: str) -> None:
         self.out, self.task_id = out, task_id
         self.pending: dict[str, Any] | None = None
         self.last_sent = 0.0
