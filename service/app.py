@@ -25,7 +25,7 @@ from kinopt.service.handlers import EXCEPTION_HANDLERS
 from kinopt.service.jobs import JobManager
 from kinopt.service.metrics import Metrics
 from kinopt.service.middleware import middleware_stack
-from kinopt.service.routers import jobs, meta, plan, plans
+from kinopt.service.routers import batches, jobs, meta, plan, plans
 from kinopt.service.routers.docs import docs_router
 from kinopt.service.settings import Settings
 from kinopt.service.store import JobStore, open_store
@@ -53,7 +53,7 @@ def create_app(
     )
     app.state.settings = settings
     app.state.metrics = metrics
-    for module in (meta, plan, jobs, plans):
+    for module in (meta, plan, jobs, plans, batches):
         app.include_router(module.router)
     if settings.docs:
         app.include_router(docs_router(app.openapi_url or "/openapi.json", app.title))

@@ -314,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--port", type=int, default=8000)
     s.add_argument("--workers", type=int, default=None, help="planning worker processes")
     s.set_defaults(func=_cmd_serve)
+    from kinopt.service.batch_cli import add_parser as add_batch_parser
+
+    add_batch_parser(sub)
     c = sub.add_parser("schema", help="print the JSON Schema of a scene or a plan request")
     c.add_argument("which", choices=["scene", "request"])
     c.set_defaults(func=_cmd_schema)

@@ -266,6 +266,44 @@ class KinoptClient(_Base):
     def get(self, job_id: str) -> JobModel:
         return JobModel.model_validate(self._request("GET", f"/v1/jobs/{job_id}").json())
 
+    # --- batches (``POST /v1/batches``: plain JSON, see service.routers.batches) ------------------------
+    def submit_batch(
+        self,
+        requests: Sequence[Request] | None = None,
+        base: Request | None = None,
+        sweep: Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Submit a batch: listed ``requests``, or a ``base`` request and a ``sweep`` (seeds, starts, goals,
+        grid); all its jobs are stored before this returns. Returns the batch (id, total, counts)."""
+        body: dict[str, Any] = {}
+        if requests is not None:
+            body["requests"] = [_body(r) for r in requests]
+        if base is not None:
+            body["base"] = _body(base)
+        if sweep is not None:
+            body["sweep"] = dict(sweep)
+        return dict(self._request("POST", "/v1/batches", json=body).json())
+
+    def batch(self, batch_id: str) -> dict[str, Any]:
+        """A batch's progress: ``counts`` by state, ``finished``."""
+        return dict(self._request("GET", f"/v1/batches/{batch_id}").json())
+
+    def batch_results(self, batch_id: str) -> list[dict[str, Any]]:
+        """One result line per plan, in the batch's order (``GET /v1/batches/{id}/results``)."""
+        text = self._request("GET", f"/v1/batches/{batch_id}/results").text
+        return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+    def wait_batch(self, batch_id: str, timeout_s: float = 3600.0, poll_s: float = 0.5) -> dict[str, Any]:
+        """Poll the batch until it is finished; returns it (``TimeoutError`` past ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            rec = self.batch(batch_id)
+            if rec["finished"]:
+                return rec
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"batch {batch_id} not finished after {timeout_s} s")
+            time.sleep(poll_s)
+
     def list(
         self, limit: int = 20, cursor: str | None = None, state: JobState | str | None = None
     ) -> JobPageModel:

@@ -37,7 +37,7 @@ from kinopt.service.job import EventRecord, JobRecord, JobState
 from kinopt.service.logs import job_id_var
 from kinopt.service.metrics import Metrics
 from kinopt.service.settings import Settings
-from kinopt.service.store import JobStore, StoreUnavailable, StoreWriter
+from kinopt.service.store import BatchEntry, BatchRecord, JobStore, StoreUnavailable, StoreWriter
 from kinopt.service.tasks import PlanTask, StrikeTask, Task, TaskOutcome
 
 log = logging.getLogger(__name__)
@@ -418,6 +418,27 @@ class JobManager:
         finally:
             job_id_var.reset(token)
         self.request_kick()
+        return rec
+
+    async def submit_batch(self, items: list[BatchEntry]) -> BatchRecord:
+        """Store a batch's requests as queued jobs (all before this returns), behind the jobs queued before
+        them. Not limited by ``max_queue`` (a batch is meant to wait): by the batch size only."""
+        return await self.io(self._submit_batch, items)
+
+    def _submit_batch(self, items: list[BatchEntry]) -> BatchRecord:
+        if self._stopping:
+            raise ServiceError(503, _SHUTTING_DOWN, {"Retry-After": "5"})
+        rec = self.store.create_batch(items)
+        log.info("batch %s accepted: %d jobs", rec.id, len(items))
+        self.request_kick()
+        return rec
+
+    async def batch(self, batch_id: str, with_results: bool) -> BatchRecord:
+        rec = await self.io(self.store.batch, batch_id, with_results)
+        if rec is None:
+            raise ServiceError(
+                404, ErrorDetail(ServiceErrorCode.NOT_FOUND, f"no batch {batch_id}", "batch_id")
+            )
         return rec
 
     async def cancel_job(self, job_id: str) -> JobRecord:

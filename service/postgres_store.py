@@ -40,7 +40,14 @@ from psycopg.rows import dict_row, tuple_row
 from kinopt.core.errors import ErrorDetail
 from kinopt.service.errors import ServiceErrorCode
 from kinopt.service.job import STATE_EVENT, EventRecord, JobRecord, JobState
-from kinopt.service.store import PURGE_BATCH, Recovery, StoreUnavailable, dumps
+from kinopt.service.store import (
+    PURGE_BATCH,
+    BatchEntry,
+    BatchRecord,
+    Recovery,
+    StoreUnavailable,
+    dumps,
+)
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +96,20 @@ MIGRATIONS: list[tuple[int, str]] = [
             id            TEXT PRIMARY KEY,
             heartbeat_at  DOUBLE PRECISION NOT NULL
         );
+        """,
+    ),
+    (
+        3,
+        """
+        CREATE TABLE batch_jobs (
+            batch_id    TEXT NOT NULL,
+            idx         INTEGER NOT NULL,
+            job_id      TEXT NOT NULL REFERENCES jobs (id) ON DELETE CASCADE,
+            params      TEXT NOT NULL,
+            created_at  DOUBLE PRECISION NOT NULL,
+            PRIMARY KEY (batch_id, idx)
+        );
+        CREATE INDEX batch_jobs_by_job ON batch_jobs (job_id);
         """,
     ),
 ]
@@ -512,6 +533,44 @@ class PostgresJobStore:
         self._read("SELECT seq FROM jobs ORDER BY seq DESC LIMIT 1")
         with self._tx() as conn:
             conn.execute("SELECT 1 FROM replicas WHERE id = %s FOR UPDATE", (self.owner,))
+
+    @_faults
+    def create_batch(self, items: list[BatchEntry]) -> BatchRecord:
+        batch_id = uuid.uuid4().hex
+        now = time.time()
+        with self._tx() as conn:
+            for idx, item in enumerate(items):
+                job_id = uuid.uuid4().hex
+                conn.execute(
+                    "INSERT INTO jobs (id, state, request, budget_s, created_at) VALUES (%s, %s, %s, %s, %s)",
+                    (job_id, str(JobState.QUEUED), dumps(item.request), item.budget_s, now),
+                )
+                self._state_event(conn, job_id, JobState.QUEUED)
+                conn.execute(
+                    "INSERT INTO batch_jobs (batch_id, idx, job_id, params, created_at) "
+                    "VALUES (%s, %s, %s, %s, %s)",
+                    (batch_id, idx, job_id, dumps(item.params), now),
+                )
+        record = self.batch(batch_id, with_results=False)
+        assert record is not None
+        return record
+
+    @_faults
+    def batch(self, batch_id: str, with_results: bool) -> BatchRecord | None:
+        columns = "j.*" if with_results else ", ".join(f"j.{c.strip()}" for c in _SUMMARY_COLUMNS.split(","))
+        rows = self._read(
+            f"SELECT b.params AS batch_params, b.created_at AS batch_created, {columns} FROM batch_jobs b "
+            "JOIN jobs j ON j.id = b.job_id WHERE b.batch_id = %s ORDER BY b.idx",
+            (batch_id,),
+        )
+        if not rows:
+            return None
+        return BatchRecord(
+            batch_id,
+            float(rows[0]["batch_created"]),
+            [json.loads(r["batch_params"]) for r in rows],
+            [self._record(r, with_result=with_results) for r in rows],
+        )
 
     # --- replicas ----------------------------------------------------------------------------------------
     @_faults

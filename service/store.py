@@ -86,6 +86,25 @@ def _faults(fn: Callable[_P, _R]) -> Callable[_P, _R]:
 
 
 @dataclass(frozen=True)
+class BatchEntry:
+    """One request of a batch to store: the sweep's values for it, the request, its budget [s]."""
+
+    params: dict[str, Any]
+    request: dict[str, Any]
+    budget_s: float
+
+
+@dataclass(frozen=True)
+class BatchRecord:
+    """A stored batch: its jobs in the batch's order, each with its sweep values (``params``)."""
+
+    id: str
+    created_at: float
+    params: list[dict[str, Any]]
+    jobs: list[JobRecord]
+
+
+@dataclass(frozen=True)
 class Recovery:
     """What start-up did with the jobs a previous process left unfinished."""
 
@@ -133,6 +152,8 @@ class JobStore(Protocol):
     def events(self, job_id: str, after_seq: int = 0) -> list[EventRecord]: ...
     def recover(self, max_attempts: int) -> Recovery: ...
     def heartbeat(self) -> list[str]: ...
+    def create_batch(self, items: list[BatchEntry]) -> BatchRecord: ...
+    def batch(self, batch_id: str, with_results: bool) -> BatchRecord | None: ...
     def request_cancel(self, job_id: str) -> bool: ...
     def state(self, job_id: str) -> JobState | None: ...
     def delete(self, job_id: str) -> bool: ...
@@ -183,6 +204,15 @@ CREATE TABLE IF NOT EXISTS events (
     wall_time  REAL NOT NULL,
     PRIMARY KEY (job_id, seq)
 );
+CREATE TABLE IF NOT EXISTS batch_jobs (
+    batch_id    TEXT NOT NULL,
+    idx         INTEGER NOT NULL,
+    job_id      TEXT NOT NULL REFERENCES jobs (id) ON DELETE CASCADE,
+    params      TEXT NOT NULL,
+    created_at  REAL NOT NULL,
+    PRIMARY KEY (batch_id, idx)
+);
+CREATE INDEX IF NOT EXISTS batch_jobs_by_job ON batch_jobs (job_id);
 """
 
 _SUMMARY_COLUMNS = (
@@ -400,6 +430,46 @@ class SqliteJobStore:
             row = db.execute(f"SELECT {_SUMMARY_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
             self._state_event(db, job_id, JobState.RUNNING, attempt=int(row["attempts"]))
         return self._record(row, with_result=False)
+
+    @_faults
+    def create_batch(self, items: list[BatchEntry]) -> BatchRecord:
+        """Every request of a batch as a queued job, in one transaction (all or none), grouped by a new batch
+        id."""
+        batch_id = uuid.uuid4().hex
+        now = time.time()
+        with self._tx() as db:
+            for idx, item in enumerate(items):
+                job_id = uuid.uuid4().hex
+                db.execute(
+                    "INSERT INTO jobs (id, state, request, budget_s, created_at) VALUES (?, ?, ?, ?, ?)",
+                    (job_id, str(JobState.QUEUED), dumps(item.request), item.budget_s, now),
+                )
+                self._state_event(db, job_id, JobState.QUEUED)
+                db.execute(
+                    "INSERT INTO batch_jobs (batch_id, idx, job_id, params, created_at) VALUES (?, ?, ?, ?, ?)",
+                    (batch_id, idx, job_id, dumps(item.params), now),
+                )
+        record = self.batch(batch_id, with_results=False)
+        assert record is not None
+        return record
+
+    @_faults
+    def batch(self, batch_id: str, with_results: bool) -> BatchRecord | None:
+        """The batch's jobs in order (None: no such batch, or all its jobs were purged)."""
+        columns = "j.*" if with_results else ", ".join(f"j.{c.strip()}" for c in _SUMMARY_COLUMNS.split(","))
+        rows = self._read(
+            f"SELECT b.params AS batch_params, b.created_at AS batch_created, {columns} FROM batch_jobs b "
+            "JOIN jobs j ON j.id = b.job_id WHERE b.batch_id = ? ORDER BY b.idx",
+            (batch_id,),
+        )
+        if not rows:
+            return None
+        return BatchRecord(
+            batch_id,
+            float(rows[0]["batch_created"]),
+            [json.loads(r["batch_params"]) for r in rows],
+            [self._record(r, with_result=with_results) for r in rows],
+        )
 
     def heartbeat(self) -> list[str]:
         """Nothing to do: no other process serves these jobs (no cancel can come from elsewhere)."""

@@ -183,3 +183,24 @@ def test_jobs_through_ray_on_a_live_server(cluster: RayHead, make_server: Any) -
     assert job["state"] == "succeeded" and job["plan_status"] == "no_solution" and job["attempts"] == 2
     metrics = httpx.get(f"{srv.url}/metrics", timeout=10.0).text
     assert "kinopt_jobs_retried_total" in metrics
+
+
+def test_a_batch_of_50_through_ray(cluster: RayHead) -> None:
+    """50 plans (a sweep of seeds) through the batch runner on two planner actors: every one answered, in
+    the batch's order once sorted, each with its own seed, all verified."""
+    from kinopt.service.batch import BatchRunner, expand
+    from kinopt.service.ray_executor import RayExecutor
+
+    items = expand(lab_request(), {"seeds": list(range(50))})
+    rows: list[dict[str, Any]] = []
+    progress: list[tuple[int, int]] = []
+    ex = RayExecutor(
+        2, config=WorkerConfig(replan_warm_up=False, log_level="WARNING"), address=cluster.address
+    )
+    BatchRunner(ex, rows.append, lambda d, t: progress.append((d, t))).run(items, timeout_s=600)
+    assert len(rows) == 50 and progress[-1] == (50, 50)
+    rows.sort(key=lambda r: int(r["index"]))
+    assert [r["params"]["seed"] for r in rows] == list(range(50))
+    assert all(r["state"] == "succeeded" and r["plan_status"] == "optimal" for r in rows)
+    assert all(r["result"]["certificate"]["passed"] for r in rows)
+    assert ex.affinity_hits in (48, 49)  # one scene: after each actor's first plan (one or two cold), warm

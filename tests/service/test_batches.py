@@ -1,0 +1,155 @@
+"""Batches: the sweep's expansion (service.batch), and ``/v1/batches`` on the app with the SQLite store and the
+process-free executor (every plan answered at once), on PostgreSQL too; the CLI on the local pool."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from kinopt.core.errors import KinoptError
+from kinopt.service.app import create_app
+from kinopt.service.batch import expand
+from kinopt.service.postgres_store import PostgresJobStore
+from kinopt.service.settings import Settings
+from kinopt.service.store import JobStore, SqliteJobStore
+from kinopt.service.tasks import PlanTask, Task, TaskOutcome
+from tests.conftest import lab_request
+from tests.service.fakes import CANNED, AnsweringExecutor
+
+SWEEP = {
+    "seeds": [0, 1, 2],
+    "goals": [{"position": [8.0, 3.0, 1.5], "radius": 0.3}, {"position": [8.0, 2.0, 1.5], "radius": 0.3}],
+    "grid": {"options.ocp_intervals": [30, 40]},
+}
+
+
+def test_expand_is_the_product_in_order() -> None:
+    items = expand(lab_request(), SWEEP)
+    assert len(items) == 12
+    assert items[0].params == {"goal": 0, "seed": 0, "options.ocp_intervals": 30}
+    assert items[1].params == {"goal": 0, "seed": 0, "options.ocp_intervals": 40}
+    assert items[-1].params == {"goal": 1, "seed": 2, "options.ocp_intervals": 40}
+    last = items[-1].request
+    assert last["options"]["seed"] == 2 and last["options"]["ocp_intervals"] == 40
+    assert last["goal"]["position"] == [8.0, 2.0, 1.5]
+    assert lab_request()["options"].get("seed") != 99  # the base is not changed
+    with pytest.raises(KinoptError, match="unknown sweep keys") as exc:
+        expand(lab_request(), {"seed": [1]})
+    assert exc.value.field == "sweep.seed"
+    with pytest.raises(KinoptError, match="at most 5"):
+        expand(lab_request(), {"seeds": list(range(6))}, limit=5)
+    with pytest.raises(KinoptError, match="non-empty"):
+        expand(lab_request(), {"grid": {"options.seed": []}})
+
+
+class PlanAnsweringExecutor(AnsweringExecutor):
+    """Answers each plan at once with a plan-shaped answer carrying the request's seed."""
+
+    def submit(self, task_id: str, task: Task, hard_deadline_s: float, events: bool = True) -> bool:
+        self.tasks.append(task)
+        assert isinstance(task, PlanTask)
+        answer = {**CANNED, "status": "optimal", "seed_used": task.request["options"]["seed"]}
+        threading.Thread(
+            target=self.sink.on_done, args=(task_id, TaskOutcome(answer, None, 200, 0.01))
+        ).start()
+        return True
+
+
+def _client(store: JobStore, tmp_path: Path) -> tuple[TestClient, AnsweringExecutor]:
+    executor = PlanAnsweringExecutor()
+    app = create_app(Settings(db_path=tmp_path / "unused.db", workers=1), store, executor)
+    return TestClient(app), executor
+
+
+def _batch_round_trip(client: TestClient, executor: AnsweringExecutor) -> None:
+    r = client.post("/v1/batches", json={"base": lab_request(), "sweep": SWEEP})
+    assert r.status_code == 202, r.text
+    batch = r.json()
+    assert batch["total"] == 12 and r.headers["Location"] == f"/v1/batches/{batch['id']}"
+    # every plan is answered by the fake executor: wait on the batch's state, not on time
+    deadline = time.monotonic() + 30.0
+    while not (got := client.get(f"/v1/batches/{batch['id']}").json())["finished"]:
+        assert time.monotonic() < deadline, got
+        time.sleep(0.01)
+    assert got["finished"] and got["counts"]["succeeded"] == 12 and got["progress"] == 1.0
+    seeds = sorted(t.request["options"]["seed"] for t in executor.tasks if isinstance(t, PlanTask))
+    assert seeds == [0] * 4 + [1] * 4 + [2] * 4
+    lines = [json.loads(x) for x in client.get(f"/v1/batches/{batch['id']}/results").text.splitlines()]
+    assert [x["index"] for x in lines] == list(range(12))
+    assert lines[5]["params"] == {"goal": 0, "seed": 2, "options.ocp_intervals": 40}
+    assert all(x["state"] == "succeeded" and x["plan_status"] == "optimal" for x in lines)
+    assert [x["result"]["seed_used"] for x in lines] == [x["params"]["seed"] for x in lines]
+    assert {x["job_id"] for x in lines} == set(got["job_ids"])
+    # each plan is an ordinary job too
+    listed = client.get("/v1/jobs", params={"limit": 100}).json()["items"]
+    assert {j["id"] for j in listed} == set(got["job_ids"])
+    rows = list(csv.DictReader(io.StringIO(client.get(f"/v1/batches/{batch['id']}/results?format=csv").text)))
+    assert len(rows) == 12 and rows[11]["state"] == "succeeded"
+    assert json.loads(rows[11]["params"]) == {"goal": 1, "seed": 2, "options.ocp_intervals": 40}
+
+
+def test_batch_round_trip_sqlite(tmp_path: Path) -> None:
+    client, executor = _client(SqliteJobStore(tmp_path / "jobs.db"), tmp_path)
+    with client:
+        _batch_round_trip(client, executor)
+
+
+def test_batch_round_trip_postgres(pg_url: str, tmp_path: Path) -> None:
+    client, executor = _client(PostgresJobStore(pg_url), tmp_path)
+    with client:
+        _batch_round_trip(client, executor)
+
+
+def test_bad_batches_are_422_naming_the_request(tmp_path: Path) -> None:
+    client, executor = _client(SqliteJobStore(tmp_path / "jobs.db"), tmp_path)
+    bad = lab_request()
+    bad["start"]["position"] = [-5.0, 0.0, 0.0]  # outside the room
+    with client:
+        r = client.post("/v1/batches", json={"requests": [lab_request(), bad]})
+        assert r.status_code == 422
+        assert r.json()["error"]["field"].startswith("requests[1].start")
+        r = client.post("/v1/batches", json={"requests": [{"scene": {}}]})
+        assert r.status_code == 422 and r.json()["error"]["field"].startswith("requests[0].")
+        r = client.post("/v1/batches", json={"base": lab_request(), "sweep": {"seed": [1]}})
+        assert r.status_code == 422 and r.json()["error"]["field"] == "sweep.seed"
+        r = client.post("/v1/batches", json={"requests": []})
+        assert r.status_code == 422 and r.json()["error"]["field"] == "requests"
+        assert client.get("/v1/batches/nope").status_code == 404
+        assert client.get("/v1/jobs").json()["items"] == []  # nothing of a refused batch was stored
+    assert executor.tasks == []
+
+
+@pytest.mark.slow
+@pytest.mark.live
+def test_cli_batch_on_the_local_pool(tmp_path: Path) -> None:
+    from kinopt.service.cli import main
+
+    sweep = tmp_path / "sweep.json"
+    sweep.write_text(json.dumps({"seeds": [0, 1]}))
+    out = tmp_path / "results.jsonl"
+    assert (
+        main(
+            [
+                "batch",
+                "examples/lab.json",
+                "--sweep",
+                str(sweep),
+                "--workers",
+                "1",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert [x["params"] for x in lines] == [{"seed": 0}, {"seed": 1}]
+    assert all(x["plan_status"] == "optimal" and x["result"]["trajectory"] for x in lines)
