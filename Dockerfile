@@ -19,6 +19,11 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
  && pip install -r /tmp/requirements.txt \
  && rm /tmp/requirements.txt
 
+# Ray (the KINOPT_EXECUTOR=ray executor, and the image as a Ray worker: `ray start --address=...`) only on
+# request: it adds about 250 MB. docker build --build-arg WITH_RAY=1 .
+ARG WITH_RAY=0
+RUN if [ "$WITH_RAY" = "1" ]; then pip install "ray>=2.9"; fi
+
 # Then the source (no dependency resolution: everything is already installed).
 COPY README.md ./
 COPY core ./core
