@@ -188,7 +188,8 @@ def table(rows: list[dict[str, Any]]) -> str:
     per-seed ratio; targets 2x and 3x), iterations, arrivals, the price of robustness, and strikes on the plain
     plan at its crossing recovered from the measured state."""
     out = [
-        "| scene | mode | runs | verified | solve s (median) | x plain (median / p95) | iterations (median / max) "
+        "| scene | mode | runs | verified | solve s (median) | x plain (median / p95; target <= 2 / <= 3) "
+        "| iterations (median / max) "
         "| arrival intact / plus / minus s | price of robustness s | strike on the plain plan: optimal recoveries |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -220,6 +221,16 @@ def table(rows: list[dict[str, Any]]) -> str:
                 f"| {scene} | {mode} | {len(rs)} | {len(ok)} | {solve:.2f} | {_med(ratios):.2f} / "
                 f"{_p95(ratios):.2f} | {it_txt} | {arr} | {_med([r['price_s'] for r in ok]):+.2f} | {strikes} |"
             )
+    met = total = 0
+    for scene in SCENES:
+        for mode in ("nominal", "worst_case", "expected"):
+            rs = [r for r in rows if r["scene"] == scene and r["mode"] == mode]
+            if rs:
+                ratios = [1 + r["solve_s"] / r["plain_s"] for r in rs]
+                total += 1
+                met += _med(ratios) <= 2.0 and _p95(ratios) <= 3.0
+    out.append("")
+    out.append(f"Scene and mode pairs meeting both targets (median <= 2x, p95 <= 3x): {met} / {total}.")
     return "\n".join(out)
 
 

@@ -5,7 +5,9 @@
 Scenes (generated from the seed, so every run is a different scene): the lab room 10 x 6 x 3 m, start and goal
 at the two ends; ``traffic-k``: k moving obstacles (people as boxes, carts, other drones as spheres) crossing
 the room at 0.3-0.8 m/s at random times and places, some growing for uncertainty; ``gate``: a wall with one
-window that a cart blocks until a random time in [4, 8] s (a plan exists only by waiting for it).
+window that a cart blocks until a random time in [4, 8] s (a plan exists only by waiting for it); ``doorway``: a
+person standing in a doorway until a random time in [3, 7] s, then walking off; ``clutter``: 3-D clutter with
+three boxes crossing the room.
 
 For each run: the plan (``planning.pipeline.plan``, budget 10 s): status, planning time, duration, lower bound (the
 grid bound ignores moving obstacles, so it is weak here). Then the closed loop (``planning.simulation``): two random
@@ -105,6 +107,61 @@ def gate(seed: int) -> PlanningProblem:
     return PlanningProblem(Scene(ROOM, walls, moving=(cart,)), START, GOAL)
 
 
+def doorway(seed: int) -> PlanningProblem:
+    """A wall at x = 4.5 with a 1.2 m doorway (full height 2.1 m); a person stands in it until t_leave in [3, 7] s,
+    then walks off along the wall: a plan passes only once the doorway is free."""
+    rng = np.random.default_rng([98, seed])
+    t_leave = float(rng.uniform(3.0, 7.0))
+    walls = (
+        Box((4.5, 1.2, 1.5), (0.2, 2.4, 3.0), name="wall-s"),
+        Box((4.5, 4.8, 1.5), (0.2, 2.4, 3.0), name="wall-n"),
+        Box((4.5, 3.0, 2.55), (0.2, 1.2, 0.9), name="lintel"),
+    )
+    person = MovingObstacle(
+        (0.0, t_leave, t_leave + 4.0),
+        ((4.5, 3.0, 0.95), (4.5, 3.0, 0.95), (4.9, 5.6, 0.95)),
+        size=(0.5, 0.5, 1.9),
+        name="person",
+    )
+    return PlanningProblem(Scene(ROOM, walls, moving=(person,)), START, GOAL)
+
+
+def clutter(seed: int) -> PlanningProblem:
+    """3-D clutter (shelves, a table, a hanging lamp box) and three boxes (carts, a person) crossing the room at
+    0.3-0.7 m/s at random times: crossing traffic among static obstacles at several heights."""
+    rng = np.random.default_rng([97, seed])
+    static = (
+        Box((2.5, 1.5, 1.0), (0.6, 1.6, 2.0), name="shelf-a"),
+        Box((3.5, 4.6, 0.4), (1.4, 0.8, 0.8), name="table"),
+        Box((5.5, 3.0, 2.5), (1.0, 1.0, 1.0), name="lamp"),
+        Box((7.0, 1.2, 1.2), (0.6, 2.4, 2.4), name="shelf-b"),
+        Box((7.5, 4.8, 0.75), (1.0, 1.2, 1.5), name="crate"),
+    )
+    moving = []
+    for i, x in enumerate(np.sort(rng.uniform(3.0, 8.0, size=3))):
+        speed = float(rng.uniform(0.3, 0.7))
+        up = bool(rng.random() < 0.5)
+        t_cross = float(x * rng.uniform(0.8, 1.3) + rng.uniform(-2.0, 2.0))
+        y0 = 3.0 - (1 if up else -1) * speed * t_cross
+        size = (0.5, 0.5, 1.9) if i == 1 else (1.0, 0.6, 1.2)
+        moving.append(
+            MovingObstacle.constant_velocity(
+                (float(x), y0, 0.5 * size[2]),
+                (0.0, speed if up else -speed, 0.0),
+                ROOM,
+                size=size,
+                name=f"mover-{i}",
+            )
+        )
+    problem = PlanningProblem(Scene(ROOM, static, moving=tuple(moving)), START, GOAL)
+    if float(problem.body_clearance(np.asarray(START), 0.0)) < 0.3:
+        return clutter(seed + 1000)
+    return problem
+
+
+SCENES = {"gate": gate, "doorway": doorway, "clutter": clutter}
+
+
 REACTION_S = 1.5  # a deviation gives the drone this long before it would meet the drone's current plan
 DRAWS = 50  # draws per deviation before it is dropped
 
@@ -143,7 +200,7 @@ def draw_deviation(
 
 def run_one(args: tuple[str, int]) -> dict[str, Any]:
     name, seed = args
-    problem = gate(seed) if name == "gate" else traffic(int(name.split("-")[1]), seed)
+    problem = SCENES[name](seed) if name in SCENES else traffic(int(name.split("-")[1]), seed)
     options = PlanOptions(seed=seed, budget_s=10.0)
     t0 = time.perf_counter()
     result = plan(problem, options)
@@ -206,8 +263,8 @@ def _pct(xs: list[float], q: float) -> float:
 def summarise(rows: list[dict[str, Any]], seeds: int) -> str:
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
     out = [
-        "| scene | plans found | median planning time (s) | median duration (s) | replans | late | "
-        "latency p50 / p95 / max (s) | escapes | collisions: in a committed prefix / other | arrived |",
+        "| scene | plans found | first plan s, median / p95 (target <= 1.5 / <= 4) | median duration (s) | replans "
+        "| late | latency p50 / p95 / max (s) | escapes | collisions: in a committed prefix / other | arrived |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     all_lat: list[float] = []
@@ -217,7 +274,8 @@ def summarise(rows: list[dict[str, Any]], seeds: int) -> str:
         lat = [x for r in found for x in r.get("latencies", [])]
         all_lat += lat
         out.append(
-            f"| {sc} | {len(found)}/{len(rs)} | {_median([r['plan_time_s'] for r in rs]):.2f} | "
+            f"| {sc} | {len(found)}/{len(rs)} | {_median([r['plan_time_s'] for r in rs]):.2f} / "
+            f"{_pct([r['plan_time_s'] for r in rs], 95):.2f} | "
             f"{_median([r['duration_s'] for r in found]):.2f} | {sum(r.get('replans', 0) for r in found)} | "
             f"{sum(r.get('late', 0) for r in found)} | {_pct(lat, 50):.3f} / {_pct(lat, 95):.3f} / "
             f"{max(lat, default=float('nan')):.3f} | "
@@ -240,12 +298,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--counts", type=int, nargs="+", default=[3, 5, 8], help="moving obstacles per scene")
-    ap.add_argument("--no-gate", action="store_true", help="skip the gate scene")
+    ap.add_argument("--no-gate", action="store_true", help="skip the gate, doorway and clutter scenes")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--csv", type=Path, default=None)
     ap.add_argument("--md", type=Path, default=None)
     args = ap.parse_args(argv)
-    names = [f"traffic-{k}" for k in args.counts] + ([] if args.no_gate else ["gate"])
+    names = [f"traffic-{k}" for k in args.counts] + ([] if args.no_gate else list(SCENES))
     jobs = [(n, s) for n in names for s in range(args.seeds)]
     t0 = time.perf_counter()
     if args.workers > 1:
