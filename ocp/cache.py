@@ -17,10 +17,10 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterator
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Any, Generic, Protocol, TypeVar, cast
 
 from kinopt.core.errors import ResourceLimitError
-from kinopt.ocp.nlp_size import NLPShape
+from kinopt.ocp.nlp_size import NLPShape, solver_bytes
 
 K = TypeVar("K", bound=Hashable)
 V = TypeVar("V")
@@ -215,3 +215,27 @@ def configure_nlp_cache(max_entries: int, max_bytes: int) -> None:
 
 def nlp_cache_stats() -> CacheStats:
     return NLP_CACHE.stats()
+
+
+class BuiltNLP(Protocol):
+    """What an OCP module caches per NLP shape: at least its CasADi solver (whose size is estimated)."""
+
+    @property
+    def solver(self) -> Any: ...
+
+
+B = TypeVar("B", bound=BuiltNLP)
+
+
+def cached_nlp(
+    key: Hashable, kind: type[B], shape: NLPShape, what: str, build: Callable[[], B]
+) -> tuple[B, bool]:
+    """The NLP of ``key`` from :data:`NLP_CACHE` and True; else ``build()`` now (refused first when it would
+    not fit the cache at all, :func:`check_fits`; ``what`` names it in that error), stored with its estimated
+    size, and False."""
+    hit = NLP_CACHE.get(key)
+    if isinstance(hit, kind):
+        return hit, True
+    check_fits(shape, what)
+    built = build()
+    return cast(B, NLP_CACHE.put(key, built, solver_bytes(built.solver))), False

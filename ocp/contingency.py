@@ -36,7 +36,7 @@ import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -50,10 +50,10 @@ from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import Verifier, gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, _body_speed, problem_data
-from kinopt.ocp.cache import NLP_CACHE, KeyView, check_fits
+from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
 from kinopt.ocp.collocation import hermite_simpson_phase
-from kinopt.ocp.min_time import IterationCallback
-from kinopt.ocp.nlp_size import NLPShape, solver_bytes
+from kinopt.ocp.min_time import IterationCallback, ipopt_solver
+from kinopt.ocp.nlp_size import NLPShape
 from kinopt.ocp.obstacles import (
     MovingShape,
     moving_parameters,
@@ -194,27 +194,6 @@ def _side(plane_a: Any, plane_n: Any, points: Any) -> Any:
     return ca.vec(ca.mtimes(plane_n.T, points[0:2, :] - ca.repmat(plane_a, 1, int(points.shape[1]))).T)
 
 
-def _nlpsol(nlp: dict[str, Any], callback: IterationCallback, key: _Key) -> Any:
-    return ca.nlpsol(
-        "contingency",
-        "ipopt",
-        nlp,
-        {
-            "print_time": False,
-            "iteration_callback": callback,
-            "ipopt": {
-                "print_level": 0,
-                "sb": "yes",
-                "mu_strategy": "monotone",
-                "mu_init": 1e-2,
-                "max_iter": key.max_iter,
-                "tol": key.tol,
-                "linear_solver": "mumps",
-            },
-        },
-    )
-
-
 def _build(key: _Key) -> _Built:
     """Transcribe the multi-phase NLP of one shape (see the module docstring). It stays one function, longer
     than most, because the transcription reads best in one place: the parameter vector's layout, phase 0, then
@@ -291,7 +270,7 @@ def _build(key: _Key) -> _Built:
     nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*rows.g)}
     callback = IterationCallback(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(P.shape[0]))
     return _Built(
-        _nlpsol(nlp, callback, key),
+        ipopt_solver("contingency", nlp, callback, key.max_iter, key.tol),
         int(nlp["x"].shape[0]),
         np.asarray(rows.lo),
         np.asarray(rows.hi),
@@ -322,14 +301,8 @@ def _shape(key: _Key) -> NLPShape:
 
 
 def _get(key: _Key) -> tuple[_Built, bool]:
-    """The NLP of ``key`` and True when it was cached, else built now (refused when it would not fit the
-    cache at all, ``ocp.cache.check_fits``) and stored with its estimated size."""
-    hit = NLP_CACHE.get(key)
-    if isinstance(hit, _Built):
-        return hit, True
-    check_fits(_shape(key), "the contingency NLP")
-    built = _build(key)
-    return cast(_Built, NLP_CACHE.put(key, built, solver_bytes(built.solver))), False
+    """The NLP of ``key`` and True when it was cached, else built now (``ocp.cache.cached_nlp``)."""
+    return cached_nlp(key, _Built, _shape(key), "the contingency NLP", lambda: _build(key))
 
 
 def _resample(traj: Trajectory, n: int) -> tuple[Array, Array]:

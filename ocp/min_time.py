@@ -37,7 +37,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -48,9 +48,9 @@ from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
-from kinopt.ocp.cache import NLP_CACHE, KeyView, check_fits
+from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
 from kinopt.ocp.collocation import hermite_simpson_phase
-from kinopt.ocp.nlp_size import NLPShape, solver_bytes
+from kinopt.ocp.nlp_size import NLPShape
 from kinopt.ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
 from kinopt.ocp.options import OCPOptions, OCPSolver
 from kinopt.ocp.shooting import ShootingLayout, build_shooting, shooting_arrays, shooting_solution
@@ -187,6 +187,33 @@ def clear_cache() -> None:
     NLP_CACHE.discard(lambda k: isinstance(k, _ShapeKey))
 
 
+def ipopt_solver(
+    name: str, nlp: dict[str, Any], callback: IterationCallback, max_iter: int, tol: float
+) -> Any:
+    """IPOPT on ``nlp`` as every OCP of this package runs it: exact Hessian, MUMPS, quiet, the iteration
+    callback (progress, deadline and cancel), and a monotone barrier from a small mu: the warm start is close;
+    measured on the benchmark scenes it halves the iterations of the adaptive strategy in clutter."""
+    return ca.nlpsol(
+        name,
+        "ipopt",
+        nlp,
+        {
+            "print_time": False,
+            "iteration_callback": callback,
+            "ipopt": {
+                "print_level": 0,
+                "sb": "yes",
+                "hessian_approximation": "exact",
+                "mu_strategy": "monotone",
+                "mu_init": 1e-2,
+                "linear_solver": "mumps",
+                "max_iter": max_iter,
+                "tol": tol,
+            },
+        },
+    )
+
+
 def _build(key: _ShapeKey) -> _Built:
     t0 = time.perf_counter()
     N, body = key.intervals, key.body
@@ -227,27 +254,7 @@ def _build(key: _ShapeKey) -> _Built:
         g_extra.append(ca.cos(X[3, N] - goal_yaw[0]) - goal_yaw[1])
     g = ca.vertcat(defects, g_mid, *g_obs, g_goal, *g_extra)
     callback = IterationCallback(int(w.shape[0]), int(g.shape[0]), int(P.shape[0]))
-    solver = ca.nlpsol(
-        "min_time",
-        "ipopt",
-        {"x": w, "p": P, "f": J, "g": g},
-        {
-            "print_time": False,
-            "iteration_callback": callback,
-            "ipopt": {
-                "print_level": 0,
-                "sb": "yes",
-                "hessian_approximation": "exact",
-                # Monotone barrier from a small mu: the warm start is close; measured on the benchmark
-                # scenes it halves the iterations of the adaptive strategy in clutter.
-                "mu_strategy": "monotone",
-                "mu_init": 1e-2,
-                "linear_solver": "mumps",
-                "max_iter": key.max_iter,
-                "tol": key.tol,
-            },
-        },
-    )
+    solver = ipopt_solver("min_time", {"x": w, "p": P, "f": J, "g": g}, callback, key.max_iter, key.tol)
     built = _Built(
         solver,
         callback,
@@ -303,14 +310,12 @@ def _shape(key: _ShapeKey) -> NLPShape:
 
 
 def _get(key: _ShapeKey, n_params: int = 0) -> tuple[_Built, bool]:
-    """The NLP of ``key`` and True when it was cached, else built now (refused when it would not fit the
-    cache at all, ``ocp.cache.check_fits``) and stored with its estimated size."""
-    hit = NLP_CACHE.get(key)
-    if isinstance(hit, _Built):
-        return hit, True
-    check_fits(_shape(key), "the minimum-time NLP")
-    built = _build_fatrop(key, n_params) if key.solver is OCPSolver.FATROP else _build(key)
-    return cast(_Built, NLP_CACHE.put(key, built, solver_bytes(built.solver))), False
+    """The NLP of ``key`` and True when it was cached, else built now (``ocp.cache.cached_nlp``)."""
+
+    def build() -> _Built:
+        return _build_fatrop(key, n_params) if key.solver is OCPSolver.FATROP else _build(key)
+
+    return cached_nlp(key, _Built, _shape(key), "the minimum-time NLP", build)
 
 
 # Building an NLP costs a fixed part plus its instructions (``ocp.nlp_size``) times a rate: on the 2-core

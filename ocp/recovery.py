@@ -26,7 +26,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -37,10 +37,10 @@ from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import _body_speed, problem_data
-from kinopt.ocp.cache import NLP_CACHE, check_fits
+from kinopt.ocp.cache import cached_nlp
 from kinopt.ocp.collocation import hermite_simpson_phase
-from kinopt.ocp.min_time import IterationCallback
-from kinopt.ocp.nlp_size import NLPShape, solver_bytes
+from kinopt.ocp.min_time import IterationCallback, ipopt_solver
+from kinopt.ocp.nlp_size import NLPShape
 from kinopt.ocp.obstacles import (
     MovingShape,
     moving_parameters,
@@ -168,24 +168,7 @@ def _build(key: _Key) -> _Built:
     add(ca.dot(dg, dg) - goal_r**2, -np.inf, 0.0)
     nlp = {"x": w, "p": P, "f": Td + Tr + w_rate * reg, "g": ca.vertcat(*g)}
     callback = IterationCallback(int(w.shape[0]), int(nlp["g"].shape[0]), int(P.shape[0]))
-    solver = ca.nlpsol(
-        "recovery",
-        "ipopt",
-        nlp,
-        {
-            "print_time": False,
-            "iteration_callback": callback,
-            "ipopt": {
-                "print_level": 0,
-                "sb": "yes",
-                "mu_strategy": "monotone",
-                "mu_init": 1e-2,
-                "max_iter": key.max_iter,
-                "tol": key.tol,
-                "linear_solver": "mumps",
-            },
-        },
-    )
+    solver = ipopt_solver("recovery", nlp, callback, key.max_iter, key.tol)
     tag_arr = np.asarray(tags)
     return _Built(
         solver,
@@ -216,12 +199,7 @@ def _shape(key: _Key) -> NLPShape:
 
 
 def _get(key: _Key) -> tuple[_Built, bool]:
-    hit = NLP_CACHE.get(key)
-    if isinstance(hit, _Built):
-        return hit, True
-    check_fits(_shape(key), "the recovery NLP")
-    built = _build(key)
-    return cast(_Built, NLP_CACHE.put(key, built, solver_bytes(built.solver))), False
+    return cached_nlp(key, _Built, _shape(key), "the recovery NLP", lambda: _build(key))
 
 
 class RecoveryOCP:

@@ -80,6 +80,33 @@ class PoolStats:
     worker_crashes: int = 0
 
 
+class CacheTotals:
+    """A pool's NLP-cache counts, summed over its workers' reports (each report is cumulative for its worker;
+    a replaced worker's counts are kept)."""
+
+    def __init__(self) -> None:
+        self.counts = {"hits": 0, "misses": 0, "evictions": 0, "rejected": 0}
+
+    def add(self, last: CacheStats | None, stats: CacheStats) -> CacheStats:
+        """Count what a worker's cache counted since its ``last`` report; returns ``stats`` (its new last)."""
+        for name in self.counts:
+            self.counts[name] += max(0, getattr(stats, name) - (getattr(last, name) if last else 0))
+        return stats
+
+    def pool_stats(self, live: list[CacheStats], crashes: int) -> PoolStats:
+        """The :class:`PoolStats` of the live workers' caches ``live`` and ``crashes`` worker crashes."""
+        t = self.counts
+        return PoolStats(
+            sum(c.entries for c in live),
+            sum(c.bytes for c in live),
+            t["hits"],
+            t["misses"],
+            t["evictions"],
+            t["rejected"],
+            crashes,
+        )
+
+
 class TaskSink(Protocol):
     """Receives what the executor reports, from its I/O thread. Must not block for long."""
 
@@ -250,7 +277,7 @@ class LocalProcessExecutor:
         self._next_id = 0
         # Counts of the workers' caches and of crashes since the pool started: what a worker adds is kept when
         # it is replaced (a fresh process starts from zero), so these only grow.
-        self._cache_totals = {"hits": 0, "misses": 0, "evictions": 0, "rejected": 0}
+        self._cache_totals = CacheTotals()
         self._crashes = 0
 
     @property
@@ -413,25 +440,13 @@ class LocalProcessExecutor:
 
     def _count_cache(self, w: _Worker, stats: CacheStats) -> None:
         """Add what a worker's cache counted since its last report to the pool's totals (the lock is held)."""
-        last = w.cache
-        for name in self._cache_totals:
-            self._cache_totals[name] += max(0, getattr(stats, name) - (getattr(last, name) if last else 0))
-        w.cache = stats
+        w.cache = self._cache_totals.add(w.cache, stats)
 
     def pool_stats(self) -> PoolStats:
         """The live workers' NLP caches and the pool's counts (see :class:`PoolStats`)."""
         with self._lock:
             live = [w.cache for w in self._workers if not w.dead and w.cache is not None]
-            t = self._cache_totals
-            return PoolStats(
-                sum(c.entries for c in live),
-                sum(c.bytes for c in live),
-                t["hits"],
-                t["misses"],
-                t["evictions"],
-                t["rejected"],
-                self._crashes,
-            )
+            return self._cache_totals.pool_stats(live, self._crashes)
 
     def _replace(self, i: int, w: _Worker, calls: list[tuple[str, Any]], crashed: bool) -> None:
         if w.task_id is not None:

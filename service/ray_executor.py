@@ -38,7 +38,7 @@ import ray
 from kinopt.core.errors import ErrorCode, ErrorDetail
 from kinopt.ocp.cache import CacheStats
 from kinopt.service.errors import ServiceErrorCode
-from kinopt.service.executor import PoolStats, TaskSink, ThrottledEvents, WorkerConfig
+from kinopt.service.executor import CacheTotals, PoolStats, TaskSink, ThrottledEvents, WorkerConfig
 from kinopt.service.tasks import PlanTask, Task, TaskOutcome
 
 log = logging.getLogger(__name__)
@@ -191,7 +191,7 @@ class RayExecutor:
         self._closing = False
         self._actor_cls: Any = None
         self._monitor: threading.Thread | None = None
-        self._cache_totals = {"hits": 0, "misses": 0, "evictions": 0, "rejected": 0}
+        self._cache_totals = CacheTotals()
         self._crashes = 0
         self.affinity_hits = (
             0  # plans sent to an actor that had planned in their scene (for tests, the bench)
@@ -385,24 +385,12 @@ class RayExecutor:
             log.exception("executor sink failed on %s", kind)
 
     def _count_cache(self, slot: _Slot, stats: CacheStats) -> None:
-        last = slot.cache
-        for name in self._cache_totals:
-            self._cache_totals[name] += max(0, getattr(stats, name) - (getattr(last, name) if last else 0))
-        slot.cache = stats
+        slot.cache = self._cache_totals.add(slot.cache, stats)
 
     def pool_stats(self) -> PoolStats:
         with self._lock:
             live = [s.cache for s in self._slots if not s.dead and s.cache is not None]
-            t = self._cache_totals
-            return PoolStats(
-                sum(c.entries for c in live),
-                sum(c.bytes for c in live),
-                t["hits"],
-                t["misses"],
-                t["evictions"],
-                t["rejected"],
-                self._crashes,
-            )
+            return self._cache_totals.pool_stats(live, self._crashes)
 
     # --- deadlines ---------------------------------------------------------------------------------------
     def _watch(self) -> None:
