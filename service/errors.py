@@ -28,6 +28,7 @@ class ServiceErrorCode(StrEnum):
     PAYLOAD_TOO_LARGE = "payload_too_large"  # 413
     TOO_MANY_OBSTACLES = "too_many_obstacles"  # 422
     OCP_RESOLUTION_TOO_LARGE = "ocp_resolution_too_large"  # 422
+    INVALID_SWEEP = "invalid_sweep"  # 422: a request a batch's sweep grid made is invalid
     QUEUE_FULL = "queue_full"  # 429
     WORKER_CRASHED = "worker_crashed"  # 503 (sync) / job failure reason
     SHUTTING_DOWN = "shutting_down"  # 503

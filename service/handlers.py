@@ -24,6 +24,8 @@ from kinopt.service.store import StoreUnavailable
 
 log = logging.getLogger(__name__)
 
+# The tags of request bodies that are one of several kinds (``POST /v1/batches``: listed or swept).
+BODY_UNION_TAGS = frozenset({"listed", "swept"})
 _HTTP_CODES = {404: ServiceErrorCode.NOT_FOUND, 405: ServiceErrorCode.METHOD_NOT_ALLOWED}
 
 
@@ -41,6 +43,8 @@ async def validation_error(_: Request, exc: RequestValidationError) -> JSONRespo
     ]
     first = errors[0] if errors else {"loc": [], "msg": "invalid request", "type": ""}
     loc = [p for p in first["loc"] if p not in ("body", "query", "path", "header")]
+    if loc and loc[0] in BODY_UNION_TAGS:  # a body that is one of several kinds: the kind is no field
+        loc = loc[1:]
     field = None if first["type"] == "json_invalid" else (field_path(loc) or None)
     return error_response(422, ErrorDetail(ErrorCode.VALIDATION_ERROR, str(first["msg"]), field), errors)
 

@@ -8,15 +8,16 @@ import asyncio
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError
 
 from kinopt.core.errors import ErrorCode, ErrorDetail, KinoptError
-from kinopt.planning.format import PlanRequestModel
+from kinopt.planning.format import GoalModel, PlanRequestModel, StartModel, field_path
 from kinopt.service.batch import MAX_BATCH, BatchItem, expand, listed, result_row, to_csv, to_jsonl
 from kinopt.service.deps import ManagerDep, SettingsDep
-from kinopt.service.errors import ServiceError
+from kinopt.service.errors import ServiceError, ServiceErrorCode
 from kinopt.service.job import JobState
 from kinopt.service.limits import check_limits, validate_problem
+from kinopt.service.models import ErrorResponse
 from kinopt.service.routers.openapi import ERRORS
 from kinopt.service.settings import Settings
 from kinopt.service.store import BatchEntry, BatchRecord
@@ -24,16 +25,57 @@ from kinopt.service.store import BatchEntry, BatchRecord
 router = APIRouter(tags=["batches"])
 
 
-class BatchRequestModel(BaseModel):
-    """Either ``requests`` (plan requests, as for ``POST /v1/jobs``) or a ``base`` request and a ``sweep``:
-    ``{"seeds": [..], "starts": [..], "goals": [..], "grid": {"options.ocp_intervals": [..]}}`` (each key
-    optional; the batch is the product of the lists)."""
+class SweepModel(BaseModel):
+    """A sweep over a base request: the batch is the product of the lists given (each key optional): seeds
+    (``options.seed``), start states, goal regions, and ``grid``: dotted request paths to lists of values."""
 
     model_config = ConfigDict(extra="forbid")
 
-    requests: list[dict[str, Any]] | None = Field(default=None, max_length=MAX_BATCH)
-    base: dict[str, Any] | None = None
-    sweep: dict[str, Any] | None = None
+    seeds: list[Annotated[int, Strict(), Field(ge=0)]] | None = Field(
+        default=None, min_length=1, max_length=MAX_BATCH
+    )
+    starts: list[StartModel] | None = Field(default=None, min_length=1, max_length=MAX_BATCH)
+    goals: list[GoalModel] | None = Field(default=None, min_length=1, max_length=MAX_BATCH)
+    grid: dict[str, Annotated[list[Any], Field(min_length=1, max_length=MAX_BATCH)]] | None = Field(
+        default=None,
+        description='dotted request paths to lists of values, e.g. {"options.ocp_intervals": [20, 40]}; a '
+        "request a value makes invalid is refused with code invalid_sweep",
+    )
+
+
+# Listed requests per batch: what a request body can carry (``KINOPT_MAX_BODY_BYTES``, 1 MiB by default, holds
+# about 100 requests of a furnished lab); larger batches are sweeps, or several batches.
+MAX_LISTED = 100
+
+
+class BatchListModel(BaseModel):
+    """The plan requests of the batch, listed (each as for ``POST /v1/jobs``; at most :data:`MAX_LISTED`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    requests: list[PlanRequestModel] = Field(min_length=1, max_length=MAX_LISTED)
+
+
+class BatchSweepModel(BaseModel):
+    """A ``base`` request and a ``sweep`` over it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    base: PlanRequestModel
+    sweep: SweepModel = Field(default_factory=SweepModel)
+
+
+def _batch_kind(body: Any) -> str:
+    """The body's kind, by the key it carries (the tag names no field: ``service.handlers`` drops it)."""
+    return "listed" if isinstance(body, dict) and "requests" in body else "swept"
+
+
+# Listed requests, or a base and a sweep: exclusive (each model forbids the other's keys), one schema each.
+BatchRequestModel = Annotated[
+    Annotated[BatchListModel, Tag("listed")] | Annotated[BatchSweepModel, Tag("swept")],
+    Discriminator(_batch_kind),
+]
+BATCH_ERRORS = {**ERRORS, 404: {"model": ErrorResponse, "description": "no such batch"}}
 
 
 class BatchModel(BaseModel):
@@ -52,33 +94,32 @@ def _invalid(message: str, field: str) -> ServiceError:
     return ServiceError(422, ErrorDetail(ErrorCode.VALIDATION_ERROR, message, field))
 
 
-def _items(body: BatchRequestModel) -> list[BatchItem]:
-    if body.requests is not None:
-        if body.base is not None or body.sweep is not None:
-            raise _invalid("send either requests, or a base request and a sweep", "requests")
-        if not body.requests:
-            raise _invalid("a batch needs at least one request", "requests")
-        return listed(body.requests)
-    if body.base is None:
-        raise _invalid("send requests, or a base request (and a sweep)", "base")
+def _items(body: BatchListModel | BatchSweepModel) -> list[BatchItem]:
+    if isinstance(body, BatchListModel):
+        return listed([r.model_dump(mode="json") for r in body.requests])
     try:
-        return expand(body.base, body.sweep or {})
+        return expand(
+            body.base.model_dump(mode="json"), body.sweep.model_dump(mode="json", exclude_none=True)
+        )
     except KinoptError as exc:
         raise ServiceError(422, exc.detail) from None
 
 
 def _validated(items: list[BatchItem], settings: Settings) -> list[BatchEntry]:
-    """Every request checked as ``POST /v1/jobs`` checks one; a 422 names it (``requests[i].<field>``)."""
+    """Every request checked as ``POST /v1/jobs`` checks one; a 422 names it (``requests.<i>.<field>``). A
+    request the sweep's grid made invalid is refused with ``invalid_sweep`` (the schema cannot say which values
+    a dotted path takes)."""
     entries = []
     for item in items:
-        prefix = f"requests[{item.index}]"
+        prefix = f"requests.{item.index}"
         try:
             model = PlanRequestModel.model_validate(item.request)
-        except ValidationError as exc:
+        except ValidationError as exc:  # only a grid value can do this: listed and base requests are typed
             first = exc.errors()[0]
-            where = ".".join(str(p) for p in first["loc"])
-            raise _invalid(
-                f"{first['msg']} (request {item.index}, params {item.params})", f"{prefix}.{where}"
+            where = field_path(first["loc"])
+            message = f"{first['msg']} (request {item.index}, params {item.params})"
+            raise ServiceError(
+                422, ErrorDetail(ServiceErrorCode.INVALID_SWEEP, message, f"{prefix}.{where}")
             ) from None
         try:
             check_limits(model, settings, settings.max_job_budget_s, "jobs")
@@ -120,7 +161,9 @@ async def submit_batch(
     return batch_model(rec)
 
 
-@router.get("/v1/batches/{batch_id}", operation_id="get_batch", response_model=BatchModel, responses=ERRORS)
+@router.get(
+    "/v1/batches/{batch_id}", operation_id="get_batch", response_model=BatchModel, responses=BATCH_ERRORS
+)
 async def get_batch(batch_id: str, manager: ManagerDep) -> BatchModel:
     """The batch's progress: counts by state."""
     return batch_model(await manager.batch(batch_id, with_results=False))
@@ -132,7 +175,7 @@ async def get_batch(batch_id: str, manager: ManagerDep) -> BatchModel:
     response_class=Response,
     responses={
         200: {"content": {"application/x-ndjson": {}, "text/csv": {}}, "description": "one line per plan"},
-        **ERRORS,
+        **BATCH_ERRORS,
     },
 )
 async def batch_results(

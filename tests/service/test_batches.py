@@ -114,9 +114,14 @@ def test_bad_batches_are_422_naming_the_request(tmp_path: Path) -> None:
     with client:
         r = client.post("/v1/batches", json={"requests": [lab_request(), bad]})
         assert r.status_code == 422
-        assert r.json()["error"]["field"].startswith("requests[1].start")
+        assert r.json()["error"]["field"].startswith("requests.1.start")
         r = client.post("/v1/batches", json={"requests": [{"scene": {}}]})
-        assert r.status_code == 422 and r.json()["error"]["field"].startswith("requests[0].")
+        assert r.status_code == 422 and r.json()["error"]["field"].startswith("requests.0.")
+        # A grid value the schema cannot judge: the request it makes is refused, naming it.
+        grid = {"options.budget_s": [-1.0]}
+        r = client.post("/v1/batches", json={"base": lab_request(), "sweep": {"grid": grid}})
+        assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_sweep"
+        assert r.json()["error"]["field"] == "requests.0.options.budget_s"
         r = client.post("/v1/batches", json={"base": lab_request(), "sweep": {"seed": [1]}})
         assert r.status_code == 422 and r.json()["error"]["field"] == "sweep.seed"
         r = client.post("/v1/batches", json={"requests": []})
