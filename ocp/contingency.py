@@ -63,7 +63,7 @@ from kinopt.ocp.obstacles import (
     obstacle_parameters_size,
 )
 from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions
-from kinopt.ocp.warm_start import guide_warm_start, slowed_through
+from kinopt.ocp.warm_start import guide_warm_start
 
 log = logging.getLogger(__name__)
 
@@ -420,17 +420,7 @@ class ContingencyOCP:
         given (a trajectory from :meth:`branch_start`'s state, times from 0), else from the guide."""
         problem, opt = self.problem, self.ocp
         verifier = Verifier(problem, required_clearance_m=opt.clearance_margin_m)
-        # Phase 0 and the intact branch start from the plain plan slowed through its crossing to the broken bound
-        # (which the crossing state must keep): the same path, re-timed.
-        tc, _ = self._crossing(plain, verifier)
-        v_cross = problem.vehicle.speed_max(1) * (1 - opt.bound_backoff)
-        slowed = slowed_through(plain, tc, v_cross, problem.vehicle.bounds.accel_max)
-        tc_slow = first_crossing_time(self.plane, slowed.times, slowed.states)
-        crossing = (tc, plain.state_at(np.array([tc]))[0]) if tc_slow is None else None
-        if crossing is None:
-            assert tc_slow is not None
-            crossing = (tc_slow, slowed.state_at(np.array([tc_slow]))[0])
-        warm = self._warm_start(slowed, crossing, branch_warm_starts or {})
+        warm = self._warm_start(plain, verifier, branch_warm_starts or {})
         mshape = moving_shape(problem.scene)
         key = _Key(
             warm.n0,
@@ -442,8 +432,8 @@ class ContingencyOCP:
             mshape,
         )
         built, cached = _get(key)
-        limits = self._limits(warm, slowed)
-        lbx, ubx, w0 = self._variables(warm, limits, slowed)
+        limits = self._limits(warm, plain)
+        lbx, ubx, w0 = self._variables(warm, limits, plain)
         assert lbx.shape == (built.n_w,)
         lbg, ubg = _constraint_limits(built, limits)
         p = self._parameters(warm, limits, mshape)
@@ -453,16 +443,12 @@ class ContingencyOCP:
         )
 
     def _warm_start(
-        self,
-        plain: Trajectory,
-        crossing: tuple[float, Array],
-        branch_warm_starts: Mapping[int, Trajectory],
+        self, plain: Trajectory, verifier: Verifier, branch_warm_starts: Mapping[int, Trajectory]
     ) -> _WarmStart:
-        """``plain`` split at its crossing (time [s], state (6,)); broken branches along the taut path at kappa
-        v_max unless given."""
+        """The plain plan split at its crossing; broken branches along the taut path at kappa v_max unless given."""
         problem, opt = self.problem, self.ocp
         vehicle = problem.vehicle
-        tc, xc = crossing
+        tc, xc = self._crossing(plain, verifier)
         n0 = opt.intervals_for(tc)
         nb = opt.intervals_for(max(plain.duration - tc, 1.0))
         t0s = np.linspace(0.0, tc, n0 + 1)

@@ -98,37 +98,3 @@ def _in_place(problem: PlanningProblem, total: float, step_s: float) -> Trajecto
     umax = problem.vehicle.bounds.control_max
     controls = np.tile(np.clip(rates, -umax, umax), (n + 1, 1))
     return Trajectory(t, states, controls, ControlHold.LINEAR)
-
-
-def slowed_through(
-    traj: Trajectory, t_slow: float, v_slow: float, accel: float, samples: int = 400
-) -> Trajectory:
-    """``traj`` re-timed along its own path so that its speed at time ``t_slow`` [s] is at most ``v_slow``
-    [m/s]: the speed is capped by the envelope ``sqrt(v_slow^2 + 2 accel |s - s_slow|)`` of the arc length s
-    (what braking and accelerating at ``accel`` [m/s^2] allow), and time is stretched where it binds. Same
-    positions, yaw and pitch; speed and controls (rates by differencing, linear hold) follow the new timing. The
-    warm start of a plan that must pass a point slowly (a contingency plan's rope-plane crossing)."""
-    t = np.linspace(traj.times[0], traj.times[-1], samples + 1)
-    t = np.unique(np.append(t, np.clip(t_slow, t[0], t[-1])))  # the point itself is a sample
-    x = traj.state_at(t)
-    ds = np.linalg.norm(np.diff(x[:, :3], axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(ds)])
-    s_slow = float(np.interp(t_slow, t, s))
-    v_old = np.abs(x[:, 5])
-    v_new = np.minimum(v_old, np.sqrt(v_slow**2 + 2.0 * accel * np.abs(s - s_slow)))
-    # Each piece takes as long as its length at the new mean speed; where the cap does not bind, as before.
-    old_mean, new_mean = 0.5 * (v_old[1:] + v_old[:-1]), 0.5 * (v_new[1:] + v_new[:-1])
-    dt = np.diff(t)
-    capped = new_mean < old_mean - 1e-12
-    dt = np.where(capped, ds / np.maximum(new_mean, 1e-9), dt)
-    t_new = traj.times[0] + np.concatenate([[0.0], np.cumsum(dt)])
-    states = x.copy()
-    states[:, 5] = np.sign(x[:, 5]) * v_new + (x[:, 5] == 0) * v_new
-    controls = np.column_stack(
-        [
-            np.gradient(np.unwrap(x[:, 3]), t_new),
-            np.gradient(x[:, 4], t_new),
-            np.gradient(states[:, 5], t_new),
-        ]
-    )
-    return Trajectory(t_new, states, controls, ControlHold.LINEAR, sign=traj.sign)

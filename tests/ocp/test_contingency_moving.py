@@ -31,8 +31,7 @@ BALL = MovingObstacle((8.4, 10.4), ((7.5, 1.0, 1.5), (7.5, 5.0, 1.5)), radius=0.
 # commit 53df7e8), from the guide-only plain plan (no sampler: no dependence on the wall clock). Re-recorded when
 # the NLP's clearance gained the between-points allowance (the room walls moved in by it; the branches changed
 # by under 2e-8 s), and again when the broken branches got the plain plan's spatial resolution (intervals from
-# their distance, not their slower time: the NLP 27 % smaller; arrivals within 0.4 %). To the solver's tolerance
-# (1e-6): the warm start (the plain plan slowed through its crossing) moves the optimum by ~1e-7 s.
+# their distance, not their slower time: the NLP 27 % smaller; arrivals within 0.4 %).
 STATIC_PLAIN_S = 8.72344955038464
 STATIC = {  # mode: crossing time, branch durations (intact, plus, minus), nominal duration [s]
     ContingencyMode.NOMINAL: (
@@ -90,10 +89,10 @@ def test_a_static_rope_scene_plans_exactly_as_before():
     for mode, (crossing, durations, nominal) in STATIC.items():
         c = ContingencyOCP(pb, ContingencyOptions(mode), OCPOptions()).solve(res.trajectory)
         assert c.verified, c.reason
-        assert c.crossing_time_s == pytest.approx(crossing, abs=1e-6)
+        assert c.crossing_time_s == pytest.approx(crossing, abs=1e-9)
         for b, d in zip(c.branches, durations, strict=True):
-            assert b.duration_s == pytest.approx(d, abs=1e-6)
-        assert c.nominal.duration == pytest.approx(nominal, abs=1e-6)
+            assert b.duration_s == pytest.approx(d, abs=1e-9)
+        assert c.nominal.duration == pytest.approx(nominal, abs=1e-9)
     # Its NLP key carries no moving shape: the same key (and solver) as before.
     assert any(
         k == contingency._Key(k.n0, k.nb, k.counts, k.body, k.max_iter, k.tol) for k in contingency._CACHE
