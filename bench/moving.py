@@ -299,11 +299,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--counts", type=int, nargs="+", default=[3, 5, 8], help="moving obstacles per scene")
     ap.add_argument("--no-gate", action="store_true", help="skip the gate, doorway and clutter scenes")
+    ap.add_argument(
+        "--scenes", nargs="+", default=None, help="only these scenes (e.g. gate doorway traffic-3)"
+    )
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--csv", type=Path, default=None)
     ap.add_argument("--md", type=Path, default=None)
     args = ap.parse_args(argv)
     names = [f"traffic-{k}" for k in args.counts] + ([] if args.no_gate else list(SCENES))
+    if args.scenes:
+        names = [n for n in names if n in args.scenes]
     jobs = [(n, s) for n in names for s in range(args.seeds)]
     t0 = time.perf_counter()
     if args.workers > 1:
