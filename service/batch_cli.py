@@ -19,7 +19,9 @@ if TYPE_CHECKING:  # the planner's modules load only when a batch runs (the CLI 
 def add_parser(sub: Any) -> None:
     b = sub.add_parser("batch", help="plan many requests (listed, or a sweep over each) locally or on Ray")
     b.add_argument("requests", nargs="+", help="JSON plan requests; with --sweep, the bases of the sweep")
-    b.add_argument("--sweep", default=None, help="JSON sweep: seeds, starts, goals, grid (see docs/distributed.md)")
+    b.add_argument(
+        "--sweep", default=None, help="JSON sweep: seeds, starts, goals, grid (see docs/distributed.md)"
+    )
     b.add_argument("--ray-address", default=None, help="plan on this Ray cluster (auto: the local one)")
     b.add_argument("--workers", type=int, default=None, help="planning processes or Ray actors")
     b.add_argument("--out", required=True, help="results: .jsonl (full answers) or .csv")
