@@ -287,17 +287,7 @@ def _build(key: _Key) -> _Built:
 
 def _shape(key: _Key) -> NLPShape:
     """The size model's view of a key (``ocp.nlp_size``): phase 0 and three branches, one collocation each."""
-    m, body = key.moving, key.body
-    return NLPShape(
-        key.n0 + 3 * key.nb,
-        key.counts,
-        m.spheres,
-        m.boxes,
-        m.waypoints,
-        len(body.radii),
-        body.is_single_centered_sphere,
-        phases=4,
-    )
+    return NLPShape.of(key.n0 + 3 * key.nb, key.counts, key.moving, key.body, phases=4)
 
 
 def _get(key: _Key) -> tuple[_Built, bool]:

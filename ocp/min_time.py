@@ -300,13 +300,8 @@ def _build_fatrop(key: _ShapeKey, n_params: int) -> _Built:
 
 def _shape(key: _ShapeKey) -> NLPShape:
     """The size model's view of a key (``ocp.nlp_size``)."""
-    m = key.moving
-    body = key.body
     fatrop = key.solver is OCPSolver.FATROP
-    centred = body.is_single_centered_sphere
-    return NLPShape(
-        key.intervals, key.counts, m.spheres, m.boxes, m.waypoints, len(body.radii), centred, fatrop
-    )
+    return NLPShape.of(key.intervals, key.counts, key.moving, key.body, fatrop=fatrop)
 
 
 def _get(key: _ShapeKey, n_params: int = 0) -> tuple[_Built, bool]:

@@ -57,6 +57,31 @@ class NLPShape:
     fatrop: bool = False
     phases: int = 1
 
+    @classmethod
+    def of(
+        cls,
+        intervals: int,
+        statics: tuple[int, int, int],
+        moving: Any,
+        body: Any,
+        phases: int = 1,
+        fatrop: bool = False,
+    ) -> NLPShape:
+        """The shape of an NLP with ``intervals`` over all its ``phases``, the static obstacle counts, the padded
+        moving-obstacle shape ``moving`` (an ``ocp.obstacles.MovingShape``) and the ``body`` (a
+        ``core.vehicle.Body``)."""
+        return cls(
+            intervals,
+            statics,
+            moving.spheres,
+            moving.boxes,
+            moving.waypoints,
+            len(body.radii),
+            body.is_single_centered_sphere,
+            fatrop,
+            phases,
+        )
+
     @property
     def points(self) -> int:
         """Checked points: knots and midpoints of every phase."""

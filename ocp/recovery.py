@@ -185,17 +185,7 @@ def _build(key: _Key) -> _Built:
 
 
 def _shape(key: _Key) -> NLPShape:
-    m, body = key.moving, key.body
-    return NLPShape(
-        key.nd + key.nr,
-        key.counts,
-        m.spheres,
-        m.boxes,
-        m.waypoints,
-        len(body.radii),
-        body.is_single_centered_sphere,
-        phases=2,
-    )
+    return NLPShape.of(key.nd + key.nr, key.counts, key.moving, key.body, phases=2)
 
 
 def _get(key: _Key) -> tuple[_Built, bool]:
