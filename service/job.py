@@ -1,4 +1,5 @@
-"""A job as the service keeps it: its state (:class:`JobState`), its stored record and its event-log entries.
+"""A job as the service keeps it: its state (:class:`JobState`), its stored record and its event-log entries;
+a batch's entries and stored record (jobs grouped by a batch id).
 
 Plain dataclasses with no storage behind them: the store (``service.store``), the HTTP models and the SDK share
 them.
@@ -55,3 +56,22 @@ class EventRecord:
     stage: str
     data: dict[str, Any]
     wall_time: float
+
+
+@dataclass(frozen=True)
+class BatchEntry:
+    """One request of a batch to store: the sweep's values for it, the request, its budget [s]."""
+
+    params: dict[str, Any]
+    request: dict[str, Any]
+    budget_s: float
+
+
+@dataclass(frozen=True)
+class BatchRecord:
+    """A stored batch: its jobs in the batch's order, each with its sweep values (``params``)."""
+
+    id: str
+    created_at: float
+    params: list[dict[str, Any]]
+    jobs: list[JobRecord]

@@ -12,22 +12,18 @@ only. Calls block (up to the busy timeout): the service makes them from threads,
 from __future__ import annotations
 
 import collections
-import functools
-import json
 import logging
-import math
 import sqlite3
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ParamSpec, Protocol, TypeVar
+from typing import Any, Protocol
 
 from kinopt.core.errors import ErrorDetail
-from kinopt.service.errors import ServiceErrorCode
-from kinopt.service.job import STATE_EVENT, EventRecord, JobRecord, JobState
+from kinopt.service.job import BatchEntry, BatchRecord, EventRecord, JobRecord, JobState
+from kinopt.service.sql_store import SUMMARY_COLUMNS, SqlJobStore, dumps, faults
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +32,6 @@ DEFAULT_BUSY_TIMEOUT_S = 1.0
 # Opening the file (schema, WAL switch) happens once at start-up, before anything is served: a lock held by a
 # backup or a previous process shutting down may be waited for much longer than one request would be.
 OPEN_TIMEOUT_S = 30.0
-PURGE_BATCH = 500  # jobs deleted per transaction: a large purge never holds the write lock for long
 
 
 class StoreUnavailable(Exception):
@@ -64,44 +59,6 @@ def _is_fault(exc: sqlite3.Error) -> bool:
     if isinstance(exc, sqlite3.IntegrityError | sqlite3.ProgrammingError | sqlite3.NotSupportedError):
         return False
     return isinstance(exc, sqlite3.DatabaseError)
-
-
-_P = ParamSpec("_P")
-_R = TypeVar("_R")
-
-
-def _faults(fn: Callable[_P, _R]) -> Callable[_P, _R]:
-    """Raise the store's faults as :class:`StoreUnavailable`."""
-
-    @functools.wraps(fn)
-    def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
-        try:
-            return fn(*args, **kwargs)
-        except sqlite3.Error as exc:
-            if not _is_fault(exc):
-                raise
-            raise StoreUnavailable(_classify(exc)) from exc
-
-    return wrapper
-
-
-@dataclass(frozen=True)
-class BatchEntry:
-    """One request of a batch to store: the sweep's values for it, the request, its budget [s]."""
-
-    params: dict[str, Any]
-    request: dict[str, Any]
-    budget_s: float
-
-
-@dataclass(frozen=True)
-class BatchRecord:
-    """A stored batch: its jobs in the batch's order, each with its sweep values (``params``)."""
-
-    id: str
-    created_at: float
-    params: list[dict[str, Any]]
-    jobs: list[JobRecord]
 
 
 @dataclass(frozen=True)
@@ -162,23 +119,6 @@ class JobStore(Protocol):
     def close(self) -> None: ...
 
 
-def _clean(value: Any) -> Any:
-    """JSON-safe copy: numpy scalars to Python, non-finite floats to None (JSON has no NaN)."""
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):  # numpy scalar
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def dumps(value: Any) -> str:
-    return json.dumps(_clean(value), separators=(",", ":"), allow_nan=False)
-
-
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
     seq          INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -215,14 +155,11 @@ CREATE TABLE IF NOT EXISTS batch_jobs (
 CREATE INDEX IF NOT EXISTS batch_jobs_by_job ON batch_jobs (job_id);
 """
 
-_SUMMARY_COLUMNS = (
-    "seq, id, state, request, budget_s, created_at, started_at, finished_at, attempts, plan_status, error"
-)
 
-
-class SqliteJobStore:
+class SqliteJobStore(SqlJobStore[sqlite3.Connection]):
     """:class:`JobStore` in one SQLite file (WAL journal, ``synchronous=NORMAL``: a commit survives a process
-    crash; an OS crash may lose the last commits, never corrupt the file).
+    crash; an OS crash may lose the last commits, never corrupt the file). The statements it shares with the
+    PostgreSQL store are :class:`~service.sql_store.SqlJobStore`'s.
 
     One connection per thread, so reads run side by side (WAL readers do not wait for a writer) and a read
     answers even while another process holds the write lock. Writes are serialised by a lock in this process
@@ -233,18 +170,18 @@ class SqliteJobStore:
     left running, and there is no other replica to heartbeat to or forward a cancel to."""
 
     shared = False
+    _PLACEHOLDER = "?"
+    _FOR_UPDATE = ""  # a write transaction holds the whole file (BEGIN IMMEDIATE)
+    _ERROR = sqlite3.Error
 
     def __init__(self, path: str | Path, busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S) -> None:
         if str(path) == ":memory:":
             raise ValueError("the job store needs a file (each thread opens its own connection)")
+        super().__init__()
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.busy_timeout_s = busy_timeout_s
         self._write_lock = threading.Lock()
-        self._local = threading.local()
-        self._connections: list[sqlite3.Connection] = []
-        self._connections_lock = threading.Lock()
-        self._closed = False
         db = sqlite3.connect(str(self.path), isolation_level=None, timeout=OPEN_TIMEOUT_S)
         try:
             db.execute("PRAGMA journal_mode=WAL")  # persistent: stored in the file
@@ -280,28 +217,13 @@ class SqliteJobStore:
     def _tx(self) -> _Transaction:
         return _Transaction(self._conn(), self._write_lock, self.busy_timeout_s)
 
-    def _read(self, sql: str, args: tuple[Any, ...] = ()) -> list[sqlite3.Row]:
-        return list(self._conn().execute(sql, args).fetchall())
+    def _fault(self, exc: Exception) -> Exception | None:
+        if isinstance(exc, sqlite3.Error) and _is_fault(exc):
+            return StoreUnavailable(_classify(exc))
+        return None
 
-    @staticmethod
-    def _record(row: sqlite3.Row, with_result: bool) -> JobRecord:
-        return JobRecord(
-            seq=int(row["seq"]),
-            id=str(row["id"]),
-            state=JobState(row["state"]),
-            request=json.loads(row["request"]),
-            budget_s=float(row["budget_s"]),
-            created_at=float(row["created_at"]),
-            started_at=row["started_at"],
-            finished_at=row["finished_at"],
-            attempts=int(row["attempts"]),
-            plan_status=row["plan_status"],
-            error=json.loads(row["error"]) if row["error"] else None,
-            result=json.loads(row["result"]) if with_result and row["result"] else None,
-        )
-
-    @staticmethod
     def _event(
+        self,
         db: sqlite3.Connection,
         job_id: str,
         kind: str,
@@ -320,86 +242,16 @@ class SqliteJobStore:
         )
         return seq
 
-    def _state_event(self, db: sqlite3.Connection, job_id: str, state: JobState, **data: Any) -> None:
-        self._event(db, job_id, STATE_EVENT, "job", {"state": str(state), **data})
+    def _insert_job(
+        self, db: sqlite3.Connection, sql: str, args: tuple[Any, ...], job_id: str
+    ) -> sqlite3.Row:
+        # No RETURNING: SQLite has it only from 3.35, older than some systems' Python builds
+        db.execute(sql, args)
+        row: sqlite3.Row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return row
 
-    # --- JobStore ----------------------------------------------------------------------------------------
-    @_faults
-    def create(self, request: dict[str, Any], budget_s: float) -> JobRecord:
-        job_id = uuid.uuid4().hex
-        now = time.time()
-        with self._tx() as db:
-            db.execute(
-                "INSERT INTO jobs (id, state, request, budget_s, created_at) VALUES (?, ?, ?, ?, ?)",
-                (job_id, str(JobState.QUEUED), dumps(request), budget_s, now),
-            )
-            self._state_event(db, job_id, JobState.QUEUED)
-            row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
-        return self._record(row, with_result=True)
-
-    @_faults
-    def create_finished(
-        self, request: dict[str, Any], budget_s: float, plan_status: str, result: dict[str, Any]
-    ) -> JobRecord:
-        """Record work done outside the queue (a replan) as a succeeded job, in one transaction, so the
-        dispatcher never sees it queued."""
-        job_id = uuid.uuid4().hex
-        now = time.time()
-        state = JobState.SUCCEEDED
-        with self._tx() as db:
-            db.execute(
-                "INSERT INTO jobs (id, state, request, budget_s, created_at, started_at, finished_at, attempts, "
-                "plan_status, result) VALUES (?, ?, ?, ?, ?, ?, ?, 1, ?, ?)",
-                (job_id, str(state), dumps(request), budget_s, now, now, now, plan_status, dumps(result)),
-            )
-            self._state_event(db, job_id, state, plan_status=plan_status)
-            row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
-        return self._record(row, with_result=True)
-
-    @_faults
-    def get(self, job_id: str) -> JobRecord | None:
-        rows = self._read("SELECT * FROM jobs WHERE id = ?", (job_id,))
-        return self._record(rows[0], with_result=True) if rows else None
-
-    @_faults
-    def state(self, job_id: str) -> JobState | None:
-        """The job's state alone (None: no such job): what an event stream checks between events."""
-        rows = self._read("SELECT state FROM jobs WHERE id = ?", (job_id,))
-        return JobState(rows[0][0]) if rows else None
-
-    @_faults
-    def list_jobs(
-        self, limit: int, before_seq: int | None = None, state: JobState | None = None
-    ) -> list[JobRecord]:
-        """Newest first; ``before_seq`` continues a page (the ``seq`` of its last job)."""
-        where: list[str] = []
-        args: list[Any] = []
-        if before_seq is not None:
-            where.append("seq < ?")
-            args.append(before_seq)
-        if state is not None:
-            where.append("state = ?")
-            args.append(str(state))
-        sql = f"SELECT {_SUMMARY_COLUMNS} FROM jobs"
-        if where:
-            sql += " WHERE " + " AND ".join(where)
-        sql += " ORDER BY seq DESC LIMIT ?"
-        rows = self._read(sql, (*args, limit))
-        return [self._record(r, with_result=False) for r in rows]
-
-    @_faults
-    def count(self, state: JobState) -> int:
-        return int(self._read("SELECT COUNT(*) FROM jobs WHERE state = ?", (str(state),))[0][0])
-
-    @_faults
-    def oldest_queued(self) -> JobRecord | None:
-        rows = self._read(
-            f"SELECT {_SUMMARY_COLUMNS} FROM jobs WHERE state = ? ORDER BY seq LIMIT 1",
-            (str(JobState.QUEUED),),
-        )
-        return self._record(rows[0], with_result=False) if rows else None
-
-    @_faults
+    # --- JobStore (the rest is SqlJobStore's) ------------------------------------------------------------
+    @faults
     def mark_running(self, job_id: str) -> JobRecord | None:
         """queued -> running, one more attempt. None if the job is no longer queued (cancelled meanwhile)."""
         with self._tx() as db:
@@ -409,11 +261,11 @@ class SqliteJobStore:
             )
             if cur.rowcount == 0:
                 return None
-            row = db.execute(f"SELECT {_SUMMARY_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            row = db.execute(f"SELECT {SUMMARY_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
             self._state_event(db, job_id, JobState.RUNNING, attempt=int(row["attempts"]))
         return self._record(row, with_result=False)
 
-    @_faults
+    @faults
     def claim_next(self) -> JobRecord | None:
         """The oldest queued job, moved to running (one transaction); None when nothing is queued."""
         with self._tx() as db:
@@ -427,49 +279,9 @@ class SqliteJobStore:
                 "UPDATE jobs SET state = ?, started_at = ?, attempts = attempts + 1 WHERE id = ?",
                 (str(JobState.RUNNING), time.time(), job_id),
             )
-            row = db.execute(f"SELECT {_SUMMARY_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            row = db.execute(f"SELECT {SUMMARY_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
             self._state_event(db, job_id, JobState.RUNNING, attempt=int(row["attempts"]))
         return self._record(row, with_result=False)
-
-    @_faults
-    def create_batch(self, items: list[BatchEntry]) -> BatchRecord:
-        """Every request of a batch as a queued job, in one transaction (all or none), grouped by a new batch
-        id."""
-        batch_id = uuid.uuid4().hex
-        now = time.time()
-        with self._tx() as db:
-            for idx, item in enumerate(items):
-                job_id = uuid.uuid4().hex
-                db.execute(
-                    "INSERT INTO jobs (id, state, request, budget_s, created_at) VALUES (?, ?, ?, ?, ?)",
-                    (job_id, str(JobState.QUEUED), dumps(item.request), item.budget_s, now),
-                )
-                self._state_event(db, job_id, JobState.QUEUED)
-                db.execute(
-                    "INSERT INTO batch_jobs (batch_id, idx, job_id, params, created_at) VALUES (?, ?, ?, ?, ?)",
-                    (batch_id, idx, job_id, dumps(item.params), now),
-                )
-        record = self.batch(batch_id, with_results=False)
-        assert record is not None
-        return record
-
-    @_faults
-    def batch(self, batch_id: str, with_results: bool) -> BatchRecord | None:
-        """The batch's jobs in order (None: no such batch, or all its jobs were purged)."""
-        columns = "j.*" if with_results else ", ".join(f"j.{c.strip()}" for c in _SUMMARY_COLUMNS.split(","))
-        rows = self._read(
-            f"SELECT b.params AS batch_params, b.created_at AS batch_created, {columns} FROM batch_jobs b "
-            "JOIN jobs j ON j.id = b.job_id WHERE b.batch_id = ? ORDER BY b.idx",
-            (batch_id,),
-        )
-        if not rows:
-            return None
-        return BatchRecord(
-            batch_id,
-            float(rows[0]["batch_created"]),
-            [json.loads(r["batch_params"]) for r in rows],
-            [self._record(r, with_result=with_results) for r in rows],
-        )
 
     def heartbeat(self) -> list[str]:
         """Nothing to do: no other process serves these jobs (no cancel can come from elsewhere)."""
@@ -479,7 +291,7 @@ class SqliteJobStore:
         """No other process runs this store's jobs: nothing to forward."""
         return False
 
-    @_faults
+    @faults
     def finish(
         self,
         job_id: str,
@@ -491,34 +303,19 @@ class SqliteJobStore:
     ) -> bool:
         """Move a job that is not yet finished (and is in ``only_from``, if given) to a terminal state.
         False if it was not in such a state. ``error`` is stored as ``ErrorDetail.to_dict()``."""
-        if not state.terminal:
-            raise ValueError(f"{state} is not a terminal state")
-        sources = [only_from] if only_from is not None else [JobState.QUEUED, JobState.RUNNING]
+        sources = self._finish_sources(state, only_from)
         with self._tx() as db:
             cur = db.execute(
                 "UPDATE jobs SET state = ?, finished_at = ?, plan_status = ?, result = ?, error = ? "
                 f"WHERE id = ? AND state IN ({', '.join('?' * len(sources))})",
-                (
-                    str(state),
-                    time.time(),
-                    plan_status,
-                    dumps(result) if result is not None else None,
-                    dumps(error.to_dict()) if error is not None else None,
-                    job_id,
-                    *map(str, sources),
-                ),
+                (*self._finish_values(state, plan_status, result, error), job_id, *map(str, sources)),
             )
             if cur.rowcount == 0:
                 return False
-            extra: dict[str, Any] = {}
-            if plan_status is not None:
-                extra["plan_status"] = plan_status
-            if error is not None:
-                extra["error"] = error.to_dict()
-            self._state_event(db, job_id, state, **extra)
+            self._finished_event(db, job_id, state, plan_status, error)
         return True
 
-    @_faults
+    @faults
     def requeue(self, job_id: str, count_attempt: bool) -> bool:
         """running -> queued (the server stops). ``count_attempt=False`` gives the attempt back: a graceful
         shutdown is not the job's fault; a crash found at start-up is counted."""
@@ -532,63 +329,12 @@ class SqliteJobStore:
             self._state_event(db, job_id, JobState.QUEUED, reason="server restart")
         return True
 
-    @_faults
+    @faults
     def append_event(self, job_id: str, kind: str, stage: str, data: dict[str, Any], wall_time: float) -> int:
         with self._tx() as db:
             return self._event(db, job_id, kind, stage, data, wall_time)
 
-    @_faults
-    def append_events(self, job_id: str, events: list[dict[str, Any]]) -> int:
-        """Several ``{kind, stage, data, wall_time}`` events in one transaction; returns the last seq (0 when
-        the job no longer exists: its events are not kept)."""
-        seq = 0
-        with self._tx() as db:
-            if db.execute("SELECT 1 FROM jobs WHERE id = ?", (job_id,)).fetchone() is None:
-                return 0
-            for ev in events:
-                seq = self._event(
-                    db, job_id, str(ev["kind"]), str(ev["stage"]), dict(ev["data"]), float(ev["wall_time"])
-                )
-        return seq
-
-    @_faults
-    def events(self, job_id: str, after_seq: int = 0) -> list[EventRecord]:
-        rows = self._read(
-            "SELECT seq, kind, stage, data, wall_time FROM events WHERE job_id = ? AND seq > ? ORDER BY seq",
-            (job_id, after_seq),
-        )
-        return [EventRecord(int(r[0]), r[1], r[2], json.loads(r[3]), float(r[4])) for r in rows]
-
-    @_faults
-    def delete(self, job_id: str) -> bool:
-        """Remove a finished job and its events. False if there is no such job or it is not finished."""
-        terminal = [str(s) for s in JobState if s.terminal]
-        with self._tx() as db:
-            cur = db.execute(
-                f"DELETE FROM jobs WHERE id = ? AND state IN ({', '.join('?' * len(terminal))})",
-                (job_id, *terminal),
-            )
-            return cur.rowcount > 0
-
-    @_faults
-    def purge(self, finished_before: float) -> int:
-        """Remove the jobs (and their events) that finished before ``finished_before`` (``time.time()``);
-        returns how many. In batches, so that other writers wait for one batch at most."""
-        terminal = [str(s) for s in JobState if s.terminal]
-        total = 0
-        while True:
-            with self._tx() as db:
-                cur = db.execute(
-                    "DELETE FROM jobs WHERE seq IN (SELECT seq FROM jobs WHERE finished_at < ? AND state IN "
-                    f"({', '.join('?' * len(terminal))}) ORDER BY seq LIMIT ?)",
-                    (finished_before, *terminal, PURGE_BATCH),
-                )
-                removed = cur.rowcount
-            total += removed
-            if removed < PURGE_BATCH:
-                return total
-
-    @_faults
+    @faults
     def check(self) -> None:
         """Raise :class:`StoreUnavailable` unless the store can be read and written now (readiness): reads the
         schema and opens (then rolls back) a write transaction, each within the busy timeout."""
@@ -597,7 +343,7 @@ class SqliteJobStore:
         with self._tx():
             pass
 
-    @_faults
+    @faults
     def recover(self, max_attempts: int) -> Recovery:
         """At start-up: jobs found running were interrupted by a crash. Re-queue those with attempts left;
         fail the others with reason ``interrupted``. Queued jobs simply stay queued."""
@@ -608,24 +354,11 @@ class SqliteJobStore:
         for row in rows:
             job_id, attempts = str(row[0]), int(row[1])
             if attempts >= max_attempts:
-                error = ErrorDetail(
-                    ServiceErrorCode.INTERRUPTED, f"the server stopped while the job ran, {attempts} times"
-                )
-                if self.finish(job_id, JobState.FAILED, error=error):
+                if self.finish(job_id, JobState.FAILED, error=self._interrupted(attempts)):
                     failed.append(job_id)
             elif self.requeue(job_id, count_attempt=True):
                 requeued.append(job_id)
         return Recovery(requeued, failed)
-
-    def close(self) -> None:
-        self._closed = True
-        with self._connections_lock:
-            connections, self._connections = self._connections, []
-        for db in connections:
-            try:
-                db.close()
-            except sqlite3.Error:  # closing a connection another thread is using: it fails on its own
-                log.debug("job store connection did not close cleanly", exc_info=True)
 
 
 class _Transaction:

@@ -5,6 +5,7 @@ replicas, and connection faults as StoreUnavailable."""
 from __future__ import annotations
 
 import threading
+import time
 from collections import Counter
 from typing import Any
 
@@ -87,6 +88,31 @@ def test_lifecycle_and_state_events(pg_url: str) -> None:
     assert [j.id for j in store.list_jobs(10)] == [rec.id]
     assert store.delete(rec.id) and store.get(rec.id) is None and store.events(rec.id) == []
     store.check()
+    store.close()
+
+
+def test_finished_work_delete_and_purge_in_batches(pg_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    import kinopt.service.sql_store as module
+
+    monkeypatch.setattr(module, "PURGE_BATCH", 2)
+    store = _store(pg_url, "a")
+    done = store.create_finished(REQUEST, 5.0, "optimal", {"ok": 1})
+    assert done.state is JobState.SUCCEEDED and done.attempts == 1 and done.result == {"ok": 1}
+    assert done.started_at == done.finished_at == done.created_at
+    assert [(e.kind, e.data) for e in store.events(done.id)] == [
+        ("state", {"state": "succeeded", "plan_status": "optimal"})
+    ]
+    queued = store.create(REQUEST, 1.0)
+    assert not store.delete(queued.id)  # not finished: kept
+    assert store.delete(done.id) and store.get(done.id) is None and not store.delete(done.id)
+    ids = [store.create(REQUEST, 1.0).id for _ in range(5)]
+    for job_id in ids:
+        assert store.finish(job_id, JobState.CANCELLED)
+    with psycopg.connect(pg_url, autocommit=True) as conn:  # one finished job is newer than the cutoff
+        conn.execute("UPDATE jobs SET finished_at = finished_at + 3600 WHERE id = %s", (ids[0],))
+    assert store.purge(time.time() + 60.0) == 4  # in three batches of at most 2
+    assert [j.id for j in store.list_jobs(10)] == [ids[0], queued.id]
+    assert store.events(ids[1]) == []  # the events go with the job
     store.close()
 
 

@@ -178,7 +178,7 @@ def test_purge_removes_finished_jobs_older_than_the_cutoff(store: SqliteJobStore
 
 
 def test_purge_in_batches_removes_every_match(store: SqliteJobStore, monkeypatch: pytest.MonkeyPatch) -> None:
-    import kinopt.service.store as module
+    import kinopt.service.sql_store as module  # purge is the SQL stores' shared statement
 
     monkeypatch.setattr(module, "PURGE_BATCH", 2)
     ids = [store.create(REQ, 1.0).id for _ in range(5)]
