@@ -34,9 +34,8 @@ from typing import Any
 import psycopg
 from psycopg.rows import dict_row, tuple_row
 
-from kinopt.core.errors import ErrorDetail
 from kinopt.service.job import JobRecord, JobState
-from kinopt.service.sql_store import SUMMARY_COLUMNS, SqlJobStore, dumps, faults
+from kinopt.service.sql_store import SUMMARY_COLUMNS, SqlJobStore, faults
 from kinopt.service.store import Recovery, StoreUnavailable
 
 log = logging.getLogger(__name__)
@@ -223,21 +222,13 @@ class PostgresJobStore(SqlJobStore[psycopg.Connection[Any]]):
         self._drop_connection()
         return StoreUnavailable(_classify(exc))
 
-    def _event(
-        self,
-        conn: psycopg.Connection[Any],
-        job_id: str,
-        kind: str,
-        stage: str,
-        data: dict[str, Any],
-        wall_time: float | None = None,
-    ) -> int:
-        """Append one event; the caller holds the job's row lock (an UPDATE of it, or ``FOR UPDATE``), so
-        two replicas never pick the same seq."""
+    def _insert_event(self, conn: psycopg.Connection[Any], job_id: str, values: tuple[Any, ...]) -> int:
+        """The caller holds the job's row lock (an UPDATE of it, or ``FOR UPDATE``), so two replicas never pick
+        the same seq."""
         row = conn.execute(
             "INSERT INTO events (job_id, seq, kind, stage, data, wall_time) "
             "SELECT %s, COALESCE(MAX(seq), 0) + 1, %s, %s, %s, %s FROM events WHERE job_id = %s RETURNING seq",
-            (job_id, kind, stage, dumps(data), time.time() if wall_time is None else wall_time, job_id),
+            (job_id, *values, job_id),
         ).fetchone()
         assert row is not None
         return int(row["seq"])
@@ -284,48 +275,28 @@ class PostgresJobStore(SqlJobStore[psycopg.Connection[Any]]):
         with self._tx() as conn:
             return self._claim(conn, "", ())
 
-    @faults
-    def finish(
-        self,
-        job_id: str,
-        state: JobState,
-        plan_status: str | None = None,
-        result: dict[str, Any] | None = None,
-        error: ErrorDetail | None = None,
-        only_from: JobState | None = None,
+    def _set_finished(
+        self, conn: psycopg.Connection[Any], job_id: str, sources: list[JobState], values: tuple[Any, ...]
     ) -> bool:
-        """As :meth:`SqliteJobStore.finish`; a running job only if this replica owns it."""
-        sources = self._finish_sources(state, only_from)
-        with self._tx() as conn:
-            return self._finish(conn, job_id, state, sources, plan_status, result, error, self.owner)
+        """A running job only if this replica owns it."""
+        return self._set_finished_of(conn, job_id, sources, values, self.owner)
 
-    def _finish(
+    def _set_finished_of(
         self,
         conn: psycopg.Connection[Any],
         job_id: str,
-        state: JobState,
         sources: list[JobState],
-        plan_status: str | None,
-        result: dict[str, Any] | None,
-        error: ErrorDetail | None,
+        values: tuple[Any, ...],
         owner: str | None,
     ) -> bool:
+        """:meth:`_set_finished` of a job that ``owner`` runs, if it is running."""
         cur = conn.execute(
             "UPDATE jobs SET state = %s, finished_at = %s, plan_status = %s, result = %s, error = %s, "
             "owner = NULL, cancel_requested = FALSE "
             "WHERE id = %s AND state = ANY(%s) AND (state <> %s OR owner IS NOT DISTINCT FROM %s)",
-            (
-                *self._finish_values(state, plan_status, result, error),
-                job_id,
-                [str(s) for s in sources],
-                str(JobState.RUNNING),
-                owner,
-            ),
+            (*values, job_id, [str(s) for s in sources], str(JobState.RUNNING), owner),
         )
-        if cur.rowcount == 0:
-            return False
-        self._finished_event(conn, job_id, state, plan_status, error)
-        return True
+        return cur.rowcount > 0
 
     @faults
     def requeue(self, job_id: str, count_attempt: bool) -> bool:
@@ -402,9 +373,9 @@ class PostgresJobStore(SqlJobStore[psycopg.Connection[Any]]):
             with self._tx() as conn:
                 if attempts >= max_attempts:
                     error = self._interrupted(attempts)
-                    if self._finish(
-                        conn, job_id, JobState.FAILED, [JobState.RUNNING], None, None, error, owner
-                    ):
+                    values = self._finish_values(JobState.FAILED, None, None, error)
+                    if self._set_finished_of(conn, job_id, [JobState.RUNNING], values, owner):
+                        self._finished_event(conn, job_id, JobState.FAILED, None, error)
                         failed.append(job_id)
                 elif self._requeue(conn, job_id, True, owner, "server restart"):
                     requeued.append(job_id)

@@ -128,16 +128,13 @@ class SqlJobStore(abc.ABC, Generic[_C]):
         disk), else None (a bug: it is raised as it is)."""
 
     @abc.abstractmethod
-    def _event(
-        self,
-        db: _C,
-        job_id: str,
-        kind: str,
-        stage: str,
-        data: dict[str, Any],
-        wall_time: float | None = None,
-    ) -> int:
-        """Append one event to the job's log in the open transaction; returns its seq."""
+    def _insert_event(self, db: _C, job_id: str, values: tuple[Any, ...]) -> int:
+        """Append an event (``values``: kind, stage, data as JSON, wall time) to the job's log with the next
+        seq, in the open transaction; returns the seq."""
+
+    @abc.abstractmethod
+    def _set_finished(self, db: _C, job_id: str, sources: list[JobState], values: tuple[Any, ...]) -> bool:
+        """Set the job's :meth:`_finish_values` if it is in one of ``sources``; False if it was not."""
 
     @abc.abstractmethod
     def _insert_job(self, db: _C, sql: str, args: tuple[Any, ...], job_id: str) -> Any:
@@ -167,6 +164,20 @@ class SqlJobStore(abc.ABC, Generic[_C]):
             result=json.loads(row["result"]) if with_result and row["result"] else None,
         )
 
+    def _event(
+        self,
+        db: _C,
+        job_id: str,
+        kind: str,
+        stage: str,
+        data: dict[str, Any],
+        wall_time: float | None = None,
+    ) -> int:
+        """Append one event to the job's log in the open transaction; returns its seq."""
+        return self._insert_event(
+            db, job_id, (kind, stage, dumps(data), time.time() if wall_time is None else wall_time)
+        )
+
     def _state_event(self, db: _C, job_id: str, state: JobState, **data: Any) -> None:
         self._event(db, job_id, STATE_EVENT, "job", {"state": str(state), **data})
 
@@ -176,13 +187,6 @@ class SqlJobStore(abc.ABC, Generic[_C]):
             self._sql(f"SELECT 1 FROM jobs WHERE id = ?{self._FOR_UPDATE}"), (job_id,)
         ).fetchone()
         return found is not None
-
-    @staticmethod
-    def _finish_sources(state: JobState, only_from: JobState | None) -> list[JobState]:
-        """The states :meth:`finish` moves a job from (``ValueError`` unless ``state`` is terminal)."""
-        if not state.terminal:
-            raise ValueError(f"{state} is not a terminal state")
-        return [only_from] if only_from is not None else [JobState.QUEUED, JobState.RUNNING]
 
     @staticmethod
     def _finish_values(
@@ -296,6 +300,29 @@ class SqlJobStore(abc.ABC, Generic[_C]):
             (str(JobState.QUEUED),),
         )
         return self._record(rows[0], with_result=False) if rows else None
+
+    @faults
+    def finish(
+        self,
+        job_id: str,
+        state: JobState,
+        plan_status: str | None = None,
+        result: dict[str, Any] | None = None,
+        error: ErrorDetail | None = None,
+        only_from: JobState | None = None,
+    ) -> bool:
+        """Move a job that is not yet finished (and is in ``only_from``, if given) to a terminal state.
+        False if it was not in such a state. ``error`` is stored as ``ErrorDetail.to_dict()``."""
+        if not state.terminal:
+            raise ValueError(f"{state} is not a terminal state")
+        sources = [only_from] if only_from is not None else [JobState.QUEUED, JobState.RUNNING]
+        with self._tx() as db:
+            if not self._set_finished(
+                db, job_id, sources, self._finish_values(state, plan_status, result, error)
+            ):
+                return False
+            self._finished_event(db, job_id, state, plan_status, error)
+        return True
 
     @faults
     def append_events(self, job_id: str, events: list[dict[str, Any]]) -> int:

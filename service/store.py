@@ -23,7 +23,7 @@ from typing import Any, Protocol
 
 from kinopt.core.errors import ErrorDetail
 from kinopt.service.job import BatchEntry, BatchRecord, EventRecord, JobRecord, JobState
-from kinopt.service.sql_store import SUMMARY_COLUMNS, SqlJobStore, dumps, faults
+from kinopt.service.sql_store import SUMMARY_COLUMNS, SqlJobStore, faults
 
 log = logging.getLogger(__name__)
 
@@ -222,23 +222,15 @@ class SqliteJobStore(SqlJobStore[sqlite3.Connection]):
             return StoreUnavailable(_classify(exc))
         return None
 
-    def _event(
-        self,
-        db: sqlite3.Connection,
-        job_id: str,
-        kind: str,
-        stage: str,
-        data: dict[str, Any],
-        wall_time: float | None = None,
-    ) -> int:
-        seq = int(
-            db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM events WHERE job_id = ?", (job_id,)).fetchone()[
-                0
-            ]
-        )
+    def _insert_event(self, db: sqlite3.Connection, job_id: str, values: tuple[Any, ...]) -> int:
+        # two statements: the write transaction holds the whole file, nobody else takes a seq meanwhile
+        row = db.execute(
+            "SELECT COALESCE(MAX(seq), 0) + 1 FROM events WHERE job_id = ?", (job_id,)
+        ).fetchone()
+        seq = int(row[0])
         db.execute(
             "INSERT INTO events (job_id, seq, kind, stage, data, wall_time) VALUES (?, ?, ?, ?, ?, ?)",
-            (job_id, seq, kind, stage, dumps(data), time.time() if wall_time is None else wall_time),
+            (job_id, seq, *values),
         )
         return seq
 
@@ -291,29 +283,15 @@ class SqliteJobStore(SqlJobStore[sqlite3.Connection]):
         """No other process runs this store's jobs: nothing to forward."""
         return False
 
-    @faults
-    def finish(
-        self,
-        job_id: str,
-        state: JobState,
-        plan_status: str | None = None,
-        result: dict[str, Any] | None = None,
-        error: ErrorDetail | None = None,
-        only_from: JobState | None = None,
+    def _set_finished(
+        self, db: sqlite3.Connection, job_id: str, sources: list[JobState], values: tuple[Any, ...]
     ) -> bool:
-        """Move a job that is not yet finished (and is in ``only_from``, if given) to a terminal state.
-        False if it was not in such a state. ``error`` is stored as ``ErrorDetail.to_dict()``."""
-        sources = self._finish_sources(state, only_from)
-        with self._tx() as db:
-            cur = db.execute(
-                "UPDATE jobs SET state = ?, finished_at = ?, plan_status = ?, result = ?, error = ? "
-                f"WHERE id = ? AND state IN ({', '.join('?' * len(sources))})",
-                (*self._finish_values(state, plan_status, result, error), job_id, *map(str, sources)),
-            )
-            if cur.rowcount == 0:
-                return False
-            self._finished_event(db, job_id, state, plan_status, error)
-        return True
+        cur = db.execute(
+            "UPDATE jobs SET state = ?, finished_at = ?, plan_status = ?, result = ?, error = ? "
+            f"WHERE id = ? AND state IN ({', '.join('?' * len(sources))})",
+            (*values, job_id, *map(str, sources)),
+        )
+        return cur.rowcount > 0
 
     @faults
     def requeue(self, job_id: str, count_attempt: bool) -> bool:
