@@ -3,10 +3,11 @@
 
 Both keep the same tables (``jobs``, ``events``, ``batch_jobs``) and most of their statements are the same SQL;
 those are written here once, with ``?`` for a parameter (:meth:`SqlJobStore._sql` turns it into the driver's
-placeholder, so a shared statement holds no other ``?`` and no ``%``). A subclass supplies the connections and
-transactions (:meth:`~SqlJobStore._conn`, :meth:`~SqlJobStore._tx`), which of its driver's errors are store
-faults (:meth:`~SqlJobStore._fault`, applied by :func:`faults`) and what really differs: how an event takes its
-``seq``, how a new job's row is read back, claiming, leases, cancels, recovery and the schema.
+placeholder: a shared statement may hold no other ``?``, nor a ``%``, which psycopg would read as one). A
+subclass supplies the connections and transactions (:meth:`~SqlJobStore._conn`, :meth:`~SqlJobStore._tx`), which
+of its driver's errors are store faults (:meth:`~SqlJobStore._fault`, applied by :func:`faults`) and what really
+differs: how an event takes its ``seq``, how a new job's row is read back, the owner guard of ``finish``,
+claiming, requeueing, leases, cancels, recovery, readiness and the schema.
 
 Both drivers' connections and rows fit here: ``execute(sql, args)`` returns a cursor (``fetchone``,
 ``fetchall``, ``rowcount``), and a row is read by column name (``sqlite3.Row``, psycopg's ``dict_row``).
