@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Mapping, Sequence
 from os import PathLike
 from typing import TYPE_CHECKING, Annotated, Any, Literal
@@ -29,7 +30,10 @@ from pydantic_core import PydanticCustomError, PydanticKnownError
 
 from kinopt.core.certificate import Certificate
 from kinopt.core.errors import InvalidRequestError, KinoptError
+from kinopt.core.geometry.asset import AssetSource, load_cloud, load_mesh, load_octomap
+from kinopt.core.geometry.mesh import MeshMode, MeshObstacle, extent_hint, posed_mesh, unit_scale
 from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.geometry.pointcloud import PointCloudObstacle, posed_cloud
 from kinopt.core.geometry.scene import Box, Cylinder, Obstacle, Room, RopePlane, Scene, Sphere
 from kinopt.core.planners.options import RRTOptions, Steering
 from kinopt.core.problem import GoalRegion, Objective, PlanningProblem
@@ -97,6 +101,8 @@ RULES_BEYOND_SCHEMA: dict[str, str] = {
     "waypoint_order": "waypoint times strictly increase (a deviation's: all after its time_s)",
     "until_order": "until_s is later than the motion's t0 (a deviation's: than its time_s)",
     "rope_points": "the rope plane's two points differ",
+    "asset_source": "a mesh, cloud or OctoMap gives exactly one of file, asset_id and its inline arrays",
+    "cloud_shape": "a point cloud gives exactly one of radius and voxel_size",
 }
 """The request rules JSON Schema cannot express (they relate two fields), by the pydantic error type a
 violation raises: the published schemas accept such requests, the models refuse them with these types, and
@@ -185,7 +191,98 @@ class CylinderModel(_Model):
         return self
 
 
-ObstacleModel = Annotated[BoxModel | SphereModel | CylinderModel, Field(discriminator="type")]
+MAX_INLINE_TRIANGLES = 20_000
+MAX_INLINE_POINTS = 50_000
+Units = Literal["m", "cm", "mm", "in", "ft"]
+Index = Annotated[int, Field(ge=0, le=2**31 - 1), NO_TEXT_OR_BOOL]
+
+
+class _AssetModel(_Model):
+    """Common to meshes, clouds and OctoMaps: where the geometry comes from (exactly one of ``file``,
+    ``asset_id`` or the inline arrays), and how it is posed: ``p_world = R(rpy) (scale * unit * p) +
+    position``."""
+
+    name: Name = ""
+    file: str | None = Field(
+        default=None,
+        max_length=4096,
+        description="path of the file, relative to the request file (CLI and library only; a server refuses "
+        "it); exactly one of file, asset_id and the inline arrays is given (not expressible in JSON Schema)",
+    )
+    asset_id: str | None = Field(
+        default=None,
+        pattern=r"^[0-9a-f]{64}$",
+        description="id of an asset uploaded with POST /v1/assets (its content's SHA-256)",
+    )
+    position: Vec3 = Field(default=(0.0, 0.0, 0.0), description="translation of the asset's origin [m]")
+    rpy: Vec3 = Field(default=(0.0, 0.0, 0.0), description="roll, pitch, yaw of the asset's frame [rad]")
+    scale: Positive = Field(default=1.0, description="uniform scale applied after the unit")
+    units: Units = Field(default="m", description="length unit of the file's coordinates")
+
+    def _sources(self, inline: bool) -> int:
+        return sum(x for x in (self.file is not None, self.asset_id is not None, inline))
+
+    def source(self) -> AssetSource:
+        return AssetSource(file=self.file, asset_id=self.asset_id)
+
+
+class MeshModel(_AssetModel):
+    """A triangle mesh (STL, OBJ, PLY, glTF/GLB, OFF): a watertight ``solid`` or thin ``surface`` sheets, chosen
+    explicitly."""
+
+    type: Literal["mesh"]
+    mode: MeshMode = Field(
+        description="solid: watertight, its inside is an obstacle; surface: only the triangles are (open meshes)"
+    )
+    vertices: list[Vec3] | None = Field(default=None, max_length=3 * MAX_INLINE_TRIANGLES)
+    faces: list[tuple[Index, Index, Index]] | None = Field(default=None, max_length=MAX_INLINE_TRIANGLES)
+
+    @model_validator(mode="after")
+    def _one_source(self) -> MeshModel:
+        if (self.vertices is None) != (self.faces is None):
+            raise _beyond_schema("asset_source", "give both vertices and faces, or neither")
+        if self._sources(self.vertices is not None) != 1:
+            raise _beyond_schema("asset_source", "give exactly one of file, asset_id and vertices/faces")
+        return self
+
+
+class PointCloudModel(_AssetModel):
+    """Points (PLY, XYZ/TXT/CSV, NPY, or inline), each a ball of ``radius`` or a cube of ``voxel_size`` [m]."""
+
+    type: Literal["point_cloud"]
+    points: list[Vec3] | None = Field(default=None, max_length=MAX_INLINE_POINTS)
+    radius: Positive | None = Field(
+        default=None,
+        description="ball around every point [m]; exactly one of radius and voxel_size is given (not "
+        "expressible in JSON Schema)",
+    )
+    voxel_size: Positive | None = Field(default=None, description="cube side around every point [m]")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> PointCloudModel:
+        if self._sources(self.points is not None) != 1:
+            raise _beyond_schema("asset_source", "give exactly one of file, asset_id and points")
+        if (self.radius is None) == (self.voxel_size is None):
+            raise _beyond_schema("cloud_shape", "give exactly one of radius and voxel_size")
+        return self
+
+
+class OctoMapModel(_AssetModel):
+    """An OctoMap (``.bt``, binary): its occupied leaves, each a cube of the leaf's size."""
+
+    type: Literal["octomap"]
+
+    @model_validator(mode="after")
+    def _one_source(self) -> OctoMapModel:
+        if self._sources(False) != 1:
+            raise _beyond_schema("asset_source", "give exactly one of file and asset_id")
+        return self
+
+
+ObstacleModel = Annotated[
+    BoxModel | SphereModel | CylinderModel | MeshModel | PointCloudModel | OctoMapModel,
+    Field(discriminator="type"),
+]
 
 
 class RopePlaneModel(_Model):
@@ -512,8 +609,42 @@ def _prefixed(exc: KinoptError, prefix: str) -> InvalidRequestError:
     return InvalidRequestError(exc.message, field=field, code=exc.code)
 
 
-def to_obstacle(model: BoxModel | SphereModel | CylinderModel) -> Obstacle:
-    """The core obstacle of a validated model."""
+AssetObstacleModel = MeshModel | PointCloudModel | OctoMapModel
+PrimitiveModel = BoxModel | SphereModel | CylinderModel
+
+
+def to_asset_obstacle(model: AssetObstacleModel, base_dir: str | None = None) -> Obstacle:
+    """The core mesh or cloud of a validated model: its file (relative to ``base_dir``), uploaded asset or
+    inline arrays, posed (raises ``InvalidSceneError``/``InvalidRequestError`` naming the field)."""
+    pose: dict[str, Any] = {
+        "position": model.position,
+        "rpy": model.rpy,
+        "scale": model.scale,
+        "units": model.units,
+        "name": model.name,
+    }
+    if isinstance(model, MeshModel):
+        if model.vertices is not None and model.faces is not None:
+            v, f, where = np.asarray(model.vertices, dtype=float), np.asarray(model.faces), "inline mesh"
+        else:
+            v, f, where = load_mesh(model.source(), base_dir)
+        return posed_mesh(v, f, mode=model.mode, source=where, **pose)
+    if isinstance(model, PointCloudModel):
+        if model.points is not None:
+            pts, where = np.asarray(model.points, dtype=float).reshape(-1, 3), "inline cloud"
+        else:
+            pts, where = load_cloud(model.source(), base_dir)
+        return posed_cloud(pts, radius=model.radius, voxel_size=model.voxel_size, source=where, **pose)
+    centers, sizes, where = load_octomap(model.source(), base_dir)
+    # Leaf sizes are in the file's unit, as its coordinates.
+    sizes = sizes * unit_scale(model.units, model.scale, "")
+    return posed_cloud(centers, voxel_size=sizes, source=where, kind="octomap", **pose)
+
+
+def to_obstacle(model: PrimitiveModel | AssetObstacleModel, base_dir: str | None = None) -> Obstacle:
+    """The core obstacle of a validated model (``base_dir``: where relative asset files are)."""
+    if isinstance(model, MeshModel | PointCloudModel | OctoMapModel):
+        return to_asset_obstacle(model, base_dir)
     if isinstance(model, BoxModel):
         return Box(model.center, model.size, model.rpy, model.name)
     if isinstance(model, SphereModel):
@@ -521,8 +652,30 @@ def to_obstacle(model: BoxModel | SphereModel | CylinderModel) -> Obstacle:
     return Cylinder(model.center_xy, model.radius, model.z_min, model.z_max, model.name)
 
 
-def obstacle_model(ob: Obstacle) -> BoxModel | SphereModel | CylinderModel:
-    """The model of a core obstacle."""
+def obstacle_model(ob: Obstacle) -> PrimitiveModel | AssetObstacleModel:
+    """The model of a core obstacle (a mesh or cloud inline, in the world frame)."""
+    if isinstance(ob, MeshObstacle):
+        return MeshModel(
+            type="mesh",
+            name=ob.name,
+            mode=ob.mode,
+            vertices=[tuple(map(float, v)) for v in ob.vertices],  # type: ignore[misc]
+            faces=[tuple(map(int, f)) for f in ob.faces],  # type: ignore[misc]
+        )
+    if isinstance(ob, PointCloudObstacle):
+        if ob.voxel_sizes is not None and not np.all(ob.voxel_sizes == ob.voxel_sizes[0]):
+            raise InvalidRequestError(
+                "a cloud of mixed voxel sizes has no inline form", field="scene.obstacles"
+            )
+        if ob.voxel_sizes is not None and not np.allclose(ob.rotation, np.eye(3)):
+            raise InvalidRequestError("a rotated voxel cloud has no inline form", field="scene.obstacles")
+        return PointCloudModel(
+            type="point_cloud",
+            name=ob.name,
+            points=[tuple(map(float, p)) for p in ob.points],  # type: ignore[misc]
+            radius=None if ob.voxel_sizes is not None else ob.radius,
+            voxel_size=None if ob.voxel_sizes is None else float(ob.voxel_sizes[0]),
+        )
     if isinstance(ob, Box):
         return BoxModel(type="box", name=ob.name, center=ob.center, size=ob.size, rpy=ob.rpy)
     if isinstance(ob, Sphere):
@@ -537,15 +690,24 @@ def obstacle_model(ob: Obstacle) -> BoxModel | SphereModel | CylinderModel:
     )
 
 
-def to_scene(model: SceneModel) -> Scene:
+def to_scene(model: SceneModel, base_dir: str | None = None) -> Scene:
+    """The core scene of a validated model; ``base_dir``: the directory relative asset files are in."""
+    room = Room(model.room.min, model.room.max)
     obstacles: list[Obstacle] = []
     for i, ob in enumerate(model.obstacles):
         try:
-            obstacles.append(to_obstacle(ob))
+            core = to_obstacle(ob, base_dir)
         except KinoptError as exc:
             raise _prefixed(exc, f"scene.obstacles.{i}") from exc
+        if isinstance(core, MeshObstacle | PointCloudObstacle):
+            lo, hi = core.aabb()
+            hint = extent_hint(float(np.max(hi - lo)), float(np.max(room.size)))
+            if hint:
+                raise InvalidRequestError(
+                    f"{core.source or ob.type}: {hint}", field=f"scene.obstacles.{i}.units"
+                )
+        obstacles.append(core)
     rope = None if model.rope_plane is None else RopePlane(model.rope_plane.a, model.rope_plane.b)
-    room = Room(model.room.min, model.room.max)
     moving = tuple(
         to_moving(m, room, f"scene.moving_obstacles.{i}") for i, m in enumerate(model.moving_obstacles)
     )
@@ -703,10 +865,11 @@ def options_model(options: PlanOptions) -> OptionsModel:
 
 
 # --- conversions: request --------------------------------------------------------------------------------------
-def to_problem(req: PlanRequestModel) -> tuple[PlanningProblem, PlanOptions]:
-    """Core problem and options of a validated request (raises ``InvalidRequestError`` naming the field)."""
+def to_problem(req: PlanRequestModel, base_dir: str | None = None) -> tuple[PlanningProblem, PlanOptions]:
+    """Core problem and options of a validated request (raises ``InvalidRequestError`` naming the field);
+    ``base_dir``: the directory that relative asset files (``file``) are in (default: the working one)."""
     problem = PlanningProblem(
-        scene=to_scene(req.scene),
+        scene=to_scene(req.scene, base_dir),
         start=to_state(req.start),
         goal=to_goal(req.goal),
         vehicle=to_vehicle(req.vehicle),
@@ -729,7 +892,7 @@ def request_model(problem: PlanningProblem, options: PlanOptions | None = None) 
 
 # The ``type`` tags of the tagged unions (obstacles, moving obstacles): pydantic puts the chosen member's tag in
 # an error's location, after the list index; the request has no such field, so the path leaves it out.
-UNION_TAGS = frozenset({"box", "sphere", "cylinder"})
+UNION_TAGS = frozenset({"box", "sphere", "cylinder", "mesh", "point_cloud", "octomap"})
 
 
 def field_path(loc: Sequence[str | int]) -> str:
@@ -775,7 +938,7 @@ def load_request(
             raise InvalidRequestError(f"cannot read {source}: {exc}", field="file") from None
         if not isinstance(data, dict):
             raise InvalidRequestError(f"{source} holds no JSON object", field="file")
-        return to_problem(parse_request(data))
+        return to_problem(parse_request(data), os.path.dirname(os.path.abspath(source)))
     return to_problem(parse_request(source))
 
 

@@ -89,7 +89,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         raw.setdefault("options", {})["budget_s"] = args.budget
     try:
         req = PlanRequestModel.model_validate(raw)
-        problem, options = to_problem(req)
+        problem, options = to_problem(req, str(Path(args.request).resolve().parent))
         result = plan(problem, options)
     except (ValidationError, KinoptError) as exc:
         return _input_error(exc, "request")

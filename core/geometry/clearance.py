@@ -39,6 +39,8 @@ class BatchedClearance:
         self._bc = np.array([b.center for b in boxes]).reshape(-1, 3)
         self._br = np.array([b.rotation for b in boxes]).reshape(-1, 3, 3)
         self._bh = np.array([b.half_extents for b in boxes]).reshape(-1, 3)
+        # Meshes and clouds answer through their own (cached) query structures.
+        self._assets = [o for o in scene.obstacles if not isinstance(o, Box | Cylinder | Sphere)]
 
     def __call__(self, points: Array) -> Array:
         """points (..., 3) -> (...) signed distance to the nearest obstacle or wall [m]."""
@@ -61,6 +63,8 @@ class BatchedClearance:
                 + rel[..., 2:3] * self._br[:, 2, :]
             )
             d = np.minimum(d, _sdf(np.abs(local) - self._bh).min(axis=-1))
+        for ob in self._assets:
+            d = np.minimum(d, ob.signed_distance(p))
         return d
 
     def body_clearance(

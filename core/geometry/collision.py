@@ -9,11 +9,39 @@ from __future__ import annotations
 import fcl
 import numpy as np
 
+from kinopt.core.geometry.mesh import MeshObstacle
 from kinopt.core.geometry.moving import MovingObstacle
+from kinopt.core.geometry.pointcloud import PointCloudObstacle
 from kinopt.core.geometry.scene import Box, Cylinder, Obstacle, Scene, Sphere
 from kinopt.core.vehicle import Array
 
 _WALL_THICKNESS = 1.0
+
+
+def _fcl_objects(ob: Obstacle) -> list[fcl.CollisionObject]:
+    """FCL objects of an obstacle: one for a primitive, a BVH of its triangles for a mesh (its surface: FCL
+    cannot tell a body wholly inside a solid, which the analytic distance, negative there, does), a sphere or a
+    box per point of a cloud."""
+    if isinstance(ob, MeshObstacle):
+        bvh = fcl.BVHModel()
+        bvh.beginModel(len(ob.vertices), len(ob.faces))
+        bvh.addSubModel(np.asarray(ob.vertices), np.asarray(ob.faces, dtype=np.int32))
+        bvh.endModel()
+        return [fcl.CollisionObject(bvh, fcl.Transform())]
+    if isinstance(ob, PointCloudObstacle):
+        if ob.voxel_sizes is None:
+            geom = fcl.Sphere(ob.radius)
+            return [fcl.CollisionObject(geom, fcl.Transform(p)) for p in ob.points]
+        R = ob.rotation
+        boxes: dict[float, fcl.Box] = {}
+        out = []
+        for p, size in zip(ob.points, ob.voxel_sizes, strict=True):
+            g = boxes.get(float(size))
+            if g is None:
+                g = boxes[float(size)] = fcl.Box(size, size, size)
+            out.append(fcl.CollisionObject(g, fcl.Transform(R, p)))
+        return out
+    return [_fcl_object(ob)]
 
 
 def _fcl_object(ob: Obstacle) -> fcl.CollisionObject:
@@ -59,7 +87,7 @@ class CollisionWorld:
 
     def __init__(self, scene: Scene) -> None:
         self._moving = [(ob, _fcl_moving(ob)) for ob in scene.moving]
-        self._objects = [_fcl_object(ob) for ob in scene.obstacles] + _wall_objects(scene)
+        self._objects = [o for ob in scene.obstacles for o in _fcl_objects(ob)] + _wall_objects(scene)
         self._manager = fcl.DynamicAABBTreeCollisionManager()
         self._manager.registerObjects(self._objects)
         self._manager.setup()

@@ -1,8 +1,10 @@
 """The world: an axis-aligned room and static obstacles, with exact vectorised signed distances.
 
 Obstacle types: :class:`Box` (axis-aligned, or rotated by roll-pitch-yaw), :class:`Sphere`, and
-:class:`Cylinder` (vertical axis, finite height). Signed distances are analytic (exact for these shapes) and
-vectorised over any number of points; the verifier uses FCL (``core.geometry.collision``) independently of them.
+:class:`Cylinder` (vertical axis, finite height), whose signed distances are analytic; and triangle meshes
+and point clouds (``core.geometry.mesh``, ``core.geometry.pointcloud``: exact distances from their own query
+structures). All are vectorised over any number of points; the verifier uses FCL
+(``core.geometry.collision``) independently of them.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from kinopt.core.errors import InvalidSceneError
+from kinopt.core.geometry.mesh import MeshObstacle
+from kinopt.core.geometry.pointcloud import PointCloudObstacle
 from kinopt.core.vehicle import Array
 
 if TYPE_CHECKING:
@@ -142,7 +146,9 @@ class Cylinder:
         return np.array([cx - r, cy - r, self.z_min]), np.array([cx + r, cy + r, self.z_max])
 
 
-Obstacle = Box | Sphere | Cylinder
+Obstacle = Box | Sphere | Cylinder | MeshObstacle | PointCloudObstacle
+"""A static obstacle: the analytic primitives, or an asset (``core.geometry.mesh``, ``core.geometry.pointcloud``)."""
+PRIMITIVES = (Box, Sphere, Cylinder)
 
 
 @dataclass(frozen=True)

@@ -468,6 +468,18 @@ BEYOND = {
         "VelocityModel",
         "until_s",
     ),
+    "asset_source": (
+        lambda b: _set(
+            b, "scene.obstacles.0", {"type": "mesh", "mode": "solid", "file": "a.stl", "asset_id": "0" * 64}
+        ),
+        "MeshModel",
+        "file",
+    ),
+    "cloud_shape": (
+        lambda b: _set(b, "scene.obstacles.0", {"type": "point_cloud", "points": [[1, 1, 1]]}),
+        "PointCloudModel",
+        "radius",
+    ),
 }
 
 

@@ -1,0 +1,238 @@
+"""MeshObstacle: a triangle mesh (a CAD export: STL, OBJ, PLY, glTF) as an obstacle, posed in the room.
+
+A mesh is either a **solid** (it must be watertight and consistently oriented: the inside is an obstacle, so a
+body inside it is in collision) or a set of thin **surfaces** (walls, a ceiling, any open sheet: only the
+triangles themselves are obstacles), chosen explicitly. The vertices are stored after units, scale and pose
+(world frame, metres), so every consumer sees one set of arrays.
+
+Distances are exact within :data:`EXACT_BAND_M` of the mesh and a lower bound (within the surface sampling's
+covering radius) beyond it, computed by ``core.geometry.meshquery`` (loaded on first use: this module is
+imported by the request format, which must stay free of scipy). File reading (trimesh) is lazy for the same
+reason.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from kinopt.core.errors import InvalidSceneError
+from kinopt.core.vehicle import Array
+
+if TYPE_CHECKING:
+    from kinopt.core.geometry.meshquery import MeshQuery
+
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
+"""Length units a mesh or cloud file may be in, as metres per unit."""
+
+EXACT_BAND_M = 1.0
+"""Within this distance of a mesh its distance is exact; farther, a lower bound (``core.geometry.meshquery``)."""
+
+MAX_TRIANGLES = 2_000_000  # a hard guard; the resource model (planning.resources) sets the served limit
+
+
+class MeshMode(StrEnum):
+    SOLID = "solid"  # watertight: inside is an obstacle
+    SURFACE = "surface"  # thin sheets: only the triangles are
+
+
+def pose_matrix(position: tuple[float, float, float], rpy: tuple[float, float, float]) -> tuple[Array, Array]:
+    """(R (3, 3), t (3,)) of a pose: rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` [rad], translation [m]."""
+    from kinopt.core.geometry.scene import rotation_rpy  # scene imports this module
+
+    return rotation_rpy(*rpy), np.asarray(position, dtype=float)
+
+
+def unit_scale(units: str, scale: float, fieldname: str) -> float:
+    """Metres per file unit times ``scale``; a typed error naming the field for an unknown unit."""
+    if units not in UNITS:
+        raise InvalidSceneError(
+            f"unknown unit {units!r}: one of {', '.join(UNITS)}", field=f"{fieldname}.units"
+        )
+    if not (math.isfinite(scale) and scale > 0):
+        raise InvalidSceneError("must be positive", field=f"{fieldname}.scale")
+    return UNITS[units] * scale
+
+
+def _edge_check(faces: NDArray[Any]) -> tuple[bool, bool]:
+    """(watertight, consistently oriented): every undirected edge in exactly two faces, and each directed
+    edge once (the two faces traverse it in opposite directions)."""
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    undirected = np.sort(directed, axis=1)
+    _, counts = np.unique(undirected, axis=0, return_counts=True)
+    watertight = bool(np.all(counts == 2))
+    _, dcounts = np.unique(directed, axis=0, return_counts=True)
+    return watertight, bool(np.all(dcounts == 1))
+
+
+@dataclass(frozen=True, eq=False)
+class MeshObstacle:
+    """A triangle mesh in the world frame: ``vertices`` (n, 3) [m], ``faces`` (k, 3) vertex indices, ``mode``
+    solid or surface, ``name`` a label, ``source`` where it came from (file or asset id, quoted in errors).
+
+    Equality and hashing go by :attr:`digest` (the posed geometry and mode), so scenes with the same mesh share
+    cached grids, fields and NLPs."""
+
+    vertices: Array
+    faces: NDArray[Any]
+    mode: MeshMode = MeshMode.SOLID
+    name: str = ""
+    source: str = ""
+    digest: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        where = self.source or "mesh"
+        v = np.ascontiguousarray(np.asarray(self.vertices, dtype=float))
+        try:
+            f = np.ascontiguousarray(np.asarray(self.faces, dtype=np.int64))
+        except (TypeError, ValueError):
+            raise InvalidSceneError(f"{where}: faces must be integer vertex indices", field="faces") from None
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) < 3 or not np.all(np.isfinite(v)):
+            raise InvalidSceneError(f"{where}: vertices must be (n >= 3, 3) finite numbers", field="vertices")
+        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+            raise InvalidSceneError(f"{where}: faces must be (k >= 1, 3) vertex indices", field="faces")
+        if len(f) > MAX_TRIANGLES:
+            raise InvalidSceneError(f"{where}: more than {MAX_TRIANGLES} triangles", field="faces")
+        if f.min() < 0 or f.max() >= len(v):
+            raise InvalidSceneError(f"{where}: a face indexes a vertex that does not exist", field="faces")
+        mode = MeshMode(self.mode)
+        # Degenerate faces (zero area) carry no geometry; dropping them keeps the edge test meaningful.
+        tri = v[f]
+        area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        f = f[area2 > 1e-14]
+        if len(f) == 0:
+            raise InvalidSceneError(f"{where}: every face has zero area", field="faces")
+        if mode is MeshMode.SOLID:
+            watertight, oriented = _edge_check(f)
+            if not watertight:
+                raise InvalidSceneError(
+                    f"{where} is not watertight (some edges do not join exactly two faces), so it has no "
+                    "inside: repair it, or give mode 'surface' to treat its triangles as thin sheets",
+                    field="mode",
+                )
+            if not oriented:
+                raise InvalidSceneError(
+                    f"{where} is not consistently oriented (non-manifold or flipped faces): repair it, or "
+                    "give mode 'surface'",
+                    field="mode",
+                )
+        v.setflags(write=False)
+        f.setflags(write=False)
+        object.__setattr__(self, "vertices", v)
+        object.__setattr__(self, "faces", f)
+        object.__setattr__(self, "mode", mode)
+        h = hashlib.sha256()
+        h.update(mode.value.encode())
+        h.update(v.tobytes())
+        h.update(f.tobytes())
+        object.__setattr__(self, "digest", h.hexdigest()[:32])
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, MeshObstacle) and other.digest == self.digest
+
+    def __hash__(self) -> int:
+        return hash(("mesh", self.digest))
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickled as its arrays (worker processes rebuild the digest and their own query structures).
+        return (MeshObstacle, (self.vertices, self.faces, self.mode, self.name, self.source))
+
+    @property
+    def triangles(self) -> Array:
+        """(k, 3, 3) corner positions [m]."""
+        return self.vertices[self.faces]
+
+    @property
+    def solid(self) -> bool:
+        return self.mode is MeshMode.SOLID
+
+    def aabb(self) -> tuple[Array, Array]:
+        return self.vertices.min(axis=0), self.vertices.max(axis=0)
+
+    def query(self) -> MeshQuery:
+        """The exact distance structure of this mesh (built once per process and digest, then cached)."""
+        mod = importlib.import_module("kinopt.core.geometry.meshquery")
+        q: MeshQuery = mod.mesh_query(self)
+        return q
+
+    def signed_distance(self, p: Array) -> Array:
+        """p: (..., 3) [m] -> (...) [m]: signed for a solid (negative inside), unsigned for surfaces; exact
+        within :data:`EXACT_BAND_M`, a lower bound beyond."""
+        return self.query().signed_distance(p)
+
+
+def posed_mesh(
+    vertices: Array,
+    faces: NDArray[Any] | list[list[int]],
+    *,
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    scale: float = 1.0,
+    units: str = "m",
+    mode: MeshMode | str = MeshMode.SOLID,
+    name: str = "",
+    source: str = "",
+) -> MeshObstacle:
+    """A mesh given in its own frame and unit, scaled (``units`` then ``scale``), rotated by ``rpy`` and moved
+    to ``position``: ``p_world = R (s p) + position``."""
+    s = unit_scale(units, scale, "")
+    R, t = pose_matrix(position, rpy)
+    v = np.asarray(vertices, dtype=float)
+    if v.ndim != 2 or v.shape[-1] != 3:
+        raise InvalidSceneError(f"{source or 'mesh'}: vertices must be (n, 3)", field="vertices")
+    return MeshObstacle((s * v) @ R.T + t, np.asarray(faces), MeshMode(mode), name, source)
+
+
+def read_mesh(
+    data: bytes | str, file_type: str | None = None, source: str = ""
+) -> tuple[Array, NDArray[Any]]:
+    """(vertices (n, 3), faces (k, 3)) of a mesh file (STL, OBJ, PLY, glTF/GLB, OFF), by path or bytes
+    (``file_type`` then names the format). Scenes of several parts are concatenated. Raises
+    ``InvalidSceneError`` naming the source when it cannot be read or holds no triangles."""
+    import io
+
+    import trimesh  # lazy: the request format imports this module
+
+    where = source or (data if isinstance(data, str) else "mesh")
+    try:
+        if isinstance(data, str):
+            loaded = trimesh.load(data, force="mesh", process=False)
+        else:
+            loaded = trimesh.load(io.BytesIO(data), file_type=file_type, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for a bad file
+        raise InvalidSceneError(f"cannot read mesh {where}: {exc}", field="file") from None
+    faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
+    vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=float)
+    if faces.size == 0:
+        raise InvalidSceneError(f"{where} holds no triangles", field="file")
+    # Merge coincident vertices: STL stores every triangle's corners apart, which would make every edge look
+    # open to the watertightness test.
+    vertices, faces = merge_vertices(vertices, faces)
+    return vertices, faces
+
+
+def merge_vertices(vertices: Array, faces: NDArray[Any], tol: float = 1e-9) -> tuple[Array, NDArray[Any]]:
+    """Vertices closer than ``tol`` [unit of the file] merged (faces re-indexed)."""
+    key = np.round(np.asarray(vertices, dtype=float) / tol).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return np.asarray(vertices, dtype=float)[first], inverse.reshape(-1)[np.asarray(faces)]
+
+
+def extent_hint(extent_m: float, room_size_m: float) -> str:
+    """A hint on a likely unit mistake, from an object's largest extent and the room's largest side [m]:
+    empty when they are plausible together."""
+    if extent_m > 20.0 * room_size_m:
+        for unit in ("mm", "cm", "in"):
+            if extent_m * UNITS[unit] <= 2.0 * room_size_m:
+                return f"it spans {extent_m:.4g} m in a room of {room_size_m:.3g} m: is the file in {unit}? set units: '{unit}'"
+        return f"it spans {extent_m:.4g} m in a room of {room_size_m:.3g} m: check its units and scale"
+    if 0.0 < extent_m < 1e-3 * room_size_m:
+        return f"it spans only {extent_m:.3g} m in a room of {room_size_m:.3g} m: is the file in metres while units says otherwise?"
+    return ""

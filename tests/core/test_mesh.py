@@ -1,0 +1,152 @@
+"""Meshes and point clouds as obstacles: exact distances against analytic shapes and trimesh, modes, errors."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import trimesh
+
+from kinopt.core.errors import ErrorCode, InvalidRequestError, InvalidSceneError
+from kinopt.core.geometry.clearance import BatchedClearance
+from kinopt.core.geometry.collision import CollisionWorld
+from kinopt.core.geometry.mesh import EXACT_BAND_M, MeshMode, posed_mesh
+from kinopt.core.geometry.meshquery import MeshQuery
+from kinopt.core.geometry.pointcloud import posed_cloud
+from kinopt.core.geometry.scene import Box, Room, Scene, Sphere
+from kinopt.core.problem import GoalRegion, PlanningProblem
+
+
+def box_mesh(center, size, rpy=(0.0, 0.0, 0.0)):
+    m = trimesh.creation.box(extents=size)
+    return posed_mesh(m.vertices, m.faces, position=center, rpy=rpy, mode="solid", name="crate")
+
+
+def test_box_mesh_distance_equals_the_analytic_box_within_the_band(rng):
+    ob = box_mesh((1.0, 1.0, 1.0), (1.0, 2.0, 0.5), (0.1, 0.2, 0.3))
+    ref = Box((1.0, 1.0, 1.0), (1.0, 2.0, 0.5), (0.1, 0.2, 0.3))
+    p = rng.uniform(-1.5, 3.5, (20000, 3))
+    d, e = ob.signed_distance(p), ref.signed_distance(p)
+    band = e <= EXACT_BAND_M
+    assert band.sum() > 2000 and (e < 0).sum() > 100
+    assert np.max(np.abs(d[band] - e[band])) < 1e-9
+    # Beyond the band a lower bound, within the sampling's covering radius.
+    eps = ob.query().eps_m
+    assert np.all(d <= e + 1e-9) and np.all(d[~band] >= e[~band] - eps - 1e-9)
+
+
+def test_concave_mesh_agrees_with_trimesh_signed_distance(rng):
+    # An annulus (a thick ring): concave, watertight; trimesh's own signed distance is the reference.
+    m = trimesh.creation.annulus(r_min=0.5, r_max=1.0, height=0.6, sections=24)
+    ob = posed_mesh(m.vertices, m.faces, mode="solid")
+    p = rng.uniform(-1.4, 1.4, (1500, 3))
+    ref = -trimesh.proximity.signed_distance(m, p)  # trimesh: positive inside
+    d = ob.signed_distance(p)
+    band = np.abs(ref) <= EXACT_BAND_M
+    assert np.max(np.abs(d[band] - ref[band])) < 1e-7
+    # The hole in the middle is outside.
+    assert ob.signed_distance(np.array([[0.0, 0.0, 0.0]]))[0] == pytest.approx(
+        0.5 * np.cos(np.pi / 24)
+    )  # a 24-gon
+
+
+def test_far_points_deep_inside_a_solid_are_negative():
+    ob = box_mesh((0.0, 0.0, 0.0), (5.0, 5.0, 5.0))
+    d = ob.signed_distance(np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [3.3, 0.0, 0.0]]))
+    assert d[0] <= -2.5 + 1e-9 and d[0] >= -2.5 - ob.query().eps_m - 1e-9  # a lower bound: at most the truth
+    assert d[1] < -2.0 and d[2] == pytest.approx(0.8)
+
+
+def test_open_mesh_as_solid_is_refused_and_surface_mode_is_unsigned():
+    quad_v = np.array([[0, 0, 1.0], [2, 0, 1], [2, 2, 1], [0, 2, 1]])
+    quad_f = np.array([[0, 1, 2], [0, 2, 3]])
+    with pytest.raises(InvalidSceneError) as err:
+        posed_mesh(quad_v, quad_f, mode="solid", source="ceiling.stl")
+    assert err.value.field == "mode" and "ceiling.stl" in err.value.message and "surface" in err.value.message
+    sheet = posed_mesh(quad_v, quad_f, mode=MeshMode.SURFACE)
+    d = sheet.signed_distance(np.array([[1.0, 1.0, 0.7], [1.0, 1.0, 1.3], [3.0, 1.0, 1.0]]))
+    assert d == pytest.approx([0.3, 0.3, 1.0])
+
+
+def test_flipped_face_is_not_a_solid():
+    m = trimesh.creation.box(extents=(1, 1, 1))
+    faces = np.array(m.faces)
+    faces[0] = faces[0][::-1]
+    with pytest.raises(InvalidSceneError, match="oriented"):
+        posed_mesh(m.vertices, faces, mode="solid")
+
+
+def test_bad_faces_are_typed_errors():
+    with pytest.raises(InvalidSceneError) as err:
+        posed_mesh(np.zeros((3, 3)) + np.eye(3), [[0, 1, 5]], mode="surface")
+    assert err.value.field == "faces"
+    with pytest.raises(InvalidSceneError, match="zero area"):
+        posed_mesh(np.zeros((3, 3)), [[0, 1, 2]], mode="surface")
+
+
+def test_equal_meshes_share_a_digest_and_survive_pickling():
+    a, b = box_mesh((1, 1, 1), (1, 1, 1)), box_mesh((1, 1, 1), (1, 1, 1))
+    c = box_mesh((1, 1, 1.5), (1, 1, 1))
+    assert a == b and hash(a) == hash(b) and a != c
+    back = pickle.loads(pickle.dumps(a))
+    assert back == a and back.digest == a.digest and back.mode is MeshMode.SOLID
+
+
+def test_query_reports_its_size_and_build_time():
+    q = MeshQuery(box_mesh((0, 0, 0), (2, 2, 2)))
+    assert q.samples > 100 and q.nbytes > q.samples * 24 and q.build_s > 0
+
+
+def test_cloud_of_balls_and_voxels_is_exact(rng):
+    pts = rng.uniform(0, 1, (40, 3))
+    p = rng.uniform(-1, 2, (2000, 3))
+    balls = posed_cloud(pts, radius=0.1)
+    ref = np.min([Sphere(tuple(x), 0.1).signed_distance(p) for x in pts], axis=0)
+    assert np.max(np.abs(balls.signed_distance(p) - ref)) < 1e-12
+    cubes = posed_cloud(pts, voxel_size=0.2, rpy=(0.0, 0.0, 0.5), position=(1.0, 0.0, 0.0))
+    ref = np.min(
+        [Box(tuple(x), (0.2,) * 3, (0.0, 0.0, 0.5)).signed_distance(p) for x in cubes.points], axis=0
+    )
+    assert np.max(np.abs(cubes.signed_distance(p) - ref)) < 1e-12
+
+
+def test_cloud_units_and_pose():
+    c = posed_cloud(
+        [[1000.0, 0.0, 0.0]], radius=0.1, units="mm", position=(0.0, 1.0, 0.0), rpy=(0, 0, np.pi / 2)
+    )
+    assert c.points[0] == pytest.approx([0.0, 2.0, 0.0])
+
+
+def test_empty_cloud_and_missing_shape_are_refused():
+    with pytest.raises(InvalidSceneError, match="no points"):
+        posed_cloud(np.zeros((0, 3)), radius=0.1)
+    with pytest.raises(InvalidSceneError) as err:
+        posed_cloud(np.zeros((2, 3)))
+    assert err.value.field == "radius"
+
+
+def test_batched_clearance_and_fcl_see_meshes_and_clouds(rng):
+    ob = box_mesh((3.0, 2.0, 1.5), (1.0, 1.0, 1.0))
+    cloud = posed_cloud(rng.uniform(5.5, 6.5, (30, 3)) * [1, 0.5, 0.3], radius=0.05)
+    scene = Scene(Room((0, 0, 0), (8, 4, 3)), (ob, cloud, Sphere((1.0, 1.0, 1.0), 0.3)))
+    p = rng.uniform((0.2, 0.2, 0.2), (7.8, 3.8, 2.8), (3000, 3))
+    assert np.allclose(BatchedClearance(scene)(p), scene.clearance(p), atol=1e-12)
+    world = CollisionWorld(scene)
+    d, hit = world.sphere_clearance(p, 0.2)
+    e = scene.clearance(p) - 0.2
+    # FCL holds the mesh's surface: a probe wholly inside the box is the analytic distance's to catch.
+    wholly_inside = ob.signed_distance(p) < -0.2
+    assert np.array_equal(hit[~wholly_inside], e[~wholly_inside] <= 0)
+    near = ~hit & ~wholly_inside & (e + 0.2 < EXACT_BAND_M)
+    assert near.sum() > 500 and np.max(np.abs(d[near] - e[near])) < 1e-6
+
+
+def test_start_inside_a_mesh_is_start_in_collision():
+    ob = box_mesh((3.0, 2.0, 1.5), (2.0, 2.0, 2.0))
+    problem = PlanningProblem(
+        Scene(Room((0, 0, 0), (8, 4, 3)), (ob,)), (3.0, 2.0, 1.5, 0, 0, 0), GoalRegion((7.0, 2.0, 1.5), 0.3)
+    )
+    with pytest.raises(InvalidRequestError) as err:
+        problem.validate()
+    assert err.value.code is ErrorCode.START_IN_COLLISION and err.value.field == "start.position"
