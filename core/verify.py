@@ -304,7 +304,9 @@ class Verifier:
     ) -> tuple[Array, NDArray[np.bool_]]:
         """Clearance (m,) [m] and contact flags (m,) of the body on every fine sample, ``t0`` the scene time [s]
         of the first. Two independent answers must agree that the body is clear: FCL (collide + distance)
-        and the analytic signed distances. The clearance reported is the more pessimistic of the two (at
+        and the analytic signed distances (for meshes and clouds: FCL's BVH of the triangles or its spheres and
+        boxes, against the exact distances of ``core.geometry.meshquery``/``cloudquery``, which also see a
+        body wholly inside a solid mesh). The clearance reported is the more pessimistic of the two (at
         most 0 where FCL reports contact). FCL is asked in chunks, the termination looked at between them."""
         problem = self.problem
         body = problem.vehicle.body
