@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinopt.core.errors import InvalidRequestError
+from kinopt.core.geometry.sdf import DistanceField
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.trajectory import Trajectory
 from kinopt.core.vehicle import Array, Body
@@ -56,7 +57,10 @@ def problem_data(
     warm: Trajectory,
     N: int,
     mesh: Array | None,
+    field: DistanceField | None = None,
 ) -> ProblemData:
+    """The numbers of one solve; ``field``: the scene's distance field, whose error bound per body sphere is
+    the parameters' tail (``ocp.field``)."""
     vehicle, goal, b = problem.vehicle, problem.goal, problem.vehicle.bounds
     tau = np.full(N, 1.0 / N) if mesh is None else np.asarray(mesh, dtype=float) / float(np.sum(mesh))
     if tau.shape != (N,) or np.any(tau <= 0):
@@ -103,6 +107,7 @@ def problem_data(
             moving_parameters(
                 problem.scene, moving_shape(problem.scene), _body_speed(vehicle.body, vmax, umax)
             ),
+            [] if field is None else [field.error_bound_m(float(r)) for r in required],
         ]
     )
     tk = warm.duration * np.concatenate([[0.0], np.cumsum(tau)])

@@ -18,6 +18,7 @@ from typing import Any
 import casadi as ca
 
 from kinopt.core.vehicle import Body
+from kinopt.ocp.field import field_rows
 from kinopt.ocp.model import body_sphere_centers, f_casadi
 from kinopt.ocp.obstacles import MovingShape, clearance_constraints, moving_constraints
 
@@ -46,7 +47,11 @@ def hermite_simpson_phase(
     moving: MovingShape | None = None,
     moving_params: Any = None,
     t_offset: Any = 0.0,
+    field: Any = None,
+    field_extra: Any = None,
 ) -> PhaseExpr:
+    """The phase's expressions (module docstring). ``field``: the scene's distance-field function
+    (``ocp.field``; None without meshes or clouds), ``field_extra`` (n_sph,) its error bound per sphere."""
     N = int(X.shape[1]) - 1
     h = T * tau.T
     h6 = ca.repmat(h, 6, 1)
@@ -70,7 +75,7 @@ def hermite_simpson_phase(
     )
     g_obs: list[Any] = []
     n_moving = moving.count if moving is not None else 0
-    if sum(counts) or n_moving:
+    if sum(counts) or n_moving or field is not None:
         pts = ca.horzcat(X[:, 1:], Xmid)  # (6, 2N)
         n_sph = len(body.radii)
         centers_fn = ca.Function("centers", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(2 * N)
@@ -88,6 +93,8 @@ def hermite_simpson_phase(
             cj = centers[:, j::n_sph]
             if sum(counts):
                 g_obs.extend(ca.vec(row.T) for row in clearance_constraints(cj, obs, counts, required[j]))
+            if field is not None:
+                g_obs.append(ca.vec(field_rows(field, cj, required[j] + field_extra[j]).T))
             if n_moving:
                 assert moving is not None
                 rows = moving_constraints(cj, t_pts, gaps, moving_params, moving, required[j])

@@ -42,6 +42,8 @@ from typing import Any, cast
 import casadi as ca
 import numpy as np
 
+from kinopt.core.geometry.scene import Box, Cylinder, Sphere
+from kinopt.core.geometry.sdf import DistanceField, cached_field, distance_field
 from kinopt.core.problem import Objective, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
@@ -50,6 +52,7 @@ from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, check_fits
 from kinopt.ocp.collocation import hermite_simpson_phase
+from kinopt.ocp.field import field_function
 from kinopt.ocp.nlp_size import NLPShape, solver_bytes
 from kinopt.ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
 from kinopt.ocp.options import OCPOptions, OCPSolver
@@ -87,6 +90,7 @@ class _ShapeKey:
     final_yaw: bool = False
     solver: OCPSolver = OCPSolver.IPOPT
     moving: MovingShape = MovingShape()  # padded, so that replans with new predictions share the NLP
+    field: str = ""  # digest of the meshes' and clouds' distance field (core.geometry.sdf), "" without
 
 
 class IterationCallback(ca.Callback):
@@ -204,10 +208,30 @@ def _build(key: _ShapeKey) -> _Built:
     tau = ca.SX.sym("tau", N)  # mesh: interval k lasts T * tau_k, sum(tau) = 1
     goal_yaw = ca.SX.sym("goal_yaw", 2)  # target yaw [rad], cos(tolerance)
     mov = ca.SX.sym("mov", key.moving.parameters_size)  # moving obstacles (ocp.obstacles.moving_parameters)
-    P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau, goal_yaw, mov)
+    field_fn = None
+    field_extra = ca.SX.sym("field_extra", n_sph if key.field else 0)  # the field's error bound per sphere
+    if key.field:
+        dfield = cached_field(key.field)
+        if dfield is None:
+            raise RuntimeError("the distance field of this NLP is no longer cached")
+        field_fn = field_function(dfield)
+    P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau, goal_yaw, mov, field_extra)
 
     phase = hermite_simpson_phase(
-        X, U, T, tau, yaw_bias, umax, obs, key.counts, body, required, key.moving, mov
+        X,
+        U,
+        T,
+        tau,
+        yaw_bias,
+        umax,
+        obs,
+        key.counts,
+        body,
+        required,
+        key.moving,
+        mov,
+        field=field_fn,
+        field_extra=field_extra,
     )
     h, defects, g_mid, g_obs = phase.h, phase.defects, phase.g_mid, phase.g_obs
     dg = X[0:3, N] - goal_c
@@ -298,7 +322,15 @@ def _shape(key: _ShapeKey) -> NLPShape:
     fatrop = key.solver is OCPSolver.FATROP
     centred = body.is_single_centered_sphere
     return NLPShape(
-        key.intervals, key.counts, m.spheres, m.boxes, m.waypoints, len(body.radii), centred, fatrop
+        key.intervals,
+        key.counts,
+        m.spheres,
+        m.boxes,
+        m.waypoints,
+        len(body.radii),
+        centred,
+        fatrop,
+        field=bool(key.field),
     )
 
 
@@ -480,8 +512,10 @@ class MinTimeOCP:
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
         tau = np.full(N, 1.0 / N) if mesh is None else np.asarray(mesh, dtype=float) / float(np.sum(mesh))
         posed = planning_options(problem, opt, self.sign, warm, tau)
-        data = problem_data(problem, posed, self.sign, warm, N, mesh)
-        if opt.solver is OCPSolver.FATROP and problem.objective is Objective.MIN_TIME:
+        data = problem_data(problem, posed, self.sign, warm, N, mesh, self._field())
+        # fatrop's shooting transcription holds no distance field: scenes with meshes or clouds use IPOPT.
+        fatrop = self._field() is None
+        if fatrop and opt.solver is OCPSolver.FATROP and problem.objective is Objective.MIN_TIME:
             first = self._run(OCPSolver.FATROP, data, termination, on_iteration)
             stopped = termination is not None and termination.should_stop()
             if first.success or stopped:
@@ -497,9 +531,14 @@ class MinTimeOCP:
             )
         return self._run(OCPSolver.IPOPT, data, termination, on_iteration)
 
+    def _field(self) -> DistanceField | None:
+        """The distance field of the scene's meshes and clouds (built once per assets, pose and step)."""
+        return distance_field(self.problem.scene, self.options.field_step_m)
+
     def _key(self, solver_name: OCPSolver, intervals: int) -> _ShapeKey:
         """The cache key of this problem's NLP with ``intervals`` for ``solver_name``."""
         problem = self.problem
+        field = self._field()
         return _ShapeKey(
             intervals,
             obstacle_counts(problem.scene),
@@ -510,6 +549,7 @@ class MinTimeOCP:
             problem.goal.yaw is not None,
             solver_name,
             moving_shape(problem.scene),
+            "" if field is None else field.digest,
         )
 
     def build_cost_s(self, warm: Trajectory, intervals: int | None = None) -> float:
@@ -519,7 +559,8 @@ class MinTimeOCP:
         opt = self.options
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
         solvers = [OCPSolver.IPOPT]
-        if opt.solver is OCPSolver.FATROP and self.problem.objective is Objective.MIN_TIME:
+        fatrop = not any(not isinstance(o, Box | Cylinder | Sphere) for o in self.problem.scene.obstacles)
+        if fatrop and opt.solver is OCPSolver.FATROP and self.problem.objective is Objective.MIN_TIME:
             solvers.insert(0, OCPSolver.FATROP)
         total = 0.0
         for name in solvers:

@@ -30,6 +30,7 @@ PER_STATIC = {"sphere": 255, "box": 1910, "cylinder": 860}  # per checked point,
 PER_STATIC_CENTRED = {"sphere": 175, "box": 1445, "cylinder": 635}
 PER_MOVING = {"sphere": 580, "box": 2340}  # per checked point, body sphere and (padded) moving obstacle
 PER_MOVING_CENTRED = {"sphere": 465, "box": 1820}
+PER_FIELD = 40  # per checked point and body sphere: a call of the mapped distance-field spline (ocp.field)
 PER_MOVING_SEGMENT = 152  # per checked point, body sphere, moving obstacle and waypoint segment
 FATROP_FACTOR = 2.1  # fatrop's multiple shooting (two RK4 steps per interval) over IPOPT's collocation
 # The contingency NLP (ocp.contingency: four phases, the branches' moving obstacles posed from a free crossing
@@ -56,6 +57,7 @@ class NLPShape:
     centred: bool = True
     fatrop: bool = False
     phases: int = 1
+    field: bool = False  # the meshes' and clouds' distance field (its coefficients: DistanceField.nbytes)
 
     @property
     def points(self) -> int:
@@ -83,7 +85,8 @@ class NLPShape:
 
     @property
     def instructions(self) -> int:
-        total = self.interval_part() + self.static_part() + self.moving_part()
+        field = self.points * self.body_spheres * PER_FIELD if self.field else 0
+        total = self.interval_part() + self.static_part() + self.moving_part() + field
         factor = (FATROP_FACTOR if self.fatrop else 1.0) * (CONTINGENCY_FACTOR if self.phases > 1 else 1.0)
         return math.ceil(total * factor)
 

@@ -34,6 +34,8 @@ class OCPOptions:
     max_iter: solver iteration limit
     tol: solver convergence tolerance
     solver: ``ipopt`` (Hermite-Simpson collocation) or ``fatrop`` (multiple shooting, IPOPT fallback)
+    field_step_m: grid step of the meshes' and clouds' distance field (``core.geometry.sdf``) [m]: its error
+        bound, added to the required clearance, shrinks with it; its build time and memory grow as 1/step^3
     """
 
     intervals: int | None = None
@@ -49,6 +51,7 @@ class OCPOptions:
     max_iter: int = 1000
     tol: float = 1e-6
     solver: OCPSolver = OCPSolver.IPOPT
+    field_step_m: float = 0.05
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "solver", OCPSolver(self.solver))  # raises ValueError for an unknown name

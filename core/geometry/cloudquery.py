@@ -9,6 +9,7 @@ for overlapping primitives).
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from collections import OrderedDict
@@ -52,11 +53,16 @@ class CloudQuery:
     def nbytes(self) -> int:
         return int(self._local.nbytes * 2.5)
 
-    def signed_distance(self, p: Array) -> Array:
+    def signed_distance(self, p: Array, cap_m: float | None = None) -> Array:
+        """(..., 3) -> (...) [m], exact; with ``cap_m``, ``min(distance, cap_m)`` (a far search is slow)."""
         pts = np.asarray(p, dtype=float)
         flat = pts.reshape(-1, 3)
         if not self.cloud.voxels:
-            d, _ = self._tree.query(flat)
+            if cap_m is None:
+                d, _ = self._tree.query(flat)
+            else:
+                d, _ = self._tree.query(flat, distance_upper_bound=cap_m + self.cloud.radius)
+                d = np.minimum(d, cap_m + self.cloud.radius)
             return (d - self.cloud.radius).reshape(pts.shape[:-1])
         local = flat @ self._R
         out = np.empty(len(local))
@@ -71,7 +77,7 @@ class CloudQuery:
         lists = self._tree.query_ball_point(q, np.maximum(upper, 0.0) + self._reach_max + 1e-12)
         lens = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
         rows = np.repeat(np.arange(len(q)), lens)
-        cols = np.fromiter((j for x in lists for j in x), dtype=np.int64, count=int(lens.sum()))
+        cols = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64, count=int(lens.sum()))
         d = _box_sdf(q[rows] - self._local[cols], self._half[cols])
         out = upper.copy()
         np.minimum.at(out, rows, d)

@@ -18,6 +18,7 @@ those connected to the grid's border are outside).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import threading
@@ -35,7 +36,8 @@ from kinopt.core.vehicle import Array
 
 log = logging.getLogger(__name__)
 
-SAMPLE_SPACING_M = 0.1  # covering radius of the surface samples (finer on small triangles)
+SAMPLE_SPACING_M = 0.15  # covering radius of the surface samples (finer on small triangles)
+COARSE_SPACING_M = 0.5  # a second, coarse sampling answers far points (a KD-tree search from far is slow)
 MAX_SAMPLES = 4_000_000  # the spacing grows for larger surfaces (memory: ~40 bytes a sample)
 SIGN_CELL_M = 0.25  # inside/outside grid for far points
 _CHUNK = 4096  # query points per batch of candidate pairs
@@ -122,6 +124,8 @@ class MeshQuery:
         samples, self._sample_tri, self.eps_m = _surface_samples(tri, spacing_m)
         self._tree = cKDTree(samples)
         self.samples = len(samples)
+        coarse, _, self._eps_coarse = _surface_samples(tri, COARSE_SPACING_M)
+        self._coarse = cKDTree(coarse)
         self._solid = mesh.solid
         if self._solid:
             self._pseudo_normals(tri)
@@ -175,8 +179,8 @@ class MeshQuery:
         shape = np.maximum(np.ceil((hi - lo + 2 * pad) / c).astype(int), 1)
         axes = [self._g_lo[i] + c * (np.arange(shape[i]) + 0.5) for i in range(3)]
         centers = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        d_s, _ = self._tree.query(centers)
-        free = (d_s - self.eps_m > 0.5 * c * math.sqrt(3)).reshape(tuple(shape))
+        d_s, _ = self._tree.query(centers, distance_upper_bound=c + self.eps_m)
+        free = (d_s - self.eps_m > 0.5 * c * math.sqrt(3)).reshape(tuple(shape))  # inf (far): free
         labels, _ = ndimage.label(free)
         border = np.unique(
             np.concatenate(
@@ -197,11 +201,22 @@ class MeshQuery:
         out[ok] = self._inside[i[:, 0], i[:, 1], i[:, 2]]
         return out
 
+    def _nearest(self, p: Array, band: float) -> tuple[Array, Array]:
+        """(distance to the nearest fine sample, +inf beyond ``band + eps``; a lower bound of the true
+        distance) for points p (m, 3): far points are bounded from the coarse samples."""
+        d_s, _ = self._tree.query(p, distance_upper_bound=band + self.eps_m + 1e-9)
+        lower = d_s - self.eps_m
+        far = np.flatnonzero(~np.isfinite(d_s))
+        if far.size:
+            d_c, _ = self._coarse.query(p[far])
+            lower[far] = np.maximum(d_c - self._eps_coarse, band)
+        return d_s, lower
+
     def distance(self, p: Array) -> tuple[Array, NDArray[np.bool_]]:
         """Unsigned distance (m,) [m] of points p (m, 3), and whether each is exact (else the lower bound)."""
-        d_s, _ = self._tree.query(p)
-        out = np.maximum(d_s - self.eps_m, 0.0)
-        near = np.flatnonzero(d_s - self.eps_m <= self.band_m)
+        d_s, lower = self._nearest(p, self.band_m)
+        out = np.maximum(lower, 0.0)
+        near = np.flatnonzero(np.isfinite(d_s) & (lower <= self.band_m))
         exact = np.zeros(len(p), dtype=bool)
         for lo in range(0, len(near), _CHUNK):
             idx = near[lo : lo + _CHUNK]
@@ -216,7 +231,7 @@ class MeshQuery:
         lists = self._tree.query_ball_point(p, d_s + self.eps_m + 1e-12)
         lens = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
         rows = np.repeat(np.arange(len(p)), lens)
-        cols = np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(lens.sum()))
+        cols = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64, count=int(lens.sum()))
         tris = self._sample_tri[cols]
         pairs = np.unique(rows * (len(self._a) + 1) + tris)
         rows, tris = pairs // (len(self._a) + 1), pairs % (len(self._a) + 1)
@@ -245,24 +260,27 @@ class MeshQuery:
             sign[best_rows] = np.where(side < 0.0, -1.0, 1.0)
         return dist, qbest, sign
 
-    def signed_distance(self, p: Array) -> Array:
-        """(..., 3) -> (...) [m]: negative inside a solid; exact within the band, a lower bound beyond."""
+    def signed_distance(self, p: Array, band_m: float | None = None) -> Array:
+        """(..., 3) -> (...) [m]: negative inside a solid; exact within the band (``band_m``, at least a sign
+        cell's half diagonal; default :data:`EXACT_BAND_M`), a lower bound beyond."""
         pts = np.asarray(p, dtype=float)
         flat = pts.reshape(-1, 3)
-        d_s, _ = self._tree.query(flat)
-        lower = d_s - self.eps_m
+        band = self.band_m if band_m is None else max(band_m, SIGN_CELL_M * math.sqrt(3.0))
+        d_s, lower = self._nearest(flat, band)
         out = np.maximum(lower, 0.0)
-        near = np.flatnonzero(lower <= self.band_m)
+        near = np.flatnonzero(np.isfinite(d_s) & (lower <= band))
         for lo in range(0, len(near), _CHUNK):
             idx = near[lo : lo + _CHUNK]
             d, _, sign = self._exact(flat[idx], d_s[idx])
             out[idx] = sign * d
         if self._solid:
-            far = np.flatnonzero(lower > self.band_m)
+            far = np.flatnonzero(lower > band)
             if far.size:
                 inside = self._far_inside(flat[far])
-                # Deep inside: -(d_s) is at most the true signed distance (d <= d_s).
-                out[far] = np.where(inside, -d_s[far], out[far])
+                # Deep inside: minus an upper bound of the distance (the nearest coarse sample's) is at most
+                # the true signed distance.
+                d_c, _ = self._coarse.query(flat[far[inside]])
+                out[far[inside]] = -d_c
         return out.reshape(pts.shape[:-1])
 
     def closest_points(self, p: Array) -> Array:

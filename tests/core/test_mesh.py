@@ -31,8 +31,8 @@ def test_box_mesh_distance_equals_the_analytic_box_within_the_band(rng):
     band = e <= EXACT_BAND_M
     assert band.sum() > 2000 and (e < 0).sum() > 100
     assert np.max(np.abs(d[band] - e[band])) < 1e-9
-    # Beyond the band a lower bound, within the sampling's covering radius.
-    eps = ob.query().eps_m
+    # Beyond the band a lower bound, within the coarse sampling's covering radius.
+    eps = ob.query()._eps_coarse
     assert np.all(d <= e + 1e-9) and np.all(d[~band] >= e[~band] - eps - 1e-9)
 
 

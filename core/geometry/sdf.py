@@ -1,0 +1,201 @@
+"""DistanceField: the signed distance of a scene's meshes and clouds sampled on a grid, as the coefficients of a
+cubic B-spline (Schoenberg's quasi-interpolant), with a proven bound on how far the spline can exceed the
+true distance. The OCP constrains the body with it (``ocp.field``); built once per assets, pose and step and
+cached (a lab is planned in many times).
+
+The spline. Coefficient ``c_i`` sits at ``xi_i = origin + step * i`` (its Greville abscissa) and is a lower
+bound of the true signed distance f there (exact within ``core.geometry.mesh.EXACT_BAND_M``, capped at
+:data:`CAP_M`: both keep it a lower bound). The spline ``s(x) = sum_i B_i(x) c_i`` (uniform cubic B-splines,
+a partition of unity that reproduces linear functions) then satisfies, with ``sum_i B_i |xi_i - x|^2 = step^2``
+in 3-D:
+
+* ``s(x) <= f(x) + step`` everywhere (f is 1-Lipschitz; Jensen on the weights);
+* ``s(x) <= f(x) + step^2 / (2 f_min)`` where f >= f_min > 0 on the spline's support around x (a distance
+  function is semiconcave there with constant 1 / f_min, and the linear part cancels).
+
+:meth:`DistanceField.error_bound_m` combines them for a constraint ``s(x) >= required + e``: then f(x) >=
+required, so a satisfied constraint is truly clear (``tests/core/test_sdf.py`` checks the bound and that the
+constraint without it lets a point through that is not clear).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from kinopt.core.geometry.mesh import MeshObstacle
+from kinopt.core.geometry.pointcloud import PointCloudObstacle
+from kinopt.core.geometry.scene import Room, Scene
+from kinopt.core.vehicle import Array
+
+log = logging.getLogger(__name__)
+
+DEFAULT_STEP_M = 0.05
+CAP_M = 1.0  # coefficients are capped here: no constraint asks for more clearance than this
+EXACT_M = 0.6  # coefficients this close to a surface are exact; farther ones a (cheaper) lower bound
+PAD_CELLS = 3  # the grid reaches this far beyond the room (the spline is valid one cell inside its ends)
+SUPPORT_REACH = 2.0 * math.sqrt(3.0)  # farthest coefficient that weighs on a point, in steps
+CACHED_FIELDS = 8
+MAX_FIELD_POINTS = 8_000_000
+_CACHE: OrderedDict[tuple[Any, ...], DistanceField] = OrderedDict()
+_LOCK = threading.Lock()
+
+
+def asset_obstacles(scene: Scene) -> tuple[MeshObstacle | PointCloudObstacle, ...]:
+    """The scene's meshes and clouds (what the field holds; primitives keep their analytic constraints)."""
+    return tuple(o for o in scene.obstacles if isinstance(o, MeshObstacle | PointCloudObstacle))
+
+
+def error_bound_m(step_m: float, required_m: float) -> float:
+    """The e for which ``s(x) >= required + e`` implies ``f(x) >= required`` (module docstring): the least of
+    ``step`` and the root of ``e (required + e - (1 + 2 sqrt 3) step) = step^2 / 2`` (f_min from the
+    Lipschitz bound over the support)."""
+    h = step_m
+    a = required_m - (1.0 + SUPPORT_REACH) * h
+    semi = 0.5 * (-a + math.sqrt(a * a + 2.0 * h * h))
+    return min(h, semi)
+
+
+def cubic_weights(u: Array) -> tuple[NDArray[np.int64], Array]:
+    """Indices (m, 4) of the four coefficients that weigh on positions u (m,) [in steps from the origin] and
+    their uniform cubic B-spline weights (m, 4) (sum 1)."""
+    i0 = np.floor(u).astype(np.int64) - 1
+    idx = i0[:, None] + np.arange(4)
+    t = np.abs(u[:, None] - idx)
+    w = np.where(t < 1.0, 2.0 / 3.0 - t * t + 0.5 * t**3, np.where(t < 2.0, (2.0 - t) ** 3 / 6.0, 0.0))
+    return idx, w
+
+
+@dataclass(frozen=True, eq=False)
+class DistanceField:
+    """Coefficients (nx, ny, nz) [m] at ``origin + step_m * (i, j, k)``; ``digest`` names the field (assets,
+    room, step); ``build_s`` [s] what sampling took; ``exact_points`` how many samples needed exact
+    distances."""
+
+    origin: Array
+    step_m: float
+    coefficients: Array
+    digest: str
+    build_s: float
+    exact_points: int = 0
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        s = self.coefficients.shape
+        return (int(s[0]), int(s[1]), int(s[2]))
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.coefficients.nbytes)
+
+    def valid_box(self) -> tuple[Array, Array]:
+        """Where the spline is a partition of unity (one cell inside the outer coefficients) [m]."""
+        n = np.asarray(self.shape, dtype=float)
+        return self.origin + self.step_m, self.origin + (n - 2.0) * self.step_m
+
+    def error_bound_m(self, required_m: float) -> float:
+        return error_bound_m(self.step_m, required_m)
+
+    def evaluate(self, p: Array) -> Array:
+        """The spline at points (..., 3) [m] inside :meth:`valid_box` -> (...) [m] (NumPy; the OCP evaluates
+        the same spline in CasADi)."""
+        pts = np.asarray(p, dtype=float)
+        u = (pts.reshape(-1, 3) - self.origin) / self.step_m
+        (ix, wx), (iy, wy), (iz, wz) = (cubic_weights(u[:, k]) for k in range(3))
+        c = self.coefficients
+        out = np.zeros(len(u))
+        for a in range(4):
+            for b in range(4):
+                for d in range(4):
+                    out += wx[:, a] * wy[:, b] * wz[:, d] * c[ix[:, a], iy[:, b], iz[:, d]]
+        return out.reshape(pts.shape[:-1])
+
+
+def _digest(assets: tuple[MeshObstacle | PointCloudObstacle, ...], room: Room, step_m: float) -> str:
+    h = hashlib.sha256()
+    for ob in assets:
+        h.update(ob.digest.encode())
+    h.update(np.asarray([*room.lo, *room.hi, step_m], dtype=float).tobytes())
+    return h.hexdigest()[:32]
+
+
+def build_field(scene: Scene, step_m: float = DEFAULT_STEP_M) -> DistanceField | None:
+    """The field of the scene's meshes and clouds over its room (None without any); see the module
+    docstring."""
+    assets = asset_obstacles(scene)
+    if not assets:
+        return None
+    t0 = time.perf_counter()
+    room = scene.room
+    origin = room.lo_array - PAD_CELLS * step_m
+    shape = np.ceil((room.hi_array - origin) / step_m).astype(int) + PAD_CELLS + 1
+    if int(np.prod(shape)) > MAX_FIELD_POINTS:
+        # A coarser step for a large room: the bound grows with it, the NLP stays bounded.
+        factor = (np.prod(shape) / MAX_FIELD_POINTS) ** (1 / 3)
+        return build_field(scene, step_m * float(factor) * 1.01)
+    axes = [origin[k] + step_m * np.arange(shape[k]) for k in range(3)]
+    coeff = np.full(tuple(int(s) for s in shape), CAP_M)
+    for ix in range(int(shape[0])):  # a slab at a time: bounded memory
+        slab = np.stack(np.meshgrid([axes[0][ix]], axes[1], axes[2], indexing="ij"), axis=-1)[0]
+        d = np.full(slab.shape[:-1], CAP_M)
+        for ob in assets:
+            if isinstance(ob, MeshObstacle):
+                d = np.minimum(d, ob.query().signed_distance(slab, EXACT_M))
+            elif ob.voxels:
+                d = np.minimum(d, ob.signed_distance(slab))
+            else:
+                d = np.minimum(d, ob.query().signed_distance(slab, CAP_M))
+        coeff[ix] = d
+    coeff.setflags(write=False)
+    field = DistanceField(origin, step_m, coeff, _digest(assets, room, step_m), time.perf_counter() - t0)
+    log.info(
+        "distance field: %s points at %.3f m in %.2f s (%.1f MB)",
+        "x".join(map(str, field.shape)),
+        step_m,
+        field.build_s,
+        field.nbytes / 1e6,
+    )
+    return field
+
+
+def distance_field(scene: Scene, step_m: float = DEFAULT_STEP_M) -> DistanceField | None:
+    """The process's cached field of ``scene``'s assets (by their digests, the room and the step)."""
+    assets = asset_obstacles(scene)
+    if not assets:
+        return None
+    key = (tuple(o.digest for o in assets), scene.room, step_m)
+    with _LOCK:
+        hit = _CACHE.get(key)
+        if hit is not None:
+            _CACHE.move_to_end(key)
+            return hit
+    field = build_field(scene, step_m)
+    assert field is not None
+    with _LOCK:
+        _CACHE[key] = field
+        while len(_CACHE) > CACHED_FIELDS:
+            _CACHE.popitem(last=False)
+    return field
+
+
+def cached_field(digest: str) -> DistanceField | None:
+    """A cached field by its digest (the OCP's NLP cache names fields this way)."""
+    with _LOCK:
+        for f in _CACHE.values():
+            if f.digest == digest:
+                return f
+    return None
+
+
+def clear_cache() -> None:
+    with _LOCK:
+        _CACHE.clear()

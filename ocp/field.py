@@ -1,0 +1,51 @@
+"""The distance field of a scene's meshes and clouds in the NLP: a CasADi cubic B-spline of the field's
+coefficients (``core.geometry.sdf``), one row per checked point and body sphere.
+
+The row is ``s(p) - (required + e) >= 0`` with ``e`` the field's bound on how far the spline may exceed the
+true distance (``DistanceField.error_bound_m``, a parameter per body sphere): a satisfied row is truly
+``required`` clear. The spline is an MX function embedded in the SX graphs of ``ocp.collocation`` as a call
+(``never_inline``: CasADi's B-spline node has no SX form), mapped over the points; its coefficients are
+constants of the NLP, which is therefore cached per field (digest), as the field is per assets, pose and step.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from kinopt.core.geometry.sdf import DistanceField
+
+_FUNCTIONS: dict[str, Any] = {}
+_LOCK = threading.Lock()
+
+
+def field_function(field: DistanceField) -> Any:
+    """``sdf(p)`` for p (3, 1) [m]: the field's spline (cached per field digest)."""
+    with _LOCK:
+        hit = _FUNCTIONS.get(field.digest)
+        if hit is not None:
+            return hit
+    # Coefficient i sits at origin + step * i: in the spline's own coordinate u = (p - origin) / step its
+    # uniform knots are at i - 2 (cubic: n + 4 knots for n coefficients).
+    knots = [list(np.arange(n + 4, dtype=float) - 2.0) for n in field.shape]
+    coeffs = ca.DM(np.asarray(field.coefficients).ravel(order="F"))  # CasADi: first index fastest
+    u = ca.MX.sym("u", 3)
+    spline = ca.Function("field_spline", [u], [ca.bspline(u, coeffs, knots, [3, 3, 3], 1, {})])
+    p = ca.MX.sym("p", 3)
+    scaled = (p - ca.DM(field.origin)) / field.step_m
+    fn = ca.Function(f"sdf_{field.digest[:8]}", [p], [spline(scaled)], {"never_inline": True})
+    with _LOCK:
+        _FUNCTIONS[field.digest] = fn
+        while len(_FUNCTIONS) > 8:
+            _FUNCTIONS.pop(next(iter(_FUNCTIONS)))
+    return fn
+
+
+def field_rows(fn: Any, p: Any, need: Any) -> Any:
+    """Row (1, M) >= 0 when each of the points p (3, M) is at least ``need`` (the required distance plus the
+    error bound) [m] from the field's assets."""
+    m = int(p.shape[1])
+    return fn.map(m)(p) - need

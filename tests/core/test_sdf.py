@@ -1,0 +1,78 @@
+"""The distance field: its spline is a lower bound of the true distance up to its error bound, and the bound is
+needed (without it a point passes that is not clear)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from kinopt.core.geometry.mesh import posed_mesh
+from kinopt.core.geometry.pointcloud import posed_cloud
+from kinopt.core.geometry.scene import Room, Scene, Sphere
+from kinopt.core.geometry.sdf import CAP_M, build_field, distance_field, error_bound_m
+
+
+def _scene(*obstacles) -> Scene:
+    return Scene(Room((0.0, 0.0, 0.0), (3.0, 2.0, 2.0)), obstacles)
+
+
+def _crate():
+    m = trimesh.creation.box(extents=(0.8, 0.6, 0.6))
+    return posed_mesh(m.vertices, m.faces, position=(1.5, 1.0, 1.0), rpy=(0.0, 0.2, 0.5), mode="solid")
+
+
+@pytest.fixture(scope="module")
+def crate_field():
+    scene = _scene(_crate())
+    return scene, build_field(scene, 0.05)
+
+
+def test_no_field_without_assets():
+    assert build_field(_scene(Sphere((1.0, 1.0, 1.0), 0.3))) is None
+
+
+def test_the_field_covers_the_room_and_its_coefficients_are_lower_bounds(crate_field):
+    scene, field = crate_field
+    lo, hi = field.valid_box()
+    assert np.all(lo < scene.room.lo_array) and np.all(hi > scene.room.hi_array)
+    n = np.asarray(field.shape)
+    idx = np.random.default_rng(0).integers(0, n, (3000, 3))
+    xi = field.origin + field.step_m * idx
+    exact = np.minimum(scene.obstacles[0].signed_distance(xi), CAP_M)
+    assert np.all(field.coefficients[idx[:, 0], idx[:, 1], idx[:, 2]] <= exact + 1e-12)
+
+
+@pytest.mark.parametrize("required", [0.2, 0.25, 0.35])
+def test_a_satisfied_constraint_is_truly_clear_and_the_bound_is_needed(crate_field, required, rng):
+    scene, field = crate_field
+    ob = scene.obstacles[0]
+    p = rng.uniform(scene.room.lo_array, scene.room.hi_array, (40000, 3))
+    f = np.minimum(ob.signed_distance(p), CAP_M)
+    s = field.evaluate(p)
+    e = field.error_bound_m(required)
+    assert 0.0 < e <= field.step_m
+    assert not np.any((s >= required + e) & (f < required))
+    # Without the bound the spline lets points through that are closer than required (near the convex
+    # crate the spline of a convex distance lies above it).
+    assert np.any((s >= required) & (f < required))
+    assert np.max(s - f) <= field.step_m  # the Lipschitz bound, everywhere
+
+
+def test_the_error_bound_shrinks_with_the_step_and_grows_near_contact():
+    assert error_bound_m(0.05, 0.25) == pytest.approx(0.0244, abs=1e-3)
+    assert error_bound_m(0.025, 0.25) < 0.2 * error_bound_m(0.05, 0.25)
+    assert error_bound_m(0.05, 0.0) == 0.05  # at contact only the Lipschitz bound holds
+
+
+def test_the_field_is_cached_per_assets_room_and_step():
+    scene = _scene(posed_cloud([[1.5, 1.0, 1.0]], radius=0.2))
+    a = distance_field(scene, 0.1)
+    assert a is not None and distance_field(scene, 0.1) is a
+    moved = _scene(posed_cloud([[1.5, 1.1, 1.0]], radius=0.2))
+    b = distance_field(moved, 0.1)
+    assert b is not None and b is not a and b.digest != a.digest
+    assert distance_field(scene, 0.05) is not a
+    # A ball's field: exactly linear along a ray, where the spline reproduces linear functions.
+    x = np.array([[1.5 + 0.5, 1.0, 1.0]])
+    assert a.evaluate(x)[0] == pytest.approx(0.3, abs=0.02)

@@ -1,0 +1,68 @@
+"""The distance field in the NLP: the CasADi spline equals the field's own, and meshes plan to optimal."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from kinopt.core.geometry.mesh import posed_mesh
+from kinopt.core.geometry.scene import Box, Room, Scene
+from kinopt.core.geometry.sdf import build_field
+from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.ocp.field import field_function
+from kinopt.planning.format import load_request
+from kinopt.planning.options import PlanOptions
+from kinopt.planning.pipeline import plan
+from tests.conftest import assert_verified
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_casadi_spline_equals_the_field(rng):
+    m = trimesh.creation.box(extents=(0.6, 0.6, 0.6))
+    scene = Scene(
+        Room((0, 0, 0), (2.0, 2.0, 2.0)), (posed_mesh(m.vertices, m.faces, position=(1, 1, 1), mode="solid"),)
+    )
+    field = build_field(scene, 0.1)
+    fn = field_function(field)
+    p = rng.uniform(0.0, 2.0, (200, 3))
+    got = np.asarray(fn.map(200)(p.T)).reshape(-1)
+    assert np.max(np.abs(got - field.evaluate(p))) < 1e-9
+
+
+def _pillar_problem(mesh: bool) -> PlanningProblem:
+    room = Room((0.0, 0.0, 0.0), (8.0, 4.0, 3.0))
+    if mesh:
+        m = trimesh.creation.box(extents=(1.0, 1.2, 3.0))
+        ob = posed_mesh(m.vertices, m.faces, position=(4.0, 1.8, 1.5), mode="solid")
+    else:
+        ob = Box((4.0, 1.8, 1.5), (1.0, 1.2, 3.0))
+    return PlanningProblem(
+        Scene(room, (ob,)), (1.0, 2.0, 1.5, 0.0, 0.0, 0.0), GoalRegion((7.0, 2.0, 1.5), 0.3)
+    )
+
+
+@pytest.mark.slow
+def test_a_mesh_pillar_plans_optimal_within_one_percent_of_the_box():
+    results = {}
+    for mesh in (False, True):
+        problem = _pillar_problem(mesh)
+        result = plan(problem, PlanOptions(seed=0, budget_s=30.0))
+        assert result.status == "optimal", result.reason
+        assert_verified(problem, result.trajectory)
+        results[mesh] = result.trajectory.duration
+    assert results[True] == pytest.approx(results[False], rel=0.01)
+    assert results[True] >= results[False] - 1e-6  # the mesh's NLP demands a little more clearance
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("example", ["mesh_lab.json", "mesh_lab_cloud.json"])
+def test_the_example_labs_plan_optimal(example):
+    problem, options = load_request(ROOT / "examples" / example)
+    result = plan(problem, options)
+    assert result.status == "optimal", result.reason
+    assert result.certificate is not None and result.certificate.passed
+    assert_verified(problem, result.trajectory)
