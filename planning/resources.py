@@ -30,7 +30,9 @@ from typing import TYPE_CHECKING
 
 from kinopt.core.errors import ResourceLimitError
 from kinopt.core.geometry.lattice import HARD_CELL_LIMIT, LOWER_BOUND_CELLS, auto_resolution, lattice_cells
+from kinopt.core.geometry.mesh import MeshObstacle
 from kinopt.core.geometry.moving import MovingObstacle
+from kinopt.core.geometry.pointcloud import PointCloudObstacle
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.planners.options import GuideOptions, TreeOptions
 from kinopt.ocp.nlp_size import NLPShape, pad_moving_count, pad_waypoints
@@ -80,6 +82,12 @@ class ResourceLimits:
     max_clearance_terms: point-obstacle pairs of one batched clearance check [points x body spheres x
         obstacles of one type]: the escape candidates' samples, or one tree extension's 16 rollouts. NumPy
         holds about five (3,)-float temporaries per pair, 120 bytes: 4 million pairs are about 480 MB.
+    max_triangles: triangles of all the scene's meshes together [triangles]. A mesh's exact distance
+        structure holds about 40 bytes per surface sample and its FCL BVH about 200 bytes per triangle; its
+        query cost grows with the triangles near a point. 500 000 triangles: about 100 MB of BVH.
+    max_points: points of all the scene's clouds and OctoMap leaves together [points]. Each is a KD-tree
+        entry (~60 bytes) and an FCL sphere or box (~400 bytes, about 2 us to build): 2 million points are
+        about 900 MB and 5 s.
     """
 
     max_room_side_m: float = 100.0
@@ -91,6 +99,8 @@ class ResourceLimits:
     max_verify_samples: int = 100_000
     max_escape_samples: int = 200_000
     max_clearance_terms: int = 4_000_000
+    max_triangles: int = 500_000
+    max_points: int = 2_000_000
 
     def __post_init__(self) -> None:
         for name in self.__dataclass_fields__:
@@ -194,7 +204,29 @@ def estimate_resources(
     if options.escape_enabled(problem):
         usages.append(_escape_samples(problem, options, limits))
     usages.append(_clearance_terms(problem, options, limits))
+    usages += _asset_elements(problem, limits)
     return ResourceEstimate(tuple(usages))
+
+
+def _asset_elements(problem: PlanningProblem, limits: ResourceLimits) -> list[Usage]:
+    """Triangles of the meshes and points of the clouds (the field: the largest obstacle of the kind)."""
+    tris: list[tuple[int, int]] = []
+    pts: list[tuple[int, int]] = []
+    for i, ob in enumerate(problem.scene.obstacles):
+        if isinstance(ob, MeshObstacle):
+            tris.append((len(ob.faces), i))
+        elif isinstance(ob, PointCloudObstacle):
+            pts.append((len(ob.points), i))
+    out = []
+    for name, items, limit, unit, what in (
+        ("triangles", tris, limits.max_triangles, "triangles", "triangles of the scene's meshes"),
+        ("points", pts, limits.max_points, "points", "points of the scene's clouds and OctoMaps"),
+    ):
+        if items:
+            total = sum(n for n, _ in items)
+            biggest = max(items)[1]
+            out.append(Usage(name, float(total), float(limit), unit, f"scene.obstacles.{biggest}", what))
+    return out
 
 
 # --- physical ranges -----------------------------------------------------------------------------------------

@@ -14,18 +14,21 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 
 from fastapi import FastAPI
 
 from kinopt import __version__
+from kinopt.core.geometry.asset import ASSETS_DIR_ENV
+from kinopt.service.assets import AssetStore
 from kinopt.service.executor import Executor, LocalProcessExecutor, WorkerConfig
 from kinopt.service.handlers import EXCEPTION_HANDLERS
 from kinopt.service.jobs import JobManager
 from kinopt.service.metrics import Metrics
 from kinopt.service.middleware import middleware_stack
-from kinopt.service.routers import jobs, meta, plan, plans
+from kinopt.service.routers import assets, jobs, meta, plan, plans
 from kinopt.service.routers.docs import docs_router
 from kinopt.service.settings import Settings
 from kinopt.service.store import JobStore, SqliteJobStore
@@ -53,7 +56,11 @@ def create_app(
     )
     app.state.settings = settings
     app.state.metrics = metrics
-    for module in (meta, plan, jobs, plans):
+    app.state.assets = AssetStore(settings.asset_directory, settings.max_triangles, settings.max_points)
+    # The workers (started later, inheriting the environment) find uploaded assets by id here; requests that
+    # name files on the server's disk are refused at the edge (``service.limits.check_limits``).
+    os.environ[ASSETS_DIR_ENV] = str(settings.asset_directory)
+    for module in (meta, plan, jobs, plans, assets):
         app.include_router(module.router)
     if settings.docs:
         app.include_router(docs_router(app.openapi_url or "/openapi.json", app.title))

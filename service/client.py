@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import random
 import time
 from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
+from os import PathLike
 from types import TracebackType
 from typing import Any, Self
 
@@ -32,6 +34,7 @@ from kinopt.core.setpoints import Setpoints
 from kinopt.planning.format import MovingObstacleModel, PlanRequestModel, PlanResponseModel, StartModel
 from kinopt.service.job import JobState
 from kinopt.service.models import (
+    AssetModel,
     JobEventModel,
     JobModel,
     JobPageModel,
@@ -41,6 +44,16 @@ from kinopt.service.models import (
     StrikeRequest,
     StrikeResponse,
 )
+
+
+def _asset_payload(source: str | PathLike[str] | bytes, filename: str | None) -> tuple[bytes, str]:
+    """(bytes, file name) of an asset given as a path or as bytes with its name."""
+    if isinstance(source, bytes):
+        if not filename:
+            raise ValueError("give the filename of asset bytes (its extension names the format)")
+        return source, filename
+    with open(source, "rb") as fh:
+        return fh.read(), filename or os.path.basename(os.fspath(source))
 
 
 def _replan_body(
@@ -417,6 +430,25 @@ class KinoptClient(_Base):
         """The job's self-contained 3-D viewer page (HTML)."""
         return self._request("GET", f"/v1/jobs/{job_id}/view").text
 
+    def upload_asset(self, source: str | PathLike[str] | bytes, filename: str | None = None) -> AssetModel:
+        """Upload a mesh, cloud or OctoMap (a path, or bytes with ``filename``, whose extension names the
+        format) once; reference it in requests by the returned ``id`` (``"asset_id"``)."""
+        data, name = _asset_payload(source, filename)
+        r = self._request(
+            "POST",
+            "/v1/assets",
+            params={"filename": name},
+            content=data,
+            headers={"Content-Type": "application/octet-stream"},
+        )
+        return AssetModel.model_validate(r.json())
+
+    def get_asset(self, asset_id: str) -> AssetModel:
+        return AssetModel.model_validate(self._request("GET", f"/v1/assets/{asset_id}").json())
+
+    def delete_asset(self, asset_id: str) -> None:
+        self._request("DELETE", f"/v1/assets/{asset_id}")
+
 
 class AsyncKinoptClient(_Base):
     """The same API for asyncio (``await``; ``async for ev in client.events(job_id)``)."""
@@ -591,3 +623,22 @@ class AsyncKinoptClient(_Base):
 
     async def view(self, job_id: str) -> str:
         return (await self._request("GET", f"/v1/jobs/{job_id}/view")).text
+
+    async def upload_asset(
+        self, source: str | PathLike[str] | bytes, filename: str | None = None
+    ) -> AssetModel:
+        data, name = _asset_payload(source, filename)
+        r = await self._request(
+            "POST",
+            "/v1/assets",
+            params={"filename": name},
+            content=data,
+            headers={"Content-Type": "application/octet-stream"},
+        )
+        return AssetModel.model_validate(r.json())
+
+    async def get_asset(self, asset_id: str) -> AssetModel:
+        return AssetModel.model_validate((await self._request("GET", f"/v1/assets/{asset_id}")).json())
+
+    async def delete_asset(self, asset_id: str) -> None:
+        await self._request("DELETE", f"/v1/assets/{asset_id}")

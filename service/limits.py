@@ -33,6 +33,14 @@ def check_limits(req: PlanRequestModel, settings: Settings, budget_cap_s: float,
             f"{len(req.scene.obstacles)} obstacles; this server plans with at most {settings.max_obstacles}"
         )
         raise ServiceError(422, ErrorDetail(ServiceErrorCode.TOO_MANY_OBSTACLES, message, "scene.obstacles"))
+    for i, ob in enumerate(req.scene.obstacles):
+        if getattr(ob, "file", None) is not None:
+            message = (
+                "a server reads no files from its disk: upload the asset (POST /v1/assets), give asset_id"
+            )
+            raise ServiceError(
+                422, ErrorDetail(ErrorCode.VALIDATION_ERROR, message, f"scene.obstacles.{i}.file")
+            )
     n = req.options.ocp_intervals
     if n is not None and n > settings.max_ocp_intervals:
         message = f"{n} OCP intervals; this server solves with at most {settings.max_ocp_intervals}"

@@ -122,16 +122,19 @@ class SecurityHeadersMiddleware:
 class BodyLimitMiddleware:
     """413 for bodies over ``max_bytes`` (declared by Content-Length or streamed)."""
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
-        self.app, self.max_bytes = app, max_bytes
+    def __init__(self, app: ASGIApp, max_bytes: int, asset_bytes: int | None = None) -> None:
+        self.app, self.default_bytes = app, max_bytes
+        self.asset_bytes = max_bytes if asset_bytes is None else asset_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope.get("method") not in ("POST", "PUT", "PATCH"):
             await self.app(scope, receive, send)
             return
+        # Uploaded assets (POST /v1/assets) have their own, larger limit.
+        limit = self.asset_bytes if scope.get("path") == "/v1/assets" else self.default_bytes
         declared = dict(scope.get("headers") or []).get(b"content-length")
-        if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
-            await self._refuse(scope, receive, send)
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            await self._refuse(scope, receive, send, limit)
             return
         chunks, size = [], 0
         while True:
@@ -140,8 +143,8 @@ class BodyLimitMiddleware:
                 return
             chunk = message.get("body", b"")
             size += len(chunk)
-            if size > self.max_bytes:
-                await self._refuse(scope, receive, send)
+            if size > limit:
+                await self._refuse(scope, receive, send, limit)
                 return
             chunks.append(chunk)
             if not message.get("more_body", False):
@@ -157,8 +160,8 @@ class BodyLimitMiddleware:
 
         await self.app(scope, replay, send)
 
-    async def _refuse(self, scope: Scope, receive: Receive, send: Send) -> None:
-        message = f"request bodies are limited to {self.max_bytes} bytes"
+    async def _refuse(self, scope: Scope, receive: Receive, send: Send, limit: int) -> None:
+        message = f"request bodies are limited to {limit} bytes"
         response = error_response(413, ErrorDetail(ServiceErrorCode.PAYLOAD_TOO_LARGE, message, "body"))
         await response(scope, receive, send)
 
@@ -211,5 +214,9 @@ def middleware_stack(settings: Settings, metrics: Metrics) -> list[Middleware]:
         )
     if settings.api_key_list:
         stack.append(Middleware(ApiKeyMiddleware, keys=settings.api_key_list))
-    stack.append(Middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes))
+    stack.append(
+        Middleware(
+            BodyLimitMiddleware, max_bytes=settings.max_body_bytes, asset_bytes=settings.max_asset_bytes
+        )
+    )
     return stack

@@ -193,3 +193,17 @@ class StrikeResponse(_Answer):
     iterations: int = 0
     brake_s: float = 0.0
     required_clearance_m: float = 0.0
+
+
+class AssetModel(BaseModel):
+    """An uploaded asset (``/v1/assets``): ``id`` (the SHA-256 of its bytes, what plan requests give as
+    ``asset_id``), its file name and type, size [bytes], what it holds (triangles, points) and when it was
+    stored (Unix time [s])."""
+
+    id: str
+    filename: str
+    file_type: str
+    bytes: int
+    triangles: int
+    points: int
+    created: float

@@ -91,6 +91,14 @@ class Settings(BaseSettings):
     """states the escape planner simulates at once"""
     max_clearance_terms: int = Field(default=_LIMITS.max_clearance_terms, ge=1)
     """point-obstacle pairs of one batched clearance check"""
+    max_triangles: int = Field(default=_LIMITS.max_triangles, ge=1)
+    """triangles of a scene's meshes (and of one uploaded asset)"""
+    max_points: int = Field(default=_LIMITS.max_points, ge=1)
+    """points of a scene's clouds and OctoMap leaves (and of one uploaded asset)"""
+    assets_dir: Path | None = None
+    """where uploaded assets are stored (default: ``assets`` beside ``db_path``)"""
+    max_asset_bytes: int = Field(default=64 * 1_048_576, ge=1024)
+    """an uploaded asset's largest size [bytes]; above: 413"""
     nlp_cache_entries: int = Field(default=DEFAULT_MAX_ENTRIES, ge=1)
     """built NLPs each worker process keeps (least recently used dropped first; passed to the workers)"""
     nlp_cache_bytes: int = Field(default=DEFAULT_MAX_BYTES, ge=1)
@@ -133,7 +141,13 @@ class Settings(BaseSettings):
             max_verify_samples=self.max_verify_samples,
             max_escape_samples=self.max_escape_samples,
             max_clearance_terms=self.max_clearance_terms,
+            max_triangles=self.max_triangles,
+            max_points=self.max_points,
         )
+
+    @property
+    def asset_directory(self) -> Path:
+        return self.assets_dir if self.assets_dir is not None else self.db_path.parent / "assets"
 
     @property
     def api_key_list(self) -> list[str]:

@@ -23,7 +23,7 @@ from kinopt.core.geometry.mesh import read_mesh
 from kinopt.core.geometry.pointcloud import read_points
 from kinopt.core.vehicle import Array
 
-ASSETS_DIR_ENV = "KINOPT_ASSETS_DIR"
+ASSETS_DIR_ENV = "KINOPT_ASSET_STORE"  # set by the service for its workers (not a setting)
 FILES_ENV = "KINOPT_ASSET_FILES"
 MESH_TYPES = ("stl", "obj", "ply", "glb", "gltf", "off")
 CLOUD_TYPES = ("ply", "xyz", "txt", "csv", "pts", "npy")
