@@ -83,13 +83,18 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     except (OSError, json.JSONDecodeError) as exc:
         sys.stderr.write(f"kinopt: cannot read {args.request}: {exc}\n")
         return 2
+    base = Path(args.request).resolve().parent
+    for ob in raw.get("scene", {}).get("obstacles", []) if isinstance(raw, dict) else []:
+        # Asset files are relative to the request; the answer file keeps them absolute (`kinopt plot`).
+        if isinstance(ob, dict) and isinstance(ob.get("file"), str):
+            ob["file"] = str(base / ob["file"])
     if args.seed is not None:
         raw.setdefault("options", {})["seed"] = args.seed
     if args.budget is not None:
         raw.setdefault("options", {})["budget_s"] = args.budget
     try:
         req = PlanRequestModel.model_validate(raw)
-        problem, options = to_problem(req, str(Path(args.request).resolve().parent))
+        problem, options = to_problem(req, str(base))
         result = plan(problem, options)
     except (ValidationError, KinoptError) as exc:
         return _input_error(exc, "request")

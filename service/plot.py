@@ -14,13 +14,20 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.collections import PolyCollection  # noqa: E402
 from matplotlib.patches import Circle, Polygon  # noqa: E402
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
+from kinopt.core.geometry.mesh import MeshObstacle  # noqa: E402
 from kinopt.core.geometry.moving import MovingObstacle  # noqa: E402
+from kinopt.core.geometry.pointcloud import PointCloudObstacle  # noqa: E402
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere  # noqa: E402
 from kinopt.core.problem import PlanningProblem  # noqa: E402
 from kinopt.core.trajectory import Trajectory  # noqa: E402
 from kinopt.core.verify import Verifier  # noqa: E402
+
+MAX_PLOT_TRIANGLES = 4000  # meshes are drawn decimated (largest triangles kept)
+MAX_PLOT_POINTS = 20000  # clouds thinned
 
 
 def _box_corners(box: Box) -> np.ndarray:
@@ -45,6 +52,12 @@ def _draw_scene_top(ax: plt.Axes, problem: PlanningProblem) -> None:
 
             hull = ConvexHull(c[order])
             ax.add_patch(Polygon(c[order][hull.vertices], fc="0.5", ec="k", alpha=0.8))
+        elif isinstance(ob, MeshObstacle):
+            v, f = ob.display(MAX_PLOT_TRIANGLES)
+            ax.add_collection(PolyCollection(v[f][:, :, :2], fc="0.55", ec="none", alpha=0.35))
+        elif isinstance(ob, PointCloudObstacle):
+            pts = ob.display(MAX_PLOT_POINTS)
+            ax.scatter(pts[:, 0], pts[:, 1], s=0.5, c="0.4", alpha=0.4, linewidths=0)
     g = problem.goal
     ax.add_patch(Circle(g.center[:2], g.radius, fc="none", ec="g", lw=1.5, ls="--"))
 
@@ -113,6 +126,12 @@ def _draw_scene_3d(ax: Any, problem: PlanningProblem) -> None:  # a 3-D Axes
                 for j in range(i + 1, 8):
                     if bin(i ^ j).count("1") == 1:
                         ax.plot(*zip(c[i], c[j], strict=True), color="0.3", lw=0.8)
+        elif isinstance(ob, MeshObstacle):
+            v, f = ob.display(MAX_PLOT_TRIANGLES)
+            ax.add_collection3d(Poly3DCollection(v[f], facecolor="0.6", edgecolor="0.35", lw=0.2, alpha=0.25))
+        elif isinstance(ob, PointCloudObstacle):
+            pts = ob.display(MAX_PLOT_POINTS // 4)
+            ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.5, c="0.4", alpha=0.3, linewidths=0)
     room = problem.scene.room
     ax.set_xlim(room.lo[0], room.hi[0])
     ax.set_ylim(room.lo[1], room.hi[1])

@@ -19,12 +19,15 @@ from typing import Any
 import numpy as np
 import plotly.graph_objects as go
 
+from kinopt.core.geometry.mesh import MeshObstacle
 from kinopt.core.geometry.moving import MovingObstacle
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.planning.format import PlanRequestModel, PlanResponseModel, TrajectoryModel, to_scene
 
 DIV_ID = "kinopt-view"
 MAX_FRAMES = 150
+MAX_MESH_TRIANGLES = 20_000  # a mesh drawn with more is decimated (largest triangles kept)
+MAX_CLOUD_POINTS = 30_000  # a cloud drawn with more is thinned
 _SEED_COLOR, _TRAJ_COLOR, _OBST_COLOR = "#ff7f0e", "#1f77b4", "#8c8c8c"
 _BRANCH_COLORS = {0: "#2ca02c", 1: "#9467bd", -1: "#8c564b"}  # intact, motor sign +1, -1
 
@@ -137,8 +140,17 @@ def build_figure(request: PlanRequestModel, response: PlanResponseModel | None, 
             v, tri = _cylinder_mesh(ob.center_xy[0], ob.center_xy[1], ob.radius, ob.z_min, ob.z_max)
         elif isinstance(ob, Box):
             v, tri = _box_mesh(ob)
+        elif isinstance(ob, MeshObstacle):
+            v, tri = ob.display(MAX_MESH_TRIANGLES)  # decimated for the page, not for planning
         else:
-            raise TypeError(f"the viewer cannot draw {type(ob).__name__} obstacles")
+            pts = ob.display(MAX_CLOUD_POINTS)
+            traces.append(
+                go.Scatter3d(
+                    x=pts[:, 0], y=pts[:, 1], z=pts[:, 2], mode="markers", name=name, hoverinfo="name",
+                    marker={"size": 2, "color": _OBST_COLOR, "opacity": 0.6},
+                )
+            )  # fmt: skip
+            continue
         traces.append(_mesh(v, tri, name, _OBST_COLOR, 0.55))
     rope = request.scene.rope_plane
     if rope is not None:  # the switching surface: a vertical plane through a-b, full height

@@ -156,6 +156,17 @@ class MeshObstacle:
     def aabb(self) -> tuple[Array, Array]:
         return self.vertices.min(axis=0), self.vertices.max(axis=0)
 
+    def display(self, max_triangles: int = 5000) -> tuple[Array, NDArray[Any]]:
+        """(vertices, faces) to draw: at most ``max_triangles``, the largest kept (walls before bolts); only
+        for pictures, never for planning."""
+        faces = self.faces
+        if len(faces) > max_triangles:
+            tri = self.triangles
+            area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+            faces = faces[np.sort(np.argsort(-area, kind="stable")[:max_triangles])]
+        used, inverse = np.unique(faces, return_inverse=True)
+        return self.vertices[used], inverse.reshape(faces.shape)
+
     def query(self) -> MeshQuery:
         """The exact distance structure of this mesh (built once per process and digest, then cached)."""
         mod = importlib.import_module("kinopt.core.geometry.meshquery")

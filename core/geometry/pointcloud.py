@@ -94,6 +94,11 @@ class PointCloudObstacle:
             return np.full(len(self.points), self.radius)
         return 0.5 * math.sqrt(3.0) * self.voxel_sizes
 
+    def display(self, max_points: int = 20000) -> Array:
+        """Points (m, 3) to draw: every k-th so that at most ``max_points`` (pictures only)."""
+        step = max(1, -(-len(self.points) // max_points))
+        return self.points[::step]
+
     def aabb(self) -> tuple[Array, Array]:
         r = float(self.half_reach().max())
         return self.points.min(axis=0) - r, self.points.max(axis=0) + r
