@@ -85,7 +85,7 @@ def closest_on_triangles(p: Array, a: Array, b: Array, c: Array) -> tuple[Array,
     return q, feature
 
 
-def _surface_samples(tri: Array, spacing: float) -> tuple[Array, NDArray[np.int64], float]:
+def surface_samples(tri: Array, spacing: float) -> tuple[Array, NDArray[np.int64], float]:
     """Samples (s, 3) on triangles (k, 3, 3), the triangle of each, and their covering radius [m]."""
     edges = np.stack(
         [tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], axis=1
@@ -121,10 +121,10 @@ class MeshQuery:
         self.band_m = EXACT_BAND_M
         tri = mesh.triangles
         self._a, self._b, self._c = (np.ascontiguousarray(tri[:, i]) for i in range(3))
-        samples, self._sample_tri, self.eps_m = _surface_samples(tri, spacing_m)
+        samples, self._sample_tri, self.eps_m = surface_samples(tri, spacing_m)
         self._tree = cKDTree(samples)
         self.samples = len(samples)
-        coarse, _, self._eps_coarse = _surface_samples(tri, COARSE_SPACING_M)
+        coarse, _, self._eps_coarse = surface_samples(tri, COARSE_SPACING_M)
         self._coarse = cKDTree(coarse)
         self._solid = mesh.solid
         if self._solid:
@@ -191,6 +191,23 @@ class MeshQuery:
         self._inside = free & ~np.isin(labels, border)
         self._free = free
         self._g_shape = shape
+
+    def coarse_nearest(self, p: Array) -> tuple[Array, Array]:
+        """Distance (m,) to the nearest coarse surface sample (an upper bound of the distance) and its index."""
+        d, i = self._coarse.query(np.asarray(p, dtype=float).reshape(-1, 3))
+        return d, i
+
+    @property
+    def sign_reach_m(self) -> float:
+        """How far from the surface a point must be for :meth:`far_inside` to tell its side [m]: its cell's
+        centre is within half a diagonal of it, and the cell is filled only when its centre is provably more
+        than half a diagonal (plus the sampling's covering radius) away."""
+        return SIGN_CELL_M * math.sqrt(3.0) + self.eps_m
+
+    def far_inside(self, p: Array) -> NDArray[np.bool_]:
+        """Whether points (m, 3) lie inside the solid; valid for points farther than :attr:`sign_reach_m`
+        from the surface."""
+        return self._far_inside(np.asarray(p, dtype=float).reshape(-1, 3))
 
     def _far_inside(self, p: Array) -> NDArray[np.bool_]:
         """Whether points (m, 3) farther than the band from the surface lie inside the solid."""
@@ -265,7 +282,7 @@ class MeshQuery:
         cell's half diagonal; default :data:`EXACT_BAND_M`), a lower bound beyond."""
         pts = np.asarray(p, dtype=float)
         flat = pts.reshape(-1, 3)
-        band = self.band_m if band_m is None else max(band_m, SIGN_CELL_M * math.sqrt(3.0))
+        band = self.band_m if band_m is None else max(band_m, self.sign_reach_m)
         d_s, lower = self._nearest(flat, band)
         out = np.maximum(lower, 0.0)
         near = np.flatnonzero(np.isfinite(d_s) & (lower <= band))

@@ -31,8 +31,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from kinopt.core.geometry.mesh import MeshObstacle
+from kinopt.core.geometry.meshquery import closest_on_triangles, surface_samples
 from kinopt.core.geometry.pointcloud import PointCloudObstacle
 from kinopt.core.geometry.scene import Room, Scene
 from kinopt.core.vehicle import Array
@@ -41,7 +44,10 @@ log = logging.getLogger(__name__)
 
 DEFAULT_STEP_M = 0.05
 CAP_M = 1.0  # coefficients are capped here: no constraint asks for more clearance than this
-EXACT_M = 0.6  # coefficients this close to a surface are exact; farther ones a (cheaper) lower bound
+FIELD_SAMPLE_M = 0.01  # covering radius of the sampling of a mesh's small triangles
+LARGE_TRIANGLE_M = 0.2  # triangles with a longer edge are measured exactly on the grid instead
+EXACT_M = 0.6  # mesh coefficients are exact (large triangles) or within FIELD_SAMPLE_M (small) this close
+_SPLAT_POINTS = 250_000  # grid points per vectorised block
 PAD_CELLS = 3  # the grid reaches this far beyond the room (the spline is valid one cell inside its ends)
 SUPPORT_REACH = 2.0 * math.sqrt(3.0)  # farthest coefficient that weighs on a point, in steps
 CACHED_FIELDS = 8
@@ -128,6 +134,88 @@ def _digest(assets: tuple[MeshObstacle | PointCloudObstacle, ...], room: Room, s
     return h.hexdigest()[:32]
 
 
+def _splat_triangles(tri: Array, axes: list[Array], step_m: float, reach_m: float) -> Array:
+    """Exact unsigned distance to triangles (k, 3, 3) on the grid ``axes`` where it is below ``reach_m``;
+    ``reach_m`` elsewhere (a lower bound there). Each triangle updates the grid block around it (vectorised
+    over the block): cheap for few large triangles, where a sampled surface would need very many samples."""
+    shape = tuple(len(a) for a in axes)
+    out = np.full(shape, reach_m)
+    origin = np.array([a[0] for a in axes])
+    n = np.array(shape)
+    for t in tri:
+        i0 = np.clip(np.floor((t.min(axis=0) - reach_m - origin) / step_m).astype(int), 0, n - 1)
+        i1 = np.clip(np.ceil((t.max(axis=0) + reach_m - origin) / step_m).astype(int), 0, n - 1) + 1
+        ys, zs = axes[1][i0[1] : i1[1]], axes[2][i0[2] : i1[2]]
+        per_x = max(1, _SPLAT_POINTS // max(len(ys) * len(zs), 1))
+        for x0 in range(i0[0], i1[0], per_x):
+            xs = axes[0][x0 : min(x0 + per_x, i1[0])]
+            pts = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), axis=-1).reshape(-1, 3)
+            m = len(pts)
+            q, _ = closest_on_triangles(
+                pts,
+                np.broadcast_to(t[0], (m, 3)),
+                np.broadcast_to(t[1], (m, 3)),
+                np.broadcast_to(t[2], (m, 3)),
+            )
+            d = np.sqrt(np.sum((pts - q) ** 2, axis=1)).reshape(len(xs), len(ys), len(zs))
+            view = out[x0 : x0 + len(xs), i0[1] : i1[1], i0[2] : i1[2]]
+            np.minimum(view, d, out=view)
+    return out
+
+
+def _mesh_coefficients(mesh: MeshObstacle, axes: list[Array], step_m: float) -> Array:
+    """Lower bounds of a mesh's signed distance (capped at CAP_M) on the grid ``axes``.
+
+    Unsigned: large triangles (longest edge over :data:`LARGE_TRIANGLE_M`) exactly, block by block
+    (:func:`_splat_triangles`, within :data:`EXACT_M`); small ones from a fine sampling of them (covering
+    radius eps: every point of them within eps of a sample), the nearest sample minus eps. Side of a solid:
+    grid points farther than half a step from the surface (by that lower bound) are joined face to face into
+    components that lie on one side each (two neighbours half a step clear cannot have the surface between
+    them); each component's side is read at its clearest point (from the mesh query's inside grid, or its
+    exact signed distance when that point is near the surface). Inside, the coefficient is minus an upper bound
+    of the depth (the nearest coarse sample); within half a step of the surface it is the exact signed distance
+    (``core.geometry.meshquery``)."""
+    q = mesh.query()
+    tri = mesh.triangles
+    longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
+    big = longest > LARGE_TRIANGLE_M
+    lower = _splat_triangles(tri[big], axes, step_m, EXACT_M)
+    shape = lower.shape
+    if (~big).any():
+        samples, _, eps = surface_samples(tri[~big], FIELD_SAMPLE_M)
+        tree = cKDTree(samples)
+        for ix in range(shape[0]):
+            slab = np.stack(np.meshgrid([axes[0][ix]], axes[1], axes[2], indexing="ij"), axis=-1)[0]
+            d_s, _ = tree.query(slab.reshape(-1, 3), distance_upper_bound=EXACT_M + eps)
+            lower[ix] = np.minimum(lower[ix], np.minimum(d_s - eps, EXACT_M).reshape(shape[1:]))
+    if not mesh.solid:
+        return lower
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    free = lower > 0.5 * step_m
+    labels, n = ndimage.label(free)
+    out = lower.copy()
+    if n:
+        reps = np.asarray(ndimage.maximum_position(lower, labels, np.arange(1, n + 1)), dtype=np.int64)
+        reps = reps.reshape(n, 3)
+        pts = grid[reps[:, 0], reps[:, 1], reps[:, 2]]
+        far = lower[reps[:, 0], reps[:, 1], reps[:, 2]] > q.sign_reach_m
+        inside = np.zeros(n, dtype=bool)
+        if far.any():
+            inside[far] = q.far_inside(pts[far])
+        if (~far).any():
+            inside[~far] = q.signed_distance(pts[~far]) < 0.0
+        in_mask = np.zeros(n + 1, dtype=bool)
+        in_mask[1:] = inside
+        deep = in_mask[labels]
+        if deep.any():
+            depth_upper, _ = q.coarse_nearest(grid[deep])
+            out[deep] = -depth_upper
+    near = ~free
+    if near.any():
+        out[near] = np.minimum(q.signed_distance(grid[near]), CAP_M)
+    return out
+
+
 def build_field(scene: Scene, step_m: float = DEFAULT_STEP_M) -> DistanceField | None:
     """The field of the scene's meshes and clouds over its room (None without any); see the module
     docstring."""
@@ -144,17 +232,16 @@ def build_field(scene: Scene, step_m: float = DEFAULT_STEP_M) -> DistanceField |
         return build_field(scene, step_m * float(factor) * 1.01)
     axes = [origin[k] + step_m * np.arange(shape[k]) for k in range(3)]
     coeff = np.full(tuple(int(s) for s in shape), CAP_M)
-    for ix in range(int(shape[0])):  # a slab at a time: bounded memory
-        slab = np.stack(np.meshgrid([axes[0][ix]], axes[1], axes[2], indexing="ij"), axis=-1)[0]
-        d = np.full(slab.shape[:-1], CAP_M)
-        for ob in assets:
-            if isinstance(ob, MeshObstacle):
-                d = np.minimum(d, ob.query().signed_distance(slab, EXACT_M))
-            elif ob.voxels:
-                d = np.minimum(d, ob.signed_distance(slab))
+    for ob in assets:
+        if isinstance(ob, MeshObstacle):
+            coeff = np.minimum(coeff, _mesh_coefficients(ob, axes, step_m))
+            continue
+        for ix in range(int(shape[0])):  # a slab at a time: bounded memory
+            slab = np.stack(np.meshgrid([axes[0][ix]], axes[1], axes[2], indexing="ij"), axis=-1)[0]
+            if ob.voxels:
+                coeff[ix] = np.minimum(coeff[ix], ob.signed_distance(slab))
             else:
-                d = np.minimum(d, ob.query().signed_distance(slab, CAP_M))
-        coeff[ix] = d
+                coeff[ix] = np.minimum(coeff[ix], ob.query().signed_distance(slab, CAP_M))
     coeff.setflags(write=False)
     field = DistanceField(origin, step_m, coeff, _digest(assets, room, step_m), time.perf_counter() - t0)
     log.info(

@@ -154,3 +154,21 @@ def test_octomap_leaves_become_voxels(tmp_path):
     assert problem.scene.obstacle_distance(np.array([4.05, 3.05, 1.4])) == pytest.approx(
         0.3, abs=1e-6
     )  # float32 leaves
+
+
+def test_the_resource_model_counts_triangles_and_points():
+    import dataclasses
+
+    from kinopt.core.errors import ResourceLimitError
+    from kinopt.planning.resources import ResourceLimits, check_resources
+
+    problem, options = load_request(ROOT / "examples" / "mesh_lab.json")
+    assert check_resources(problem, options)["triangles"].amount == 72
+    with pytest.raises(ResourceLimitError) as err:
+        check_resources(problem, options, dataclasses.replace(ResourceLimits(), max_triangles=71))
+    assert err.value.field == "scene.obstacles.0" and "72" in err.value.message
+    cloud, options = load_request(ROOT / "examples" / "mesh_lab_cloud.json")
+    n = len(cloud.scene.obstacles[0].points)
+    assert check_resources(cloud, options)["points"].amount == n
+    with pytest.raises(ResourceLimitError):
+        check_resources(cloud, options, dataclasses.replace(ResourceLimits(), max_points=n - 1))

@@ -346,7 +346,7 @@ def _known_requests() -> list[tuple[str, Any]]:
     import bench.scenes as scenes
 
     reqs: list[tuple[str, Any]] = [
-        (p.name, json.loads(p.read_text()))
+        (p.name, p)  # by path: asset files are relative to the request file
         for p in sorted((ROOT / "examples").glob("*.json"))
         if "events" not in p.name
     ]
