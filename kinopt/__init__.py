@@ -38,6 +38,10 @@ _EXPORTS: dict[str, str] = {
     "Sphere": "kinopt.core.geometry.scene",
     "Cylinder": "kinopt.core.geometry.scene",
     "RopePlane": "kinopt.core.geometry.scene",
+    "MeshObstacle": "kinopt.core.geometry.mesh",
+    "posed_mesh": "kinopt.core.geometry.mesh",
+    "PointCloudObstacle": "kinopt.core.geometry.pointcloud",
+    "posed_cloud": "kinopt.core.geometry.pointcloud",
     "MovingObstacle": "kinopt.core.geometry.moving",
     "Vehicle": "kinopt.core.vehicle",
     "Bounds": "kinopt.core.vehicle",
@@ -95,6 +99,10 @@ __all__ = [
     "Sphere",
     "Cylinder",
     "RopePlane",
+    "MeshObstacle",
+    "posed_mesh",
+    "PointCloudObstacle",
+    "posed_cloud",
     "MovingObstacle",
     "Vehicle",
     "Bounds",
@@ -162,7 +170,9 @@ if TYPE_CHECKING:
     from kinopt.core.certificate import Certificate
     from kinopt.core.errors import ErrorDetail, InvalidRequestError, KinoptError
     from kinopt.core.frames import Frame, FrameTransform
+    from kinopt.core.geometry.mesh import MeshObstacle, posed_mesh
     from kinopt.core.geometry.moving import MovingObstacle
+    from kinopt.core.geometry.pointcloud import PointCloudObstacle, posed_cloud
     from kinopt.core.geometry.scene import Box, Cylinder, Room, RopePlane, Scene, Sphere
     from kinopt.core.problem import GoalRegion, Objective, PlanningProblem
     from kinopt.core.setpoints import Setpoints

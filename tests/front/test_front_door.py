@@ -37,7 +37,7 @@ def _loaded_after(statement: str) -> set[str]:
 @pytest.mark.live
 def test_light_imports_load_no_solver_collision_or_scipy(statement: str) -> None:
     loaded = _loaded_after(statement)
-    heavy = {"casadi", "fcl", "scipy", "fastapi", "uvicorn"} & loaded
+    heavy = {"casadi", "fcl", "scipy", "fastapi", "uvicorn", "trimesh", "octomap"} & loaded
     assert not heavy, f"{statement} loads {sorted(heavy)}"
     if "client" in statement:
         assert "sqlite3" not in loaded
