@@ -23,6 +23,11 @@ class ErrorCode(StrEnum):
     BUDGET_TOO_LARGE = "budget_too_large"
     RESOURCE_LIMIT = "resource_limit"  # the request would allocate or run more than the limits allow
     UNSUPPORTED_FRAME = "unsupported_frame"  # a setpoint format asked in a frame it is not defined in
+    INVALID_ASSET = (
+        "invalid_asset"  # a mesh, cloud or OctoMap the planner cannot use (unreadable, open solid, units)
+    )
+    ASSET_NOT_FOUND = "asset_not_found"  # no uploaded asset of that id, or no such file
+    FILE_NOT_ALLOWED = "file_not_allowed"  # a server reads no request-named files from its disk
     NO_SOLUTION = "no_solution"
     CANCELLED = "cancelled"
     TIMEOUT = "timeout"
@@ -84,6 +89,13 @@ class InvalidBoundsError(InvalidRequestError):
 
 class InvalidSceneError(InvalidRequestError):
     code = ErrorCode.INVALID_SCENE
+
+
+class InvalidAssetError(InvalidSceneError):
+    """A mesh, point cloud or OctoMap's content cannot be planned with (its topology, units, emptiness or file
+    format: what no request schema can tell)."""
+
+    code = ErrorCode.INVALID_ASSET
 
 
 class ResourceLimitError(InvalidRequestError):

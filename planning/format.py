@@ -29,7 +29,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError, PydanticKnownError
 
 from kinopt.core.certificate import Certificate
-from kinopt.core.errors import InvalidRequestError, KinoptError
+from kinopt.core.errors import InvalidAssetError, InvalidRequestError, KinoptError
 from kinopt.core.geometry.asset import AssetSource, load_cloud, load_mesh, load_octomap
 from kinopt.core.geometry.mesh import MeshMode, MeshObstacle, extent_hint, posed_mesh, unit_scale
 from kinopt.core.geometry.moving import AfterLast, MovingObstacle
@@ -703,7 +703,7 @@ def to_scene(model: SceneModel, base_dir: str | None = None) -> Scene:
             lo, hi = core.aabb()
             hint = extent_hint(float(np.max(hi - lo)), float(np.max(room.size)))
             if hint:
-                raise InvalidRequestError(
+                raise InvalidAssetError(
                     f"{core.source or ob.type}: {hint}", field=f"scene.obstacles.{i}.units"
                 )
         obstacles.append(core)

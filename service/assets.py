@@ -17,7 +17,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from kinopt.core.errors import InvalidRequestError, KinoptError, ResourceLimitError
+from kinopt.core.errors import InvalidAssetError, InvalidRequestError, KinoptError, ResourceLimitError
 from kinopt.core.geometry.asset import CLOUD_TYPES, MESH_TYPES, OCTOMAP_TYPES, read_octomap
 from kinopt.core.geometry.mesh import read_mesh
 from kinopt.core.geometry.pointcloud import read_points
@@ -53,7 +53,7 @@ class AssetStore:
         """Store ``data`` (a file named ``filename``, whose extension names its format): (info, created)."""
         kind = filename.rsplit(".", 1)[-1].lower() if "." in filename else ""
         if kind not in TYPES:
-            raise InvalidRequestError(
+            raise InvalidAssetError(
                 f"unsupported file type {kind!r}: one of {', '.join(TYPES)}", field="filename"
             )
         asset_id = hashlib.sha256(data).hexdigest()
@@ -85,7 +85,7 @@ class AssetStore:
             else:
                 points = len(read_points(data, kind, filename))
         except KinoptError as exc:
-            raise InvalidRequestError(exc.message, field="file") from None
+            raise InvalidRequestError(exc.message, field="file", code=exc.code) from None
         if triangles > self.max_triangles:
             raise ResourceLimitError(
                 f"{filename} has {triangles} triangles, over the limit of {self.max_triangles}", field="file"

@@ -39,7 +39,7 @@ def check_limits(req: PlanRequestModel, settings: Settings, budget_cap_s: float,
                 "a server reads no files from its disk: upload the asset (POST /v1/assets), give asset_id"
             )
             raise ServiceError(
-                422, ErrorDetail(ErrorCode.VALIDATION_ERROR, message, f"scene.obstacles.{i}.file")
+                422, ErrorDetail(ErrorCode.FILE_NOT_ALLOWED, message, f"scene.obstacles.{i}.file")
             )
     n = req.options.ocp_intervals
     if n is not None and n > settings.max_ocp_intervals:

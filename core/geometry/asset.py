@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from kinopt.core.errors import InvalidRequestError, InvalidSceneError
+from kinopt.core.errors import ErrorCode, InvalidAssetError, InvalidRequestError
 from kinopt.core.geometry.mesh import read_mesh
 from kinopt.core.geometry.pointcloud import read_points
 from kinopt.core.vehicle import Array
@@ -55,7 +55,9 @@ def _resolve(source: AssetSource, base_dir: str | None, kinds: tuple[str, ...]) 
     if source.asset_id is not None:
         path = asset_path(source.asset_id)
         if path is None:
-            raise InvalidRequestError(f"no uploaded asset {source.asset_id}", field="asset_id")
+            raise InvalidRequestError(
+                f"no uploaded asset {source.asset_id}", field="asset_id", code=ErrorCode.ASSET_NOT_FOUND
+            )
         where = f"asset {source.asset_id[:12]}"
     else:
         assert source.file is not None
@@ -63,14 +65,15 @@ def _resolve(source: AssetSource, base_dir: str | None, kinds: tuple[str, ...]) 
             raise InvalidRequestError(
                 "this server reads no files: upload the asset (POST /v1/assets) and give asset_id",
                 field="file",
+                code=ErrorCode.FILE_NOT_ALLOWED,
             )
         path = source.file if base_dir is None else os.path.join(base_dir, source.file)
         if not os.path.isfile(path):
-            raise InvalidRequestError(f"no file {source.file}", field="file")
+            raise InvalidRequestError(f"no file {source.file}", field="file", code=ErrorCode.ASSET_NOT_FOUND)
         where = os.path.basename(source.file)
     kind = path.rsplit(".", 1)[-1].lower() if "." in os.path.basename(path) else ""
     if kind not in kinds:
-        raise InvalidRequestError(
+        raise InvalidAssetError(
             f"{where}: unsupported file type {kind!r} (one of {', '.join(kinds)})", field="file"
         )
     return path, kind, where
@@ -119,19 +122,19 @@ def read_octomap(path: str, where: str) -> tuple[Array, Array]:
     try:
         import octomap  # lazy, optional: octomap-python
     except ImportError:
-        raise InvalidSceneError(
+        raise InvalidAssetError(
             f"{where}: reading OctoMaps needs octomap-python (pip install octomap-python)", field="file"
         ) from None
     tree = octomap.OcTree(0.1)
     if not tree.readBinary(path.encode()):
-        raise InvalidSceneError(f"cannot read OctoMap {where} (a binary .bt)", field="file")
+        raise InvalidAssetError(f"cannot read OctoMap {where} (a binary .bt)", field="file")
     centers, sizes = [], []
     for leaf in tree.begin_leafs():
         if tree.isNodeOccupied(leaf):
             centers.append(leaf.getCoordinate())
             sizes.append(leaf.getSize())
     if not centers:
-        raise InvalidSceneError(f"{where}: the OctoMap has no occupied leaves", field="file")
+        raise InvalidAssetError(f"{where}: the OctoMap has no occupied leaves", field="file")
     return np.asarray(centers, dtype=float), np.asarray(sizes, dtype=float)
 
 

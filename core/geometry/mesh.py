@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from kinopt.core.errors import InvalidSceneError
+from kinopt.core.errors import InvalidAssetError
 from kinopt.core.vehicle import Array
 
 if TYPE_CHECKING:
@@ -53,11 +53,11 @@ def pose_matrix(position: tuple[float, float, float], rpy: tuple[float, float, f
 def unit_scale(units: str, scale: float, fieldname: str) -> float:
     """Metres per file unit times ``scale``; a typed error naming the field for an unknown unit."""
     if units not in UNITS:
-        raise InvalidSceneError(
+        raise InvalidAssetError(
             f"unknown unit {units!r}: one of {', '.join(UNITS)}", field=f"{fieldname}.units"
         )
     if not (math.isfinite(scale) and scale > 0):
-        raise InvalidSceneError("must be positive", field=f"{fieldname}.scale")
+        raise InvalidAssetError("must be positive", field=f"{fieldname}.scale")
     return UNITS[units] * scale
 
 
@@ -93,32 +93,32 @@ class MeshObstacle:
         try:
             f = np.ascontiguousarray(np.asarray(self.faces, dtype=np.int64))
         except (TypeError, ValueError):
-            raise InvalidSceneError(f"{where}: faces must be integer vertex indices", field="faces") from None
+            raise InvalidAssetError(f"{where}: faces must be integer vertex indices", field="faces") from None
         if v.ndim != 2 or v.shape[1] != 3 or len(v) < 3 or not np.all(np.isfinite(v)):
-            raise InvalidSceneError(f"{where}: vertices must be (n >= 3, 3) finite numbers", field="vertices")
+            raise InvalidAssetError(f"{where}: vertices must be (n >= 3, 3) finite numbers", field="vertices")
         if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-            raise InvalidSceneError(f"{where}: faces must be (k >= 1, 3) vertex indices", field="faces")
+            raise InvalidAssetError(f"{where}: faces must be (k >= 1, 3) vertex indices", field="faces")
         if len(f) > MAX_TRIANGLES:
-            raise InvalidSceneError(f"{where}: more than {MAX_TRIANGLES} triangles", field="faces")
+            raise InvalidAssetError(f"{where}: more than {MAX_TRIANGLES} triangles", field="faces")
         if f.min() < 0 or f.max() >= len(v):
-            raise InvalidSceneError(f"{where}: a face indexes a vertex that does not exist", field="faces")
+            raise InvalidAssetError(f"{where}: a face indexes a vertex that does not exist", field="faces")
         mode = MeshMode(self.mode)
         # Degenerate faces (zero area) carry no geometry; dropping them keeps the edge test meaningful.
         tri = v[f]
         area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         f = f[area2 > 1e-14]
         if len(f) == 0:
-            raise InvalidSceneError(f"{where}: every face has zero area", field="faces")
+            raise InvalidAssetError(f"{where}: every face has zero area", field="faces")
         if mode is MeshMode.SOLID:
             watertight, oriented = _edge_check(f)
             if not watertight:
-                raise InvalidSceneError(
+                raise InvalidAssetError(
                     f"{where} is not watertight (some edges do not join exactly two faces), so it has no "
                     "inside: repair it, or give mode 'surface' to treat its triangles as thin sheets",
                     field="mode",
                 )
             if not oriented:
-                raise InvalidSceneError(
+                raise InvalidAssetError(
                     f"{where} is not consistently oriented (non-manifold or flipped faces): repair it, or "
                     "give mode 'surface'",
                     field="mode",
@@ -197,7 +197,7 @@ def posed_mesh(
     R, t = pose_matrix(position, rpy)
     v = np.asarray(vertices, dtype=float)
     if v.ndim != 2 or v.shape[-1] != 3:
-        raise InvalidSceneError(f"{source or 'mesh'}: vertices must be (n, 3)", field="vertices")
+        raise InvalidAssetError(f"{source or 'mesh'}: vertices must be (n, 3)", field="vertices")
     return MeshObstacle((s * v) @ R.T + t, np.asarray(faces), MeshMode(mode), name, source)
 
 
@@ -206,7 +206,7 @@ def read_mesh(
 ) -> tuple[Array, NDArray[Any]]:
     """(vertices (n, 3), faces (k, 3)) of a mesh file (STL, OBJ, PLY, glTF/GLB, OFF), by path or bytes
     (``file_type`` then names the format). Scenes of several parts are concatenated. Raises
-    ``InvalidSceneError`` naming the source when it cannot be read or holds no triangles."""
+    ``InvalidAssetError`` naming the source when it cannot be read or holds no triangles."""
     import io
 
     import trimesh  # lazy: the request format imports this module
@@ -218,11 +218,11 @@ def read_mesh(
         else:
             loaded = trimesh.load(io.BytesIO(data), file_type=file_type, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for a bad file
-        raise InvalidSceneError(f"cannot read mesh {where}: {exc}", field="file") from None
+        raise InvalidAssetError(f"cannot read mesh {where}: {exc}", field="file") from None
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
     vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=float)
     if faces.size == 0:
-        raise InvalidSceneError(f"{where} holds no triangles", field="file")
+        raise InvalidAssetError(f"{where} holds no triangles", field="file")
     # Merge coincident vertices: STL stores every triangle's corners apart, which would make every edge look
     # open to the watertightness test.
     vertices, faces = merge_vertices(vertices, faces)

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from kinopt.core.errors import InvalidSceneError
+from kinopt.core.errors import InvalidAssetError
 from kinopt.core.geometry.mesh import pose_matrix, unit_scale
 from kinopt.core.vehicle import Array
 
@@ -47,19 +47,19 @@ class PointCloudObstacle:
         where = self.source or self.kind
         p = np.ascontiguousarray(np.asarray(self.points, dtype=float).reshape(-1, 3))
         if len(p) == 0:
-            raise InvalidSceneError(f"{where}: the cloud has no points", field="points")
+            raise InvalidAssetError(f"{where}: the cloud has no points", field="points")
         if len(p) > MAX_POINTS:
-            raise InvalidSceneError(f"{where}: more than {MAX_POINTS} points", field="points")
+            raise InvalidAssetError(f"{where}: more than {MAX_POINTS} points", field="points")
         if not np.all(np.isfinite(p)):
-            raise InvalidSceneError(f"{where}: every point must be finite", field="points")
+            raise InvalidAssetError(f"{where}: every point must be finite", field="points")
         sizes = None
         if self.voxel_sizes is not None:
             sizes = np.broadcast_to(np.asarray(self.voxel_sizes, dtype=float), (len(p),)).copy()
             if not (np.all(np.isfinite(sizes)) and np.all(sizes > 0)):
-                raise InvalidSceneError(f"{where}: voxel sizes must be positive", field="voxel_size")
+                raise InvalidAssetError(f"{where}: voxel sizes must be positive", field="voxel_size")
             sizes.setflags(write=False)
         elif not (math.isfinite(self.radius) and self.radius > 0):
-            raise InvalidSceneError(f"{where}: give a positive radius or voxel_size", field="radius")
+            raise InvalidAssetError(f"{where}: give a positive radius or voxel_size", field="radius")
         R = np.asarray(self.rotation, dtype=float).reshape(3, 3)
         p.setflags(write=False)
         object.__setattr__(self, "points", p)
@@ -132,7 +132,7 @@ def posed_cloud(
     R, t = pose_matrix(position, rpy)
     p = np.asarray(points, dtype=float).reshape(-1, 3)
     if (radius is None) == (voxel_size is None):
-        raise InvalidSceneError("give exactly one of radius and voxel_size", field="radius")
+        raise InvalidAssetError("give exactly one of radius and voxel_size", field="radius")
     sizes = None if voxel_size is None else np.asarray(voxel_size, dtype=float)
     return PointCloudObstacle((s * p) @ R.T + t, radius or 0.0, sizes, R, name, source, kind)
 
@@ -165,10 +165,10 @@ def read_points(data: bytes | str, file_type: str | None = None, source: str = "
             loaded = trimesh.load(src, file_type=None if isinstance(data, str) else kind, process=False)
             arr = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))))
     except Exception as exc:  # the readers raise many types for a bad file
-        raise InvalidSceneError(f"cannot read point cloud {where}: {exc}", field="file") from None
+        raise InvalidAssetError(f"cannot read point cloud {where}: {exc}", field="file") from None
     arr = np.asarray(arr, dtype=float)
     if arr.ndim != 2 or arr.shape[1] < 3:
-        raise InvalidSceneError(f"{where} holds no (n, 3) points", field="file")
+        raise InvalidAssetError(f"{where} holds no (n, 3) points", field="file")
     if len(arr) == 0:
-        raise InvalidSceneError(f"{where}: the cloud has no points", field="file")
+        raise InvalidAssetError(f"{where}: the cloud has no points", field="file")
     return arr[:, :3]

@@ -79,6 +79,7 @@ def test_an_open_mesh_as_a_solid_names_the_asset_and_the_field(tmp_path):
     with pytest.raises(InvalidRequestError) as err:
         load_request(_write(tmp_path, "r.json", ob, sheet))
     assert err.value.field == "scene.obstacles.0.mode" and "ceiling.stl" in err.value.message
+    assert err.value.code == "invalid_asset"  # content no schema can tell: not a format error
     ob["mode"] = "surface"
     problem, _ = load_request(_write(tmp_path, "r.json", ob, sheet))
     assert problem.scene.clearance(np.array([4.0, 3.0, 1.5])) == pytest.approx(0.5)
@@ -87,7 +88,7 @@ def test_an_open_mesh_as_a_solid_names_the_asset_and_the_field(tmp_path):
 def test_missing_file_unknown_type_and_two_sources_are_refused(tmp_path):
     with pytest.raises(InvalidRequestError) as err:
         load_request(_write(tmp_path, "r.json", {"type": "mesh", "file": "none.stl", "mode": "solid"}))
-    assert err.value.field == "scene.obstacles.0.file"
+    assert err.value.field == "scene.obstacles.0.file" and err.value.code == "asset_not_found"
     (tmp_path / "x.dwg").write_bytes(b"nope")
     with pytest.raises(InvalidRequestError) as err:
         load_request(_write(tmp_path, "r.json", {"type": "mesh", "file": "x.dwg", "mode": "solid"}))
@@ -136,6 +137,7 @@ def test_a_server_refuses_file_references(tmp_path, monkeypatch):
     with pytest.raises(InvalidRequestError) as err:
         load_request(_write(tmp_path, "r.json", {"type": "mesh", "file": "c.stl", "mode": "solid"}, box))
     assert err.value.field == "scene.obstacles.0.file" and "asset_id" in err.value.message
+    assert err.value.code == "file_not_allowed"
 
 
 def test_octomap_leaves_become_voxels(tmp_path):

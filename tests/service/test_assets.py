@@ -92,9 +92,11 @@ def test_plan_requests_reference_assets_by_id_only(tmp_path):
         assert c.post("/v1/plan", json=_mesh_request(asset_id)).json() == CANNED
         r = c.post("/v1/plan", json=_mesh_request("0" * 64))
         assert r.status_code == 422 and r.json()["error"]["field"] == "scene.obstacles.0.asset_id"
+        assert r.json()["error"]["code"] == "asset_not_found"
         with_file = json.loads((ROOT / "examples" / "mesh_lab.json").read_text())
         r = c.post("/v1/plan", json=with_file)
         assert r.status_code == 422 and r.json()["error"]["field"] == "scene.obstacles.0.file"
+        assert r.json()["error"]["code"] == "file_not_allowed"
         # Start inside the table: 422 with the planner's code and field (jobs are checked before queuing).
         inside = copy.deepcopy(_mesh_request(asset_id))
         inside["start"]["position"] = [6.0, 3.5, 0.4]
