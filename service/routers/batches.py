@@ -8,10 +8,10 @@ import asyncio
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Response
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError
 
 from kinopt.core.errors import ErrorCode, ErrorDetail, KinoptError
-from kinopt.planning.format import GoalModel, PlanRequestModel, StartModel, field_path
+from kinopt.planning.format import NO_TEXT_OR_BOOL, GoalModel, PlanRequestModel, StartModel, field_path
 from kinopt.service.batch import MAX_BATCH, BatchItem, expand, listed, result_row, to_csv, to_jsonl
 from kinopt.service.deps import ManagerDep, SettingsDep
 from kinopt.service.errors import ServiceError, ServiceErrorCode
@@ -31,7 +31,7 @@ class SweepModel(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    seeds: list[Annotated[int, Strict(), Field(ge=0)]] | None = Field(
+    seeds: list[Annotated[int, Field(ge=0, le=2**32 - 1), NO_TEXT_OR_BOOL]] | None = Field(
         default=None, min_length=1, max_length=MAX_BATCH
     )
     starts: list[StartModel] | None = Field(default=None, min_length=1, max_length=MAX_BATCH)
