@@ -111,7 +111,7 @@ def sizes() -> None:
         if isinstance(ob, MeshObstacle):
             from kinopt.core.geometry import meshquery
 
-            meshquery._CACHE[ob.digest] = q  # the field reuses this query
+            meshquery._CACHE.get_or_build(ob.digest, lambda q=q: q)  # the field reuses this query
         field = build_field(Scene(room, (ob,)), 0.05)  # type: ignore[arg-type]
         assert field is not None
         pts = int(np.prod(field.shape))

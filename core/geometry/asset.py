@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import glob
 import os
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,6 +19,7 @@ from numpy.typing import NDArray
 from kinopt.core.errors import ErrorCode, InvalidAssetError, InvalidRequestError
 from kinopt.core.geometry.mesh import read_mesh
 from kinopt.core.geometry.pointcloud import read_points
+from kinopt.core.memo import Memo
 from kinopt.core.vehicle import Array
 
 ASSETS_DIR_ENV = "KINOPT_ASSET_STORE"  # set by the service for its workers (not a setting)
@@ -29,8 +28,7 @@ MESH_TYPES = ("stl", "obj", "ply", "glb", "gltf", "off")
 CLOUD_TYPES = ("ply", "xyz", "txt", "csv", "pts", "npy")
 OCTOMAP_TYPES = ("bt",)
 _CACHED = 8
-_CACHE: OrderedDict[tuple[str, ...], tuple[NDArray[Any], ...]] = OrderedDict()
-_LOCK = threading.Lock()
+_CACHE: Memo[tuple[str, ...], tuple[NDArray[Any], ...]] = Memo(_CACHED)
 
 
 @dataclass(frozen=True)
@@ -80,18 +78,8 @@ def _resolve(source: AssetSource, base_dir: str | None, kinds: tuple[str, ...]) 
 
 
 def _cached(key: tuple[str, ...], load: object) -> tuple[NDArray[Any], ...]:
-    with _LOCK:
-        hit = _CACHE.get(key)
-        if hit is not None:
-            _CACHE.move_to_end(key)
-            return hit
     assert callable(load)
-    value: tuple[NDArray[Any], ...] = load()
-    with _LOCK:
-        _CACHE[key] = value
-        while len(_CACHE) > _CACHED:
-            _CACHE.popitem(last=False)
-    return value
+    return _CACHE.get_or_build(key, load)
 
 
 def _key(path: str, what: str) -> tuple[str, ...]:

@@ -10,19 +10,17 @@ for overlapping primitives).
 from __future__ import annotations
 
 import itertools
-import threading
 import time
-from collections import OrderedDict
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from kinopt.core.geometry.pointcloud import PointCloudObstacle
+from kinopt.core.memo import Memo
 from kinopt.core.vehicle import Array
 
 CACHED_QUERIES = 16
-_CACHE: OrderedDict[str, CloudQuery] = OrderedDict()
-_LOCK = threading.Lock()
+_CACHE: Memo[str, CloudQuery] = Memo(CACHED_QUERIES)
 _CHUNK = 8192
 
 
@@ -86,14 +84,4 @@ class CloudQuery:
 
 def cloud_query(cloud: PointCloudObstacle) -> CloudQuery:
     """The process's cached query of ``cloud`` (by digest)."""
-    with _LOCK:
-        hit = _CACHE.get(cloud.digest)
-        if hit is not None:
-            _CACHE.move_to_end(cloud.digest)
-            return hit
-    built = CloudQuery(cloud)
-    with _LOCK:
-        _CACHE[cloud.digest] = built
-        while len(_CACHE) > CACHED_QUERIES:
-            _CACHE.popitem(last=False)
-    return built
+    return _CACHE.get_or_build(cloud.digest, lambda: CloudQuery(cloud))

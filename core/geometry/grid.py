@@ -10,8 +10,6 @@ the speed bound and adding the time lost accelerating (and braking) gives :func:
 from __future__ import annotations
 
 import math
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from itertools import product
 from typing import Any
@@ -23,6 +21,7 @@ from scipy.sparse.csgraph import dijkstra
 from kinopt.core.errors import InvalidSceneError, ResourceLimitError
 from kinopt.core.geometry.lattice import HARD_CELL_LIMIT, LOWER_BOUND_CELLS, auto_resolution, lattice_shape
 from kinopt.core.geometry.scene import Scene
+from kinopt.core.memo import Memo
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.vehicle import Array
 
@@ -30,8 +29,7 @@ _OFFSETS = np.array([o for o in product((-1, 0, 1), repeat=3) if o > (0, 0, 0)])
 _SEGMENT_POINTS = 1 << 18  # most points one free test samples at once (6 MB per coordinate)
 # Grids of the static scenes planned in lately (OccupancyGrid.shared): a known lab is planned in many times.
 SHARED_GRIDS = 8
-_SHARED: OrderedDict[tuple[Any, ...], OccupancyGrid] = OrderedDict()
-_SHARED_LOCK = threading.Lock()
+_SHARED: Memo[tuple[Any, ...], OccupancyGrid] = Memo(SHARED_GRIDS)
 
 
 def _checked_shape(size: list[float], resolution_m: float) -> tuple[int, int, int]:
@@ -127,17 +125,7 @@ class OccupancyGrid:
         plane), built once per process and reused by every request in the same lab, whatever its start, goal or
         moving obstacles; the :data:`SHARED_GRIDS` used last are kept. Treat it as read-only."""
         key = (scene.room, scene.obstacles, float(inflate_m), resolution_m, max_cells)
-        with _SHARED_LOCK:
-            hit = _SHARED.get(key)
-            if hit is not None:
-                _SHARED.move_to_end(key)
-                return hit
-        grid = cls(scene, inflate_m, resolution_m, max_cells)
-        with _SHARED_LOCK:
-            _SHARED[key] = grid
-            while len(_SHARED) > SHARED_GRIDS:
-                _SHARED.popitem(last=False)
-        return grid
+        return _SHARED.get_or_build(key, lambda: cls(scene, inflate_m, resolution_m, max_cells))
 
     @property
     def threshold(self) -> float:

@@ -21,9 +21,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-import threading
 import time
-from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -32,6 +30,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from kinopt.core.geometry.mesh import EXACT_BAND_M, MeshObstacle
+from kinopt.core.memo import Memo
 from kinopt.core.vehicle import Array
 
 log = logging.getLogger(__name__)
@@ -42,8 +41,7 @@ MAX_SAMPLES = 4_000_000  # the spacing grows for larger surfaces (memory: ~40 by
 SIGN_CELL_M = 0.25  # inside/outside grid for far points
 _CHUNK = 4096  # query points per batch of candidate pairs
 CACHED_QUERIES = 16
-_CACHE: OrderedDict[str, MeshQuery] = OrderedDict()
-_LOCK = threading.Lock()
+_CACHE: Memo[str, MeshQuery] = Memo(CACHED_QUERIES)
 
 
 def closest_on_triangles(p: Array, a: Array, b: Array, c: Array) -> tuple[Array, NDArray[np.int64]]:
@@ -313,19 +311,9 @@ class MeshQuery:
 
 def mesh_query(mesh: MeshObstacle) -> MeshQuery:
     """The process's cached query of ``mesh`` (by digest: the same asset in the same pose is built once)."""
-    with _LOCK:
-        hit = _CACHE.get(mesh.digest)
-        if hit is not None:
-            _CACHE.move_to_end(mesh.digest)
-            return hit
-    built = MeshQuery(mesh)
-    with _LOCK:
-        _CACHE[mesh.digest] = built
-        while len(_CACHE) > CACHED_QUERIES:
-            _CACHE.popitem(last=False)
-    return built
+    return _CACHE.get_or_build(mesh.digest, lambda: MeshQuery(mesh))
 
 
 def cache_info() -> dict[str, Any]:
-    with _LOCK:
-        return {"entries": len(_CACHE), "bytes": sum(q.nbytes for q in _CACHE.values())}
+    queries = list(_CACHE.values())
+    return {"entries": len(queries), "bytes": sum(q.nbytes for q in queries)}

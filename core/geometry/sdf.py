@@ -23,9 +23,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-import threading
 import time
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +36,7 @@ from kinopt.core.geometry.mesh import MeshObstacle
 from kinopt.core.geometry.meshquery import closest_on_triangles, surface_samples
 from kinopt.core.geometry.pointcloud import PointCloudObstacle
 from kinopt.core.geometry.scene import Room, Scene
+from kinopt.core.memo import Memo
 from kinopt.core.vehicle import Array
 
 log = logging.getLogger(__name__)
@@ -52,8 +51,7 @@ PAD_CELLS = 3  # the grid reaches this far beyond the room (the spline is valid 
 SUPPORT_REACH = 2.0 * math.sqrt(3.0)  # farthest coefficient that weighs on a point, in steps
 CACHED_FIELDS = 8
 MAX_FIELD_POINTS = 8_000_000
-_CACHE: OrderedDict[tuple[Any, ...], DistanceField] = OrderedDict()
-_LOCK = threading.Lock()
+_CACHE: Memo[tuple[Any, ...], DistanceField] = Memo(CACHED_FIELDS)
 
 
 def asset_obstacles(scene: Scene) -> tuple[MeshObstacle | PointCloudObstacle, ...]:
@@ -260,29 +258,20 @@ def distance_field(scene: Scene, step_m: float = DEFAULT_STEP_M) -> DistanceFiel
     if not assets:
         return None
     key = (tuple(o.digest for o in assets), scene.room, step_m)
-    with _LOCK:
-        hit = _CACHE.get(key)
-        if hit is not None:
-            _CACHE.move_to_end(key)
-            return hit
+    field = _CACHE.get_or_build(key, lambda: _built(scene, step_m))
+    return field
+
+
+def _built(scene: Scene, step_m: float) -> DistanceField:
     field = build_field(scene, step_m)
     assert field is not None
-    with _LOCK:
-        _CACHE[key] = field
-        while len(_CACHE) > CACHED_FIELDS:
-            _CACHE.popitem(last=False)
     return field
 
 
 def cached_field(digest: str) -> DistanceField | None:
     """A cached field by its digest (the OCP's NLP cache names fields this way)."""
-    with _LOCK:
-        for f in _CACHE.values():
-            if f.digest == digest:
-                return f
-    return None
+    return next((f for f in _CACHE.values() if f.digest == digest), None)
 
 
 def clear_cache() -> None:
-    with _LOCK:
-        _CACHE.clear()
+    _CACHE.clear()

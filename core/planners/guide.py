@@ -20,15 +20,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import threading
 import time
-from collections import OrderedDict
 
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
 from kinopt.core.geometry.grid import OccupancyGrid, path_length
 from kinopt.core.geometry.moving import AfterLast
+from kinopt.core.memo import Memo
 from kinopt.core.planners.options import GuideOptions
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.vehicle import Array
@@ -168,9 +167,8 @@ class Guide:
         return np.array([*p, psi, theta, speed])
 
 
-_CACHE: OrderedDict[tuple[object, ...], Guide] = OrderedDict()
-_LOCK = threading.Lock()
 _CACHE_SIZE = 16
+_CACHE: Memo[tuple[object, ...], Guide] = Memo(_CACHE_SIZE)
 
 
 def _with_parked(problem: PlanningProblem) -> PlanningProblem:
@@ -199,9 +197,8 @@ def guide_cost_s(problem: PlanningProblem, options: GuideOptions | None = None) 
     """Estimated wall time [s] to build ``problem``'s guide; 0 when it is cached."""
     options = options or GuideOptions()
     problem = _with_parked(problem)
-    with _LOCK:
-        if _key(problem, options) in _CACHE:
-            return 0.0
+    if _key(problem, options) in _CACHE:
+        return 0.0
     size = problem.scene.room.hi_array - problem.scene.room.lo_array
     cells = float(np.prod(np.maximum(np.floor(size / options.resolution_m), 1.0)))
     return cells * (GUIDE_S_PER_CELL + GUIDE_S_PER_CELL_OBSTACLE * len(problem.scene.obstacles))
@@ -211,21 +208,9 @@ def guide_for(problem: PlanningProblem, options: GuideOptions | None = None) -> 
     """The cached guide of ``problem``'s scene, body, goal ball and start (built on first use)."""
     options = options or GuideOptions()
     problem = _with_parked(problem)
-    key = _key(problem, options)
-    with _LOCK:
-        hit = _CACHE.get(key)
-        if hit is not None:
-            _CACHE.move_to_end(key)
-            return hit
-    guide = Guide(problem, options)
-    with _LOCK:
-        _CACHE[key] = guide
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    return guide
+    return _CACHE.get_or_build(_key(problem, options), lambda: Guide(problem, options))
 
 
 def clear_cache() -> None:
     """Forget every cached guide (benchmarks charge the build to each run this way)."""
-    with _LOCK:
-        _CACHE.clear()
+    _CACHE.clear()
