@@ -31,7 +31,7 @@ from kinopt.core.geometry.mesh import EXACT_BAND_M, MeshObstacle, posed_mesh
 from kinopt.core.geometry.meshquery import MeshQuery
 from kinopt.core.geometry.pointcloud import posed_cloud
 from kinopt.core.geometry.scene import Room, Scene
-from kinopt.core.geometry.sdf import build_field
+from kinopt.core.geometry.sdf import build_field, cap_for
 from kinopt.core.problem import GoalRegion, PlanningProblem
 from kinopt.planning.format import load_request
 from kinopt.planning.options import PlanOptions
@@ -39,6 +39,7 @@ from kinopt.planning.pipeline import plan
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ("mesh_lab_primitives.json", "mesh_lab.json", "mesh_lab_cloud.json")
+FIELD_CAP_M = cap_for(0.21, 0.05)  # the default body's sphere (0.2 m) and clearance margin (0.01 m)
 
 
 def say(line: str = "") -> None:
@@ -93,7 +94,7 @@ def _cloud(n: int, rng: np.random.Generator) -> object:
 
 def sizes() -> None:
     say()
-    say("2. build cost per asset size (8 x 6 x 3 m room, field step 0.05 m)")
+    say(f"2. build cost per asset size (8 x 6 x 3 m room, field step 0.05 m, cap {FIELD_CAP_M:.1f} m as the OCP uses)")
     say(f"{'asset':<26} {'query s':>8} {'query MB':>8} {'field s':>8} {'field MB':>8} {'field pts':>11}")
     room = Room((0.0, 0.0, 0.0), (8.0, 6.0, 3.0))
     rng = np.random.default_rng(0)
@@ -112,7 +113,7 @@ def sizes() -> None:
             from kinopt.core.geometry import meshquery
 
             meshquery._CACHE.get_or_build(ob.digest, lambda q=q: q)  # the field reuses this query
-        field = build_field(Scene(room, (ob,)), 0.05)  # type: ignore[arg-type]
+        field = build_field(Scene(room, (ob,)), 0.05, FIELD_CAP_M)  # type: ignore[arg-type]
         assert field is not None
         pts = int(np.prod(field.shape))
         say(

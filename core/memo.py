@@ -50,6 +50,11 @@ class Memo(Generic[K, V]):
         with self._lock:
             return iter(list(self._items.values()))
 
+    def items(self) -> Iterator[tuple[K, V]]:
+        """The (key, value) pairs now (a copy)."""
+        with self._lock:
+            return iter(list(self._items.items()))
+
     def clear(self) -> None:
         with self._lock:
             self._items.clear()

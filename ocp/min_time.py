@@ -43,7 +43,7 @@ import casadi as ca
 import numpy as np
 
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere
-from kinopt.core.geometry.sdf import DistanceField, cached_field, distance_field
+from kinopt.core.geometry.sdf import DistanceField, cached_field, cap_for, distance_field
 from kinopt.core.problem import Objective, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
@@ -524,8 +524,11 @@ class MinTimeOCP:
         return self._run(OCPSolver.IPOPT, data, termination, on_iteration)
 
     def _field(self) -> DistanceField | None:
-        """The distance field of the scene's meshes and clouds (built once per assets, pose and step)."""
-        return distance_field(self.problem.scene, self.options.field_step_m)
+        """The distance field of the scene's meshes and clouds (built once per assets, pose, step and cap;
+        the cap from the body's largest required clearance)."""
+        step = self.options.field_step_m
+        required = float(np.max(self.problem.vehicle.body.radii_array)) + self.options.clearance_margin_m
+        return distance_field(self.problem.scene, step, cap_for(required, step))
 
     def _key(self, solver_name: OCPSolver, intervals: int) -> _ShapeKey:
         """The cache key of this problem's NLP with ``intervals`` for ``solver_name``."""

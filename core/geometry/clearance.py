@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from kinopt.core.geometry.scene import Box, Cylinder, Scene, Sphere
+from kinopt.core.geometry.sdf import cached_bound
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.vehicle import Array
 
@@ -42,8 +43,9 @@ class BatchedClearance:
         # Meshes and clouds answer through their own (cached) query structures.
         self._assets = [o for o in scene.obstacles if not isinstance(o, Box | Cylinder | Sphere)]
 
-    def __call__(self, points: Array) -> Array:
-        """points (..., 3) -> (...) signed distance to the nearest obstacle or wall [m]."""
+    def __call__(self, points: Array, cap_m: float | None = None) -> Array:
+        """points (..., 3) -> (...) signed distance to the nearest obstacle or wall [m]; ``cap_m`` as in
+        ``Scene.clearance`` (for the meshes and clouds)."""
         p = np.asarray(points, dtype=float)
         d = self.room.wall_distance(p)
         if len(self._sr):
@@ -63,18 +65,46 @@ class BatchedClearance:
                 + rel[..., 2:3] * self._br[:, 2, :]
             )
             d = np.minimum(d, _sdf(np.abs(local) - self._bh).min(axis=-1))
-        for ob in self._assets:
-            d = np.minimum(d, ob.signed_distance(p))
+        if self._assets:
+            d = np.minimum(d, self._asset_distance(p, cap_m))
         return d
 
+    def _asset_distance(self, p: Array, cap_m: float | None) -> Array:
+        """The meshes' and clouds' least signed distance at points p (..., 3), ``cap_m`` as in
+        ``Scene.clearance``. With a cap and a distance field of these assets already built (the OCP's, in a
+        lab planned in before), the points the field's lower bound already proves at least the cap skip the
+        exact queries and keep that bound (at least the cap, never above the truth)."""
+        field = None if cap_m is None else cached_bound(self.scene)
+        flat = p.reshape(-1, 3)
+        out = np.full(len(flat), np.inf)
+        todo = np.arange(len(flat))
+        if field is not None and cap_m is not None:
+            bound = field.lower_bound(flat)
+            proved = bound >= cap_m
+            out[proved] = bound[proved]
+            todo = np.flatnonzero(~proved)
+        if todo.size:
+            q = flat[todo]
+            d = np.full(len(todo), np.inf)
+            for ob in self._assets:
+                d = np.minimum(d, ob.signed_distance(q, cap_m))
+            out[todo] = d
+        return out.reshape(p.shape[:-1])
+
     def body_clearance(
-        self, problem: PlanningProblem, states: Array, times: Array | float | None = None
+        self,
+        problem: PlanningProblem,
+        states: Array,
+        times: Array | float | None = None,
+        cap_m: float | None = None,
     ) -> Array:
         """Like ``PlanningProblem.body_clearance``: (..., 6) -> (...) [m]; with ``times`` (broadcast to (...),
-        the scene's clock [s]) the moving obstacles count too (one loop over them, vectorised over points)."""
+        the scene's clock [s]) the moving obstacles count too (one loop over them, vectorised over points).
+        ``cap_m``: the caller compares with a threshold at most this (``Scene.clearance``)."""
         body = problem.vehicle.body
         centers = body.sphere_centers(states)
-        d = self(centers)
+        cap = None if cap_m is None else cap_m + float(np.max(body.radii_array))
+        d = self(centers, cap)
         if times is not None and self.scene.moving:
             t = np.broadcast_to(np.asarray(times, dtype=float), np.shape(states)[:-1])[..., None]
             d = np.minimum(d, self.scene.moving_distance(centers, t))

@@ -56,7 +56,7 @@ class CloudQuery:
         pts = np.asarray(p, dtype=float)
         flat = pts.reshape(-1, 3)
         if not self.cloud.voxels:
-            if cap_m is None:
+            if cap_m is None or cap_m < 0.0:  # a negative cap would hide how deep inside a ball a point is
                 d, _ = self._tree.query(flat)
             else:
                 d, _ = self._tree.query(flat, distance_upper_bound=cap_m + self.cloud.radius)

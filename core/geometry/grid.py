@@ -19,6 +19,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from kinopt.core.errors import InvalidSceneError, ResourceLimitError
+from kinopt.core.geometry.clearance import BatchedClearance
 from kinopt.core.geometry.lattice import HARD_CELL_LIMIT, LOWER_BOUND_CELLS, auto_resolution, lattice_shape
 from kinopt.core.geometry.scene import Scene
 from kinopt.core.memo import Memo
@@ -111,7 +112,10 @@ class OccupancyGrid:
         axes = [self.origin[d] + resolution_m * np.arange(self.shape[d]) for d in range(3)]
         centers = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
         self.centers = centers
-        self.free = scene.clearance(centers) >= self.threshold
+        # One broadcast over each obstacle type; meshes and clouds capped at the threshold, and skipped where a
+        # distance field of them already proves it.
+        self._clearance = BatchedClearance(scene)
+        self.free = self._clearance(centers, self.threshold) >= self.threshold
 
     @classmethod
     def shared(
@@ -150,7 +154,8 @@ class OccupancyGrid:
         for i in range(0, len(a), rows):
             aa, bb = a[i : i + rows], b[i : i + rows]
             pts = aa[:, None, :] + s * (bb - aa)[:, None, :]
-            out[i : i + rows] = np.all(self.scene.clearance(pts) >= self.threshold, axis=1)
+            clear = self._clearance(pts, self.threshold)
+            out[i : i + rows] = np.all(clear >= self.threshold, axis=1)
         return out
 
     def _graph(self) -> tuple[coo_matrix, np.ndarray]:

@@ -5,8 +5,8 @@ body inside it is in collision) or a set of thin **surfaces** (walls, a ceiling,
 triangles themselves are obstacles), chosen explicitly. The vertices are stored after units, scale and pose
 (world frame, metres), so every consumer sees one set of arrays.
 
-Distances are exact within :data:`EXACT_BAND_M` of the mesh and a lower bound (within the surface sampling's
-covering radius) beyond it, computed by ``core.geometry.meshquery`` (loaded on first use: this module is
+Distances are exact within :data:`EXACT_BAND_M` of the mesh (or a smaller cap a caller gives) and a lower
+bound beyond it, computed by ``core.geometry.meshquery`` (loaded on first use: this module is
 imported by the request format, which must stay free of scipy). File reading (trimesh) is lazy for the same
 reason.
 """
@@ -33,7 +33,8 @@ UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
 """Length units a mesh or cloud file may be in, as metres per unit."""
 
 EXACT_BAND_M = 1.0
-"""Within this distance of a mesh its distance is exact; farther, a lower bound (``core.geometry.meshquery``)."""
+"""Within this distance of a mesh its distance is exact by default; farther, a lower bound at least this
+(``core.geometry.meshquery``)."""
 
 MAX_TRIANGLES = 2_000_000  # a hard guard; the resource model (planning.resources) sets the served limit
 
@@ -173,10 +174,11 @@ class MeshObstacle:
         q: MeshQuery = mod.mesh_query(self)
         return q
 
-    def signed_distance(self, p: Array) -> Array:
+    def signed_distance(self, p: Array, cap_m: float | None = None) -> Array:
         """p: (..., 3) [m] -> (...) [m]: signed for a solid (negative inside), unsigned for surfaces; exact
-        within :data:`EXACT_BAND_M`, a lower bound beyond."""
-        return self.query().signed_distance(p)
+        within ``cap_m`` (default :data:`EXACT_BAND_M`) outside and near the surface inside, never above
+        the truth (``core.geometry.meshquery.MeshQuery.signed_distance``)."""
+        return self.query().signed_distance(p, cap_m)
 
 
 def posed_mesh(

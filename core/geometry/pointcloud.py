@@ -108,9 +108,10 @@ class PointCloudObstacle:
         q: CloudQuery = mod.cloud_query(self)
         return q
 
-    def signed_distance(self, p: Array) -> Array:
-        """p: (..., 3) [m] -> (...) [m], exact; negative inside a ball or cube (the deepest of them)."""
-        return self.query().signed_distance(p)
+    def signed_distance(self, p: Array, cap_m: float | None = None) -> Array:
+        """p: (..., 3) [m] -> (...) [m], exact; negative inside a ball or cube (the deepest of them). With
+        ``cap_m``, ``min(distance, cap_m)`` for balls (enough for a threshold below the cap, and cheaper)."""
+        return self.query().signed_distance(p, cap_m)
 
 
 def posed_cloud(

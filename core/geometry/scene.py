@@ -221,18 +221,25 @@ class Scene:
     rope_plane: RopePlane | None = None
     moving: tuple[MovingObstacle, ...] = field(default_factory=tuple)
 
-    def obstacle_distance(self, p: Array) -> Array:
+    def obstacle_distance(self, p: Array, cap_m: float | None = None) -> Array:
         """Signed distance from points to the nearest static obstacle (+inf when there are none).
-        (..., 3) -> (...)."""
+        (..., 3) -> (...). ``cap_m``: see :meth:`clearance`."""
         p = np.asarray(p, dtype=float)
         d = np.full(p.shape[:-1], np.inf)
         for ob in self.obstacles:
-            d = np.minimum(d, ob.signed_distance(p))
+            if isinstance(ob, MeshObstacle | PointCloudObstacle):
+                d = np.minimum(d, ob.signed_distance(p, cap_m))
+            else:
+                d = np.minimum(d, ob.signed_distance(p))
         return d
 
-    def clearance(self, p: Array) -> Array:
-        """Signed distance to the nearest static obstacle or wall [m]. (..., 3) -> (...)."""
-        return np.minimum(self.obstacle_distance(p), self.room.wall_distance(p))
+    def clearance(self, p: Array, cap_m: float | None = None) -> Array:
+        """Signed distance to the nearest static obstacle or wall [m]. (..., 3) -> (...).
+
+        With ``cap_m`` [m], for a caller that compares with a threshold at most the cap: meshes and clouds are
+        then exact only below it (and never above the truth), so ``clearance(p, c) >= t`` exactly when the true
+        clearance is, for every ``t <= c``; far points cost much less."""
+        return np.minimum(self.obstacle_distance(p, cap_m), self.room.wall_distance(p))
 
     def moving_distance(self, p: Array, t: Array | float) -> Array:
         """Signed distance [m] from points (..., 3) at times t (broadcast to (...)) to the nearest moving

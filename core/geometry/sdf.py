@@ -4,8 +4,10 @@ true distance. The OCP constrains the body with it (``ocp.field``); built once p
 cached (a lab is planned in many times).
 
 The spline. Coefficient ``c_i`` sits at ``xi_i = origin + step * i`` (its Greville abscissa) and is a lower
-bound of the true signed distance f there (exact within ``core.geometry.mesh.EXACT_BAND_M``, capped at
-:data:`CAP_M`: both keep it a lower bound). The spline ``s(x) = sum_i B_i(x) c_i`` (uniform cubic B-splines,
+bound of the true signed distance f there, capped at the field's cap (:func:`cap_for`: what the body's
+largest required clearance can read through the spline's support): exact below the cap outside a solid and
+near its surface inside, a proven lower bound elsewhere (``_coarse_to_fine``). The spline
+``s(x) = sum_i B_i(x) c_i`` (uniform cubic B-splines,
 a partition of unity that reproduces linear functions) then satisfies, with ``sum_i B_i |xi_i - x|^2 = step^2``
 in 3-D:
 
@@ -24,16 +26,14 @@ import hashlib
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from kinopt.core.geometry.mesh import MeshObstacle
-from kinopt.core.geometry.meshquery import closest_on_triangles, surface_samples
 from kinopt.core.geometry.pointcloud import PointCloudObstacle
 from kinopt.core.geometry.scene import Room, Scene
 from kinopt.core.memo import Memo
@@ -42,11 +42,9 @@ from kinopt.core.vehicle import Array
 log = logging.getLogger(__name__)
 
 DEFAULT_STEP_M = 0.05
-CAP_M = 1.0  # coefficients are capped here: no constraint asks for more clearance than this
-FIELD_SAMPLE_M = 0.01  # covering radius of the sampling of a mesh's small triangles
-LARGE_TRIANGLE_M = 0.2  # triangles with a longer edge are measured exactly on the grid instead
-EXACT_M = 0.6  # mesh coefficients are exact (large triangles) or within FIELD_SAMPLE_M (small) this close
-_SPLAT_POINTS = 250_000  # grid points per vectorised block
+CAP_M = 1.0  # the default cap: constraints of up to about 0.75 m read exact coefficients
+CAP_QUANTUM_M = 0.1  # caps are rounded up to this (a handful of fields serve every body)
+COARSE_STRIDE = 2  # the first pass measures every other grid point along each axis
 PAD_CELLS = 3  # the grid reaches this far beyond the room (the spline is valid one cell inside its ends)
 SUPPORT_REACH = 2.0 * math.sqrt(3.0)  # farthest coefficient that weighs on a point, in steps
 CACHED_FIELDS = 8
@@ -81,9 +79,9 @@ def cubic_weights(u: Array) -> tuple[NDArray[np.int64], Array]:
 
 @dataclass(frozen=True, eq=False)
 class DistanceField:
-    """Coefficients (nx, ny, nz) [m] at ``origin + step_m * (i, j, k)``; ``digest`` names the field (assets,
-    room, step); ``build_s`` [s] what sampling took; ``exact_points`` how many samples needed exact
-    distances."""
+    """Coefficients (nx, ny, nz) [m] at ``origin + step_m * (i, j, k)``, at most ``cap_m``; ``digest`` names
+    the field (assets, room, step, cap); ``build_s`` [s] what sampling took; ``exact_points`` how many grid points were measured
+    exactly (the rest were bounded from a coarser pass)."""
 
     origin: Array
     step_m: float
@@ -91,6 +89,7 @@ class DistanceField:
     digest: str
     build_s: float
     exact_points: int = 0
+    cap_m: float = CAP_M
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -109,6 +108,20 @@ class DistanceField:
     def error_bound_m(self, required_m: float) -> float:
         return error_bound_m(self.step_m, required_m)
 
+    def lower_bound(self, p: Array) -> Array:
+        """A lower bound (m,) [m] of the assets' signed distance at points p (m, 3), from the nearest
+        coefficient (a lower bound itself) minus the distance to it (1-Lipschitz); -inf off the grid. O(1) a
+        point: it lets a threshold test skip the exact query wherever it already proves the threshold."""
+        pts = np.asarray(p, dtype=float).reshape(-1, 3)
+        idx = np.rint((pts - self.origin) / self.step_m).astype(np.int64)
+        n = np.asarray(self.shape)
+        ok = np.all((idx >= 0) & (idx < n), axis=1)
+        out = np.full(len(pts), -np.inf)
+        i = idx[ok]
+        node = self.origin + self.step_m * i
+        out[ok] = self.coefficients[i[:, 0], i[:, 1], i[:, 2]] - np.linalg.norm(pts[ok] - node, axis=1)
+        return out
+
     def evaluate(self, p: Array) -> Array:
         """The spline at points (..., 3) [m] inside :meth:`valid_box` -> (...) [m] (NumPy; the OCP evaluates
         the same spline in CasADi)."""
@@ -124,99 +137,70 @@ class DistanceField:
         return out.reshape(pts.shape[:-1])
 
 
-def _digest(assets: tuple[MeshObstacle | PointCloudObstacle, ...], room: Room, step_m: float) -> str:
+def _digest(
+    assets: tuple[MeshObstacle | PointCloudObstacle, ...], room: Room, step_m: float, cap_m: float
+) -> str:
     h = hashlib.sha256()
     for ob in assets:
         h.update(ob.digest.encode())
-    h.update(np.asarray([*room.lo, *room.hi, step_m], dtype=float).tobytes())
+    h.update(np.asarray([*room.lo, *room.hi, step_m, cap_m], dtype=float).tobytes())
     return h.hexdigest()[:32]
 
 
-def _splat_triangles(tri: Array, axes: list[Array], step_m: float, reach_m: float) -> Array:
-    """Exact unsigned distance to triangles (k, 3, 3) on the grid ``axes`` where it is below ``reach_m``;
-    ``reach_m`` elsewhere (a lower bound there). Each triangle updates the grid block around it (vectorised
-    over the block): cheap for few large triangles, where a sampled surface would need very many samples."""
+def cap_for(required_m: float, step_m: float) -> float:
+    """The cap [m] a field needs for constraints ``s(x) >= required + e`` to read exact coefficients: the
+    required clearance, its error bound, and the reach of the spline's support plus a step, rounded up to
+    :data:`CAP_QUANTUM_M` (coefficients past the cap only need to be lower bounds: nothing there is near
+    active)."""
+    need = required_m + error_bound_m(step_m, required_m) + (SUPPORT_REACH + 1.0) * step_m
+    return round(math.ceil(need / CAP_QUANTUM_M - 1e-9) * CAP_QUANTUM_M, 9)
+
+
+def _coarse_to_fine(
+    sdf: Callable[[Array, float], Array], axes: list[Array], step_m: float, cap: float
+) -> tuple[Array, int]:
+    """Lower bounds of a signed distance ``sdf(points, cap)`` (exact where ``|f| < cap``, a value on the
+    right side never above f elsewhere) on the grid ``axes``, capped at ``cap``, and how many points were
+    measured on the fine grid.
+
+    First every :data:`COARSE_STRIDE`-th point; a fine point is within ``delta`` (half the coarse cell's
+    diagonal) of its nearest coarse point y, so f(x) >= f(y) - delta (1-Lipschitz). Where that proves
+    ``f(x) >= cap`` the coefficient is the cap; every other point is measured (the coarse values below the
+    surface are only lower bounds, which prove nothing about their neighbours)."""
     shape = tuple(len(a) for a in axes)
-    out = np.full(shape, reach_m)
-    origin = np.array([a[0] for a in axes])
-    n = np.array(shape)
-    for t in tri:
-        i0 = np.clip(np.floor((t.min(axis=0) - reach_m - origin) / step_m).astype(int), 0, n - 1)
-        i1 = np.clip(np.ceil((t.max(axis=0) + reach_m - origin) / step_m).astype(int), 0, n - 1) + 1
-        ys, zs = axes[1][i0[1] : i1[1]], axes[2][i0[2] : i1[2]]
-        per_x = max(1, _SPLAT_POINTS // max(len(ys) * len(zs), 1))
-        for x0 in range(i0[0], i1[0], per_x):
-            xs = axes[0][x0 : min(x0 + per_x, i1[0])]
-            pts = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), axis=-1).reshape(-1, 3)
-            m = len(pts)
-            q, _ = closest_on_triangles(
-                pts,
-                np.broadcast_to(t[0], (m, 3)),
-                np.broadcast_to(t[1], (m, 3)),
-                np.broadcast_to(t[2], (m, 3)),
-            )
-            d = np.sqrt(np.sum((pts - q) ** 2, axis=1)).reshape(len(xs), len(ys), len(zs))
-            view = out[x0 : x0 + len(xs), i0[1] : i1[1], i0[2] : i1[2]]
-            np.minimum(view, d, out=view)
-    return out
+    stride = COARSE_STRIDE
+    # Coarse indices along each axis (the last one included: no fine point is more than stride / 2 steps
+    # from one), and each fine index's nearest.
+    picks = [np.unique(np.r_[np.arange(0, n, stride), n - 1]) for n in shape]
+    near_idx = []
+    for n, ci in zip(shape, picks, strict=True):
+        i = np.arange(n)
+        hi = np.clip(np.searchsorted(ci, i), 0, len(ci) - 1)
+        lo = np.clip(hi - 1, 0, len(ci) - 1)
+        near_idx.append(np.where(np.abs(ci[lo] - i) <= np.abs(ci[hi] - i), lo, hi))
+    delta = 0.5 * stride * step_m * math.sqrt(3.0)
+    coarse = np.stack(
+        np.meshgrid(*[a[ci] for a, ci in zip(axes, picks, strict=True)], indexing="ij"), axis=-1
+    )
+    f_c = sdf(coarse.reshape(-1, 3), cap + delta).reshape(coarse.shape[:-1])
+    out = np.empty(shape)
+    measured = 0
+    for ix in range(shape[0]):  # a slab at a time: bounded memory
+        y = f_c[near_idx[0][ix]][np.ix_(near_idx[1], near_idx[2])]
+        slab = np.full(shape[1:], cap)
+        todo = y - delta < cap
+        if todo.any():
+            j, k = np.nonzero(todo)
+            pts = np.stack([np.full(len(j), axes[0][ix]), axes[1][j], axes[2][k]], axis=-1)
+            slab[j, k] = np.minimum(sdf(pts, cap), cap)
+            measured += len(j)
+        out[ix] = slab
+    return out, measured
 
 
-def _mesh_coefficients(mesh: MeshObstacle, axes: list[Array], step_m: float) -> Array:
-    """Lower bounds of a mesh's signed distance (capped at CAP_M) on the grid ``axes``.
-
-    Unsigned: large triangles (longest edge over :data:`LARGE_TRIANGLE_M`) exactly, block by block
-    (:func:`_splat_triangles`, within :data:`EXACT_M`); small ones from a fine sampling of them (covering
-    radius eps: every point of them within eps of a sample), the nearest sample minus eps. Side of a solid:
-    grid points farther than half a step from the surface (by that lower bound) are joined face to face into
-    components that lie on one side each (two neighbours half a step clear cannot have the surface between
-    them); each component's side is read at its clearest point (from the mesh query's inside grid, or its
-    exact signed distance when that point is near the surface). Inside, the coefficient is minus an upper bound
-    of the depth (the nearest coarse sample); within half a step of the surface it is the exact signed distance
-    (``core.geometry.meshquery``)."""
-    q = mesh.query()
-    tri = mesh.triangles
-    longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
-    big = longest > LARGE_TRIANGLE_M
-    lower = _splat_triangles(tri[big], axes, step_m, EXACT_M)
-    shape = lower.shape
-    if (~big).any():
-        samples, _, eps = surface_samples(tri[~big], FIELD_SAMPLE_M)
-        tree = cKDTree(samples)
-        for ix in range(shape[0]):
-            slab = np.stack(np.meshgrid([axes[0][ix]], axes[1], axes[2], indexing="ij"), axis=-1)[0]
-            d_s, _ = tree.query(slab.reshape(-1, 3), distance_upper_bound=EXACT_M + eps)
-            lower[ix] = np.minimum(lower[ix], np.minimum(d_s - eps, EXACT_M).reshape(shape[1:]))
-    if not mesh.solid:
-        return lower
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    free = lower > 0.5 * step_m
-    labels, n = ndimage.label(free)
-    out = lower.copy()
-    if n:
-        reps = np.asarray(ndimage.maximum_position(lower, labels, np.arange(1, n + 1)), dtype=np.int64)
-        reps = reps.reshape(n, 3)
-        pts = grid[reps[:, 0], reps[:, 1], reps[:, 2]]
-        far = lower[reps[:, 0], reps[:, 1], reps[:, 2]] > q.sign_reach_m
-        inside = np.zeros(n, dtype=bool)
-        if far.any():
-            inside[far] = q.far_inside(pts[far])
-        if (~far).any():
-            inside[~far] = q.signed_distance(pts[~far]) < 0.0
-        in_mask = np.zeros(n + 1, dtype=bool)
-        in_mask[1:] = inside
-        deep = in_mask[labels]
-        if deep.any():
-            depth_upper, _ = q.coarse_nearest(grid[deep])
-            out[deep] = -depth_upper
-    near = ~free
-    if near.any():
-        out[near] = np.minimum(q.signed_distance(grid[near]), CAP_M)
-    return out
-
-
-def build_field(scene: Scene, step_m: float = DEFAULT_STEP_M) -> DistanceField | None:
-    """The field of the scene's meshes and clouds over its room (None without any); see the module
-    docstring."""
+def build_field(scene: Scene, step_m: float = DEFAULT_STEP_M, cap_m: float = CAP_M) -> DistanceField | None:
+    """The field of the scene's meshes and clouds over its room, coefficients capped at ``cap_m`` [m] (None
+    without any assets); see the module docstring."""
     assets = asset_obstacles(scene)
     if not assets:
         return None
@@ -227,45 +211,64 @@ def build_field(scene: Scene, step_m: float = DEFAULT_STEP_M) -> DistanceField |
     if int(np.prod(shape)) > MAX_FIELD_POINTS:
         # A coarser step for a large room: the bound grows with it, the NLP stays bounded.
         factor = (np.prod(shape) / MAX_FIELD_POINTS) ** (1 / 3)
-        return build_field(scene, step_m * float(factor) * 1.01)
+        return build_field(scene, step_m * float(factor) * 1.01, cap_m)
     axes = [origin[k] + step_m * np.arange(shape[k]) for k in range(3)]
-    coeff = np.full(tuple(int(s) for s in shape), CAP_M)
+    coeff = np.full(tuple(int(s) for s in shape), cap_m)
+    measured = 0
     for ob in assets:
-        if isinstance(ob, MeshObstacle):
-            coeff = np.minimum(coeff, _mesh_coefficients(ob, axes, step_m))
-            continue
-        for ix in range(int(shape[0])):  # a slab at a time: bounded memory
-            slab = np.stack(np.meshgrid([axes[0][ix]], axes[1], axes[2], indexing="ij"), axis=-1)[0]
-            if ob.voxels:
-                coeff[ix] = np.minimum(coeff[ix], ob.signed_distance(slab))
-            else:
-                coeff[ix] = np.minimum(coeff[ix], ob.query().signed_distance(slab, CAP_M))
+        part, n = _coarse_to_fine(ob.query().signed_distance, axes, step_m, cap_m)
+        coeff = np.minimum(coeff, part)
+        measured += n
     coeff.setflags(write=False)
-    field = DistanceField(origin, step_m, coeff, _digest(assets, room, step_m), time.perf_counter() - t0)
+    field = DistanceField(
+        origin,
+        step_m,
+        coeff,
+        _digest(assets, room, step_m, cap_m),
+        time.perf_counter() - t0,
+        measured,
+        cap_m,
+    )
     log.info(
-        "distance field: %s points at %.3f m in %.2f s (%.1f MB)",
+        "distance field: %s points at %.3f m, cap %.2f m, in %.2f s (%.1f MB, %d measured)",
         "x".join(map(str, field.shape)),
         step_m,
+        cap_m,
         field.build_s,
         field.nbytes / 1e6,
+        measured,
     )
     return field
 
 
-def distance_field(scene: Scene, step_m: float = DEFAULT_STEP_M) -> DistanceField | None:
-    """The process's cached field of ``scene``'s assets (by their digests, the room and the step)."""
+def distance_field(
+    scene: Scene, step_m: float = DEFAULT_STEP_M, cap_m: float = CAP_M
+) -> DistanceField | None:
+    """The process's cached field of ``scene``'s assets (by their digests, the room, the step and the cap)."""
     assets = asset_obstacles(scene)
     if not assets:
         return None
-    key = (tuple(o.digest for o in assets), scene.room, step_m)
-    field = _CACHE.get_or_build(key, lambda: _built(scene, step_m))
+    key = (tuple(o.digest for o in assets), scene.room, step_m, cap_m)
+    field = _CACHE.get_or_build(key, lambda: _built(scene, step_m, cap_m))
     return field
 
 
-def _built(scene: Scene, step_m: float) -> DistanceField:
-    field = build_field(scene, step_m)
+def _built(scene: Scene, step_m: float, cap_m: float) -> DistanceField:
+    field = build_field(scene, step_m, cap_m)
     assert field is not None
     return field
+
+
+def cached_bound(scene: Scene) -> DistanceField | None:
+    """Any field of this scene's assets and room already built in this process (any step or cap: each is a
+    lower bound of their distance), or None; never builds one."""
+    assets = tuple(o.digest for o in asset_obstacles(scene))
+    if not assets:
+        return None
+    for key, field in _CACHE.items():
+        if key[0] == assets and key[1] == scene.room:
+            return field
+    return None
 
 
 def cached_field(digest: str) -> DistanceField | None:

@@ -255,8 +255,9 @@ class StateSteering:
             ok &= np.all(flat[:, 1:-1, 2] > v_interior_min, axis=1)
         if np.any(ok):
             states = np.concatenate([pos[ok], flat[ok]], axis=-1)
-            clear = self.clearance.body_clearance(self.problem, states[:, 1:])
-            good = np.all(clear >= self.options.clearance_margin_m, axis=1)
+            margin = self.options.clearance_margin_m
+            clear = self.clearance.body_clearance(self.problem, states[:, 1:], cap_m=margin)
+            good = np.all(clear >= margin, axis=1)
             if times is not None and self.timed:
                 mov = self._moving_body_clearance(states[:, 1:], times[ok][:, 1:])
                 good &= np.all(mov >= self.options.clearance_margin_m + self.moving_margin_m, axis=1)

@@ -302,7 +302,8 @@ class TreePlanner(abc.ABC):
 
         t0: scene time [s] of the rollouts' start (scalar or (k,)) and h: their step [s]; with both and moving
         obstacles in the scene, step i is also checked against them at t0 + i * h (else static only)."""
-        ok = self.clearance_of(problem).body_clearance(problem, traj[1:]) >= self.options.clearance_margin_m
+        margin = self.options.clearance_margin_m
+        ok = self.clearance_of(problem).body_clearance(problem, traj[1:], cap_m=margin) >= margin
         ok &= problem.vehicle.state_violation(traj[1:]) <= 0.0
         if t0 is not None and h is not None and problem.scene.moving:
             steps = traj.shape[0] - 1

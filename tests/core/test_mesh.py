@@ -28,12 +28,28 @@ def test_box_mesh_distance_equals_the_analytic_box_within_the_band(rng):
     ref = Box((1.0, 1.0, 1.0), (1.0, 2.0, 0.5), (0.1, 0.2, 0.3))
     p = rng.uniform(-1.5, 3.5, (20000, 3))
     d, e = ob.signed_distance(p), ref.signed_distance(p)
-    band = e <= EXACT_BAND_M
+    reach = ob.query().sign_reach_m
+    band = (e <= EXACT_BAND_M) & (e > -reach)
     assert band.sum() > 2000 and (e < 0).sum() > 100
     assert np.max(np.abs(d[band] - e[band])) < 1e-9
-    # Beyond the band a lower bound, within the coarse sampling's covering radius.
-    eps = ob.query()._eps_coarse
-    assert np.all(d <= e + 1e-9) and np.all(d[~band] >= e[~band] - eps - 1e-9)
+    # Elsewhere the right side and never above the truth: at least the band outside, negative inside.
+    assert np.all(d <= e + 1e-9) and np.all(np.sign(d) == np.sign(e))
+    assert np.all(d[e > EXACT_BAND_M] >= EXACT_BAND_M)
+
+
+@pytest.mark.parametrize("cap", [0.05, 0.2, 0.5])
+def test_a_capped_query_is_exact_below_the_cap_and_proves_the_cap_above_it(rng, cap):
+    ob = box_mesh((1.0, 1.0, 1.0), (1.0, 2.0, 0.5), (0.1, 0.2, 0.3))
+    ref = Box((1.0, 1.0, 1.0), (1.0, 2.0, 0.5), (0.1, 0.2, 0.3))
+    p = rng.uniform(-1.5, 3.5, (20000, 3))
+    d, e = ob.query().signed_distance(p, cap), ref.signed_distance(p)
+    reach = ob.query().sign_reach_m
+    near = (e > -reach) & (e < max(cap, reach))
+    assert np.max(np.abs(d[near] - e[near])) < 1e-9
+    # What a threshold test needs: d >= t exactly when e >= t, for every t up to the cap.
+    for t in (0.0, 0.5 * cap, cap):
+        assert np.array_equal(d >= t, e >= t - 1e-12)
+    assert np.all(d <= e + 1e-9)
 
 
 def test_concave_mesh_agrees_with_trimesh_signed_distance(rng):
@@ -43,8 +59,8 @@ def test_concave_mesh_agrees_with_trimesh_signed_distance(rng):
     p = rng.uniform(-1.4, 1.4, (1500, 3))
     ref = -trimesh.proximity.signed_distance(m, p)  # trimesh: positive inside
     d = ob.signed_distance(p)
-    band = np.abs(ref) <= EXACT_BAND_M
-    assert np.max(np.abs(d[band] - ref[band])) < 1e-7
+    band = (ref <= EXACT_BAND_M) & (ref > -ob.query().sign_reach_m)
+    assert np.max(np.abs(d[band] - ref[band])) < 1e-7 and np.all(np.sign(d) == np.sign(ref))
     # The hole in the middle is outside.
     assert ob.signed_distance(np.array([[0.0, 0.0, 0.0]]))[0] == pytest.approx(
         0.5 * np.cos(np.pi / 24)
@@ -53,9 +69,10 @@ def test_concave_mesh_agrees_with_trimesh_signed_distance(rng):
 
 def test_far_points_deep_inside_a_solid_are_negative():
     ob = box_mesh((0.0, 0.0, 0.0), (5.0, 5.0, 5.0))
-    d = ob.signed_distance(np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [3.3, 0.0, 0.0]]))
-    assert d[0] <= -2.5 + 1e-9 and d[0] >= -2.5 - ob.query().eps_m - 1e-9  # a lower bound: at most the truth
-    assert d[1] < -2.0 and d[2] == pytest.approx(0.8)
+    d = ob.signed_distance(np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [3.3, 0.0, 0.0], [2.45, 0.0, 0.0]]))
+    # Deep inside: minus an upper bound of the depth (never above the truth); near the surface exact.
+    assert d[0] <= -2.5 + 1e-9 and d[1] <= -2.2 + 1e-9
+    assert d[2] == pytest.approx(0.8) and d[3] == pytest.approx(-0.05)
 
 
 def test_open_mesh_as_solid_is_refused_and_surface_mode_is_unsigned():
@@ -95,7 +112,7 @@ def test_equal_meshes_share_a_digest_and_survive_pickling():
 
 def test_query_reports_its_size_and_build_time():
     q = MeshQuery(box_mesh((0, 0, 0), (2, 2, 2)))
-    assert q.samples > 100 and q.nbytes > q.samples * 24 and q.build_s > 0
+    assert q.nbytes > 12 * 9 * 8 and q.build_s > 0
 
 
 def test_cloud_of_balls_and_voxels_is_exact(rng):
@@ -150,3 +167,18 @@ def test_start_inside_a_mesh_is_start_in_collision():
     with pytest.raises(InvalidRequestError) as err:
         problem.validate()
     assert err.value.code is ErrorCode.START_IN_COLLISION and err.value.field == "start.position"
+
+
+@pytest.mark.parametrize("cap", [-0.05, 0.0, 0.15, 0.4])
+def test_a_capped_scene_clearance_answers_every_threshold_below_the_cap_like_the_exact_one(rng, cap):
+    ob = box_mesh((3.0, 2.0, 1.5), (1.0, 1.0, 1.0), (0.0, 0.0, 0.4))
+    sheet = posed_mesh([[5, 0.5, 2.5], [7, 0.5, 2.5], [7, 3.5, 2.5]], [[0, 1, 2]], mode="surface")
+    cloud = posed_cloud(rng.uniform(5.5, 6.5, (30, 3)) * [1, 0.5, 0.3], radius=0.05)
+    scene = Scene(Room((0, 0, 0), (8, 4, 3)), (ob, sheet, cloud, Sphere((1.0, 1.0, 1.0), 0.3)))
+    p = rng.uniform((0.2, 0.2, 0.2), (7.8, 3.8, 2.8), (20000, 3))
+    exact, capped = scene.clearance(p), scene.clearance(p, cap)
+    batched = BatchedClearance(scene)(p, cap)
+    assert np.all(capped <= exact + 1e-12) and np.array_equal(batched, capped)
+    for t in (cap - 0.1, cap - 0.01, cap):
+        assert np.array_equal(capped >= t, exact >= t)
+    assert np.array_equal(capped[exact < cap], exact[exact < cap])

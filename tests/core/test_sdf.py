@@ -9,8 +9,8 @@ import trimesh
 
 from kinopt.core.geometry.mesh import posed_mesh
 from kinopt.core.geometry.pointcloud import posed_cloud
-from kinopt.core.geometry.scene import Room, Scene, Sphere
-from kinopt.core.geometry.sdf import CAP_M, build_field, distance_field, error_bound_m
+from kinopt.core.geometry.scene import Box, Room, Scene, Sphere
+from kinopt.core.geometry.sdf import CAP_M, COARSE_STRIDE, build_field, distance_field, error_bound_m
 
 
 def _scene(*obstacles) -> Scene:
@@ -20,6 +20,10 @@ def _scene(*obstacles) -> Scene:
 def _crate():
     m = trimesh.creation.box(extents=(0.8, 0.6, 0.6))
     return posed_mesh(m.vertices, m.faces, position=(1.5, 1.0, 1.0), rpy=(0.0, 0.2, 0.5), mode="solid")
+
+
+# The crate's exact signed distance everywhere (the mesh query's is exact only near the surface inside).
+CRATE = Box((1.5, 1.0, 1.0), (0.8, 0.6, 0.6), (0.0, 0.2, 0.5))
 
 
 @pytest.fixture(scope="module")
@@ -39,16 +43,32 @@ def test_the_field_covers_the_room_and_its_coefficients_are_lower_bounds(crate_f
     n = np.asarray(field.shape)
     idx = np.random.default_rng(0).integers(0, n, (3000, 3))
     xi = field.origin + field.step_m * idx
-    exact = np.minimum(scene.obstacles[0].signed_distance(xi), CAP_M)
+    exact = np.minimum(CRATE.signed_distance(xi), CAP_M)
     assert np.all(field.coefficients[idx[:, 0], idx[:, 1], idx[:, 2]] <= exact + 1e-12)
+
+
+def test_coefficients_are_exact_outside_and_near_the_surface_and_measured_only_there(crate_field):
+    scene, field = crate_field
+    n = field.shape
+    grid = field.origin + field.step_m * np.stack(np.meshgrid(*map(np.arange, n), indexing="ij"), axis=-1)
+    f = CRATE.signed_distance(grid)
+    c = field.coefficients
+    exact = f > -scene.obstacles[0].query().sign_reach_m
+    # Outside (and just inside) each coefficient is the capped distance itself: the coarse pass may skip a
+    # point only when it proves the cap, and it must not skip one that is nearer.
+    assert np.max(np.abs(c[exact] - np.minimum(f[exact], CAP_M))) < 1e-9
+    assert np.all(c[~exact] <= f[~exact] + 1e-12) and (~exact).sum() > 100
+    # The far part of the room (farther than the cap plus the coarse cell's diagonal) is bounded from the
+    # coarse pass, not measured.
+    far = f > CAP_M + COARSE_STRIDE * field.step_m * np.sqrt(3.0)
+    assert far.sum() > 0.05 * f.size and field.exact_points <= f.size - far.sum()
 
 
 @pytest.mark.parametrize("required", [0.2, 0.25, 0.35])
 def test_a_satisfied_constraint_is_truly_clear_and_the_bound_is_needed(crate_field, required, rng):
     scene, field = crate_field
-    ob = scene.obstacles[0]
     p = rng.uniform(scene.room.lo_array, scene.room.hi_array, (40000, 3))
-    f = np.minimum(ob.signed_distance(p), CAP_M)
+    f = np.minimum(CRATE.signed_distance(p), CAP_M)
     s = field.evaluate(p)
     e = field.error_bound_m(required)
     assert 0.0 < e <= field.step_m
