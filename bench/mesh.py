@@ -94,7 +94,9 @@ def _cloud(n: int, rng: np.random.Generator) -> object:
 
 def sizes() -> None:
     say()
-    say(f"2. build cost per asset size (8 x 6 x 3 m room, field step 0.05 m, cap {FIELD_CAP_M:.1f} m as the OCP uses)")
+    say(
+        f"2. build cost per asset size (8 x 6 x 3 m room, field step 0.05 m, cap {FIELD_CAP_M:.1f} m as the OCP uses)"
+    )
     say(f"{'asset':<26} {'query s':>8} {'query MB':>8} {'field s':>8} {'field MB':>8} {'field pts':>11}")
     room = Room((0.0, 0.0, 0.0), (8.0, 6.0, 3.0))
     rng = np.random.default_rng(0)
