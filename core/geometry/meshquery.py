@@ -25,9 +25,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from kinopt.core.geometry.bvh import TriangleBVH
-from kinopt.core.geometry.mesh import EXACT_BAND_M, MeshObstacle
+from kinopt.core.geometry.mesh import EXACT_BAND_M, MeshMode, MeshObstacle
 from kinopt.core.memo import Memo
 from kinopt.core.vehicle import Array
 
@@ -47,6 +49,11 @@ class MeshQuery:
     def __init__(self, mesh: MeshObstacle) -> None:
         t0 = time.perf_counter()
         self.mesh = mesh
+        # A solid of several closed parts whose boxes overlap may interpenetrate (a CAD export of parts):
+        # inside one part, the nearest surface can be another's, seen from its outside, and the pseudo-normal
+        # would call the point outside. Each part then answers alone and the deepest counts (as overlapping
+        # primitives do in ``Scene.obstacle_distance``).
+        self._parts = _overlapping_parts(mesh) if mesh.solid else []
         tri = mesh.triangles
         self._bvh = TriangleBVH(tri)
         self._solid = mesh.solid
@@ -169,6 +176,9 @@ class MeshQuery:
         bound)."""
         pts = np.asarray(p, dtype=float)
         flat = pts.reshape(-1, 3)
+        if self._parts:
+            parts = [part.signed_distance(flat, cap_m) for part in self._parts]
+            return np.min(parts, axis=0).reshape(pts.shape[:-1])
         cap = EXACT_BAND_M if cap_m is None else float(cap_m)
         if not self._solid:
             return self._bvh.nearest(flat, cap)[0].reshape(pts.shape[:-1])
@@ -192,6 +202,37 @@ class MeshQuery:
     def closest_points(self, p: Array) -> Array:
         """Exact closest points (m, 3) on the mesh to points p (m, 3)."""
         return self._bvh.nearest(np.asarray(p, dtype=float).reshape(-1, 3))[3]
+
+
+def _overlapping_parts(mesh: MeshObstacle) -> list[MeshQuery]:
+    """One query per connected part (faces joined by shared vertices) when the parts' boxes overlap, else
+    none (disjoint closed parts: the nearest surface of a point inside one is its own)."""
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    n = len(mesh.vertices)
+    rows = np.repeat(faces[:, 0], 2)
+    cols = faces[:, 1:].reshape(-1)
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    count, label = connected_components(graph, directed=False)
+    if count < 2:
+        return []
+    part_of_face = label[faces[:, 0]]
+    v = mesh.vertices
+    lo = np.full((count, 3), np.inf)
+    hi = np.full((count, 3), -np.inf)
+    np.minimum.at(lo, label, v)
+    np.maximum.at(hi, label, v)
+    overlap = np.all((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None]), axis=2)
+    np.fill_diagonal(overlap, False)
+    if not overlap.any():
+        return []
+    out = []
+    for k in range(count):
+        mine = faces[part_of_face == k]
+        used, inverse = np.unique(mine, return_inverse=True)
+        name = f"{mesh.source or mesh.name or 'mesh'} part {k}"
+        part = MeshObstacle(v[used], inverse.reshape(mine.shape), MeshMode.SOLID, name, mesh.source)
+        out.append(MeshQuery(part))
+    return out
 
 
 def mesh_query(mesh: MeshObstacle) -> MeshQuery:

@@ -182,3 +182,33 @@ def test_a_capped_scene_clearance_answers_every_threshold_below_the_cap_like_the
     for t in (cap - 0.1, cap - 0.01, cap):
         assert np.array_equal(capped >= t, exact >= t)
     assert np.array_equal(capped[exact < cap], exact[exact < cap])
+
+
+def test_interpenetrating_closed_parts_of_one_solid_keep_their_inside(rng):
+    # Two boxes crossing like a plus sign, exported as one mesh: inside the long box near the short one's
+    # face (outside the short box), the nearest surface is the short box's, whose pseudo-normal says outside.
+    a = trimesh.creation.box(extents=(2.0, 0.4, 0.4))
+    b = trimesh.creation.box(extents=(0.4, 2.0, 0.4))
+    verts = np.vstack([a.vertices, b.vertices]) + 1.5
+    faces = np.vstack([a.faces, b.faces + len(a.vertices)])
+    ob = posed_mesh(verts, faces, mode="solid")
+    ra, rb = Box((1.5, 1.5, 1.5), (2.0, 0.4, 0.4)), Box((1.5, 1.5, 1.5), (0.4, 2.0, 0.4))
+    p = rng.uniform(0.0, 3.0, (20000, 3))
+    ref = np.minimum(ra.signed_distance(p), rb.signed_distance(p))
+    d = ob.signed_distance(p)
+    assert (ref < 0).sum() > 300
+    assert np.array_equal(d < 0, ref < 0)
+    exact = (ref > -ob.query().sign_reach_m) & (ref < 1.0)
+    assert np.max(np.abs(d[exact] - ref[exact])) < 1e-9
+    # The point the single pseudo-normal got wrong: inside the long box, 5 cm from the short box's side.
+    probe = np.array([[1.5 + 0.25, 1.5, 1.5]])
+    assert ob.signed_distance(probe)[0] < 0
+
+
+def test_disjoint_closed_parts_share_one_query():
+    a = trimesh.creation.box(extents=(0.5, 0.5, 0.5))
+    verts = np.vstack([a.vertices + 1.0, a.vertices + 3.0])
+    faces = np.vstack([a.faces, a.faces + len(a.vertices)])
+    ob = posed_mesh(verts, faces, mode="solid")
+    assert ob.query()._parts == []
+    assert ob.signed_distance(np.array([[1.0, 1.0, 1.0], [3.0, 3.0, 3.3]])) == pytest.approx([-0.25, 0.05])
