@@ -1,7 +1,7 @@
 """Meshes and clouds as obstacles: the mesh lab against the same lab as primitives, field and query build costs
 per asset size, large assets within the budget, and the two verification methods' agreement.
 
-    python -m bench.mesh [--seeds 20] [--sizes] [--large] [--agree 1000] [--budget 30]
+    python -m bench.mesh [--seeds 20] [--sizes] [--large] [--agree 1000] [--budget 30] [--queries]
 
 1. ``examples/mesh_lab.json`` (one STL), ``examples/mesh_lab_primitives.json`` (the same six boxes) and
    ``examples/mesh_lab_cloud.json`` (a point cloud of the same surfaces), each planned with seeds 0..N-1 in one
@@ -13,6 +13,8 @@ per asset size, large assets within the budget, and the two verification methods
    goal, planned cold within ``--budget``.
 4. ``--agree N``: N random body-sphere queries near each example asset, FCL against the exact distances: the
    samples the two disagree on (one says clear, the other not).
+5. ``--queries``: the exact distance's cost per point against icospheres of 5 120 to 81 920 triangles, by
+   default, capped as a threshold test, and near the surface.
 """
 
 from __future__ import annotations
@@ -143,6 +145,26 @@ def large(budget_s: float) -> None:
         say(f"  {size:<18} {result.status!s:<10} duration {dur:<9} planned in {took:.1f} s")
 
 
+def queries() -> None:
+    say()
+    say("5. exact-distance cost per point (20 000 random points in an 8 x 6 x 3 m room, a 1 m icosphere)")
+    say(
+        f"{'triangles':>10} {'default us':>11} {'cap 0.3 us':>11} {'near us':>8}   (near: within 0.5 m of it)"
+    )
+    rng = np.random.default_rng(3)
+    p = rng.uniform((0.0, 0.0, 0.0), (8.0, 6.0, 3.0), (20_000, 3))
+    near = p[np.abs(np.linalg.norm(p - (4.0, 3.0, 1.5), axis=1) - 1.0) < 0.5]
+    for k in (4, 5, 6):
+        q = MeshQuery(_sphere_mesh(k, 1.0, (4.0, 3.0, 1.5)))
+        q.signed_distance(p[:10], 0.3)  # the inside grid, filled once
+        row = []
+        for pts, cap in ((p, None), (p, 0.3), (near, None)):
+            t0 = time.perf_counter()
+            q.signed_distance(pts, cap)
+            row.append((time.perf_counter() - t0) / len(pts) * 1e6)
+        say(f"{q.mesh.faces.shape[0]:>10} {row[0]:>11.1f} {row[1]:>11.1f} {row[2]:>8.1f}")
+
+
 def agree(n: int) -> None:
     say()
     say(f"4. FCL against the exact distances, {n} body-sphere queries (radius 0.2 m) near each asset")
@@ -173,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--large", action="store_true")
     ap.add_argument("--agree", type=int, default=0)
     ap.add_argument("--budget", type=float, default=30.0)
+    ap.add_argument("--queries", action="store_true")
     args = ap.parse_args(argv)
     if args.seeds:
         labs(args.seeds)
@@ -182,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
         large(args.budget)
     if args.agree:
         agree(args.agree)
+    if args.queries:
+        queries()
     return 0
 
 

@@ -83,8 +83,9 @@ class ResourceLimits:
         obstacles of one type]: the escape candidates' samples, or one tree extension's 16 rollouts. NumPy
         holds about five (3,)-float temporaries per pair, 120 bytes: 4 million pairs are about 480 MB.
     max_triangles: triangles of all the scene's meshes together [triangles]. A mesh's exact distance
-        structure holds about 40 bytes per surface sample and its FCL BVH about 200 bytes per triangle; its
-        query cost grows with the triangles near a point. 500 000 triangles: about 100 MB of BVH.
+        structure (its own BVH, pseudo-normals) holds about 300 bytes per triangle (24 MB measured for 81 920)
+        and its FCL BVH about 200; its query cost grows slowly with the triangles near a point (16 us a point
+        at 81 920, ``bench.mesh --queries``). 500 000 triangles: about 250 MB of the two.
     max_points: points of all the scene's clouds and OctoMap leaves together [points]. Each is a KD-tree
         entry (~60 bytes) and an FCL sphere or box (~400 bytes, about 2 us to build): 2 million points are
         about 900 MB and 5 s.

@@ -27,6 +27,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,6 +46,8 @@ DEFAULT_STEP_M = 0.05
 CAP_M = 1.0  # the default cap: constraints of up to about 0.75 m read exact coefficients
 CAP_QUANTUM_M = 0.1  # caps are rounded up to this (a handful of fields serve every body)
 COARSE_STRIDE = 2  # the first pass measures every other grid point along each axis
+FIELD_THREADS = 2
+_FIELD_CHUNK = 1 << 15  # grid points per query batch
 PAD_CELLS = 3  # the grid reaches this far beyond the room (the spline is valid one cell inside its ends)
 SUPPORT_REACH = 2.0 * math.sqrt(3.0)  # farthest coefficient that weighs on a point, in steps
 CACHED_FIELDS = 8
@@ -183,18 +186,21 @@ def _coarse_to_fine(
         np.meshgrid(*[a[ci] for a, ci in zip(axes, picks, strict=True)], indexing="ij"), axis=-1
     )
     f_c = sdf(coarse.reshape(-1, 3), cap + delta).reshape(coarse.shape[:-1])
-    out = np.empty(shape)
-    measured = 0
-    for ix in range(shape[0]):  # a slab at a time: bounded memory
-        y = f_c[near_idx[0][ix]][np.ix_(near_idx[1], near_idx[2])]
-        slab = np.full(shape[1:], cap)
-        todo = y - delta < cap
-        if todo.any():
-            j, k = np.nonzero(todo)
-            pts = np.stack([np.full(len(j), axes[0][ix]), axes[1][j], axes[2][k]], axis=-1)
-            slab[j, k] = np.minimum(sdf(pts, cap), cap)
-            measured += len(j)
-        out[ix] = slab
+    y = f_c[np.ix_(*near_idx)]
+    out = np.full(shape, cap)
+    todo = np.flatnonzero(y - delta < cap)
+    measured = int(todo.size)
+
+    def measure(chunk: NDArray[np.int64]) -> None:
+        i, j, k = np.unravel_index(chunk, shape)
+        pts = np.stack([axes[0][i], axes[1][j], axes[2][k]], axis=-1)
+        out.reshape(-1)[chunk] = np.minimum(sdf(pts, cap), cap)
+
+    # In chunks (bounded memory), on two threads: the queries are NumPy work on large arrays, which releases
+    # the GIL for most of its time, and a cold build is what a first plan waits for.
+    chunks = [todo[lo : lo + _FIELD_CHUNK] for lo in range(0, len(todo), _FIELD_CHUNK)]
+    with ThreadPoolExecutor(max_workers=FIELD_THREADS) as pool:
+        list(pool.map(measure, chunks))
     return out, measured
 
 
