@@ -524,11 +524,16 @@ class MinTimeOCP:
         return self._run(OCPSolver.IPOPT, data, termination, on_iteration)
 
     def _field(self) -> DistanceField | None:
+        return self.field()
+
+    def field(self, termination: Termination | None = None) -> DistanceField | None:
         """The distance field of the scene's meshes and clouds (built once per assets, pose, step and cap;
-        the cap from the body's largest required clearance)."""
+        the cap from the body's largest required clearance). A build that ``termination`` stops raises
+        ``PlanningStopped`` (``planning.stages.ocp_stage`` builds it so, before any NLP)."""
         step = self.options.field_step_m
         required = float(np.max(self.problem.vehicle.body.radii_array)) + self.options.clearance_margin_m
-        return distance_field(self.problem.scene, step, cap_for(required, step))
+        stop = None if termination is None else termination.should_stop
+        return distance_field(self.problem.scene, step, cap_for(required, step), stop)
 
     def _key(self, solver_name: OCPSolver, intervals: int) -> _ShapeKey:
         """The cache key of this problem's NLP with ``intervals`` for ``solver_name``."""

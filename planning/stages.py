@@ -17,6 +17,7 @@ import numpy as np
 from kinopt.core.certificate import Certificate
 from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
 from kinopt.core.geometry.grid import lower_bound, straight_lower_bound
+from kinopt.core.geometry.sdf import asset_obstacles
 from kinopt.core.planners.birrt import BiRRTPlanner
 from kinopt.core.planners.escape import EscapeOptions, EscapePlanner
 from kinopt.core.planners.est import ESTPlanner
@@ -27,6 +28,7 @@ from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import FlownTrajectory, Verifier, gap_allowance_m
+from kinopt.ocp.min_time import MinTimeOCP
 from kinopt.ocp.refine import Refinement, affordable, refine
 from kinopt.planning.options import LowerBoundKind, PlannerKind, PlanOptions
 from kinopt.planning.records import BoundRecord, Clock, EscapeCheck, EscapeRecord, GoalRecord, SeedRecord
@@ -184,6 +186,15 @@ def ocp_stage(
             emit(progress, EventKind.OCP_ITERATION, "ocp", iteration=k, objective=objective)
 
     tried: list[Refinement] = []
+    if starts and asset_obstacles(problem.scene):
+        # The meshes' and clouds' distance field, the first time a lab is planned in: seconds, so built here
+        # where the termination can stop it (an NLP build cannot be), and cached for the starts and the
+        # next requests.
+        try:
+            MinTimeOCP(problem, options.ocp).field(termination)
+        except PlanningStopped:
+            log.info("OCP: not started, the distance field's build was stopped")
+            return ()
     for name, warm in starts:
         if termination.should_stop():
             break

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from kinopt.core.errors import PlanningStopped
 from kinopt.core.geometry.mesh import MeshObstacle
 from kinopt.core.geometry.pointcloud import PointCloudObstacle
 from kinopt.core.geometry.scene import Room, Scene
@@ -160,7 +161,11 @@ def cap_for(required_m: float, step_m: float) -> float:
 
 
 def _coarse_to_fine(
-    sdf: Callable[[Array, float], Array], axes: list[Array], step_m: float, cap: float
+    sdf: Callable[[Array, float], Array],
+    axes: list[Array],
+    step_m: float,
+    cap: float,
+    should_stop: Callable[[], bool] | None = None,
 ) -> tuple[Array, int]:
     """Lower bounds of a signed distance ``sdf(points, cap)`` (exact where ``|f| < cap``, a value on the
     right side never above f elsewhere) on the grid ``axes``, capped at ``cap``, and how many points were
@@ -185,13 +190,20 @@ def _coarse_to_fine(
     coarse = np.stack(
         np.meshgrid(*[a[ci] for a, ci in zip(axes, picks, strict=True)], indexing="ij"), axis=-1
     )
-    f_c = sdf(coarse.reshape(-1, 3), cap + delta).reshape(coarse.shape[:-1])
-    y = f_c[np.ix_(*near_idx)]
+    flat = coarse.reshape(-1, 3)
+    coarse_d = np.empty(len(flat))
+    for start in range(0, len(flat), _FIELD_CHUNK):
+        if should_stop is not None and should_stop():
+            raise PlanningStopped("the distance field's build was stopped (deadline or cancel)")
+        coarse_d[start : start + _FIELD_CHUNK] = sdf(flat[start : start + _FIELD_CHUNK], cap + delta)
+    y = coarse_d.reshape(coarse.shape[:-1])[np.ix_(*near_idx)]
     out = np.full(shape, cap)
     todo = np.flatnonzero(y - delta < cap)
     measured = int(todo.size)
 
     def measure(chunk: NDArray[np.int64]) -> None:
+        if should_stop is not None and should_stop():
+            raise PlanningStopped("the distance field's build was stopped (deadline or cancel)")
         i, j, k = np.unravel_index(chunk, shape)
         pts = np.stack([axes[0][i], axes[1][j], axes[2][k]], axis=-1)
         out.reshape(-1)[chunk] = np.minimum(sdf(pts, cap), cap)
@@ -204,9 +216,15 @@ def _coarse_to_fine(
     return out, measured
 
 
-def build_field(scene: Scene, step_m: float = DEFAULT_STEP_M, cap_m: float = CAP_M) -> DistanceField | None:
+def build_field(
+    scene: Scene,
+    step_m: float = DEFAULT_STEP_M,
+    cap_m: float = CAP_M,
+    should_stop: Callable[[], bool] | None = None,
+) -> DistanceField | None:
     """The field of the scene's meshes and clouds over its room, coefficients capped at ``cap_m`` [m] (None
-    without any assets); see the module docstring."""
+    without any assets); see the module docstring. ``should_stop`` is asked between batches of points: when
+    it says so, ``PlanningStopped`` is raised and nothing is kept."""
     assets = asset_obstacles(scene)
     if not assets:
         return None
@@ -217,12 +235,12 @@ def build_field(scene: Scene, step_m: float = DEFAULT_STEP_M, cap_m: float = CAP
     if int(np.prod(shape)) > MAX_FIELD_POINTS:
         # A coarser step for a large room: the bound grows with it, the NLP stays bounded.
         factor = (np.prod(shape) / MAX_FIELD_POINTS) ** (1 / 3)
-        return build_field(scene, step_m * float(factor) * 1.01, cap_m)
+        return build_field(scene, step_m * float(factor) * 1.01, cap_m, should_stop)
     axes = [origin[k] + step_m * np.arange(shape[k]) for k in range(3)]
     coeff = np.full(tuple(int(s) for s in shape), cap_m)
     measured = 0
     for ob in assets:
-        part, n = _coarse_to_fine(ob.query().signed_distance, axes, step_m, cap_m)
+        part, n = _coarse_to_fine(ob.query().signed_distance, axes, step_m, cap_m, should_stop)
         coeff = np.minimum(coeff, part)
         measured += n
     coeff.setflags(write=False)
@@ -248,19 +266,25 @@ def build_field(scene: Scene, step_m: float = DEFAULT_STEP_M, cap_m: float = CAP
 
 
 def distance_field(
-    scene: Scene, step_m: float = DEFAULT_STEP_M, cap_m: float = CAP_M
+    scene: Scene,
+    step_m: float = DEFAULT_STEP_M,
+    cap_m: float = CAP_M,
+    should_stop: Callable[[], bool] | None = None,
 ) -> DistanceField | None:
-    """The process's cached field of ``scene``'s assets (by their digests, the room, the step and the cap)."""
+    """The process's cached field of ``scene``'s assets (by their digests, the room, the step and the cap);
+    a build stopped by ``should_stop`` raises ``PlanningStopped`` and caches nothing."""
     assets = asset_obstacles(scene)
     if not assets:
         return None
     key = (tuple(o.digest for o in assets), scene.room, step_m, cap_m)
-    field = _CACHE.get_or_build(key, lambda: _built(scene, step_m, cap_m))
+    field = _CACHE.get_or_build(key, lambda: _built(scene, step_m, cap_m, should_stop))
     return field
 
 
-def _built(scene: Scene, step_m: float, cap_m: float) -> DistanceField:
-    field = build_field(scene, step_m, cap_m)
+def _built(
+    scene: Scene, step_m: float, cap_m: float, should_stop: Callable[[], bool] | None
+) -> DistanceField:
+    field = build_field(scene, step_m, cap_m, should_stop)
     assert field is not None
     return field
 

@@ -96,3 +96,27 @@ def test_the_field_is_cached_per_assets_room_and_step():
     # A ball's field: exactly linear along a ray, where the spline reproduces linear functions.
     x = np.array([[1.5 + 0.5, 1.0, 1.0]])
     assert a.evaluate(x)[0] == pytest.approx(0.3, abs=0.02)
+
+
+class _StopAfter:
+    """A stop condition that says stop on its n-th question (deterministic: no clock)."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.asked = n, 0
+
+    def __call__(self) -> bool:
+        self.asked += 1
+        return self.asked >= self.n
+
+
+def test_a_stopped_build_raises_and_caches_nothing():
+    from kinopt.core.errors import PlanningStopped
+
+    scene = _scene(posed_cloud([[1.5, 1.0, 1.0], [0.5, 0.5, 0.5]], radius=0.2))
+    stop = _StopAfter(3)
+    with pytest.raises(PlanningStopped):
+        distance_field(scene, 0.04, 0.5, stop)
+    assert stop.asked >= 3
+    # Nothing partial was kept: the next request builds the whole field.
+    field = distance_field(scene, 0.04, 0.5)
+    assert field is not None and field.cap_m == 0.5 and np.max(field.coefficients) == 0.5
