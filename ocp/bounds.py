@@ -21,6 +21,7 @@ from kinopt.core.geometry.sdf import DistanceField
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.trajectory import Trajectory
 from kinopt.core.vehicle import Array, Body
+from kinopt.ocp.field import field_parameters
 from kinopt.ocp.obstacles import moving_parameters, moving_shape, obstacle_parameters
 from kinopt.ocp.options import OCPOptions
 
@@ -107,7 +108,7 @@ def problem_data(
             moving_parameters(
                 problem.scene, moving_shape(problem.scene), _body_speed(vehicle.body, vmax, umax)
             ),
-            [] if field is None else [field.error_bound_m(float(r)) for r in required],
+            field_parameters(field, required),
         ]
     )
     tk = warm.duration * np.concatenate([[0.0], np.cumsum(tau)])

@@ -44,6 +44,7 @@ import numpy as np
 from kinopt.core.certificate import Certificate
 from kinopt.core.geometry.grid import OccupancyGrid
 from kinopt.core.geometry.scene import RopePlane
+from kinopt.core.geometry.sdf import DistanceField
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
@@ -52,6 +53,7 @@ from kinopt.core.verify import Verifier, gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, _body_speed, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
 from kinopt.ocp.collocation import hermite_simpson_phase
+from kinopt.ocp.field import field_parameters, field_symbols, scene_field
 from kinopt.ocp.min_time import IterationCallback, ipopt_solver
 from kinopt.ocp.nlp_size import NLPShape
 from kinopt.ocp.obstacles import (
@@ -137,6 +139,7 @@ class _Key:
     max_iter: int
     tol: float
     moving: MovingShape = MovingShape()  # padded; empty without moving obstacles (static keys unchanged)
+    field: str = ""  # digest of the meshes' and clouds' distance field (ocp.field), "" without
 
 
 @dataclass
@@ -213,6 +216,7 @@ def _build(key: _Key) -> _Built:
     mshape = key.moving
     mov0 = ca.SX.sym("mov0", mshape.parameters_size)
     movb = ca.SX.sym("movb", mshape.parameters_size)
+    field_fn, field_extra = field_symbols(key.field, n_sph)  # every phase holds the meshes and clouds
     P = ca.vertcat(
         goal_c,
         goal_r,
@@ -229,6 +233,7 @@ def _build(key: _Key) -> _Built:
         coef,
         mov0,
         movb,
+        field_extra,
     )
 
     T0 = ca.SX.sym("T0")
@@ -239,7 +244,21 @@ def _build(key: _Key) -> _Built:
     rows = _Rows()
 
     ph0 = hermite_simpson_phase(
-        X0, U0, T0, tau0, 0.0, umax, obs, counts, body, required, mshape, mov0, t_offset=0.0
+        X0,
+        U0,
+        T0,
+        tau0,
+        0.0,
+        umax,
+        obs,
+        counts,
+        body,
+        required,
+        mshape,
+        mov0,
+        t_offset=0.0,
+        field=field_fn,
+        field_extra=field_extra,
     )
     rows.add_phase(ph0, "speed_0", "theta_0")
     # Phase 0 stays on the start's side and ends on the plane.
@@ -258,7 +277,21 @@ def _build(key: _Key) -> _Built:
         # The branch starts at the crossing, scene time T0 (free): its moving obstacles are posed from there.
         mov = mov0 if sign == 0 else movb
         ph = hermite_simpson_phase(
-            Xb, Ub, Tb, taub, sign * eps, umax, obs, counts, body, required, mshape, mov, t_offset=T0
+            Xb,
+            Ub,
+            Tb,
+            taub,
+            sign * eps,
+            umax,
+            obs,
+            counts,
+            body,
+            required,
+            mshape,
+            mov,
+            t_offset=T0,
+            field=field_fn,
+            field_extra=field_extra,
         )
         rows.add_phase(ph, "speed_intact" if sign == 0 else "speed_broken", "theta_b")
         rows.add(-side0 * _side(plane_a, plane_n, ca.horzcat(Xr, ph.x_mid)), 0.0, np.inf)
@@ -287,7 +320,7 @@ def _build(key: _Key) -> _Built:
 
 def _shape(key: _Key) -> NLPShape:
     """The size model's view of a key (``ocp.nlp_size``): phase 0 and three branches, one collocation each."""
-    return NLPShape.of(key.n0 + 3 * key.nb, key.counts, key.moving, key.body, phases=4)
+    return NLPShape.of(key.n0 + 3 * key.nb, key.counts, key.moving, key.body, phases=4, field=bool(key.field))
 
 
 def _get(key: _Key) -> tuple[_Built, bool]:
@@ -412,6 +445,9 @@ class ContingencyOCP:
         verifier = Verifier(problem, required_clearance_m=opt.clearance_margin_m)
         warm = self._warm_start(plain, verifier, branch_warm_starts or {})
         mshape = moving_shape(problem.scene)
+        limits = self._limits(warm, plain)
+        # The plain plan's field, as a rule (the cap's rounding absorbs the posed margin's extra).
+        field = scene_field(problem, opt.field_step_m, limits.posed.clearance_margin_m)
         key = _Key(
             warm.n0,
             warm.nb,
@@ -420,13 +456,13 @@ class ContingencyOCP:
             opt.max_iter,
             opt.tol,
             mshape,
+            "" if field is None else field.digest,
         )
         built, cached = _get(key)
-        limits = self._limits(warm, plain)
         lbx, ubx, w0 = self._variables(warm, limits, plain)
         assert lbx.shape == (built.n_w,)
         lbg, ubg = _constraint_limits(built, limits)
-        p = self._parameters(warm, limits, mshape)
+        p = self._parameters(warm, limits, mshape, field)
         wv, stats, solve_time = _solve_nlp(built, (w0, lbx, ubx, lbg, ubg, p), termination)
         return self._assemble(
             wv, stats, warm.n0, warm.nb, solve_time, 0.0 if cached else built.build_time_s, plain, verifier
@@ -534,18 +570,21 @@ class ContingencyOCP:
         w0.append(np.array([plain.duration / self.problem.vehicle.broken.kappa]))
         return np.concatenate(lbx), np.concatenate(ubx), np.concatenate(w0)
 
-    def _parameters(self, warm: _WarmStart, limits: _Limits, mshape: MovingShape) -> Array:
+    def _parameters(
+        self, warm: _WarmStart, limits: _Limits, mshape: MovingShape, field: DistanceField | None
+    ) -> Array:
         """The parameter vector (layout of ``_build``)."""
         problem, opt, plane = self.problem, limits.posed, self.plane
         vehicle, goal = problem.vehicle, problem.goal
         n0, nb = warm.n0, warm.nb
         side0 = float(np.sign(plane.side(problem.start_array)))
         umax = vehicle.bounds.control_max
+        required = vehicle.body.radii_array + opt.clearance_margin_m
         return np.concatenate(
             [
                 goal.center_array,
                 [max(goal.radius - opt.goal_margin_m, 0.5 * goal.radius)],
-                vehicle.body.radii_array + opt.clearance_margin_m,
+                required,
                 umax,
                 [opt.control_rate_weight, vehicle.broken.eps_psi],
                 obstacle_parameters(problem.scene),
@@ -562,6 +601,7 @@ class ContingencyOCP:
                 moving_parameters(
                     problem.scene, mshape, _body_speed(vehicle.body, limits.broken.speed_max, umax)
                 ),
+                field_parameters(field, required),
             ]
         )
 

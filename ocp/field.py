@@ -16,7 +16,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from kinopt.core.geometry.sdf import DistanceField
+from kinopt.core.geometry.sdf import DistanceField, cached_field, cap_for, distance_field
+from kinopt.core.problem import PlanningProblem
+from kinopt.core.termination import Termination
 
 _FUNCTIONS: dict[str, Any] = {}
 _LOCK = threading.Lock()
@@ -42,6 +44,34 @@ def field_function(field: DistanceField) -> Any:
         while len(_FUNCTIONS) > 8:
             _FUNCTIONS.pop(next(iter(_FUNCTIONS)))
     return fn
+
+
+def scene_field(
+    problem: PlanningProblem, step_m: float, margin_m: float, termination: Termination | None = None
+) -> DistanceField | None:
+    """The distance field of the problem's meshes and clouds (None without any), built once per assets,
+    pose, step and cap and cached; the cap from the body's largest required clearance (sphere radius plus
+    ``margin_m``). A build that ``termination`` stops raises ``PlanningStopped`` and keeps nothing."""
+    required = float(np.max(problem.vehicle.body.radii_array)) + margin_m
+    stop = None if termination is None else termination.should_stop
+    return distance_field(problem.scene, step_m, cap_for(required, step_m), stop)
+
+
+def field_symbols(digest: str, n_sph: int) -> tuple[Any, Any]:
+    """For an NLP keyed by a field ``digest`` ("" without one): the spline function (None without) and the
+    SX parameter of its error bound per body sphere (size 0 without)."""
+    extra = ca.SX.sym("field_extra", n_sph if digest else 0)
+    if not digest:
+        return None, extra
+    field = cached_field(digest)
+    if field is None:
+        raise RuntimeError("the distance field of this NLP is no longer cached")
+    return field_function(field), extra
+
+
+def field_parameters(field: DistanceField | None, required: Any) -> list[float]:
+    """The error-bound parameters (one per body sphere's required clearance [m]; empty without a field)."""
+    return [] if field is None else [field.error_bound_m(float(r)) for r in required]
 
 
 def field_rows(fn: Any, p: Any, need: Any) -> Any:

@@ -43,7 +43,7 @@ import casadi as ca
 import numpy as np
 
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere
-from kinopt.core.geometry.sdf import DistanceField, cached_field, cap_for, distance_field
+from kinopt.core.geometry.sdf import DistanceField
 from kinopt.core.problem import Objective, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
@@ -52,7 +52,7 @@ from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
 from kinopt.ocp.collocation import hermite_simpson_phase
-from kinopt.ocp.field import field_function
+from kinopt.ocp.field import field_symbols, scene_field
 from kinopt.ocp.nlp_size import NLPShape
 from kinopt.ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
 from kinopt.ocp.options import OCPOptions, OCPSolver
@@ -235,13 +235,7 @@ def _build(key: _ShapeKey) -> _Built:
     tau = ca.SX.sym("tau", N)  # mesh: interval k lasts T * tau_k, sum(tau) = 1
     goal_yaw = ca.SX.sym("goal_yaw", 2)  # target yaw [rad], cos(tolerance)
     mov = ca.SX.sym("mov", key.moving.parameters_size)  # moving obstacles (ocp.obstacles.moving_parameters)
-    field_fn = None
-    field_extra = ca.SX.sym("field_extra", n_sph if key.field else 0)  # the field's error bound per sphere
-    if key.field:
-        dfield = cached_field(key.field)
-        if dfield is None:
-            raise RuntimeError("the distance field of this NLP is no longer cached")
-        field_fn = field_function(dfield)
+    field_fn, field_extra = field_symbols(key.field, n_sph)  # the spline and its error bound per sphere
     P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau, goal_yaw, mov, field_extra)
 
     phase = hermite_simpson_phase(
@@ -530,10 +524,9 @@ class MinTimeOCP:
         """The distance field of the scene's meshes and clouds (built once per assets, pose, step and cap;
         the cap from the body's largest required clearance). A build that ``termination`` stops raises
         ``PlanningStopped`` (``planning.stages.ocp_stage`` builds it so, before any NLP)."""
-        step = self.options.field_step_m
-        required = float(np.max(self.problem.vehicle.body.radii_array)) + self.options.clearance_margin_m
-        stop = None if termination is None else termination.should_stop
-        return distance_field(self.problem.scene, step, cap_for(required, step), stop)
+        return scene_field(
+            self.problem, self.options.field_step_m, self.options.clearance_margin_m, termination
+        )
 
     def _key(self, solver_name: OCPSolver, intervals: int) -> _ShapeKey:
         """The cache key of this problem's NLP with ``intervals`` for ``solver_name``."""

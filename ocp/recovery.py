@@ -31,6 +31,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from kinopt.core.geometry.sdf import DistanceField
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
@@ -39,6 +40,7 @@ from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import _body_speed, problem_data
 from kinopt.ocp.cache import cached_nlp
 from kinopt.ocp.collocation import hermite_simpson_phase
+from kinopt.ocp.field import field_parameters, field_symbols, scene_field
 from kinopt.ocp.min_time import IterationCallback, ipopt_solver
 from kinopt.ocp.nlp_size import NLPShape
 from kinopt.ocp.obstacles import (
@@ -66,6 +68,7 @@ class _Key:
     max_iter: int
     tol: float
     moving: MovingShape = MovingShape()
+    field: str = ""  # digest of the meshes' and clouds' distance field (ocp.field), "" without
 
 
 @dataclass
@@ -123,9 +126,10 @@ def _build(key: _Key) -> _Built:
     plane_a, plane_n = ca.SX.sym("plane_a", 2), ca.SX.sym("plane_n", 2)
     goal_side, floor, plane_margin = ca.SX.sym("goal_side"), ca.SX.sym("floor"), ca.SX.sym("plane_margin")
     mov_d, mov_r = ca.SX.sym("mov_d", mshape.parameters_size), ca.SX.sym("mov_r", mshape.parameters_size)
+    field_fn, field_extra = field_symbols(key.field, len(body.radii))
     P = ca.vertcat(
         goal_c, goal_r, required, umax, w_rate, yaw_bias, obs, tau_d, tau_r,
-        plane_a, plane_n, goal_side, floor, plane_margin, mov_d, mov_r,
+        plane_a, plane_n, goal_side, floor, plane_margin, mov_d, mov_r, field_extra,
     )  # fmt: skip
 
     Td, Tr = ca.SX.sym("Td"), ca.SX.sym("Tr")
@@ -152,7 +156,21 @@ def _build(key: _Key) -> _Built:
         ("r", XR, UR, Tr, tau_r, mov_r, Td),
     ):
         ph = hermite_simpson_phase(
-            X, U, T, tau, yaw_bias, umax, obs, counts, body, required, mshape, mov, t_offset=t_off
+            X,
+            U,
+            T,
+            tau,
+            yaw_bias,
+            umax,
+            obs,
+            counts,
+            body,
+            required,
+            mshape,
+            mov,
+            t_offset=t_off,
+            field=field_fn,
+            field_extra=field_extra,
         )
         n = int(ph.x_mid.shape[1])
         add(ph.defects, 0.0, 0.0)
@@ -185,7 +203,7 @@ def _build(key: _Key) -> _Built:
 
 
 def _shape(key: _Key) -> NLPShape:
-    return NLPShape.of(key.nd + key.nr, key.counts, key.moving, key.body, phases=2)
+    return NLPShape.of(key.nd + key.nr, key.counts, key.moving, key.body, phases=2, field=bool(key.field))
 
 
 def _get(key: _Key) -> tuple[_Built, bool]:
@@ -241,9 +259,13 @@ class RecoveryOCP:
         vehicle = problem.vehicle
         nd, nr = BRAKE_INTERVALS, opt.intervals_for(rest.duration)
         mshape = moving_shape(problem.scene)
-        key = _Key(nd, nr, obstacle_counts(problem.scene), vehicle.body, opt.max_iter, opt.tol, mshape)
-        built, cached = _get(key)
         posed, plane_margin = self._posed(brake.duration, rest.duration, nr)
+        field = scene_field(problem, opt.field_step_m, posed.clearance_margin_m)  # the plan's, as a rule
+        digest = "" if field is None else field.digest
+        key = _Key(
+            nd, nr, obstacle_counts(problem.scene), vehicle.body, opt.max_iter, opt.tol, mshape, digest
+        )
+        built, cached = _get(key)
         d_data = problem_data(problem, posed, s, brake, nd, None)
         rest_problem = problem.starting_at(rest.states[0])
         r_data = problem_data(rest_problem, posed, s, rest, nr, None)
@@ -299,7 +321,7 @@ class RecoveryOCP:
         lbg[built.theta], ubg[built.theta] = -d_data.theta_max, d_data.theta_max
         lbg[built.speed_d], ubg[built.speed_d] = -v_d, v_d
         lbg[built.speed_r], ubg[built.speed_r] = -r_data.speed_max, r_data.speed_max
-        p = self._parameters(posed, nd, nr, mshape, v_d, r_data.speed_max, plane_margin)
+        p = self._parameters(posed, nd, nr, mshape, v_d, r_data.speed_max, plane_margin, field)
 
         with built.lock:
             built.callback.begin(termination, None)
@@ -357,6 +379,7 @@ class RecoveryOCP:
         v_d: float,
         v_r: float,
         plane_margin: float,
+        field: DistanceField | None,
     ) -> Array:
         problem, s = self.problem, self.sign
         vehicle, goal = problem.vehicle, problem.goal
@@ -383,6 +406,7 @@ class RecoveryOCP:
                 [goal_side, floor, plane_margin if plane is not None else 0.0],
                 moving_parameters(problem.scene, mshape, _body_speed(vehicle.body, v_d, umax)),
                 moving_parameters(problem.scene, mshape, _body_speed(vehicle.body, v_r, umax)),
+                field_parameters(field, vehicle.body.radii_array + posed.clearance_margin_m),
             ]
         )
 
