@@ -12,7 +12,8 @@ three boxes crossing the room.
 For each run: the plan (``planning.pipeline.plan``, budget 10 s): status, planning time, duration, lower bound (the
 grid bound ignores moving obstacles, so it is weak here). Then the closed loop (``planning.simulation``): two random
 deviations (an obstacle turns to a random heading and speed) at random times in the first 60 % of the flight,
-redrawn when the new motion would meet the drone's flight within 1.5 s (no ambushes faster than the drone can
+redrawn when the new motion would meet the drone's flight within 2.4 s (``reaction_s``: the 0.4 s committed
+prefix and a full braking from 1 m/s at 0.5 m/s^2; no ambushes faster than the drone can
 react: see ``draw_deviation``; the second is drawn against the flight after the first, from a probe
 simulation); each is replanned with the 0.4 s start delay as the deadline. Only the probe's first deviation is
 replanned there: its latencies are not in the table. A collision is "in a committed prefix" when the
@@ -162,7 +163,18 @@ def clutter(seed: int) -> PlanningProblem:
 SCENES = {"gate": gate, "doorway": doorway, "clutter": clutter}
 
 
-REACTION_S = 1.5  # a deviation gives the drone this long before it would meet the drone's current plan
+START_DELAY_S = 0.4  # the replans' committed prefix
+
+
+def reaction_s(problem: PlanningProblem) -> float:
+    """How long [s] a deviation must leave the drone before it would meet the drone's current flight: the
+    committed prefix, then the time to brake from full speed at full deceleration (2 s for the default
+    vehicle: 1 m/s at 0.5 m/s^2, over 1 m). Nothing a planner does can avoid a deviation that meets the
+    drone sooner, head on: it is still braking into it."""
+    b = problem.vehicle.bounds
+    return START_DELAY_S + b.speed_max / b.accel_max
+
+
 DRAWS = 50  # draws per deviation before it is dropped
 
 
@@ -172,12 +184,13 @@ def draw_deviation(
     t: float,
     rng: np.random.Generator,
     radius: float,
+    reaction: float,
 ) -> tuple[Deviation | None, int]:
     """A random deviation at time t (an obstacle turns to a random heading at 0.3-0.8 m/s) and the number of
     draws rejected: a draw is rejected when its new motion would meet the flight (times, states) within
-    ``REACTION_S``. Obstacles do not ambush the drone faster than it can react (0.4 s of committed prefix plus
-    about a second to brake or swerve at 0.5 m/s^2 and pi/6 rad/s); later encounters are the planner's. None
-    when all ``DRAWS`` draws are rejected."""
+    ``reaction`` [s] (:func:`reaction_s`: the committed prefix and a full braking). Obstacles do not ambush the
+    drone faster than it can react; later encounters are the planner's. None when all ``DRAWS`` draws are
+    rejected."""
     t_fl, x_fl = flight
     names = list(obstacles)
     rejected = 0
@@ -190,7 +203,7 @@ def draw_deviation(
             velocity=(float(speed * np.cos(heading)), float(speed * np.sin(heading)), 0.0),
         )
         new = deviate(obstacles[dev.obstacle], dev, ROOM)
-        window = (t_fl >= t) & (t_fl <= t + REACTION_S)
+        window = (t_fl >= t) & (t_fl <= t + reaction)
         d = new.signed_distance(x_fl[window, :3], t_fl[window]) - radius
         if d.size == 0 or float(np.min(d)) > 0.05:
             return dev, rejected
@@ -221,18 +234,22 @@ def run_one(args: tuple[str, int]) -> dict[str, Any]:
     radius = problem.vehicle.body.bounding_radius
     flown = Verifier(problem).fly(result.trajectory)
     obstacles = {ob.name: ob for ob in problem.scene.moving}
-    dev1, rej1 = draw_deviation(obstacles, (flown.times, flown.states), float(t1), rng, radius)
-    sim_opts = SimulationOptions(start_delay_s=0.4)
+    reaction = reaction_s(problem)
+    dev1, rej1 = draw_deviation(obstacles, (flown.times, flown.states), float(t1), rng, radius, reaction)
+    sim_opts = SimulationOptions(start_delay_s=START_DELAY_S)
     first_devs = (dev1,) if dev1 is not None else ()
     probe = simulate(problem, first_devs, options, sim_opts, first=result)
     truth = {ob.name: ob for ob in probe.truth}
-    dev2, rej2 = draw_deviation(truth, (probe.times, probe.states), float(t2), rng, radius)
+    dev2, rej2 = draw_deviation(truth, (probe.times, probe.states), float(t2), rng, radius, reaction)
     devs = first_devs + ((dev2,) if dev2 is not None else ())
     sim = simulate(problem, devs, options, sim_opts, first=result)
     committed = [
         tc
         for tc in sim.contact_times_s
-        if any(not r.prefix_clear and r.time_s - 1e-6 <= tc <= r.time_s + 0.4 + 0.02 for r in sim.replans)
+        if any(
+            not r.prefix_clear and r.time_s - 1e-6 <= tc <= r.time_s + START_DELAY_S + 0.02
+            for r in sim.replans
+        )
     ]
     row.update(
         rejected_draws=rej1 + rej2,
