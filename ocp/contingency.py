@@ -36,6 +36,7 @@ import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import casadi as ca
@@ -243,23 +244,19 @@ def _build(key: _Key) -> _Built:
     w: list[Any] = [T0, ca.vec(X0), ca.vec(U0)]
     rows = _Rows()
 
-    ph0 = hermite_simpson_phase(
-        X0,
-        U0,
-        T0,
-        tau0,
-        0.0,
-        umax,
-        obs,
-        counts,
-        body,
-        required,
-        mshape,
-        mov0,
-        t_offset=0.0,
+    # What every phase shares: the bounds, the static obstacles, the body, the field.
+    phase = partial(
+        hermite_simpson_phase,
+        umax=umax,
+        obs=obs,
+        counts=counts,
+        body=body,
+        required=required,
+        moving=mshape,
         field=field_fn,
         field_extra=field_extra,
     )
+    ph0 = phase(X0, U0, T0, tau0, 0.0, moving_params=mov0, t_offset=0.0)
     rows.add_phase(ph0, "speed_0", "theta_0")
     # Phase 0 stays on the start's side and ends on the plane.
     rows.add(side0 * _side(plane_a, plane_n, ca.horzcat(X0[:, 1:N0], ph0.x_mid)), 0.0, np.inf)
@@ -276,23 +273,7 @@ def _build(key: _Key) -> _Built:
         w.extend([Tb, ca.vec(Xr), ca.vec(Ur)])
         # The branch starts at the crossing, scene time T0 (free): its moving obstacles are posed from there.
         mov = mov0 if sign == 0 else movb
-        ph = hermite_simpson_phase(
-            Xb,
-            Ub,
-            Tb,
-            taub,
-            sign * eps,
-            umax,
-            obs,
-            counts,
-            body,
-            required,
-            mshape,
-            mov,
-            t_offset=T0,
-            field=field_fn,
-            field_extra=field_extra,
-        )
+        ph = phase(Xb, Ub, Tb, taub, sign * eps, moving_params=mov, t_offset=T0)
         rows.add_phase(ph, "speed_intact" if sign == 0 else "speed_broken", "theta_b")
         rows.add(-side0 * _side(plane_a, plane_n, ca.horzcat(Xr, ph.x_mid)), 0.0, np.inf)
         dg = Xb[0:3, Nb] - goal_c

@@ -168,9 +168,9 @@ def _build(key: _Key) -> _Built:
             required,
             mshape,
             mov,
-            t_offset=t_off,
-            field=field_fn,
-            field_extra=field_extra,
+            t_off,
+            field_fn,
+            field_extra,
         )
         n = int(ph.x_mid.shape[1])
         add(ph.defects, 0.0, 0.0)
