@@ -24,6 +24,9 @@ from numpy.typing import NDArray
 from kinopt.core.vehicle import Array
 
 LEAF = 8  # triangles per leaf
+BRUTE_PAIRS = (
+    16_384  # a query of at most this many point-triangle pairs measures them all (fewer NumPy calls)
+)
 _CHUNK = 4096  # query points per batch (bounds the (point, node) pair arrays)
 _TOL = 1e-12  # box distances are exact lower bounds; the tolerance covers their last-bit rounding
 
@@ -41,11 +44,15 @@ def closest_on_triangles(p: Array, a: Array, b: Array, c: Array) -> tuple[Array,
     vc = d1 * d4 - d3 * d2
     vb = d5 * d2 - d1 * d6
     va = d3 * d6 - d5 * d4
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_ab = d1 / (d1 - d3)
-        t_ac = d2 / (d2 - d6)
-        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        denom = 1.0 / (va + vb + vc)
+    # The edge parameters are used only in their own regions, where their denominators are positive; elsewhere
+    # they are 0 (no NaN to clean up).
+    zero = np.zeros_like(d1)
+    den_ab, den_ac, den_bc = d1 - d3, d2 - d6, (d4 - d3) + (d5 - d6)
+    t_ab = np.divide(d1, den_ab, out=zero.copy(), where=den_ab != 0)
+    t_ac = np.divide(d2, den_ac, out=zero.copy(), where=den_ac != 0)
+    t_bc = np.divide(d4 - d3, den_bc, out=zero.copy(), where=den_bc != 0)
+    den = va + vb + vc
+    denom = np.divide(1.0, den, out=zero.copy(), where=den != 0)
     conds = [
         (d1 <= 0) & (d2 <= 0),
         (d3 >= 0) & (d4 <= d3),
@@ -55,15 +62,16 @@ def closest_on_triangles(p: Array, a: Array, b: Array, c: Array) -> tuple[Array,
         (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),
     ]
     feature = np.select(conds, [4, 5, 1, 6, 3, 2], default=0).astype(np.int64)
-    v = np.where(feature == 0, vb * denom, 0.0)
-    w = np.where(feature == 0, vc * denom, 0.0)
+    face = feature == 0
+    v = np.where(face, vb * denom, 0.0)
+    w = np.where(face, vc * denom, 0.0)
     q = a + ab * v[:, None] + ac * w[:, None]
     q = np.where((feature == 4)[:, None], a, q)
     q = np.where((feature == 5)[:, None], b, q)
     q = np.where((feature == 6)[:, None], c, q)
-    q = np.where((feature == 1)[:, None], a + ab * np.nan_to_num(t_ab)[:, None], q)
-    q = np.where((feature == 3)[:, None], a + ac * np.nan_to_num(t_ac)[:, None], q)
-    q = np.where((feature == 2)[:, None], b + (c - b) * np.nan_to_num(t_bc)[:, None], q)
+    q = np.where((feature == 1)[:, None], a + ab * t_ab[:, None], q)
+    q = np.where((feature == 3)[:, None], a + ac * t_ac[:, None], q)
+    q = np.where((feature == 2)[:, None], b + (c - b) * t_bc[:, None], q)
     return q, feature
 
 
@@ -123,6 +131,19 @@ class TriangleBVH:
             self._rep.insert(0, crep[0::2])  # the left child is filled whenever its parent is
         self.triangles = k
 
+    def _every_pair(self, p: Array) -> tuple[Array, NDArray[np.int64], NDArray[np.int64], Array, Array]:
+        """:meth:`nearest` by measuring every point-triangle pair: for a few points (the walk's fixed cost in
+        NumPy calls, a millisecond, would dominate)."""
+        m, k = len(p), self.triangles
+        rows = np.repeat(np.arange(m), k)
+        tris = np.tile(np.arange(k), m)
+        q, feature = closest_on_triangles(p[rows], self._a[tris], self._b[tris], self._c[tris])
+        d2 = np.sum((p[rows] - q) ** 2, axis=1).reshape(m, k)
+        best = np.argmin(d2, axis=1)
+        pick = np.arange(m) * k + best
+        dist = np.sqrt(d2[np.arange(m), best])
+        return dist, best.astype(np.int64), feature[pick], q[pick], dist.copy()
+
     @property
     def nbytes(self) -> int:
         levels = sum(a.nbytes for a in self._lo) * 3
@@ -134,9 +155,10 @@ class TriangleBVH:
         """For points p (m, 3): (distance (m,) [m], triangle (m,), feature (m,) as in
         :func:`closest_on_triangles`, closest point (m, 3), upper bound (m,) [m]).
 
-        Exact wherever the distance is below ``cap_m``; elsewhere the distance is a lower bound at least
-        ``cap_m``, the triangle -1 and the closest point NaN. The upper bound is always at least the
-        distance (the nearest triangle point seen)."""
+        Exact wherever the distance is below ``cap_m``; elsewhere the distance is exact too (small queries,
+        which measure every pair: :data:`BRUTE_PAIRS`) or a lower bound at least ``cap_m`` with the triangle -1
+        and the closest point NaN. The upper bound is always at least the distance (the nearest triangle point
+        seen)."""
         pts = np.asarray(p, dtype=float).reshape(-1, 3)
         m = len(pts)
         dist = np.empty(m)
@@ -153,6 +175,8 @@ class TriangleBVH:
         self, p: Array, cap: float
     ) -> tuple[Array, NDArray[np.int64], NDArray[np.int64], Array, Array]:
         m = len(p)
+        if m * self.triangles <= BRUTE_PAIRS:
+            return self._every_pair(p)
         pt = np.arange(m)
         node = np.zeros(m, dtype=np.int64)
         upper = np.sqrt(np.sum((p - self._rep[0][0]) ** 2, axis=1))

@@ -63,3 +63,17 @@ def test_a_fine_sphere_is_its_sphere_within_the_chord_sag(rng):
     assert 0.0 < sag < 0.002
     out = r > 1.0 + sag
     assert np.all(d[out] >= r[out] - 1.0 - 1e-12) and np.all(d[out] <= r[out] - 1.0 + sag)
+
+
+def test_a_small_query_measures_every_pair_and_agrees_with_the_walk(rng):
+    from kinopt.core.geometry.bvh import BRUTE_PAIRS
+
+    tri = _soup(rng, 300)
+    bvh = TriangleBVH(tri)
+    p = rng.uniform(-1.0, 5.0, (600, 3))
+    few = p[:20]
+    assert len(few) * 300 <= BRUTE_PAIRS < len(p) * 300  # one query of each kind
+    d_few, t_few, f_few, q_few, _ = bvh.nearest(few, 0.1)
+    d_all, t_all, _, _, _ = bvh.nearest(p)
+    assert np.max(np.abs(d_few - d_all[:20])) < 1e-12 and np.array_equal(t_few, t_all[:20])
+    assert np.allclose(np.linalg.norm(few - q_few, axis=1), d_few, atol=1e-12) and np.all(t_few >= 0)
