@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ import numpy as np
 
 from kinopt.core.certificate import Certificate
 from kinopt.core.errors import PlanningStopped
-from kinopt.core.geometry.scene import Obstacle, Scene
+from kinopt.core.geometry.scene import Obstacle, Scene, signed_distance_of
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import Trajectory
@@ -66,7 +67,12 @@ class Refinement:
 
 
 def _near(obstacles: tuple[Obstacle, ...], points: Array, radius: float) -> set[int]:
-    return {i for i, ob in enumerate(obstacles) if float(np.min(ob.signed_distance(points))) < radius}
+    """The obstacles nearer than ``radius`` [m] to any of the points (a threshold test: meshes and clouds are
+    asked only that far)."""
+    cap = radius if math.isfinite(radius) else None
+    return {
+        i for i, ob in enumerate(obstacles) if float(np.min(signed_distance_of(ob, points, cap))) < radius
+    }
 
 
 def refined_mesh(times: Array, violation_times: tuple[float, ...], width_s: float, gain: float) -> Array:

@@ -207,6 +207,14 @@ class RopePlane:
         return (np.asarray(p)[..., :2] - np.asarray(self.a)) @ self.normal
 
 
+def signed_distance_of(ob: Obstacle, p: Array, cap_m: float | None = None) -> Array:
+    """One static obstacle's signed distance at points p (..., 3) [m]; ``cap_m`` as in :meth:`Scene.clearance`
+    (the meshes and clouds use it, the primitives are exact and cheap anyway)."""
+    if isinstance(ob, MeshObstacle | PointCloudObstacle):
+        return ob.signed_distance(p, cap_m)
+    return ob.signed_distance(p)
+
+
 @dataclass(frozen=True)
 class Scene:
     """Room, static obstacles, moving obstacles (``core.geometry.moving``; their times are this scene's clock, where the
@@ -227,10 +235,7 @@ class Scene:
         p = np.asarray(p, dtype=float)
         d = np.full(p.shape[:-1], np.inf)
         for ob in self.obstacles:
-            if isinstance(ob, MeshObstacle | PointCloudObstacle):
-                d = np.minimum(d, ob.signed_distance(p, cap_m))
-            else:
-                d = np.minimum(d, ob.signed_distance(p))
+            d = np.minimum(d, signed_distance_of(ob, p, cap_m))
         return d
 
     def clearance(self, p: Array, cap_m: float | None = None) -> Array:
