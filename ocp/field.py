@@ -1,4 +1,4 @@
-"""The distance field of a scene's meshes and clouds in the NLP: a CasADi cubic B-spline of the field's
+"""The distance field of a scene's meshes and clouds in the NLP: a CasADi quadratic B-spline of the field's
 coefficients (``core.geometry.sdf``), one row per checked point and body sphere.
 
 The row is ``s(p) - (required + e) >= 0`` with ``e`` the field's bound on how far the spline may exceed the
@@ -30,12 +30,12 @@ def field_function(field: DistanceField) -> Any:
         hit = _FUNCTIONS.get(field.digest)
         if hit is not None:
             return hit
-    # Coefficient i sits at origin + step * i: in the spline's own coordinate u = (p - origin) / step its
-    # uniform knots are at i - 2 (cubic: n + 4 knots for n coefficients).
-    knots = [list(np.arange(n + 4, dtype=float) - 2.0) for n in field.shape]
+    # Coefficient i sits at origin + step * i (its Greville abscissa): in the spline's own coordinate
+    # u = (p - origin) / step the uniform knots are at j - 3/2 (quadratic: n + 3 knots for n coefficients).
+    knots = [list(np.arange(n + 3, dtype=float) - 1.5) for n in field.shape]
     coeffs = ca.DM(np.asarray(field.coefficients).ravel(order="F"))  # CasADi: first index fastest
     u = ca.MX.sym("u", 3)
-    spline = ca.Function("field_spline", [u], [ca.bspline(u, coeffs, knots, [3, 3, 3], 1, {})])
+    spline = ca.Function("field_spline", [u], [ca.bspline(u, coeffs, knots, [2, 2, 2], 1, {})])
     p = ca.MX.sym("p", 3)
     scaled = (p - ca.DM(field.origin)) / field.step_m
     fn = ca.Function(f"sdf_{field.digest[:8]}", [p], [spline(scaled)], {"never_inline": True})

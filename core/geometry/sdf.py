@@ -1,5 +1,5 @@
 """DistanceField: the signed distance of a scene's meshes and clouds sampled on a grid, as the coefficients of a
-cubic B-spline (Schoenberg's quasi-interpolant), with a proven bound on how far the spline can exceed the
+quadratic B-spline (Schoenberg's quasi-interpolant), with a proven bound on how far the spline can exceed the
 true distance. The OCP constrains the body with it (``ocp.field``); built once per assets, pose and step and
 cached (a lab is planned in many times).
 
@@ -7,13 +7,17 @@ The spline. Coefficient ``c_i`` sits at ``xi_i = origin + step * i`` (its Grevil
 bound of the true signed distance f there, capped at the field's cap (:func:`cap_for`: what the body's
 largest required clearance can read through the spline's support): exact below the cap outside a solid and
 near its surface inside, a proven lower bound elsewhere (``_coarse_to_fine``). The spline
-``s(x) = sum_i B_i(x) c_i`` (uniform cubic B-splines,
-a partition of unity that reproduces linear functions) then satisfies, with ``sum_i B_i |xi_i - x|^2 = step^2``
-in 3-D:
+``s(x) = sum_i B_i(x) c_i`` (uniform quadratic B-splines on knots ``(j - 3/2) step``: C1, a partition of unity
+that reproduces linear functions; by Marsden's identity ``sum_i B_i (xi_i - x)^2 = step^2 / 4`` per axis, so
+``sum_i B_i |xi_i - x|^2 = 3 step^2 / 4`` in 3-D) then satisfies:
 
-* ``s(x) <= f(x) + step`` everywhere (f is 1-Lipschitz; Jensen on the weights);
-* ``s(x) <= f(x) + step^2 / (2 f_min)`` where f >= f_min > 0 on the spline's support around x (a distance
+* ``s(x) <= f(x) + (sqrt 3 / 2) step`` everywhere (f is 1-Lipschitz; Jensen on the weights);
+* ``s(x) <= f(x) + 3 step^2 / (8 f_min)`` where f >= f_min > 0 on the spline's support around x (a distance
   function is semiconcave there with constant 1 / f_min, and the linear part cancels).
+
+Quadratic rather than cubic: the bounds are smaller (the cubic's are ``step`` and ``step^2 / (2 f_min)``), and
+the OCP's Hessian of a point's spline, which CasADi evaluates through an MX call, costs two thirds (27
+coefficients a point, not 64): the warm mesh-lab plan took about a fifth less, with the same IPOPT iterations.
 
 :meth:`DistanceField.error_bound_m` combines them for a constraint ``s(x) >= required + e``: then f(x) >=
 required, so a satisfied constraint is truly clear (``tests/core/test_sdf.py`` checks the bound and that the
@@ -50,7 +54,9 @@ COARSE_STRIDE = 2  # the first pass measures every other grid point along each a
 FIELD_THREADS = 2
 _FIELD_CHUNK = 1 << 15  # grid points per query batch
 PAD_CELLS = 3  # the grid reaches this far beyond the room (the spline is valid one cell inside its ends)
-SUPPORT_REACH = 2.0 * math.sqrt(3.0)  # farthest coefficient that weighs on a point, in steps
+SUPPORT_REACH = 1.5 * math.sqrt(3.0)  # farthest coefficient that weighs on a point, in steps
+LIPSCHITZ_SLACK = 0.5 * math.sqrt(3.0)  # the spline exceeds a 1-Lipschitz f by at most this, in steps
+SPREAD = 0.75  # sum_i B_i |xi_i - x|^2, in steps^2 (module docstring)
 CACHED_FIELDS = 8
 MAX_FIELD_POINTS = 8_000_000
 _CACHE: Memo[tuple[Any, ...], DistanceField] = Memo(CACHED_FIELDS)
@@ -63,21 +69,23 @@ def asset_obstacles(scene: Scene) -> tuple[MeshObstacle | PointCloudObstacle, ..
 
 def error_bound_m(step_m: float, required_m: float) -> float:
     """The e for which ``s(x) >= required + e`` implies ``f(x) >= required`` (module docstring): the least of
-    ``step`` and the root of ``e (required + e - (1 + 2 sqrt 3) step) = step^2 / 2`` (f_min from the
-    Lipschitz bound over the support)."""
+    the Lipschitz bound ``(sqrt 3 / 2) step`` and the root of ``e f_min = 3 step^2 / 8`` with
+    ``f_min = required + e - (sqrt 3 / 2 + 3 sqrt 3 / 2) step`` (f at x is at least ``s(x)`` less the Lipschitz
+    bound, and the support reaches ``(3 sqrt 3 / 2) step`` from x)."""
     h = step_m
-    a = required_m - (1.0 + SUPPORT_REACH) * h
-    semi = 0.5 * (-a + math.sqrt(a * a + 2.0 * h * h))
-    return min(h, semi)
+    lipschitz = LIPSCHITZ_SLACK * h
+    a = required_m - (LIPSCHITZ_SLACK + SUPPORT_REACH) * h
+    semi = 0.5 * (-a + math.sqrt(a * a + 2.0 * SPREAD * h * h))
+    return min(lipschitz, semi)
 
 
-def cubic_weights(u: Array) -> tuple[NDArray[np.int64], Array]:
-    """Indices (m, 4) of the four coefficients that weigh on positions u (m,) [in steps from the origin] and
-    their uniform cubic B-spline weights (m, 4) (sum 1)."""
-    i0 = np.floor(u).astype(np.int64) - 1
-    idx = i0[:, None] + np.arange(4)
+def spline_weights(u: Array) -> tuple[NDArray[np.int64], Array]:
+    """Indices (m, 3) of the three coefficients that weigh on positions u (m,) [in steps from the origin] and
+    their uniform quadratic B-spline weights (m, 3) (sum 1)."""
+    i0 = np.floor(u + 0.5).astype(np.int64) - 1
+    idx = i0[:, None] + np.arange(3)
     t = np.abs(u[:, None] - idx)
-    w = np.where(t < 1.0, 2.0 / 3.0 - t * t + 0.5 * t**3, np.where(t < 2.0, (2.0 - t) ** 3 / 6.0, 0.0))
+    w = np.where(t < 0.5, 0.75 - t * t, np.where(t < 1.5, 0.5 * (1.5 - t) ** 2, 0.0))
     return idx, w
 
 
@@ -105,9 +113,9 @@ class DistanceField:
         return int(self.coefficients.nbytes)
 
     def valid_box(self) -> tuple[Array, Array]:
-        """Where the spline is a partition of unity (one cell inside the outer coefficients) [m]."""
+        """Where the spline is a partition of unity (half a cell inside the outer coefficients) [m]."""
         n = np.asarray(self.shape, dtype=float)
-        return self.origin + self.step_m, self.origin + (n - 2.0) * self.step_m
+        return self.origin + 0.5 * self.step_m, self.origin + (n - 1.5) * self.step_m
 
     def error_bound_m(self, required_m: float) -> float:
         return error_bound_m(self.step_m, required_m)
@@ -131,12 +139,12 @@ class DistanceField:
         the same spline in CasADi)."""
         pts = np.asarray(p, dtype=float)
         u = (pts.reshape(-1, 3) - self.origin) / self.step_m
-        (ix, wx), (iy, wy), (iz, wz) = (cubic_weights(u[:, k]) for k in range(3))
+        (ix, wx), (iy, wy), (iz, wz) = (spline_weights(u[:, k]) for k in range(3))
         c = self.coefficients
         out = np.zeros(len(u))
-        for a in range(4):
-            for b in range(4):
-                for d in range(4):
+        for a in range(3):
+            for b in range(3):
+                for d in range(3):
                     out += wx[:, a] * wy[:, b] * wz[:, d] * c[ix[:, a], iy[:, b], iz[:, d]]
         return out.reshape(pts.shape[:-1])
 

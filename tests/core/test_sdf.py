@@ -76,13 +76,15 @@ def test_a_satisfied_constraint_is_truly_clear_and_the_bound_is_needed(crate_fie
     # Without the bound the spline lets points through that are closer than required (near the convex
     # crate the spline of a convex distance lies above it).
     assert np.any((s >= required) & (f < required))
-    assert np.max(s - f) <= field.step_m  # the Lipschitz bound, everywhere
+    assert np.max(s - f) <= field.step_m * np.sqrt(3.0) / 2.0  # the Lipschitz bound, everywhere
 
 
 def test_the_error_bound_shrinks_with_the_step_and_grows_near_contact():
-    assert error_bound_m(0.05, 0.25) == pytest.approx(0.0244, abs=1e-3)
+    # e f_min = 3 h^2 / 8 with f_min = 0.25 + e - 2 sqrt 3 h, worked by hand for h = 0.05: e = 0.01071.
+    assert error_bound_m(0.05, 0.25) == pytest.approx(0.010713, abs=1e-5)
     assert error_bound_m(0.025, 0.25) < 0.2 * error_bound_m(0.05, 0.25)
-    assert error_bound_m(0.05, 0.0) == 0.05  # at contact only the Lipschitz bound holds
+    # At contact only the Lipschitz bound holds: (sqrt 3 / 2) h.
+    assert error_bound_m(0.05, 0.0) == pytest.approx(0.05 * np.sqrt(3.0) / 2.0)
 
 
 def test_the_field_is_cached_per_assets_room_and_step():

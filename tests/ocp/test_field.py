@@ -54,8 +54,9 @@ def test_a_mesh_pillar_plans_optimal_within_one_percent_of_the_box():
         assert result.status == "optimal", result.reason
         assert_verified(problem, result.trajectory)
         results[mesh] = result.trajectory.duration
-    assert results[True] == pytest.approx(results[False], rel=0.01)
-    assert results[True] >= results[False] - 1e-6  # the mesh's NLP demands a little more clearance
+    # Within the field's error bound's worth either way: the field demands ``e`` (0.017 m) more clearance, the
+    # box's smooth constraint its smoothing allowance (ocp.obstacles): neither is the true minimum.
+    assert results[True] == pytest.approx(results[False], rel=0.003)
 
 
 @pytest.mark.slow
