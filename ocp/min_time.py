@@ -498,9 +498,10 @@ class MinTimeOCP:
         N = intervals if intervals is not None else opt.intervals_for(warm.duration)
         tau = np.full(N, 1.0 / N) if mesh is None else np.asarray(mesh, dtype=float) / float(np.sum(mesh))
         posed = planning_options(problem, opt, self.sign, warm, tau)
-        data = problem_data(problem, posed, self.sign, warm, N, mesh, self._field())
+        field = self.field()
+        data = problem_data(problem, posed, self.sign, warm, N, mesh, field)
         # fatrop's shooting transcription holds no distance field: scenes with meshes or clouds use IPOPT.
-        fatrop = self._field() is None
+        fatrop = field is None
         if fatrop and opt.solver is OCPSolver.FATROP and problem.objective is Objective.MIN_TIME:
             first = self._run(OCPSolver.FATROP, data, termination, on_iteration)
             stopped = termination is not None and termination.should_stop()
@@ -517,9 +518,6 @@ class MinTimeOCP:
             )
         return self._run(OCPSolver.IPOPT, data, termination, on_iteration)
 
-    def _field(self) -> DistanceField | None:
-        return self.field()
-
     def field(self, termination: Termination | None = None) -> DistanceField | None:
         """The distance field of the scene's meshes and clouds (built once per assets, pose, step and cap;
         the cap from the body's largest required clearance). A build that ``termination`` stops raises
@@ -531,7 +529,7 @@ class MinTimeOCP:
     def _key(self, solver_name: OCPSolver, intervals: int) -> _ShapeKey:
         """The cache key of this problem's NLP with ``intervals`` for ``solver_name``."""
         problem = self.problem
-        field = self._field()
+        field = self.field()
         return _ShapeKey(
             intervals,
             obstacle_counts(problem.scene),

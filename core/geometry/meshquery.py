@@ -199,10 +199,6 @@ class MeshQuery:
                 out[outside] = self._bvh.nearest(flat[outside], cap)[0]
         return out.reshape(pts.shape[:-1])
 
-    def closest_points(self, p: Array) -> Array:
-        """Exact closest points (m, 3) on the mesh to points p (m, 3)."""
-        return self._bvh.nearest(np.asarray(p, dtype=float).reshape(-1, 3))[3]
-
 
 def _overlapping_parts(mesh: MeshObstacle) -> list[MeshQuery]:
     """One query per connected part (faces joined by shared vertices) when the parts' boxes overlap, else
