@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.vehicle import Array, Vehicle, derivative_terms
+from kinopt.core.vehicle import Array, IndexArray, Vehicle, derivative_terms
 
 
 def rk4_step(
@@ -84,7 +84,7 @@ def fly_hold(
     x0: Array,
     step_s: float,
     tick: Callable[[int], None] | None = None,
-) -> tuple[Array, Array, Array, Array]:
+) -> tuple[Array, Array, Array, IndexArray]:
     """Re-integrate ``traj``'s controls from ``x0`` (6,) exactly as held (zero-order or linear), with RK4 steps of
     at most ``step_s`` [s] (:func:`fine_steps`), under ``traj.sign``'s dynamics: the verifier's flight.
 

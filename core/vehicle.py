@@ -30,6 +30,8 @@ STATE_NAMES = ("px", "py", "pz", "psi", "theta", "v")
 CONTROL_NAMES = ("omega", "alpha", "a")
 
 Array = NDArray[np.float64]
+IndexArray = NDArray[np.intp]
+"""Integer index arrays: positions into an ``Array`` (fancy indexing), never values."""
 
 
 def derivative_terms(

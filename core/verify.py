@@ -32,7 +32,7 @@ from kinopt.core.integrate import fly_hold
 from kinopt.core.problem import PLANE_TOL_M, GoalRegion, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import Trajectory
-from kinopt.core.vehicle import Array, Vehicle
+from kinopt.core.vehicle import Array, IndexArray, Vehicle
 
 # A first guess of the verifier's cost per fine sample and body sphere [s], before it has timed a check of its
 # own: about 1.5 times what a check costs on the 2-core development machine (17-23 us per sample).
@@ -89,7 +89,7 @@ class FlownTrajectory:
     times: Array
     states: Array
     controls: Array
-    knot_index: Array
+    knot_index: IndexArray
 
 
 class Verifier:

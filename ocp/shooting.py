@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 from kinopt.core.problem import Objective
-from kinopt.core.vehicle import Array
+from kinopt.core.vehicle import Array, IndexArray
 from kinopt.ocp.bounds import ProblemData
 from kinopt.ocp.model import body_sphere_centers, f_casadi
 from kinopt.ocp.obstacles import (
@@ -48,12 +48,12 @@ class ShootingLayout:
     bounds template (``lbg``/``ubg``) with the indices of the per-solve pitch and speed limits."""
 
     n_w: int
-    z_index: Array  # (N + 1, 10)
-    r_index: Array  # (N, 3)
+    z_index: IndexArray  # (N + 1, 10)
+    r_index: IndexArray  # (N, 3)
     lbg: Array
     ubg: Array
-    theta_rows: Array
-    speed_rows: Array
+    theta_rows: IndexArray
+    speed_rows: IndexArray
 
 
 @dataclass(frozen=True)
@@ -168,7 +168,7 @@ class _Constraints:
         return len(self.lbg) - m
 
 
-def _stage_variables(N: int) -> tuple[list[Any], list[Any], list[Any], Array, Array]:
+def _stage_variables(N: int) -> tuple[list[Any], list[Any], list[Any], IndexArray, IndexArray]:
     """Z_k (N + 1) and R_k (N), w in stage order (z0, r0, z1, r1, ..., zN) and their index maps."""
     z_index = np.zeros((N + 1, NZ), dtype=int)
     r_index = np.zeros((N, NR), dtype=int)

@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
 from kinopt.core.geometry.clearance import BatchedClearance
@@ -37,7 +38,7 @@ from kinopt.core.planners.steering import moving_margin_m
 from kinopt.core.problem import PLANE_TOL_M, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.vehicle import Array
+from kinopt.core.vehicle import Array, IndexArray
 
 log = logging.getLogger(__name__)
 
@@ -238,7 +239,7 @@ class EscapePlanner:
 
     def _check(
         self, problem: PlanningProblem, states: Array, t0: float, steps_h: int, limits: Array
-    ) -> tuple[Array, Array, Array]:
+    ) -> tuple[NDArray[np.bool_], Array, IndexArray]:
         """(k,) valid, min clearance [m] and stop step of candidates states (S+1, k, 6); ``limits`` (S,):
         the speed bound at each step's end [m/s]."""
         opt = self.options

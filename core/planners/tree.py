@@ -49,7 +49,7 @@ from kinopt.core.planners.steering import Segment, StateSteering, SteeringOption
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.vehicle import Array
+from kinopt.core.vehicle import Array, IndexArray
 
 log = logging.getLogger(__name__)
 
@@ -297,7 +297,7 @@ class TreePlanner(abc.ABC):
 
     def valid_prefix(
         self, problem: PlanningProblem, traj: Array, t0: Array | float | None = None, h: float | None = None
-    ) -> Array:
+    ) -> IndexArray:
         """traj: (s+1, k, 6) rollouts -> (k,) number of valid steps from the start of each.
 
         t0: scene time [s] of the rollouts' start (scalar or (k,)) and h: their step [s]; with both and moving
@@ -427,7 +427,7 @@ class TreePlanner(abc.ABC):
         self,
         problem: PlanningProblem,
         traj: Array,
-        n_valid: Array,
+        n_valid: IndexArray,
         controls: Array,
         h: float,
         t0: float | None = None,
