@@ -49,9 +49,13 @@ def hermite_simpson_phase(
     t_offset: Any = 0.0,
     field: Any = None,
     field_extra: Any = None,
+    tau_next: Any = None,
 ) -> PhaseExpr:
     """The phase's expressions (module docstring). ``field``: the scene's distance-field function
-    (``ocp.field``; None without meshes or clouds), ``field_extra`` (n_sph,) its error bound per sphere."""
+    (``ocp.field``; None without meshes or clouds), ``field_extra`` (n_sph,) its error bound per sphere.
+    ``tau_next``: the mesh fraction of the interval after the phase's last one (its last knot's gap to the
+    next checked point is the longer half; None: the phase ends there), for a phase that is one interval of
+    a longer one (``ocp.interval_nlp``)."""
     N = int(X.shape[1]) - 1
     h = T * tau.T
     h6 = ca.repmat(h, 6, 1)
@@ -87,7 +91,8 @@ def hermite_simpson_phase(
             cum = ca.cumsum(tau)  # (N,): end of each interval as a fraction of T
             t_pts = t_offset + T * ca.horzcat(cum.T, (cum - 0.5 * tau).T)
             half = 0.5 * h
-            knot_gap = ca.horzcat(ca.fmax(half[:, :-1], half[:, 1:]), half[:, -1]) if N > 1 else half
+            last = half[:, -1] if tau_next is None else ca.fmax(half[:, -1], 0.5 * T * tau_next)
+            knot_gap = ca.horzcat(ca.fmax(half[:, :-1], half[:, 1:]), last) if N > 1 else last
             gaps = ca.horzcat(knot_gap, half)
         for j in range(n_sph):
             cj = centers[:, j::n_sph]

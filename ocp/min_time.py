@@ -47,12 +47,13 @@ from kinopt.core.geometry.sdf import DistanceField
 from kinopt.core.problem import Objective, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.vehicle import Array, Body
+from kinopt.core.vehicle import Array, Body, IndexArray
 from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
 from kinopt.ocp.collocation import hermite_simpson_phase
 from kinopt.ocp.field import field_symbols, scene_field
+from kinopt.ocp.interval_nlp import Stage, interval_nlp
 from kinopt.ocp.nlp_size import NLPShape
 from kinopt.ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
 from kinopt.ocp.options import OCPOptions, OCPSolver
@@ -173,9 +174,7 @@ class IterationCallback(ca.Callback):
 class _Built:
     solver: Any
     callback: IterationCallback
-    n_g_defect: int
-    n_g_mid: int
-    n_g_obs: int
+    obs_rows: int  # clearance rows per interval (IPOPT's collocation; 0 for fatrop's shooting)
     n_p: int
     build_time_s: float
     lock: threading.Lock
@@ -192,16 +191,24 @@ def clear_cache() -> None:
 
 
 def ipopt_solver(
-    name: str, nlp: dict[str, Any], callback: IterationCallback, max_iter: int, tol: float
+    name: str,
+    nlp: dict[str, Any],
+    callback: IterationCallback,
+    max_iter: int,
+    tol: float,
+    derivatives: dict[str, Any] | None = None,
 ) -> Any:
     """IPOPT on ``nlp`` as every OCP of this package runs it: exact Hessian, MUMPS, quiet, the iteration
     callback (progress, deadline and cancel), and a monotone barrier from a small mu: the warm start is close;
-    measured on the benchmark scenes it halves the iterations of the adaptive strategy in clutter."""
+    measured on the benchmark scenes it halves the iterations of the adaptive strategy in clutter.
+    ``derivatives``: the assembled ``grad_f``, ``jac_g`` and ``hess_lag`` of an ``ocp.interval_nlp`` NLP
+    (CasADi derives them from ``nlp`` otherwise)."""
     return ca.nlpsol(
         name,
         "ipopt",
         nlp,
         {
+            **(derivatives or {}),
             "print_time": False,
             "iteration_callback": callback,
             "ipopt": {
@@ -218,13 +225,29 @@ def ipopt_solver(
     )
 
 
+def _interval_index(N: int) -> IndexArray:
+    """Global indices (19, N) of interval k's local variables [T, x_k, x_k+1, u_k, u_k+1] in
+    w = [T, vec(X), vec(U)] (knot-major)."""
+    k = np.arange(N, dtype=np.intp)
+    x0, u0 = 1, 1 + 6 * (N + 1)
+    six, three = np.arange(6, dtype=np.intp)[:, None], np.arange(3, dtype=np.intp)[:, None]
+    return np.vstack(
+        [
+            np.zeros((1, N), dtype=np.intp),
+            x0 + 6 * k + six,
+            x0 + 6 * (k + 1) + six,
+            u0 + 3 * k + three,
+            u0 + 3 * (k + 1) + three,
+        ]
+    )
+
+
 def _build(key: _ShapeKey) -> _Built:
+    """The NLP of ``key`` as one interval's SX function mapped over the mesh, plus the final point's rows
+    (``ocp.interval_nlp``): its build costs one interval's derivatives, not the whole unrolled NLP's."""
     t0 = time.perf_counter()
     N, body = key.intervals, key.body
     n_sph = len(body.radii)
-    T = ca.SX.sym("T")
-    X = ca.SX.sym("X", 6, N + 1)
-    U = ca.SX.sym("U", 3, N + 1)
     goal_c = ca.SX.sym("goal_c", 3)
     goal_r = ca.SX.sym("goal_r")
     required = ca.SX.sym("required", n_sph)  # body sphere radius + margin, per sphere
@@ -237,12 +260,18 @@ def _build(key: _ShapeKey) -> _Built:
     mov = ca.SX.sym("mov", key.moving.parameters_size)  # moving obstacles (ocp.obstacles.moving_parameters)
     field_fn, field_extra = field_symbols(key.field, n_sph)  # the spline and its error bound per sphere
     P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau, goal_yaw, mov, field_extra)
+    tau_at = 3 + 1 + n_sph + 1 + 3 + 2 + int(obs.shape[0])
 
+    # One interval: v = [T, x_k, x_k+1, u_k, u_k+1], q = [tau_k, its start as a fraction of T, tau_k+1].
+    v, q = ca.SX.sym("v", 19), ca.SX.sym("q", 3)
+    T = v[0]
+    X = ca.horzcat(v[1:7], v[7:13])
+    U = ca.horzcat(v[13:16], v[16:19])
     phase = hermite_simpson_phase(
         X,
         U,
         T,
-        tau,
+        q[0],
         yaw_bias,
         umax,
         obs,
@@ -251,34 +280,50 @@ def _build(key: _ShapeKey) -> _Built:
         required,
         key.moving,
         mov,
+        t_offset=T * q[1],
         field=field_fn,
         field_extra=field_extra,
+        tau_next=q[2],
     )
-    h, defects, g_mid, g_obs = phase.h, phase.defects, phase.g_mid, phase.g_obs
-    dg = X[0:3, N] - goal_c
-    g_goal = ca.dot(dg, dg) - goal_r**2
-    reg = weights[0] * phase.reg
+    term = weights[0] * phase.reg
     if key.objective is Objective.TIME_ENERGY:
-        un = U / ca.repmat(umax, 1, N + 1)
+        un = U / ca.repmat(umax, 1, 2)
         # Smoothed |u| (a kink at u = 0 stalls IPOPT); the offset keeps it 0 at rest.
-        mag = ca.sqrt(ca.sum1(un * un) + 1e-3) - math.sqrt(1e-3) + weights[1]  # (1, N+1)
-        J = ca.sum2(h * 0.5 * (mag[:, :-1] + mag[:, 1:])) + reg  # trapezoid over the mesh
-    else:
-        J = T + reg
+        mag = ca.sqrt(ca.sum1(un * un) + 1e-3) - math.sqrt(1e-3) + weights[1]  # (1, 2)
+        term += phase.h * 0.5 * (mag[0] + mag[1])  # trapezoid over the interval
+    g_interval = ca.vertcat(phase.defects, phase.g_mid, *phase.g_obs)
+    interval = ca.Function("interval", [v, q, P], [g_interval, term])
 
-    w = ca.vertcat(T, ca.vec(X), ca.vec(U))
-    g_extra = []
+    def interval_parameters(p: Any) -> Any:
+        tau_mx = p[tau_at : tau_at + N]
+        start = ca.cumsum(tau_mx) - tau_mx
+        following = ca.vertcat(tau_mx[1:], tau_mx[N - 1]) if N > 1 else tau_mx
+        return ca.horzcat(tau_mx, start, following).T
+
+    # The final point: v = [T, x_N]; the goal ball (and the yaw), and T itself for the minimum-time objective.
+    vf = ca.SX.sym("vf", 7)
+    dg = vf[1:4] - goal_c
+    g_final = [ca.dot(dg, dg) - goal_r**2]
     if key.final_yaw:  # cos(psi_N - yaw_goal) >= cos(tolerance): the yaw on the circle, smooth
-        g_extra.append(ca.cos(X[3, N] - goal_yaw[0]) - goal_yaw[1])
-    g = ca.vertcat(defects, g_mid, *g_obs, g_goal, *g_extra)
-    callback = IterationCallback(int(w.shape[0]), int(g.shape[0]), int(P.shape[0]))
-    solver = ipopt_solver("min_time", {"x": w, "p": P, "f": J, "g": g}, callback, key.max_iter, key.tol)
+        g_final.append(ca.cos(vf[4] - goal_yaw[0]) - goal_yaw[1])
+    final_term = vf[0] if key.objective is Objective.MIN_TIME else ca.SX(0)
+    final = ca.Function("final", [vf, ca.SX.sym("qf", 0), P], [ca.vertcat(*g_final), final_term])
+    final_index = np.concatenate([[0], 1 + 6 * N + np.arange(6)]).astype(np.intp)[:, None]
+
+    n_w = 1 + 9 * (N + 1)
+    assembled = interval_nlp(
+        n_w,
+        int(P.shape[0]),
+        [Stage(interval, _interval_index(N), interval_parameters), Stage(final, final_index)],
+    )
+    callback = IterationCallback(n_w, assembled.n_g, int(P.shape[0]))
+    solver = ipopt_solver(
+        "min_time", assembled.nlp, callback, key.max_iter, key.tol, derivatives=assembled.options
+    )
     built = _Built(
         solver,
         callback,
-        6 * N,
-        4 * N,
-        sum(int(e.shape[0]) for e in g_obs),
+        sum(int(e.shape[0]) for e in phase.g_obs),
         int(P.shape[0]),
         time.perf_counter() - t0,
         threading.Lock(),
@@ -286,8 +331,8 @@ def _build(key: _ShapeKey) -> _Built:
     log.info(
         "built min-time NLP: N=%d, %d vars, %d constraints in %.3f s",
         N,
-        w.shape[0],
-        g.shape[0],
+        n_w,
+        assembled.n_g,
         built.build_time_s,
     )
     return built
@@ -312,14 +357,22 @@ def _build_fatrop(key: _ShapeKey, n_params: int) -> _Built:
         },
     )
     return _Built(
-        solver, callback, 0, 0, 0, int(nlp["p"].shape[0]), time.perf_counter() - t0, threading.Lock(), layout
+        solver, callback, 0, int(nlp["p"].shape[0]), time.perf_counter() - t0, threading.Lock(), layout
     )
 
 
 def _shape(key: _ShapeKey) -> NLPShape:
     """The size model's view of a key (``ocp.nlp_size``)."""
     fatrop = key.solver is OCPSolver.FATROP
-    return NLPShape.of(key.intervals, key.counts, key.moving, key.body, fatrop=fatrop, field=bool(key.field))
+    return NLPShape.of(
+        key.intervals,
+        key.counts,
+        key.moving,
+        key.body,
+        fatrop=fatrop,
+        field=bool(key.field),
+        structured=not fatrop,
+    )
 
 
 def _get(key: _ShapeKey, n_params: int = 0) -> tuple[_Built, bool]:
@@ -336,7 +389,7 @@ def _get(key: _ShapeKey, n_params: int = 0) -> tuple[_Built, bool]:
 # 2.9 million). The rate starts on the long side of that and follows this process's own builds (up at once
 # when one was slower, down slowly).
 BUILD_OVERHEAD_S = 0.1
-_BUILD_RATE = [2e-6]  # s per instruction (a list: updated in place)
+_BUILD_RATE = [5e-6]  # s per instruction (a list: updated in place)
 
 
 def _learn_build_rate(build_time_s: float, instructions: int) -> None:
@@ -379,26 +432,13 @@ def _arrays(built: _Built, data: ProblemData, final_yaw: bool) -> _Arrays:
         return shooting_arrays(data, built.layout)
     N = data.intervals
     lbx, ubx, w0 = _hs_layout(data)
-    lbg = np.concatenate(
-        [
-            np.zeros(built.n_g_defect),
-            np.full(2 * N, -data.theta_max),
-            np.full(2 * N, -data.speed_max),
-            np.zeros(built.n_g_obs),
-            [-np.inf],
-            [0.0] if final_yaw else [],
-        ]
-    )
-    ubg = np.concatenate(
-        [
-            np.zeros(built.n_g_defect),
-            np.full(2 * N, data.theta_max),
-            np.full(2 * N, data.speed_max),
-            np.full(built.n_g_obs, np.inf),
-            [0.0],
-            [np.inf] if final_yaw else [],
-        ]
-    )
+    # Rows interval by interval (``_build``): defects, pitch +- bulge, speed +- bulge, clearances; then the
+    # goal ball and the final yaw.
+    th, sp, n_obs = data.theta_max, data.speed_max, built.obs_rows
+    lo = np.concatenate([np.zeros(6), [-th, -th, -sp, -sp], np.zeros(n_obs)])
+    hi = np.concatenate([np.zeros(6), [th, th, sp, sp], np.full(n_obs, np.inf)])
+    lbg = np.concatenate([np.tile(lo, N), [-np.inf], [0.0] if final_yaw else []])
+    ubg = np.concatenate([np.tile(hi, N), [0.0], [np.inf] if final_yaw else []])
     return lbx, ubx, w0, lbg, ubg, data.parameters
 
 

@@ -9,6 +9,14 @@ alone (fitted to the same builds; never below the measured count, at most 1.5 ti
 be refused before anything is built (``planning.resources``) and an NLP too large for the cache is never built
 (``ocp.min_time``, ``ocp.contingency``).
 
+The minimum-time NLP of IPOPT (``ocp.min_time``) is assembled from one interval's SX functions mapped over the
+mesh (``ocp.interval_nlp``, ``structured``): its SX instructions are one interval's (with their derivatives)
+and do not grow with the intervals; what does is the assembly's index data, about :data:`BYTES_PER_ENTRY` per
+Jacobian nonzero and twice per Hessian nonzero (measured as RSS growth over 40 - 400 intervals, 0 - 30 static
+and up to 16 moving obstacles of 64 waypoints: 17 - 110 bytes). Such a shape's ``instructions`` are
+instruction-equivalents for the build-time estimate: the interval's instructions plus
+:data:`PER_INTERVAL_ASSEMBLY` per interval.
+
 The Hermite-Simpson transcription checks clearance at ``2 N + 1`` points (knots and midpoints) for every body
 sphere against every obstacle in the NLP, and moving obstacles through their padded waypoint interpolation
 (``ocp.obstacles.moving_shape``: counts padded to multiples of 4, waypoints to 4, 8, 16, ... so that replans
@@ -37,6 +45,14 @@ FATROP_FACTOR = 2.1  # fatrop's multiple shooting (two RK4 steps per interval) o
 # time, the plane's side rows) over the same intervals and obstacles in one phase: 1.02-1.11 x with this factor.
 CONTINGENCY_FACTOR = 1.15
 
+BYTES_PER_ENTRY = 120  # per assembled Jacobian nonzero (twice per Hessian nonzero); measured, see above
+STRUCTURED_FACTOR = 1.3  # one interval's SX functions over the unrolled model's per-interval share (<= 1.17)
+STRUCTURED_BASE = 1000  # the final point's functions and the intervals' fixed part
+PER_INTERVAL_ASSEMBLY = 300  # instruction-equivalents of assembly per interval (build time)
+LOCAL_VARIABLES = 19  # one interval's: T, two knots' states and controls
+DYNAMICS_ENTRIES = 80  # Jacobian nonzeros of one interval's defects, pitch and speed rows (76 measured)
+CLEARANCE_ENTRIES = 12  # per clearance row: a knot's position (and attitude), a midpoint's more (8 measured)
+
 WAYPOINT_PADS = (4, 8, 16, 32, 64)  # as ocp.obstacles.WAYPOINT_PADS (a test keeps them equal)
 MOVING_COUNT_PAD = 4  # as ocp.obstacles.MOVING_COUNT_PAD
 
@@ -58,6 +74,7 @@ class NLPShape:
     fatrop: bool = False
     phases: int = 1
     field: bool = False  # the meshes' and clouds' distance field (its coefficients: DistanceField.nbytes)
+    structured: bool = False  # assembled from one interval's functions (ocp.interval_nlp), see the module
 
     @classmethod
     def of(
@@ -69,6 +86,7 @@ class NLPShape:
         phases: int = 1,
         fatrop: bool = False,
         field: bool = False,
+        structured: bool = False,
     ) -> NLPShape:
         """The shape of an NLP with ``intervals`` over all its ``phases``, the static obstacle counts, the padded
         moving-obstacle shape ``moving`` (an ``ocp.obstacles.MovingShape``) and the ``body`` (a
@@ -84,6 +102,7 @@ class NLPShape:
             fatrop=fatrop,
             phases=phases,
             field=field,
+            structured=structured,
         )
 
     @property
@@ -110,16 +129,46 @@ class NLPShape:
         )
         return self.points * self.body_spheres * per
 
-    @property
-    def instructions(self) -> int:
+    def unrolled(self) -> float:
+        """SX instructions of the whole NLP unrolled (its derivatives included)."""
         field = self.points * self.body_spheres * PER_FIELD if self.field else 0
         total = self.interval_part() + self.static_part() + self.moving_part() + field
         factor = (FATROP_FACTOR if self.fatrop else 1.0) * (CONTINGENCY_FACTOR if self.phases > 1 else 1.0)
-        return math.ceil(total * factor)
+        return total * factor
+
+    @property
+    def interval_instructions(self) -> int:
+        """A structured NLP's SX instructions: one interval's functions and the final point's."""
+        return math.ceil(STRUCTURED_FACTOR * self.unrolled() / max(self.intervals, 1)) + STRUCTURED_BASE
+
+    @property
+    def rows_per_interval(self) -> int:
+        """Constraint rows of one interval: defects, pitch and speed, and the clearance rows of its two checked
+        points (every body sphere against every obstacle and the field)."""
+        obstacles = sum(self.statics) + self.moving_spheres + self.moving_boxes + (1 if self.field else 0)
+        return 10 + 2 * self.body_spheres * obstacles
+
+    @property
+    def entries(self) -> int:
+        """A structured NLP's assembled entries (Jacobian nonzeros plus twice the Hessian's), at most: per
+        interval :data:`DYNAMICS_ENTRIES` for its defects, pitch and speed rows, :data:`CLEARANCE_ENTRIES` per
+        clearance row, and a dense Hessian block."""
+        v = LOCAL_VARIABLES
+        clearance_rows = self.rows_per_interval - 10
+        return self.intervals * (DYNAMICS_ENTRIES + CLEARANCE_ENTRIES * clearance_rows + v * (v + 1))
+
+    @property
+    def instructions(self) -> int:
+        """SX instructions (structured: instruction-equivalents, the assembly per interval included)."""
+        if self.structured:
+            return self.interval_instructions + PER_INTERVAL_ASSEMBLY * self.intervals
+        return math.ceil(self.unrolled())
 
     @property
     def bytes(self) -> int:
         """Estimated memory of the built solver [bytes]."""
+        if self.structured:
+            return self.interval_instructions * BYTES_PER_INSTRUCTION + self.entries * BYTES_PER_ENTRY
         return self.instructions * BYTES_PER_INSTRUCTION
 
 
@@ -133,16 +182,33 @@ def pad_waypoints(k: int) -> int:
     return next((p for p in WAYPOINT_PADS if p >= k), 1 << (k - 1).bit_length())
 
 
-def solver_instructions(solver: Any) -> int:
-    """SX instructions of a built ``casadi.nlpsol`` (its NLP functions and their derivatives)."""
-    total = 0
+def _functions(solver: Any) -> dict[str, Any]:
+    """Every function a built ``casadi.nlpsol`` holds, the ones its MX functions call included, by name."""
+    out: dict[str, Any] = {}
     for name in solver.get_function():
         fn = solver.get_function(name)
-        if fn.is_a("SXFunction"):
-            total += int(fn.n_instructions())
-    return total
+        out[fn.name()] = fn
+        if fn.is_a("MXFunction"):
+            for inner in fn.find_functions():
+                out[inner.name()] = inner
+    return out
+
+
+def solver_instructions(solver: Any) -> int:
+    """SX instructions of a built ``casadi.nlpsol`` (its NLP functions and their derivatives, and the SX
+    functions that assembled ones map)."""
+    return sum(int(f.n_instructions()) for f in _functions(solver).values() if f.is_a("SXFunction"))
+
+
+def solver_entries(solver: Any) -> int:
+    """Assembled entries of a built ``casadi.nlpsol`` whose derivatives are MX assemblies
+    (``ocp.interval_nlp``): Jacobian nonzeros plus twice the Hessian's; 0 when they are SX."""
+    jac, hess = solver.get_function("nlp_jac_g"), solver.get_function("nlp_hess_l")
+    if not (jac.is_a("MXFunction") and hess.is_a("MXFunction")):
+        return 0
+    return int(jac.nnz_out(1)) + 2 * int(hess.nnz_out(0))
 
 
 def solver_bytes(solver: Any) -> int:
     """Estimated memory held by a built ``casadi.nlpsol`` [bytes] (see the module docstring)."""
-    return solver_instructions(solver) * BYTES_PER_INSTRUCTION
+    return solver_instructions(solver) * BYTES_PER_INSTRUCTION + solver_entries(solver) * BYTES_PER_ENTRY

@@ -21,7 +21,14 @@ from kinopt.core.problem import GoalRegion, Objective, PlanningProblem
 from kinopt.core.vehicle import Body
 from kinopt.ocp import contingency, min_time
 from kinopt.ocp.cache import NLP_CACHE, LRUCache, check_fits, configure_nlp_cache
-from kinopt.ocp.nlp_size import BYTES_PER_INSTRUCTION, NLPShape, solver_bytes, solver_instructions
+from kinopt.ocp.nlp_size import (
+    BYTES_PER_ENTRY,
+    BYTES_PER_INSTRUCTION,
+    NLPShape,
+    solver_bytes,
+    solver_entries,
+    solver_instructions,
+)
 from kinopt.ocp.obstacles import MovingShape
 from kinopt.ocp.options import OCPOptions, OCPSolver
 from kinopt.ocp.warm_start import guide_warm_start
@@ -147,14 +154,18 @@ def test_the_nlp_cache_evicts_the_least_recently_used_shape(bounded: None) -> No
 @pytest.mark.slow
 def test_the_nlp_cache_keeps_within_its_bytes(bounded: None) -> None:
     p = _problem()
-    _solve(p, 10)
-    one = NLP_CACHE.stats().bytes
-    configure_nlp_cache(max_entries=100, max_bytes=int(2.5 * one))
-    for n in (12, 14, 16, 18):
+    _solve(p, 18)  # the largest of the loop below
+    largest = NLP_CACHE.stats().bytes
+    estimate = min_time._shape(min_time.MinTimeOCP(p)._key(OCPSolver.IPOPT, 18)).bytes
+    # Room for each estimate (a build is refused beyond it) and for two of the largest, not for five.
+    bound = max(int(2.5 * largest), estimate)
+    assert bound < 5 * largest
+    configure_nlp_cache(max_entries=100, max_bytes=bound)
+    for n in (10, 12, 14, 16, 18):
         _solve(p, n)
-        assert NLP_CACHE.stats().bytes <= int(2.5 * one)
-    assert 1 <= NLP_CACHE.stats().entries <= 2
-    assert NLP_CACHE.stats().evictions >= 2
+        assert NLP_CACHE.stats().bytes <= bound
+    assert 1 <= NLP_CACHE.stats().entries <= 4
+    assert NLP_CACHE.stats().evictions >= 1
 
 
 def test_an_nlp_that_cannot_fit_the_cache_is_refused_before_it_is_built(bounded: None) -> None:
@@ -217,9 +228,19 @@ def test_the_size_model_never_underestimates_a_built_nlp(
     else:
         built = min_time._build(key)
     actual = solver_instructions(built.solver)
-    est = min_time._shape(key).instructions
-    assert actual <= est <= 1.5 * actual
-    assert solver_bytes(built.solver) == actual * BYTES_PER_INSTRUCTION
+    shape = min_time._shape(key)
+    if solver is OCPSolver.FATROP:  # one unrolled SX graph
+        assert actual <= shape.instructions <= 1.5 * actual
+        assert solver_bytes(built.solver) == actual * BYTES_PER_INSTRUCTION
+        return
+    # IPOPT's is assembled from one interval's SX functions (ocp.interval_nlp): their instructions do not grow
+    # with the intervals, the assembly's entries do.
+    assert shape.structured
+    assert actual <= shape.interval_instructions <= 1.5 * actual + 1000
+    entries = solver_entries(built.solver)
+    assert 0 < entries <= shape.entries <= 3 * entries
+    assert solver_bytes(built.solver) == actual * BYTES_PER_INSTRUCTION + entries * BYTES_PER_ENTRY
+    assert solver_bytes(built.solver) <= shape.bytes
 
 
 @pytest.mark.slow
