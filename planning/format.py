@@ -497,6 +497,11 @@ class OptionsModel(_Model):
     escape_hold_s: Annotated[float, Strict(), Field(ge=0, le=60)] = Field(
         default=2.0, description="how long the escape's resting point must stay clear after it [s]"
     )
+    seed_skip_gap: Annotated[float, Strict(), Field(ge=0, le=1)] | None = Field(
+        default=0.02,
+        description="no seed search once a verified refinement is within this fraction of the lower bound "
+        "(the optimum lies between them); null: always search, so that the answer carries a seed",
+    )
 
 
 class PlanRequestModel(_Model):
@@ -841,6 +846,7 @@ def to_options(model: OptionsModel) -> PlanOptions:
         escape=o.escape,
         escape_horizon_s=o.escape_horizon_s,
         escape_hold_s=o.escape_hold_s,
+        seed_skip_gap=o.seed_skip_gap,
     )
 
 
@@ -861,6 +867,7 @@ def options_model(options: PlanOptions) -> OptionsModel:
         escape=options.escape,
         escape_horizon_s=options.escape_horizon_s,
         escape_hold_s=options.escape_hold_s,
+        seed_skip_gap=options.seed_skip_gap,
     )
 
 

@@ -54,6 +54,9 @@ class PlanOptions:
     refine_options: how each warm start is refined until it verifies
     starts: the OCP warm starts to try, in order (see :class:`WarmStart`)
     seed_budget_after_ocp_s: the seed search's budget once a verified refinement exists [s]
+    seed_skip_gap: no seed search once a verified refinement is within this fraction of the lower bound (the
+        optimum lies between the two: no other start can shorten it by more); None: always search (an
+        answer that must carry a seed, for ``seed_only`` comparisons or the export of its ``seed`` part)
     contingency: the contingency plan for a rope plane (mode ``none``: none)
     lower_bound: ``grid`` or ``straight`` (see :class:`LowerBoundKind`)
     escape: compute a safe escape motion alongside the search (None: when the scene moves or the start does)
@@ -75,6 +78,7 @@ class PlanOptions:
     refine_options: RefineOptions = field(default_factory=RefineOptions)
     starts: tuple[WarmStart, ...] = (WarmStart.GUIDE, WarmStart.SEED)
     seed_budget_after_ocp_s: float = 3.0
+    seed_skip_gap: float | None = 0.02
     contingency: ContingencyOptions = field(default_factory=ContingencyOptions)
     lower_bound: LowerBoundKind = LowerBoundKind.GRID
     escape: bool | None = None

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 
 from kinopt.core.errors import ErrorCode, InvalidRequestError
@@ -28,9 +29,9 @@ from kinopt.ocp.warm_start import guide_warm_start
 from kinopt.planning.contingency import contingency_stage
 from kinopt.planning.decision import decide, escape_wanted, first_feasible_s, timeline
 from kinopt.planning.options import PlanOptions, WarmStart
-from kinopt.planning.records import BoundRecord, Clock, GoalRecord, OCPRecord, Outcome, Records, SeedRecord
+from kinopt.planning.records import BoundRecord, Clock, GoalRecord, OCPRecord, Outcome, Records
 from kinopt.planning.resources import check_resources
-from kinopt.planning.result import PlanResult, SeedStage
+from kinopt.planning.result import PlanResult
 from kinopt.planning.stages import (
     bound_stage,
     escape_candidate,
@@ -42,6 +43,7 @@ from kinopt.planning.stages import (
     ocp_stage,
     seed_stage,
     seed_warm_start,
+    skipped_seed,
     verify_escape,
 )
 
@@ -183,16 +185,20 @@ def plain_records(
     ):
         guide = guide_warm_start(problem, bound.bound.path)
         early += ocp_stage(problem, (("guide", guide),), options, verifier, work, progress, clock)
-    seed = seed_stage(
-        problem,
-        options,
-        verifier,
-        work,
-        progress,
-        after_ocp=any(r.verified for r in early),
-        clock=clock,
-        expected_s=bound.bound.time_s,
-    )
+    if _near_the_bound(early, bound.bound.time_s, options.seed_skip_gap):
+        within = f"a verified refinement is within {options.seed_skip_gap:.1%} of the lower bound"
+        seed = skipped_seed(options, clock, within)
+    else:
+        seed = seed_stage(
+            problem,
+            options,
+            verifier,
+            work,
+            progress,
+            after_ocp=any(r.verified for r in early),
+            clock=clock,
+            expected_s=bound.bound.time_s,
+        )
     warm = seed_warm_start(seed)
     late: tuple[Refinement, ...] = ()
     if not seed.cancelled and options.refine and WarmStart.SEED in options.starts and warm is not None:
@@ -208,6 +214,15 @@ def plain_records(
     return records
 
 
+def _near_the_bound(refinements: tuple[Refinement, ...], bound_s: float, gap: float | None) -> bool:
+    """Whether a verified refinement's duration is within ``gap`` of the lower bound ``bound_s`` [s]: the
+    optimum lies between them, so no seed start could shorten it by more than ``gap``."""
+    if gap is None or bound_s <= 0.0:
+        return False
+    best = min((r.result.trajectory.duration for r in refinements if r.verified), default=math.inf)
+    return best <= (1.0 + gap) * bound_s
+
+
 def _until(termination: Termination, reserve_s: float) -> Termination:
     """``termination`` ending ``reserve_s`` [s] earlier (the same cancel flag)."""
     return Termination(termination.deadline - reserve_s, termination.cancel)
@@ -220,10 +235,8 @@ def _at_goal_records(
     goal bounds the speed), no search, no OCP."""
     now = clock.now()
     bound = BoundRecord(straight_lower_bound(problem), 0.0, now, now)
-    stage = SeedStage(make_planner(options.planner, options).name, 0.0, 0, 0, 0, None, now, now)
-    return Records(
-        bound, None, SeedRecord(None, None, None, stage), OCPRecord((), options.refine), at_goal=at_goal
-    )
+    seed = skipped_seed(options, clock, "the start is in the goal")
+    return Records(bound, None, seed, OCPRecord((), options.refine), at_goal=at_goal)
 
 
 def check_start_clearance(problem: PlanningProblem, margin_m: float) -> None:

@@ -22,7 +22,8 @@ if TYPE_CHECKING:
 @dataclass(frozen=True)
 class SeedStage:
     """The seed search: planner, time spent [s], attempts, tree nodes and iterations used (found or not), the
-    seed's duration [s] (None: none), and when the stage ran [s, plan clock]."""
+    seed's duration [s] (None: none), when the stage ran [s, plan clock], and why it did not run at all
+    (``skipped``; empty when it ran)."""
 
     planner: str
     time_s: float
@@ -32,6 +33,7 @@ class SeedStage:
     duration_s: float | None
     started_s: float = 0.0
     finished_s: float = 0.0
+    skipped: str = ""
 
 
 @dataclass(frozen=True)

@@ -227,6 +227,13 @@ def ocp_stage(
     return tuple(tried)
 
 
+def skipped_seed(options: PlanOptions, clock: Clock, reason: str) -> SeedRecord:
+    """The record of a seed search that did not run (``reason`` says why), stamped now on ``clock``."""
+    now = clock.now()
+    stage = SeedStage(make_planner(options.planner, options).name, 0.0, 0, 0, 0, None, now, now, reason)
+    return SeedRecord(None, None, None, stage, stop_reason=reason)
+
+
 def seed_stage(
     problem: PlanningProblem,
     options: PlanOptions,

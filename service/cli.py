@@ -29,7 +29,11 @@ def _summary(resp: dict) -> str:
         lines.append(f"gap           {100 * resp['gap']:.2f} %")
     lines.append(
         f"stage times   lower bound {st['lower_bound']['time_s']:.3f} s, "
-        f"seed {st['seed']['time_s']:.3f} s ({st['seed']['planner']}, {st['seed']['nodes']} nodes)"
+        + (
+            f"seed skipped ({st['seed']['skipped']})"
+            if st["seed"].get("skipped")
+            else f"seed {st['seed']['time_s']:.3f} s ({st['seed']['planner']}, {st['seed']['nodes']} nodes)"
+        )
         + (
             f", OCP build {st['ocp']['build_time_s']:.3f} s + solve {st['ocp']['solve_time_s']:.3f} s "
             f"({st['ocp']['status']}, {st['ocp']['iterations']} it)"

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 
+from kinopt.core.problem import PlanningProblem
 from kinopt.core.status import PlanStatus
 from kinopt.ocp.options import OCPOptions, OCPSolver
 from kinopt.planning.options import PlanOptions
@@ -35,3 +38,37 @@ def test_a_contingency_plan_sends_one_final_event_last_with_the_answer_status() 
     assert kinds.count(EventKind.FINAL) == 1 and kinds[-1] is EventKind.FINAL
     assert "contingency" in {e.stage for e in events}
     assert events[-1].data["status"] == str(res.status) and res.contingency is not None
+
+
+# --- no seed search once the guide's answer is near the bound ----------------------------------------------------
+def _lab(**options: Any) -> tuple[PlanningProblem, PlanOptions]:
+    import dataclasses
+
+    from kinopt.planning.format import load_request
+    from tests.conftest import ROOT
+
+    problem, base = load_request(ROOT / "examples" / "lab.json")
+    return problem, dataclasses.replace(base, **options)
+
+
+def test_no_seed_search_once_a_verified_answer_is_within_the_gap_of_the_bound() -> None:
+    problem, options = _lab()
+    assert options.seed_skip_gap == 0.02
+    res = plan(problem, options)
+    assert res.status is PlanStatus.OPTIMAL and res.duration_s is not None
+    # The lab's guide answer is 0.46 % above its bound: no other start can gain more than that.
+    assert res.duration_s <= 1.02 * res.lower_bound.time_s
+    assert res.seed is None and res.seed_stage.attempts == 0 and res.seed_stage.nodes == 0
+    assert "within 2.0% of the lower bound" in res.seed_stage.skipped
+    assert [t.stage for t in res.timeline] == ["lower_bound", "ocp"]
+    assert res.ocp_stage is not None and res.ocp_stage.start == "guide"
+
+
+@pytest.mark.parametrize("gap", [None, 0.001])
+def test_the_seed_is_searched_for_when_asked_or_when_the_answer_may_be_improved(gap: float | None) -> None:
+    problem, options = _lab(seed_skip_gap=gap)
+    res = plan(problem, options)
+    assert res.status is PlanStatus.OPTIMAL
+    # 0.1 % is below the lab's 0.46 % gap: the answer may still be improved, so the search runs.
+    assert res.seed is not None and res.seed_stage.attempts >= 1 and res.seed_stage.skipped == ""
+    assert "seed" in [t.stage for t in res.timeline]
