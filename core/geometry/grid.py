@@ -31,6 +31,7 @@ _SEGMENT_POINTS = 1 << 18  # most points one free test samples at once (6 MB per
 # Grids of the static scenes planned in lately (OccupancyGrid.shared): a known lab is planned in many times.
 SHARED_GRIDS = 8
 _SHARED: Memo[tuple[Any, ...], OccupancyGrid] = Memo(SHARED_GRIDS)
+PATHS_PER_GRID = 64  # shortest paths kept per grid (a few KB each)
 
 
 def _checked_shape(size: list[float], resolution_m: float) -> tuple[int, int, int]:
@@ -116,6 +117,7 @@ class OccupancyGrid:
         # distance field of them already proves it.
         self._clearance = BatchedClearance(scene)
         self.free = self._clearance(centers, self.threshold) >= self.threshold
+        self._paths: Memo[tuple[bytes, bytes], tuple[Array | None]] = Memo(PATHS_PER_GRID)
 
     @classmethod
     def shared(
@@ -183,8 +185,15 @@ class OccupancyGrid:
         return g, ids
 
     def shortest_path(self, start: Array, goal: Array) -> Array | None:
-        """Taut free path (k, 3) from start to goal position, or None when the grid disconnects them."""
+        """Taut free path (k, 3) from start to goal position, or None when the grid disconnects them. Kept per
+        (start, goal) for the grid's life (the :data:`PATHS_PER_GRID` asked last): in a known lab the same
+        request comes again, and the path's smoothing costs 0.1 - 0.4 s of exact segment checks."""
         start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
+        key = (start.tobytes(), goal.tobytes())
+        (path,) = self._paths.get_or_build(key, lambda: (self._shortest_path(start, goal),))
+        return None if path is None else path.copy()
+
+    def _shortest_path(self, start: Array, goal: Array) -> Array | None:
         if bool(self.segment_free(start[None], goal[None])[0]):
             return np.stack([start, goal])
         g, ids = self._graph()

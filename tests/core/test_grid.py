@@ -90,3 +90,22 @@ def test_shared_grids_are_per_static_scene():
     assert other is not g and not np.array_equal(other.free, g.free)
     np.testing.assert_array_equal(g.free, OccupancyGrid(base, 0.2).free)
     assert g._graph() is g._graph()
+
+
+def test_a_grid_keeps_each_shortest_path_and_hands_out_copies():
+    scene = Scene(Room((0, 0, 0), (10, 5, 3)), (Box((5.0, 1.75, 1.5), (0.4, 3.5, 3.0)),))
+    grid = OccupancyGrid(scene, 0.2)
+    a, b = np.array([1.0, 1.0, 1.5]), np.array([9.0, 1.0, 1.5])
+    first = grid.shortest_path(a, b)
+    assert first is not None and len(first) > 2  # around the wall
+    first[:] = 0.0  # a caller's changes do not reach the kept path
+    again = grid.shortest_path(a, b)
+    assert again is not None and np.all(np.isfinite(again)) and not np.allclose(again, 0.0)
+    np.testing.assert_array_equal(again, grid.shortest_path(a.copy(), b.copy()))
+    # Another start is its own search, not the kept one.
+    other = grid.shortest_path(np.array([1.0, 4.0, 1.5]), b)
+    assert other is not None and not np.array_equal(other[0], again[0])
+    # A pair the grid disconnects stays disconnected when asked again.
+    sealed = Scene(Room((0, 0, 0), (10, 5, 3)), (Box((5.0, 2.5, 1.5), (0.4, 5.0, 3.0)),))
+    cut = OccupancyGrid(sealed, 0.2)
+    assert cut.shortest_path(a, b) is None and cut.shortest_path(a, b) is None
