@@ -1,7 +1,10 @@
 """Benchmark scenes: plan requests (the body of ``POST /v1/plan``) built in code, deterministic.
 
-Six lab layouts of increasing difficulty. Each request starts at rest, level, facing +x, and aims at a goal
-ball of radius 0.3 m; budgets and seeds are set by the benchmark that uses them.
+Six lab layouts of increasing difficulty (:data:`SCENES`), and six harder ones (:data:`HARD_SCENES`: a slot 4 cm
+wider than the body on each side, a slalom, a trap around the start, a curtain to dive under, two windows at
+different heights, dense 3-D clutter). Each request starts at rest, level, facing +x, and aims at a goal ball
+of radius 0.3 m; budgets and seeds are set by the benchmark that uses them. The default body is a sphere of
+0.2 m radius.
 """
 
 from __future__ import annotations
@@ -99,6 +102,77 @@ def clutter_3d() -> dict[str, Any]:
     return _request(obs, [0.8, 3.0, 1.5], [9.2, 3.0, 1.5])
 
 
+BODY_RADIUS_M = 0.2  # the request format's default body
+
+
+def narrow_slot() -> dict[str, Any]:
+    """A full-height wall across the room at x = 5 whose only passage is a vertical slot 4 cm wider than the
+    body on each side (0.48 m), off the straight line."""
+    width = 2 * (BODY_RADIUS_M + 0.04)
+    yc = 3.0
+    lo, hi = yc - width / 2, yc + width / 2
+    walls = [
+        _box([5.0, lo / 2, 1.5], [0.2, lo, 3.0]),
+        _box([5.0, (hi + 6.0) / 2, 1.5], [0.2, 6.0 - hi, 3.0]),
+    ]
+    return _request(walls, [1.0, 1.0, 1.5], [9.0, 5.0, 1.5])
+
+
+def slalom() -> dict[str, Any]:
+    """Five full-height partial walls, alternately from either side of the room: a long weave."""
+    walls = []
+    for i, x in enumerate(np.linspace(2.0, 8.0, 5)):
+        if i % 2 == 0:
+            walls.append(_box([float(x), 2.1, 1.5], [0.2, 4.2, 3.0]))  # gap at y in [4.2, 6]
+        else:
+            walls.append(_box([float(x), 3.9, 1.5], [0.2, 4.2, 3.0]))  # gap at y in [0, 1.8]
+    return _request(walls, [0.8, 1.0, 1.5], [9.2, 1.0, 1.5])
+
+
+def trap() -> dict[str, Any]:
+    """A U of full-height walls around the start, open away from the goal: the way out starts backwards."""
+    walls = [
+        _box([2.9, 3.0, 1.5], [0.2, 2.6, 3.0]),  # in front of the start
+        _box([1.95, 1.8, 1.5], [2.1, 0.2, 3.0]),  # the two sides, from x = 0.9 to 3.0
+        _box([1.95, 4.2, 1.5], [2.1, 0.2, 3.0]),
+    ]
+    return _request(walls, [2.2, 3.0, 1.5], [9.0, 3.0, 1.5])
+
+
+def curtain() -> dict[str, Any]:
+    """A wall across the whole room at x = 5 hanging from the ceiling to 0.9 m: dive under it."""
+    return _request([_box([5.0, 3.0, 1.95], [0.2, 6.0, 2.1])], [1.0, 3.0, 2.0], [9.0, 3.0, 2.0])
+
+
+def two_windows() -> dict[str, Any]:
+    """Two walls with one 0.8 m window each, high on one side and low on the other."""
+    parts: list[dict[str, Any]] = []
+    for x, wy, wz in ((3.5, 1.2, 2.2), (6.5, 4.8, 0.8)):
+        w = 0.8
+        y0, y1, z0, z1 = wy - w / 2, wy + w / 2, wz - w / 2, wz + w / 2
+        parts += [
+            _box([x, y0 / 2, 1.5], [0.2, y0, 3.0]),
+            _box([x, (y1 + 6.0) / 2, 1.5], [0.2, 6.0 - y1, 3.0]),
+            _box([x, wy, z0 / 2], [0.2, w, z0]),
+            _box([x, wy, (z1 + 3.0) / 2], [0.2, w, 3.0 - z1]),
+        ]
+    return _request(parts, [1.0, 3.0, 1.5], [9.0, 3.0, 1.5])
+
+
+def dense_clutter() -> dict[str, Any]:
+    """Eighteen spheres and boxes at varied heights across the middle of the room."""
+    rng = np.random.default_rng(11)
+    obs: list[dict[str, Any]] = []
+    for _ in range(10):
+        c = [float(rng.uniform(2.2, 7.8)), float(rng.uniform(0.8, 5.2)), float(rng.uniform(0.5, 2.5))]
+        obs.append({"type": "sphere", "center": c, "radius": float(rng.uniform(0.25, 0.45))})
+    for _ in range(8):
+        c = [float(rng.uniform(2.2, 7.8)), float(rng.uniform(0.8, 5.2)), float(rng.uniform(0.5, 2.5))]
+        s = [float(v) for v in rng.uniform(0.3, 0.8, size=3)]
+        obs.append(_box(c, s, float(rng.uniform(-0.8, 0.8))))
+    return _request(obs, [0.8, 3.0, 1.5], [9.2, 3.0, 1.5])
+
+
 SCENES = {
     "open_room": open_room,
     "pillar_forest": pillar_forest,
@@ -107,3 +181,14 @@ SCENES = {
     "boxes_and_rope": boxes_and_rope,
     "clutter_3d": clutter_3d,
 }
+
+HARD_SCENES = {
+    "narrow_slot": narrow_slot,
+    "slalom": slalom,
+    "trap": trap,
+    "curtain": curtain,
+    "two_windows": two_windows,
+    "dense_clutter": dense_clutter,
+}
+
+ALL_SCENES = {**SCENES, **HARD_SCENES}

@@ -118,7 +118,8 @@ def _from_answer(
     if part in (Part.TRAJECTORY, Part.SEED):
         traj = answer.get(part.value)
         if traj is None:
-            raise MissingPartError(f"the plan ({answer.get('status')}) has no {part.value}", field="part")
+            skipped = ((answer.get("stages") or {}).get("seed") or {}).get("skipped", "")
+            raise MissingPartError(_missing(str(answer.get("status")), part, skipped), field="part")
         cert_key = "certificate" if part is Part.TRAJECTORY else "seed_certificate"
         _certified(answer.get(cert_key), part.value)
         return to_trajectory(traj), start
@@ -130,6 +131,14 @@ def _from_answer(
     return to_trajectory(branch["trajectory"]), start + float(cont["crossing_time_s"])
 
 
+def _missing(status: str, part: Part, skipped: str) -> str:
+    """Why a plan has no ``part``: a skipped seed search says how to get one."""
+    why = f"the plan ({status}) has no {part.value}"
+    if part is Part.SEED and skipped:
+        why += f": its seed search was skipped ({skipped}); plan with options.seed_skip_gap = null for one"
+    return why
+
+
 def _from_result(result: PlanResult, part: Part) -> tuple[Trajectory, float]:
     if part is Part.PREFIX:
         raise MissingPartError("only a replan answer has a committed prefix", field="part")
@@ -137,7 +146,9 @@ def _from_result(result: PlanResult, part: Part) -> tuple[Trajectory, float]:
         traj = result.trajectory if part is Part.TRAJECTORY else result.seed
         cert = result.certificate if part is Part.TRAJECTORY else result.seed_certificate
         if traj is None:
-            raise MissingPartError(f"the plan ({result.status}) has no {part.value}", field="part")
+            raise MissingPartError(
+                _missing(str(result.status), part, result.seed_stage.skipped), field="part"
+            )
         _certified(None if cert is None else cert.to_dict(), part.value)
         return traj, 0.0
     cont = result.contingency

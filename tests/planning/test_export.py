@@ -265,3 +265,18 @@ def test_a_fresh_plan_exports_from_the_result() -> None:
         verifier = Verifier(problem, required_clearance_m=options.ocp.clearance_margin_m)
         cert = verifier.verify(back, require_goal=False)
         assert cert.collision_free and cert.min_clearance_m >= options.ocp.clearance_margin_m, cert.reason
+
+
+def test_a_plan_whose_seed_search_was_skipped_says_how_to_get_a_seed() -> None:
+    import kinopt
+
+    problem, options = kinopt.load_request(ROOT / "examples" / "lab.json")
+    result = kinopt.plan(problem, options)  # the guide's answer is 0.46 % above the bound: no seed search
+    assert result.seed is None and result.seed_stage.skipped
+    from kinopt.planning.format import response_model
+
+    answer = response_model(result).model_dump(mode="json")
+    for plan_doc in (result, answer):
+        with pytest.raises(MissingPartError) as e:
+            kinopt.setpoints(plan_doc, 50.0, part="seed", vehicle=problem.vehicle)
+        assert e.value.field == "part" and "seed_skip_gap = null" in e.value.message
