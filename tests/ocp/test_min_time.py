@@ -34,7 +34,7 @@ def test_refined_trajectory_beats_its_seed_and_verifies():
     pb = cluttered_problem()
     for seed in range(3):
         # A full seed budget, so that every run has a seed to compare with.
-        res = plan(pb, PlanOptions(seed=seed, budget_s=30, seed_budget_after_ocp_s=30))
+        res = plan(pb, PlanOptions(seed=seed, budget_s=30, seed_budget_after_ocp_s=30, seed_skip_gap=None))
         assert res.status is PlanStatus.OPTIMAL, res.reason
         assert res.seed is not None and res.duration_s <= res.seed.duration
         assert res.duration_s >= res.lower_bound.time_s
@@ -46,7 +46,7 @@ def test_refined_trajectory_beats_its_seed_and_verifies():
 @pytest.mark.slow
 def test_cached_solver_gives_the_cold_answer():
     pb = cluttered_problem()
-    first = plan(pb, PlanOptions(seed=4, budget_s=30, seed_budget_after_ocp_s=30))
+    first = plan(pb, PlanOptions(seed=4, budget_s=30, seed_budget_after_ocp_s=30, seed_skip_gap=None))
     warm = first.seed
     from kinopt.core.verify import Verifier
 

@@ -228,7 +228,9 @@ def test_every_stage_reports_when_it_ran_on_the_plans_clock_and_the_first_feasib
     from tests.conftest import cluttered_problem
 
     pb = cluttered_problem()
-    res = plan(pb, PlanOptions(seed=0, budget_s=30, starts=(WarmStart.GUIDE, WarmStart.SEED)))
+    # The seed search always (no skip near the bound): the timeline has every stage.
+    options = PlanOptions(seed=0, budget_s=30, starts=(WarmStart.GUIDE, WarmStart.SEED), seed_skip_gap=None)
+    res = plan(pb, options)
     assert res.status is PlanStatus.OPTIMAL, res.reason
     names = [t.stage for t in res.timeline]
     assert names[0] == "lower_bound" and "seed" in names and names.count("ocp") == 2

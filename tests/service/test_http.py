@@ -92,8 +92,15 @@ def test_plan_lab_is_optimal_and_verified(lab_answer: dict[str, Any]) -> None:
     assert stages["ocp"]["success"] is True
     assert stages["ocp"]["verified"] is True
     assert stages["ocp"]["duration_s"] == pytest.approx(duration)
-    assert stages["seed"]["duration_s"] >= duration  # the OCP never returns a slower trajectory
-    assert lab_answer["seed_certificate"]["passed"] is True
+    # The guide's answer is within options.seed_skip_gap (2 %) of the bound: no seed search, and the answer
+    # says why.
+    assert lab_answer["gap"] <= 0.02
+    assert lab_answer["seed"] is None and lab_answer["seed_certificate"] is None
+    assert "within 2.0% of the lower bound" in stages["seed"]["skipped"]
+    assert stages["seed"]["attempts"] == 0 and [t["stage"] for t in stages["timeline"]] == [
+        "lower_bound",
+        "ocp",
+    ]
 
 
 @pytest.mark.slow
