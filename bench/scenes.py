@@ -88,18 +88,30 @@ def boxes_and_rope() -> dict[str, Any]:
     return _request(boxes, [1.0, 3.0, 1.5], [9.0, 3.0, 1.5])
 
 
+Range = tuple[float, float]
+
+
+def _clutter(
+    seed: int, spheres: int, boxes: int, x: Range, z: Range, radius: Range, size: Range
+) -> list[dict[str, Any]]:
+    """Random spheres, then boxes (of random yaw), with centres in x by y in [0.8, 5.2] by z."""
+    rng = np.random.default_rng(seed)
+    obs: list[dict[str, Any]] = []
+    for _ in range(spheres):
+        c = [float(rng.uniform(*x)), float(rng.uniform(0.8, 5.2)), float(rng.uniform(*z))]
+        obs.append({"type": "sphere", "center": c, "radius": float(rng.uniform(*radius))})
+    for _ in range(boxes):
+        c = [float(rng.uniform(*x)), float(rng.uniform(0.8, 5.2)), float(rng.uniform(*z))]
+        s = [float(v) for v in rng.uniform(*size, size=3)]
+        obs.append(_box(c, s, float(rng.uniform(-0.8, 0.8))))
+    return obs
+
+
 def clutter_3d() -> dict[str, Any]:
     """Boxes and spheres at varied heights: the shortest paths climb and dive."""
-    rng = np.random.default_rng(7)
-    obs: list[dict[str, Any]] = []
-    for _ in range(7):
-        c = [float(rng.uniform(2.5, 7.5)), float(rng.uniform(0.8, 5.2)), float(rng.uniform(0.6, 2.4))]
-        obs.append({"type": "sphere", "center": c, "radius": float(rng.uniform(0.3, 0.55))})
-    for _ in range(5):
-        c = [float(rng.uniform(2.5, 7.5)), float(rng.uniform(0.8, 5.2)), float(rng.uniform(0.6, 2.4))]
-        s = [float(v) for v in rng.uniform(0.4, 1.0, size=3)]
-        obs.append(_box(c, s, float(rng.uniform(-0.8, 0.8))))
-    return _request(obs, [0.8, 3.0, 1.5], [9.2, 3.0, 1.5])
+    return _request(
+        _clutter(7, 7, 5, (2.5, 7.5), (0.6, 2.4), (0.3, 0.55), (0.4, 1.0)), [0.8, 3.0, 1.5], [9.2, 3.0, 1.5]
+    )
 
 
 BODY_RADIUS_M = 0.2  # the request format's default body
@@ -161,15 +173,7 @@ def two_windows() -> dict[str, Any]:
 
 def dense_clutter() -> dict[str, Any]:
     """Eighteen spheres and boxes at varied heights across the middle of the room."""
-    rng = np.random.default_rng(11)
-    obs: list[dict[str, Any]] = []
-    for _ in range(10):
-        c = [float(rng.uniform(2.2, 7.8)), float(rng.uniform(0.8, 5.2)), float(rng.uniform(0.5, 2.5))]
-        obs.append({"type": "sphere", "center": c, "radius": float(rng.uniform(0.25, 0.45))})
-    for _ in range(8):
-        c = [float(rng.uniform(2.2, 7.8)), float(rng.uniform(0.8, 5.2)), float(rng.uniform(0.5, 2.5))]
-        s = [float(v) for v in rng.uniform(0.3, 0.8, size=3)]
-        obs.append(_box(c, s, float(rng.uniform(-0.8, 0.8))))
+    obs = _clutter(11, 10, 8, (2.2, 7.8), (0.5, 2.5), (0.25, 0.45), (0.3, 0.8))
     return _request(obs, [0.8, 3.0, 1.5], [9.2, 3.0, 1.5])
 
 
