@@ -51,7 +51,7 @@ def _plan(scene: str, seed: int, budget: float) -> dict[str, Any]:
         "seed": seed,
         "status": str(res.status),
         "duration_s": res.duration_s if res.duration_s is not None else float("nan"),
-        "lower_bound_s": res.lower_bound.time_s,
+        "bound_s": res.lower_bound.time_s,
         "start": ocp.start if ocp is not None else "",
         "total_s": res.total_time_s,
         "build_s": build,
@@ -117,7 +117,7 @@ def table(rows: list[dict[str, Any]]) -> str:
                 f"| {scene} | {mode} | {len(rs)} | {ok} | {_p(tot, 0.5):.2f} / {_p(tot, 0.95):.2f} "
                 f"| {med('lower_bound_s'):.2f} | {med('ocp/guide_s'):.2f} | {med('seed_s'):.2f} "
                 f"| {med('ocp/seed_s'):.2f} | {med('build_s'):.2f} | {sum(r['seed_skipped'] for r in rs)} "
-                f"| {dur:.3f} | {dur / rs[0]['lower_bound_s']:.3f} | {worst} | {within} |"
+                f"| {dur:.3f} | {dur / rs[0]['bound_s']:.3f} | {worst} | {within} |"
             )
     cold = [
         statistics.median(r["total_s"] for r in rows if r["scene"] == s and r["mode"] == "cold")
