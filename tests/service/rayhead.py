@@ -1,11 +1,17 @@
 """A real local Ray cluster for the Ray executor's tests: ``ray start --head --block`` with 2 CPUs on
 127.0.0.1, in its own process group and temporary directory, stopped (that group killed) at the end; never
-``ray stop``, which would end every Ray process on the machine."""
+``ray stop``, which would end every Ray process on the machine.
+
+Ray 2.61 requires token authentication on every cluster (``RAY_AUTH_MODE=token``, the default there; 2.59 on
+local ones): the head gets a fresh token, and so does every client of it while it runs, through
+``RAY_AUTH_TOKEN`` in this process's environment (the test's own ``ray.init`` and the servers it starts inherit
+it); the environment is restored when the head stops."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -32,8 +38,16 @@ class RayHead:
         self.address = f"127.0.0.1:{self.port}"
         self.tmp = Path(tempfile.mkdtemp(prefix="kr-"))  # short: Ray's socket paths must stay short
         self.proc: subprocess.Popen[bytes] | None = None
+        self._saved_env: dict[str, str | None] = {}
+
+    def _authenticate(self) -> None:
+        """This process (and what it starts) speaks to the head with its token."""
+        auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+        self._saved_env = {k: os.environ.get(k) for k in auth}
+        os.environ.update(auth)
 
     def start(self) -> RayHead:
+        self._authenticate()
         env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
         log = (self.tmp / "head.log").open("ab")
         self.proc = subprocess.Popen(
@@ -62,8 +76,9 @@ class RayHead:
         ]
         while subprocess.run(probe, capture_output=True, timeout=60).returncode != 0:
             if self.proc.poll() is not None or time.monotonic() > deadline:
+                text = (self.tmp / "head.log").read_text(errors="replace")[-3000:]  # before stop() removes it
                 self.stop()
-                pytest.fail(f"the Ray head did not start: {(self.tmp / 'head.log').read_text()[-3000:]}")
+                pytest.fail(f"the Ray head did not start: {text}")
             time.sleep(0.5)
         return self
 
@@ -78,3 +93,9 @@ class RayHead:
                 os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc = None
         shutil.rmtree(self.tmp, ignore_errors=True)
+        for k, v in self._saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        self._saved_env = {}

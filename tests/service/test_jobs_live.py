@@ -307,8 +307,10 @@ def test_viewer_route_in_chromium(live: LiveServer, lab_job: dict[str, Any]) -> 
     assert r.status_code == 200
     assert r.headers["content-type"].startswith("text/html")
     assert "plotly.js v" in r.text[:20_000]  # inline; check_viewer_page asserts the page fetches nothing
-    # room, 6 obstacles, goal, start, seed, trajectory, vehicle
-    info = check_viewer_page(f"{live.url}/v1/jobs/{job_id}/view", expect_traces=12)
+    # room, 6 obstacles, goal, start, trajectory, vehicle, and the seed when the plan searched for one (the
+    # lab's guide answer is within seed_skip_gap of its bound: none)
+    seeded = lab_job["final"]["result"]["seed"] is not None
+    info = check_viewer_page(f"{live.url}/v1/jobs/{job_id}/view", expect_traces=11 + seeded)
     assert info["frames"] >= 50
     assert info["sliders"] == 1
     final = lab_job["final"]["result"]["trajectory"]["states"][-1]
