@@ -260,7 +260,8 @@ def _build(key: _ShapeKey) -> _Built:
     mov = ca.SX.sym("mov", key.moving.parameters_size)  # moving obstacles (ocp.obstacles.moving_parameters)
     field_fn, field_extra = field_symbols(key.field, n_sph)  # the spline and its error bound per sphere
     P = ca.vertcat(goal_c, goal_r, required, yaw_bias, umax, weights, obs, tau, goal_yaw, mov, field_extra)
-    tau_at = 3 + 1 + n_sph + 1 + 3 + 2 + int(obs.shape[0])
+    before_tau = (goal_c, goal_r, required, yaw_bias, umax, weights, obs)
+    tau_at = sum(int(s.shape[0]) for s in before_tau)  # where tau starts in P
 
     # One interval: v = [T, x_k, x_k+1, u_k, u_k+1], q = [tau_k, its start as a fraction of T, tau_k+1].
     v, q = ca.SX.sym("v", 19), ca.SX.sym("q", 3)
