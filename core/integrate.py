@@ -7,12 +7,11 @@ same control three times, a linear hold passes the interpolated values. Both are
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from kinopt.core.trajectory import ControlHold, Trajectory
-from kinopt.core.vehicle import Array, IndexArray, Vehicle, derivative_terms
+from kinopt.core.vehicle import Array, IndexArray, Vehicle
 
 
 def rk4_step(
@@ -25,33 +24,6 @@ def rk4_step(
     k3 = vehicle.f(x + 0.5 * h * k2, um, sign)
     k4 = vehicle.f(x + h * k3, u1, sign)
     return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-
-def rk4_step_scalar(
-    vehicle: Vehicle,
-    x: Sequence[float],
-    u0: Sequence[float],
-    um: Sequence[float],
-    u1: Sequence[float],
-    h: float,
-    sign: int | None = None,
-) -> tuple[float, ...]:
-    """:func:`rk4_step` for one state on Python floats (the same ``derivative_terms``, with ``math``): about
-    five times faster than NumPy on 6-vectors, for the verifier's long sequential re-flights."""
-    s = vehicle._sign(sign)
-    eps = vehicle.eps_psi(s)
-
-    def f(y: Sequence[float], u: Sequence[float]) -> tuple[float, ...]:
-        return derivative_terms(y, u, float(s), eps, math.cos, math.sin)
-
-    k1 = f(x, u0)
-    k2 = f([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)], um)
-    k3 = f([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], um)
-    k4 = f([a + h * b for a, b in zip(x, k3, strict=True)], u1)
-    return tuple(
-        a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)
-    )
 
 
 def rollout_constant(
@@ -83,45 +55,60 @@ def fly_hold(
     traj: Trajectory,
     x0: Array,
     step_s: float,
-    tick: Callable[[int], None] | None = None,
 ) -> tuple[Array, Array, Array, IndexArray]:
     """Re-integrate ``traj``'s controls from ``x0`` (6,) exactly as held (zero-order or linear), with RK4 steps of
     at most ``step_s`` [s] (:func:`fine_steps`), under ``traj.sign``'s dynamics: the verifier's flight.
 
     Returns times (m,) [s], states (m, 6), the controls (m, 3) applied at the end of each step (the first row:
-    the first knot's), and the fine index (n,) of every knot. ``tick(m)`` is called after every step (the
-    verifier looks at its termination there)."""
-    x = tuple(float(v) for v in x0)
+    the first knot's), and the fine index (n,) of every knot.
+
+    The steps are :func:`rk4_step`'s, every one of them, in order, and not a shortcut: the flight is vectorised
+    over the steps instead of looping over them, which the model's structure allows. ``f`` does not depend on
+    the position, and its attitude and speed rows (psi, theta, v) depend on the controls only
+    (``tests/core/test_integrate.py`` checks both). So the attitude and speed at every step start are a running
+    sum of increments known from the controls alone; with them, every step's four stages are evaluated at once,
+    and the states are the running sum of the steps' increments from ``x0``: the same additions in the same order
+    as a step-by-step loop (a test compares the two to 1e-12 m)."""
+    x0 = np.asarray(x0, dtype=float)
     t_knots, u_knots = traj.times, traj.controls
-    n_steps = fine_steps(t_knots, step_s)
-    total = sum(n_steps) + 1
+    n_steps = np.asarray(fine_steps(t_knots, step_s), dtype=np.intp)
+    total = int(n_steps.sum()) + 1
+    k = np.repeat(np.arange(len(n_steps)), n_steps)  # (m - 1,) the interval of every step
+    first = np.concatenate(([0], np.cumsum(n_steps)[:-1]))
+    i = np.arange(total - 1) - first[k]  # the step's place in its interval
+    n = n_steps[k].astype(float)
+    h = (t_knots[k + 1] - t_knots[k]) / n
+    ua = u_knots[k]
+    if traj.hold is ControlHold.LINEAR:
+        du = u_knots[k + 1] - ua
+        s0, s1 = i / n, (i + 1) / n
+        u0 = ua + du * s0[:, None]
+        um = ua + du * (0.5 * (s0 + s1))[:, None]
+        u1 = ua + du * s1[:, None]
+    else:
+        u0 = um = u1 = ua
+    hc = h[:, None]
+    sign = traj.sign
+
+    def increments(x: Array) -> Array:
+        """Every step's RK4 increment from its start states x (m - 1, 6), as in :func:`rk4_step`."""
+        k1 = vehicle.f(x, u0, sign)
+        k2 = vehicle.f(x + 0.5 * hc * k1, um, sign)
+        k3 = vehicle.f(x + 0.5 * hc * k2, um, sign)
+        k4 = vehicle.f(x + hc * k3, u1, sign)
+        return (hc / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    # Pass 1: the attitude and speed rows' increments do not depend on the state (zeros stand in for it).
+    rows = slice(3, 6)
+    attitude = np.concatenate((x0[None, rows], increments(np.zeros((total - 1, 6)))[:, rows]))
+    np.cumsum(attitude, axis=0, out=attitude)
+    # Pass 2: every step from its true attitude and speed (the position does not enter f).
+    starts = np.zeros((total - 1, 6))
+    starts[:, rows] = attitude[:-1]
+    states = np.concatenate((x0[None, :], increments(starts)))
+    np.cumsum(states, axis=0, out=states)
     times = np.empty(total)
-    states = np.empty((total, 6))
+    times[0], times[1:] = t_knots[0], t_knots[k] + (i + 1) * h
     controls = np.empty((total, 3))
-    knots = [0]
-    times[0], states[0], controls[0] = t_knots[0], x0, u_knots[0]
-    linear = traj.hold is ControlHold.LINEAR
-    m = 1
-    for k, n in enumerate(n_steps):
-        dt = t_knots[k + 1] - t_knots[k]
-        h = dt / n
-        ua, ub = u_knots[k], (u_knots[k + 1] if linear else u_knots[k])
-        for i in range(n):
-            if linear:
-                s0, s1 = i / n, (i + 1) / n
-                u0 = ua + (ub - ua) * s0
-                um = ua + (ub - ua) * (0.5 * (s0 + s1))
-                u1 = ua + (ub - ua) * s1
-                x = rk4_step_scalar(vehicle, x, u0.tolist(), um.tolist(), u1.tolist(), h, traj.sign)
-                controls[m] = u1
-            else:
-                uz = ua.tolist()
-                x = rk4_step_scalar(vehicle, x, uz, uz, uz, h, traj.sign)
-                controls[m] = ua
-            times[m] = t_knots[k] + (i + 1) * h
-            states[m] = x
-            m += 1
-            if tick is not None:
-                tick(m)
-        knots.append(m - 1)
-    return times, states, controls, np.asarray(knots)
+    controls[0], controls[1:] = u_knots[0], u1
+    return times, states, controls, np.concatenate(([0], np.cumsum(n_steps))).astype(np.intp)

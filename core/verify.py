@@ -141,14 +141,11 @@ class Verifier:
         self, traj: Trajectory, start: Array | None = None, termination: Termination | None = None
     ) -> FlownTrajectory:
         """Re-integrate traj's controls from ``start`` (default: the problem's start) at <= step_s; raises
-        ``PlanningStopped`` when ``termination`` says stop (looked at every few hundred steps)."""
+        ``PlanningStopped`` when ``termination`` already says stop (a flight itself takes milliseconds)."""
         x0 = np.asarray(self.problem.start if start is None else start, dtype=float)
-
-        def tick(m: int) -> None:
-            if termination is not None and m % _CHUNK == 0:
-                _check(termination)
-
-        times, states, controls, knots = fly_hold(self.problem.vehicle, traj, x0, self.step_s, tick)
+        if termination is not None:
+            _check(termination)
+        times, states, controls, knots = fly_hold(self.problem.vehicle, traj, x0, self.step_s)
         return FlownTrajectory(times, states, controls, knots)
 
     def hover_clear(self, state: Array, t_from: float, t_to: float) -> bool:
