@@ -50,6 +50,42 @@ def fine_steps(times: Array, step_s: float) -> list[int]:
     return [max(1, math.ceil((times[k + 1] - times[k]) / step_s - 1e-9)) for k in range(len(times) - 1)]
 
 
+def fly_steps(
+    vehicle: Vehicle, x0: Array, u0: Array, um: Array, u1: Array, h: Array, sign: int | None = None
+) -> Array:
+    """:func:`rk4_step` after :func:`rk4_step` from ``x0`` (6,): step k of length ``h[k]`` [s] with the controls
+    ``u0[k], um[k], u1[k]`` (each (m, 3)) at its start, middle and end. Returns the states (m + 1, 6).
+
+    Every step, in order, and not a shortcut: vectorised over the steps instead of looped, which the model's
+    structure allows. ``f`` does not depend on the position, and its attitude and speed rows (psi, theta, v)
+    on the controls only (``tests/core/test_integrate.py`` checks both). So the attitude and speed at every step
+    start are a running sum of increments known from the controls alone; with them, every step's four stages
+    are evaluated at once, and the states are the running sum of the steps' increments from ``x0``: the same
+    additions in the same order as a loop (a test compares the two to 1e-12)."""
+    x0 = np.asarray(x0, dtype=float)
+    m = len(h)
+    hc = np.asarray(h, dtype=float)[:, None]
+
+    def increments(x: Array) -> Array:
+        """Every step's RK4 increment from its start states x (m, 6), as in :func:`rk4_step`."""
+        k1 = vehicle.f(x, u0, sign)
+        k2 = vehicle.f(x + 0.5 * hc * k1, um, sign)
+        k3 = vehicle.f(x + 0.5 * hc * k2, um, sign)
+        k4 = vehicle.f(x + hc * k3, u1, sign)
+        return (hc / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    # Pass 1: the attitude and speed rows' increments do not depend on the state (zeros stand in for it).
+    rows = slice(3, 6)
+    attitude = np.concatenate((x0[None, rows], increments(np.zeros((m, 6)))[:, rows]))
+    np.cumsum(attitude, axis=0, out=attitude)
+    # Pass 2: every step from its true attitude and speed (the position does not enter f).
+    starts = np.zeros((m, 6))
+    starts[:, rows] = attitude[:-1]
+    states = np.concatenate((x0[None, :], increments(starts)))
+    np.cumsum(states, axis=0, out=states)
+    return states
+
+
 def fly_hold(
     vehicle: Vehicle,
     traj: Trajectory,
@@ -62,13 +98,7 @@ def fly_hold(
     Returns times (m,) [s], states (m, 6), the controls (m, 3) applied at the end of each step (the first row:
     the first knot's), and the fine index (n,) of every knot.
 
-    The steps are :func:`rk4_step`'s, every one of them, in order, and not a shortcut: the flight is vectorised
-    over the steps instead of looping over them, which the model's structure allows. ``f`` does not depend on
-    the position, and its attitude and speed rows (psi, theta, v) depend on the controls only
-    (``tests/core/test_integrate.py`` checks both). So the attitude and speed at every step start are a running
-    sum of increments known from the controls alone; with them, every step's four stages are evaluated at once,
-    and the states are the running sum of the steps' increments from ``x0``: the same additions in the same order
-    as a step-by-step loop (a test compares the two to 1e-12 m)."""
+    The steps are :func:`fly_steps`' (vectorised over the steps)."""
     x0 = np.asarray(x0, dtype=float)
     t_knots, u_knots = traj.times, traj.controls
     n_steps = np.asarray(fine_steps(t_knots, step_s), dtype=np.intp)
@@ -87,26 +117,7 @@ def fly_hold(
         u1 = ua + du * s1[:, None]
     else:
         u0 = um = u1 = ua
-    hc = h[:, None]
-    sign = traj.sign
-
-    def increments(x: Array) -> Array:
-        """Every step's RK4 increment from its start states x (m - 1, 6), as in :func:`rk4_step`."""
-        k1 = vehicle.f(x, u0, sign)
-        k2 = vehicle.f(x + 0.5 * hc * k1, um, sign)
-        k3 = vehicle.f(x + 0.5 * hc * k2, um, sign)
-        k4 = vehicle.f(x + hc * k3, u1, sign)
-        return (hc / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-    # Pass 1: the attitude and speed rows' increments do not depend on the state (zeros stand in for it).
-    rows = slice(3, 6)
-    attitude = np.concatenate((x0[None, rows], increments(np.zeros((total - 1, 6)))[:, rows]))
-    np.cumsum(attitude, axis=0, out=attitude)
-    # Pass 2: every step from its true attitude and speed (the position does not enter f).
-    starts = np.zeros((total - 1, 6))
-    starts[:, rows] = attitude[:-1]
-    states = np.concatenate((x0[None, :], increments(starts)))
-    np.cumsum(states, axis=0, out=states)
+    states = fly_steps(vehicle, x0, u0, um, u1, h, traj.sign)
     times = np.empty(total)
     times[0], times[1:] = t_knots[0], t_knots[k] + (i + 1) * h
     controls = np.empty((total, 3))

@@ -205,6 +205,11 @@ class Vehicle:
     def eps_psi(self, sign: int | None = None) -> float:
         return self.broken.eps_psi if self._sign(sign) else 0.0
 
+    def yaw_bias(self, sign: int | None = None) -> float:
+        """``s * eps_psi`` [rad/s]: what the dynamics add to the commanded yaw rate (``psi' = omega + bias``)."""
+        s = self._sign(sign)
+        return s * self.eps_psi(s)
+
     def f(self, x: Array, u: Array, sign: int | None = None) -> Array:
         """NumPy ``f(x, u, s)``: (..., 6), (..., 3) -> (..., 6)."""
         s = self._sign(sign)

@@ -40,6 +40,9 @@ DEFAULT_COST_PER_SAMPLE_S = 3.5e-5
 # What this process's checks took per fine sample and body sphere [s] (a list: updated in place by every
 # verifier, so that a new plan's first estimate is already its machine's).
 _COST_PER_SAMPLE_S = [DEFAULT_COST_PER_SAMPLE_S]
+FCL_CERTIFIED_BEYOND_M = 0.1
+"""FCL is not asked again at samples its previous answer proves (1-Lipschitz) this far beyond the required
+clearance [m]: the analytic distance is reported there (both agree that the sample is clear)."""
 _CHUNK = 256  # fine samples between two looks at the termination
 
 
@@ -304,7 +307,10 @@ class Verifier:
         and the analytic signed distances (for meshes and clouds: FCL's BVH of the triangles or its spheres and
         boxes, against the exact distances of ``core.geometry.meshquery``/``cloudquery``, which also see a
         body wholly inside a solid mesh). The clearance reported is the more pessimistic of the two (at
-        most 0 where FCL reports contact). FCL is asked in chunks, the termination looked at between them."""
+        most 0 where FCL reports contact). FCL is asked in chunks, the termination looked at between them, and
+        not at samples its own earlier answer proves at least :data:`FCL_CERTIFIED_BEYOND_M` beyond the required
+        clearance (``CollisionWorld.sphere_clearance_along``: the distance is 1-Lipschitz in the sphere's centre);
+        there the analytic value is reported."""
         problem = self.problem
         body = problem.vehicle.body
         centers = body.sphere_centers(flown.states)  # (m, n, 3)
@@ -319,13 +325,15 @@ class Verifier:
             # is within 0.5 m (farther samples cannot be in contact; the analytic value stands for them).
             moving = problem.scene.moving_distance(centers, scene_times[:, None]) - body.radii_array
             near = np.min(moving, axis=1) < 0.5
+        enough = self.required_clearance_m + FCL_CERTIFIED_BEYOND_M
         for lo in range(0, m, _CHUNK):
             if termination is not None:
                 _check(termination)
             sl = slice(lo, min(lo + _CHUNK, m))
             for j, r in enumerate(body.radii):
-                d, h = self.world.sphere_clearance(centers[sl, j, :], r)
-                clear[sl] = np.minimum(clear[sl], d)
+                d, h, measured = self.world.sphere_clearance_along(centers[sl, j, :], r, enough)
+                # Where FCL's bound proves `enough` it agrees the sample is clear: the analytic value is reported.
+                clear[sl] = np.minimum(clear[sl], np.where(measured, d, np.inf))
                 hit[sl] |= h
                 if near is not None:
                     d, h = self.world.moving_sphere_clearance(centers[sl, j, :], r, scene_times[sl], near[sl])

@@ -124,6 +124,37 @@ class CollisionWorld:
             dist[i] = data.result.min_distance
         return dist, hit
 
+    def sphere_clearance_along(
+        self, centers: Array, radius: float, enough_m: float
+    ) -> tuple[Array, Array, Array]:
+        """Spheres of the given radius at the consecutive centers (m, 3) of a path against the scene, asking FCL
+        only where its answers so far do not already prove a distance of at least ``enough_m`` [m]:
+        (distance [m], collides (m,) bool, measured (m,) bool).
+
+        A sphere's distance to the scene is 1-Lipschitz in its centre, so FCL's distance d_i at c_i proves
+        d_j >= d_i - |c_j - c_i| at every other centre. After each answer the run of following centres within
+        ``d_i - enough_m`` of c_i along the path (its length bounds every chord) is not asked again; their
+        distance is that lower bound (at least ``enough_m``) and ``measured`` is False. Every other centre is
+        measured exactly as in :meth:`sphere_clearance`."""
+        pts = np.asarray(centers, dtype=float)
+        m = len(pts)
+        along = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))))
+        dist = np.empty(m)
+        hit = np.zeros(m, dtype=bool)
+        measured = np.zeros(m, dtype=bool)
+        i = 0
+        while i < m:
+            d, h = self.sphere_clearance(pts[i : i + 1], radius)
+            dist[i], hit[i], measured[i] = d[0], h[0], True
+            if h[0] or d[0] < enough_m:
+                i += 1
+                continue
+            # The first centre past the proven run (at least i + 1: the slack d - enough_m is >= 0).
+            j = int(np.searchsorted(along, along[i] + (d[0] - enough_m), side="right"))
+            dist[i + 1 : j] = d[0] - np.linalg.norm(pts[i + 1 : j] - pts[i], axis=1)
+            i = j
+        return dist, hit, measured
+
     def collides(self, center: Array, radius: float) -> bool:
         """Exact boolean collision test of one sphere against the scene."""
         probe = self._probe(float(radius))

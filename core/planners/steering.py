@@ -36,7 +36,7 @@ import numpy as np
 
 from kinopt.core.geometry.clearance import BatchedClearance
 from kinopt.core.geometry.grid import min_time_1d
-from kinopt.core.integrate import rk4_step
+from kinopt.core.integrate import fly_steps
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.vehicle import Array
 
@@ -151,7 +151,9 @@ class StateSteering:
         psi[:, -1], theta[:, -1], v[:, -1] = x1[3], x1[4], x1[5]
         dpsi = _wrap(np.diff(psi, axis=1))
         h = (T / n)[:, None]
-        controls = np.stack([dpsi / h, np.diff(theta, axis=1) / h, np.diff(v, axis=1) / h], axis=-1)
+        # The yaw rate commanded is the path's less the broken motor's drift (psi' = omega + s eps_psi).
+        omega = dpsi / h - self.problem.vehicle.yaw_bias()
+        controls = np.stack([omega, np.diff(theta, axis=1) / h, np.diff(v, axis=1) / h], axis=-1)
         flat = np.stack(
             [x0[3] + np.concatenate([np.zeros((len(T), 1)), np.cumsum(dpsi, axis=1)], 1), theta, v], -1
         )
@@ -300,7 +302,7 @@ class StateSteering:
             alpha = (hh * acc[..., 2] - vel[..., 2] * dh) / v2
             a = np.sum(vel * acc, axis=-1) / v
             theta = np.arctan2(vel[..., 2], hh)
-        ok = np.all(np.abs(omega) <= 1.1 * b.omega_max, axis=1)
+        ok = np.all(np.abs(omega - veh.yaw_bias()) <= 1.1 * b.omega_max, axis=1)
         ok &= np.all(np.abs(alpha) <= 1.1 * b.alpha_max, axis=1)
         ok &= np.all(np.abs(a) <= 1.1 * b.accel_max, axis=1)
         ok &= np.all(np.abs(theta) <= b.theta_max * 1.02, axis=1)
@@ -328,14 +330,8 @@ class StateSteering:
         return np.asarray(sorted(out, key=lambda j: (Ts[j], j)), dtype=int)
 
     def _integrate(self, x0: Array, controls: Array, h: float) -> Array:
-        x = x0.copy()
-        out = np.empty((len(controls) + 1, 6))
-        out[0] = x
-        veh = self.problem.vehicle
-        for k, u in enumerate(controls):
-            x = rk4_step(veh, x, u, u, u, h)
-            out[k + 1] = x
-        return out
+        """RK4 from x0 (6,) under the zero-order held controls (n, 3), steps of h [s]: states (n + 1, 6)."""
+        return fly_steps(self.problem.vehicle, x0, controls, controls, controls, np.full(len(controls), h))
 
     def _corrected(self, x0: Array, x1: Array, T: float, scale: float, t0: float = 0.0) -> Segment | None:
         """Integrate the candidate's controls and correct its end position until RK4 lands on x1."""

@@ -356,15 +356,21 @@ class TreePlanner(abc.ABC):
 
     def towards(self, problem: PlanningProblem, x: Array, target: Array, reverse: bool = False) -> Array:
         """(3,) steering heuristic control from x towards target's position (full throttle; in reverse time
-        the heading is turned towards the direction the vehicle came from)."""
+        the heading is turned towards the direction the vehicle came from). The yaw rate cancels the broken
+        motor's drift (``psi' = omega + bias``; in reverse time too, where both signs flip)."""
         umax = problem.vehicle.bounds.control_max
+        bias = problem.vehicle.yaw_bias()
         d = (x[:3] - target[:3]) if reverse else (target[:3] - x[:3])
         horiz = math.hypot(d[0], d[1])
         psi_des = math.atan2(d[1], d[0])
         theta_des = math.atan2(d[2], max(horiz, 1e-9))
         sgn = -1.0 if reverse else 1.0
         return np.clip(
-            [sgn * 2.0 * float(wrap_angle(psi_des - x[3])), sgn * 2.0 * (theta_des - x[4]), sgn * umax[2]],
+            [
+                sgn * 2.0 * float(wrap_angle(psi_des - x[3])) - bias,
+                sgn * 2.0 * (theta_des - x[4]),
+                sgn * umax[2],
+            ],
             -umax,
             umax,
         )

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kinopt.core.integrate import fine_steps, fly_hold, rk4_step
+from kinopt.core.integrate import fine_steps, fly_hold, fly_steps, rk4_step
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import BrokenMotor, Vehicle
 
@@ -78,3 +78,15 @@ def test_flight_of_a_turn_matches_the_closed_form():
     np.testing.assert_allclose(x[:, 0], r * np.sin(omega * t), atol=1e-9)
     np.testing.assert_allclose(x[:, 1], r * (1 - np.cos(omega * t)), atol=1e-9)
     np.testing.assert_allclose(x[:, 3], omega * t, atol=1e-12)
+
+
+def test_steps_of_their_own_lengths_equal_the_loop(rng):
+    # The steering's use: zero-order held controls, one step per knot; here with uneven steps, broken dynamics.
+    h = rng.uniform(0.001, 0.05, 300)
+    u = rng.uniform(-1, 1, (300, 3))
+    x0 = np.array([0.0, 1.0, 2.0, -0.4, 0.2, 0.7])
+    broken = Vehicle(broken=BrokenMotor(kappa=0.6, eps_psi=0.2), mode_sign=-1)
+    ref = [x0]
+    for k in range(300):
+        ref.append(rk4_step(broken, ref[-1], u[k], u[k], u[k], h[k]))
+    np.testing.assert_allclose(fly_steps(broken, x0, u, u, u, h), np.asarray(ref), rtol=0, atol=1e-12)

@@ -67,3 +67,22 @@ def test_invalid_shapes_raise():
         Room((0, 0, 0), (1, -1, 1))
     with pytest.raises(InvalidSceneError):
         Box((0, 0), (1, 1, 1))
+
+
+def test_the_path_query_measures_where_its_bound_does_not_prove_enough(rng):
+    # A path through the clutter, one centimetre a step: FCL's distance is 1-Lipschitz in the centre.
+    scene = _scene()
+    world = CollisionWorld(scene)
+    t = np.linspace(0.0, 1.0, 1500)
+    path = np.stack([0.5 + 5.0 * t, 0.6 + 4.8 * t + 0.6 * np.sin(9 * t), 1.0 + 0.8 * np.sin(5 * t)], axis=1)
+    exact, hit = world.sphere_clearance(path, 0.2)
+    enough = 0.11
+    d, h, measured = world.sphere_clearance_along(path, 0.2, enough)
+    np.testing.assert_array_equal(h, hit)
+    np.testing.assert_array_equal(d[measured], exact[measured])
+    # Unmeasured samples: a true lower bound of the distance, and at least `enough`.
+    assert np.all(d[~measured] <= exact[~measured] + 1e-9)
+    assert np.all(d[~measured] >= enough - 1e-12)
+    # Every sample closer than `enough` (or colliding) was measured, and the far ones mostly were not.
+    assert np.all(measured[(exact < enough) | hit])
+    assert hit.any() and measured.sum() < 0.5 * len(path)

@@ -1,7 +1,10 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
 from kinopt.core.integrate import rollout_constant
+from kinopt.core.planners.rrt import RRTPlanner
 from kinopt.core.planners.steering import StateSteering, heading
 from kinopt.core.problem import GoalRegion
 from kinopt.core.trajectory import ControlHold, Trajectory
@@ -101,3 +104,27 @@ def test_interpolation_is_locally_bounded_and_acceleration_compliant(v0):
     assert excursions[-1] <= 1.05 * 0.25 * pb.vehicle.bounds.speed_max + 1e-9
     assert control_err[-1] <= control_err[0] + 1e-9
     assert control_err[-1] < 0.5 * float(np.min(pb.vehicle.bounds.control_max))
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_under_a_broken_motor_the_commands_cancel_its_yaw_drift(sign):
+    # psi' = omega + s eps_psi: a straight flight must command omega = -s eps_psi, or RK4 drifts off the path
+    # and the end correction cannot land (the sampler then searched 20 - 30 s for a 4 m broken-motor seed).
+    pb0 = open_room_problem()
+    pb = dataclasses.replace(pb0, vehicle=dataclasses.replace(pb0.vehicle, mode_sign=sign))
+    bias = sign * pb.vehicle.broken.eps_psi
+    assert bias != 0 and pb.vehicle.yaw_bias() == bias
+    x0 = np.array([2.0, 2.0, 1.5, 0.0, 0.0, 0.6])
+    x1 = np.array([5.0, 2.0, 1.5, 0.0, 0.0, 0.6])
+    seg = StateSteering(pb).steer(x0, x1)
+    assert seg is not None and seg.end_error < 1e-6
+    np.testing.assert_allclose(seg.controls[:, 0], -bias, atol=1e-9)
+    traj = Trajectory(
+        seg.times, seg.states, np.vstack([seg.controls, seg.controls[-1:]]), ControlHold.ZERO_ORDER, sign=sign
+    )
+    cert = Verifier(pb).verify(traj, start=x0, goal=GoalRegion(tuple(x1[:3]), 1e-3))
+    assert cert.passed, cert.reason
+    # The tree planners' heading heuristic: aligned with the target, only the drift is cancelled.
+    u = RRTPlanner().towards(pb, x0, x1)
+    assert u[0] == pytest.approx(-bias)
+    assert RRTPlanner().towards(pb, x0, np.array([0.0, 2.0, 1.5]), reverse=True)[0] == pytest.approx(-bias)

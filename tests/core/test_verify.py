@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from kinopt.core.geometry.collision import CollisionWorld
 from kinopt.core.geometry.scene import Box, Cylinder, Room, Scene
 from kinopt.core.integrate import rollout_constant
 from kinopt.core.problem import GoalRegion, PlanningProblem
@@ -178,3 +179,21 @@ def test_a_verification_stops_at_its_termination_and_estimates_its_cost():
     assert verifier.samples(6.75) == 677
     assert verifier.cost_s(20.0) == pytest.approx(verifier.cost_s(10.0) * 2002 / 1002)
     assert verifier.cost_s(10.0) > 0.0
+
+
+@pytest.mark.parametrize("gap_m", [0.005, -0.05, 0.4])
+def test_fcl_alone_decides_where_the_analytic_distance_sees_nothing(gap_m):
+    # The verifier's FCL world holds a pillar the analytic scene does not: FCL's answer must still fail the
+    # samples it proves too close, including those after a long run that its earlier answers certified.
+    pb = open_room_problem(distance=6.0, radius=0.3)
+    traj = _straight(pb, 2.0, 4.75)
+    hidden = _beside_pillar(gap_m).scene
+    cert = Verifier(pb, required_clearance_m=0.01, world=CollisionWorld(hidden)).verify(traj)
+    if gap_m >= 0.01 + 0.1:
+        assert cert.passed, cert.reason
+        # Far from the required clearance: FCL's answers where it measured (some near the pillar's 0.4 m).
+        assert gap_m - 1e-6 <= cert.min_clearance_m <= gap_m + 0.05
+    else:
+        assert not cert.passed
+        assert cert.min_clearance_m == pytest.approx(gap_m if gap_m > 0 else 0.0, abs=1e-4)
+        assert cert.collision_free is (gap_m > 0)

@@ -150,12 +150,11 @@ def test_pipeline_returns_the_contingency_plan_with_its_branches():
     assert plain_res.status is PlanStatus.OPTIMAL and plain_res.contingency is None
 
 
-@pytest.mark.slow
 def test_branches_can_start_from_given_sampler_seeds_under_broken_dynamics(plain):
     pb, traj = plain
-    # Sampling under the broken dynamics from the crossing takes 20 - 30 s a sign on this 2-core machine: a
-    # generous budget, so that a loaded machine does not decide the outcome.
-    opts = ContingencyOptions(ContingencyMode.NOMINAL, branch_warm_start="sampler", sampler_budget_s=120.0)
+    # Sampling under the broken dynamics from the crossing takes 0.02 - 0.1 s a sign here (the steering cancels
+    # the yaw drift): the budget only keeps a loaded machine from deciding the outcome.
+    opts = ContingencyOptions(ContingencyMode.NOMINAL, branch_warm_start="sampler", sampler_budget_s=30.0)
     assert opts.branch_warm_start is BranchWarmStart.SAMPLER  # names become enums
     ocp = ContingencyOCP(pb, opts, OCPOptions())
     tc, xc = ocp.branch_start(traj)
