@@ -29,19 +29,16 @@ def rk4_step(
 def rollout_constant(
     vehicle: Vehicle, x0: Array, u: Array, h: float, steps: int, sign: int | None = None
 ) -> Array:
-    """Propagate a batch of states under constant controls.
+    """Propagate a batch of states under constant controls (:func:`fly_steps`: RK4 steps of h [s]).
 
     x0: (..., 6), u: (..., 3) broadcastable, h: step [s]. Returns (steps + 1, ..., 6) including x0.
     """
-    x = np.broadcast_to(
-        np.asarray(x0, dtype=float), np.broadcast_shapes(np.shape(x0), np.shape(u)[:-1] + (6,))
-    )
-    out = np.empty((steps + 1,) + x.shape)
-    out[0] = x
-    for i in range(steps):
-        x = rk4_step(vehicle, x, u, u, u, h, sign)
-        out[i + 1] = x
-    return out
+    x0 = np.asarray(x0, dtype=float)
+    u = np.asarray(u, dtype=float)
+    batch = np.broadcast_shapes(x0.shape[:-1], u.shape[:-1])
+    x = np.broadcast_to(x0, batch + (6,))
+    held = np.broadcast_to(u, (steps,) + batch + (3,))
+    return fly_steps(vehicle, x, held, held, held, np.full(steps, float(h)), sign)
 
 
 def fine_steps(times: Array, step_s: float) -> list[int]:
@@ -53,8 +50,9 @@ def fine_steps(times: Array, step_s: float) -> list[int]:
 def fly_steps(
     vehicle: Vehicle, x0: Array, u0: Array, um: Array, u1: Array, h: Array, sign: int | None = None
 ) -> Array:
-    """:func:`rk4_step` after :func:`rk4_step` from ``x0`` (6,): step k of length ``h[k]`` [s] with the controls
-    ``u0[k], um[k], u1[k]`` (each (m, 3)) at its start, middle and end. Returns the states (m + 1, 6).
+    """:func:`rk4_step` after :func:`rk4_step` from ``x0`` (..., 6): step k of length ``h[k]`` [s] (h: (m,)) with
+    the controls ``u0[k], um[k], u1[k]`` (each (m, ..., 3)) at its start, middle and end. Returns the states
+    (m + 1, ..., 6): a batch of flights at once when x0 and the controls carry batch dimensions.
 
     Every step, in order, and not a shortcut: vectorised over the steps instead of looped, which the model's
     structure allows. ``f`` does not depend on the position, and its attitude and speed rows (psi, theta, v)
@@ -64,7 +62,7 @@ def fly_steps(
     additions in the same order as a loop (a test compares the two to 1e-12)."""
     x0 = np.asarray(x0, dtype=float)
     m = len(h)
-    hc = np.asarray(h, dtype=float)[:, None]
+    hc = np.asarray(h, dtype=float).reshape((m,) + (1,) * x0.ndim)
 
     def increments(x: Array) -> Array:
         """Every step's RK4 increment from its start states x (m, 6), as in :func:`rk4_step`."""
@@ -74,14 +72,21 @@ def fly_steps(
         k4 = vehicle.f(x + hc * k3, u1, sign)
         return (hc / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
-    # Pass 1: the attitude and speed rows' increments do not depend on the state (zeros stand in for it).
-    rows = slice(3, 6)
-    attitude = np.concatenate((x0[None, rows], increments(np.zeros((m, 6)))[:, rows]))
+    # Pass 1: the attitude and speed rows' increments do not depend on the state (zeros stand in for it), so
+    # each distinct control needs one evaluation (k2 and k3 share um; a zero-order hold passes one array).
+    shape = (m,) + x0.shape
+    rows = (..., slice(3, 6))
+    zeros = np.zeros(shape)
+    f0 = vehicle.f(zeros, u0, sign)[rows]
+    fm = f0 if um is u0 else vehicle.f(zeros, um, sign)[rows]
+    f1 = f0 if u1 is u0 else vehicle.f(zeros, u1, sign)[rows]
+    step = (hc / 6.0) * (f0 + 2.0 * fm + 2.0 * fm + f1)
+    attitude = np.concatenate((x0[None][rows], step))
     np.cumsum(attitude, axis=0, out=attitude)
     # Pass 2: every step from its true attitude and speed (the position does not enter f).
-    starts = np.zeros((m, 6))
-    starts[:, rows] = attitude[:-1]
-    states = np.concatenate((x0[None, :], increments(starts)))
+    starts = zeros
+    starts[rows] = attitude[:-1]
+    states = np.concatenate((x0[None], increments(starts)))
     np.cumsum(states, axis=0, out=states)
     return states
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kinopt.core.integrate import fine_steps, fly_hold, fly_steps, rk4_step
+from kinopt.core.integrate import fine_steps, fly_hold, fly_steps, rk4_step, rollout_constant
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import BrokenMotor, Vehicle
 
@@ -90,3 +90,16 @@ def test_steps_of_their_own_lengths_equal_the_loop(rng):
     for k in range(300):
         ref.append(rk4_step(broken, ref[-1], u[k], u[k], u[k], h[k]))
     np.testing.assert_allclose(fly_steps(broken, x0, u, u, u, h), np.asarray(ref), rtol=0, atol=1e-12)
+
+
+def test_batched_constant_rollouts_equal_the_loop(rng):
+    # The samplers' propagation: a batch of states (4, 5) under constant controls, broken dynamics.
+    x0 = rng.uniform(-1, 1, (4, 1, 6))
+    u = rng.uniform(-1, 1, (1, 5, 3))
+    out = rollout_constant(VEHICLE, x0, u, 0.05, 12, sign=1)
+    assert out.shape == (13, 4, 5, 6)
+    x = np.broadcast_to(x0, (4, 5, 6))
+    for k in range(12):
+        x = rk4_step(VEHICLE, x, u, u, u, 0.05, 1)
+        np.testing.assert_allclose(out[k + 1], x, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out[0], np.broadcast_to(x0, (4, 5, 6)))
