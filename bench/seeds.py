@@ -2,7 +2,7 @@
 
     python -m bench.seeds [--seeds 20] [--budget 5] [--workers 3] [--csv seeds.csv] [--md seeds.md]
 
-For each scene of ``bench.scenes`` x planner x seed: success within the budget, time to the seed [s] (for
+For each scene of ``bench.scenes`` (all twelve by default) x planner x seed: success within the budget, time to the seed [s] (for
 kinopt the whole ``solve``: the grid guide is rebuilt for every run - the cache is cleared - and the solution
 path's rewiring is included), seed duration [s], tree size. Every seed, kinopt's and OMPL's, is re-simulated by
 ``core.verify`` (RK4 at 10 ms, FCL): ``verified`` and the minimum clearance; OMPL checks validity only at its
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.scenes import SCENES
+from bench.scenes import ALL_SCENES as SCENES
 
 KINOPT = ("rrt", "birrt", "est")
 OMPL = ("ompl:RRT", "ompl:KPIECE1", "ompl:EST")
