@@ -236,7 +236,7 @@ class RecoveryOCP:
         n = BRAKE_INTERVALS
         h = dur / n
         accel = -math.copysign(b.accel_max, x0[5]) if self.brake_s > 0.0 else 0.0
-        omega = float(np.clip(-s * vehicle.broken.eps_psi, -b.omega_max, b.omega_max))
+        omega = float(np.clip(-vehicle.yaw_bias(s), -b.omega_max, b.omega_max))
         alpha = float(np.clip(-x0[4] / dur, -b.alpha_max, b.alpha_max))
         u = np.array([omega, alpha, accel])
         xs = [x0]
@@ -397,7 +397,7 @@ class RecoveryOCP:
                 [max(goal.radius - posed.goal_margin_m, 0.5 * goal.radius)],
                 vehicle.body.radii_array + posed.clearance_margin_m,
                 umax,
-                [posed.control_rate_weight, s * vehicle.broken.eps_psi],
+                [posed.control_rate_weight, vehicle.yaw_bias(s)],
                 obstacle_parameters(problem.scene),
                 np.full(nd, 1.0 / nd),
                 np.full(nr, 1.0 / nr),

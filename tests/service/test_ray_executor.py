@@ -16,7 +16,7 @@ from kinopt.core.errors import ErrorCode
 from kinopt.service.errors import ServiceErrorCode
 from kinopt.service.executor import PoolStats, WorkerConfig
 from kinopt.service.tasks import PlanTask, TaskOutcome
-from tests.conftest import lab_request
+from tests.conftest import lab_request, lab_request_with
 from tests.service.conftest import walled_request
 from tests.service.rayhead import RayHead
 
@@ -82,16 +82,9 @@ def executor(cluster: RayHead) -> Iterator[tuple[Any, Recorder]]:
     ex.shutdown()
 
 
-def _every_stage() -> dict[str, Any]:
-    """The lab request with its seed search never skipped: its events cover every stage."""
-    req = lab_request()
-    req.setdefault("options", {})["seed_skip_gap"] = None
-    return req
-
-
 def test_plans_with_events_in_order_warm_cache_and_affinity(executor: tuple[Any, Recorder]) -> None:
     ex, rec = executor
-    assert ex.submit("a", PlanTask(_every_stage()), 120.0)
+    assert ex.submit("a", PlanTask(lab_request_with(options__seed_skip_gap=None)), 120.0)
     rec.wait(lambda: "a" in rec.done, "the first plan")
     first = rec.done["a"]
     assert first.http_status == 200 and first.response is not None
@@ -108,7 +101,7 @@ def test_plans_with_events_in_order_warm_cache_and_affinity(executor: tuple[Any,
     misses = rec.pool[-1].nlp_misses
     assert misses > 0
     # the same scene again: the actor that planned in it takes it, and its cache answers (no new build)
-    assert ex.submit("b", PlanTask(_every_stage()), 120.0)
+    assert ex.submit("b", PlanTask(lab_request_with(options__seed_skip_gap=None)), 120.0)
     rec.wait(lambda: "b" in rec.done, "the second plan")
     assert ex.affinity_hits == 1
     second = rec.done["b"]

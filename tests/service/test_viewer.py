@@ -12,22 +12,15 @@ import pytest
 from kinopt.planning.format import PlanRequestModel, PlanResponseModel
 from kinopt.service.cli import main
 from kinopt.service.viewer import build_figure
-from tests.conftest import LAB_JSON, lab_request, walker_request
+from tests.conftest import LAB_JSON, lab_request, lab_request_with, walker_request
 from tests.service.conftest import check_viewer_page
-
-
-def _seeded_lab() -> dict[str, Any]:
-    """The lab request with the seed search never skipped, so that its plan carries a seed to draw."""
-    req = lab_request()
-    req.setdefault("options", {})["seed_skip_gap"] = None
-    return req
 
 
 @pytest.fixture(scope="module")
 def plan_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("plot")
     request, out = folder / "lab.json", folder / "plan.json"
-    request.write_text(json.dumps(_seeded_lab()))
+    request.write_text(json.dumps(lab_request_with(options__seed_skip_gap=None)))
     assert main(["plan", str(request), "--out", str(out)]) == 0
     return out
 
@@ -35,7 +28,9 @@ def plan_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.mark.slow
 def test_plan_file_carries_its_request(plan_file: Path) -> None:
     doc = json.loads(plan_file.read_text())
-    assert doc["request"] == PlanRequestModel.model_validate(_seeded_lab()).model_dump(mode="json")
+    assert doc["request"] == PlanRequestModel.model_validate(
+        lab_request_with(options__seed_skip_gap=None)
+    ).model_dump(mode="json")
     assert doc["seed"] is not None
     PlanResponseModel.model_validate(doc)
 
