@@ -9,6 +9,7 @@ import pytest
 
 from kinopt.core.errors import InvalidRequestError
 from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.planners.options import TreeOptions
 from kinopt.core.geometry.scene import Box, Room, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
 from kinopt.core.status import PlanStatus
@@ -86,7 +87,9 @@ def test_replan_avoids_an_updated_prediction(first: tuple[PlanningProblem, objec
 
 @pytest.mark.slow
 def test_escape_when_the_goal_stays_blocked_past_the_deadline() -> None:
-    # A box parked on the goal until t = 100 s: no plan to the goal can exist within the budget.
+    # A box parked on the goal until t = 100 s: no plan to the goal exists. The OCP from the guide proves its
+    # problem infeasible and the seed search exhausts its tree; neither depends on the wall clock, so the
+    # generous budget leaves the escape check its time however loaded the machine is.
     parked = MovingObstacle(
         (0.0, 100.0), ((9.0, 3.0, 1.5), (9.0, 3.0, 1.5)), size=(1.2, 1.2, 1.2), name="cart"
     )
@@ -95,8 +98,10 @@ def test_escape_when_the_goal_stays_blocked_past_the_deadline() -> None:
     )
     moving_start = (1.0, 3.0, 1.5, 0.0, 0.0, 0.8)
     problem = PlanningProblem(Scene(ROOM, moving=(parked, crossing)), moving_start, GOAL)
-    result = plan(problem, PlanOptions(seed=3, budget_s=1.0, escape_horizon_s=2.5))
+    options = PlanOptions(seed=3, budget_s=60.0, escape_horizon_s=2.5, rrt=TreeOptions(max_nodes=300))
+    result = plan(problem, options)
     assert result.status is PlanStatus.ESCAPE, result.reason
+    assert "no trajectory found with 300 nodes" in result.reason and "Infeasible" in result.reason
     traj = result.trajectory
     assert traj is not None and traj.duration >= 2.5 - 1e-9
     assert abs(traj.states[-1, 5]) <= 1e-6  # ends at rest
