@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
 from kinopt.core.vehicle import Body
 from kinopt.ocp.field import field_rows
@@ -94,6 +95,10 @@ def hermite_simpson_phase(
             last = half[:, -1] if tau_next is None else ca.fmax(half[:, -1], 0.5 * T * tau_next)
             knot_gap = ca.horzcat(ca.fmax(half[:, :-1], half[:, 1:]), last) if N > 1 else last
             gaps = ca.horzcat(knot_gap, half)
+            knot_centers = ca.Function("centers0", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(N)(
+                X[:, :-1]
+            )
+            mid_slack = _midpoint_slack(X, U, h, umax, yaw_bias, body)  # (n_sph, N)
         for j in range(n_sph):
             cj = centers[:, j::n_sph]
             if sum(counts):
@@ -102,7 +107,36 @@ def hermite_simpson_phase(
                 g_obs.append(ca.vec(field_rows(field, cj, required[j] + field_extra[j]).T))
             if n_moving:
                 assert moving is not None
-                rows = moving_constraints(cj, t_pts, gaps, moving_params, moving, required[j])
+                # At the midpoints, the chord's midpoint of the sphere centre at the two knots with the
+                # interpolation error bound added to the clearance (_midpoint_slack): cheap rows in the knots,
+                # where the collocation midpoint would bring both knots' dynamics into every moving row.
+                mids = 0.5 * (knot_centers[:, j::n_sph] + cj[:, :N])
+                req = ca.horzcat(ca.repmat(required[j], 1, N), required[j] + mid_slack[j, :])
+                rows = moving_constraints(
+                    ca.horzcat(cj[:, :N], mids), t_pts, gaps, moving_params, moving, req
+                )
                 g_obs.extend(ca.vec(row.T) for row in rows)
     dU = (U[:, 1:] - U[:, :-1]) / ca.repmat(umax, 1, N)
     return PhaseExpr(ca.vec(defects), Xmid, g_mid, g_obs, ca.sumsqr(dU), h)
+
+
+def _midpoint_slack(X: Any, U: Any, h: Any, umax: Any, yaw_bias: Any, body: Body) -> Any:
+    """(n_sph, N): a bound on how far each body sphere's centre at an interval's midpoint time lies from the
+    midpoint of its two knot positions [m].
+
+    Linear interpolation misses a C2 curve by at most h^2 / 8 max|c''| at the midpoint. The centre c = p + R o:
+    |p''| <= |v'| + |v| w <= a_max + v_hi w, with w = sqrt((omega_max + |yaw bias|)^2 + theta_rate_max^2) the
+    attitude rate and v_hi = (|v_k| + |v_k+1|) / 2 + a_max h / 2 the fastest speed on the interval (|v'| <=
+    a_max from either end); |(R o)''| <= |o| (w^2 + |w'|), the rates linear in time on the interval, so |w'| is
+    the change of the yaw and pitch rates over h."""
+    a_max = umax[2]
+    w = ca.sqrt((umax[0] + ca.fabs(yaw_bias)) ** 2 + umax[1] ** 2)
+    speed = ca.sqrt(X[5, :] ** 2 + 1e-12)
+    v_hi = 0.5 * (speed[:, :-1] + speed[:, 1:]) + 0.5 * a_max * h
+    p_slack = h * h / 8 * (a_max + v_hi * w)
+    d_rate = ca.sqrt((U[0, 1:] - U[0, :-1]) ** 2 + (U[1, 1:] - U[1, :-1]) ** 2 + 1e-12)
+    rows = []
+    for o in np.asarray(body.offsets, dtype=float):
+        r = float(np.linalg.norm(o))
+        rows.append(p_slack + r * (h * h / 8 * w * w + h / 8 * d_rate) if r > 0 else p_slack)
+    return ca.vertcat(*rows)

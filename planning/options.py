@@ -52,7 +52,8 @@ class PlanOptions:
     improve: keep the seed search going until its budget and keep the shortest seed
     ocp: the OCP's transcription and solver, for the refinement and the contingency plan alike
     refine_options: how each warm start is refined until it verifies
-    starts: the OCP warm starts to try, in order (see :class:`WarmStart`)
+    starts: the OCP warm starts to try, in order (see :class:`WarmStart`); None: by the scene
+        (:meth:`starts_for`)
     seed_budget_after_ocp_s: the seed search's budget once a verified refinement exists [s]
     seed_skip_gap: no seed search once a verified refinement is within this fraction of the lower bound (the
         optimum lies between the two: no other start can shorten it by more); None: always search (an
@@ -76,7 +77,7 @@ class PlanOptions:
     improve: bool = False
     ocp: OCPOptions = field(default_factory=OCPOptions)
     refine_options: RefineOptions = field(default_factory=RefineOptions)
-    starts: tuple[WarmStart, ...] = (WarmStart.GUIDE, WarmStart.SEED)
+    starts: tuple[WarmStart, ...] | None = None
     seed_budget_after_ocp_s: float = 3.0
     seed_skip_gap: float | None = 0.02
     contingency: ContingencyOptions = field(default_factory=ContingencyOptions)
@@ -91,7 +92,21 @@ class PlanOptions:
         object.__setattr__(self, "planner", PlannerKind(self.planner))
         object.__setattr__(self, "steering", Steering(self.steering))
         object.__setattr__(self, "lower_bound", LowerBoundKind(self.lower_bound))
-        object.__setattr__(self, "starts", tuple(WarmStart(s) for s in self.starts))
+        if self.starts is not None:
+            object.__setattr__(self, "starts", tuple(WarmStart(s) for s in self.starts))
+
+    def starts_for(self, problem: PlanningProblem, guide_blocked: bool = False) -> tuple[WarmStart, ...]:
+        """The warm starts for ``problem``, in order: ``starts`` when given; otherwise the guide first (the taut
+        path is the best start in a static scene and often ends the plan, ``seed_skip_gap``), unless
+        ``guide_blocked``: flown at its own timing, the taut path meets a moving obstacle (it knows nothing of
+        their timing; a cart parked on it makes its OCP infeasible after seconds of iterations). Then the
+        seed, found in space-time, goes first, and the guide is tried only if no verified refinement exists
+        after it."""
+        if self.starts is not None:
+            return self.starts
+        if guide_blocked and problem.scene.moving:
+            return (WarmStart.SEED, WarmStart.GUIDE)
+        return (WarmStart.GUIDE, WarmStart.SEED)
 
     def escape_enabled(self, problem: PlanningProblem) -> bool:
         """Whether the escape motion is computed for ``problem`` (see ``escape``)."""

@@ -16,6 +16,8 @@ import logging
 import math
 import time
 
+import numpy as np
+
 from kinopt.core.errors import ErrorCode, InvalidRequestError
 from kinopt.core.geometry.grid import straight_lower_bound
 from kinopt.core.problem import PlanningProblem
@@ -29,7 +31,7 @@ from kinopt.ocp.warm_start import guide_warm_start
 from kinopt.planning.contingency import contingency_stage
 from kinopt.planning.decision import decide, escape_wanted, first_feasible_s, timeline
 from kinopt.planning.options import PlanOptions, WarmStart
-from kinopt.planning.records import BoundRecord, Clock, GoalRecord, OCPRecord, Outcome, Records
+from kinopt.planning.records import BoundRecord, Clock, GoalRecord, OCPRecord, Outcome, Records, SeedRecord
 from kinopt.planning.resources import check_resources
 from kinopt.planning.result import PlanResult
 from kinopt.planning.stages import (
@@ -172,38 +174,30 @@ def plain_records(
     )
     if escape is not None:  # keep back the escape check, which the decision may need at the end
         work = _until(work, escape_check_cost_s(verifier, escape, options))
-    early = ocp_stage(
+    refinements = ocp_stage(
         problem, warm_starts if options.refine else (), options, verifier, work, progress, clock
     )
-    # The guide needs a free grid path; without one (the grid separates start and goal) it would only lead the
-    # OCP through walls.
-    if (
-        options.refine
-        and WarmStart.GUIDE in options.starts
-        and bound.bound.connected
-        and not work.should_stop()
-    ):
-        guide = guide_warm_start(problem, bound.bound.path)
-        early += ocp_stage(problem, (("guide", guide),), options, verifier, work, progress, clock)
-    if _near_the_bound(early, bound.bound.time_s, options.seed_skip_gap):
-        within = f"a verified refinement is within {options.seed_skip_gap:.1%} of the lower bound"
-        seed = skipped_seed(options, clock, within)
-    else:
-        seed = seed_stage(
-            problem,
-            options,
-            verifier,
-            work,
-            progress,
-            after_ocp=any(r.verified for r in early),
-            clock=clock,
-            expected_s=bound.bound.time_s,
-        )
-    warm = seed_warm_start(seed)
-    late: tuple[Refinement, ...] = ()
-    if not seed.cancelled and options.refine and WarmStart.SEED in options.starts and warm is not None:
-        late = ocp_stage(problem, (("seed", warm),), options, verifier, work, progress, clock)
-    ocp = OCPRecord(early + late, options.refine, bool(late), termination.cancelled)
+    seed: SeedRecord | None = None
+    from_seed = False
+    guide = guide_warm_start(problem, bound.bound.path) if bound.bound.connected else None
+    blocked = guide is not None and _blocked_at_its_own_timing(problem, guide)
+    for kind in _start_order(problem, options, blocked):
+        if kind is WarmStart.GUIDE:
+            # A guide that runs into a moving obstacle is only a last resort (see PlanOptions.starts_for).
+            last_resort = blocked and any(r.verified for r in refinements)
+            if guide is not None and not last_resort:
+                refinements += _guide_stage(
+                    problem, options, verifier, work, progress, clock, bound, guide, refinements
+                )
+            continue
+        seed = _seed_search(problem, options, verifier, work, progress, clock, bound, refinements)
+        warm = seed_warm_start(seed)
+        refine_seed = options.refine and WarmStart.SEED in options.starts_for(problem, blocked)
+        if not seed.cancelled and refine_seed and warm is not None:
+            refinements += ocp_stage(problem, (("seed", warm),), options, verifier, work, progress, clock)
+            from_seed = True
+    assert seed is not None  # _start_order always searches for a seed
+    ocp = OCPRecord(refinements, options.refine, from_seed, termination.cancelled)
     records = Records(bound, escape, seed, ocp)
     if escape_wanted(seed, ocp, escape):
         assert escape is not None
@@ -212,6 +206,72 @@ def plain_records(
         )
         records = dataclasses.replace(records, escape_check=check)
     return records
+
+
+def _start_order(problem: PlanningProblem, options: PlanOptions, blocked: bool) -> tuple[WarmStart, ...]:
+    """The stages after the given warm starts, in order: the guide's OCP and the seed search (with the OCP from
+    its seed), as ``options.starts_for`` orders them. The seed search always runs (its verified seed is the
+    fallback answer, ``seed_only``), last when ``starts`` leaves it out."""
+    order = options.starts_for(problem, blocked)
+    return order if WarmStart.SEED in order else (*order, WarmStart.SEED)
+
+
+def _blocked_at_its_own_timing(problem: PlanningProblem, guide: Trajectory) -> bool:
+    """Whether the guide, flown at its own (fastest) timing, meets a moving obstacle: its body's bounding sphere
+    at each of its samples against every moving obstacle posed at that sample's time."""
+    if not problem.scene.moving:
+        return False
+    d = problem.scene.moving_distance(guide.states[:, :3], guide.times)
+    return bool(np.any(d < problem.vehicle.body.bounding_radius))
+
+
+def _guide_stage(
+    problem: PlanningProblem,
+    options: PlanOptions,
+    verifier: Verifier,
+    work: Termination,
+    progress: ProgressSink | None,
+    clock: Clock,
+    bound: BoundRecord,
+    guide: Trajectory,
+    before: tuple[Refinement, ...],
+) -> tuple[Refinement, ...]:
+    """The OCP from the guide, unless refinement is off, the time is up, or a verified refinement is already
+    near the bound (``seed_skip_gap``)."""
+    if (
+        not options.refine
+        or work.should_stop()
+        or _near_the_bound(before, bound.bound.time_s, options.seed_skip_gap)
+    ):
+        return ()
+    return ocp_stage(problem, (("guide", guide),), options, verifier, work, progress, clock)
+
+
+def _seed_search(
+    problem: PlanningProblem,
+    options: PlanOptions,
+    verifier: Verifier,
+    work: Termination,
+    progress: ProgressSink | None,
+    clock: Clock,
+    bound: BoundRecord,
+    before: tuple[Refinement, ...],
+) -> SeedRecord:
+    """The seed search, skipped when a verified refinement is already near the bound (``seed_skip_gap``) and
+    given ``seed_budget_after_ocp_s`` when a verified one exists at all."""
+    if _near_the_bound(before, bound.bound.time_s, options.seed_skip_gap):
+        within = f"a verified refinement is within {options.seed_skip_gap:.1%} of the lower bound"
+        return skipped_seed(options, clock, within)
+    return seed_stage(
+        problem,
+        options,
+        verifier,
+        work,
+        progress,
+        after_ocp=any(r.verified for r in before),
+        clock=clock,
+        expected_s=bound.bound.time_s,
+    )
 
 
 def _near_the_bound(refinements: tuple[Refinement, ...], bound_s: float, gap: float | None) -> bool:
