@@ -98,7 +98,7 @@ def hermite_simpson_phase(
             knot_centers = ca.Function("centers0", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(N)(
                 X[:, :-1]
             )
-            mid_slack = _midpoint_slack(X, U, h, umax, yaw_bias, body)  # (n_sph, N)
+            mid_slack = midpoint_slack(X, U, h, umax, yaw_bias, body)  # (n_sph, N)
         for j in range(n_sph):
             cj = centers[:, j::n_sph]
             if sum(counts):
@@ -108,7 +108,7 @@ def hermite_simpson_phase(
             if n_moving:
                 assert moving is not None
                 # At the midpoints, the chord's midpoint of the sphere centre at the two knots with the
-                # interpolation error bound added to the clearance (_midpoint_slack): cheap rows in the knots,
+                # interpolation error bound added to the clearance (midpoint_slack): cheap rows in the knots,
                 # where the collocation midpoint would bring both knots' dynamics into every moving row.
                 mids = 0.5 * (knot_centers[:, j::n_sph] + cj[:, :N])
                 req = ca.horzcat(ca.repmat(required[j], 1, N), required[j] + mid_slack[j, :])
@@ -120,7 +120,7 @@ def hermite_simpson_phase(
     return PhaseExpr(ca.vec(defects), Xmid, g_mid, g_obs, ca.sumsqr(dU), h)
 
 
-def _midpoint_slack(X: Any, U: Any, h: Any, umax: Any, yaw_bias: Any, body: Body) -> Any:
+def midpoint_slack(X: Any, U: Any, h: Any, umax: Any, yaw_bias: Any, body: Body) -> Any:
     """(n_sph, N): a bound on how far each body sphere's centre at an interval's midpoint time lies from the
     midpoint of its two knot positions [m].
 

@@ -58,6 +58,8 @@ class PlanOptions:
     seed_skip_gap: no seed search once a verified refinement is within this fraction of the lower bound (the
         optimum lies between the two: no other start can shorten it by more); None: always search (an
         answer that must carry a seed, for ``seed_only`` comparisons or the export of its ``seed`` part)
+    moving_first_answer: among moving obstacles, answer with the first verified refinement (no second start):
+        the predictions age while a second start shaves a few per cent, and every replan refines again
     contingency: the contingency plan for a rope plane (mode ``none``: none)
     lower_bound: ``grid`` or ``straight`` (see :class:`LowerBoundKind`)
     escape: compute a safe escape motion alongside the search (None: when the scene moves or the start does)
@@ -80,6 +82,7 @@ class PlanOptions:
     starts: tuple[WarmStart, ...] | None = None
     seed_budget_after_ocp_s: float = 3.0
     seed_skip_gap: float | None = 0.02
+    moving_first_answer: bool = True
     contingency: ContingencyOptions = field(default_factory=ContingencyOptions)
     lower_bound: LowerBoundKind = LowerBoundKind.GRID
     escape: bool | None = None
@@ -98,8 +101,9 @@ class PlanOptions:
     def starts_for(self, problem: PlanningProblem, guide_blocked: bool = False) -> tuple[WarmStart, ...]:
         """The warm starts for ``problem``, in order: ``starts`` when given; otherwise the guide first (the taut
         path is the best start in a static scene and often ends the plan, ``seed_skip_gap``), unless
-        ``guide_blocked``: flown at its own timing, the taut path meets a moving obstacle (it knows nothing of
-        their timing; a cart parked on it makes its OCP infeasible after seconds of iterations). Then the
+        ``guide_blocked``: flown at its own timing, the taut path meets a moving obstacle that stays there (it
+        knows nothing of their timing; a cart parked on it makes its OCP infeasible after seconds of
+        iterations). Then the
         seed, found in space-time, goes first, and the guide is tried only if no verified refinement exists
         after it."""
         if self.starts is not None:

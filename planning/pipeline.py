@@ -180,15 +180,19 @@ def plain_records(
     seed: SeedRecord | None = None
     from_seed = False
     guide = guide_warm_start(problem, bound.bound.path) if bound.bound.connected else None
-    blocked = guide is not None and _blocked_at_its_own_timing(problem, guide)
+    blocked = guide is not None and _guide_held_up(problem, guide)
     for kind in _start_order(problem, options, blocked):
         if kind is WarmStart.GUIDE:
-            # A guide that runs into a moving obstacle is only a last resort (see PlanOptions.starts_for).
+            # A guide held up by a moving obstacle is only a last resort (see PlanOptions.starts_for).
             last_resort = blocked and any(r.verified for r in refinements)
-            if guide is not None and not last_resort:
+            if guide is not None and not last_resort and not _answer_now(problem, options, refinements):
                 refinements += _guide_stage(
                     problem, options, verifier, work, progress, clock, bound, guide, refinements
                 )
+            continue
+        if _answer_now(problem, options, refinements):
+            why = "among moving obstacles the first verified refinement answers (options.moving_first_answer)"
+            seed = skipped_seed(options, clock, why)
             continue
         seed = _seed_search(problem, options, verifier, work, progress, clock, bound, refinements)
         warm = seed_warm_start(seed)
@@ -216,13 +220,31 @@ def _start_order(problem: PlanningProblem, options: PlanOptions, blocked: bool) 
     return order if WarmStart.SEED in order else (*order, WarmStart.SEED)
 
 
-def _blocked_at_its_own_timing(problem: PlanningProblem, guide: Trajectory) -> bool:
-    """Whether the guide, flown at its own (fastest) timing, meets a moving obstacle: its body's bounding sphere
-    at each of its samples against every moving obstacle posed at that sample's time."""
-    if not problem.scene.moving:
-        return False
-    d = problem.scene.moving_distance(guide.states[:, :3], guide.times)
-    return bool(np.any(d < problem.vehicle.body.bounding_radius))
+# An obstacle that moves less than STANDING_M over the HELD_UP_S after the guide meets it is standing on the
+# guide's path (parked, or waiting), not crossing it [m, s].
+HELD_UP_S = 1.0
+STANDING_M = 0.05
+
+
+def _guide_held_up(problem: PlanningProblem, guide: Trajectory) -> bool:
+    """Whether, flown at its own (fastest) timing, the guide meets a moving obstacle standing on its path: the
+    body's bounding sphere at each of the guide's samples against each moving obstacle posed at the sample's
+    time, which then moves less than ``STANDING_M`` in ``HELD_UP_S``. A crossing obstacle does not count: the
+    guide's OCP clears it by slowing down a little; it cannot find the wait a parked one needs."""
+    pos, times, r = guide.states[:, :3], guide.times, problem.vehicle.body.bounding_radius
+    for ob in problem.scene.moving:
+        met = ob.signed_distance(pos, times) < r
+        if not met.any():
+            continue
+        moved = np.linalg.norm(ob.center_at(times[met] + HELD_UP_S) - ob.center_at(times[met]), axis=-1)
+        if np.any(moved < STANDING_M):
+            return True
+    return False
+
+
+def _answer_now(problem: PlanningProblem, options: PlanOptions, refinements: tuple[Refinement, ...]) -> bool:
+    """Whether a verified refinement among moving obstacles ends the search (``options.moving_first_answer``)."""
+    return options.moving_first_answer and bool(problem.scene.moving) and any(r.verified for r in refinements)
 
 
 def _guide_stage(

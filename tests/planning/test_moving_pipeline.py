@@ -38,6 +38,10 @@ def test_plan_waits_for_the_window_to_clear() -> None:
     flown = Verifier(problem).fly(traj)
     t_pass = float(flown.times[np.argmax(flown.states[:, 0] >= 5.0)])
     assert t_pass > 7.0  # through the window only once the cart has started to leave
+    # The taut path at its own timing meets the cart in the window: the seed (found in space-time) is refined
+    # first, and once it verifies the guide is not tried at all (its OCP would start inside the cart).
+    assert result.ocp_stage is not None and [s.start for s in result.ocp_stage.starts] == ["seed"]
+    assert [s.stage for s in result.timeline].index("seed") < [s.stage for s in result.timeline].index("ocp")
     assert traj.duration < 14.0  # it waits, but not for ever
     # Without the cart the same request is about 5 s faster: the wait is real.
     free = dataclasses.replace(problem, scene=Scene(ROOM, WALL))
@@ -53,9 +57,29 @@ def test_plan_against_moving_obstacles_differs_from_frozen() -> None:
     r_moving = plan(moving, PlanOptions(seed=0, budget_s=20.0))
     r_frozen = plan(frozen, PlanOptions(seed=0, budget_s=20.0))
     assert r_moving.status is PlanStatus.OPTIMAL and r_frozen.status is PlanStatus.OPTIMAL
+    # Gone before the drone gets there, the obstacle does not block the taut path at its own timing: the guide
+    # is refined first, as in a static scene.
+    assert r_moving.ocp_stage is not None and r_moving.ocp_stage.starts[0].start == "guide"
     assert r_moving.trajectory is not None and r_frozen.trajectory is not None
     # Moving: straight through where the obstacle was (it has gone by then): the closed form 8 - 0.3 + 1 s.
     assert abs(r_moving.duration_s - 8.7) < 0.05  # type: ignore[operator]
     assert not Verifier(frozen).verify(r_moving.trajectory).collision_free
     # Frozen: a detour, which is slower.
     assert r_frozen.duration_s > r_moving.duration_s + 0.02  # type: ignore[operator]
+
+
+def test_the_start_order_follows_the_scene_unless_given() -> None:
+    from kinopt.planning.options import WarmStart
+
+    cart = MovingObstacle((0.0, 9.0), ((5.0, 3.0, 1.5), (5.0, 3.0, 1.5)), size=(0.6, 1.2, 1.2))
+    moving = PlanningProblem(
+        Scene(ROOM, WALL, moving=(cart,)), (0.6, 3.0, 1.5, 0, 0, 0), GoalRegion((9.4, 3.0, 1.5), 0.3)
+    )
+    static = dataclasses.replace(moving, scene=Scene(ROOM, WALL))
+    default = PlanOptions()
+    assert default.starts_for(static) == (WarmStart.GUIDE, WarmStart.SEED)
+    assert default.starts_for(static, guide_blocked=True) == (WarmStart.GUIDE, WarmStart.SEED)
+    assert default.starts_for(moving) == (WarmStart.GUIDE, WarmStart.SEED)
+    assert default.starts_for(moving, guide_blocked=True) == (WarmStart.SEED, WarmStart.GUIDE)
+    given = PlanOptions(starts=("guide",))
+    assert given.starts_for(moving, guide_blocked=True) == (WarmStart.GUIDE,)
