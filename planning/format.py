@@ -502,6 +502,11 @@ class OptionsModel(_Model):
         description="no seed search once a verified refinement is within this fraction of the lower bound "
         "(the optimum lies between them); null: always search, so that the answer carries a seed",
     )
+    moving_first_answer: Bool = Field(
+        default=True,
+        description="among moving obstacles, answer with the first verified refinement, without a second warm "
+        "start (the predictions age while it shaves a few per cent; every replan refines again)",
+    )
 
 
 class PlanRequestModel(_Model):
@@ -847,6 +852,7 @@ def to_options(model: OptionsModel) -> PlanOptions:
         escape_horizon_s=o.escape_horizon_s,
         escape_hold_s=o.escape_hold_s,
         seed_skip_gap=o.seed_skip_gap,
+        moving_first_answer=o.moving_first_answer,
     )
 
 
@@ -868,6 +874,7 @@ def options_model(options: PlanOptions) -> OptionsModel:
         escape_horizon_s=options.escape_horizon_s,
         escape_hold_s=options.escape_hold_s,
         seed_skip_gap=options.seed_skip_gap,
+        moving_first_answer=options.moving_first_answer,
     )
 
 

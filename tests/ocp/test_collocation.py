@@ -10,8 +10,9 @@ from kinopt.core.vehicle import Body, Bounds, BrokenMotor, Vehicle
 from kinopt.ocp.collocation import midpoint_slack
 
 # A fast-turning, slowly-accelerating vehicle with an offset sphere: every term of the bound matters here (the
-# turn at speed beats the acceleration, and the offset sphere's swing while hovering beats both).
-BOUNDS = Bounds(omega_max=2.0, alpha_max=1.5, accel_max=0.1, theta_max=1.2, speed_max=1.0)
+# turn at speed beats the acceleration, the yaw drift adds to the turn, and the offset sphere's swing while
+# hovering beats both).
+BOUNDS = Bounds(omega_max=2.0, alpha_max=0.2, accel_max=0.1, theta_max=1.2, speed_max=1.0)
 BODY = Body(((0.0, 0.0, 0.0), (0.3, 0.0, 0.1)), (0.15, 0.1))
 
 
@@ -67,3 +68,39 @@ def test_a_single_centred_sphere_needs_only_the_path_term() -> None:
     w = np.hypot(umax[0], umax[1])
     expected = h * h / 8 * (umax[2] + (1.0 + 0.5 * umax[2] * h) * w)
     assert abs(float(fn(X, np.zeros((3, 2)), h, umax, 0.0)) - expected) <= 1e-12
+
+
+def test_the_moving_row_at_a_midpoint_is_the_chord_midpoint_less_the_slack() -> None:
+    """One interval on a turn past a standing sphere: the midpoint's moving row is exactly the chord midpoint's
+    distance less the clearance it needs, the slack added to it (``ocp.obstacles.moving_constraint``)."""
+    from kinopt.core.geometry.moving import MovingObstacle
+    from kinopt.core.geometry.scene import Room, Scene
+    from kinopt.ocp.collocation import hermite_simpson_phase
+    from kinopt.ocp.obstacles import SMOOTHING_M, moving_parameters, moving_shape
+
+    room = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
+    ball = MovingObstacle((0.0, 20.0), ((3.0, 3.6, 1.5), (3.0, 3.6, 1.5)), radius=0.3)
+    scene = Scene(room, moving=(ball,))
+    shape = moving_shape(scene)
+    params = moving_parameters(scene, shape, 1.0)
+    bounds, body = Bounds(), Body()
+    X = np.array([[2.5, 3.0, 1.5, 0.3, 0.0, 1.0], [3.4, 3.2, 1.5, 0.6, 0.0, 1.0]]).T
+    U = np.array([[0.5, 0.0, 0.0], [0.5, 0.0, 0.2]]).T
+    T, required = 0.3, 0.25
+    ph = hermite_simpson_phase(
+        ca.DM(X), ca.DM(U), ca.DM(T), ca.DM([1.0]), 0.0, ca.DM(bounds.control_max), ca.DM.zeros(0, 1),
+        (0, 0, 0), body, ca.DM([required]), shape, ca.DM(params),
+    )  # fmt: skip
+    knot_row, mid_row = (float(v) for v in ca.evalf(ph.g_obs[0]).full().ravel())
+    slack = float(ca.evalf(midpoint_slack(ca.DM(X), ca.DM(U), T, bounds.control_max, 0.0, body)))
+    assert 0.01 < slack < 0.02  # 1 - 2 cm on a 0.3 s interval, about the default mesh
+    mid = 0.5 * (X[:3, 0] + X[:3, 1])
+    centre = np.array([3.0, 3.6, 1.5])
+    L = 0.5 * T * 1.0  # half an interval at v_body + 0 (the ball stands still)
+    need = np.sqrt((0.3 + required + slack) ** 2 + 0.25 * L * L) + SMOOTHING_M
+    dist = np.sqrt(np.sum((mid - centre) ** 2) + SMOOTHING_M**2)
+    assert abs(mid_row - (dist - need)) <= 1e-9
+    # The knot row takes the knot itself, with no slack, and the longer half-gap on both sides.
+    need_k = np.sqrt((0.3 + required) ** 2 + 0.25 * L * L) + SMOOTHING_M
+    dist_k = np.sqrt(np.sum((X[:3, 1] - centre) ** 2) + SMOOTHING_M**2)
+    assert abs(knot_row - (dist_k - need_k)) <= 1e-9

@@ -119,8 +119,9 @@ def test_every_phase_keeps_clear_of_the_ball_at_its_own_scene_time(moving_pb, mo
     for sign in (1, -1):
         b = c.branch(sign)
         # The ball is what limits the broken branches: they wait for it, just clear (by the margin, the moving
-        # allowance and the between-points one), about 0.4 s later than without.
-        assert 0.01 <= b.certificate.min_clearance_m < 0.05
+        # allowance, the between-points one and the chord slack at the midpoints: about 1.4 cm on these 0.33 s
+        # intervals), about 0.4 s later than without.
+        assert 0.01 <= b.certificate.min_clearance_m < 0.065
         assert b.duration_s == pytest.approx(6.60, abs=0.03)
         assert b.duration_s > STATIC[ContingencyMode.NOMINAL][1][1] + 0.3
 

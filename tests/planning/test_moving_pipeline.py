@@ -83,3 +83,38 @@ def test_the_start_order_follows_the_scene_unless_given() -> None:
     assert default.starts_for(moving, guide_blocked=True) == (WarmStart.SEED, WarmStart.GUIDE)
     given = PlanOptions(starts=("guide",))
     assert given.starts_for(moving, guide_blocked=True) == (WarmStart.GUIDE,)
+
+
+@pytest.mark.parametrize("first_answer", [True, False])
+def test_among_moving_obstacles_the_first_verified_answer_ends_the_plan_unless_asked(
+    first_answer: bool,
+) -> None:
+    # The bench's window near a corner, 5 % above the bound (turns the bound cannot see): a static scene would
+    # search for a seed for a second start. A walker along the far wall moves the scene without blocking it.
+    from bench.scenes import wall_window
+    from kinopt.planning.format import load_request
+
+    static, _ = load_request(wall_window())
+    walker = MovingObstacle.constant_velocity(
+        (1.0, 5.6, 0.4), (0.3, 0.0, 0.0), ROOM, radius=0.2, name="walker"
+    )
+    problem = dataclasses.replace(static, scene=dataclasses.replace(static.scene, moving=(walker,)))
+    result = plan(problem, PlanOptions(seed=0, budget_s=30.0, moving_first_answer=first_answer))
+    assert result.status is PlanStatus.OPTIMAL, result.reason
+    assert result.duration_s > 1.02 * result.lower_bound.time_s  # type: ignore[operator]
+    starts = [s.start for s in result.ocp_stage.starts]  # type: ignore[union-attr]
+    if first_answer:
+        assert starts == ["guide"] and result.seed is None
+        assert "moving_first_answer" in result.seed_stage.skipped
+    else:
+        assert starts == ["guide", "seed"] and result.seed_stage.attempts >= 1
+
+
+def test_the_request_format_carries_moving_first_answer() -> None:
+    from kinopt.planning.format import load_request, options_model
+    from tests.conftest import lab_request_with
+
+    _, options = load_request(lab_request_with(options__moving_first_answer=False))
+    assert options.moving_first_answer is False
+    assert options_model(options).moving_first_answer is False
+    assert load_request(lab_request_with())[1].moving_first_answer is True
