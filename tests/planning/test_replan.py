@@ -9,8 +9,8 @@ import pytest
 
 from kinopt.core.errors import InvalidRequestError
 from kinopt.core.geometry.moving import AfterLast, MovingObstacle
-from kinopt.core.planners.options import TreeOptions
 from kinopt.core.geometry.scene import Box, Room, Scene
+from kinopt.core.planners.options import TreeOptions
 from kinopt.core.problem import GoalRegion, PlanningProblem
 from kinopt.core.status import PlanStatus
 from kinopt.core.verify import Verifier
