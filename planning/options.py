@@ -58,6 +58,8 @@ class PlanOptions:
     seed_skip_gap: no seed search once a verified refinement is within this fraction of the lower bound (the
         optimum lies between the two: no other start can shorten it by more); None: always search (an
         answer that must carry a seed, for ``seed_only`` comparisons or the export of its ``seed`` part)
+    seed_retry_factor: a verified seed longer than this many times the lower bound gets one more search, no
+        longer than the first took, and the shorter seed is kept (None: the first seed stands)
     moving_first_answer: among moving obstacles, answer with the first verified refinement (no second start):
         the predictions age while a second start shaves a few per cent, and every replan refines again
     contingency: the contingency plan for a rope plane (mode ``none``: none)
@@ -82,6 +84,7 @@ class PlanOptions:
     starts: tuple[WarmStart, ...] | None = None
     seed_budget_after_ocp_s: float = 3.0
     seed_skip_gap: float | None = 0.02
+    seed_retry_factor: float | None = 2.0
     moving_first_answer: bool = True
     contingency: ContingencyOptions = field(default_factory=ContingencyOptions)
     lower_bound: LowerBoundKind = LowerBoundKind.GRID

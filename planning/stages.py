@@ -285,9 +285,22 @@ def seed_stage(
             stop_reason = f"a seed was found but its {exc.message}"
             break
         if cert.passed:
-            found = (res, cert, fl)
-            emit(progress, EventKind.SEED_FOUND, "seed", duration_s=res.trajectory.duration, nodes=res.nodes)
-            break
+            if found is None or res.trajectory.duration < found[0].trajectory.duration:
+                found = (res, cert, fl)
+                emit(
+                    progress,
+                    EventKind.SEED_FOUND,
+                    "seed",
+                    duration_s=res.trajectory.duration,
+                    nodes=res.nodes,
+                )
+            if not _worth_another_seed(options, found[0].trajectory.duration, expected_s, attempts):
+                break
+            # A seed far longer than the bound wanders (a wait in the wrong place, a loop), and the OCP from it
+            # takes three to five times the iterations: one more search, no longer than this one took.
+            spent = time.perf_counter() - t0
+            seed_term = Termination(min(seed_term.deadline, time.monotonic() + spent), seed_term.cancel)
+            continue
         log.warning("seed attempt %d failed verification: %s", attempts, cert.reason)
         stop_reason = f"seeds failed verification: {cert.reason}"
     seed_time = time.perf_counter() - t0
@@ -312,6 +325,13 @@ def _nodes(exc: Exception) -> int:
 
 def _iterations(exc: Exception) -> int:
     return exc.iterations if isinstance(exc, SearchStopped | SearchExhausted) else 0
+
+
+def _worth_another_seed(options: PlanOptions, duration_s: float, expected_s: float, attempts: int) -> bool:
+    """Whether a verified seed of ``duration_s`` [s] is long enough against the lower bound ``expected_s`` [s]
+    (``options.seed_retry_factor``) for one more search (after the first attempt only)."""
+    factor = options.seed_retry_factor
+    return factor is not None and attempts == 1 and duration_s > factor * max(expected_s, 1e-9)
 
 
 def seed_warm_start(seed: SeedRecord) -> Trajectory | None:
