@@ -297,9 +297,10 @@ def seed_stage(
             if not _worth_another_seed(options, found[0].trajectory.duration, expected_s, attempts):
                 break
             # A seed far longer than the bound wanders (a wait in the wrong place, a loop), and the OCP from it
-            # takes three to five times the iterations: one more search, no longer than this one took.
-            spent = time.perf_counter() - t0
-            seed_term = Termination(min(seed_term.deadline, time.monotonic() + spent), seed_term.cancel)
+            # takes three to five times the iterations: one more search with at most the nodes this one grew (a
+            # node cap, not a time cap, so that the same request and seed give the same seed).
+            retry = replace(options, rrt=replace(options.rrt, max_nodes=max(res.nodes, 2)))
+            planner = make_planner(options.planner, retry, problem)
             continue
         log.warning("seed attempt %d failed verification: %s", attempts, cert.reason)
         stop_reason = f"seeds failed verification: {cert.reason}"
