@@ -118,3 +118,25 @@ def test_the_request_format_carries_moving_first_answer() -> None:
     assert options.moving_first_answer is False
     assert options_model(options).moving_first_answer is False
     assert load_request(lab_request_with())[1].moving_first_answer is True
+
+
+@pytest.mark.parametrize("factor", [None, 2.0])
+def test_a_seed_over_twice_the_bound_gets_one_more_search_capped_by_its_nodes(factor: float | None) -> None:
+    # The bench's gate, random seed 6: the first seed waits for the window in a 61 s wander (6.4 x the bound),
+    # from which the OCP needs 150 iterations; a second search with as many nodes finds a 35 s one.
+    from bench.moving import gate
+
+    problem = gate(6)
+    options = PlanOptions(seed=6, budget_s=60.0, refine=False, seed_retry_factor=factor)
+    first = plan(problem, dataclasses.replace(options, seed_retry_factor=None))
+    res = plan(problem, options)
+    assert res.status is PlanStatus.SEED_ONLY and first.seed is not None and res.seed is not None
+    bound = res.lower_bound.time_s
+    assert first.seed.duration > 2.0 * bound and first.seed_stage.attempts == 1
+    if factor is None:
+        assert res.seed_stage.attempts == 1 and res.seed.duration == first.seed.duration
+    else:
+        assert res.seed_stage.attempts == 2 and res.seed.duration < 0.7 * first.seed.duration
+        # The second search grew no more nodes than the first.
+        assert res.seed_stage.nodes <= 2 * first.seed_stage.nodes
+    assert res.certificate is not None and res.certificate.passed
