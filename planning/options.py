@@ -101,17 +101,16 @@ class PlanOptions:
         if self.starts is not None:
             object.__setattr__(self, "starts", tuple(WarmStart(s) for s in self.starts))
 
-    def starts_for(self, problem: PlanningProblem, guide_blocked: bool = False) -> tuple[WarmStart, ...]:
+    def starts_for(self, problem: PlanningProblem, guide_held_up: bool = False) -> tuple[WarmStart, ...]:
         """The warm starts for ``problem``, in order: ``starts`` when given; otherwise the guide first (the taut
         path is the best start in a static scene and often ends the plan, ``seed_skip_gap``), unless
-        ``guide_blocked``: flown at its own timing, the taut path meets a moving obstacle that stays there (it
+        ``guide_held_up``: flown at its own timing, the taut path meets a moving obstacle standing on it (it
         knows nothing of their timing; a cart parked on it makes its OCP infeasible after seconds of
-        iterations). Then the
-        seed, found in space-time, goes first, and the guide is tried only if no verified refinement exists
-        after it."""
+        iterations). Then the seed, found in space-time, goes first, and the guide is tried only if no verified
+        refinement exists after it."""
         if self.starts is not None:
             return self.starts
-        if guide_blocked and problem.scene.moving:
+        if guide_held_up and problem.scene.moving:
             return (WarmStart.SEED, WarmStart.GUIDE)
         return (WarmStart.GUIDE, WarmStart.SEED)
 

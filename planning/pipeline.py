@@ -179,12 +179,15 @@ def plain_records(
     )
     seed: SeedRecord | None = None
     from_seed = False
-    guide = guide_warm_start(problem, bound.bound.path) if bound.bound.connected else None
-    blocked = guide is not None and _guide_held_up(problem, guide)
-    for kind in _start_order(problem, options, blocked):
+    # The guide needs a free grid path; without one (the grid separates start and goal) it would only lead the
+    # OCP through walls.
+    connected = options.refine and bound.bound.connected
+    guide = guide_warm_start(problem, bound.bound.path) if connected else None
+    held_up = guide is not None and _guide_held_up(problem, guide)
+    for kind in _start_order(problem, options, held_up):
         if kind is WarmStart.GUIDE:
             # A guide held up by a moving obstacle is only a last resort (see PlanOptions.starts_for).
-            last_resort = blocked and any(r.verified for r in refinements)
+            last_resort = held_up and any(r.verified for r in refinements)
             if guide is not None and not last_resort and not _answer_now(problem, options, refinements):
                 refinements += _guide_stage(
                     problem, options, verifier, work, progress, clock, bound, guide, refinements
@@ -196,7 +199,7 @@ def plain_records(
             continue
         seed = _seed_search(problem, options, verifier, work, progress, clock, bound, refinements)
         warm = seed_warm_start(seed)
-        refine_seed = options.refine and WarmStart.SEED in options.starts_for(problem, blocked)
+        refine_seed = options.refine and WarmStart.SEED in options.starts_for(problem, held_up)
         if not seed.cancelled and refine_seed and warm is not None:
             refinements += ocp_stage(problem, (("seed", warm),), options, verifier, work, progress, clock)
             from_seed = True
@@ -212,11 +215,11 @@ def plain_records(
     return records
 
 
-def _start_order(problem: PlanningProblem, options: PlanOptions, blocked: bool) -> tuple[WarmStart, ...]:
+def _start_order(problem: PlanningProblem, options: PlanOptions, held_up: bool) -> tuple[WarmStart, ...]:
     """The stages after the given warm starts, in order: the guide's OCP and the seed search (with the OCP from
     its seed), as ``options.starts_for`` orders them. The seed search always runs (its verified seed is the
     fallback answer, ``seed_only``), last when ``starts`` leaves it out."""
-    order = options.starts_for(problem, blocked)
+    order = options.starts_for(problem, held_up)
     return order if WarmStart.SEED in order else (*order, WarmStart.SEED)
 
 

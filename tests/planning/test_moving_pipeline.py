@@ -78,11 +78,11 @@ def test_the_start_order_follows_the_scene_unless_given() -> None:
     static = dataclasses.replace(moving, scene=Scene(ROOM, WALL))
     default = PlanOptions()
     assert default.starts_for(static) == (WarmStart.GUIDE, WarmStart.SEED)
-    assert default.starts_for(static, guide_blocked=True) == (WarmStart.GUIDE, WarmStart.SEED)
+    assert default.starts_for(static, guide_held_up=True) == (WarmStart.GUIDE, WarmStart.SEED)
     assert default.starts_for(moving) == (WarmStart.GUIDE, WarmStart.SEED)
-    assert default.starts_for(moving, guide_blocked=True) == (WarmStart.SEED, WarmStart.GUIDE)
+    assert default.starts_for(moving, guide_held_up=True) == (WarmStart.SEED, WarmStart.GUIDE)
     given = PlanOptions(starts=("guide",))
-    assert given.starts_for(moving, guide_blocked=True) == (WarmStart.GUIDE,)
+    assert given.starts_for(moving, guide_held_up=True) == (WarmStart.GUIDE,)
 
 
 @pytest.mark.parametrize("first_answer", [True, False])
