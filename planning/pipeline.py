@@ -184,20 +184,19 @@ def plain_records(
     connected = options.refine and bound.bound.connected
     guide = guide_warm_start(problem, bound.bound.path) if connected else None
     held_up = guide is not None and _guide_held_up(problem, guide)
+    stages = _Stages(problem, options, verifier, work, progress, clock, bound)
     for kind in _start_order(problem, options, held_up):
         if kind is WarmStart.GUIDE:
             # A guide held up by a moving obstacle is only a last resort (see PlanOptions.starts_for).
             last_resort = held_up and any(r.verified for r in refinements)
             if guide is not None and not last_resort and not _answer_now(problem, options, refinements):
-                refinements += _guide_stage(
-                    problem, options, verifier, work, progress, clock, bound, guide, refinements
-                )
+                refinements += stages.guide(guide, refinements)
             continue
         if _answer_now(problem, options, refinements):
             why = "among moving obstacles the first verified refinement answers (options.moving_first_answer)"
             seed = skipped_seed(options, clock, why)
             continue
-        seed = _seed_search(problem, options, verifier, work, progress, clock, bound, refinements)
+        seed = stages.seed(refinements)
         warm = seed_warm_start(seed)
         refine_seed = options.refine and WarmStart.SEED in options.starts_for(problem, held_up)
         if not seed.cancelled and refine_seed and warm is not None:
@@ -250,53 +249,47 @@ def _answer_now(problem: PlanningProblem, options: PlanOptions, refinements: tup
     return options.moving_first_answer and bool(problem.scene.moving) and any(r.verified for r in refinements)
 
 
-def _guide_stage(
-    problem: PlanningProblem,
-    options: PlanOptions,
-    verifier: Verifier,
-    work: Termination,
-    progress: ProgressSink | None,
-    clock: Clock,
-    bound: BoundRecord,
-    guide: Trajectory,
-    before: tuple[Refinement, ...],
-) -> tuple[Refinement, ...]:
-    """The OCP from the guide, unless refinement is off, the time is up, or a verified refinement is already
-    near the bound (``seed_skip_gap``)."""
-    if (
-        not options.refine
-        or work.should_stop()
-        or _near_the_bound(before, bound.bound.time_s, options.seed_skip_gap)
-    ):
-        return ()
-    return ocp_stage(problem, (("guide", guide),), options, verifier, work, progress, clock)
+@dataclasses.dataclass(frozen=True)
+class _Stages:
+    """What the guide's OCP and the seed search share within one plain plan (``work``: their termination)."""
 
+    problem: PlanningProblem
+    options: PlanOptions
+    verifier: Verifier
+    work: Termination
+    progress: ProgressSink | None
+    clock: Clock
+    bound: BoundRecord
 
-def _seed_search(
-    problem: PlanningProblem,
-    options: PlanOptions,
-    verifier: Verifier,
-    work: Termination,
-    progress: ProgressSink | None,
-    clock: Clock,
-    bound: BoundRecord,
-    before: tuple[Refinement, ...],
-) -> SeedRecord:
-    """The seed search, skipped when a verified refinement is already near the bound (``seed_skip_gap``) and
-    given ``seed_budget_after_ocp_s`` when a verified one exists at all."""
-    if _near_the_bound(before, bound.bound.time_s, options.seed_skip_gap):
-        within = f"a verified refinement is within {options.seed_skip_gap:.1%} of the lower bound"
-        return skipped_seed(options, clock, within)
-    return seed_stage(
-        problem,
-        options,
-        verifier,
-        work,
-        progress,
-        after_ocp=any(r.verified for r in before),
-        clock=clock,
-        expected_s=bound.bound.time_s,
-    )
+    def near_the_bound(self, refinements: tuple[Refinement, ...]) -> bool:
+        return _near_the_bound(refinements, self.bound.bound.time_s, self.options.seed_skip_gap)
+
+    def guide(self, guide: Trajectory, before: tuple[Refinement, ...]) -> tuple[Refinement, ...]:
+        """The OCP from the guide, unless refinement is off, the time is up, or a verified refinement is
+        already near the bound (``seed_skip_gap``)."""
+        if not self.options.refine or self.work.should_stop() or self.near_the_bound(before):
+            return ()
+        starts = (("guide", guide),)
+        return ocp_stage(
+            self.problem, starts, self.options, self.verifier, self.work, self.progress, self.clock
+        )
+
+    def seed(self, before: tuple[Refinement, ...]) -> SeedRecord:
+        """The seed search, skipped when a verified refinement is already near the bound (``seed_skip_gap``)
+        and given ``seed_budget_after_ocp_s`` when a verified one exists at all."""
+        if self.near_the_bound(before):
+            within = f"a verified refinement is within {self.options.seed_skip_gap:.1%} of the lower bound"
+            return skipped_seed(self.options, self.clock, within)
+        return seed_stage(
+            self.problem,
+            self.options,
+            self.verifier,
+            self.work,
+            self.progress,
+            after_ocp=any(r.verified for r in before),
+            clock=self.clock,
+            expected_s=self.bound.bound.time_s,
+        )
 
 
 def _near_the_bound(refinements: tuple[Refinement, ...], bound_s: float, gap: float | None) -> bool:
