@@ -58,8 +58,9 @@ class PlanOptions:
     seed_skip_gap: no seed search once a verified refinement is within this fraction of the lower bound (the
         optimum lies between the two: no other start can shorten it by more); None: always search (an
         answer that must carry a seed, for ``seed_only`` comparisons or the export of its ``seed`` part)
-    seed_retry_factor: a verified seed longer than this many times the lower bound gets one more search, with
-        at most the nodes the first grew, and the shorter seed is kept (None: the first seed stands)
+    seed_retry_factor: among moving obstacles, a verified seed longer than this many times the lower bound gets
+        one more search, with at most the nodes the first grew, and the shorter seed is kept (None: the first
+        seed stands)
     moving_first_answer: among moving obstacles, answer with the first verified refinement (no second start):
         the predictions age while a second start shaves a few per cent, and every replan refines again
     contingency: the contingency plan for a rope plane (mode ``none``: none)

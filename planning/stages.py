@@ -294,7 +294,7 @@ def seed_stage(
                     duration_s=res.trajectory.duration,
                     nodes=res.nodes,
                 )
-            if not _worth_another_seed(options, found[0].trajectory.duration, expected_s, attempts):
+            if not _worth_another_seed(problem, options, found[0].trajectory.duration, expected_s, attempts):
                 break
             # A seed far longer than the bound wanders (a wait in the wrong place, a loop), and the OCP from it
             # takes three to five times the iterations: one more search with at most the nodes this one grew (a
@@ -328,11 +328,18 @@ def _iterations(exc: Exception) -> int:
     return exc.iterations if isinstance(exc, SearchStopped | SearchExhausted) else 0
 
 
-def _worth_another_seed(options: PlanOptions, duration_s: float, expected_s: float, attempts: int) -> bool:
+def _worth_another_seed(
+    problem: PlanningProblem, options: PlanOptions, duration_s: float, expected_s: float, attempts: int
+) -> bool:
     """Whether a verified seed of ``duration_s`` [s] is long enough against the lower bound ``expected_s`` [s]
-    (``options.seed_retry_factor``) for one more search (after the first attempt only)."""
+    (``options.seed_retry_factor``) for one more search: among moving obstacles, after the first attempt only.
+    In a static scene the second search doubled the seed stage on the bench's maze, two windows and trap and
+    the OCP from the shorter seed took as long: a long static seed is a detour the OCP straightens, a long
+    moving one a wait in the wrong place that it does not."""
     factor = options.seed_retry_factor
-    return factor is not None and attempts == 1 and duration_s > factor * max(expected_s, 1e-9)
+    if factor is None or attempts != 1 or not problem.scene.moving:
+        return False
+    return duration_s > factor * max(expected_s, 1e-9)
 
 
 def seed_warm_start(seed: SeedRecord) -> Trajectory | None:

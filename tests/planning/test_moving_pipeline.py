@@ -140,3 +140,21 @@ def test_a_seed_over_twice_the_bound_gets_one_more_search_capped_by_its_nodes(fa
         # The second search grew no more nodes than the first.
         assert res.seed_stage.nodes <= 2 * first.seed_stage.nodes
     assert res.certificate is not None and res.certificate.passed
+
+
+def test_only_a_moving_scene_retries_a_long_seed() -> None:
+    from kinopt.planning.stages import _worth_another_seed
+
+    cart = MovingObstacle((0.0, 9.0), ((5.0, 3.0, 1.5), (5.0, 3.0, 1.5)), size=(0.6, 1.2, 1.2))
+    moving = PlanningProblem(
+        Scene(ROOM, WALL, moving=(cart,)), (0.6, 3.0, 1.5, 0, 0, 0), GoalRegion((9.4, 3.0, 1.5), 0.3)
+    )
+    static = dataclasses.replace(moving, scene=Scene(ROOM, WALL))
+    options = PlanOptions()
+    assert _worth_another_seed(moving, options, 21.0, 10.0, 1)
+    assert not _worth_another_seed(moving, options, 19.0, 10.0, 1)  # under twice the bound
+    assert not _worth_another_seed(moving, options, 21.0, 10.0, 2)  # one retry only
+    assert not _worth_another_seed(static, options, 21.0, 10.0, 1)  # a static detour the OCP straightens
+    assert not _worth_another_seed(
+        moving, dataclasses.replace(options, seed_retry_factor=None), 50.0, 10.0, 1
+    )
