@@ -192,7 +192,7 @@ def plain_records(
             if guide is not None and not last_resort and not _answer_now(problem, options, refinements):
                 refinements += stages.guide(guide, refinements)
             continue
-        if _answer_now(problem, options, refinements):
+        if _answer_now(problem, options, refinements) and not stages.near_the_bound(refinements):
             why = "among moving obstacles the first verified refinement answers (options.moving_first_answer)"
             seed = skipped_seed(options, clock, why)
             continue

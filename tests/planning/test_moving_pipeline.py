@@ -60,6 +60,8 @@ def test_plan_against_moving_obstacles_differs_from_frozen() -> None:
     # Gone before the drone gets there, the obstacle does not block the taut path at its own timing: the guide
     # is refined first, as in a static scene.
     assert r_moving.ocp_stage is not None and r_moving.ocp_stage.starts[0].start == "guide"
+    # Within 2 % of the bound, the skipped seed says so (the proof), not that the first answer ends the plan.
+    assert "within 2.0% of the lower bound" in r_moving.seed_stage.skipped
     assert r_moving.trajectory is not None and r_frozen.trajectory is not None
     # Moving: straight through where the obstacle was (it has gone by then): the closed form 8 - 0.3 + 1 s.
     assert abs(r_moving.duration_s - 8.7) < 0.05  # type: ignore[operator]
