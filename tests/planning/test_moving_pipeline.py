@@ -70,14 +70,19 @@ def test_plan_against_moving_obstacles_differs_from_frozen() -> None:
     assert r_frozen.duration_s > r_moving.duration_s + 0.02  # type: ignore[operator]
 
 
-def test_the_start_order_follows_the_scene_unless_given() -> None:
-    from kinopt.planning.options import WarmStart
-
+def _parked_cart_and_static() -> tuple[PlanningProblem, PlanningProblem]:
+    """Through the window, with a cart parked in it until t = 9 s; and the same without the cart."""
     cart = MovingObstacle((0.0, 9.0), ((5.0, 3.0, 1.5), (5.0, 3.0, 1.5)), size=(0.6, 1.2, 1.2))
     moving = PlanningProblem(
         Scene(ROOM, WALL, moving=(cart,)), (0.6, 3.0, 1.5, 0, 0, 0), GoalRegion((9.4, 3.0, 1.5), 0.3)
     )
-    static = dataclasses.replace(moving, scene=Scene(ROOM, WALL))
+    return moving, dataclasses.replace(moving, scene=Scene(ROOM, WALL))
+
+
+def test_the_start_order_follows_the_scene_unless_given() -> None:
+    from kinopt.planning.options import WarmStart
+
+    moving, static = _parked_cart_and_static()
     default = PlanOptions()
     assert default.starts_for(static) == (WarmStart.GUIDE, WarmStart.SEED)
     assert default.starts_for(static, guide_held_up=True) == (WarmStart.GUIDE, WarmStart.SEED)
@@ -147,11 +152,7 @@ def test_a_seed_over_twice_the_bound_gets_one_more_search_capped_by_its_nodes(fa
 def test_only_a_moving_scene_retries_a_long_seed() -> None:
     from kinopt.planning.stages import _worth_another_seed
 
-    cart = MovingObstacle((0.0, 9.0), ((5.0, 3.0, 1.5), (5.0, 3.0, 1.5)), size=(0.6, 1.2, 1.2))
-    moving = PlanningProblem(
-        Scene(ROOM, WALL, moving=(cart,)), (0.6, 3.0, 1.5, 0, 0, 0), GoalRegion((9.4, 3.0, 1.5), 0.3)
-    )
-    static = dataclasses.replace(moving, scene=Scene(ROOM, WALL))
+    moving, static = _parked_cart_and_static()
     options = PlanOptions()
     assert _worth_another_seed(moving, options, 21.0, 10.0, 1)
     assert not _worth_another_seed(moving, options, 19.0, 10.0, 1)  # under twice the bound
