@@ -83,8 +83,8 @@ def hermite_simpson_phase(
     if sum(counts) or n_moving or field is not None:
         pts = ca.horzcat(X[:, 1:], Xmid)  # (6, 2N)
         n_sph = len(body.radii)
-        centers_fn = ca.Function("centers", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(2 * N)
-        centers = centers_fn(pts)  # (3, n_sph * 2N), sphere-major within each point
+        centers_fn = ca.Function("centers", [xk], [ca.horzcat(*body_sphere_centers(body, xk))])
+        centers = centers_fn.map(2 * N)(pts)  # (3, n_sph * 2N), sphere-major within each point
         if n_moving:
             assert moving is not None
             # Each point's own time, and its gap to the neighbouring checked points (half an interval; a knot
@@ -95,9 +95,7 @@ def hermite_simpson_phase(
             last = half[:, -1] if tau_next is None else ca.fmax(half[:, -1], 0.5 * T * tau_next)
             knot_gap = ca.horzcat(ca.fmax(half[:, :-1], half[:, 1:]), last) if N > 1 else last
             gaps = ca.horzcat(knot_gap, half)
-            knot_centers = ca.Function("centers0", [xk], [ca.horzcat(*body_sphere_centers(body, xk))]).map(N)(
-                X[:, :-1]
-            )
+            knot_centers = centers_fn.map(N)(X[:, :-1])  # at each interval's first knot
             mid_slack = midpoint_slack(X, U, h, umax, yaw_bias, body)  # (n_sph, N)
         for j in range(n_sph):
             cj = centers[:, j::n_sph]

@@ -185,7 +185,10 @@ def plain_records(
     guide = guide_warm_start(problem, bound.bound.path) if connected else None
     held_up = guide is not None and _guide_held_up(problem, guide)
     stages = _Stages(problem, options, verifier, work, progress, clock, bound)
-    for kind in _start_order(problem, options, held_up):
+    order = options.starts_for(problem, held_up)
+    # The seed search always runs (its verified seed is the fallback answer, seed_only), last when the starts
+    # leave it out; the OCP from its seed only when they name it.
+    for kind in order if WarmStart.SEED in order else (*order, WarmStart.SEED):
         if kind is WarmStart.GUIDE:
             # A guide held up by a moving obstacle is only a last resort (see PlanOptions.starts_for).
             last_resort = held_up and any(r.verified for r in refinements)
@@ -198,11 +201,10 @@ def plain_records(
             continue
         seed = stages.seed(refinements)
         warm = seed_warm_start(seed)
-        refine_seed = options.refine and WarmStart.SEED in options.starts_for(problem, held_up)
-        if not seed.cancelled and refine_seed and warm is not None:
+        if not seed.cancelled and options.refine and WarmStart.SEED in order and warm is not None:
             refinements += ocp_stage(problem, (("seed", warm),), options, verifier, work, progress, clock)
             from_seed = True
-    assert seed is not None  # _start_order always searches for a seed
+    assert seed is not None  # the loop always searches for a seed
     ocp = OCPRecord(refinements, options.refine, from_seed, termination.cancelled)
     records = Records(bound, escape, seed, ocp)
     if escape_wanted(seed, ocp, escape):
@@ -212,14 +214,6 @@ def plain_records(
         )
         records = dataclasses.replace(records, escape_check=check)
     return records
-
-
-def _start_order(problem: PlanningProblem, options: PlanOptions, held_up: bool) -> tuple[WarmStart, ...]:
-    """The stages after the given warm starts, in order: the guide's OCP and the seed search (with the OCP from
-    its seed), as ``options.starts_for`` orders them. The seed search always runs (its verified seed is the
-    fallback answer, ``seed_only``), last when ``starts`` leaves it out."""
-    order = options.starts_for(problem, held_up)
-    return order if WarmStart.SEED in order else (*order, WarmStart.SEED)
 
 
 # An obstacle that moves less than STANDING_M over the HELD_UP_S after the guide meets it is standing on the
