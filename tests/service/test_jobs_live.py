@@ -15,7 +15,11 @@ from tests.conftest import lab_request
 from tests.service.conftest import LiveServer, check_viewer_page, wait_event, wait_state, walled_request
 
 TERMINAL = {"succeeded", "failed", "cancelled"}
-CANCEL_BOUND_S = 0.2
+# The promise: a cancelled planner stops by itself or its worker is killed after cancel_grace_s (0.1 s). The
+# rest is the executor noticing, the kill and the event's write, which on a loaded 2-core machine (CI builds
+# the container beside the tests) took 0.3 s once; a planner that neither polls nor is killed runs the walled
+# request's whole 30 s, so 1 s still tells the two apart.
+CANCEL_BOUND_S = 1.0
 HTTP_SLACK_S = 0.3  # the request's own way in and out, on a machine whose two cores may be shared
 
 
