@@ -16,6 +16,7 @@ from kinopt.core.geometry.grid import min_time_1d, path_length
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array
+from kinopt.ocp.path_timing import time_path
 
 
 def _speed_profile(length: float, v0: float, vf: float | None, vmax: float, amax: float, t: Array) -> Array:
@@ -29,18 +30,22 @@ def _speed_profile(length: float, v0: float, vf: float | None, vmax: float, amax
     return np.minimum(s * (length / max(s[-1], 1e-12)), length)
 
 
+def _path_points(problem: PlanningProblem, path: Array) -> tuple[Array, float]:
+    """The path's vertices (k, 3) from the start position, repeated vertices dropped, and the length [m] to fly
+    along it: to just inside the goal ball rather than to its centre (where the path ends)."""
+    pts = np.asarray(path, dtype=float).copy()
+    pts[0] = problem.start_array[:3]
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    pts = pts[np.concatenate([[True], seg > 1e-9])]
+    length = path_length(pts)
+    return pts, max(length - max(problem.goal.radius - 0.02, 0.0), 0.5 * length)
+
+
 def guide_warm_start(problem: PlanningProblem, path: Array, step_s: float = 0.05) -> Trajectory:
     """A trajectory (linear hold) along ``path`` (k, 3) [m] from the problem's start state."""
     b = problem.vehicle.bounds
     start = problem.start_array
-    pts = np.asarray(path, dtype=float)
-    pts[0] = start[:3]
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    pts = pts[keep]
-    length = path_length(pts)
-    # Stop just inside the goal ball rather than at its centre (the path ends at the centre).
-    length = max(length - max(problem.goal.radius - 0.02, 0.0), 0.5 * length)
+    pts, length = _path_points(problem, path)
     vf = problem.goal.speed_max
     total = min_time_1d(length, float(abs(start[5])), vf, b.speed_max, b.accel_max)
     if length <= 1e-6:
@@ -50,13 +55,56 @@ def guide_warm_start(problem: PlanningProblem, path: Array, step_s: float = 0.05
     n = max(int(np.ceil(total / step_s)), 4)
     t = np.linspace(0.0, total, n + 1)
     s = _speed_profile(length, float(abs(start[5])), vf, b.speed_max, b.accel_max, t)
+    return _along(problem, pts, t, s, np.gradient(s, t))
+
+
+def timed_guide_warm_start(
+    problem: PlanningProblem, path: Array, radius_m: float, step_s: float = 0.05, settled_path: bool = False
+) -> Trajectory | None:
+    """The guide along ``path`` (k, 3) [m] at the fastest timing that keeps a body sphere of ``radius_m`` [m]
+    off the problem's moving obstacles (``ocp.path_timing``: it waits where it must), or None when the path
+    stays blocked. ``settled_path``: the path keeps off the obstacles that stop for good (``Scene.settled``)."""
+    b = problem.vehicle.bounds
+    pts, length = _path_points(problem, path)
+    if length <= 1e-6:
+        return None
+    timing = time_path(
+        pts,
+        length,
+        problem.scene.moving,
+        radius_m,
+        float(abs(problem.start_array[5])),
+        problem.goal.speed_max,
+        b.speed_max,
+        b.accel_max,
+        settled_path,
+    )
+    if timing is None:
+        return None
+    t, s, v = timing.sample(step_s)
+    return _along(problem, pts, t, s, v)
+
+
+def _along(problem: PlanningProblem, pts: Array, t: Array, s: Array, v: Array) -> Trajectory:
+    """The trajectory at arc lengths ``s`` (n,) [m] of the polyline ``pts`` at times ``t`` (n,) [s], speed
+    ``v`` (n,) [m/s]: heading and pitch along the motion (held through a stop), controls by finite differences,
+    clipped to their bounds."""
+    b = problem.vehicle.bounds
+    start = problem.start_array
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
     pos = np.stack([np.interp(s, cum, pts[:, j]) for j in range(3)], axis=-1)
     d = np.gradient(pos, t, axis=0)
     horiz = np.hypot(d[:, 0], d[:, 1])
+    moving = np.linalg.norm(d, axis=1) > 1e-6
+    # While stopped the heading and pitch of the last motion are held (the first motion's before it).
+    idx = np.where(moving, np.arange(len(t)), 0)
+    idx = np.maximum.accumulate(idx)
+    first = int(np.argmax(moving)) if moving.any() else 0
+    idx = np.where(np.cumsum(moving) == 0, first, idx)
+    d, horiz = d[idx], horiz[idx]
     psi = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
     theta = np.clip(np.arctan2(d[:, 2], np.maximum(horiz, 1e-9)), -b.theta_max, b.theta_max)
-    v = np.clip(np.gradient(s, t), 0.0, b.speed_max)
+    v = np.clip(v, 0.0, b.speed_max)
     # Begin exactly at the start state; turn the path's first heading to the nearest equivalent of the start yaw.
     psi += 2 * np.pi * np.round((start[3] - psi[0]) / (2 * np.pi))
     psi[0], theta[0], v[0] = start[3], start[4], start[5]

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from kinopt.core.errors import ErrorCode, InvalidRequestError
-from kinopt.core.geometry.grid import straight_lower_bound
+from kinopt.core.geometry.grid import OccupancyGrid, straight_lower_bound
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import CancelFlag, Termination
@@ -27,7 +27,7 @@ from kinopt.core.trajectory import Trajectory
 from kinopt.core.verify import DEFAULT_COST_PER_SAMPLE_S, Verifier
 from kinopt.ocp.options import ContingencyMode
 from kinopt.ocp.refine import Refinement
-from kinopt.ocp.warm_start import guide_warm_start
+from kinopt.ocp.warm_start import guide_warm_start, timed_guide_warm_start
 from kinopt.planning.contingency import contingency_stage
 from kinopt.planning.decision import decide, escape_wanted, first_feasible_s, timeline
 from kinopt.planning.options import PlanOptions, WarmStart
@@ -35,12 +35,14 @@ from kinopt.planning.records import BoundRecord, Clock, GoalRecord, OCPRecord, O
 from kinopt.planning.resources import check_resources
 from kinopt.planning.result import PlanResult
 from kinopt.planning.stages import (
+    GRID_SHARE,
     bound_stage,
     escape_candidate,
     escape_check_cost_s,
     escape_check_stage,
     escape_stage,
     goal_stage,
+    grid_bound_cost_s,
     make_planner,
     ocp_stage,
     seed_stage,
@@ -184,6 +186,10 @@ def plain_records(
     connected = options.refine and bound.bound.connected
     guide = guide_warm_start(problem, bound.bound.path) if connected else None
     held_up = guide is not None and _guide_held_up(problem, guide)
+    if held_up:
+        timed = _timed_guide(problem, options, work)
+        if timed is not None:  # it waits for what held the guide up
+            guide, held_up = timed, False
     stages = _Stages(problem, options, verifier, work, progress, clock, bound)
     order = options.starts_for(problem, held_up)
     # The seed search always runs (its verified seed is the fallback answer, seed_only), last when the starts
@@ -236,6 +242,25 @@ def _guide_held_up(problem: PlanningProblem, guide: Trajectory) -> bool:
         if np.any(moved < STANDING_M):
             return True
     return False
+
+
+def _timed_guide(problem: PlanningProblem, options: PlanOptions, work: Termination) -> Trajectory | None:
+    """The guide for a scene whose moving obstacles hold the plain guide up: the taut grid path around the
+    static obstacles and those moving ones that stop for good (``Scene.settled``: the guide must not end in a
+    parked cart), flown at the fastest timing that keeps the body's bounding sphere, plus the clearance margin,
+    off every moving obstacle at its time (``ocp.warm_start.timed_guide_warm_start``). None when that grid does
+    not fit the time left, separates start and goal, or the path stays blocked."""
+    settled = dataclasses.replace(problem, scene=problem.scene.settled())
+    if grid_bound_cost_s(settled) > GRID_SHARE * work.remaining():
+        return None
+    grid = OccupancyGrid.shared(settled.scene, problem.vehicle.body.inner_radius)
+    path = grid.shortest_path(problem.start_array[:3], problem.goal.center_array)
+    if path is None:
+        return None
+    radius = problem.vehicle.body.bounding_radius + options.ocp.clearance_margin_m
+    timed = timed_guide_warm_start(problem, path, radius, settled_path=True)
+    log.info("timed guide: %s", "none" if timed is None else f"{timed.duration:.2f} s")
+    return timed
 
 
 def _answer_now(problem: PlanningProblem, options: PlanOptions, refinements: tuple[Refinement, ...]) -> bool:

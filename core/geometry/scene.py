@@ -259,6 +259,14 @@ class Scene:
         """Signed distance [m] to everything (static, walls, moving at times t). (..., 3), (...) -> (...)."""
         return np.minimum(self.clearance(p), self.moving_distance(p, t))
 
+    def settled(self) -> Scene:
+        """The static scene as it stays once every moving obstacle has stopped: those that hold at their last
+        waypoint (``AfterLast.HOLD``) join the static obstacles there, grown as then; no moving obstacles."""
+        from kinopt.core.geometry.moving import AfterLast  # moving builds on this module
+
+        held = (ob.snapshot(ob.end_time) for ob in self.moving if ob.after is AfterLast.HOLD)
+        return replace(self, obstacles=self.obstacles + tuple(o for o in held if o is not None), moving=())
+
     @property
     def horizon_s(self) -> float:
         """Time [s] after which no moving obstacle moves any more (0 without moving obstacles)."""

@@ -38,14 +38,33 @@ def test_plan_waits_for_the_window_to_clear() -> None:
     flown = Verifier(problem).fly(traj)
     t_pass = float(flown.times[np.argmax(flown.states[:, 0] >= 5.0)])
     assert t_pass > 7.0  # through the window only once the cart has started to leave
-    # The taut path at its own timing meets the cart in the window: the seed (found in space-time) is refined
-    # first, and once it verifies the guide is not tried at all (its OCP would start inside the cart).
-    assert result.ocp_stage is not None and [s.start for s in result.ocp_stage.starts] == ["seed"]
-    assert [s.stage for s in result.timeline].index("seed") < [s.stage for s in result.timeline].index("ocp")
+    # The taut path at its own timing meets the cart in the window: the guide is timed to wait for it
+    # (ocp.path_timing) and refined first; once that verifies, the first answer ends the plan (no seed search).
+    assert result.ocp_stage is not None and [s.start for s in result.ocp_stage.starts] == ["guide"]
+    assert result.seed is None and "moving_first_answer" in result.seed_stage.skipped
     assert traj.duration < 14.0  # it waits, but not for ever
     # Without the cart the same request is about 5 s faster: the wait is real.
     free = dataclasses.replace(problem, scene=Scene(ROOM, WALL))
     assert plan(free, PlanOptions(seed=0, budget_s=20.0)).duration_s < traj.duration - 2.0  # type: ignore[operator]
+
+
+def test_without_a_timed_guide_the_seed_goes_first(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The same wait when no timing of the path fits the lattice's memory cap (ocp.path_timing): the seed
+    # (found in space-time) is refined first, and once it verifies the guide held up in the window is not
+    # tried at all (its OCP would start inside the cart).
+    import kinopt.ocp.path_timing as path_timing
+
+    monkeypatch.setattr(path_timing, "MAX_LATTICE_CELLS", 0)
+    cart = MovingObstacle(
+        (0.0, 7.0, 9.0), ((5.0, 3.0, 1.5), (5.0, 3.0, 1.5), (7.0, 3.0, 1.5)), size=(0.6, 1.2, 1.2)
+    )
+    problem = PlanningProblem(
+        Scene(ROOM, WALL, moving=(cart,)), (0.6, 3.0, 1.5, 0.0, 0.0, 0.0), GoalRegion((9.4, 3.0, 1.5), 0.3)
+    )
+    result = plan(problem, PlanOptions(seed=0, budget_s=20.0))
+    assert result.status in (PlanStatus.OPTIMAL, PlanStatus.SEED_ONLY), result.reason
+    assert result.ocp_stage is not None and [s.start for s in result.ocp_stage.starts] == ["seed"]
+    assert [s.stage for s in result.timeline].index("seed") < [s.stage for s in result.timeline].index("ocp")
 
 
 def test_plan_against_moving_obstacles_differs_from_frozen() -> None:
