@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from kinopt.core.geometry.grid import min_time_1d
 from kinopt.core.geometry.moving import AfterLast, MovingObstacle
@@ -72,6 +73,39 @@ def _points_at(path: Array, cum: Array, s: Array) -> Array:
     return np.stack([np.interp(s, cum, path[:, d]) for d in range(3)], axis=-1)
 
 
+def clear_cells(
+    path: Array,
+    arc: Array,
+    times: Array,
+    moving: tuple[MovingObstacle, ...],
+    clearance_m: float,
+    settled_path: bool = False,
+) -> NDArray[np.bool_]:
+    """(len(times), len(arc)) bool: whether the point of the polyline ``path`` (k, 3) [m] at each arc length
+    ``arc`` (n,) [m] (increasing, evenly spaced) is at least ``clearance_m`` [m] off every moving obstacle at
+    each of ``times`` (m,) [s]. The distances are taken at samples every ``SAMPLE_SPACING_M`` or so; a point
+    takes its nearest sample's less the arc between them (the path is 1-Lipschitz in its arc length).
+    ``settled_path``: as :func:`time_path` (an obstacle that holds is asked only until a step after it stops)."""
+    pts = np.asarray(path, dtype=float)
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    n = len(arc)
+    spacing = float(arc[1] - arc[0]) if n > 1 else SAMPLE_SPACING_M
+    stride = max(int(round(SAMPLE_SPACING_M / spacing)), 1)
+    coarse = np.arange(0, n - 1 + stride, stride)  # the last at or past the last point
+    sc = np.minimum(arc[0] + coarse * spacing, arc[-1])
+    p = np.broadcast_to(_points_at(pts, cum, sc)[None, :, :], (len(times), len(sc), 3))
+    step = float(times[1] - times[0]) if len(times) > 1 else 0.0
+    d = np.full(p.shape[:2], np.inf)  # (m, n_coarse)
+    for ob in moving:
+        d_ob = ob.signed_distance(p, times[:, None])
+        if settled_path and ob.after is AfterLast.HOLD:
+            d_ob[times > ob.end_time + step] = np.inf
+        d = np.minimum(d, d_ob)
+    nearest = np.minimum((np.arange(n) + stride // 2) // stride, len(coarse) - 1)
+    gap = np.abs(arc - sc[nearest])  # arc from each point to its sample
+    return d[:, nearest] - gap[None, :] >= clearance_m
+
+
 def time_path(
     path: Array,
     length_m: float,
@@ -104,24 +138,11 @@ def time_path(
         log.info("path timing: a %d x %d x %d lattice is too large", steps, n_s, levels + 1)
         return None
 
-    # Clearance at coarse samples along the path, every step; a fine cell takes its nearest sample's, less
-    # the half spacing between them (the path is 1-Lipschitz in s).
-    stride = max(int(round(SAMPLE_SPACING_M / q)), 1)
-    coarse = np.arange(0, n_s - 1 + stride, stride)  # the last at or past the end cell
-    sc = np.minimum(coarse * q, length)
     times = dt * np.arange(steps + 1)
-    p = _points_at(pts, cum, sc)
-    grid_p = np.broadcast_to(p[None, :, :], (len(times), len(sc), 3))
-    d = np.full(grid_p.shape[:2], np.inf)  # (steps + 1, n_coarse)
-    for ob in moving:
-        d_ob = ob.signed_distance(grid_p, times[:, None])
-        if settled_path and ob.after is AfterLast.HOLD:
-            d_ob[times > ob.end_time + dt] = np.inf
-        d = np.minimum(d, d_ob)
     fastest = max((ob.max_speed + ob.max_growth_speed for ob in moving), default=0.0)
-    need = radius_m + 0.5 * dt * (v_max + fastest) + 0.5 * stride * q
-    nearest = np.minimum((np.arange(n_s) + stride // 2) // stride, len(coarse) - 1)
-    free = (d >= need)[:, nearest]  # (steps + 1, n_s)
+    free = clear_cells(
+        pts, q * np.arange(n_s), times, moving, radius_m + 0.5 * dt * (v_max + fastest), settled_path
+    )
 
     k0 = min(int(round(abs(v0) / dv)), levels)
     k_final = levels if v_final_max is None else min(int(math.floor(v_final_max / dv + 1e-9)), levels)
