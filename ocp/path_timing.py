@@ -138,10 +138,10 @@ def time_path(
         log.info("path timing: a %d x %d x %d lattice is too large", steps, n_s, levels + 1)
         return None
 
-    times = dt * np.arange(steps + 1)
+    times = dt * np.arange(steps + 1, dtype=float)
     fastest = max((ob.max_speed + ob.max_growth_speed for ob in moving), default=0.0)
     free = clear_cells(
-        pts, q * np.arange(n_s), times, moving, radius_m + 0.5 * dt * (v_max + fastest), settled_path
+        pts, q * np.arange(n_s, dtype=float), times, moving, radius_m + 0.5 * dt * (v_max + fastest), settled_path
     )
 
     k0 = min(int(round(abs(v0) / dv)), levels)
@@ -215,4 +215,4 @@ def _backtrack(
     ss.reverse()
     arc = np.minimum(np.asarray(ss, dtype=float) * q, length)
     arc[-1] = length
-    return PathTiming(dt * np.arange(n + 1), arc, np.asarray(ks, dtype=float) * dv)
+    return PathTiming(dt * np.arange(n + 1, dtype=float), arc, np.asarray(ks, dtype=float) * dv)

@@ -105,10 +105,10 @@ class PlanOptions:
     def starts_for(self, problem: PlanningProblem, guide_held_up: bool = False) -> tuple[WarmStart, ...]:
         """The warm starts for ``problem``, in order: ``starts`` when given; otherwise the guide first (the taut
         path is the best start in a static scene and often ends the plan, ``seed_skip_gap``), unless
-        ``guide_held_up``: flown at its own timing, the taut path meets a moving obstacle standing on it (it
-        knows nothing of their timing; a cart parked on it makes its OCP infeasible after seconds of
-        iterations). Then the seed, found in space-time, goes first, and the guide is tried only if no verified
-        refinement exists after it."""
+        ``guide_held_up``: flown at its own timing, the taut path meets a moving obstacle standing on it, and
+        no timing of it waits for the obstacle (``ocp.path_timing``; a cart parked on the guide makes its OCP
+        infeasible after seconds of iterations). Then the seed, found in space-time, goes first, and the guide
+        is tried only if no verified refinement exists after it."""
         if self.starts is not None:
             return self.starts
         if guide_held_up and problem.scene.moving:

@@ -126,9 +126,7 @@ def test_the_timed_guide_holds_its_heading_through_the_wait() -> None:
     assert np.allclose(guide.states[0], problem.start_array)
     assert np.linalg.norm(guide.states[-1, :3] - problem.goal.center_array) <= problem.goal.radius
     # And without the blocker it is the plain fastest profile (never stops after the start).
-    free = timed_guide_warm_start(
-        PlanningProblem(Scene(ROOM), problem.start, problem.goal), path, R
-    )
+    free = timed_guide_warm_start(PlanningProblem(Scene(ROOM), problem.start, problem.goal), path, R)
     assert free is not None and np.all(free.states[1:, 5] > 0.0)
 
 
@@ -157,7 +155,8 @@ def test_a_clear_cell_is_clear_between_the_distance_samples() -> None:
         obstacles.append(MovingObstacle((0.0, 10.0), (tuple(a), tuple(b)), **shape))  # type: ignore[arg-type]
     clear = path_timing.clear_cells(path, arc, times, tuple(obstacles), 0.5)
     p = np.stack([np.interp(arc, cum, path[:, d]) for d in range(3)], axis=-1)
-    truth = np.min([ob.signed_distance(p[None, :, :], times[:, None]) for ob in obstacles], axis=0)
+    pt = np.broadcast_to(p[None, :, :], (len(times), len(arc), 3))
+    truth = np.min([ob.signed_distance(pt, times[:, None]) for ob in obstacles], axis=0)
     assert clear.any() and (~clear).any()
     assert np.all(truth[clear] >= 0.5)
     # And it is not much more cautious than the truth: only within a sample spacing of the clearance.

@@ -22,15 +22,19 @@ ROOM = Room((0.0, 0.0, 0.0), (10.0, 6.0, 3.0))
 WALL = window_wall(1.2, 0.9, 2.1)
 
 
-def test_plan_waits_for_the_window_to_clear() -> None:
-    # A cart fills the only window until t = 7 s, then leaves along +x; straight flight would reach the
-    # window at about 5 s.
+def _window_cart() -> PlanningProblem:
+    """A cart fills the only window until t = 7 s, then leaves along +x and parks at x = 7; straight flight would
+    reach the window at about 5 s."""
     cart = MovingObstacle(
         (0.0, 7.0, 9.0), ((5.0, 3.0, 1.5), (5.0, 3.0, 1.5), (7.0, 3.0, 1.5)), size=(0.6, 1.2, 1.2)
     )
-    problem = PlanningProblem(
+    return PlanningProblem(
         Scene(ROOM, WALL, moving=(cart,)), (0.6, 3.0, 1.5, 0.0, 0.0, 0.0), GoalRegion((9.4, 3.0, 1.5), 0.3)
     )
+
+
+def test_plan_waits_for_the_window_to_clear() -> None:
+    problem = _window_cart()
     result = plan(problem, PlanOptions(seed=0, budget_s=20.0))
     assert result.status in (PlanStatus.OPTIMAL, PlanStatus.SEED_ONLY), result.reason
     traj = result.trajectory
@@ -55,12 +59,7 @@ def test_without_a_timed_guide_the_seed_goes_first(monkeypatch: pytest.MonkeyPat
     import kinopt.ocp.path_timing as path_timing
 
     monkeypatch.setattr(path_timing, "MAX_LATTICE_CELLS", 0)
-    cart = MovingObstacle(
-        (0.0, 7.0, 9.0), ((5.0, 3.0, 1.5), (5.0, 3.0, 1.5), (7.0, 3.0, 1.5)), size=(0.6, 1.2, 1.2)
-    )
-    problem = PlanningProblem(
-        Scene(ROOM, WALL, moving=(cart,)), (0.6, 3.0, 1.5, 0.0, 0.0, 0.0), GoalRegion((9.4, 3.0, 1.5), 0.3)
-    )
+    problem = _window_cart()
     result = plan(problem, PlanOptions(seed=0, budget_s=20.0))
     assert result.status in (PlanStatus.OPTIMAL, PlanStatus.SEED_ONLY), result.reason
     assert result.ocp_stage is not None and [s.start for s in result.ocp_stage.starts] == ["seed"]
