@@ -141,7 +141,12 @@ def time_path(
     times = dt * np.arange(steps + 1, dtype=float)
     fastest = max((ob.max_speed + ob.max_growth_speed for ob in moving), default=0.0)
     free = clear_cells(
-        pts, q * np.arange(n_s, dtype=float), times, moving, radius_m + 0.5 * dt * (v_max + fastest), settled_path
+        pts,
+        q * np.arange(n_s, dtype=float),
+        times,
+        moving,
+        radius_m + 0.5 * dt * (v_max + fastest),
+        settled_path,
     )
 
     k0 = min(int(round(abs(v0) / dv)), levels)
