@@ -135,6 +135,8 @@ def _solve(problem: PlanningProblem, intervals: int) -> min_time.OCPResult:
 @pytest.mark.slow
 def test_the_nlp_cache_evicts_the_least_recently_used_shape(bounded: None) -> None:
     configure_nlp_cache(max_entries=2, max_bytes=NLP_CACHE.max_bytes)
+    # The counters are the process's: whatever earlier tests left cached was just evicted, so count from here.
+    evicted_before = NLP_CACHE.stats().evictions
     p = _problem()
     a = _solve(p, 10)
     b = _solve(p, 12)
@@ -145,7 +147,7 @@ def test_the_nlp_cache_evicts_the_least_recently_used_shape(bounded: None) -> No
     assert sorted(k.intervals for k in min_time._CACHE) == [10, 14]
     assert not _solve(p, 12).cached  # rebuilt
     st = NLP_CACHE.stats()
-    assert st.entries == 2 and st.evictions == 2
+    assert st.entries == 2 and st.evictions - evicted_before == 2
     # Each entry is stored with the estimated size of its solver.
     sizes = sum(solver_bytes(NLP_CACHE.get(k).solver) for k in min_time._CACHE)  # type: ignore[union-attr]
     assert st.bytes == sizes > 0
