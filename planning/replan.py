@@ -132,10 +132,16 @@ def control_window(traj: Trajectory, a: float, b: float) -> tuple[np.ndarray, np
     t = traj.times
     inner = t[(t > a + 1e-9) & (t < b - 1e-9)]
     knots = np.concatenate([[a], inner, [b]])
+    if traj.hold is ControlHold.ZERO_ORDER:
+        # The control held over each window interval, taken inside it: a knot of traj dropped within 1e-9 of
+        # a (a sliver interval, as a seed that starts by braking from rest has) must not lend the row before
+        # it to the whole interval after it.
+        mid = 0.5 * (knots[:-1] + knots[1:])
+        held = traj.control_at(mid)
+        held[mid >= t[-1] - 1e-9] = 0.0
+        return knots, np.vstack([held, held[-1:]])  # convention: the last ZOH row repeats the previous one
     controls = traj.control_at(knots)
     controls[knots >= t[-1] - 1e-9] = 0.0
-    if traj.hold is ControlHold.ZERO_ORDER:
-        controls[-1] = controls[-2]  # convention: the last ZOH row repeats the previous one
     return knots, controls
 
 

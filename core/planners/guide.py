@@ -26,7 +26,6 @@ import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
 from kinopt.core.geometry.grid import OccupancyGrid, path_length
-from kinopt.core.geometry.moving import AfterLast
 from kinopt.core.memo import Memo
 from kinopt.core.planners.options import GuideOptions
 from kinopt.core.problem import PlanningProblem
@@ -172,13 +171,11 @@ _CACHE: Memo[tuple[object, ...], Guide] = Memo(_CACHE_SIZE)
 
 
 def _with_parked(problem: PlanningProblem) -> PlanningProblem:
-    """The problem with its parked moving obstacles as static ones at their final place, and no moving ones."""
-    scene = problem.scene
-    if not scene.moving:
+    """The problem in its settled scene (``Scene.settled``: parked moving obstacles as static ones at their
+    final place, and no moving ones)."""
+    if not problem.scene.moving:
         return problem
-    parked = [ob.snapshot(ob.end_time) for ob in scene.moving if ob.after is AfterLast.HOLD]
-    static = scene.obstacles + tuple(p for p in parked if p is not None)
-    return dataclasses.replace(problem, scene=dataclasses.replace(scene, obstacles=static, moving=()))
+    return dataclasses.replace(problem, scene=problem.scene.settled())
 
 
 def _key(problem: PlanningProblem, options: GuideOptions) -> tuple[object, ...]:

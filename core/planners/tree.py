@@ -81,6 +81,9 @@ class Edge:
 
 _EMPTY = Edge(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 6)))
 
+# The shortest brake a wait flies [s]; from slower speeds it hovers as it is.
+MIN_BRAKE_S = 1e-6
+
 
 class Tree:
     """Growable tree with a KD-tree over the weighted state embedding and one over positions; with
@@ -325,7 +328,9 @@ class TreePlanner(abc.ABC):
         controls, durations, ends = [], [], []
         t = t0
         x = np.asarray(x, dtype=float)
-        if abs(x[5]) > 0.0:
+        # A start all but at rest (round-off of a replan's measured state) hovers as it is: a brake of under a
+        # microsecond would only add a sliver interval to the seed.
+        if abs(x[5]) > MIN_BRAKE_S * amax:
             dt = abs(x[5]) / amax
             steps = max(1, math.ceil(dt / opt.step_s - 1e-9))
             u = np.array([0.0, 0.0, -math.copysign(amax, x[5])])

@@ -194,6 +194,15 @@ def test_wait_edge_brakes_to_rest_and_hovers_checked_at_its_times():
     assert short.wait_edge(_problem(late), x, -10.0, np.random.default_rng(0)) is not None
 
 
+def test_a_wait_from_all_but_rest_hovers_without_a_sliver_brake() -> None:
+    # A replan's measured state at rest up to round-off: no brake of 2e-10 s (a sliver interval), one hover.
+    planner = RRTPlanner()
+    x = np.array([2.0, 2.0, 1.5, 0.3, 0.2, -1e-10])
+    e = planner.wait_edge(_problem(_leaving()), x, 0.0, np.random.default_rng(0))
+    assert e is not None and len(e.durations) == 1 and np.all(e.controls[0] == 0.0)
+    assert e.durations[0] >= 0.5
+
+
 def test_guide_routes_around_an_obstacle_that_parks_for_good() -> None:
     # A partition slides in across the corridor and parks on it at t = 3 s; a cart passing through does not
     # count (it leaves).

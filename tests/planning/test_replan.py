@@ -211,3 +211,28 @@ def test_past_the_plane_a_replan_needs_no_branches(guarded) -> None:
     out = replan(cur, ReplanRequest(t, tuple(x), None, 0.4, deadline_s=5.0), options)
     assert out.result.status is PlanStatus.OPTIMAL and out.result.contingency is None
     assert "contingency" not in out.result.reason
+
+
+@pytest.mark.parametrize("sliver", [1e-10, 5e-10])
+def test_a_control_window_flies_a_sliver_interval_as_held(sliver: float) -> None:
+    # A seed that starts by braking from rest to rest: a first interval of under 1e-9 s (full acceleration),
+    # then a 2.5 s hover, then a climb. The window drops the sliver's knot; the hover must still be flown as a
+    # hover (it was flown at full acceleration for 2.5 s: 1.25 m/s at its end, off into the walls).
+    from kinopt.core.trajectory import ControlHold, Trajectory
+    from kinopt.planning.replan import control_window
+
+    times = np.array([0.0, sliver, 2.5, 3.5])
+    controls = np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.0], [0.0, 0.3, 0.5], [0.0, 0.3, 0.5]])
+    traj = Trajectory(times, np.zeros((4, 6)), controls, ControlHold.ZERO_ORDER)
+    verifier = Verifier(open_problem())
+    start = np.array(START)
+    whole = verifier.fly(traj, start)
+    for a in (0.0, 1.0):
+        knots, u = control_window(traj, a, 3.5)
+        shell = Trajectory(knots - a, np.zeros((len(knots), 6)), u, ControlHold.ZERO_ORDER)
+        flown = verifier.fly(shell, whole.states[np.argmin(np.abs(whole.times - a))])
+        assert abs(flown.states[np.argmin(np.abs(flown.times - (2.5 - a))), 5]) < 1e-6  # at rest until 2.5 s
+        assert np.allclose(flown.states[-1], whole.states[-1], atol=1e-6)
+    # Past the plan's end the window hovers.
+    knots, u = control_window(traj, 3.0, 4.5)
+    assert np.allclose(u[knots >= 3.5 - 1e-9], 0.0) and np.allclose(u[0], controls[2])
