@@ -186,7 +186,7 @@ def plain_records(
     connected = options.refine and bound.bound.connected
     guide = guide_warm_start(problem, bound.bound.path) if connected else None
     held_up = guide is not None and _guide_held_up(problem, guide)
-    if held_up:
+    if held_up and not _answer_now(problem, options, refinements):  # a replan's own warm start may answer
         timed = _timed_guide(problem, options, work)
         if timed is not None:  # it waits for what held the guide up
             guide, held_up = timed, False
