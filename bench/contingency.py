@@ -1,8 +1,10 @@
 """Contingency benchmark: rope scenes x seeds x modes, and the naive approach for contrast.
 
-    python -m bench.contingency [--seeds 20] [--csv out.csv] [--md out.md]
+    python -m bench.contingency [--seeds 20] [--jitter 0.25] [--csv out.csv] [--md out.md]
 
-For each scene and random seed: the plain plan (mode ``none``), then the pipeline's contingency stage in the
+For each scene and random seed: the scene's start and goal moved by up to ``--jitter`` [m] per axis (seed 0
+as drawn; a start or goal that would come near an obstacle, a wall or the rope plane is drawn again), so that
+the seeds are different requests and the p95 sees the solver's spread; then the plain plan (mode ``none``), then the pipeline's contingency stage in the
 three modes from it (``planning.contingency``: the contingency OCP from the guide, once more from sampler seeds
 if that fails to verify). Reported per mode: success (verified: nominal and all three branches), the whole
 contingency answer's time as a multiple of the plain plan's (plain + contingency stage over plain; median and
@@ -119,11 +121,39 @@ def strike_recovery(problem: PlanningProblem, plain: Trajectory, cplan: Any, sig
     return str(rec.status), time.perf_counter() - t0
 
 
-def run(seeds: int) -> list[dict[str, Any]]:
+def jittered(problem: PlanningProblem, index: int, seed: int, jitter_m: float) -> PlanningProblem:
+    """``problem`` with its start and goal moved by up to ``jitter_m`` [m] per axis (seed 0 and a zero jitter:
+    as drawn), each kept 0.3 m off obstacles and walls and 0.5 m off the rope plane, on its own side."""
+    if seed == 0 or jitter_m <= 0.0:
+        return problem
+    rng = np.random.default_rng([index, seed])
+    plane = problem.scene.rope_plane
+    assert plane is not None
+    start, goal = problem.start_array, problem.goal.center_array
+    for _ in range(50):
+        ds, dg = rng.uniform(-jitter_m, jitter_m, size=(2, 3))
+        s_new, g_new = start[:3] + ds, goal + dg
+        sides = plane.side(np.stack([s_new, g_new, start[:3], goal]))
+        if (
+            float(problem.scene.clearance(s_new)) > problem.vehicle.body.bounding_radius + 0.3
+            and float(problem.scene.clearance(g_new)) > problem.goal.radius + 0.3
+            and np.all(np.abs(sides[:2]) > 0.5)
+            and np.all(np.sign(sides[:2]) == np.sign(sides[2:]))
+        ):
+            return dataclasses.replace(
+                problem,
+                start=(*(float(v) for v in s_new), *problem.start[3:]),  # type: ignore[arg-type]
+                goal=dataclasses.replace(problem.goal, center=tuple(float(v) for v in g_new)),
+            )
+    return problem
+
+
+def run(seeds: int, jitter_m: float = 0.25) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
-    for name, fn in SCENES.items():
-        problem, options = to_problem(PlanRequestModel.model_validate(fn()))
+    for index, (name, fn) in enumerate(SCENES.items()):
+        drawn, options = to_problem(PlanRequestModel.model_validate(fn()))
         for s in range(seeds):
+            problem = jittered(drawn, index, s, jitter_m)
             opts = dataclasses.replace(options, seed=s, budget_s=60.0, seed_budget_after_ocp_s=1.0)
             t0 = time.perf_counter()
             plain = plan(problem, opts)
@@ -237,10 +267,11 @@ def table(rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--jitter", type=float, default=0.25, help="start and goal moved per seed, up to [m]")
     ap.add_argument("--csv", type=Path, default=None)
     ap.add_argument("--md", type=Path, default=None)
     args = ap.parse_args(argv)
-    rows = run(args.seeds)
+    rows = run(args.seeds, args.jitter)
     if args.csv:
         keys = sorted({k for r in rows for k in r})
         with args.csv.open("w", newline="") as fh:
