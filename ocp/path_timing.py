@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from kinopt.core.geometry.grid import min_time_1d
 from kinopt.core.geometry.moving import AfterLast, MovingObstacle
+from kinopt.core.termination import Termination
 from kinopt.core.vehicle import Array
 
 log = logging.getLogger(__name__)
@@ -38,8 +39,10 @@ SPEED_LEVELS = 10
 MAX_STEP_S = 0.2
 # Spacing of the clearance samples along the path [m] (each fine lattice cell is covered by the nearest one).
 SAMPLE_SPACING_M = 0.05
-# The largest lattice (steps x arc-length cells x speed levels) a timing may allocate [booleans].
+# The largest lattice (steps x arc-length cells x speed levels) a timing may allocate [booleans], and its most
+# steps (10 min of scene time at 0.2 s: each step costs a few hundred microseconds of NumPy calls).
 MAX_LATTICE_CELLS = 40_000_000
+MAX_LATTICE_STEPS = 3000
 
 
 @dataclass(frozen=True)
@@ -116,13 +119,15 @@ def time_path(
     v_max: float,
     a_max: float,
     settled_path: bool = False,
+    termination: Termination | None = None,
 ) -> PathTiming | None:
     """The fastest timing of the first ``length_m`` [m] of the polyline ``path`` (k, 3) [m] from speed ``v0``
     [m/s], arriving at most at ``v_final_max`` (None: any speed), under ``v_max`` [m/s] and ``a_max``
     [m/s^2], with a body sphere of ``radius_m`` [m] (clearance included) kept off ``moving`` (module
     docstring); None when the path is blocked until the horizon or the lattice would be too large.
     ``settled_path``: the path already keeps off every obstacle where it holds after its last waypoint
-    (``Scene.settled``), so each such obstacle is checked only until a step after it stops."""
+    (``Scene.settled``), so each such obstacle is checked only until a step after it stops. ``termination``:
+    the sweep gives up (None) when it says stop."""
     pts = np.asarray(path, dtype=float)
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
     length = float(min(length_m, cum[-1]))
@@ -134,7 +139,7 @@ def time_path(
     horizon = max((ob.end_time for ob in moving), default=0.0)
     horizon += min_time_1d(length, 0.0, v_final_max, v_max, a_max) + 2 * dt
     steps = int(math.ceil(horizon / dt))
-    if steps * n_s * (levels + 1) > MAX_LATTICE_CELLS:
+    if steps > MAX_LATTICE_STEPS or steps * n_s * (levels + 1) > MAX_LATTICE_CELLS:
         log.info("path timing: a %d x %d x %d lattice is too large", steps, n_s, levels + 1)
         return None
 
@@ -156,6 +161,9 @@ def time_path(
     history = [reach]
     end = n_s - 1
     for j in range(steps):
+        if termination is not None and j % 32 == 0 and termination.should_stop():
+            log.info("path timing: stopped at step %d of %d", j, steps)
+            return None
         new = np.zeros_like(reach)
         for k in range(levels + 1):
             row = reach[k]

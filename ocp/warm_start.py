@@ -14,6 +14,7 @@ import numpy as np
 
 from kinopt.core.geometry.grid import min_time_1d, path_length
 from kinopt.core.problem import PlanningProblem
+from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array
 from kinopt.ocp.path_timing import time_path
@@ -59,11 +60,17 @@ def guide_warm_start(problem: PlanningProblem, path: Array, step_s: float = 0.05
 
 
 def timed_guide_warm_start(
-    problem: PlanningProblem, path: Array, radius_m: float, step_s: float = 0.05, settled_path: bool = False
+    problem: PlanningProblem,
+    path: Array,
+    radius_m: float,
+    step_s: float = 0.05,
+    settled_path: bool = False,
+    termination: Termination | None = None,
 ) -> Trajectory | None:
     """The guide along ``path`` (k, 3) [m] at the fastest timing that keeps a body sphere of ``radius_m`` [m]
     off the problem's moving obstacles (``ocp.path_timing``: it waits where it must), or None when the path
-    stays blocked. ``settled_path``: the path keeps off the obstacles that stop for good (``Scene.settled``)."""
+    stays blocked (or ``termination`` stops the search). ``settled_path``: the path keeps off the obstacles that
+    stop for good (``Scene.settled``)."""
     b = problem.vehicle.bounds
     pts, length = _path_points(problem, path)
     if length <= 1e-6:
@@ -78,6 +85,7 @@ def timed_guide_warm_start(
         b.speed_max,
         b.accel_max,
         settled_path,
+        termination,
     )
     if timing is None:
         return None

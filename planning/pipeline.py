@@ -258,7 +258,7 @@ def _timed_guide(problem: PlanningProblem, options: PlanOptions, work: Terminati
     if path is None:
         return None
     radius = problem.vehicle.body.bounding_radius + options.ocp.clearance_margin_m
-    timed = timed_guide_warm_start(problem, path, radius, settled_path=True)
+    timed = timed_guide_warm_start(problem, path, radius, settled_path=True, termination=work)
     log.info("timed guide: %s", "none" if timed is None else f"{timed.duration:.2f} s")
     return timed
 

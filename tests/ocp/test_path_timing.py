@@ -161,3 +161,19 @@ def test_a_clear_cell_is_clear_between_the_distance_samples() -> None:
     assert np.all(truth[clear] >= 0.5)
     # And it is not much more cautious than the truth: only within a sample spacing of the clearance.
     assert np.all(clear[truth >= 0.5 + path_timing.SAMPLE_SPACING_M])
+
+
+def test_a_far_horizon_is_refused_and_a_deadline_stops_the_sweep() -> None:
+    from kinopt.core.termination import Termination
+
+    # An obstacle whose last waypoint lies an hour away: the horizon would need 18 000 steps.
+    slow = MovingObstacle(
+        (0.0, 3600.0), ((5.0, 3.0, 1.5), (5.0, 3.1, 1.5)), radius=0.3, after=AfterLast.LEAVE
+    )
+    assert time_path(LINE, 8.0, (slow,), R, 0.0, None, V_MAX, A_MAX) is None
+    # A stop asked before the sweep starts: no timing, even of an open path.
+    stopped = Termination.after(0.0)
+    assert time_path(LINE, 8.0, (), R, 0.0, None, V_MAX, A_MAX, termination=stopped) is None
+    assert (
+        time_path(LINE, 8.0, (), R, 0.0, None, V_MAX, A_MAX, termination=Termination.after(60.0)) is not None
+    )
