@@ -11,7 +11,7 @@ Phases (Hermite-Simpson collocation each, ``ocp.collocation``):
 
 The plan crosses the plane exactly once: phase 0 stays on the start's side (at every knot and midpoint), the
 branches on the goal's side. Objective, by mode (arrival times ``T0 + T_b``): ``nominal`` - the intact arrival,
-with the broken branches only required to reach the goal (their durations weigh 1 %, so that they are
+with the broken branches only required to reach the goal (their durations weigh 10 %, so that they are
 themselves near-minimum-time); ``worst_case`` - the largest arrival (an epigraph variable); ``expected`` -
 ``(1 - p) T_intact + p/2 (T_plus + T_minus)``. One NLP serves all three modes: the mode's weights are parameters.
 

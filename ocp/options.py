@@ -102,6 +102,10 @@ class ContingencyMode(StrEnum):
     EXPECTED = "expected"
 
 
+# In the worst-case objective, the weight of each branch's duration beside the latest arrival.
+WORST_CASE_TIE_WEIGHT = 0.01
+
+
 @dataclass(frozen=True)
 class ContingencyOptions:
     """How the contingency plan for a rope plane is posed (``ocp.contingency``); its transcription takes the
@@ -109,14 +113,16 @@ class ContingencyOptions:
 
     mode: the objective (``none``: no contingency plan)
     strike_probability: p in the ``expected`` objective
-    broken_weight: weight of the broken branches' durations in the ``nominal`` objective
+    broken_weight: weight of the broken branches' durations in the ``nominal`` objective (0.1: at 0.01 the NLP
+        is all but flat along the broken branches, and IPOPT took up to 454 iterations where it now takes 61,
+        for an intact arrival 0.2 % later; docs/design.md, "Rope strikes")
     branch_warm_start: the broken branches' warm start (``guide``: retried from ``sampler`` seeds on failure)
     sampler_budget_s: budget of each broken branch's sampler seed [s]
     """
 
     mode: ContingencyMode = ContingencyMode.NONE
     strike_probability: float = 0.1
-    broken_weight: float = 0.01
+    broken_weight: float = 0.1
     branch_warm_start: BranchWarmStart = BranchWarmStart.GUIDE
     sampler_budget_s: float = 3.0
 
@@ -130,7 +136,8 @@ class ContingencyOptions:
         if self.mode is ContingencyMode.NOMINAL:
             return (1.0, 1.0, w, w, 0.0)
         if self.mode is ContingencyMode.WORST_CASE:
-            return (0.0, w, w, w, 1.0)
+            # The epigraph decides; the branch durations only break ties among equal worst arrivals.
+            return (0.0, WORST_CASE_TIE_WEIGHT, WORST_CASE_TIE_WEIGHT, WORST_CASE_TIE_WEIGHT, 1.0)
         if self.mode is ContingencyMode.EXPECTED:
             p = self.strike_probability
             return (1.0, 1.0 - p, 0.5 * p, 0.5 * p, 0.0)

@@ -31,13 +31,15 @@ BALL = MovingObstacle((8.4, 10.4), ((7.5, 1.0, 1.5), (7.5, 5.0, 1.5)), radius=0.
 # commit 53df7e8), from the guide-only plain plan (no sampler: no dependence on the wall clock). Re-recorded when
 # the NLP's clearance gained the between-points allowance (the room walls moved in by it; the branches changed
 # by under 2e-8 s), and again when the broken branches got the plain plan's spatial resolution (intervals from
-# their distance, not their slower time: the NLP 27 % smaller; arrivals within 0.4 %).
+# their distance, not their slower time: the NLP 27 % smaller; arrivals within 0.4 %), and the nominal mode's
+# once more when its broken branches' weight went from 1 % to 10 % (the broken branches 3 ms shorter, the
+# nominal arrival 4e-7 s later; the worst case's tie-break weight stayed at 1 %, and its figures with it).
 STATIC_PLAIN_S = 8.72344955038464
 STATIC = {  # mode: crossing time, branch durations (intact, plus, minus), nominal duration [s]
-    ContingencyMode.NOMINAL: (
-        5.211435156754644,
-        (3.9194955356826835, 6.1967034302242405, 6.196703430224176),
-        9.130930692437328,
+    ContingencyMode.NOMINAL: (  # re-recorded when the nominal broken weight went from 1 % to 10 %
+        5.211460227153439,
+        (3.9194708494047283, 6.193678426645119, 6.193678426645115),
+        9.130931076558166,
     ),
     ContingencyMode.WORST_CASE: (
         5.1726134332941305,
@@ -106,11 +108,15 @@ def test_every_phase_keeps_clear_of_the_ball_at_its_own_scene_time(moving_pb, mo
     assert any(k.moving == MovingShape(4, 0, 4) for k in contingency._CACHE)
     verifier = Verifier(moving_pb)
     xc = np.asarray(c.crossing_state)
-    assert c.crossing_time_s == pytest.approx(STATIC[ContingencyMode.NOMINAL][0], abs=2e-3)
+    # The nominal flight hardly notices the ball: its crossing moves by a few ms (the broken branches' 10 % weight
+    # lets it trade a little of the intact arrival for their wait).
+    assert c.crossing_time_s == pytest.approx(STATIC[ContingencyMode.NOMINAL][0], abs=5e-3)
     nominal = verifier.verify(c.nominal, t0=0.0)
     assert nominal.passed, nominal.reason
-    assert nominal.min_clearance_m == pytest.approx(0.723, abs=5e-3)  # the ball is 2 m off when it passes
-    assert c.nominal.duration == pytest.approx(STATIC[ContingencyMode.NOMINAL][2], abs=1e-3)
+    # The ball is 2 m off when it passes (0.723 m at the 1 % broken weight).
+    assert nominal.min_clearance_m == pytest.approx(0.718, abs=5e-3)
+    # And its arrival by a few ms (5.6 ms: the broken branches weigh 10 % and wait for the ball).
+    assert c.nominal.duration == pytest.approx(STATIC[ContingencyMode.NOMINAL][2], abs=1e-2)
     for b in c.branches:
         # The branch's own certificate is the one at scene time crossing + branch time; re-check independently.
         cert = verifier.verify(b.trajectory, start=xc, t0=c.crossing_time_s)
@@ -122,7 +128,7 @@ def test_every_phase_keeps_clear_of_the_ball_at_its_own_scene_time(moving_pb, mo
         # allowance, the between-points one and the chord slack at the midpoints: about 1.4 cm on these 0.33 s
         # intervals), about 0.4 s later than without.
         assert 0.01 <= b.certificate.min_clearance_m < 0.065
-        assert b.duration_s == pytest.approx(6.60, abs=0.03)
+        assert b.duration_s == pytest.approx(6.53, abs=0.03)  # 6.60 at the 1 % weight, for 5.6 ms of intact
         assert b.duration_s > STATIC[ContingencyMode.NOMINAL][1][1] + 0.3
 
 
