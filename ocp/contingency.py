@@ -15,9 +15,13 @@ with the broken branches only required to reach the goal (their durations weigh 
 themselves near-minimum-time); ``worst_case`` - the largest arrival (an epigraph variable); ``expected`` -
 ``(1 - p) T_intact + p/2 (T_plus + T_minus)``. One NLP serves all three modes: the mode's weights are parameters.
 
-Warm start: phase 0 and the intact branch from the plain minimum-time plan split at its crossing; the broken
-branches from the lower bound's taut path from the crossing point, flown at ``kappa * v_max`` (``guide``), or
-from trajectories the caller gives by sign (the pipeline's sampler seeds, ``planning.contingency``). Every branch is verified under its own dynamics from the crossing state (RK4 at <= 10 ms, bounds with the
+Warm start: phase 0 and the intact branch from the plain minimum-time plan, slowed along its own path to cross
+at the broken bound (braking to it and accelerating from it at ``accel_max``), split at its crossing; the
+broken branches from that plan's path after the crossing flown at ``kappa * v_max`` with the yaw drift
+cancelled (``plain``), from the lower bound's taut path from the crossing point at ``kappa * v_max``
+(``guide``), or from trajectories the caller gives by sign (the pipeline's sampler seeds,
+``planning.contingency``). The epigraph variable is fixed where its mode gives it no weight (free above, the
+barrier would chase it to infinity). Every branch is verified under its own dynamics from the crossing state (RK4 at <= 10 ms, bounds with the
 broken speed bound, FCL clearance, goal), and the nominal trajectory from the start.
 
 Moving obstacles (``core.geometry.moving``): every phase is constrained against them at each knot and midpoint at its
@@ -65,13 +69,17 @@ from kinopt.ocp.obstacles import (
     obstacle_parameters,
     obstacle_parameters_size,
 )
-from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions
-from kinopt.ocp.warm_start import guide_warm_start
+from kinopt.ocp.options import BranchWarmStart, ContingencyMode, ContingencyOptions, OCPOptions
+from kinopt.ocp.warm_start import guide_warm_start, retimed
 
 log = logging.getLogger(__name__)
 
 State6 = tuple[float, float, float, float, float, float]
 BRANCHES: tuple[tuple[str, int], ...] = (("intact", 0), ("plus", 1), ("minus", -1))
+# IPOPT's first barrier parameter. From the slowed plain plan the warm start is close; at the plain OCP's 1e-2
+# the first steps left it (the objective up 20 %) and crawled back, up to 173 iterations on the pillars past
+# the plane where 1e-3 takes 23 (docs/benchmarks.md, "Contingency benchmark").
+CONTINGENCY_MU_INIT = 1e-3
 
 
 @dataclass(frozen=True)
@@ -284,7 +292,7 @@ def _build(key: _Key) -> _Built:
     nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*rows.g)}
     callback = IterationCallback(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(P.shape[0]))
     return _Built(
-        ipopt_solver("contingency", nlp, callback, key.max_iter, key.tol),
+        ipopt_solver("contingency", nlp, callback, key.max_iter, key.tol, mu_init=CONTINGENCY_MU_INIT),
         int(nlp["x"].shape[0]),
         np.asarray(rows.lo),
         np.asarray(rows.hi),
@@ -332,6 +340,7 @@ class _WarmStart:
     ui: Array
     guide: Trajectory
     broken: dict[int, tuple[Array, Array, float]]
+    intact_s: float
 
 
 @dataclass(frozen=True, eq=False)
@@ -426,7 +435,7 @@ class ContingencyOCP:
         verifier = Verifier(problem, required_clearance_m=opt.clearance_margin_m)
         warm = self._warm_start(plain, verifier, branch_warm_starts or {})
         mshape = moving_shape(problem.scene)
-        limits = self._limits(warm, plain)
+        limits = self._limits(warm)
         # The plain plan's field, as a rule (the cap's rounding absorbs the posed margin's extra).
         field = scene_field(problem, opt.field_step_m, limits.posed.clearance_margin_m)
         key = _Key(
@@ -440,7 +449,7 @@ class ContingencyOCP:
             "" if field is None else field.digest,
         )
         built, cached = _get(key)
-        lbx, ubx, w0 = self._variables(warm, limits, plain)
+        lbx, ubx, w0 = self._variables(warm, limits)
         assert lbx.shape == (built.n_w,)
         lbg, ubg = _constraint_limits(built, limits)
         p = self._parameters(warm, limits, mshape, field)
@@ -452,16 +461,20 @@ class ContingencyOCP:
     def _warm_start(
         self, plain: Trajectory, verifier: Verifier, branch_warm_starts: Mapping[int, Trajectory]
     ) -> _WarmStart:
-        """The plain plan split at its crossing; broken branches along the taut path at kappa v_max unless given."""
+        """Phase 0 and the intact branch from the plain plan slowed to cross at the broken bound
+        (:meth:`_slowed_to_cross`); the broken branches as configured (``options.branch_warm_start``) unless
+        given."""
         problem, opt = self.problem, self.ocp
         vehicle = problem.vehicle
-        tc, xc = self._crossing(plain, verifier)
+        tc_plain, xc = self._crossing(plain, verifier)
+        nominal, tc = self._slowed_to_cross(plain, tc_plain)
         n0 = opt.intervals_for(tc)
-        nb = opt.intervals_for(max(plain.duration - tc, 1.0))
+        nb = opt.intervals_for(max(nominal.duration - tc, 1.0))
         t0s = np.linspace(0.0, tc, n0 + 1)
-        tis = np.linspace(tc, plain.duration, nb + 1)
+        tis = np.linspace(tc, nominal.duration, nb + 1)
+        v_b = vehicle.speed_max(1)
         broken_vehicle = dataclasses.replace(
-            vehicle, bounds=dataclasses.replace(vehicle.bounds, speed_max=vehicle.speed_max(1))
+            vehicle, bounds=dataclasses.replace(vehicle.bounds, speed_max=v_b)
         )
         crossing_problem = dataclasses.replace(
             problem, start=tuple(np.clip(xc, -1e9, 1e9)), vehicle=broken_vehicle
@@ -474,8 +487,10 @@ class ContingencyOCP:
         guide = guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
         broken: dict[int, tuple[Array, Array, float]] = {}
         for s in (1, -1):
-            given = branch_warm_starts.get(s)
-            src = guide if given is None else given
+            src = branch_warm_starts.get(s)
+            if src is None:
+                plain_path = self.options.branch_warm_start is BranchWarmStart.PLAIN
+                src = self._slowed_remainder(nominal, tc, s) if plain_path else guide
             xw_s, uw_s = _resample(src, nb)
             broken[s] = (xw_s, uw_s, src.duration)
         return _WarmStart(
@@ -484,18 +499,48 @@ class ContingencyOCP:
             n0,
             nb,
             t0s,
-            plain.state_at(t0s),
-            plain.control_at(t0s),
-            plain.state_at(tis),
-            plain.control_at(tis),
+            nominal.state_at(t0s),
+            nominal.control_at(t0s),
+            nominal.state_at(tis),
+            nominal.control_at(tis),
             guide,
             broken,
+            nominal.duration - tc,
         )
 
-    def _limits(self, warm: _WarmStart, plain: Trajectory) -> _Limits:
+    def _slowed_to_cross(self, plain: Trajectory, tc: float) -> tuple[Trajectory, float]:
+        """``plain`` along its own path, no faster than the broken bound at its crossing (time ``tc`` [s]) and
+        than braking to it and accelerating from it at ``accel_max`` allow (``ocp.warm_start.retimed``), and
+        its crossing time [s]. The plain plan crosses at up to ``v_max``, which the NLP's crossing bound
+        forbids: split as it is, its warm start starts infeasible at the crossing."""
+        vehicle = self.problem.vehicle
+        v_b, a = vehicle.speed_max(1), vehicle.bounds.accel_max
+
+        def cap(t: Array, s: Array) -> Array:
+            return np.sqrt(v_b**2 + 2.0 * a * np.abs(s - float(np.interp(tc, t, s))))
+
+        nominal = retimed(plain, cap)
+        crossing = first_crossing_time(self.plane, nominal.times, nominal.states)
+        return nominal, tc if crossing is None else crossing
+
+    def _slowed_remainder(self, nominal: Trajectory, tc: float, sign: int) -> Trajectory:
+        """The broken branch of ``sign``'s warm start: ``nominal`` after its crossing (time ``tc`` [s]) flown at
+        most at the broken bound, its turn rate less the yaw drift. A time-scaling of a flyable path: where the
+        slowed turn rate leaves room for the drift (``kappa * omega_max <= omega_max - eps_psi`` with the
+        defaults) it is dynamically consistent under the broken dynamics, which no taut path is."""
+        vehicle = self.problem.vehicle
+        v_b = vehicle.speed_max(1)
+        ts = np.linspace(tc, nominal.duration, max(int(np.ceil((nominal.duration - tc) / 0.02)), 4) + 1)
+        rest = Trajectory(ts - tc, nominal.state_at(ts), nominal.control_at(ts), ControlHold.LINEAR)
+        slow = retimed(rest, lambda t, _s: np.full_like(t, v_b))
+        controls = slow.controls.copy()
+        controls[:, 0] -= sign * vehicle.broken.eps_psi
+        return Trajectory(slow.times, slow.states, controls, ControlHold.LINEAR, sign=sign)
+
+    def _limits(self, warm: _WarmStart) -> _Limits:
         """The shared per-knot limits of ocp.bounds, once for the intact and once for the broken vehicle."""
         problem = self.problem
-        opt = self._posed(warm, plain)
+        opt = self._posed(warm)
         phase0 = Trajectory(warm.t0, warm.x0, warm.u0, ControlHold.LINEAR)
         return _Limits(
             intact=problem_data(problem, opt, 0, phase0, warm.n0, None),
@@ -504,7 +549,7 @@ class ContingencyOCP:
             posed=opt,
         )
 
-    def _posed(self, warm: _WarmStart, plain: Trajectory) -> OCPOptions:
+    def _posed(self, warm: _WarmStart) -> OCPOptions:
         """The plan's OCP options with the clearance the NLP demands at its points: the margin plus the largest
         between-points allowance of the phases (one ``required`` parameter serves them all), each phase's
         duration from its warm start."""
@@ -516,13 +561,13 @@ class ContingencyOCP:
             gap_allowance_m(vehicle, 0.5 * d / n, opt.clearance_margin_m, sign, rate_interval_s=d / n)
             for sign, d, n in (
                 (0, warm.tc, warm.n0),
-                (0, plain.duration - warm.tc, warm.nb),
+                (0, warm.intact_s, warm.nb),
                 (1, broken_s, warm.nb),
             )
         )
         return dataclasses.replace(opt, clearance_margin_m=opt.clearance_margin_m + extra)
 
-    def _variables(self, warm: _WarmStart, limits: _Limits, plain: Trajectory) -> tuple[Array, Array, Array]:
+    def _variables(self, warm: _WarmStart, limits: _Limits) -> tuple[Array, Array, Array]:
         """lbx, ubx and w0 for w = [T0, X0, U0, (T_b, X_b, U_b) per branch, z]."""
         intact, broken, intact_b = limits.intact, limits.broken, limits.intact_b
         n0, tc = warm.n0, warm.tc
@@ -542,13 +587,23 @@ class ContingencyOCP:
             ul, uh = d.u_lo[1:], d.u_hi[1:]
             xw = warm.xi[1:] if sign == 0 else warm.broken[sign][0][1:]
             uw = warm.ui[1:] if sign == 0 else warm.broken[sign][1][1:]
-            dur = plain.duration - tc if sign == 0 else warm.broken[sign][2]
+            dur = warm.intact_s if sign == 0 else warm.broken[sign][2]
             lbx += [np.array([1e-3]), xl.reshape(-1), ul.reshape(-1)]
             ubx += [np.array([t_max_b]), xh.reshape(-1), uh.reshape(-1)]
             w0 += [np.array([dur]), xw.reshape(-1), np.clip(uw, ul, uh).reshape(-1)]
-        lbx.append(np.array([0.0]))
-        ubx.append(np.array([np.inf]))
-        w0.append(np.array([plain.duration / self.problem.vehicle.broken.kappa]))
+        if self.options.weights()[4] > 0.0:
+            lbx.append(np.array([0.0]))
+            ubx.append(np.array([np.inf]))
+            # The latest of the warm start's arrivals: the epigraph starts on its constraints.
+            w0.append(np.array([tc + max(warm.intact_s, *(w[2] for w in warm.broken.values()))]))
+        else:
+            # No cost on the epigraph variable: free above, the barrier would chase it to infinity (IPOPT's
+            # steps grew to 1e4 for ten iterations). Fixed at the largest arrival the bounds allow, its rows
+            # never bind and IPOPT takes it out of the problem.
+            z_cap = float(intact.t_max) + t_max_b
+            lbx.append(np.array([z_cap]))
+            ubx.append(np.array([z_cap]))
+            w0.append(np.array([z_cap]))
         return np.concatenate(lbx), np.concatenate(ubx), np.concatenate(w0)
 
     def _parameters(

@@ -197,12 +197,13 @@ def ipopt_solver(
     max_iter: int,
     tol: float,
     derivatives: dict[str, Any] | None = None,
+    mu_init: float = 1e-2,
 ) -> Any:
     """IPOPT on ``nlp`` as every OCP of this package runs it: exact Hessian, MUMPS, quiet, the iteration
-    callback (progress, deadline and cancel), and a monotone barrier from a small mu: the warm start is close;
-    measured on the benchmark scenes it halves the iterations of the adaptive strategy in clutter.
-    ``derivatives``: the assembled ``grad_f``, ``jac_g`` and ``hess_lag`` of an ``ocp.interval_nlp`` NLP
-    (CasADi derives them from ``nlp`` otherwise)."""
+    callback (progress, deadline and cancel), and a monotone barrier from a small mu (``mu_init``): the warm
+    start is close; measured on the benchmark scenes it halves the iterations of the adaptive strategy in
+    clutter. ``derivatives``: the assembled ``grad_f``, ``jac_g`` and ``hess_lag`` of an ``ocp.interval_nlp``
+    NLP (CasADi derives them from ``nlp`` otherwise)."""
     return ca.nlpsol(
         name,
         "ipopt",
@@ -216,7 +217,7 @@ def ipopt_solver(
                 "sb": "yes",
                 "hessian_approximation": "exact",
                 "mu_strategy": "monotone",
-                "mu_init": 1e-2,
+                "mu_init": mu_init,
                 "linear_solver": "mumps",
                 "max_iter": max_iter,
                 "tol": tol,
@@ -388,17 +389,20 @@ def _get(key: _ShapeKey, n_params: int = 0) -> tuple[_Built, bool]:
 # Building an NLP costs a fixed part plus its instructions (``ocp.nlp_size``) times a rate: on the 2-core
 # development machine 0.14-0.6 s for 35 000-140 000 instructions, 1.0-1.7 us each above 200 000 (4.3 s for
 # 2.9 million). The rate starts on the long side of that and follows this process's own builds (up at once
-# when one was slower, down slowly).
+# when one was slower, down slowly). One rate per kind of NLP, with and without a distance field: the size
+# model counts a field's spline as a fixed number of instructions, and one slow field build must not price
+# every box-only NLP after it out of a replan's budget.
 BUILD_OVERHEAD_S = 0.1
-_BUILD_RATE = [5e-6]  # s per instruction (a list: updated in place)
+_BUILD_RATE = {False: 5e-6, True: 5e-6}  # s per instruction, by NLPShape.field (updated in place)
 
 
-def _learn_build_rate(build_time_s: float, instructions: int) -> None:
+def _learn_build_rate(build_time_s: float, shape: NLPShape) -> None:
+    instructions = shape.instructions
     if instructions <= 0 or build_time_s <= 0.0:
         return
     rate = max(build_time_s - BUILD_OVERHEAD_S, 0.0) / instructions
-    old = _BUILD_RATE[0]
-    _BUILD_RATE[0] = rate if rate > old else 0.8 * old + 0.2 * rate
+    old = _BUILD_RATE[shape.field]
+    _BUILD_RATE[shape.field] = rate if rate > old else 0.8 * old + 0.2 * rate
 
 
 def _hs_layout(data: ProblemData) -> tuple[Array, Array, Array]:
@@ -598,7 +602,8 @@ class MinTimeOCP:
         for name in solvers:
             key = self._key(name, N)
             if key not in _CACHE:
-                total += BUILD_OVERHEAD_S + _BUILD_RATE[0] * _shape(key).instructions
+                shape = _shape(key)
+                total += BUILD_OVERHEAD_S + _BUILD_RATE[shape.field] * shape.instructions
         return total
 
     def _run(
@@ -612,7 +617,7 @@ class MinTimeOCP:
         key = self._key(solver_name, data.intervals)
         built, cached = _get(key, len(data.parameters))
         if not cached:
-            _learn_build_rate(built.build_time_s, _shape(key).instructions)
+            _learn_build_rate(built.build_time_s, _shape(key))
         arrays = _arrays(built, data, key.final_yaw)
         solved = _solve(built, arrays, termination, on_iteration)
         return self._result(solved, arrays, built, data, termination, solver_name, cached)

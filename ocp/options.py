@@ -83,10 +83,13 @@ class RefineOptions:
 
 
 class BranchWarmStart(StrEnum):
-    """How the contingency OCP's broken-motor branches are warm-started: ``guide``, the lower bound's taut path
-    from the crossing at kappa * v_max; ``sampler``, RRT seeds from the crossing state under the broken dynamics
+    """How the contingency OCP's broken-motor branches are warm-started: ``plain``, the plain plan's own path
+    after the crossing slowed to kappa * v_max, its turn rate less the yaw drift (a time-scaling of a flown
+    path: dynamically consistent under the broken dynamics); ``guide``, the lower bound's taut path from the
+    crossing at kappa * v_max; ``sampler``, RRT seeds from the crossing state under the broken dynamics
     (falling back to the guide)."""
 
+    PLAIN = "plain"
     GUIDE = "guide"
     SAMPLER = "sampler"
 
@@ -116,14 +119,15 @@ class ContingencyOptions:
     broken_weight: weight of the broken branches' durations in the ``nominal`` objective (0.1: at 0.01 the NLP
         is all but flat along the broken branches, and IPOPT took up to 454 iterations where it now takes 61,
         for an intact arrival 0.2 % later; docs/design.md, "Rope strikes")
-    branch_warm_start: the broken branches' warm start (``guide``: retried from ``sampler`` seeds on failure)
+    branch_warm_start: the broken branches' warm start (``plain`` and ``guide``: retried from ``sampler``
+        seeds on failure)
     sampler_budget_s: budget of each broken branch's sampler seed [s]
     """
 
     mode: ContingencyMode = ContingencyMode.NONE
     strike_probability: float = 0.1
     broken_weight: float = 0.1
-    branch_warm_start: BranchWarmStart = BranchWarmStart.GUIDE
+    branch_warm_start: BranchWarmStart = BranchWarmStart.PLAIN
     sampler_budget_s: float = 3.0
 
     def __post_init__(self) -> None:  # raises ValueError for an unknown name

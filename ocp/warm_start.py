@@ -10,6 +10,8 @@ than one started from a wandering sampler seed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from kinopt.core.geometry.grid import min_time_1d, path_length
@@ -154,3 +156,29 @@ def _in_place(problem: PlanningProblem, total: float, step_s: float) -> Trajecto
     umax = problem.vehicle.bounds.control_max
     controls = np.tile(np.clip(rates, -umax, umax), (n + 1, 1))
     return Trajectory(t, states, controls, ControlHold.LINEAR)
+
+
+def retimed(traj: Trajectory, cap: Callable[[Array, Array], Array], step_s: float = 0.02) -> Trajectory:
+    """``traj`` along its own path no faster than ``cap(t, s)`` [m/s], given its own times ``t`` (n,) [s] and
+    arc lengths ``s`` (n,) [m]: a time-scaling. Positions, heading and pitch are kept along the path and the
+    speed becomes ``min(|v|, cap)``; the turn and pitch rates scale with the speed (their rates per metre are
+    kept) and the acceleration follows the new speed. Where ``traj`` is dynamically consistent so is the
+    result; a cap whose slope in s is at most ``a / cap`` keeps the acceleration within ``a``."""
+    n = max(int(np.ceil(traj.duration / step_s)), 4)
+    t = np.linspace(traj.times[0], traj.times[-1], n + 1)
+    x, u = traj.state_at(t), traj.control_at(t)
+    v = np.abs(x[:, 5])
+    ds = 0.5 * (v[1:] + v[:-1]) * np.diff(t)
+    s = np.concatenate([[0.0], np.cumsum(ds)])
+    v_new = np.minimum(v, np.maximum(cap(t, s), 0.0))
+    ratio = np.where(v > 1e-9, v_new / np.maximum(v, 1e-9), 1.0)
+    mean_new = 0.5 * (v_new[1:] + v_new[:-1])
+    # Stationary stretches (no arc to fly) keep their own duration.
+    dtau = np.where(mean_new > 1e-9, ds / np.maximum(mean_new, 1e-9), np.diff(t))
+    tau = traj.times[0] + np.concatenate([[0.0], np.cumsum(dtau)])
+    states = x.copy()
+    states[:, 5] = np.sign(x[:, 5]) * v_new
+    controls = u.copy()
+    controls[:, :2] *= ratio[:, None]
+    controls[:, 2] = np.gradient(states[:, 5], tau)
+    return Trajectory(tau, states, controls, ControlHold.LINEAR)

@@ -2,8 +2,9 @@
 
 Within what is left of the plan's budget: when start and goal lie on the same side of the rope plane there is
 nothing to guard (if the plain plan never crosses it; one that does is refused). Otherwise the contingency OCP
-runs with the plan's OCP options; its broken branches start from the guide (``branch_warm_start = guide``),
-and when that plan fails to verify, once more from sampler seeds: RRT seeds grown from the crossing state under
+runs with the plan's OCP options; its broken branches start from the plain plan's path slowed to the broken
+bound (``branch_warm_start = plain``, the default) or from the guide (``guide``), and when that plan fails to
+verify, once more from sampler seeds: RRT seeds grown from the crossing state under
 the broken dynamics (:func:`sampler_seed`, seeded from the plan's seed), which the OCP layer takes as given
 trajectories. With ``branch_warm_start = sampler`` the sampler seeds are the first (and only) try.
 """
@@ -69,15 +70,15 @@ def sampler_seeds(ocp: ContingencyOCP, plain: Trajectory, seed: int) -> dict[int
 def _solve(
     ocp: ContingencyOCP, plain: Trajectory, termination: Termination, options: PlanOptions
 ) -> tuple[ContingencyPlan, int]:
-    """The contingency plan and the number of solves: from the configured branch warm start, then (guide
-    only, when that plan failed and time is left) from sampler seeds."""
+    """The contingency plan and the number of solves: from the configured branch warm start, then (``plain``
+    or ``guide``, when that plan failed and time is left) from sampler seeds."""
     first = ocp.options.branch_warm_start
     given = sampler_seeds(ocp, plain, options.seed) if first is BranchWarmStart.SAMPLER else None
     cplan = ocp.solve(plain, termination, branch_warm_starts=given)
-    if cplan.verified or first is not BranchWarmStart.GUIDE or termination.should_stop():
+    if cplan.verified or first is BranchWarmStart.SAMPLER or termination.should_stop():
         return cplan, 1
     # Second try: warm-start the broken branches from sampler seeds flown with the broken dynamics.
-    log.info("contingency from the guide failed (%s); retrying from sampler seeds", cplan.reason)
+    log.info("contingency from the %s failed (%s); retrying from sampler seeds", first, cplan.reason)
     seeds = sampler_seeds(ocp, plain, options.seed)
     return ocp.solve(plain, termination, branch_warm_starts=seeds), 2
 

@@ -171,3 +171,64 @@ def test_branches_can_start_from_given_sampler_seeds_under_broken_dynamics(plain
     c = ocp.solve(traj, branch_warm_starts=seeds)
     assert c.verified, c.reason
     assert all(b.certificate.passed for b in c.branches)
+
+
+def test_the_warm_start_is_slowed_to_cross_at_the_broken_bound(plain):
+    """The plain plan crosses at up to v_max and the NLP's crossing bound is kappa * v_max: split as it is, the
+    warm start starts infeasible there. Slowed along its own path (braking to the bound at accel_max and
+    accelerating after it), it crosses at the bound and still flies as planned (a time-scaling)."""
+    pb, traj = plain
+    ocp = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions())
+    verifier = Verifier(pb)
+    tc_plain, xc_plain = ocp._crossing(traj, verifier)
+    assert xc_plain[5] > 0.9  # the plain plan crosses fast: the case this is for
+    slowed, tc = ocp._slowed_to_cross(traj, tc_plain)
+    xc = slowed.state_at(np.array([tc]))[0]
+    assert abs(pb.scene.rope_plane.side(xc)) < 1e-3
+    assert abs(xc[5]) <= pb.vehicle.speed_max(1) + 0.01
+    assert np.max(np.abs(slowed.controls[:, 2])) <= pb.vehicle.bounds.accel_max * 1.01
+    # The same path, later: every position of the slowed plan is one of the plain plan's.
+    dense = traj.state_at(np.linspace(0.0, traj.duration, 4001))[:, :3]
+    gaps = np.min(np.linalg.norm(slowed.states[:, None, :3] - dense[None], axis=2), axis=1)
+    assert np.max(gaps) < 0.01 and slowed.duration > traj.duration + 0.2
+    flown = verifier.fly(slowed)
+    drift = np.linalg.norm(flown.states[:, :3] - slowed.state_at(flown.times)[:, :3], axis=1)
+    assert np.max(drift) < 0.05
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_the_broken_warm_start_flies_its_path_under_the_broken_dynamics(plain, sign):
+    """The ``plain`` branch warm start (the default): the slowed plan after the crossing at kappa * v_max with
+    the yaw drift taken out of its turn rate, so that flown under the broken dynamics it stays on its path."""
+    pb, traj = plain
+    ocp = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions())
+    assert ocp.options.branch_warm_start is BranchWarmStart.PLAIN
+    slowed, tc = ocp._slowed_to_cross(traj, ocp._crossing(traj, Verifier(pb))[0])
+    rest = ocp._slowed_remainder(slowed, tc, sign)
+    assert rest.sign == sign and rest.times[0] == 0.0
+    np.testing.assert_allclose(rest.states[0, :3], slowed.state_at(np.array([tc]))[0, :3], atol=1e-9)
+    assert np.max(np.abs(rest.states[:, 5])) <= pb.vehicle.speed_max(1) + 1e-9
+    flown = Verifier(pb).fly(rest, start=rest.states[0])
+    off = np.linalg.norm(flown.states[:, :3] - rest.state_at(flown.times)[:, :3], axis=1)
+    assert np.max(off) < 0.05
+    assert np.linalg.norm(rest.states[-1, :3] - pb.goal.center_array) <= pb.goal.radius
+
+
+def test_an_unweighted_epigraph_variable_is_fixed_and_a_weighted_one_free(plain):
+    """With no weight on the latest arrival (nominal, expected) the epigraph variable is free above and the
+    barrier chases it to infinity; it is fixed where its rows cannot bind. The worst case keeps it free,
+    started at the warm start's latest arrival."""
+    pb, traj = plain
+    verifier = Verifier(pb)
+    for mode in (ContingencyMode.NOMINAL, ContingencyMode.EXPECTED, ContingencyMode.WORST_CASE):
+        ocp = ContingencyOCP(pb, ContingencyOptions(mode, 0.2), OCPOptions())
+        warm = ocp._warm_start(traj, verifier, {})
+        limits = ocp._limits(warm)
+        lbx, ubx, w0 = ocp._variables(warm, limits)
+        latest = warm.tc + max(warm.intact_s, *(w[2] for w in warm.broken.values()))
+        if mode is ContingencyMode.WORST_CASE:
+            assert (lbx[-1], ubx[-1]) == (0.0, np.inf) and w0[-1] == pytest.approx(latest)
+        else:
+            # At least T0's and a branch's upper bounds together: z >= T0 + T_b never binds.
+            t_max_b = np.max(ubx[1 + 9 * (warm.n0 + 1) :: 1 + 9 * warm.nb][:3])
+            assert lbx[-1] == ubx[-1] == w0[-1] >= ubx[0] + t_max_b - 1e-9

@@ -221,3 +221,25 @@ def test_a_solve_without_the_time_its_nlp_needs_to_a_first_iteration_is_not_star
     res = ocp.solve(warm, short)
     assert not res.success and res.solver_status == "Deadline_Reached" and res.iterations == 0
     np.testing.assert_allclose(res.trajectory.duration, warm.duration)
+
+
+def test_a_slow_field_build_does_not_price_box_nlps_out(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The build rate is learned per kind of NLP: a distance-field build far slower per counted instruction
+    raises the estimate of field NLPs only (it once priced a box-only replan out of its 5 s budget)."""
+    from kinopt.core.geometry.grid import lower_bound
+    from kinopt.ocp.nlp_size import NLPShape
+    from kinopt.ocp.obstacles import MovingShape
+    from kinopt.ocp.warm_start import guide_warm_start
+
+    monkeypatch.setattr(min_time, "_BUILD_RATE", {False: 2e-6, True: 2e-6})
+    pb = cluttered_problem()
+    warm = guide_warm_start(pb, lower_bound(pb).path)
+    ocp = MinTimeOCP(pb, OCPOptions())
+    before = ocp.build_cost_s(warm, 41)  # a shape never built
+    field_shape = NLPShape.of(40, (0, 0, 0), MovingShape(), pb.vehicle.body, field=True)
+    min_time._learn_build_rate(10.0, field_shape)
+    assert min_time._BUILD_RATE[True] > 10 * 2e-6
+    assert ocp.build_cost_s(warm, 41) == pytest.approx(before)
+    box_shape = NLPShape.of(40, (1, 0, 0), MovingShape(), pb.vehicle.body)
+    min_time._learn_build_rate(10.0, box_shape)
+    assert ocp.build_cost_s(warm, 41) > 10 * before
