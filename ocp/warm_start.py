@@ -2,14 +2,16 @@
 
 :func:`guide_warm_start` turns the lower bound's taut free path (``core.geometry.grid``) into a trajectory: the path
 flown at the fastest speed profile the speed and acceleration bounds allow (accelerate, cruise, brake to the
-goal's final-speed bound), heading and pitch along the path tangent, controls by finite differences, clipped
-to their bounds. It is not dynamically feasible at the corners; IPOPT makes it so. Because the path is the
+goal's final-speed bound), heading and pitch along the path tangent (or flown backwards, heading against it,
+when a start at rest faces away from the path: :func:`flight_direction`), controls by finite differences,
+clipped to their bounds. It is not dynamically feasible at the corners; IPOPT makes it so. Because the path is the
 shortest on the grid, the OCP started from it lands in the homotopy class of the global optimum far more often
 than one started from a wandering sampler seed.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -95,12 +97,31 @@ def timed_guide_warm_start(
     return _along(problem, pts, t, s, v)
 
 
+def flight_direction(problem: PlanningProblem, pts: Array) -> float:
+    """+1 to fly the path ``pts`` (k, 3) [m] forwards, -1 backwards. The model is symmetric under ``(psi, theta,
+    v) -> (psi + pi, -theta, -v)``: a path flown backwards takes the same time, and from rest facing away from
+    the path the turn onto it is the smaller one (a U around the start, open behind it: 39 degrees instead of 141,
+    1.3 s of yaw rate instead of 4.7 s). A moving start keeps its direction (reversing means stopping first)."""
+    start = problem.start_array
+    if abs(start[5]) > 1e-6:
+        return float(np.sign(start[5]))
+    if len(pts) < 2:
+        return 1.0
+    d = pts[1] - pts[0]  # the first direction of motion (repeated vertices are dropped)
+    if math.hypot(d[0], d[1]) < 1e-6:
+        return 1.0
+    off = (math.atan2(d[1], d[0]) - start[3] + math.pi) % (2 * math.pi) - math.pi
+    return -1.0 if abs(off) > 0.5 * math.pi else 1.0
+
+
 def _along(problem: PlanningProblem, pts: Array, t: Array, s: Array, v: Array) -> Trajectory:
     """The trajectory at arc lengths ``s`` (n,) [m] of the polyline ``pts`` at times ``t`` (n,) [s], speed
-    ``v`` (n,) [m/s]: heading and pitch along the motion (held through a stop), controls by finite differences,
+    ``v`` (n,) [m/s]: flown in :func:`flight_direction` (backwards: heading opposite the motion, pitch and speed
+    negated), heading and pitch along the motion (held through a stop), controls by finite differences,
     clipped to their bounds."""
     b = problem.vehicle.bounds
     start = problem.start_array
+    direction = flight_direction(problem, pts)
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
     pos = np.stack([np.interp(s, cum, pts[:, j]) for j in range(3)], axis=-1)
     d = np.gradient(pos, t, axis=0)
@@ -112,9 +133,9 @@ def _along(problem: PlanningProblem, pts: Array, t: Array, s: Array, v: Array) -
     first = int(np.argmax(moving)) if moving.any() else 0
     idx = np.where(np.cumsum(moving) == 0, first, idx)
     d, horiz = d[idx], horiz[idx]
-    psi = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-    theta = np.clip(np.arctan2(d[:, 2], np.maximum(horiz, 1e-9)), -b.theta_max, b.theta_max)
-    v = np.clip(v, 0.0, b.speed_max)
+    psi = np.unwrap(np.arctan2(d[:, 1], d[:, 0])) + (math.pi if direction < 0 else 0.0)
+    theta = direction * np.clip(np.arctan2(d[:, 2], np.maximum(horiz, 1e-9)), -b.theta_max, b.theta_max)
+    v = direction * np.clip(v, 0.0, b.speed_max)
     # Begin exactly at the start state; turn the path's first heading to the nearest equivalent of the start yaw.
     psi += 2 * np.pi * np.round((start[3] - psi[0]) / (2 * np.pi))
     psi[0], theta[0], v[0] = start[3], start[4], start[5]

@@ -47,3 +47,51 @@ def test_a_braking_cap_keeps_the_acceleration_within_its_slope() -> None:
     assert np.min(out.states[:, 5]) == pytest.approx(v_c, abs=0.01)
     assert np.max(np.abs(out.controls[:, 2])) <= a * 1.01
     assert out.duration > traj.duration
+
+
+def _room_problem(start_yaw: float, start_speed: float = 0.0):
+    from kinopt.core.geometry.scene import Box, Room, Scene
+    from kinopt.core.problem import GoalRegion, PlanningProblem
+
+    scene = Scene(Room((0, 0, 0), (10, 6, 3)), (Box((5.0, 3.0, 1.5), (0.2, 2.0, 3.0)),))
+    start = (3.0, 3.0, 1.5, start_yaw, 0.0, start_speed)
+    return PlanningProblem(scene, start, GoalRegion((8.0, 3.0, 2.0), 0.3))
+
+
+@pytest.mark.parametrize(
+    ("yaw", "expected"), [(0.0, 1.0), (np.pi, -1.0), (0.4 * np.pi, 1.0), (-0.6 * np.pi, -1.0)]
+)
+def test_from_rest_the_guide_takes_the_smaller_turn_onto_its_path(yaw: float, expected: float) -> None:
+    """The model is symmetric under (psi, theta, v) -> (psi + pi, -theta, -v): facing away from the path, the
+    guide flies it backwards, heading against the motion, pitch and speed negated."""
+    from kinopt.core.geometry.grid import lower_bound
+    from kinopt.core.verify import Verifier
+    from kinopt.ocp.warm_start import flight_direction, guide_warm_start
+
+    pb = _room_problem(yaw)
+    path = lower_bound(pb).path
+    assert flight_direction(pb, path) == expected
+    g = guide_warm_start(pb, path)
+    assert g.states[0, 3] == yaw and g.states[0, 5] == 0.0
+    assert np.all(expected * g.states[1:, 5] >= 0.0) and np.max(np.abs(g.states[:, 5])) > 0.9
+    # Heading against (or along) the motion, and the climb to the goal's height from the pitch's sign.
+    d = np.diff(g.states[:, :3], axis=0)
+    moving = np.linalg.norm(d[:, :2], axis=1) > 1e-4
+    motion = np.arctan2(d[moving, 1], d[moving, 0])
+    heading = g.states[1:][moving, 3] + (0.0 if expected > 0 else np.pi)
+    assert np.max(np.abs((heading - motion + np.pi) % (2 * np.pi) - np.pi)) < 0.35
+    climbing = d[:, 2] > 1e-4
+    assert np.all(np.sign(g.states[1:][climbing, 4] * g.states[1:][climbing, 5]) >= 0)
+    # The first turn is the smaller one: at most a quarter turn.
+    assert abs(g.states[1, 3] - yaw) <= 0.5 * np.pi + 0.3
+    flown = Verifier(pb).fly(g)
+    assert np.all(expected * flown.states[1:, 5] >= -1e-6)  # it flies the way it was built
+
+
+def test_a_moving_start_keeps_its_direction() -> None:
+    from kinopt.core.geometry.grid import lower_bound
+    from kinopt.ocp.warm_start import flight_direction
+
+    for speed in (0.5, -0.5):
+        pb = _room_problem(np.pi, speed)
+        assert flight_direction(pb, lower_bound(pb).path) == np.sign(speed)

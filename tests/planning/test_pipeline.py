@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
+import numpy as np
 import pytest
 
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.status import PlanStatus
 from kinopt.ocp.options import OCPOptions, OCPSolver
-from kinopt.planning.options import PlanOptions
+from kinopt.planning.options import PlanOptions, WarmStart
 from kinopt.planning.pipeline import plan
 from tests.conftest import assert_verified, open_room_problem
 
@@ -72,3 +74,20 @@ def test_the_seed_is_searched_for_when_asked_or_when_the_answer_may_be_improved(
     # 0.1 % is below the lab's 0.46 % gap: the answer may still be improved, so the search runs.
     assert res.seed is not None and res.seed_stage.attempts >= 1 and res.seed_stage.skipped == ""
     assert "seed" in [t.stage for t in res.timeline]
+
+
+@pytest.mark.slow
+def test_out_of_a_u_around_the_start_the_guide_backs_out() -> None:
+    """A U of walls around the start, open behind it (bench scene ``trap``): from rest the guide flies its path
+    backwards (a 39 degree turn onto it instead of 141) and the OCP from it alone reaches the fast class, within
+    0.3 % of the careful reference (13.605 s, bench/reference.json); forwards it ended at 14.12 s (+3.8 %)."""
+    from bench.scenes import trap
+    from kinopt.planning.format import PlanRequestModel, to_problem
+
+    problem, options = to_problem(PlanRequestModel.model_validate(trap()))
+    opts = dataclasses.replace(options, starts=(WarmStart.GUIDE,), seed_budget_after_ocp_s=0.0)
+    res = plan(problem, opts)
+    assert res.status is PlanStatus.OPTIMAL and res.ocp_stage is not None
+    assert res.ocp_stage.start == "guide"
+    assert res.trajectory.duration < 13.605 * 1.003
+    assert np.min(res.trajectory.states[:, 5]) < -0.9  # out of the U backwards, at speed
