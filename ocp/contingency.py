@@ -405,10 +405,16 @@ class ContingencyOCP:
         self.plane = problem.scene.rope_plane
 
     def branch_start(self, plain: Trajectory) -> tuple[float, Array]:
-        """Where the branches start on ``plain``: its first crossing time [s] and the state (6,) there with the
-        speed clipped to the broken bound (the start of the broken branches' warm starts)."""
-        tc, xc = self._crossing(plain, Verifier(self.problem))
+        """Where the branches start on the warm start from ``plain`` (:meth:`_slowed_to_cross`): its crossing
+        time [s] and the state (6,) there, the speed within the broken bound (the start of the broken branches'
+        given warm starts, on the scene's clock from that time)."""
+        tc, xc = self._slowed_crossing(plain, Verifier(self.problem))[1:]
         return tc, self._broken_start(xc)
+
+    def _slowed_crossing(self, plain: Trajectory, verifier: Verifier) -> tuple[Trajectory, float, Array]:
+        """``plain`` slowed to cross at the broken bound, its crossing time [s] and state (6,) there."""
+        nominal, tc = self._slowed_to_cross(plain, self._crossing(plain, verifier)[0])
+        return nominal, tc, nominal.state_at(np.array([tc]))[0]
 
     def _crossing(self, plain: Trajectory, verifier: Verifier) -> tuple[float, Array]:
         flown = verifier.fly(plain)
@@ -466,8 +472,7 @@ class ContingencyOCP:
         given."""
         problem, opt = self.problem, self.ocp
         vehicle = problem.vehicle
-        tc_plain, xc = self._crossing(plain, verifier)
-        nominal, tc = self._slowed_to_cross(plain, tc_plain)
+        nominal, tc, xc = self._slowed_crossing(plain, verifier)
         n0 = opt.intervals_for(tc)
         nb = opt.intervals_for(max(nominal.duration - tc, 1.0))
         t0s = np.linspace(0.0, tc, n0 + 1)
