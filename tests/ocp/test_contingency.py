@@ -159,6 +159,8 @@ def test_branches_can_start_from_given_sampler_seeds_under_broken_dynamics(plain
     ocp = ContingencyOCP(pb, opts, OCPOptions())
     tc, xc = ocp.branch_start(traj)
     assert abs(pb.scene.rope_plane.side(xc)) < 1e-6 and abs(xc[5]) <= pb.vehicle.speed_max(1) + 1e-12
+    # Where the NLP's warm start crosses: the plain plan slowed to the broken bound crosses later than it.
+    assert tc > ocp._crossing(traj, Verifier(pb))[0] + 0.1
     seeds = sampler_seeds(ocp, traj, seed=0)
     assert set(seeds) == {1, -1}
     for sign, seed in seeds.items():
