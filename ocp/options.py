@@ -107,8 +107,8 @@ class ContingencyMode(StrEnum):
 
 # In the worst-case objective, the weight of each branch's duration beside the latest arrival. At 1 % the
 # branches that do not set the latest arrival (the intact one) left the NLP all but flat along them: on the
-# contingency bench 17 - 31 iterations (median), up to 44; at 10 % 16 - 21, up to 27, for a latest arrival at
-# most 9 ms later (under 0.1 %) and an intact arrival 0.06 - 0.14 s sooner (docs/design.md, "Rope strikes").
+# contingency bench 17 - 34 iterations (median per scene), up to 46; at 10 % 16 - 20, up to 28, for a latest
+# arrival at most 0.01 s later (under 0.1 %) and an intact one 0.07 - 0.12 s sooner (docs/design.md).
 WORST_CASE_TIE_WEIGHT = 0.1
 
 
