@@ -517,8 +517,11 @@ class ContingencyOCP:
         """``plain`` along its own path, no faster than the broken bound at its crossing (time ``tc`` [s]) and
         than braking to it and accelerating from it at ``accel_max`` allow (``ocp.warm_start.retimed``), and
         its crossing time [s]. The plain plan crosses at up to ``v_max``, which the NLP's crossing bound
-        forbids: split as it is, its warm start starts infeasible at the crossing."""
+        forbids: split as it is, its warm start starts infeasible at the crossing (by ``(1 - kappa) v_max``;
+        slowed, by the NLP's 0.1 % round-off back-off)."""
         vehicle = self.problem.vehicle
+        # At the broken bound itself: the NLP's is backed off from it by 0.1 % (round-off), and a warm start a hair
+        # under it was measured no better (the iterations within 2 %).
         v_b, a = vehicle.speed_max(1), vehicle.bounds.accel_max
 
         def cap(t: Array, s: Array) -> Array:
@@ -526,13 +529,17 @@ class ContingencyOCP:
 
         nominal = retimed(plain, cap)
         crossing = first_crossing_time(self.plane, nominal.times, nominal.states)
-        return nominal, tc if crossing is None else crossing
+        if crossing is None:  # not seen on the slowed knots: the plain plan as it is, on its own clock
+            return plain, tc
+        return nominal, crossing
 
     def _slowed_remainder(self, nominal: Trajectory, tc: float, sign: int) -> Trajectory:
         """The broken branch of ``sign``'s warm start: ``nominal`` after its crossing (time ``tc`` [s]) flown at
         most at the broken bound, its turn rate less the yaw drift. A time-scaling of a flyable path: where the
-        slowed turn rate leaves room for the drift (``kappa * omega_max <= omega_max - eps_psi`` with the
-        defaults) it is dynamically consistent under the broken dynamics, which no taut path is."""
+        slowed turn rate leaves room for the drift it is dynamically consistent under the broken dynamics, which
+        no taut path is (with the default bounds a turn flown at v_max and slowed to kappa v_max always does:
+        ``kappa * omega_max <= omega_max - eps_psi``; a tight turn already slower than that may not, and its
+        turn rate is clipped to the bound)."""
         vehicle = self.problem.vehicle
         v_b = vehicle.speed_max(1)
         ts = np.linspace(tc, nominal.duration, max(int(np.ceil((nominal.duration - tc) / 0.02)), 4) + 1)

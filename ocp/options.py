@@ -143,7 +143,8 @@ class ContingencyOptions:
         if self.mode is ContingencyMode.NOMINAL:
             return (1.0, 1.0, w, w, 0.0)
         if self.mode is ContingencyMode.WORST_CASE:
-            # The epigraph decides; the branch durations only break ties among equal worst arrivals.
+            # The epigraph decides; the branch durations weigh 10 % each beside it (WORST_CASE_TIE_WEIGHT), which
+            # may trade a few ms of the latest arrival for a faster intact one (6.6 ms on the rope test scene).
             return (0.0, WORST_CASE_TIE_WEIGHT, WORST_CASE_TIE_WEIGHT, WORST_CASE_TIE_WEIGHT, 1.0)
         if self.mode is ContingencyMode.EXPECTED:
             p = self.strike_probability

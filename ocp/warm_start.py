@@ -97,21 +97,39 @@ def timed_guide_warm_start(
     return _along(problem, pts, t, s, v)
 
 
+def _wrapped(angle: float) -> float:
+    """``angle`` [rad] in [-pi, pi)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _heading(d: Array) -> float | None:
+    """The horizontal heading [rad] of the direction ``d`` (3,), or None when it is (nearly) vertical."""
+    return None if math.hypot(d[0], d[1]) < 1e-6 else math.atan2(d[1], d[0])
+
+
 def flight_direction(problem: PlanningProblem, pts: Array) -> float:
     """+1 to fly the path ``pts`` (k, 3) [m] forwards, -1 backwards. The model is symmetric under ``(psi, theta,
     v) -> (psi + pi, -theta, -v)``: a path flown backwards takes the same time, and from rest facing away from
     the path the turn onto it is the smaller one (a U around the start, open behind it: 39 degrees instead of 141,
-    1.3 s of yaw rate instead of 4.7 s). A moving start keeps its direction (reversing means stopping first)."""
+    1.3 s of yaw rate instead of 4.7 s). With a goal yaw the turn off the path at its end counts too (the
+    direction with the smaller sum of both turns). A moving start keeps its direction (reversing means stopping
+    first)."""
     start = problem.start_array
     if abs(start[5]) > 1e-6:
         return float(np.sign(start[5]))
     if len(pts) < 2:
         return 1.0
-    d = pts[1] - pts[0]  # the first direction of motion (repeated vertices are dropped)
-    if math.hypot(d[0], d[1]) < 1e-6:
+    first = _heading(pts[1] - pts[0])  # repeated vertices are dropped: a direction of motion
+    if first is None:
         return 1.0
-    off = (math.atan2(d[1], d[0]) - start[3] + math.pi) % (2 * math.pi) - math.pi
-    return -1.0 if abs(off) > 0.5 * math.pi else 1.0
+    last = _heading(pts[-1] - pts[-2])
+    goal_yaw = problem.goal.yaw
+
+    def turns(offset: float) -> float:
+        end = 0.0 if goal_yaw is None or last is None else abs(_wrapped(goal_yaw - (last + offset)))
+        return abs(_wrapped(first + offset - start[3])) + end
+
+    return -1.0 if turns(math.pi) < turns(0.0) else 1.0
 
 
 def _along(problem: PlanningProblem, pts: Array, t: Array, s: Array, v: Array) -> Trajectory:
@@ -183,8 +201,9 @@ def retimed(traj: Trajectory, cap: Callable[[Array, Array], Array], step_s: floa
     """``traj`` along its own path no faster than ``cap(t, s)`` [m/s], given its own times ``t`` (n,) [s] and
     arc lengths ``s`` (n,) [m]: a time-scaling. Positions, heading and pitch are kept along the path and the
     speed becomes ``min(|v|, cap)``; the turn and pitch rates scale with the speed (their rates per metre are
-    kept) and the acceleration follows the new speed. Where ``traj`` is dynamically consistent so is the
-    result; a cap whose slope in s is at most ``a / cap`` keeps the acceleration within ``a``."""
+    kept) and the acceleration follows the new speed. Where ``traj`` is dynamically consistent and the cap is
+    positive, so is the result (a start faster than the cap starts at the cap instead); a cap whose slope in s
+    is at most ``a / cap`` keeps the acceleration within ``a``."""
     n = max(int(np.ceil(traj.duration / step_s)), 4)
     t = np.linspace(traj.times[0], traj.times[-1], n + 1)
     x, u = traj.state_at(t), traj.control_at(t)
@@ -202,4 +221,4 @@ def retimed(traj: Trajectory, cap: Callable[[Array, Array], Array], step_s: floa
     controls = u.copy()
     controls[:, :2] *= ratio[:, None]
     controls[:, 2] = np.gradient(states[:, 5], tau)
-    return Trajectory(tau, states, controls, ControlHold.LINEAR)
+    return Trajectory(tau, states, controls, ControlHold.LINEAR, sign=traj.sign)

@@ -80,12 +80,32 @@ def test_from_rest_the_guide_takes_the_smaller_turn_onto_its_path(yaw: float, ex
     motion = np.arctan2(d[moving, 1], d[moving, 0])
     heading = g.states[1:][moving, 3] + (0.0 if expected > 0 else np.pi)
     assert np.max(np.abs((heading - motion + np.pi) % (2 * np.pi) - np.pi)) < 0.35
-    climbing = d[:, 2] > 1e-4
-    assert np.all(np.sign(g.states[1:][climbing, 4] * g.states[1:][climbing, 5]) >= 0)
+    climbing = d[:, 2] > 1e-3  # the goal is 0.5 m higher: pz' = v sin(theta) > 0 needs theta v > 0
+    assert climbing.sum() > 10
+    assert np.all(g.states[1:][climbing, 4] * g.states[1:][climbing, 5] > 0)
     # The first turn is the smaller one: at most a quarter turn.
     assert abs(g.states[1, 3] - yaw) <= 0.5 * np.pi + 0.3
     flown = Verifier(pb).fly(g)
     assert np.all(expected * flown.states[1:, 5] >= -1e-6)  # it flies the way it was built
+
+
+def test_a_goal_yaw_counts_the_turn_off_the_path_too() -> None:
+    """Facing 108 degrees away from the path at the start (backwards: a 72 degree turn) but with a goal yaw along
+    the path's end (backwards it would end half a turn off): forwards is the smaller sum of both turns."""
+    import dataclasses
+
+    from kinopt.core.geometry.grid import lower_bound
+    from kinopt.ocp.warm_start import flight_direction
+
+    path = lower_bound(_room_problem(0.0)).path  # the grid path does not depend on the start yaw
+    first = path[1] - path[0]
+    pb = _room_problem(float(np.arctan2(first[1], first[0])) + 0.6 * np.pi)
+    assert flight_direction(pb, path) == -1.0
+    end = path[-1] - path[-2]
+    aligned = dataclasses.replace(
+        pb, goal=dataclasses.replace(pb.goal, yaw=float(np.arctan2(end[1], end[0])))
+    )
+    assert flight_direction(aligned, path) == 1.0
 
 
 def test_a_moving_start_keeps_its_direction() -> None:
