@@ -36,7 +36,7 @@ class Frame(StrEnum):
     NED = "ned"
 
 
-def wrap_angle(a: Array) -> Array:
+def wrap_angle(a: Array | float) -> Array:
     """Angles [rad] wrapped to [-pi, pi)."""
     return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
 

@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from kinopt.core.frames import wrap_angle
 from kinopt.core.geometry.grid import min_time_1d, path_length
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.termination import Termination
@@ -97,11 +98,6 @@ def timed_guide_warm_start(
     return _along(problem, pts, t, s, v)
 
 
-def _wrapped(angle: float) -> float:
-    """``angle`` [rad] in [-pi, pi)."""
-    return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
 def _heading(d: Array) -> float | None:
     """The horizontal heading [rad] of the direction ``d`` (3,), or None when it is (nearly) vertical."""
     return None if math.hypot(d[0], d[1]) < 1e-6 else math.atan2(d[1], d[0])
@@ -126,8 +122,8 @@ def flight_direction(problem: PlanningProblem, pts: Array) -> float:
     goal_yaw = problem.goal.yaw
 
     def turns(offset: float) -> float:
-        end = 0.0 if goal_yaw is None or last is None else abs(_wrapped(goal_yaw - (last + offset)))
-        return abs(_wrapped(first + offset - start[3])) + end
+        end = 0.0 if goal_yaw is None or last is None else abs(float(wrap_angle(goal_yaw - (last + offset))))
+        return abs(float(wrap_angle(first + offset - start[3]))) + end
 
     return -1.0 if turns(math.pi) < turns(0.0) else 1.0
 
