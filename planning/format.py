@@ -502,6 +502,11 @@ class OptionsModel(_Model):
         description="no seed search once a verified refinement is within this fraction of the lower bound "
         "(the optimum lies between them); null: always search, so that the answer carries a seed",
     )
+    refine_homotopic_seed: Bool = Field(
+        default=False,
+        description="run the OCP from the seed even when its path is homotopic to a verified refinement's (false: "
+        "that OCP is skipped, since it would refine the same class of paths; the seed stays the fallback)",
+    )
     moving_first_answer: Bool = Field(
         default=True,
         description="among moving obstacles, answer with the first verified refinement, without a second warm "
@@ -852,6 +857,7 @@ def to_options(model: OptionsModel) -> PlanOptions:
         escape_horizon_s=o.escape_horizon_s,
         escape_hold_s=o.escape_hold_s,
         seed_skip_gap=o.seed_skip_gap,
+        refine_homotopic_seed=o.refine_homotopic_seed,
         moving_first_answer=o.moving_first_answer,
     )
 
@@ -874,6 +880,7 @@ def options_model(options: PlanOptions) -> OptionsModel:
         escape_horizon_s=options.escape_horizon_s,
         escape_hold_s=options.escape_hold_s,
         seed_skip_gap=options.seed_skip_gap,
+        refine_homotopic_seed=options.refine_homotopic_seed,
         moving_first_answer=options.moving_first_answer,
     )
 

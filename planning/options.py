@@ -61,6 +61,10 @@ class PlanOptions:
     seed_retry_factor: among moving obstacles, a verified seed longer than this many times the lower bound gets
         one more search, with at most the nodes the first grew, and the shorter seed is kept (None: the first
         seed stands)
+    refine_homotopic_seed: run the OCP from the seed even when its path is homotopic to a verified refinement's
+        in the lower bound's grid (``core.geometry.homotopy``; static scenes only). False: that OCP is skipped,
+        since it refines the same class of paths (its answers were within 0.4 % of the refinement's on the bench
+        scenes, for 0.3 - 7 s), and the seed stays the fallback
     moving_first_answer: among moving obstacles, answer with the first verified refinement (no second start):
         the predictions age while a second start shaves a few per cent, and every replan refines again
     contingency: the contingency plan for a rope plane (mode ``none``: none)
@@ -86,6 +90,7 @@ class PlanOptions:
     seed_budget_after_ocp_s: float = 3.0
     seed_skip_gap: float | None = 0.02
     seed_retry_factor: float | None = 2.0
+    refine_homotopic_seed: bool = False
     moving_first_answer: bool = True
     contingency: ContingencyOptions = field(default_factory=ContingencyOptions)
     lower_bound: LowerBoundKind = LowerBoundKind.GRID

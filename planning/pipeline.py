@@ -20,6 +20,7 @@ import numpy as np
 
 from kinopt.core.errors import ErrorCode, InvalidRequestError
 from kinopt.core.geometry.grid import OccupancyGrid, straight_lower_bound
+from kinopt.core.geometry.homotopy import homotopic
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import CancelFlag, Termination
@@ -208,6 +209,10 @@ def plain_records(
         seed = stages.seed(refinements)
         warm = seed_warm_start(seed)
         if not seed.cancelled and options.refine and WarmStart.SEED in order and warm is not None:
+            same = "" if options.refine_homotopic_seed else _refined_class(problem, bound, seed, refinements)
+            if same:
+                seed = dataclasses.replace(seed, stage=dataclasses.replace(seed.stage, not_refined=same))
+                continue
             refinements += ocp_stage(problem, (("seed", warm),), options, verifier, work, progress, clock)
             from_seed = True
     assert seed is not None  # the loop always searches for a seed
@@ -261,6 +266,28 @@ def _timed_guide(problem: PlanningProblem, options: PlanOptions, work: Terminati
     timed = timed_guide_warm_start(problem, path, radius, settled_path=True, termination=work)
     log.info("timed guide: %s", "none" if timed is None else f"{timed.duration:.2f} s")
     return timed
+
+
+def _refined_class(
+    problem: PlanningProblem, bound: BoundRecord, seed: SeedRecord, refinements: tuple[Refinement, ...]
+) -> str:
+    """Why the OCP from ``seed`` would refine a class of paths already refined: its path is homotopic to a
+    verified refinement's in the lower bound's grid (``core.geometry.homotopy``), or "" (not in a static scene,
+    not with the grid bound, or in a class of its own). The OCP stays in its warm start's class, so a second
+    start in one class costs a whole solve for a few tenths of a per cent."""
+    verified = [r for r in refinements if r.verified]
+    if seed.trajectory is None or not verified or problem.scene.moving or not bound.grid:
+        return ""
+    # The grid this plan's bound stage used (shared per scene; built again only if evicted since).
+    grid = OccupancyGrid.shared(problem.scene, problem.vehicle.body.inner_radius)
+    path = seed.trajectory.states[:, :3]
+    for r in verified:
+        if homotopic(path, r.result.trajectory.states[:, :3], grid.free_at, grid.resolution):
+            return (
+                f"its path is homotopic to the verified {r.start} refinement's: the OCP would refine the same "
+                "class (options.refine_homotopic_seed)"
+            )
+    return ""
 
 
 def _answer_now(problem: PlanningProblem, options: PlanOptions, refinements: tuple[Refinement, ...]) -> bool:

@@ -22,8 +22,9 @@ if TYPE_CHECKING:
 @dataclass(frozen=True)
 class SeedStage:
     """The seed search: planner, time spent [s], attempts, tree nodes and iterations used (found or not), the
-    seed's duration [s] (None: none), when the stage ran [s, plan clock], and why it did not run at all
-    (``skipped``; empty when it ran)."""
+    seed's duration [s] (None: none), when the stage ran [s, plan clock], why it did not run at all
+    (``skipped``; empty when it ran), and why the OCP did not refine the seed it found (``not_refined``; empty
+    when it did, or when there was no seed)."""
 
     planner: str
     time_s: float
@@ -34,6 +35,7 @@ class SeedStage:
     started_s: float = 0.0
     finished_s: float = 0.0
     skipped: str = ""
+    not_refined: str = ""
 
 
 @dataclass(frozen=True)

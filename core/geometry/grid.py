@@ -143,6 +143,17 @@ class OccupancyGrid:
         ijk = np.clip(ijk, 0, np.array(self.shape) - 1)
         return int(ijk[0]), int(ijk[1]), int(ijk[2])
 
+    def free_at(self, points: Array) -> Array:
+        """Whether the cell nearest each point (n, 3) [m] is free: (n,) bool (False outside the room). A lookup,
+        no distance: as permissive as the cells (see the module docstring)."""
+        p = np.asarray(points, dtype=float)
+        ijk = np.rint((p - self.origin) / self.resolution).astype(np.intp)
+        inside = np.all((ijk >= 0) & (ijk < np.array(self.shape)), axis=-1)
+        inside &= np.all((p >= self.scene.room.lo_array) & (p <= self.scene.room.hi_array), axis=-1)
+        ijk = np.clip(ijk, 0, np.array(self.shape) - 1)
+        out: Array = self.free[ijk[..., 0], ijk[..., 1], ijk[..., 2]] & inside
+        return out
+
     def segment_free(self, a: Array, b: Array) -> Array:
         """Conservative free test of segments a -> b. a, b: (m, 3) -> (m,) bool."""
         a, b = np.atleast_2d(a), np.atleast_2d(b)

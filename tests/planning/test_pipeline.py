@@ -91,3 +91,39 @@ def test_out_of_a_u_around_the_start_the_guide_backs_out() -> None:
     assert res.ocp_stage.start == "guide"
     assert res.trajectory.duration < 13.605 * 1.003
     assert np.min(res.trajectory.states[:, 5]) < -0.9  # out of the U backwards, at speed
+
+
+def _bench_scene(name: str, **options: Any) -> tuple[PlanningProblem, PlanOptions]:
+    from bench.scenes import ALL_SCENES
+    from kinopt.planning.format import PlanRequestModel, to_problem
+
+    raw = ALL_SCENES[name]()
+    raw.setdefault("options", {}).update(options)
+    return to_problem(PlanRequestModel.model_validate(raw))
+
+
+@pytest.mark.parametrize("refine_homotopic", [False, True])
+def test_a_seed_in_the_guide_answers_class_is_not_refined(refine_homotopic: bool) -> None:
+    """The wall with one window (bench scene ``wall_window``): the guide's answer is 5 % above the bound, so the
+    seed search runs; every path goes through the one window, so the seed is in the guide answer's class and
+    its OCP is skipped (it ended within 0.02 % of the guide's for 0.2 - 0.6 s), unless asked for."""
+    problem, options = _bench_scene("wall_window", seed=0, refine_homotopic_seed=refine_homotopic)
+    res = plan(problem, options)
+    assert res.status is PlanStatus.OPTIMAL and res.ocp_stage is not None and res.seed is not None
+    starts = [s.start for s in res.ocp_stage.starts]
+    if refine_homotopic:
+        assert starts == ["guide", "seed"] and res.seed_stage.not_refined == ""
+    else:
+        assert starts == ["guide"] and res.ocp_stage.start == "guide"
+        assert "homotopic to the verified guide refinement" in res.seed_stage.not_refined
+    assert_verified(problem, res.trajectory)
+
+
+def test_a_seed_in_another_class_is_refined() -> None:
+    """The pillar forest (bench scene ``pillar_forest``), the seed search forced: the seed threads other pillars
+    than the guide's answer, so its OCP runs."""
+    problem, options = _bench_scene("pillar_forest", seed=0, seed_skip_gap=None)
+    res = plan(problem, options)
+    assert res.ocp_stage is not None and res.seed is not None
+    assert [s.start for s in res.ocp_stage.starts] == ["guide", "seed"]
+    assert res.seed_stage.not_refined == ""
