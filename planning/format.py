@@ -504,8 +504,9 @@ class OptionsModel(_Model):
     )
     refine_homotopic_seed: Bool = Field(
         default=False,
-        description="run the OCP from the seed even when its path is homotopic to a verified refinement's (false: "
-        "that OCP is skipped, since it would refine the same class of paths; the seed stays the fallback)",
+        description="search for a seed and refine it even when its path is, or can only be, homotopic to a "
+        "verified refinement's (false: such a seed is not refined, since the OCP would end in the same class of "
+        "paths, and where the free space has one class only no seed is searched for)",
     )
     moving_first_answer: Bool = Field(
         default=True,

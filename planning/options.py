@@ -61,10 +61,11 @@ class PlanOptions:
     seed_retry_factor: among moving obstacles, a verified seed longer than this many times the lower bound gets
         one more search, with at most the nodes the first grew, and the shorter seed is kept (None: the first
         seed stands)
-    refine_homotopic_seed: run the OCP from the seed even when its path is homotopic to a verified refinement's
-        in the lower bound's grid (``core.geometry.homotopy``; static scenes only). False: that OCP is skipped,
-        since it refines the same class of paths (its answers were within 0.4 % of the refinement's on the bench
-        scenes, for 0.3 - 7 s), and the seed stays the fallback
+    refine_homotopic_seed: search for a seed and refine it even when its path is, or can only be, homotopic to a
+        verified refinement's in the lower bound's grid (``core.geometry.homotopy``; static scenes only). False:
+        the OCP from such a seed is skipped, since it refines the same class of paths (its answers were within
+        0.4 % of the refinement's on the bench scenes, for 0.3 - 7 s), and the seed stays the fallback; and where
+        the grid's free space has one class only (no loop, no floating obstacle) the search is skipped too
     moving_first_answer: among moving obstacles, answer with the first verified refinement (no second start):
         the predictions age while a second start shaves a few per cent, and every replan refines again
     contingency: the contingency plan for a rope plane (mode ``none``: none)

@@ -326,6 +326,12 @@ class _Stages:
         if self.near_the_bound(before):
             within = f"a verified refinement is within {self.options.seed_skip_gap:.1%} of the lower bound"
             return skipped_seed(self.options, self.clock, within)
+        if self._one_class(before):
+            why = (
+                "the free space has no loop around an obstacle and none floating in it: every seed would be "
+                "homotopic to the verified refinement (options.refine_homotopic_seed)"
+            )
+            return skipped_seed(self.options, self.clock, why)
         return seed_stage(
             self.problem,
             self.options,
@@ -336,6 +342,19 @@ class _Stages:
             clock=self.clock,
             expected_s=self.bound.bound.time_s,
         )
+
+    def _one_class(self, before: tuple[Refinement, ...]) -> bool:
+        """Whether a verified refinement exists and every path to the goal is homotopic to it: the lower bound's
+        grid, around the start, has no loop (b1 = 0, ``core.geometry.homotopy``) and no cavity (b2 = 0: over or
+        under a floating obstacle are one class but two optima for the OCP). Static scenes with the grid bound
+        only, and never when the options ask for a seed (``seed_skip_gap`` None) or for homotopic seeds."""
+        o, problem = self.options, self.problem
+        if o.seed_skip_gap is None or o.refine_homotopic_seed or problem.scene.moving or not self.bound.grid:
+            return False
+        if not any(r.verified for r in before):
+            return False
+        grid = OccupancyGrid.shared(problem.scene, problem.vehicle.body.inner_radius)
+        return grid.betti_numbers(problem.start_array[:3]) == (0, 0)
 
 
 def _near_the_bound(refinements: tuple[Refinement, ...], bound_s: float, gap: float | None) -> bool:

@@ -43,6 +43,8 @@ def _summary(resp: dict) -> str:
     )
     if resp["seed"] is not None and st["seed"]["duration_s"] is not None:
         lines.append(f"seed duration {st['seed']['duration_s']:.3f} s")
+    if st["seed"].get("not_refined"):
+        lines.append(f"seed kept     not refined: {st['seed']['not_refined']}")
     c = resp["certificate"]
     if c is not None:
         lines.append(

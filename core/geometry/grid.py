@@ -15,11 +15,13 @@ from itertools import product
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from kinopt.core.errors import InvalidSceneError, ResourceLimitError
 from kinopt.core.geometry.clearance import BatchedClearance
+from kinopt.core.geometry.homotopy import betti_numbers
 from kinopt.core.geometry.lattice import HARD_CELL_LIMIT, LOWER_BOUND_CELLS, auto_resolution, lattice_shape
 from kinopt.core.geometry.scene import Scene
 from kinopt.core.memo import Memo
@@ -142,6 +144,22 @@ class OccupancyGrid:
         ijk = np.rint((np.asarray(p) - self.origin) / self.resolution).astype(int)
         ijk = np.clip(ijk, 0, np.array(self.shape) - 1)
         return int(ijk[0]), int(ijk[1]), int(ijk[2])
+
+    def betti_numbers(self, point: Array) -> tuple[int, int]:
+        """(loops, cavities) of the free cells' component around ``point`` [m] (``core.geometry.homotopy``;
+        (-1, -1) in a blocked cell), kept per component for the grid's life."""
+        cell = self.index_of(point)
+        if not self.free[cell]:
+            return -1, -1
+        labels: Array | None = self.__dict__.get("_labels")
+        if labels is None:  # 26-connected: closed cubes sharing a corner touch
+            labels, _ = ndimage.label(self.free, structure=np.ones((3, 3, 3), dtype=bool))
+            self._labels = labels
+        cache: dict[int, tuple[int, int]] = self.__dict__.setdefault("_betti", {})
+        label = int(labels[cell])
+        if label not in cache:
+            cache[label] = betti_numbers(labels == label)
+        return cache[label]
 
     def free_at(self, points: Array) -> Array:
         """Whether the cell nearest each point (n, 3) [m] is free: (n,) bool (False outside the room). A lookup,

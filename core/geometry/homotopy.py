@@ -14,6 +14,12 @@ of a checked segment: a homotopy in the free space, up to the sampling. Pairs fa
 never coupled (their segment is not checked): paths that far apart count as different, which is the side that
 costs time, never the side that skips work.
 
+:func:`betti_numbers` answers for every pair of paths at once: the loops (b1) and cavities (b2) of the free
+cells' component around a point. Where b1 = 0 the component has no loop around an obstacle (the walls of a maze
+or a slalom all stand on the room's sides, a window wall has one window), and every two paths in it with the same
+ends are homotopic: no second start can find another class. Homotopic is not the same as one local optimum for
+the OCP in 3-D (over or under a floating ball are homotopic); b2 counts such floating obstacles.
+
 ``free`` says which points are free (for the body's centre: an occupancy grid's cells, for example). A test with
 more free space than the body really has can call two classes one (a gap the body cannot pass joins them); the
 pipeline uses the answer to skip a second start, never to accept a trajectory.
@@ -25,10 +31,11 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+from scipy import ndimage
 
 from kinopt.core.vehicle import Array
 
-__all__ = ["homotopic", "resample_by_arc_length"]
+__all__ = ["betti_numbers", "homotopic", "resample_by_arc_length"]
 
 FreeTest = Callable[[Array], Array]
 
@@ -100,3 +107,43 @@ def homotopic(
             row[j] = run
         reached = row
     return bool(reached[N - 1])
+
+
+def _euler_characteristic(cells: Array) -> int:
+    """Euler characteristic of the union of the closed unit cubes at the True cells of ``cells`` (nx, ny, nz):
+    vertices - edges + faces - cubes of the cubical complex, each counted once where any cube has it."""
+    p = np.pad(cells, 1)
+    nx, ny, nz = cells.shape
+
+    def touched(offsets: list[tuple[int, int, int]], shape: tuple[int, int, int]) -> int:
+        hit = np.zeros(shape, dtype=bool)
+        for a, b, c in offsets:
+            hit |= p[a : a + shape[0], b : b + shape[1], c : c + shape[2]]
+        return int(hit.sum())
+
+    corner = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+    v = touched(corner, (nx + 1, ny + 1, nz + 1))
+    e = (
+        touched([(1, b, c) for b in (0, 1) for c in (0, 1)], (nx, ny + 1, nz + 1))
+        + touched([(a, 1, c) for a in (0, 1) for c in (0, 1)], (nx + 1, ny, nz + 1))
+        + touched([(a, b, 1) for a in (0, 1) for b in (0, 1)], (nx + 1, ny + 1, nz))
+    )
+    f = (
+        touched([(a, 1, 1) for a in (0, 1)], (nx + 1, ny, nz))
+        + touched([(1, b, 1) for b in (0, 1)], (nx, ny + 1, nz))
+        + touched([(1, 1, c) for c in (0, 1)], (nx, ny, nz + 1))
+    )
+    return v - e + f - int(cells.sum())
+
+
+def betti_numbers(component: Array) -> tuple[int, int]:
+    """(b1, b2) of the union of the closed unit cubes at the True cells of ``component`` (nx, ny, nz), one
+    component (26-connected cells, as closed cubes touch): its independent loops around obstacles and its cavities
+    (obstacles floating in it, touching neither the room's sides nor an obstacle that does).
+
+    By Alexander duality in the room, b0 - b1 + b2 = chi, with b0 = 1, b2 the components of the rest (6-connected,
+    as an open set is) less the one outside the room, and chi counted on the cubical complex."""
+    rest = np.pad(np.logical_not(component), 1, constant_values=True)
+    _, pieces = ndimage.label(rest)  # 6-connected by default
+    b2 = int(pieces) - 1
+    return 1 + b2 - _euler_characteristic(component), b2

@@ -106,3 +106,65 @@ def test_free_at_is_false_outside_the_room_and_in_obstacles():
     grid = _grid(PILLAR)
     pts = np.array([[5.0, 3.0, 1.5], [1.0, 1.0, 1.0], [-0.5, 1.0, 1.0], [5.0, 3.0, 3.5]])
     np.testing.assert_array_equal(grid.free_at(pts), [False, True, False, False])
+
+
+# --- the free space's loops and cavities ------------------------------------------------------------------------
+def test_euler_characteristic_of_small_cube_sets():
+    from kinopt.core.geometry.homotopy import _euler_characteristic
+
+    one = np.zeros((3, 3, 3), dtype=bool)
+    one[1, 1, 1] = True
+    two = one.copy()
+    two[2, 1, 1] = True
+    ring = np.ones((3, 3, 1), dtype=bool)
+    ring[1, 1, 0] = False
+    shell = np.ones((3, 3, 3), dtype=bool)
+    shell[1, 1, 1] = False
+    corners = np.zeros((2, 2, 1), dtype=bool)
+    corners[0, 0, 0] = corners[1, 1, 0] = True  # two cubes sharing one edge: one piece, contractible
+    assert [_euler_characteristic(c) for c in (one, two, ring, shell, corners)] == [1, 1, 0, 2, 1]
+
+
+@pytest.mark.parametrize(
+    ("obstacles", "expected"),
+    [
+        ((), (0, 0)),
+        ((PILLAR,), (1, 0)),  # floor to ceiling: around it on either side
+        ((PILLAR, Cylinder((2.5, 1.5), 0.4, 0.0, 3.0)), (2, 0)),
+        ((Cylinder((5.0, 3.0), 0.6, 0.0, 1.5),), (0, 0)),  # standing on the floor: over it is the same class
+        ((Box((5.0, 3.0, 1.5), (0.6, 0.6, 0.6)),), (0, 1)),  # floating: a cavity, no loop
+        (
+            (Box((5.0, 2.0, 1.5), (0.2, 4.0, 3.0)), Box((5.0, 5.5, 1.5), (0.2, 1.0, 3.0))),
+            (0, 0),
+        ),  # one window
+        (  # the same wall with two windows: through either
+            (
+                Box((5.0, 1.0, 1.5), (0.2, 2.0, 3.0)),
+                Box((5.0, 3.5, 1.5), (0.2, 1.0, 3.0)),
+                Box((5.0, 5.5, 1.5), (0.2, 1.0, 3.0)),
+            ),
+            (1, 0),
+        ),
+    ],
+)
+def test_betti_numbers_count_loops_and_cavities(obstacles, expected):
+    grid = _grid(*obstacles)
+    assert grid.betti_numbers(np.array(A)) == expected
+    assert grid.betti_numbers(np.array(B)) == expected  # one component, one answer (cached per component)
+
+
+def test_betti_numbers_of_a_blocked_point():
+    assert _grid(PILLAR).betti_numbers(np.array([5.0, 3.0, 1.5])) == (-1, -1)
+
+
+def test_betti_numbers_of_cell_sets():
+    from kinopt.core.geometry.homotopy import betti_numbers
+
+    block = np.ones((5, 5, 5), dtype=bool)
+    hole = block.copy()
+    hole[2, 2, 2] = False
+    two = block.copy()
+    two[1, 1, 2] = two[2, 2, 2] = False  # touching along an edge only: two cavities, the edge is free space
+    column = block.copy()
+    column[2, 2, :] = False  # through, outside to outside: a loop
+    assert [betti_numbers(c) for c in (block, hole, two, column)] == [(0, 0), (0, 1), (0, 2), (1, 0)]

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from kinopt.core.geometry.scene import Box, Cylinder
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.status import PlanStatus
 from kinopt.ocp.options import OCPOptions, OCPSolver
@@ -103,20 +104,30 @@ def _bench_scene(name: str, **options: Any) -> tuple[PlanningProblem, PlanOption
 
 
 @pytest.mark.parametrize("refine_homotopic", [False, True])
-def test_a_seed_in_the_guide_answers_class_is_not_refined(refine_homotopic: bool) -> None:
-    """The wall with one window (bench scene ``wall_window``): the guide's answer is 5 % above the bound, so the
-    seed search runs; every path goes through the one window, so the seed is in the guide answer's class and
-    its OCP is skipped (it ended within 0.02 % of the guide's for 0.2 - 0.6 s), unless asked for."""
+def test_no_seed_search_where_every_path_is_in_the_answers_class(refine_homotopic: bool) -> None:
+    """The wall with one window (bench scene ``wall_window``): the guide's answer is 5 % above the bound, but the
+    free space has no loop and no floating obstacle, so every seed would go through the one window and no seed
+    is searched for (its OCP ended within 0.02 % of the guide's, for 0.3 - 0.9 s), unless asked for."""
     problem, options = _bench_scene("wall_window", seed=0, refine_homotopic_seed=refine_homotopic)
     res = plan(problem, options)
-    assert res.status is PlanStatus.OPTIMAL and res.ocp_stage is not None and res.seed is not None
+    assert res.status is PlanStatus.OPTIMAL and res.ocp_stage is not None
     starts = [s.start for s in res.ocp_stage.starts]
     if refine_homotopic:
-        assert starts == ["guide", "seed"] and res.seed_stage.not_refined == ""
+        assert starts == ["guide", "seed"] and res.seed is not None and res.seed_stage.not_refined == ""
     else:
-        assert starts == ["guide"] and res.ocp_stage.start == "guide"
-        assert "homotopic to the verified guide refinement" in res.seed_stage.not_refined
+        assert starts == ["guide"] and res.seed is None
+        assert "no loop around an obstacle" in res.seed_stage.skipped
     assert_verified(problem, res.trajectory)
+
+
+def test_a_seed_in_the_guide_answers_class_is_not_refined() -> None:
+    """Out of the U (bench scene ``trap``: one loop, around the U) the seed search runs; this seed leaves by the
+    U's opening as the guide's answer does, so its OCP is skipped and the seed stays the fallback."""
+    problem, options = _bench_scene("trap", seed=1)
+    res = plan(problem, options)
+    assert res.status is PlanStatus.OPTIMAL and res.ocp_stage is not None and res.seed is not None
+    assert [s.start for s in res.ocp_stage.starts] == ["guide"]
+    assert "homotopic to the verified guide refinement" in res.seed_stage.not_refined
 
 
 def test_a_seed_in_another_class_is_refined() -> None:
@@ -127,3 +138,47 @@ def test_a_seed_in_another_class_is_refined() -> None:
     assert res.ocp_stage is not None and res.seed is not None
     assert [s.start for s in res.ocp_stage.starts] == ["guide", "seed"]
     assert res.seed_stage.not_refined == ""
+
+
+@pytest.mark.parametrize(
+    ("obstacles", "changes", "one_class"),
+    [
+        ((), {}, True),
+        ((Box((5.0, 3.0, 1.5), (0.6, 0.6, 0.6)),), {}, False),  # floating: over or under, two optima
+        ((Cylinder((5.0, 3.0), 0.5, 0.0, 3.0),), {}, False),  # floor to ceiling: a loop around it
+        ((Cylinder((5.0, 3.0), 0.5, 0.0, 1.0),), {}, True),  # on the floor: one class
+        ((), {"seed_skip_gap": None}, False),  # asked for a seed
+        ((), {"refine_homotopic_seed": True}, False),
+        ((), {"lower_bound": "straight"}, False),  # no grid, no topology
+    ],
+)
+def test_the_seed_search_is_skipped_only_in_a_one_class_free_space(obstacles, changes, one_class) -> None:
+    from types import SimpleNamespace
+
+    from kinopt.core.geometry.scene import Room, Scene
+    from kinopt.core.problem import GoalRegion
+    from kinopt.core.termination import Termination
+    from kinopt.core.verify import Verifier
+    from kinopt.planning.pipeline import _Stages
+    from kinopt.planning.records import Clock
+    from kinopt.planning.stages import bound_stage
+
+    problem = PlanningProblem(
+        Scene(Room((0, 0, 0), (10, 6, 3)), tuple(obstacles)),
+        (1.0, 3.0, 1.5, 0, 0, 0),
+        GoalRegion((9, 3, 1.5), 0.3),
+    )
+    options = PlanOptions(**changes)
+    clock = Clock.start()
+    stages = _Stages(
+        problem,
+        options,
+        Verifier(problem),
+        Termination.after(10.0),
+        None,
+        clock,
+        bound_stage(problem, options, None),
+    )
+    verified = (SimpleNamespace(verified=True),)
+    assert stages._one_class(verified) is one_class  # type: ignore[arg-type]
+    assert stages._one_class(()) is False  # no verified refinement: the seed is the fallback

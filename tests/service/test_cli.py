@@ -165,3 +165,16 @@ def test_export_formats_origin_and_errors(tmp_path: Path, capsys: pytest.Capture
     assert "(rate_hz)" in capsys.readouterr().err
     assert main(["export", str(tmp_path / "missing.json")]) == 2
     assert "cannot read" in capsys.readouterr().err
+
+
+def test_plan_summary_says_why_a_seed_was_not_refined(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.scenes import trap  # out of a U: this seed leaves by its opening, as the guide's answer does
+
+    request = trap()
+    request["options"] = {"seed": 1}
+    code = main(["plan", str(_write(tmp_path / "t.json", request)), "--out", str(tmp_path / "t_plan.json")])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    answer = json.loads((tmp_path / "t_plan.json").read_text())
+    assert "homotopic" in answer["stages"]["seed"]["not_refined"]
+    assert f"seed kept     not refined: {answer['stages']['seed']['not_refined']}" in captured.out
