@@ -228,8 +228,15 @@ def test_every_stage_reports_when_it_ran_on_the_plans_clock_and_the_first_feasib
     from tests.conftest import cluttered_problem
 
     pb = cluttered_problem()
-    # The seed search always (no skip near the bound): the timeline has every stage.
-    options = PlanOptions(seed=0, budget_s=30, starts=(WarmStart.GUIDE, WarmStart.SEED), seed_skip_gap=None)
+    # The seed search always (no skip near the bound) and its seed refined even in the guide's class: the
+    # timeline has every stage.
+    options = PlanOptions(
+        seed=0,
+        budget_s=30,
+        starts=(WarmStart.GUIDE, WarmStart.SEED),
+        seed_skip_gap=None,
+        refine_homotopic_seed=True,
+    )
     res = plan(pb, options)
     assert res.status is PlanStatus.OPTIMAL, res.reason
     names = [t.stage for t in res.timeline]

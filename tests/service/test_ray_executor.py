@@ -84,7 +84,11 @@ def executor(cluster: RayHead) -> Iterator[tuple[Any, Recorder]]:
 
 def test_plans_with_events_in_order_warm_cache_and_affinity(executor: tuple[Any, Recorder]) -> None:
     ex, rec = executor
-    assert ex.submit("a", PlanTask(lab_request_with(options__seed_skip_gap=None)), 120.0)
+    assert ex.submit(
+        "a",
+        PlanTask(lab_request_with(options__seed_skip_gap=None, options__refine_homotopic_seed=True)),
+        120.0,
+    )
     rec.wait(lambda: "a" in rec.done, "the first plan")
     first = rec.done["a"]
     assert first.http_status == 200 and first.response is not None
@@ -101,7 +105,11 @@ def test_plans_with_events_in_order_warm_cache_and_affinity(executor: tuple[Any,
     misses = rec.pool[-1].nlp_misses
     assert misses > 0
     # the same scene again: the actor that planned in it takes it, and its cache answers (no new build)
-    assert ex.submit("b", PlanTask(lab_request_with(options__seed_skip_gap=None)), 120.0)
+    assert ex.submit(
+        "b",
+        PlanTask(lab_request_with(options__seed_skip_gap=None, options__refine_homotopic_seed=True)),
+        120.0,
+    )
     rec.wait(lambda: "b" in rec.done, "the second plan")
     assert ex.affinity_hits == 1
     second = rec.done["b"]
