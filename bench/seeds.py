@@ -3,8 +3,8 @@
     python -m bench.seeds [--seeds 20] [--budget 5] [--workers 3] [--csv seeds.csv] [--md seeds.md]
 
 For each scene of ``bench.scenes`` (all twelve by default) x planner x seed: success within the budget, time to the seed [s] (for
-kinopt the whole ``solve``: the grid guide is rebuilt for every run - the cache is cleared - and the solution
-path's rewiring is included), seed duration [s], tree size. Every seed, kinopt's and OMPL's, is re-simulated by
+kinopt the whole ``solve``: the grid guide, its occupancy grid included, is rebuilt for every run - both caches
+are cleared - and the solution path's rewiring is included), seed duration [s], tree size. Every seed, kinopt's and OMPL's, is re-simulated by
 ``core.verify`` (RK4 at 10 ms, FCL): ``verified`` and the minimum clearance; OMPL checks validity only at its
 0.1 s propagation steps, so its clearance violations between checks are counted. Runs go to a process pool in
 a fixed order; medians count a failed run as taking forever (so a median over runs that mostly fail is "> budget").
@@ -54,12 +54,14 @@ def run_one(job: tuple[str, str, int, float]) -> dict[str, Any]:
         row.update(success=r.solved, time_s=r.time_s, nodes=r.nodes)
         traj = r.trajectory
     else:
+        from kinopt.core.geometry.grid import clear_shared_grids
         from kinopt.core.planners.guide import clear_cache
         from kinopt.core.termination import Termination
         from kinopt.planning.options import PlannerKind, PlanOptions
         from kinopt.planning.pipeline import make_planner
 
         clear_cache()
+        clear_shared_grids()  # the guide's occupancy grids too: each run pays for its own
         p = make_planner(PlannerKind(planner), PlanOptions())
         t0 = time.perf_counter()
         try:

@@ -287,6 +287,11 @@ class OccupancyGrid:
         return np.asarray(out)
 
 
+def clear_shared_grids() -> None:
+    """Forget every shared grid (benchmarks charge the grids' builds to each run this way)."""
+    _SHARED.clear()
+
+
 def path_length(path: Array) -> float:
     return float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
 

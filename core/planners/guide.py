@@ -6,6 +6,12 @@ runs once from every free cell inside the goal ball over the 26-connected graph 
 length [m] of the shortest grid path to the goal; :meth:`Guide.cost_to_go` reads it at any point (nearest free
 cell, plus the distance to it). The guide path from the start descends that field and is pulled taut.
 
+Those cells are conservative: a passage only a few centimetres wider than the body, off the cells' centres (a
+slot), has no free cell in it, and the grid then separates start and goal. The guide then takes the lower
+bound's grid instead (``Guide.permissive``): its cells are blocked only when wholly inside an obstacle grown by
+the body's inner radius, so no passage the body fits through is missed, at the price of gaps that look open and
+are not (a bias can afford that; the search checks every extension).
+
 Guides are cached per (scene, body radius, margin, goal ball, resolution): a scene served many times pays once.
 Moving obstacles that end up parked (``after = hold``) are in the guide's grid at their final place (grown as
 they are then): the drone will meet them there unless it passes before they arrive, and a guide straight
@@ -35,7 +41,8 @@ log = logging.getLogger(__name__)
 
 
 class Guide:
-    """Cost-to-go field and guide path for one scene, body and goal ball (built by :func:`guide_for`)."""
+    """Cost-to-go field and guide path for one scene, body and goal ball (built by :func:`guide_for`);
+    ``permissive``: on the lower bound's grid, the conservative one separating start and goal."""
 
     def __init__(self, problem: PlanningProblem, options: GuideOptions) -> None:
         t0 = time.perf_counter()
@@ -45,26 +52,23 @@ class Guide:
         radius = problem.vehicle.body.bounding_radius + options.margin_m
         # OccupancyGrid frees a cell when clearance >= inflate - half_diag: choose inflate so that the test is
         # "clearance at the centre >= radius".
-        self.grid = OccupancyGrid.shared(problem.scene, radius + 0.5 * math.sqrt(3) * res, resolution_m=res)
+        conservative = OccupancyGrid.shared(
+            problem.scene, radius + 0.5 * math.sqrt(3) * res, resolution_m=res
+        )
+        self.grid, self.cost, ids = conservative, *_wavefront(conservative, problem)
+        self.permissive = not _reaches(conservative, self.cost, problem.start_array[:3])
+        if self.permissive:
+            # The conservative cells miss a passage narrower than a cell plus the body (a slot a few cm wider
+            # than the body, off the cells' centres): the lower bound's cells, which are blocked only when wholly
+            # inside an inflated obstacle, cannot miss one.
+            self.grid = OccupancyGrid.shared(problem.scene, problem.vehicle.body.inner_radius)
+            self.cost, ids = _wavefront(self.grid, problem)
         g = self.grid
-        graph, ids = g._graph()
-        centers = g.centers.reshape(-1, 3)
         free = g.free.reshape(-1)
-        goal = problem.goal
-        in_goal = free & (np.linalg.norm(centers - goal.center_array, axis=1) <= goal.radius)
-        sources = np.flatnonzero(in_goal)
-        if sources.size == 0:  # ball smaller than a cell: the free cell nearest the centre
-            d = np.where(free, np.linalg.norm(centers - goal.center_array, axis=1), np.inf)
-            sources = np.array([int(np.argmin(d))]) if np.isfinite(d).any() else np.array([], dtype=int)
-        if sources.size:
-            cost = dijkstra(graph, directed=False, indices=sources, min_only=True)
-        else:
-            cost = np.full(free.size, np.inf)
-        self.cost = np.asarray(cost).reshape(g.shape)
         self._ids = ids
         self._free_idx = np.flatnonzero(free & np.isfinite(self.cost.reshape(-1)))
         self._next = self._next_hops()
-        self.path = self._descend(problem.start_array[:3], goal.center_array)
+        self.path = self._descend(problem.start_array[:3], problem.goal.center_array)
         self.path_length_m = path_length(self.path)
         seg = np.diff(self.path, axis=0)
         self._seg_len = np.linalg.norm(seg, axis=1)
@@ -164,6 +168,32 @@ class Guide:
         psi = math.atan2(seg[1], seg[0])
         theta = math.atan2(seg[2], max(math.hypot(seg[0], seg[1]), 1e-9))
         return np.array([*p, psi, theta, speed])
+
+
+def _wavefront(grid: OccupancyGrid, problem: PlanningProblem) -> tuple[Array, np.ndarray]:
+    """The grid's cost-to-go field (its shape) [m]: Dijkstra from every free cell in the goal ball (or the free
+    cell nearest its centre), and the cell ids."""
+    graph, ids = grid._graph()
+    centers = grid.centers.reshape(-1, 3)
+    free = grid.free.reshape(-1)
+    goal = problem.goal
+    in_goal = free & (np.linalg.norm(centers - goal.center_array, axis=1) <= goal.radius)
+    sources = np.flatnonzero(in_goal)
+    if sources.size == 0:  # ball smaller than a cell: the free cell nearest the centre
+        d = np.where(free, np.linalg.norm(centers - goal.center_array, axis=1), np.inf)
+        sources = np.array([int(np.argmin(d))]) if np.isfinite(d).any() else np.array([], dtype=int)
+    if sources.size:
+        cost = dijkstra(graph, directed=False, indices=sources, min_only=True)
+    else:
+        cost = np.full(free.size, np.inf)
+    return np.asarray(cost).reshape(grid.shape), ids
+
+
+def _reaches(grid: OccupancyGrid, cost: Array, start: Array) -> bool:
+    """Whether the start's cell or one of its 26 neighbours is connected to the goal on ``grid``."""
+    i = np.array(grid.index_of(start))
+    lo, hi = np.maximum(i - 1, 0), np.minimum(i + 2, np.array(grid.shape))
+    return bool(np.isfinite(cost[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]).any())
 
 
 _CACHE_SIZE = 16

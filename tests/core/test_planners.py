@@ -88,6 +88,34 @@ def test_guide_cost_to_go_is_cached_and_decreases_along_its_path():
     assert 8.0 < g.path_length_m < 2 * math.hypot(4.0, 2.8) + 0.5
 
 
+def _slot_problem(extra_m: float) -> PlanningProblem:
+    """A full-height wall at x = 5 whose only passage is a vertical slot ``extra_m`` wider than the 0.2 m body
+    on each side, centred at y = 3.05: between two of the guide's cell centres (0.2 m apart)."""
+    lo, hi = 3.05 - (0.2 + extra_m), 3.05 + (0.2 + extra_m)
+    walls = (Box((5.0, lo / 2, 1.5), (0.2, lo, 3.0)), Box((5.0, (hi + 6.0) / 2, 1.5), (0.2, 6.0 - hi, 3.0)))
+    return PlanningProblem(
+        Scene(Room((0, 0, 0), (10, 6, 3)), walls), (1.0, 1.0, 1.5, 0, 0, 0), GoalRegion((9.0, 5.0, 1.5), 0.3)
+    )
+
+
+def test_the_guide_finds_a_slot_its_conservative_cells_miss():
+    # 4 cm each side: no conservative cell centre lies in the 2 cm band where the body with its margin fits.
+    pb = _slot_problem(0.04)
+    g = guide_for(pb)
+    assert g.permissive and np.isfinite(g.cost_to_go(pb.start_array[:3]))
+    k = int(np.flatnonzero(np.diff(np.sign(g.path[:, 0] - 5.0)))[0])  # the segment crossing the wall's plane
+    a, b = g.path[k], g.path[k + 1]
+    y = a[1] + (b[1] - a[1]) * (5.0 - a[0]) / (b[0] - a[0])
+    assert abs(y - 3.05) < 0.1  # through the slot
+    assert g.path_length_m < 9.0  # start -> slot -> goal, no detour
+
+
+def test_a_wide_passage_keeps_the_conservative_guide():
+    g = guide_for(_slot_problem(0.4))
+    assert not g.permissive and np.isfinite(g.cost_to_go(np.array([1.0, 1.0, 1.5])))
+    assert g.grid.inflate_m > 0.4  # the conservative grid: bounding radius, margin and half a cell diagonal
+
+
 @pytest.mark.parametrize("cls", PLANNERS)
 def test_a_planner_given_50_ms_returns_within_50_ms_after_it(cls):
     pb = sealed_goal_problem()

@@ -167,7 +167,9 @@ def test_export_formats_origin_and_errors(tmp_path: Path, capsys: pytest.Capture
     assert "cannot read" in capsys.readouterr().err
 
 
-def test_plan_summary_says_why_a_seed_was_not_refined(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_plan_summary_says_why_a_seed_was_not_refined(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from bench.scenes import trap  # out of a U: this seed leaves by its opening, as the guide's answer does
 
     request = trap()
