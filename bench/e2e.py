@@ -57,6 +57,7 @@ def _plan(scene: str, seed: int, budget: float) -> dict[str, Any]:
         "build_s": build,
         **{f"{k}_s": v for k, v in stages.items()},
         "seed_skipped": bool(res.seed_stage.skipped),
+        "seed_not_refined": bool(res.seed_stage.not_refined),
     }
 
 
@@ -91,7 +92,8 @@ def table(rows: list[dict[str, Any]]) -> str:
     ref = json.loads(REFERENCE.read_text()) if REFERENCE.exists() else {}
     head = (
         "| scene | mode | runs | optimal | total p50 / p95 s | lower bound s | OCP guide s | seed s | OCP seed s "
-        "| builds s | seed skipped | duration s (median) | / lower bound | worst vs reference | within 2 % |"
+        "| builds s | seed skipped / not refined | duration s (median) | / lower bound | worst vs reference "
+        "| within 2 % |"
     )
     lines = [head, "|" + "---|" * 15]
     for scene in dict.fromkeys(r["scene"] for r in rows):
@@ -116,7 +118,8 @@ def table(rows: list[dict[str, Any]]) -> str:
             lines.append(
                 f"| {scene} | {mode} | {len(rs)} | {ok} | {_p(tot, 0.5):.2f} / {_p(tot, 0.95):.2f} "
                 f"| {med('lower_bound_s'):.2f} | {med('ocp/guide_s'):.2f} | {med('seed_s'):.2f} "
-                f"| {med('ocp/seed_s'):.2f} | {med('build_s'):.2f} | {sum(r['seed_skipped'] for r in rs)} "
+                f"| {med('ocp/seed_s'):.2f} | {med('build_s'):.2f} | {sum(r['seed_skipped'] for r in rs)} / "
+                f"{sum(r.get('seed_not_refined', False) for r in rs)} "
                 f"| {dur:.3f} | {dur / rs[0]['bound_s']:.3f} | {worst} | {within} |"
             )
     cold = [

@@ -36,7 +36,7 @@ def reference(scene: str, seeds: int, budget: float) -> dict[str, Any]:
         raw.setdefault("options", {}).update({"seed": seed, "budget_s": budget})
         problem, options = to_problem(PlanRequestModel.model_validate(raw))
         fine = OCPOptions(seconds_per_interval=0.1, max_intervals=400)
-        options = dataclasses.replace(options, ocp=fine, seed_skip_gap=None)
+        options = dataclasses.replace(options, ocp=fine, seed_skip_gap=None, refine_homotopic_seed=True)
         res = plan(problem, options)
         starts = res.ocp_stage.starts if res.ocp_stage is not None else ()
         runs.append(

@@ -64,7 +64,7 @@ class PlanOptions:
     refine_homotopic_seed: search for a seed and refine it even when its path is, or can only be, homotopic to a
         verified refinement's in the lower bound's grid (``core.geometry.homotopy``; static scenes only). False:
         the OCP from such a seed is skipped, since it refines the same class of paths (its answers were within
-        0.4 % of the refinement's on the bench scenes, for 0.3 - 7 s), and the seed stays the fallback; and where
+        0.4 % of the refinement's on the bench scenes, for 0.2 - 7.5 s), and the seed stays the fallback; and where
         the grid's free space has one class only (no loop, no floating obstacle) the search is skipped too
     moving_first_answer: among moving obstacles, answer with the first verified refinement (no second start):
         the predictions age while a second start shaves a few per cent, and every replan refines again

@@ -21,6 +21,7 @@ import numpy as np
 from kinopt.core.errors import ErrorCode, InvalidRequestError
 from kinopt.core.geometry.grid import OccupancyGrid, straight_lower_bound
 from kinopt.core.geometry.homotopy import homotopic
+from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import CancelFlag, Termination
@@ -209,7 +210,11 @@ def plain_records(
         seed = stages.seed(refinements)
         warm = seed_warm_start(seed)
         if not seed.cancelled and options.refine and WarmStart.SEED in order and warm is not None:
-            same = "" if options.refine_homotopic_seed else _refined_class(problem, bound, seed, refinements)
+            same = (
+                ""
+                if options.refine_homotopic_seed
+                else _refined_class(problem, bound, seed, refinements, work)
+            )
             if same:
                 seed = dataclasses.replace(seed, stage=dataclasses.replace(seed.stage, not_refined=same))
                 continue
@@ -269,19 +274,25 @@ def _timed_guide(problem: PlanningProblem, options: PlanOptions, work: Terminati
 
 
 def _refined_class(
-    problem: PlanningProblem, bound: BoundRecord, seed: SeedRecord, refinements: tuple[Refinement, ...]
+    problem: PlanningProblem,
+    bound: BoundRecord,
+    seed: SeedRecord,
+    refinements: tuple[Refinement, ...],
+    work: Termination,
 ) -> str:
-    """Why the OCP from ``seed`` would refine a class of paths already refined: its path is homotopic to a
-    verified refinement's in the lower bound's grid (``core.geometry.homotopy``), or "" (not in a static scene,
-    not with the grid bound, or in a class of its own). The OCP stays in its warm start's class, so a second
-    start in one class costs a whole solve for a few tenths of a per cent."""
-    verified = [r for r in refinements if r.verified]
-    if seed.trajectory is None or not verified or problem.scene.moving or not bound.grid:
+    """Why the OCP from ``seed`` would refine a class of paths already refined: its path (as the verifier flew
+    it) is homotopic to that of a verified refinement no slower than the seed, in the lower bound's grid
+    (``core.geometry.homotopy``); or "" (not in a static scene, not with the grid bound, no time left for the
+    test, or in a class of its own). The OCP stays in its warm start's class, so a second start in one class
+    costs a whole solve for a few tenths of a per cent; a seed faster than the refinement shows that the
+    refinement is not its class's best, and is refined."""
+    grid = bound.occupancy
+    if seed.trajectory is None or grid is None or problem.scene.moving or work.should_stop():
         return ""
-    # The grid this plan's bound stage used (shared per scene; built again only if evicted since).
-    grid = OccupancyGrid.shared(problem.scene, problem.vehicle.body.inner_radius)
-    path = seed.trajectory.states[:, :3]
-    for r in verified:
+    path = (seed.flight.states if seed.flight is not None else seed.trajectory.states)[:, :3]
+    for r in refinements:
+        if not r.verified or r.result.trajectory.duration > seed.trajectory.duration:
+            continue
         if homotopic(path, r.result.trajectory.states[:, :3], grid.free_at, grid.resolution):
             return (
                 f"its path is homotopic to the verified {r.start} refinement's: the OCP would refine the same "
@@ -346,15 +357,31 @@ class _Stages:
     def _one_class(self, before: tuple[Refinement, ...]) -> bool:
         """Whether a verified refinement exists and every path to the goal is homotopic to it: the lower bound's
         grid, around the start, has no loop (b1 = 0, ``core.geometry.homotopy``) and no cavity (b2 = 0: over or
-        under a floating obstacle are one class but two optima for the OCP). Static scenes with the grid bound
-        only, and never when the options ask for a seed (``seed_skip_gap`` None) or for homotopic seeds."""
-        o, problem = self.options, self.problem
-        if o.seed_skip_gap is None or o.refine_homotopic_seed or problem.scene.moving or not self.bound.grid:
+        under a floating obstacle are one class but two optima for the OCP), and it has lost no obstacle
+        (:func:`_every_obstacle_in`). Static scenes with the grid bound only, and never when the options ask for
+        a seed (``seed_skip_gap`` None) or for homotopic seeds."""
+        o, problem, grid = self.options, self.problem, self.bound.occupancy
+        if o.seed_skip_gap is None or o.refine_homotopic_seed or problem.scene.moving or grid is None:
             return False
         if not any(r.verified for r in before):
             return False
-        grid = OccupancyGrid.shared(problem.scene, problem.vehicle.body.inner_radius)
-        return grid.betti_numbers(problem.start_array[:3]) == (0, 0)
+        return grid.betti_numbers(problem.start_array[:3]) == (0, 0) and _every_obstacle_in(problem, grid)
+
+
+def _every_obstacle_in(problem: PlanningProblem, grid: OccupancyGrid) -> bool:
+    """Whether the grid has kept every obstacle: its cells are blocked only when wholly inside an obstacle grown
+    by the body's inner radius, so a pole thinner than a cell can vanish from it, and with it the loop around it.
+    Kept: the cell at each box's, sphere's and cylinder's centre is blocked (an asset, a mesh or a cloud, is not
+    checked this way: then False)."""
+    centres = []
+    for ob in problem.scene.obstacles:
+        if isinstance(ob, Box | Sphere):
+            centres.append(ob.center)
+        elif isinstance(ob, Cylinder):
+            centres.append((*ob.center_xy, 0.5 * (ob.z_min + ob.z_max)))
+        else:
+            return False
+    return not bool(grid.free_at(np.asarray(centres, dtype=float).reshape(-1, 3)).any())
 
 
 def _near_the_bound(refinements: tuple[Refinement, ...], bound_s: float, gap: float | None) -> bool:

@@ -18,7 +18,7 @@ from kinopt.core.trajectory import Trajectory
 from kinopt.planning.result import OCPStage, SeedStage
 
 if TYPE_CHECKING:
-    from kinopt.core.geometry.grid import LowerBound
+    from kinopt.core.geometry.grid import LowerBound, OccupancyGrid
     from kinopt.core.verify import FlownTrajectory
     from kinopt.ocp.contingency import ContingencyPlan
     from kinopt.ocp.refine import Refinement
@@ -47,13 +47,14 @@ class Clock:
 class BoundRecord:
     """The lower bound (its taut path is the ``guide`` warm start), the time it took [s] and when it ran [s,
     plan clock]; ``grid``: whether the grid bound ran (False: the straight-line one, asked for or because the
-    budget left could not pay for the grid)."""
+    budget left could not pay for the grid); ``occupancy``: that grid (the homotopy tests read it)."""
 
     bound: LowerBound
     time_s: float
     started_s: float = 0.0
     finished_s: float = 0.0
     grid: bool = False
+    occupancy: OccupancyGrid | None = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -16,7 +16,7 @@ import numpy as np
 
 from kinopt.core.certificate import Certificate
 from kinopt.core.errors import ErrorCode, NoSolutionFound, PlanningStopped
-from kinopt.core.geometry.grid import lower_bound, straight_lower_bound
+from kinopt.core.geometry.grid import OccupancyGrid, lower_bound, straight_lower_bound
 from kinopt.core.geometry.sdf import asset_obstacles
 from kinopt.core.planners.birrt import BiRRTPlanner
 from kinopt.core.planners.escape import EscapeOptions, EscapePlanner
@@ -111,12 +111,13 @@ def bound_stage(
             "lower bound: the grid (about %.3f s) does not fit the budget; the straight-line bound", estimate
         )
         grid = False
-    bound = lower_bound(problem) if grid else straight_lower_bound(problem)
+    occupancy = OccupancyGrid.shared(problem.scene, problem.vehicle.body.inner_radius) if grid else None
+    bound = lower_bound(problem, occupancy) if grid else straight_lower_bound(problem)
     lb_time = time.perf_counter() - t0
     if grid:
         _learn_grid_cost(estimate, lb_time)
     emit(progress, EventKind.STAGE_FINISHED, "lower_bound", time_s=lb_time, lower_bound_s=bound.time_s)
-    return BoundRecord(bound, lb_time, started, clock.now(), grid)
+    return BoundRecord(bound, lb_time, started, clock.now(), grid, occupancy)
 
 
 def goal_stage(problem: PlanningProblem, verifier: Verifier, clock: Clock | None = None) -> GoalRecord | None:

@@ -1,8 +1,9 @@
 """homotopic: whether two paths with the same ends deform into one another without leaving the free space.
 
 The minimum-time OCP converges to a local optimum in the homotopy class of its warm start: two warm starts in one
-class end, as measured on the bench scenes, within a few tenths of a per cent of each other, and the second costs
-a whole solve. This test lets the pipeline skip the OCP from a seed whose path lies in the class of a path
+class usually end, as measured on the bench scenes, within a few tenths of a per cent of each other (not always:
+flown forwards or backwards out of a U they ended 3.5 % apart, which the guide's flight direction now settles),
+and the second costs a whole solve. This test lets the pipeline skip the OCP from a seed whose path lies in the class of a path
 already refined.
 
 The test is a discrete coupling of the two polylines (as in the discrete Frechet distance, with visibility in
@@ -81,12 +82,15 @@ def homotopic(
     them), are homotopic in the free space ``free`` (points (n, 3) -> (n,) bool): see the module docstring.
     ``step_m``: the resampling step and, halved, the spacing of the checked points on each segment (the free
     test's resolution is the natural choice) [m]; ``reach_m``: the longest segment coupled [m]; ``max_points``:
-    most points per path (a longer path is resampled more coarsely)."""
-    A, _ = resample_by_arc_length(a, step_m, max_points)
+    most points per path (a path longer than ``max_points - 1`` steps is called different: the safe side)."""
+    A, spacing_a = resample_by_arc_length(a, step_m, max_points)
     B, spacing_b = resample_by_arc_length(b, step_m, max_points)
+    if max(spacing_a, spacing_b) > step_m * (1.0 + 1e-9):
+        return False  # too long for max_points at this step: the triangles would not be thin (the safe side)
     M, N = len(A), len(B)
     sample_m = 0.5 * step_m
-    # How far along b one point of a may couple beyond the pairs it inherits: b's points within reach.
+    # How far along b one point of a may couple beyond the pairs it inherits: 2 reach of b's arc length (a b
+    # that coils may have more points within reach; cutting them off only errs towards "different").
     window = math.ceil(2.0 * reach_m / max(spacing_b, 1e-9)) + 1
     reached = np.zeros(N, dtype=bool)
     for i in range(M):

@@ -168,3 +168,19 @@ def test_betti_numbers_of_cell_sets():
     column = block.copy()
     column[2, 2, :] = False  # through, outside to outside: a loop
     assert [betti_numbers(c) for c in (block, hole, two, column)] == [(0, 0), (0, 1), (0, 2), (1, 0)]
+
+
+def test_the_two_sides_of_a_thin_fin_are_two_classes():
+    # A 0.1 m fin along the flight, floor to ceiling (its blocked cells one column wide): the segments between
+    # the two paths cross it, which points half a cell apart see and a coarser spacing would step over.
+    grid = _grid(Box((5.0, 3.0, 1.5), (4.0, 0.1, 3.0)))
+    left = _via(A, (5.0, 2.5, 1.5), B)
+    right = _via(A, (5.0, 3.5, 1.5), B)
+    assert not _check(grid, left, right)
+    assert _check(grid, left, _via(A, (4.0, 2.45, 1.5), (6.0, 2.55, 1.5), B))
+
+
+def test_a_path_too_long_for_max_points_is_called_different():
+    grid = _grid()
+    assert _check(grid, LEFT, RIGHT)
+    assert not _check(grid, LEFT, RIGHT, max_points=20)  # 8.6 m at 0.144 m needs 61 points

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from kinopt.core.geometry.scene import Box, Cylinder
+from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.status import PlanStatus
 from kinopt.ocp.options import OCPOptions, OCPSolver
@@ -150,6 +150,9 @@ def test_a_seed_in_another_class_is_refined() -> None:
         ((), {"seed_skip_gap": None}, False),  # asked for a seed
         ((), {"refine_homotopic_seed": True}, False),
         ((), {"lower_bound": "straight"}, False),  # no grid, no topology
+        # A 2 cm pole and a 5 cm body: grown by the body the pole holds no whole cell, the grid shows no loop, but
+        # the pole is not in it.
+        ((Cylinder((5.0, 3.0), 0.02, 0.0, 3.0),), {"body_m": 0.05}, False),
     ],
 )
 def test_the_seed_search_is_skipped_only_in_a_one_class_free_space(obstacles, changes, one_class) -> None:
@@ -158,15 +161,19 @@ def test_the_seed_search_is_skipped_only_in_a_one_class_free_space(obstacles, ch
     from kinopt.core.geometry.scene import Room, Scene
     from kinopt.core.problem import GoalRegion
     from kinopt.core.termination import Termination
+    from kinopt.core.vehicle import Body, Vehicle
     from kinopt.core.verify import Verifier
     from kinopt.planning.pipeline import _Stages
     from kinopt.planning.records import Clock
     from kinopt.planning.stages import bound_stage
 
+    changes = dict(changes)
+    vehicle = Vehicle(body=Body(radii=(changes.pop("body_m", 0.2),)))
     problem = PlanningProblem(
         Scene(Room((0, 0, 0), (10, 6, 3)), tuple(obstacles)),
         (1.0, 3.0, 1.5, 0, 0, 0),
         GoalRegion((9, 3, 1.5), 0.3),
+        vehicle,
     )
     options = PlanOptions(**changes)
     clock = Clock.start()
@@ -182,3 +189,70 @@ def test_the_seed_search_is_skipped_only_in_a_one_class_free_space(obstacles, ch
     verified = (SimpleNamespace(verified=True),)
     assert stages._one_class(verified) is one_class  # type: ignore[arg-type]
     assert stages._one_class(()) is False  # no verified refinement: the seed is the fallback
+
+
+def _line(points: list[tuple[float, float, float]], duration: float) -> Any:
+    from kinopt.core.trajectory import ControlHold, Trajectory
+
+    pts = np.asarray(points, dtype=float)
+    states = np.zeros((len(pts), 6))
+    states[:, :3] = pts
+    return Trajectory(
+        np.linspace(0.0, duration, len(pts)), states, np.zeros((len(pts), 3)), ControlHold.LINEAR
+    )
+
+
+def test_a_seed_is_refined_unless_a_no_slower_verified_refinement_shares_its_class() -> None:
+    from types import SimpleNamespace
+
+    from kinopt.core.geometry.grid import OccupancyGrid
+    from kinopt.core.geometry.scene import Room, Scene
+    from kinopt.core.problem import GoalRegion
+    from kinopt.core.termination import Termination
+    from kinopt.planning.pipeline import _refined_class
+
+    pillar = Cylinder((5.0, 3.0), 0.6, 0.0, 3.0)
+    problem = PlanningProblem(
+        Scene(Room((0, 0, 0), (10, 6, 3)), (pillar,)), (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((9, 3, 1.5), 0.3)
+    )
+    grid = OccupancyGrid.shared(problem.scene, problem.vehicle.body.inner_radius)
+    bound = SimpleNamespace(occupancy=grid)
+    left = _line([(1, 3, 1.5), (5, 4.4, 1.5), (9, 3, 1.5)], 10.0)
+    right = _line([(1, 3, 1.5), (5, 1.6, 1.5), (9, 3, 1.5)], 10.0)
+
+    def why(seed: Any, ref: Any, verified: bool = True, **bound_changes: Any) -> str:
+        rec = SimpleNamespace(verified=verified, start="guide", result=SimpleNamespace(trajectory=ref))
+        b = SimpleNamespace(**{**vars(bound), **bound_changes})
+        return _refined_class(
+            problem, b, SimpleNamespace(trajectory=seed, flight=None), (rec,), Termination.after(9)
+        )
+
+    slow_left = _line([(1, 3, 1.5), (3, 3.9, 1.5), (5, 4.3, 1.5), (9, 3, 1.5)], 14.0)
+    assert "homotopic to the verified guide refinement" in why(slow_left, left)
+    assert why(slow_left, right) == ""  # the other side of the pillar: refined
+    assert (
+        why(_line([(1, 3, 1.5), (5, 4.4, 1.5), (9, 3, 1.5)], 9.0), left) == ""
+    )  # faster than the refinement
+    assert why(slow_left, left, verified=False) == ""
+    assert why(slow_left, left, occupancy=None) == ""  # no grid bound, no test
+
+
+def test_a_grid_that_lost_an_obstacle_is_not_trusted_with_the_classes() -> None:
+    from kinopt.core.geometry.grid import OccupancyGrid
+    from kinopt.core.geometry.scene import Room, Scene
+    from kinopt.core.problem import GoalRegion
+    from kinopt.planning.pipeline import _every_obstacle_in
+
+    def problem(*obstacles: Any) -> PlanningProblem:
+        scene = Scene(Room((0, 0, 0), (10, 6, 3)), tuple(obstacles))
+        return PlanningProblem(scene, (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((9, 3, 1.5), 0.3))
+
+    thin = problem(Cylinder((5.0, 3.0), 0.03, 0.0, 3.0))
+    # Grown by 2 cm the pole holds no whole cell: it is not in the grid, nor is the loop around it.
+    small = OccupancyGrid(thin.scene, 0.02)
+    assert small.betti_numbers(np.array([1.0, 3.0, 1.5])) == (0, 0)
+    assert not _every_obstacle_in(thin, small)
+    assert _every_obstacle_in(thin, OccupancyGrid(thin.scene, 0.2))  # grown by 0.2 m it is, loop and all
+    assert OccupancyGrid(thin.scene, 0.2).betti_numbers(np.array([1.0, 3.0, 1.5])) == (1, 0)
+    boxes = problem(Box((5.0, 3.0, 0.5), (1.0, 1.0, 1.0)), Sphere((3.0, 3.0, 2.0), 0.3))
+    assert _every_obstacle_in(boxes, OccupancyGrid(boxes.scene, 0.2))
