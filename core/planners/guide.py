@@ -7,10 +7,10 @@ length [m] of the shortest grid path to the goal; :meth:`Guide.cost_to_go` reads
 cell, plus the distance to it). The guide path from the start descends that field and is pulled taut.
 
 Those cells are conservative: a passage only a few centimetres wider than the body, off the cells' centres (a
-slot), has no free cell in it, and the grid then separates start and goal. The guide then takes the lower
-bound's grid instead (``Guide.permissive``): its cells are blocked only when wholly inside an obstacle grown by
-the body's inner radius, so no passage the body fits through is missed, at the price of gaps that look open and
-are not (a bias can afford that; the search checks every extension).
+slot), has no free cell in it, and the grid then separates start and goal. The guide then takes cells with
+the lower bound's test instead, at its own resolution (``Guide.permissive``): blocked only when wholly inside an
+obstacle grown by the body's inner radius, so no passage the body fits through is missed, at the price of gaps
+that look open and are not (a bias can afford that; the search checks every extension).
 
 Guides are cached per (scene, body radius, margin, goal ball, resolution): a scene served many times pays once.
 Moving obstacles that end up parked (``after = hold``) are in the guide's grid at their final place (grown as
@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 
 class Guide:
     """Cost-to-go field and guide path for one scene, body and goal ball (built by :func:`guide_for`);
-    ``permissive``: on the lower bound's grid, the conservative one separating start and goal."""
+    ``permissive``: on cells with the lower bound's test, the conservative ones separating start and goal."""
 
     def __init__(self, problem: PlanningProblem, options: GuideOptions) -> None:
         t0 = time.perf_counter()
@@ -59,9 +59,11 @@ class Guide:
         self.permissive = not _reaches(conservative, self.cost, problem.start_array[:3])
         if self.permissive:
             # The conservative cells miss a passage narrower than a cell plus the body (a slot a few cm wider
-            # than the body, off the cells' centres): the lower bound's cells, which are blocked only when wholly
-            # inside an inflated obstacle, cannot miss one.
-            self.grid = OccupancyGrid.shared(problem.scene, problem.vehicle.body.inner_radius)
+            # than the body, off the cells' centres): cells blocked only when wholly inside an obstacle grown by
+            # the inner radius (the lower bound's test, at the guide's resolution: no dearer) cannot miss one.
+            self.grid = OccupancyGrid.shared(
+                problem.scene, problem.vehicle.body.inner_radius, resolution_m=res
+            )
             self.cost, ids = _wavefront(self.grid, problem)
         g = self.grid
         free = g.free.reshape(-1)
@@ -221,14 +223,15 @@ GUIDE_S_PER_CELL_OBSTACLE = 3e-7
 
 
 def guide_cost_s(problem: PlanningProblem, options: GuideOptions | None = None) -> float:
-    """Estimated wall time [s] to build ``problem``'s guide; 0 when it is cached."""
+    """Estimated wall time [s] to build ``problem``'s guide, at worst: its conservative grid and wavefront, and the
+    permissive ones where those separate start and goal (as many cells again); 0 when it is cached."""
     options = options or GuideOptions()
     problem = _with_parked(problem)
     if _key(problem, options) in _CACHE:
         return 0.0
     size = problem.scene.room.hi_array - problem.scene.room.lo_array
     cells = float(np.prod(np.maximum(np.floor(size / options.resolution_m), 1.0)))
-    return cells * (GUIDE_S_PER_CELL + GUIDE_S_PER_CELL_OBSTACLE * len(problem.scene.obstacles))
+    return 2.0 * cells * (GUIDE_S_PER_CELL + GUIDE_S_PER_CELL_OBSTACLE * len(problem.scene.obstacles))
 
 
 def guide_for(problem: PlanningProblem, options: GuideOptions | None = None) -> Guide:

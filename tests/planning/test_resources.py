@@ -314,10 +314,10 @@ def test_grid_estimates_are_the_cells_the_grids_have(size: tuple[float, float, f
     problem = PlanningProblem(scene, start, GoalRegion((size[0] - 0.5, 0.3, 0.3), 0.2))
     guide = Guide(problem, GuideOptions())
     guide_cells = lattice_cells(list(size), GuideOptions().resolution_m)
-    # In the 0.6 m corridor no conservative cell is free: the guide falls back to the lower bound's grid (built
-    # by then in a plan), so the two estimates still cover what is built.
+    # In the 0.6 m corridor no conservative cell is free: the guide falls back to permissive cells at its own
+    # resolution, as many as the estimate.
     assert guide.permissive is (size[1] < 1.0)
-    assert math.prod(guide.grid.shape) == (math.prod(lb.shape) if guide.permissive else guide_cells)
+    assert math.prod(guide.grid.shape) == guide_cells
     est = estimate_resources(problem, PlanOptions(), ResourceLimits())["grid_cells"].amount
     assert est == max(math.prod(lb.shape), guide_cells)
 
