@@ -46,15 +46,19 @@ class Clock:
 @dataclass(frozen=True, eq=False)
 class BoundRecord:
     """The lower bound (its taut path is the ``guide`` warm start), the time it took [s] and when it ran [s,
-    plan clock]; ``grid``: whether the grid bound ran (False: the straight-line one, asked for or because the
-    budget left could not pay for the grid); ``occupancy``: that grid (the homotopy tests read it)."""
+    plan clock]; ``occupancy``: the grid of the grid bound (the homotopy tests read it; None: the straight-line
+    bound, asked for or because the budget left could not pay for the grid)."""
 
     bound: LowerBound
     time_s: float
     started_s: float = 0.0
     finished_s: float = 0.0
-    grid: bool = False
     occupancy: OccupancyGrid | None = None
+
+    @property
+    def grid(self) -> bool:
+        """Whether the grid bound ran."""
+        return self.occupancy is not None
 
 
 @dataclass(frozen=True, eq=False)

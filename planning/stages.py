@@ -117,7 +117,7 @@ def bound_stage(
     if grid:
         _learn_grid_cost(estimate, lb_time)
     emit(progress, EventKind.STAGE_FINISHED, "lower_bound", time_s=lb_time, lower_bound_s=bound.time_s)
-    return BoundRecord(bound, lb_time, started, clock.now(), grid, occupancy)
+    return BoundRecord(bound, lb_time, started, clock.now(), occupancy)
 
 
 def goal_stage(problem: PlanningProblem, verifier: Verifier, clock: Clock | None = None) -> GoalRecord | None:

@@ -26,7 +26,7 @@ from kinopt.core.geometry.lattice import HARD_CELL_LIMIT, LOWER_BOUND_CELLS, aut
 from kinopt.core.geometry.scene import Scene
 from kinopt.core.memo import Memo
 from kinopt.core.problem import PlanningProblem
-from kinopt.core.vehicle import Array
+from kinopt.core.vehicle import Array, IndexArray
 
 _OFFSETS = np.array([o for o in product((-1, 0, 1), repeat=3) if o > (0, 0, 0)])  # 13 of the 26 neighbours
 _SEGMENT_POINTS = 1 << 18  # most points one free test samples at once (6 MB per coordinate)
@@ -140,9 +140,12 @@ class OccupancyGrid:
         """Clearance below which a point is blocked for the conservative test [m]."""
         return self.inflate_m - self.half_diag
 
+    def _nearest(self, points: Array) -> IndexArray:
+        """Index (..., 3) of the cell nearest each point (..., 3) [m], unclipped."""
+        return np.rint((np.asarray(points, dtype=float) - self.origin) / self.resolution).astype(np.intp)
+
     def index_of(self, p: Array) -> tuple[int, int, int]:
-        ijk = np.rint((np.asarray(p) - self.origin) / self.resolution).astype(int)
-        ijk = np.clip(ijk, 0, np.array(self.shape) - 1)
+        ijk = np.clip(self._nearest(p), 0, np.array(self.shape) - 1)
         return int(ijk[0]), int(ijk[1]), int(ijk[2])
 
     def betti_numbers(self, point: Array) -> tuple[int, int]:
@@ -165,7 +168,7 @@ class OccupancyGrid:
         """Whether the cell nearest each point (n, 3) [m] is free: (n,) bool (False outside the room). A lookup,
         no distance: as permissive as the cells (see the module docstring)."""
         p = np.asarray(points, dtype=float)
-        ijk = np.rint((p - self.origin) / self.resolution).astype(np.intp)
+        ijk = self._nearest(p)
         inside = np.all((ijk >= 0) & (ijk < np.array(self.shape)), axis=-1)
         inside &= np.all((p >= self.scene.room.lo_array) & (p <= self.scene.room.hi_array), axis=-1)
         ijk = np.clip(ijk, 0, np.array(self.shape) - 1)
