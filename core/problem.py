@@ -188,6 +188,10 @@ class PlanningProblem:
 
     def _goal_has_free_point(self) -> bool:
         g, r = self.goal.center_array, self.goal.radius
+        centre = np.zeros((1, 6))
+        centre[0, :3] = g
+        if self.body_clearance(centre)[0] >= 0:  # the usual case: no need for the 512 points
+            return True
         rng = np.random.default_rng(0)
         d = rng.normal(size=(512, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)

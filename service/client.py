@@ -5,7 +5,8 @@ on httpx, speaking the format's and the service's own pydantic models (``plannin
     with KinoptClient("http://127.0.0.1:8000", api_key=None) as kc:
         answer = kc.plan(request)                       # PlanResponseModel (sync endpoint)
         job = kc.submit(request)                        # JobModel, state queued/running
-        done = kc.wait(job.id, progress=print)          # JobModel once finished; progress gets JobEventModel
+        done = kc.wait(job.id)                          # JobModel once finished (long polls of GET /v1/jobs/{id})
+        done = kc.wait(job.id, progress=print)          # the same, following its events (JobEventModel) by SSE
         sp = kc.setpoints(done.id, rate_hz=50, frame="ned")  # Setpoints: NumPy arrays (times, position, ...)
         kc.cancel(job.id)                               # JobModel, planner stopped
         kc.delete(done.id)                              # the finished job and its events are gone
@@ -202,6 +203,14 @@ def _parse_sse(lines: Iterator[str]) -> Iterator[JobEventModel]:
         # id:, event: and ": keep-alive" comments carry nothing the data does not
 
 
+# One long poll of ``wait`` (``GET /v1/jobs/{id}?wait_s=``; the server allows up to 50 s).
+LONG_POLL_S = 30.0
+
+
+def _timed_out(job_id: str, timeout_s: float | None) -> RequestTimeoutError:
+    return RequestTimeoutError(0, "wait_timeout", f"job {job_id} not finished after {timeout_s} s", None)
+
+
 class _Base:
     def __init__(
         self,
@@ -224,6 +233,20 @@ class _Base:
         if hinted is not None:
             return min(self.max_backoff_s, hinted)
         return random.uniform(0.0, min(self.max_backoff_s, self.backoff_s * 2**attempt))
+
+    def _get_kw(self, wait_s: float) -> dict[str, Any]:
+        """``GET /v1/jobs/{id}``'s arguments: a long poll of ``wait_s`` (reads wait that much longer)."""
+        if wait_s <= 0:
+            return {}
+        return {
+            "params": {"wait_s": wait_s},
+            "timeout": httpx.Timeout(self.timeout_s, read=self.timeout_s + wait_s),
+        }
+
+    @staticmethod
+    def _poll_s(deadline: float | None) -> float:
+        """The next long poll's wait: ``LONG_POLL_S``, or what is left before ``deadline``."""
+        return LONG_POLL_S if deadline is None else min(LONG_POLL_S, max(0.0, deadline - time.monotonic()))
 
     @staticmethod
     def _check(r: httpx.Response) -> httpx.Response:
@@ -294,8 +317,12 @@ class KinoptClient(_Base):
         """Submit a job (``POST /v1/jobs``); it is stored before this returns."""
         return JobModel.model_validate(self._request("POST", "/v1/jobs", json=_body(request)).json())
 
-    def get(self, job_id: str) -> JobModel:
-        return JobModel.model_validate(self._request("GET", f"/v1/jobs/{job_id}").json())
+    def get(self, job_id: str, wait_s: float = 0.0) -> JobModel:
+        """The job. With ``wait_s`` > 0 a long poll: the server answers once the job is finished, or after
+        ``wait_s`` (at most 50 s), with the job as it is then."""
+        return JobModel.model_validate(
+            self._request("GET", f"/v1/jobs/{job_id}", **self._get_kw(wait_s)).json()
+        )
 
     # --- batches (``POST /v1/batches``: plain JSON, see service.routers.batches) ------------------------
     def submit_batch(
@@ -453,15 +480,25 @@ class KinoptClient(_Base):
     def wait(
         self, job_id: str, progress: ProgressCallback | None = None, timeout_s: float | None = None
     ) -> JobModel:
-        """Follow the job's events until it finishes (``progress`` sees each one), then return the job."""
+        """The job once it is finished (:class:`RequestTimeoutError` past ``timeout_s``). Without ``progress``:
+        long polls (``get(job_id, wait_s=...)``, one request per 30 s). With ``progress``, or from a server
+        that answers a long poll early (an older one, or one shutting down): its events (SSE), each given to
+        ``progress``."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while progress is None:
+            wait_s, asked = self._poll_s(deadline), time.monotonic()
+            job = self.get(job_id, wait_s)
+            if job.state.terminal:
+                return job
+            if deadline is not None and time.monotonic() >= deadline:
+                raise _timed_out(job_id, timeout_s)
+            if time.monotonic() - asked < wait_s / 2:
+                break
         for ev in self.events(job_id):
             if progress is not None:
                 progress(ev)
             if deadline is not None and time.monotonic() > deadline:
-                raise RequestTimeoutError(
-                    0, "wait_timeout", f"job {job_id} not finished after {timeout_s} s", None
-                )
+                raise _timed_out(job_id, timeout_s)
         return self.get(job_id)
 
     def view(self, job_id: str) -> str:
@@ -544,8 +581,10 @@ class AsyncKinoptClient(_Base):
     async def submit(self, request: Request) -> JobModel:
         return JobModel.model_validate((await self._request("POST", "/v1/jobs", json=_body(request))).json())
 
-    async def get(self, job_id: str) -> JobModel:
-        return JobModel.model_validate((await self._request("GET", f"/v1/jobs/{job_id}")).json())
+    async def get(self, job_id: str, wait_s: float = 0.0) -> JobModel:
+        """The job; with ``wait_s`` > 0 a long poll (see :meth:`KinoptClient.get`)."""
+        r = await self._request("GET", f"/v1/jobs/{job_id}", **self._get_kw(wait_s))
+        return JobModel.model_validate(r.json())
 
     async def list(
         self, limit: int = 20, cursor: str | None = None, state: JobState | str | None = None
@@ -646,18 +685,29 @@ class AsyncKinoptClient(_Base):
     async def wait(
         self, job_id: str, progress: ProgressCallback | None = None, timeout_s: float | None = None
     ) -> JobModel:
-        async def follow() -> None:
+        """The job once it is finished: long polls, or its events with ``progress`` (see
+        :meth:`KinoptClient.wait`)."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+
+        async def follow() -> JobModel:
+            while progress is None:
+                wait_s, asked = self._poll_s(deadline), time.monotonic()
+                job = await self.get(job_id, wait_s)
+                if job.state.terminal:
+                    return job
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise TimeoutError
+                if time.monotonic() - asked < wait_s / 2:
+                    break
             async for ev in self.events(job_id):
                 if progress is not None:
                     progress(ev)
+            return await self.get(job_id)
 
         try:
-            await asyncio.wait_for(follow(), timeout_s)
+            return await asyncio.wait_for(follow(), timeout_s)
         except TimeoutError:
-            raise RequestTimeoutError(
-                0, "wait_timeout", f"job {job_id} not finished after {timeout_s} s", None
-            ) from None
-        return await self.get(job_id)
+            raise _timed_out(job_id, timeout_s) from None
 
     async def view(self, job_id: str) -> str:
         return (await self._request("GET", f"/v1/jobs/{job_id}/view")).text

@@ -493,13 +493,20 @@ class JobManager:
         return rec
 
     async def wait_terminal(self, job_id: str, timeout_s: float) -> JobRecord | None:
+        """The job once it is finished, or as it is after ``timeout_s`` or when the server begins to stop; None
+        if there is no such job (or it was deleted meanwhile). Woken by the job's changes on this server; the
+        state is re-read at least every 0.5 s, for changes made by another replica of a shared store. Only the
+        state is read until then: the whole record (its result) once, at the end."""
         deadline = time.monotonic() + timeout_s
         async with self.subscribe(job_id) as ev:
             while True:
-                rec = await self.io(self.store.get, job_id)
-                if rec is None or rec.state.terminal or time.monotonic() >= deadline:
-                    return rec
-                await self.wait_for(ev, min(0.5, max(0.0, deadline - time.monotonic())))
+                state = await self.state(job_id)
+                if state is None:
+                    return None
+                left = deadline - time.monotonic()
+                if state.terminal or left <= 0 or self._stopping:
+                    return await self.io(self.store.get, job_id)
+                await self.wait_for(ev, min(0.5, left))
 
     # --- sync plans --------------------------------------------------------------------------------------
     async def run_sync(self, work: Task, budget_s: float) -> TaskOutcome:

@@ -20,7 +20,7 @@ from kinopt.planning.format import MAX_MAGNITUDE, PlanRequestModel
 from kinopt.service.deps import ManagerDep, SettingsDep
 from kinopt.service.errors import ServiceError, ServiceErrorCode
 from kinopt.service.job import STATE_EVENT, JobState
-from kinopt.service.jobs import JobManager
+from kinopt.service.jobs import JobManager, not_found
 from kinopt.service.limits import check_limits, validate_problem
 from kinopt.service.models import (
     ErrorResponse,
@@ -40,6 +40,8 @@ log = logging.getLogger(__name__)
 router = APIRouter(tags=["jobs"])
 
 SSE_KEEPALIVE_S = 15.0
+# The longest long poll (GET /v1/jobs/{id}?wait_s=): below the idle timeout of common proxies (60 s).
+MAX_JOB_WAIT_S = 50.0
 MAX_EVENT_ID = 2**62  # the largest cursor (``after`` / ``Last-Event-ID``): far above any job's event count
 # RFC 9745: when DELETE stopped being the way to cancel (2026-12-15T00:00:00Z)
 DELETE_CANCEL_DEPRECATED = "@1797292800"
@@ -89,8 +91,27 @@ async def list_jobs(
 
 
 @router.get("/v1/jobs/{job_id}", operation_id="get_job", response_model=JobModel, responses=JOB_ERRORS)
-async def get_job(job_id: str, manager: ManagerDep) -> JobModel:
-    return job_model(await manager.job(job_id))
+async def get_job(
+    job_id: str,
+    manager: ManagerDep,
+    wait_s: Annotated[
+        float,
+        Query(
+            ge=0,
+            le=MAX_JOB_WAIT_S,
+            description="long poll: answer once the job is finished, or after this many seconds (or when the "
+            "server begins to stop), whichever is first; the job as it is then. 0: at once",
+        ),
+    ] = 0.0,
+) -> JobModel:
+    """The job: its state, and its result once it has succeeded. With ``wait_s``, a long poll: one request
+    that answers when the job finishes (what the SDK's ``wait`` uses when nothing follows the progress)."""
+    if wait_s <= 0:
+        return job_model(await manager.job(job_id))
+    rec = await manager.wait_terminal(job_id, wait_s)
+    if rec is None:
+        raise not_found(job_id)
+    return job_model(rec)
 
 
 @router.post(

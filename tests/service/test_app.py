@@ -512,3 +512,43 @@ def test_a_strike_resolve_waiting_at_shutdown_is_answered_503(tmp_path: Path) ->
     (r,) = answers
     assert r.status_code == 503 and r.json()["error"]["code"] == "shutting_down"
     assert int(r.headers["retry-after"]) >= 1
+
+
+def test_a_long_poll_answers_when_the_job_finishes(tmp_path: Path) -> None:
+    app, executor, _ = _holding_app(tmp_path)
+    with TestClient(app) as client:
+        job_id = _running_job(client, executor)
+        # Not finished within its wait: the job as it is, once the wait is over.
+        started = time.monotonic()
+        r = client.get(f"/v1/jobs/{job_id}", params={"wait_s": 0.2})
+        assert r.status_code == 200 and r.json()["state"] == "running"
+        assert time.monotonic() - started >= 0.2
+        # Finished while a 50 s poll waits: woken by the change, with the result.
+        answer: dict[str, Any] = {}
+
+        def poll() -> None:
+            answer["r"] = client.get(f"/v1/jobs/{job_id}", params={"wait_s": 50})
+
+        waiter = threading.Thread(target=poll)
+        waiter.start()
+        manager = app.state.manager
+        _until(lambda: job_id in manager._waiters, "the poll subscribed")
+        executor.finish(job_id, ROPE_PLAN)
+        waiter.join(40.0)
+        assert not waiter.is_alive(), "the long poll was not woken by the finished job"
+        r = answer["r"]
+        assert r.status_code == 200 and r.json()["state"] == "succeeded"
+        assert r.json()["result"]["status"] == ROPE_PLAN["status"]
+        # A finished job answers at once, a job that does not exist is a 404 naming it.
+        assert client.get(f"/v1/jobs/{job_id}", params={"wait_s": 50}).json()["state"] == "succeeded"
+        r = client.get("/v1/jobs/nope", params={"wait_s": 50})
+        assert r.status_code == 404 and r.json()["error"]["field"] == "job_id"
+
+
+@pytest.mark.parametrize("wait_s", ["-1", "50.5", "nan", "x"])
+def test_a_long_poll_past_its_cap_is_a_422_naming_wait_s(tmp_path: Path, wait_s: str) -> None:
+    app, _ = _app(tmp_path, "wait")
+    with TestClient(app) as client:
+        r = client.get("/v1/jobs/x", params={"wait_s": wait_s})
+        assert r.status_code == 422, r.text
+        assert r.json()["error"]["field"] == "wait_s"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import threading
 import time
 from typing import Any
@@ -262,3 +263,115 @@ def test_delete_a_finished_job(live: LiveServer) -> None:
             kc.get(job.id)
         with pytest.raises(NotFoundError):
             kc.delete(job.id)
+
+
+class _Recording(httpx.BaseTransport):
+    """The real HTTP transport, recording each request's path and query."""
+
+    def __init__(self) -> None:
+        self.inner = httpx.HTTPTransport()
+        self.seen: list[tuple[str, str]] = []
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        self.seen.append((request.url.path, str(request.url.query, "ascii")))
+        return self.inner.handle_request(request)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class _AsyncRecording(httpx.AsyncBaseTransport):
+    def __init__(self) -> None:
+        self.inner = httpx.AsyncHTTPTransport()
+        self.seen: list[tuple[str, str]] = []
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        self.seen.append((request.url.path, str(request.url.query, "ascii")))
+        return await self.inner.handle_async_request(request)
+
+    async def aclose(self) -> None:
+        await self.inner.aclose()
+
+
+def test_wait_without_progress_long_polls_the_job(live: LiveServer) -> None:
+    transport = _Recording()
+    with KinoptClient(live.url, transport=transport) as kc:
+        job = kc.submit(lab_request())
+        started = time.monotonic()
+        done = kc.wait(job.id, timeout_s=120)
+        took = time.monotonic() - started
+    assert done.state == "succeeded" and done.result is not None and done.result.status == "optimal"
+    polls = [q for path, q in transport.seen if path == f"/v1/jobs/{job.id}"]
+    assert not any(path.endswith("/events") for path, _ in transport.seen)  # no event stream
+    assert polls and all(q.startswith("wait_s=") for q in polls)
+    assert len(polls) <= 1 + int(took // 30)  # one request per 30 s of waiting
+
+    async def run() -> tuple[JobModel, list[tuple[str, str]]]:
+        recording = _AsyncRecording()
+        async with AsyncKinoptClient(live.url, transport=recording) as ak:
+            job = await ak.submit(lab_request())
+            return await ak.wait(job.id, timeout_s=120), recording.seen
+
+    done, seen = asyncio.run(run())
+    assert done.state == "succeeded" and done.result is not None
+    assert not any(path.endswith("/events") for path, _ in seen)
+    assert [q for path, q in seen if path == f"/v1/jobs/{done.id}"][0].startswith("wait_s=")
+
+
+def _job(state: str) -> dict[str, Any]:
+    return {
+        "id": "j1",
+        "state": state,
+        "created_at": "2026-12-15T00:00:00Z",
+        "started_at": "2026-12-15T00:00:00Z",
+        "finished_at": None,
+        "attempts": 1,
+        "budget_s": 5.0,
+        "plan_status": None,
+        "error": None,
+        "request": lab_request(),
+        "result": None,
+    }
+
+
+def test_wait_follows_the_events_of_a_server_that_answers_a_long_poll_at_once() -> None:
+    # A server without long polls (older than the SDK) ignores wait_s: the SDK then follows the job's events.
+    seen: list[str] = []
+    streamed = threading.Event()
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request.url.path + ("?" + str(request.url.query, "ascii") if request.url.query else ""))
+        if request.url.path.endswith("/events"):
+            streamed.set()
+            data = {"seq": 1, "kind": "state", "stage": "", "data": {"state": "succeeded"}, "wall_time": 0.0}
+            text = f"id: 1\nevent: state\ndata: {json.dumps(data)}\n\n"
+            return httpx.Response(200, text=text, headers={"Content-Type": "text/event-stream"})
+        return httpx.Response(200, json=_job("succeeded" if streamed.is_set() else "running"))
+
+    with KinoptClient("http://kinopt.test", transport=httpx.MockTransport(handler)) as kc:
+        assert kc.wait("j1", timeout_s=60).state == "succeeded"
+    assert seen == ["/v1/jobs/j1?wait_s=30.0", "/v1/jobs/j1/events?after=0", "/v1/jobs/j1"]
+
+    seen.clear()
+    streamed.clear()
+
+    async def run() -> str:
+        async with AsyncKinoptClient("http://kinopt.test", transport=httpx.MockTransport(handler)) as ak:
+            return (await ak.wait("j1", timeout_s=60)).state
+
+    assert asyncio.run(run()) == "succeeded"
+    assert seen == ["/v1/jobs/j1?wait_s=30.0", "/v1/jobs/j1/events?after=0", "/v1/jobs/j1"]
+
+
+def test_wait_past_its_timeout_is_a_typed_error() -> None:
+    # A server honouring wait_s for a job that never finishes: each poll waits what it was asked.
+    def handler(request: httpx.Request) -> httpx.Response:
+        time.sleep(float(request.url.params.get("wait_s", "0")))
+        return httpx.Response(200, json=_job("running"))
+
+    with (
+        KinoptClient("http://kinopt.test", transport=httpx.MockTransport(handler)) as kc,
+        pytest.raises(ApiError) as exc,
+    ):
+        kc.wait("j1", timeout_s=0.2)
+    assert exc.value.code == "wait_timeout"
