@@ -2,6 +2,7 @@
 
     python -m bench.load [--requests 200] [--concurrency 16] [--workers 2] [--mode jobs|sync]
                          [--single 10] [--url URL] [--request examples/lab.json] [--queue N] [--retries N]
+                         [--client-nice N]
 
 Without ``--url`` it starts its own ``kinopt serve`` on a free loopback port (fresh SQLite file, ``--workers``
 planning processes, a queue long enough for every client) and stops it at the end. Phases:
@@ -10,7 +11,7 @@ planning processes, a queue long enough for every client) and stops it at the en
 2. single-plan time: ``--single`` plans one after another (seeds 0, 1, ...), client-side latency, measured
    before the load and again after it (the median of both is the reference);
 3. load: ``--requests`` plans from ``--concurrency`` concurrent clients (the SDK's AsyncKinoptClient; seeds
-   cycle like phase 2), as jobs (submit, then follow the SSE stream to the end) or synchronous plans;
+   cycle like phase 2), as jobs (submit, then the SDK's ``wait``: long polls of the job) or synchronous plans;
 4. audit: every accepted job must be listed and finished (no lost jobs).
 
 Prints throughput, latency percentiles, errors and lost jobs, and the throughput against the ideal
@@ -71,6 +72,7 @@ class Report:
     client_cpu_s: float = 0.0  # this process, during the load phase
     queue_full: int = 0  # 429 answers the clients received (and retried after)
     queue_full_with_retry_after: int = 0
+    client_nice: int = 0  # the load clients' niceness (--client-nice)
 
     def table(self) -> str:
         lat = np.array([o.latency_s for o in self.outcomes])
@@ -80,7 +82,7 @@ class Report:
         single = statistics.median(self.single_s)
         ideal = self.workers / single
         rows = [
-            ("mode", self.mode),
+            ("mode", self.mode + (f" (load clients at nice {self.client_nice})" if self.client_nice else "")),
             (
                 "requests / concurrent clients / workers",
                 f"{self.requests} / {self.concurrency} / {self.workers}",
@@ -299,6 +301,7 @@ async def run(args: argparse.Namespace, url: str, request: dict[str, Any], serve
         client_cpu,
         transport.queue_full,
         transport.with_retry_after,
+        args.client_nice,
     )
 
 
@@ -323,6 +326,13 @@ def main() -> int:
         help="the server's KINOPT_MAX_QUEUE (default: room for every client; smaller: a burst that meets 429s)",
     )
     parser.add_argument("--retries", type=int, default=20, help="the SDK's retries of 429/503 per request")
+    parser.add_argument(
+        "--client-nice",
+        type=int,
+        default=0,
+        help="run the load clients at this niceness (after starting the server): on a machine without a spare "
+        "core they stand in for remote clients without taking the workers' CPU at equal priority",
+    )
     args = parser.parse_args()
     request = json.loads(Path(args.request).read_text())
 
@@ -338,6 +348,8 @@ def main() -> int:
             )
         else:
             url = args.url
+        if args.client_nice:
+            os.nice(args.client_nice)  # this process only: the server was started before
         report = asyncio.run(run(args, url, request, proc.pid if proc is not None else None))
     finally:
         if proc is not None:

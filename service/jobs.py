@@ -105,7 +105,8 @@ class JobManager:
         self._sync: collections.deque[_SyncTask] = collections.deque()
         self._sync_running: dict[str, _SyncTask] = {}
         self._cancel_requested: dict[str, float] = {}  # job id -> monotonic time of the request
-        self._waiters: dict[str, set[asyncio.Event]] = {}
+        # job id -> its waiters, each with whether it wants every event (a stream) or only state changes
+        self._waiters: dict[str, dict[asyncio.Event, bool]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
         self._stopped = asyncio.Event()
@@ -334,21 +335,21 @@ class JobManager:
         store_fault: StoreUnavailable | None = None
         with self._lock:
             while self.executor.idle() > 0:
+                with self._sync_lock:
+                    sync = self._sync[0] if self._sync else None
                 job: JobRecord | None = None
-                if store_fault is None:
+                # the oldest queued job is read only to order it against a waiting sync plan; otherwise
+                # claiming it is the one store call on the way to the worker
+                if store_fault is None and sync is not None:
                     try:
                         job = self.store.oldest_queued()
                     except StoreUnavailable as exc:
                         store_fault = exc
-                with self._sync_lock:
-                    sync = self._sync[0] if self._sync else None
-                if job is None and sync is None:
-                    break
                 if sync is not None and (job is None or sync.created_at <= job.created_at):
                     if not self._start_sync(sync):
                         break
                     continue
-                if not self._start_next_job():
+                if store_fault is not None or not self._start_next_job():
                     break
         if store_fault is not None:
             raise store_fault
@@ -498,7 +499,7 @@ class JobManager:
         state is re-read at least every 0.5 s, for changes made by another replica of a shared store. Only the
         state is read until then: the whole record (its result) once, at the end."""
         deadline = time.monotonic() + timeout_s
-        async with self.subscribe(job_id) as ev:
+        async with self.subscribe(job_id, events=False) as ev:
             while True:
                 state = await self.state(job_id)
                 if state is None:
@@ -555,7 +556,12 @@ class JobManager:
     def on_events(self, task_id: str, events: list[dict[str, Any]]) -> None:
         if task_id.startswith(SYNC_PREFIX) or not events:
             return
-        self._writer.put(task_id, f"{len(events)} events", lambda: self.store.append_events(task_id, events))
+        self._writer.put(
+            task_id,
+            f"{len(events)} events",
+            lambda: self.store.append_events(task_id, events),
+            events_only=True,
+        )
 
     def on_done(self, task_id: str, outcome: TaskOutcome) -> None:
         self._mean_task_s += 0.2 * (max(0.05, outcome.elapsed_s) - self._mean_task_s)
@@ -645,29 +651,34 @@ class JobManager:
         self.metrics.observe_pool(stats)
 
     # --- waking waiters ----------------------------------------------------------------------------------
-    def _notify(self, job_id: str) -> None:
+    def _notify(self, job_id: str, events_only: bool = False) -> None:
+        """Wake the job's waiters (any thread); ``events_only``: only events were stored, so only the
+        waiters that follow them (event streams, not long polls)."""
         loop = self._loop
         if loop is None or loop.is_closed():
             return
 
         def wake() -> None:
-            for ev in self._waiters.get(job_id, ()):
-                ev.set()
+            for ev, wants_events in self._waiters.get(job_id, {}).items():
+                if wants_events or not events_only:
+                    ev.set()
 
         with suppress(RuntimeError):  # the loop closed meanwhile
             loop.call_soon_threadsafe(wake)
 
     @asynccontextmanager
-    async def subscribe(self, job_id: str) -> AsyncIterator[asyncio.Event]:
-        """An event set whenever the job changes (register before reading, so no change is missed)."""
+    async def subscribe(self, job_id: str, events: bool = True) -> AsyncIterator[asyncio.Event]:
+        """An event set whenever the job changes (register before reading, so no change is missed); with
+        ``events`` False, not when only events of the job were stored (a state change is stored with its own
+        event, so it still wakes it)."""
         ev = asyncio.Event()
-        self._waiters.setdefault(job_id, set()).add(ev)
+        self._waiters.setdefault(job_id, {})[ev] = events
         try:
             yield ev
         finally:
             waiters = self._waiters.get(job_id)
             if waiters is not None:
-                waiters.discard(ev)
+                waiters.pop(ev, None)
                 if not waiters:
                     self._waiters.pop(job_id, None)
 

@@ -392,6 +392,9 @@ def open_store(
     raise ValueError(f"KINOPT_DB_URL must start with sqlite:/// or postgresql:// (got {url.split(':')[0]!r})")
 
 
+_Write = tuple[str, str, Callable[[], object], bool]  # job id, what (for the log), the write, events only
+
+
 class StoreWriter:
     """One thread that applies writes to the store in the order they were put, retrying each through store
     faults with exponential back-off (``backoff_s`` doubling up to ``max_backoff_s``), so that a store locked
@@ -403,12 +406,15 @@ class StoreWriter:
     start-up's recovery)."""
 
     def __init__(
-        self, on_written: Callable[[str], None], backoff_s: float = 0.05, max_backoff_s: float = 2.0
+        self,
+        on_written: Callable[[str, bool], None],
+        backoff_s: float = 0.05,
+        max_backoff_s: float = 2.0,
     ) -> None:
         self._on_written = on_written
         self.backoff_s, self.max_backoff_s = backoff_s, max_backoff_s
-        self._pending: collections.deque[tuple[str, str, Callable[[], object]]] = collections.deque()
-        self._current: tuple[str, str, Callable[[], object]] | None = None
+        self._pending: collections.deque[_Write] = collections.deque()
+        self._current: _Write | None = None
         self._cond = threading.Condition()
         self._stopping = False
         self._abandon = False
@@ -418,10 +424,11 @@ class StoreWriter:
     def start(self) -> None:
         self._thread.start()
 
-    def put(self, job_id: str, what: str, write: Callable[[], object]) -> None:
-        """Queue ``write`` (about job ``job_id``; ``what`` names it in the log). Never blocks."""
+    def put(self, job_id: str, what: str, write: Callable[[], object], events_only: bool = False) -> None:
+        """Queue ``write`` (about job ``job_id``; ``what`` names it in the log; ``events_only``: it stores only
+        events, no state change, and is reported so to ``on_written``). Never blocks."""
         with self._cond:
-            self._pending.append((job_id, what, write))
+            self._pending.append((job_id, what, write, events_only))
             self._cond.notify_all()
 
     def backlog(self) -> int:
@@ -436,9 +443,9 @@ class StoreWriter:
                 if not self._pending:
                     return
                 self._current = self._pending.popleft()
-            job_id, what, write = self._current
+            job_id, what, write, events_only = self._current
             if self._apply(job_id, what, write):
-                self._on_written(job_id)
+                self._on_written(job_id, events_only)
             with self._cond:
                 self._current = None
                 self._cond.notify_all()
@@ -486,7 +493,7 @@ class StoreWriter:
             self._pending.clear()
             self._abandon = True
             self._cond.notify_all()
-        for job_id, what, _ in left:
+        for job_id, what, _, _ in left:
             log.error("%s not written: the server stopped first", what, extra={"job_id": job_id})
         if self._thread.is_alive():
             self._thread.join(max(0.1, deadline - time.monotonic()) + 1.0)

@@ -249,7 +249,7 @@ def test_bugs_are_not_store_faults(store: SqliteJobStore) -> None:
 
 
 def test_writer_retries_through_store_faults_in_order() -> None:
-    written: list[str] = []
+    written: list[tuple[str, bool]] = []
     failures = {"a": 2}
     applied: list[str] = []
 
@@ -259,20 +259,21 @@ def test_writer_retries_through_store_faults_in_order() -> None:
             raise StoreUnavailable("the job store is locked by another process")
         applied.append(name)
 
-    writer = StoreWriter(written.append, backoff_s=0.001, max_backoff_s=0.002)
+    writer = StoreWriter(lambda job_id, events_only: written.append((job_id, events_only)), 0.001, 0.002)
     writer.start()
-    for name in ("a", "b"):
-        writer.put(f"job-{name}", name, lambda name=name: write(name))
+    for name, events_only in (("a", True), ("b", False)):
+        writer.put(f"job-{name}", name, lambda name=name: write(name), events_only=events_only)
     writer.stop(timeout_s=30.0)
     assert applied == ["a", "b"]  # "b" waited for "a": the order of a job's events and outcome is kept
-    assert written == ["job-a", "job-b"] and writer.retries == 2
+    # each reported once written, saying whether it stored only events (long polls are not woken by those)
+    assert written == [("job-a", True), ("job-b", False)] and writer.retries == 2
 
 
 def test_writer_logs_what_it_could_not_write(caplog: pytest.LogCaptureFixture) -> None:
     def locked() -> None:
         raise StoreUnavailable("the job store is locked by another process")
 
-    writer = StoreWriter(lambda job_id: None, backoff_s=0.001, max_backoff_s=0.002)
+    writer = StoreWriter(lambda job_id, events_only: None, backoff_s=0.001, max_backoff_s=0.002)
     writer.start()
     writer.put("job-1", "the job's outcome", locked)
     writer.put("job-2", "3 events", locked)
