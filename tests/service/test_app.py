@@ -6,6 +6,7 @@ the Allow, nosniff and CSP headers, the offline docs, event-stream cursors, stri
 
 from __future__ import annotations
 
+import asyncio
 import copy
 import json
 import logging
@@ -552,3 +553,28 @@ def test_a_long_poll_past_its_cap_is_a_422_naming_wait_s(tmp_path: Path, wait_s:
         r = client.get("/v1/jobs/x", params={"wait_s": wait_s})
         assert r.status_code == 422, r.text
         assert r.json()["error"]["field"] == "wait_s"
+
+
+def test_stored_events_wake_event_streams_but_not_long_polls(tmp_path: Path) -> None:
+    app, executor, _ = _holding_app(tmp_path)
+    with TestClient(app) as client:
+        job_id = _running_job(client, executor)
+        manager = app.state.manager
+        event = {"kind": "stage_started", "stage": "seed", "data": {}, "wall_time": 0.0}
+
+        async def check() -> tuple[bool, bool, bool]:
+            async with (
+                manager.subscribe(job_id, events=True) as stream,
+                manager.subscribe(job_id, events=False) as poll,
+            ):
+                executor.sink.on_events(job_id, [event])  # as the worker's progress arrives
+                await asyncio.wait_for(stream.wait(), 30.0)
+                poll_woken_by_events = poll.is_set()
+                stream.clear()
+                executor.finish(job_id, ROPE_PLAN)  # its state changes
+                await asyncio.wait_for(poll.wait(), 30.0)
+                await asyncio.wait_for(stream.wait(), 30.0)
+                return poll_woken_by_events, poll.is_set(), stream.is_set()
+
+        assert client.portal is not None
+        assert client.portal.call(check) == (False, True, True)
