@@ -55,6 +55,10 @@ def test_two_replicas_share_jobs_events_and_cancels(make_server: Any, pg_url: st
     other = servers["r2" if owner == "r1" else "r1"]
     # a plan submitted to either replica is planned (by the replica with the free worker)
     lab_id = _submit(servers[owner].url, lab_request())
+    # a long poll at the replica that does not plan it (its worker is busy) answers once the other has
+    # finished it: the poll re-reads the shared store, no notification crosses replicas
+    r = httpx.get(f"{servers[owner].url}/v1/jobs/{lab_id}", params={"wait_s": 50}, timeout=70.0)
+    assert r.status_code == 200 and r.json()["state"] == "succeeded", r.text
     lab = wait_state(other.url, lab_id, TERMINAL, timeout_s=120)
     assert lab["state"] == "succeeded" and lab["plan_status"] == "optimal"
     assert _owner(pg_url, lab_id) is None  # finished: no owner left
