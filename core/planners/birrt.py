@@ -29,7 +29,7 @@ from kinopt.core.errors import NoSolutionFound
 from kinopt.core.integrate import rollout_constant
 from kinopt.core.planners.options import TreeOptions
 from kinopt.core.planners.rrt import RRTPlanner
-from kinopt.core.planners.tree import Edge, Tree, _Context, _Found, join, path_edge
+from kinopt.core.planners.tree import Edge, NodeValues, Tree, _Context, _Found, join, path_edge
 
 log = logging.getLogger(__name__)
 
@@ -172,8 +172,8 @@ class BiRRTPlanner(RRTPlanner):
         bwd = Tree(opt.metric, reverse=True)
         ctx.trees, ctx.iterations = (fwd, bwd), 0
         self._root(ctx, bwd, rng)
-        self._ctgs = [self.cost_to_go(ctx, problem.start_array)]
-        self._visits = [0]
+        self._ctgs = NodeValues(self.cost_to_go(ctx, problem.start_array))
+        self._visits = NodeValues(0.0)
         self._best_ctg = math.inf
         iterations = 0
         r = self.bi.connect_radius

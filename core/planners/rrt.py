@@ -34,6 +34,7 @@ from kinopt.core.integrate import rollout_constant
 from kinopt.core.planners.options import RRTOptions, Steering
 from kinopt.core.planners.tree import (
     Edge,
+    NodeValues,
     Tree,
     TreePlanner,
     _Context,
@@ -41,6 +42,7 @@ from kinopt.core.planners.tree import (
     _Found,
     join,
     path_edge,
+    weighted_index,
     wrap_angle,
 )
 
@@ -59,8 +61,8 @@ class RRTPlanner(TreePlanner):
         ctx.trees, ctx.iterations = (tree,), 0
         iterations = 0
         self._best_ctg = math.inf
-        self._ctgs = [self.cost_to_go(ctx, problem.start_array)]
-        self._visits = [0]
+        self._ctgs = NodeValues(self.cost_to_go(ctx, problem.start_array))
+        self._visits = NodeValues(0.0)
         while len(tree) < opt.max_nodes:
             self.check_stop(ctx.termination)
             iterations += 1
@@ -150,7 +152,9 @@ class RRTPlanner(TreePlanner):
             self._rewire(ctx, tree, j)
         return j
 
-    def _greedy(self, ctx: _Context, tree: Tree, rng: np.random.Generator, visits: list[int]) -> int | _Found:
+    def _greedy(
+        self, ctx: _Context, tree: Tree, rng: np.random.Generator, visits: NodeValues
+    ) -> int | _Found:
         """Guided extension: a node drawn with weight exp(-cost_to_go / lambda) / (1 + visits)^2, candidates
         headed at the guide's look-ahead point (full, no and reverse throttle) plus random ones; the candidate
         ending lowest on the cost-to-go is added. Under moving obstacles a wait from the node is the fallback
@@ -159,9 +163,9 @@ class RRTPlanner(TreePlanner):
         opt = self.options
         problem = ctx.problem
         assert ctx.guide is not None
-        c = _finite(np.asarray(self._ctgs))
-        w = np.exp(-(c - c.min()) / opt.greedy_lambda_m) / (1.0 + np.asarray(visits, dtype=float)) ** 2
-        i = int(rng.choice(len(w), p=w / w.sum()))
+        c = _finite(self._ctgs.values)
+        w = np.exp(-(c - c.min()) / opt.greedy_lambda_m) / (1.0 + visits.values) ** 2
+        i = weighted_index(w, rng)
         visits[i] += 1
         x = tree.states[i]
         look = ctx.guide.lookahead(x[:3])

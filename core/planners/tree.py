@@ -560,6 +560,44 @@ class TreePlanner(abc.ABC):
         return Trajectory(times, states, controls, ControlHold.ZERO_ORDER)
 
 
+class NodeValues:
+    """One number per tree node, appended as the nodes are (amortised doubling). ``values`` is a view of the
+    live prefix (n,), so a draw weighted over every node costs no conversion from a list, only array
+    arithmetic."""
+
+    def __init__(self, first: float) -> None:
+        self._buf = np.empty(256)
+        self._buf[0] = first
+        self._n = 1
+
+    def append(self, value: float) -> None:
+        if self._n == self._buf.size:
+            self._buf = np.concatenate([self._buf, np.empty(self._buf.size)])
+        self._buf[self._n] = value
+        self._n += 1
+
+    @property
+    def values(self) -> Array:
+        return self._buf[: self._n]
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> float:
+        return float(self.values[i])
+
+    def __setitem__(self, i: int, value: float) -> None:
+        self.values[i] = value
+
+
+def weighted_index(weights: Array, rng: np.random.Generator) -> int:
+    """An index drawn with probability proportional to ``weights`` (n,), > 0 somewhere: the same draw as
+    ``rng.choice(n, p=weights / weights.sum())``, one uniform number, without its checks of ``p``."""
+    cdf = np.cumsum(weights / weights.sum())
+    cdf /= cdf[-1]
+    return int(cdf.searchsorted(rng.random(), side="right"))
+
+
 def _finite(cost: Array) -> Array:
     """Cost-to-go with the unreachable (inf) replaced by 1 km more than the largest finite value."""
     ok = np.isfinite(cost)

@@ -12,6 +12,7 @@ from kinopt.core.planners.est import ESTPlanner
 from kinopt.core.planners.guide import guide_for
 from kinopt.core.planners.options import Steering, TreeOptions
 from kinopt.core.planners.rrt import RRTPlanner
+from kinopt.core.planners.tree import NodeValues, weighted_index
 from kinopt.core.problem import GoalRegion, PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold
@@ -139,3 +140,25 @@ def test_a_cancelled_planner_stops_with_the_cancel_code(cls):
     with pytest.raises(PlanningStopped) as err:
         cls().solve(cluttered_problem(), Termination.after(20, flag), np.random.default_rng(0))
     assert err.value.code is ErrorCode.CANCELLED
+
+
+def test_node_values_grow_past_their_buffer_and_keep_every_value() -> None:
+    vals = NodeValues(0.5)
+    for k in range(1, 1000):
+        vals.append(float(k))
+    vals[3] += 2.0
+    assert len(vals) == 1000 and vals.values.shape == (1000,)
+    assert vals[0] == 0.5 and vals[3] == 5.0 and vals[999] == 999.0
+    assert np.array_equal(vals.values[4:], np.arange(4.0, 1000.0))
+
+
+def test_weighted_index_is_the_draw_of_rng_choice() -> None:
+    # The guided RRT's node draw: the same index as rng.choice(p=...) from the same stream, so a seed's tree
+    # is the one it was.
+    gen = np.random.default_rng(3)
+    for trial in range(300):
+        n = int(gen.integers(1, 2000))
+        w = np.exp(-gen.random(n) * 30.0) / (1.0 + gen.integers(0, 6, n)) ** 2
+        a, b = np.random.default_rng(trial), np.random.default_rng(trial)
+        assert weighted_index(w, a) == int(b.choice(n, p=w / w.sum()))
+        assert a.random() == b.random()  # one uniform number each
