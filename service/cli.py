@@ -8,6 +8,7 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
@@ -344,11 +345,29 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         return _input_error(exc, "settings")
     configure_logging(settings.log_level, settings.log_format)
+    apps: list[Any] = []
+
+    def factory() -> Any:
+        app = create_app(settings)
+        apps.append(app)
+        return app
+
+    class DrainingServer(uvicorn.Server):
+        """uvicorn's server, telling the app when it begins to stop: its long polls and event streams then
+        answer and end at once, instead of holding the stop up to the graceful timeout and being cut off."""
+
+        async def shutdown(self, sockets: Any = None) -> None:
+            for app in apps:
+                manager = getattr(app.state, "manager", None)
+                if manager is not None:
+                    manager.begin_drain()
+            await super().shutdown(sockets)
+
     # A factory, so the app is built here with these settings (in the process uvicorn serves it from);
-    # log_config=None keeps kinopt's structured logging; the graceful timeout bounds how long open event
-    # streams can hold up a shutdown (running jobs are then re-queued by the app's lifespan).
-    uvicorn.run(
-        lambda: create_app(settings),
+    # log_config=None keeps kinopt's structured logging; the graceful timeout bounds how long open requests
+    # can hold up a shutdown (running jobs are then re-queued by the app's lifespan).
+    config = uvicorn.Config(
+        factory,
         factory=True,
         host=args.host,
         port=args.port,
@@ -356,7 +375,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         log_level=settings.log_level.lower(),
         timeout_graceful_shutdown=5,
     )
-    return 0
+    server = DrainingServer(config)
+    server.run()
+    return 0 if server.started else 1
 
 
 def _cmd_schema(args: argparse.Namespace) -> int:

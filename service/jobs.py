@@ -46,6 +46,9 @@ SYNC_PREFIX = "sync-"
 # Threads for the store calls of requests and dispatching: enough that a few calls waiting out a busy
 # timeout do not hold up the others (SQLite readers run side by side; writers queue on the store's lock).
 STORE_THREADS = 8
+# A waiter re-reads its job's state at least this often [s] even without a wake-up (a safety net: every change
+# on this server wakes it, and the coordination loop wakes it for the other replicas' changes).
+_REREAD_S = 5.0
 STARTUP_STORE_WAIT_S = 30.0  # start-up's recovery waits this long for a locked store before giving up
 
 _R = TypeVar("_R")
@@ -109,6 +112,7 @@ class JobManager:
         self._waiters: dict[str, dict[asyncio.Event, bool]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
+        self._draining = False  # stopping soon: long polls answer at once (begin_drain)
         self._stopped = asyncio.Event()
         self._mean_task_s = 2.0  # running mean of task durations, for Retry-After
         self._queued_seen = 0  # the last queued-job count read, for when the store cannot be read
@@ -208,6 +212,7 @@ class JobManager:
         get 503; then the workers stop and the pending store writes are flushed."""
         self._stopping = True
         self._stopped.set()
+        self.begin_drain()  # while the store threads still run
         with self._sync_lock:
             waiting = list(self._sync)
             self._sync.clear()
@@ -229,6 +234,11 @@ class JobManager:
     @property
     def stopping(self) -> bool:
         return self._stopping
+
+    @property
+    def draining(self) -> bool:
+        """The server has begun to stop (:meth:`begin_drain`): waiting requests answer now."""
+        return self._draining
 
     async def io(self, fn: Callable[..., _R], *args: Any) -> _R:
         """Run a blocking (store) call in the store threads, with the caller's context (request and job ids
@@ -335,21 +345,21 @@ class JobManager:
         store_fault: StoreUnavailable | None = None
         with self._lock:
             while self.executor.idle() > 0:
-                with self._sync_lock:
-                    sync = self._sync[0] if self._sync else None
                 job: JobRecord | None = None
-                # the oldest queued job is read only to order it against a waiting sync plan; otherwise
-                # claiming it is the one store call on the way to the worker
-                if store_fault is None and sync is not None:
+                if store_fault is None:
                     try:
                         job = self.store.oldest_queued()
                     except StoreUnavailable as exc:
                         store_fault = exc
+                with self._sync_lock:
+                    sync = self._sync[0] if self._sync else None
+                if job is None and sync is None:
+                    break
                 if sync is not None and (job is None or sync.created_at <= job.created_at):
                     if not self._start_sync(sync):
                         break
                     continue
-                if store_fault is not None or not self._start_next_job():
+                if not self._start_next_job():
                     break
         if store_fault is not None:
             raise store_fault
@@ -493,11 +503,15 @@ class JobManager:
             return self._delete(job_id)
         return rec
 
-    async def wait_terminal(self, job_id: str, timeout_s: float) -> JobRecord | None:
-        """The job once it is finished, or as it is after ``timeout_s`` or when the server begins to stop; None
-        if there is no such job (or it was deleted meanwhile). Woken by the job's changes on this server; the
-        state is re-read at least every 0.5 s, for changes made by another replica of a shared store. Only the
-        state is read until then: the whole record (its result) once, at the end."""
+    async def wait_terminal(
+        self, job_id: str, timeout_s: float, until_stop: bool = False
+    ) -> JobRecord | None:
+        """The job once it is finished, or as it is after ``timeout_s`` (with ``until_stop``, also once the
+        server begins to stop: a long poll answers then rather than be cut off); None if there is no such job
+        (or it was deleted meanwhile). Woken by the job's state changes on this server, and with a shared store
+        by the coordination loop every ``dispatch_poll_s`` (another replica's changes are not announced here);
+        re-read every ``_REREAD_S`` besides, for safety. Only the state is read until then: the whole record
+        (its result) once, at the end."""
         deadline = time.monotonic() + timeout_s
         async with self.subscribe(job_id, events=False) as ev:
             while True:
@@ -505,9 +519,18 @@ class JobManager:
                 if state is None:
                     return None
                 left = deadline - time.monotonic()
-                if state.terminal or left <= 0 or self._stopping:
+                if state.terminal or left <= 0 or (until_stop and self._draining):
                     return await self.io(self.store.get, job_id)
-                await self.wait_for(ev, min(0.5, left))
+                await self.wait_for(ev, min(_REREAD_S, left))
+
+    def begin_drain(self) -> None:
+        """The server is about to stop (uvicorn got SIGTERM or SIGINT; event-loop thread): answer the long
+        polls now, with the jobs as they are, while the store threads still run (uvicorn cuts off what is
+        still open after its graceful timeout, before the app's own shutdown)."""
+        self._draining = True
+        for waiters in list(self._waiters.values()):
+            for ev in waiters:
+                ev.set()
 
     # --- sync plans --------------------------------------------------------------------------------------
     async def run_sync(self, work: Task, budget_s: float) -> TaskOutcome:

@@ -61,6 +61,11 @@ class Metrics:
             "kinopt_queue_depth", "Plans waiting for a worker (jobs and sync plans)", registry=r
         )
         self.busy = Gauge("kinopt_workers_busy", "Planning workers running a plan", registry=r)
+        self.in_progress = Gauge(
+            "kinopt_http_requests_in_progress",
+            "HTTP requests being answered (long polls and event streams included)",
+            registry=r,
+        )
         self.workers = Gauge("kinopt_workers", "Planning worker processes", registry=r)
         self.worker_crashes = Counter(
             "kinopt_worker_crashes",

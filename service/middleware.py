@@ -69,6 +69,7 @@ class RequestContextMiddleware:
             started = started or message["type"] == "http.response.start"
             await send_with_id(message)
 
+        self.metrics.in_progress.inc()
         try:
             await self.app(scope, receive, send_tracked)
         except Exception as exc:
@@ -77,6 +78,7 @@ class RequestContextMiddleware:
             else:
                 await internal_error_response(exc)(scope, receive, send_with_id)
         finally:
+            self.metrics.in_progress.dec()
             elapsed = time.perf_counter() - t0
             route = getattr(scope.get("route"), "path", None) or "unmatched"
             method = scope.get("method", "")

@@ -108,7 +108,7 @@ async def get_job(
     that answers when the job finishes (what the SDK's ``wait`` uses when nothing follows the progress)."""
     if wait_s <= 0:
         return job_model(await manager.job(job_id))
-    rec = await manager.wait_terminal(job_id, wait_s)
+    rec = await manager.wait_terminal(job_id, wait_s, until_stop=True)
     if rec is None:
         raise not_found(job_id)
     return job_model(rec)
@@ -197,7 +197,7 @@ async def _event_stream(manager: JobManager, job_id: str, after: int) -> AsyncIt
                     for rec in await manager.events(job_id, seen):
                         yield _sse(job_event_model(rec))
                     return
-                if manager.stopping:
+                if manager.stopping or manager.draining:
                     return
                 if time.monotonic() - last_sent >= SSE_KEEPALIVE_S:
                     yield b": keep-alive\n\n"

@@ -98,17 +98,22 @@ def test_serve_builds_settings_from_its_flags_and_hands_uvicorn_a_factory(
     import kinopt.service.logs
     from kinopt.service.cli import main
 
-    calls: list[tuple[Any, dict[str, Any]]] = []
-    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: calls.append((app, kw)))
+    servers: list[Any] = []
+
+    def run(self: Any, sockets: Any = None) -> None:  # what uvicorn.Server.run is handed; serves nothing
+        servers.append(self)
+        self.started = True
+
+    monkeypatch.setattr(uvicorn.Server, "run", run)
     # The test process keeps its own logging set-up.
     monkeypatch.setattr(kinopt.service.logs, "configure_logging", lambda *a: None)
     monkeypatch.setenv("KINOPT_DB_PATH", str(tmp_path / "jobs.db"))
     monkeypatch.delenv("KINOPT_WORKERS", raising=False)
     assert main(["serve", "--port", "8123", "--workers", "3"]) == 0
-    ((factory, kw),) = calls
-    assert kw["factory"] is True and kw["port"] == 8123
+    (server,) = servers
+    assert server.config.factory is True and server.config.port == 8123
     assert "KINOPT_WORKERS" not in os.environ  # the flag went into Settings, not the environment
-    app = factory()
+    app = server.config.app()
     assert app.state.settings.workers == 3
     assert app.state.settings.db_path == tmp_path / "jobs.db"
 

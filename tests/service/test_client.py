@@ -375,3 +375,11 @@ def test_wait_past_its_timeout_is_a_typed_error() -> None:
     ):
         kc.wait("j1", timeout_s=0.2)
     assert exc.value.code == "wait_timeout"
+
+
+def test_a_long_poll_outlasts_the_clients_own_timeout(live: LiveServer) -> None:
+    # timeout_s bounds an HTTP exchange; a long poll's read waits its wait_s more (else: a read timeout).
+    with KinoptClient(live.url, timeout_s=1.0, max_retries=0) as kc:
+        job = kc.submit(walled_request(3.0))  # plans for its whole 3 s budget
+        done = kc.wait(job.id, timeout_s=120)
+    assert done.state == "succeeded" and done.plan_status == "no_solution"

@@ -4,6 +4,8 @@ stop (SIGTERM), jobs left queued or running are run again; after too many crashe
 from __future__ import annotations
 
 import signal
+import threading
+import time
 from typing import Any
 
 import httpx
@@ -65,3 +67,38 @@ def test_too_many_crashes_fail_as_interrupted(make_server: Any) -> None:
     assert job["state"] == "failed"
     assert job["error"]["code"] == "interrupted"
     assert job["attempts"] == 1
+
+
+def _in_progress(url: str) -> float:
+    for line in httpx.get(f"{url}/metrics", timeout=10.0).text.splitlines():
+        if line.startswith("kinopt_http_requests_in_progress "):
+            return float(line.split()[1])
+    raise AssertionError("no kinopt_http_requests_in_progress in /metrics")
+
+
+def test_a_long_poll_open_at_a_graceful_stop_answers_with_the_job_as_it_is(make_server: Any) -> None:
+    # Without the drain, uvicorn holds the poll until its graceful timeout, then cuts it off: a 500.
+    srv = make_server(workers=1).start()
+    job_id = _submit(srv.url, walled_request(30.0))
+    wait_event(srv.url, job_id, "stage_started", "seed")
+    answer: dict[str, Any] = {}
+
+    def poll() -> None:
+        try:
+            answer["r"] = httpx.get(f"{srv.url}/v1/jobs/{job_id}", params={"wait_s": 50}, timeout=60.0)
+        except httpx.TransportError as exc:
+            answer["error"] = exc
+
+    waiter = threading.Thread(target=poll)
+    waiter.start()
+    deadline = time.monotonic() + 30.0
+    while _in_progress(srv.url) < 2:  # the poll and this /metrics request
+        assert time.monotonic() < deadline, "the long poll never reached the server"
+        time.sleep(0.01)
+    assert srv.stop(signal.SIGTERM) in (0, -signal.SIGTERM)
+    waiter.join(30.0)
+    assert not waiter.is_alive() and "error" not in answer, answer
+    r = answer["r"]
+    assert r.status_code == 200, r.text
+    assert r.json()["id"] == job_id and r.json()["state"] == "running"
+    assert "Exception in ASGI application" not in srv.log_path.read_text()
