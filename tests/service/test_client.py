@@ -383,3 +383,17 @@ def test_a_long_poll_outlasts_the_clients_own_timeout(live: LiveServer) -> None:
         job = kc.submit(walled_request(3.0))  # plans for its whole 3 s budget
         done = kc.wait(job.id, timeout_s=120)
     assert done.state == "succeeded" and done.plan_status == "no_solution"
+
+
+def test_async_wait_past_its_timeout_is_a_typed_error() -> None:
+    async def handler(request: httpx.Request) -> httpx.Response:
+        await asyncio.sleep(float(request.url.params.get("wait_s", "0")))  # honours wait_s; never finishes
+        return httpx.Response(200, json=_job("running"))
+
+    async def run() -> None:
+        async with AsyncKinoptClient("http://kinopt.test", transport=httpx.MockTransport(handler)) as ak:
+            await ak.wait("j1", timeout_s=0.2)
+
+    with pytest.raises(ApiError) as exc:
+        asyncio.run(run())
+    assert exc.value.code == "wait_timeout"
