@@ -483,7 +483,8 @@ class KinoptClient(_Base):
         """The job once it is finished (:class:`RequestTimeoutError` past ``timeout_s``). Without ``progress``:
         long polls (``get(job_id, wait_s=...)``, one request per 30 s). With ``progress``, or from a server
         that answers a long poll early (an older one, or one shutting down): its events (SSE), each given to
-        ``progress``."""
+        ``progress``. A poll refused with 429 or 503 is retried with back-off (``max_retries``), which can take
+        it past ``timeout_s`` (the async client cancels at ``timeout_s`` itself)."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while progress is None:
             wait_s, asked = self._poll_s(deadline), time.monotonic()
