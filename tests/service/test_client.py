@@ -213,19 +213,7 @@ def test_auth_error_is_typed(make_server: Any) -> None:
 
 def test_cancel_and_delete_use_their_routes() -> None:
     seen: list[tuple[str, str]] = []
-    job = {
-        "id": "j1",
-        "state": "cancelled",
-        "created_at": "2026-12-15T00:00:00Z",
-        "started_at": None,
-        "finished_at": "2026-12-15T00:00:01Z",
-        "attempts": 0,
-        "budget_s": 5.0,
-        "plan_status": None,
-        "error": None,
-        "request": lab_request(),
-        "result": None,
-    }
+    job = {**_job("cancelled"), "started_at": None, "finished_at": "2026-12-15T00:00:01Z", "attempts": 0}
 
     def handler(request: httpx.Request) -> httpx.Response:
         seen.append((request.method, request.url.path))
