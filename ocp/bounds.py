@@ -42,6 +42,7 @@ class ProblemData:
     warm_duration: float
     warm_x: Array  # (N + 1, 6)
     warm_u: Array  # (N + 1, 3)
+    yaw_bias: float = 0.0  # the broken motor's yaw drift in this solve's dynamics [rad/s] (0 intact)
 
 
 def _body_speed(body: Body, v_max: float, umax: Array) -> float:
@@ -99,7 +100,7 @@ def problem_data(
             goal.center_array,
             [goal_r],
             required,
-            [sign * vehicle.eps_psi(sign)],
+            [sign * vehicle.eps_psi(sign)],  # ProblemData.yaw_bias
             umax,
             [opt.control_rate_weight, opt.energy_offset_b],
             obstacle_parameters(problem.scene),
@@ -131,4 +132,5 @@ def problem_data(
         warm.duration,
         wx,
         wu,
+        sign * vehicle.eps_psi(sign),
     )

@@ -1,8 +1,9 @@
 """Hermite-Simpson collocation of one phase, as CasADi expressions shared by every OCP that needs it.
 
 A phase has ``N`` intervals of lengths ``T * tau_k``, states ``X`` (6, N + 1) and controls ``U`` (3, N + 1)
-held piecewise linear. :func:`hermite_simpson_phase` returns its defects (separated form, midpoint
-eliminated), the midpoint states, the pitch/speed rows at the midpoints, the obstacle-clearance rows at the
+held piecewise linear. :func:`hermite_simpson_phase` returns its defects (separated form, the midpoint
+eliminated, or its position lifted as a variable of its own with three rows tying it to the interpolant), the
+midpoint states, the pitch/speed rows at the midpoints, the obstacle-clearance rows at the
 knots after the first and at the midpoints, and the control-rate regularisation.
 
 Moving obstacles (``moving``, with their parameters ``moving_params``) are checked at the same points, each at
@@ -18,10 +19,12 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from kinopt.core.vehicle import Body
+from kinopt.core.vehicle import Array, Body, dynamics
 from kinopt.ocp.field import field_rows
 from kinopt.ocp.model import body_sphere_centers, f_casadi
 from kinopt.ocp.obstacles import MovingShape, clearance_constraints, moving_constraints
+
+MIDPOINT_ROWS = 3  # a lifted midpoint's rows (and variables): its position
 
 
 @dataclass
@@ -32,6 +35,7 @@ class PhaseExpr:
     g_obs: list[Any]  # blocks (M, 1), >= 0
     reg: Any  # scalar: sum |du / u_max|^2
     h: Any  # (1, N) interval lengths
+    mid_defects: Any = None  # (3N, 1), = 0: the lifted midpoint positions' rows (None: not lifted)
 
 
 def hermite_simpson_phase(
@@ -51,12 +55,15 @@ def hermite_simpson_phase(
     field: Any = None,
     field_extra: Any = None,
     tau_next: Any = None,
+    p_mid: Any = None,
 ) -> PhaseExpr:
     """The phase's expressions (module docstring). ``field``: the scene's distance-field function
     (``ocp.field``; None without meshes or clouds), ``field_extra`` (n_sph,) its error bound per sphere.
     ``tau_next``: the mesh fraction of the interval after the phase's last one (its last knot's gap to the
     next checked point is the longer half; None: the phase ends there), for a phase that is one interval of
-    a longer one (``ocp.interval_nlp``)."""
+    a longer one (``ocp.interval_nlp``). ``p_mid`` (3, N): the midpoint positions as variables of their own
+    (``mid_defects`` ties them to the Hermite interpolant), so that the clearance rows at the midpoints depend
+    on those three variables instead of both knots' states and the duration; None: eliminated."""
     N = int(X.shape[1]) - 1
     h = T * tau.T
     h6 = ca.repmat(h, 6, 1)
@@ -65,6 +72,10 @@ def hermite_simpson_phase(
     F = f.map(N + 1)(X, U, yaw_bias)
     Umid = 0.5 * (U[:, :-1] + U[:, 1:])
     Xmid = 0.5 * (X[:, :-1] + X[:, 1:]) + (h6 / 8) * (F[:, :-1] - F[:, 1:])
+    mid_defects = None
+    if p_mid is not None:  # the dynamics do not depend on the position: Fmid is the same either way
+        mid_defects = ca.vec(p_mid - Xmid[:MIDPOINT_ROWS, :])
+        Xmid = ca.vertcat(p_mid, Xmid[MIDPOINT_ROWS:, :])
     Fmid = f.map(N)(Xmid, Umid, yaw_bias)
     defects = X[:, 1:] - X[:, :-1] - (h6 / 6) * (F[:, :-1] + 4 * Fmid + F[:, 1:])
     # With linear controls, pitch and speed are quadratic on each interval; their extreme value lies within
@@ -115,7 +126,7 @@ def hermite_simpson_phase(
                 )
                 g_obs.extend(ca.vec(row.T) for row in rows)
     dU = (U[:, 1:] - U[:, :-1]) / ca.repmat(umax, 1, N)
-    return PhaseExpr(ca.vec(defects), Xmid, g_mid, g_obs, ca.sumsqr(dU), h)
+    return PhaseExpr(ca.vec(defects), Xmid, g_mid, g_obs, ca.sumsqr(dU), h, mid_defects)
 
 
 def midpoint_slack(X: Any, U: Any, h: Any, umax: Any, yaw_bias: Any, body: Body) -> Any:
@@ -138,3 +149,10 @@ def midpoint_slack(X: Any, U: Any, h: Any, umax: Any, yaw_bias: Any, body: Body)
         r = float(np.linalg.norm(o))
         rows.append(p_slack + r * (h * h / 8 * w * w + h / 8 * d_rate) if r > 0 else p_slack)
     return ca.vertcat(*rows)
+
+
+def hermite_midpoints(X: Array, U: Array, h: Array, yaw_bias: float) -> Array:
+    """(N, 6): the Hermite-Simpson midpoint states of knots ``X`` (N + 1, 6) and controls ``U`` (N + 1, 3)
+    over intervals of lengths ``h`` (N,) [s], the lifted midpoints' warm start (their rows then hold)."""
+    F = dynamics(X, U, 1.0, yaw_bias)
+    return np.asarray(0.5 * (X[:-1] + X[1:]) + (h[:, None] / 8) * (F[:-1] - F[1:]), dtype=float)

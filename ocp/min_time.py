@@ -3,10 +3,14 @@
 Transcription. ``N`` intervals of lengths ``h_k = T * tau_k`` (the mesh ``tau`` is a parameter summing to 1:
 uniform by default, denser where a previous solution failed verification); states ``x_k`` and controls ``u_k`` at the
 ``N + 1`` knots; controls are **piecewise linear** between knots (``u_mid = (u_k + u_k+1) / 2``), which is the
-hold the verifier re-integrates. Hermite-Simpson defects (separated form, midpoint eliminated)::
+hold the verifier re-integrates. Hermite-Simpson defects, the midpoint's position a variable ``p_mid`` of
+its own and the rest of its state eliminated::
 
-    x_mid = (x_k + x_k+1) / 2 + h / 8 (f_k - f_k+1)
+    x_mid = (x_k + x_k+1) / 2 + h / 8 (f_k - f_k+1),    p_mid - x_mid[0:3] = 0
     x_k+1 - x_k - h / 6 (f_k + 4 f(x_mid, u_mid) + f_k+1) = 0
+
+(``f`` does not depend on the position, so ``f(x_mid, u_mid)`` is the same whichever is used; the clearance
+rows at the midpoint use ``p_mid``, which keeps their second derivatives small: ``_build``.)
 
 Constraints: start state fixed; positions inside the room shrunk by the body's bounding radius; pitch and
 speed bounds at knots and midpoints (backed off by ``bound_backoff`` relative, because the quadratic state
@@ -51,7 +55,7 @@ from kinopt.core.vehicle import Array, Body, IndexArray
 from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
-from kinopt.ocp.collocation import hermite_simpson_phase
+from kinopt.ocp.collocation import MIDPOINT_ROWS, hermite_midpoints, hermite_simpson_phase
 from kinopt.ocp.field import field_symbols, scene_field
 from kinopt.ocp.interval_nlp import Stage, interval_nlp
 from kinopt.ocp.nlp_size import NLPShape
@@ -227,10 +231,11 @@ def ipopt_solver(
 
 
 def _interval_index(N: int) -> IndexArray:
-    """Global indices (19, N) of interval k's local variables [T, x_k, x_k+1, u_k, u_k+1] in
-    w = [T, vec(X), vec(U)] (knot-major)."""
+    """Global indices (22, N) of interval k's local variables [T, x_k, x_k+1, u_k, u_k+1, p_mid_k] in
+    w = [T, vec(X), vec(U), vec(P_mid)] (knot-major, then interval-major; ``P_mid`` (N, 3) the lifted
+    midpoint positions)."""
     k = np.arange(N, dtype=np.intp)
-    x0, u0 = 1, 1 + 6 * (N + 1)
+    x0, u0, m0 = 1, 1 + 6 * (N + 1), 1 + 9 * (N + 1)
     six, three = np.arange(6, dtype=np.intp)[:, None], np.arange(3, dtype=np.intp)[:, None]
     return np.vstack(
         [
@@ -239,6 +244,7 @@ def _interval_index(N: int) -> IndexArray:
             x0 + 6 * (k + 1) + six,
             u0 + 3 * k + three,
             u0 + 3 * (k + 1) + three,
+            m0 + 3 * k + three,
         ]
     )
 
@@ -264,8 +270,13 @@ def _build(key: _ShapeKey) -> _Built:
     before_tau = (goal_c, goal_r, required, yaw_bias, umax, weights, obs)
     tau_at = sum(int(s.shape[0]) for s in before_tau)  # where tau starts in P
 
-    # One interval: v = [T, x_k, x_k+1, u_k, u_k+1], q = [tau_k, its start as a fraction of T, tau_k+1].
-    v, q = ca.SX.sym("v", 19), ca.SX.sym("q", 3)
+    # One interval: v = [T, x_k, x_k+1, u_k, u_k+1, p_mid_k], q = [tau_k, its start as a fraction of T,
+    # tau_k+1]. The midpoint's position is a variable of its own, tied to the Hermite interpolant by three
+    # rows (``MIDPOINT_ROWS``): a midpoint clearance row then depends on those three variables (and a body
+    # sphere off the centre on the attitude), not on both knots and T, so its Hessian is a 3 x 3 block instead
+    # of a dense one over 13 variables per obstacle. Measured on the twelve bench scenes' guide OCPs: 30 %
+    # less solve time in all (lifting the whole midpoint state: 18 %).
+    v, q = ca.SX.sym("v", 22), ca.SX.sym("q", 3)
     T = v[0]
     X = ca.horzcat(v[1:7], v[7:13])
     U = ca.horzcat(v[13:16], v[16:19])
@@ -286,6 +297,7 @@ def _build(key: _ShapeKey) -> _Built:
         field=field_fn,
         field_extra=field_extra,
         tau_next=q[2],
+        p_mid=v[19:22],
     )
     term = weights[0] * phase.reg
     if key.objective is Objective.TIME_ENERGY:
@@ -293,7 +305,7 @@ def _build(key: _ShapeKey) -> _Built:
         # Smoothed |u| (a kink at u = 0 stalls IPOPT); the offset keeps it 0 at rest.
         mag = ca.sqrt(ca.sum1(un * un) + 1e-3) - math.sqrt(1e-3) + weights[1]  # (1, 2)
         term += phase.h * 0.5 * (mag[0] + mag[1])  # trapezoid over the interval
-    g_interval = ca.vertcat(phase.defects, phase.g_mid, *phase.g_obs)
+    g_interval = ca.vertcat(phase.defects, phase.mid_defects, phase.g_mid, *phase.g_obs)
     interval = ca.Function("interval", [v, q, P], [g_interval, term])
 
     def interval_parameters(p: Any) -> Any:
@@ -312,7 +324,7 @@ def _build(key: _ShapeKey) -> _Built:
     final = ca.Function("final", [vf, ca.SX.sym("qf", 0), P], [ca.vertcat(*g_final), final_term])
     final_index = np.concatenate([[0], 1 + 6 * N + np.arange(6)]).astype(np.intp)[:, None]
 
-    n_w = 1 + 9 * (N + 1)
+    n_w = 1 + 12 * N + 9
     assembled = interval_nlp(
         n_w,
         int(P.shape[0]),
@@ -406,12 +418,20 @@ def _learn_build_rate(build_time_s: float, shape: NLPShape) -> None:
 
 
 def _hs_layout(data: ProblemData) -> tuple[Array, Array, Array]:
-    """Variable bounds and warm start for w = [T, vec(X), vec(U)] (knot-major)."""
+    """Variable bounds and warm start for w = [T, vec(X), vec(U), vec(P_mid)] (knot-major, then
+    interval-major). A midpoint position takes the looser of its two knots' bounds (the room shrunk by the
+    body; the fixed start is no bound on the first midpoint), and starts on the warm start's Hermite
+    interpolant (its rows hold there, as they did when the midpoint was eliminated)."""
     N = data.intervals
-    lbx = np.concatenate([[1e-3], data.x_lo.reshape(-1), data.u_lo.reshape(-1)])
-    ubx = np.concatenate([[data.t_max], data.x_hi.reshape(-1), data.u_hi.reshape(-1)])
-    w0 = np.concatenate([[data.warm_duration], data.warm_x.reshape(-1), data.warm_u.reshape(-1)])
-    assert lbx.shape == (1 + 9 * (N + 1),)
+    m_lo = np.minimum(data.x_lo[:-1], data.x_lo[1:])[:, :3]
+    m_hi = np.maximum(data.x_hi[:-1], data.x_hi[1:])[:, :3]
+    m0 = hermite_midpoints(data.warm_x, data.warm_u, data.warm_duration * data.tau, data.yaw_bias)[:, :3]
+    lbx = np.concatenate([[1e-3], data.x_lo.reshape(-1), data.u_lo.reshape(-1), m_lo.reshape(-1)])
+    ubx = np.concatenate([[data.t_max], data.x_hi.reshape(-1), data.u_hi.reshape(-1), m_hi.reshape(-1)])
+    w0 = np.concatenate(
+        [[data.warm_duration], data.warm_x.reshape(-1), data.warm_u.reshape(-1), m0.reshape(-1)]
+    )
+    assert lbx.shape == (1 + 12 * N + 9,)
     return lbx, ubx, w0
 
 
@@ -437,11 +457,11 @@ def _arrays(built: _Built, data: ProblemData, final_yaw: bool) -> _Arrays:
         return shooting_arrays(data, built.layout)
     N = data.intervals
     lbx, ubx, w0 = _hs_layout(data)
-    # Rows interval by interval (``_build``): defects, pitch +- bulge, speed +- bulge, clearances; then the
-    # goal ball and the final yaw.
+    # Rows interval by interval (``_build``): defects, midpoint rows, pitch +- bulge, speed +- bulge,
+    # clearances; then the goal ball and the final yaw.
     th, sp, n_obs = data.theta_max, data.speed_max, built.obs_rows
-    lo = np.concatenate([np.zeros(6), [-th, -th, -sp, -sp], np.zeros(n_obs)])
-    hi = np.concatenate([np.zeros(6), [th, th, sp, sp], np.full(n_obs, np.inf)])
+    lo = np.concatenate([np.zeros(6 + MIDPOINT_ROWS), [-th, -th, -sp, -sp], np.zeros(n_obs)])
+    hi = np.concatenate([np.zeros(6 + MIDPOINT_ROWS), [th, th, sp, sp], np.full(n_obs, np.inf)])
     lbg = np.concatenate([np.tile(lo, N), [-np.inf], [0.0] if final_yaw else []])
     ubg = np.concatenate([np.tile(hi, N), [0.0], [np.inf] if final_yaw else []])
     return lbx, ubx, w0, lbg, ubg, data.parameters
@@ -657,7 +677,7 @@ class MinTimeOCP:
         else:
             T = float(w[0])
             X = w[1 : 1 + 6 * (N + 1)].reshape(N + 1, 6)
-            U = w[1 + 6 * (N + 1) :].reshape(N + 1, 3)
+            U = w[1 + 6 * (N + 1) : 1 + 9 * (N + 1)].reshape(N + 1, 3)
         T = max(T, 1e-3)
         times = T * np.concatenate([[0.0], np.cumsum(data.tau)])
         times[-1] = T

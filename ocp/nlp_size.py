@@ -10,8 +10,10 @@ be refused before anything is built (``planning.resources``) and an NLP too larg
 (``ocp.min_time``, ``ocp.contingency``).
 
 The minimum-time NLP of IPOPT (``ocp.min_time``) is assembled from one interval's SX functions mapped over the
-mesh (``ocp.interval_nlp``, ``structured``): its SX instructions are one interval's (with their derivatives)
-and do not grow with the intervals; what does is the assembly's index data, about :data:`BYTES_PER_ENTRY` per
+mesh (``ocp.interval_nlp``, ``structured``): its SX instructions are one interval's (with their derivatives),
+counted with constants of their own (``STRUCTURED_*``: the midpoint's position is a variable there, so a
+midpoint's clearance row costs what a knot's does), and do not grow with the intervals; what does is the
+assembly's index data, about :data:`BYTES_PER_ENTRY` per
 Jacobian nonzero and twice per Hessian nonzero (measured as RSS growth over 40 - 400 intervals, 0 - 30 static
 and up to 16 moving obstacles of 64 waypoints: 17 - 110 bytes). Such a shape's ``instructions`` are
 instruction-equivalents for the build-time estimate: the interval's instructions plus
@@ -46,12 +48,24 @@ FATROP_FACTOR = 2.1  # fatrop's multiple shooting (two RK4 steps per interval) o
 CONTINGENCY_FACTOR = 1.15
 
 BYTES_PER_ENTRY = 120  # per assembled Jacobian nonzero (twice per Hessian nonzero); measured, see above
-STRUCTURED_FACTOR = 1.3  # one interval's SX functions over the unrolled model's per-interval share (<= 1.17)
-STRUCTURED_BASE = 1000  # the final point's functions and the intervals' fixed part
+# One interval's SX instructions (its functions and their derivatives) in the structured NLP, fitted on builds
+# of ocp.min_time (CasADi 3.8; one- and two-sphere bodies, each obstacle kind alone, moving obstacles of 4 and
+# 8 waypoints): per interval, then per body sphere and obstacle (a moving one: its head plus each segment).
+# STRUCTURED_MARGIN keeps the prediction above every measured build (the fit is within 4 % of them).
+STRUCTURED_BASE = 2700  # dynamics, defects, the midpoint's rows, bounds, objective, the final point
+STRUCTURED_STATIC = {"sphere": 720, "box": 3450, "cylinder": 1700}
+STRUCTURED_STATIC_CENTRED = {"sphere": 160, "box": 1480, "cylinder": 620}
+STRUCTURED_MOVING = {"sphere": 1000, "box": 3760}
+STRUCTURED_MOVING_CENTRED = {"sphere": 690, "box": 2680}
+STRUCTURED_MOVING_SEGMENT = 345  # per body sphere, moving obstacle and waypoint segment (311 centred)
+STRUCTURED_FIELD = 110  # per body sphere: the distance field's two calls (knot and midpoint)
+STRUCTURED_MARGIN = 1.1
 PER_INTERVAL_ASSEMBLY = 300  # instruction-equivalents of assembly per interval (build time)
-LOCAL_VARIABLES = 19  # one interval's: T, two knots' states and controls
-DYNAMICS_ENTRIES = 80  # Jacobian nonzeros of one interval's defects, pitch and speed rows (76 measured)
-CLEARANCE_ENTRIES = 12  # per clearance row: a knot's position (and attitude), a midpoint's more (8 measured)
+LOCAL_VARIABLES = 22  # one interval's: T, two knots' states and controls, the midpoint's position
+DYNAMICS_ROWS = 13  # one interval's defects (6), the midpoint's position (3), pitch and speed (4)
+DYNAMICS_ENTRIES = 110  # Jacobian nonzeros of one interval's defects, midpoint, pitch and speed rows
+CLEARANCE_ENTRIES = 12  # per clearance row: a knot's or midpoint's position and the attitude they depend on
+CLEARANCE_ENTRIES_CENTRED = 4  # per clearance row of a body of one sphere at its centre: the position
 
 WAYPOINT_PADS = (4, 8, 16, 32, 64)  # as ocp.obstacles.WAYPOINT_PADS (a test keeps them equal)
 MOVING_COUNT_PAD = 4  # as ocp.obstacles.MOVING_COUNT_PAD
@@ -138,24 +152,39 @@ class NLPShape:
 
     @property
     def interval_instructions(self) -> int:
-        """A structured NLP's SX instructions: one interval's functions and the final point's."""
-        return math.ceil(STRUCTURED_FACTOR * self.unrolled() / max(self.intervals, 1)) + STRUCTURED_BASE
+        """A structured NLP's SX instructions: one interval's functions and the final point's (``STRUCTURED_*``;
+        fatrop's shooting and the contingency NLP are unrolled: :meth:`unrolled`)."""
+        s, b, c = self.statics
+        static = STRUCTURED_STATIC_CENTRED if self.centred else STRUCTURED_STATIC
+        moving = STRUCTURED_MOVING_CENTRED if self.centred else STRUCTURED_MOVING
+        segments = max(self.waypoints - 1, 0)
+        per_sphere = (
+            s * static["sphere"]
+            + b * static["box"]
+            + c * static["cylinder"]
+            + self.moving_spheres * moving["sphere"]
+            + self.moving_boxes * moving["box"]
+            + (self.moving_spheres + self.moving_boxes) * segments * STRUCTURED_MOVING_SEGMENT
+            + (STRUCTURED_FIELD if self.field else 0)
+        )
+        return math.ceil(STRUCTURED_MARGIN * (STRUCTURED_BASE + self.body_spheres * per_sphere))
 
     @property
     def rows_per_interval(self) -> int:
-        """Constraint rows of one interval: defects, pitch and speed, and the clearance rows of its two checked
+        """Constraint rows of one interval: :data:`DYNAMICS_ROWS`, and the clearance rows of its two checked
         points (every body sphere against every obstacle and the field)."""
         obstacles = sum(self.statics) + self.moving_spheres + self.moving_boxes + (1 if self.field else 0)
-        return 10 + 2 * self.body_spheres * obstacles
+        return DYNAMICS_ROWS + 2 * self.body_spheres * obstacles
 
     @property
     def entries(self) -> int:
         """A structured NLP's assembled entries (Jacobian nonzeros plus twice the Hessian's), at most: per
-        interval :data:`DYNAMICS_ENTRIES` for its defects, pitch and speed rows, :data:`CLEARANCE_ENTRIES` per
-        clearance row, and a dense Hessian block."""
+        interval :data:`DYNAMICS_ENTRIES` for its :data:`DYNAMICS_ROWS`, :data:`CLEARANCE_ENTRIES`
+        (:data:`CLEARANCE_ENTRIES_CENTRED`) per clearance row, and a dense Hessian block."""
         v = LOCAL_VARIABLES
-        clearance_rows = self.rows_per_interval - 10
-        return self.intervals * (DYNAMICS_ENTRIES + CLEARANCE_ENTRIES * clearance_rows + v * (v + 1))
+        clearance_rows = self.rows_per_interval - DYNAMICS_ROWS
+        per_row = CLEARANCE_ENTRIES_CENTRED if self.centred else CLEARANCE_ENTRIES
+        return self.intervals * (DYNAMICS_ENTRIES + per_row * clearance_rows + v * (v + 1))
 
     @property
     def instructions(self) -> int:

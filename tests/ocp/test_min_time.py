@@ -243,3 +243,47 @@ def test_a_slow_field_build_does_not_price_box_nlps_out(monkeypatch: pytest.Monk
     box_shape = NLPShape.of(40, (1, 0, 0), MovingShape(), pb.vehicle.body)
     min_time._learn_build_rate(10.0, box_shape)
     assert ocp.build_cost_s(warm, 41) > 10 * before
+
+
+def test_the_lifted_midpoint_is_the_interpolants_and_its_clearance_row_reads_it():
+    """The NLP's midpoint positions are variables of their own (``ocp.min_time``): three equality rows per
+    interval tie each to the Hermite interpolant of its knots, and the midpoint's clearance row reads it. At
+    the warm start (midpoints on the interpolant) those rows are zero; moving one midpoint by d moves exactly
+    its interval's three rows by d, and moving it into the pillar makes its clearance row negative."""
+    from kinopt.core.geometry.grid import lower_bound
+    from kinopt.ocp.bounds import problem_data
+    from kinopt.ocp.collocation import MIDPOINT_ROWS
+    from kinopt.ocp.warm_start import guide_warm_start
+
+    scene = Scene(Room((0, 0, 0), (8, 6, 3)), (Cylinder((4.0, 3.0), 0.5, 0.0, 3.0),))
+    pb = PlanningProblem(scene, (1.0, 3.2, 1.5, 0, 0, 0), GoalRegion((7.0, 3.2, 1.5), 0.3))
+    warm = guide_warm_start(pb, lower_bound(pb).path)
+    ocp, n = MinTimeOCP(pb), 20
+    key = ocp._key(ocp.options.solver, n)
+    built, _ = min_time._get(key)
+    data = problem_data(pb, ocp.options, 0, warm, n, None)
+    lbx, ubx, w0, lbg, ubg, p = min_time._arrays(built, data, key.final_yaw)
+    g_fn = built.solver.get_function("nlp_g")
+    rows = 6 + MIDPOINT_ROWS + 4 + built.obs_rows  # one interval's, interval by interval
+    assert len(lbg) == n * rows + 1
+    mid = np.concatenate([np.arange(k * rows + 6, k * rows + 9) for k in range(n)])
+    assert np.all(lbg[mid] == 0.0) and np.all(ubg[mid] == 0.0)  # equalities
+    g0 = np.asarray(g_fn(w0, p)).ravel()
+    assert np.max(np.abs(g0[mid])) < 1e-9  # the warm start's midpoints are its interpolant's
+
+    k, m0 = 10, 1 + 9 * (n + 1)  # interval 10's midpoint position in w
+    w = w0.copy()
+    w[m0 + 3 * k : m0 + 3 * k + 3] += [0.1, -0.2, 0.05]
+    g = np.asarray(g_fn(w, p)).ravel()
+    np.testing.assert_allclose(
+        g[k * rows + 6 : k * rows + 9] - g0[k * rows + 6 : k * rows + 9], [0.1, -0.2, 0.05]
+    )
+    others = np.setdiff1d(mid, np.arange(k * rows + 6, k * rows + 9))
+    assert np.max(np.abs(g[others] - g0[others])) < 1e-12
+    # Its clearance rows (the knot's, then the midpoint's) read the lifted position: at the pillar's axis
+    # the midpoint's is negative, the knot's unchanged.
+    w[m0 + 3 * k : m0 + 3 * k + 3] = [4.0, 3.0, 1.5]
+    g = np.asarray(g_fn(w, p)).ravel()
+    knot_row, mid_row = k * rows + 13, k * rows + 14
+    assert g[mid_row] < min(g0[mid_row], 0.0) - 0.03  # inside, the row is -(required)^2
+    assert g[knot_row] == pytest.approx(g0[knot_row], abs=1e-12)
