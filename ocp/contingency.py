@@ -57,7 +57,7 @@ from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import Verifier, gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, _body_speed, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
-from kinopt.ocp.collocation import hermite_simpson_phase
+from kinopt.ocp.collocation import hermite_midpoints, hermite_simpson_phase
 from kinopt.ocp.field import field_parameters, field_symbols, scene_field
 from kinopt.ocp.min_time import IterationCallback, ipopt_solver
 from kinopt.ocp.nlp_size import NLPShape
@@ -162,6 +162,7 @@ class _Built:
     speed_rows_broken: np.ndarray
     theta_rows_0: np.ndarray
     theta_rows_b: np.ndarray
+    midpoint_rows: np.ndarray  # the lifted midpoint positions' rows (equalities), phase by phase
     build_time_s: float
     lock: threading.Lock
     callback: IterationCallback
@@ -189,8 +190,10 @@ class _Rows:
         self.tags.extend([tag] * m)
 
     def add_phase(self, ph: Any, speed_tag: str, theta_tag: str) -> None:
-        """A phase's defects, midpoint pitch and speed rows (tagged), and clearance blocks."""
+        """A phase's defects and lifted midpoints' rows, midpoint pitch and speed rows (tagged), and clearance
+        blocks."""
         self.add(ph.defects, 0.0, 0.0)
+        self.add(ph.mid_defects, 0.0, 0.0, "midpoint")
         n = int(ph.x_mid.shape[1])
         self.add(ph.g_mid[: 2 * n], 0.0, 0.0, theta_tag)
         self.add(ph.g_mid[2 * n :], 0.0, 0.0, speed_tag)
@@ -264,7 +267,10 @@ def _build(key: _Key) -> _Built:
         field=field_fn,
         field_extra=field_extra,
     )
-    ph0 = phase(X0, U0, T0, tau0, 0.0, moving_params=mov0, t_offset=0.0)
+    # Each phase's midpoint positions are variables of their own (as in ocp.min_time: the midpoints'
+    # clearance and plane rows then read three variables, not both knots and the duration), before z in w.
+    mids = [ca.SX.sym("Pm0", 3, N0)]
+    ph0 = phase(X0, U0, T0, tau0, 0.0, moving_params=mov0, t_offset=0.0, p_mid=mids[0])
     rows.add_phase(ph0, "speed_0", "theta_0")
     # Phase 0 stays on the start's side and ends on the plane.
     rows.add(side0 * _side(plane_a, plane_n, ca.horzcat(X0[:, 1:N0], ph0.x_mid)), 0.0, np.inf)
@@ -281,13 +287,15 @@ def _build(key: _Key) -> _Built:
         w.extend([Tb, ca.vec(Xr), ca.vec(Ur)])
         # The branch starts at the crossing, scene time T0 (free): its moving obstacles are posed from there.
         mov = mov0 if sign == 0 else movb
-        ph = phase(Xb, Ub, Tb, taub, sign * eps, moving_params=mov, t_offset=T0)
+        mids.append(ca.SX.sym(f"Pm_{name}", 3, Nb))
+        ph = phase(Xb, Ub, Tb, taub, sign * eps, moving_params=mov, t_offset=T0, p_mid=mids[-1])
         rows.add_phase(ph, "speed_intact" if sign == 0 else "speed_broken", "theta_b")
         rows.add(-side0 * _side(plane_a, plane_n, ca.horzcat(Xr, ph.x_mid)), 0.0, np.inf)
         dg = Xb[0:3, Nb] - goal_c
         rows.add(ca.dot(dg, dg) - goal_r**2, -np.inf, 0.0)
         rows.add(z - T0 - Tb, 0.0, np.inf)
         J += coef[1 + bi] * Tb + w_rate * ph.reg
+    w.extend(ca.vec(m) for m in mids)
     w.append(z)
     nlp = {"x": ca.vertcat(*w), "p": P, "f": J, "g": ca.vertcat(*rows.g)}
     callback = IterationCallback(int(nlp["x"].shape[0]), int(nlp["g"].shape[0]), int(P.shape[0]))
@@ -301,6 +309,7 @@ def _build(key: _Key) -> _Built:
         rows.rows("speed_broken"),
         rows.rows("theta_0"),
         rows.rows("theta_b"),
+        rows.rows("midpoint"),
         time.perf_counter() - t0,
         threading.Lock(),
         callback,
@@ -580,7 +589,9 @@ class ContingencyOCP:
         return dataclasses.replace(opt, clearance_margin_m=opt.clearance_margin_m + extra)
 
     def _variables(self, warm: _WarmStart, limits: _Limits) -> tuple[Array, Array, Array]:
-        """lbx, ubx and w0 for w = [T0, X0, U0, (T_b, X_b, U_b) per branch, z]."""
+        """lbx, ubx and w0 for w = [T0, X0, U0, (T_b, X_b, U_b) per branch, P_mid of phase 0 and of each
+        branch, z]. The midpoints start on the warm start's Hermite interpolant, bounded as their knots'
+        positions (``ocp.min_time._hs_layout``)."""
         intact, broken, intact_b = limits.intact, limits.broken, limits.intact_b
         n0, tc = warm.n0, warm.tc
         x_lo0, x_hi0 = intact.x_lo.copy(), intact.x_hi.copy()
@@ -593,6 +604,9 @@ class ContingencyOCP:
             np.clip(warm.u0, intact.u_lo, intact.u_hi).reshape(-1),
         ]
         t_max_b = max(10.0 * max(warm.guide.duration, *(w[2] for w in warm.broken.values())), 1.0)
+        u0w = np.clip(warm.u0, intact.u_lo, intact.u_hi)
+        mid_phases = [(x_lo0, x_hi0, warm.x0, u0w, tc, 0.0)]
+        eps = self.problem.vehicle.broken.eps_psi
         for _name, sign in BRANCHES:
             d = intact_b if sign == 0 else broken
             xl, xh = d.x_lo[1:], d.x_hi[1:]
@@ -603,6 +617,14 @@ class ContingencyOCP:
             lbx += [np.array([1e-3]), xl.reshape(-1), ul.reshape(-1)]
             ubx += [np.array([t_max_b]), xh.reshape(-1), uh.reshape(-1)]
             w0 += [np.array([dur]), xw.reshape(-1), np.clip(uw, ul, uh).reshape(-1)]
+            xb, ub = np.vstack([warm.x0[n0], xw]), np.vstack([u0w[n0], np.clip(uw, ul, uh)])
+            lo_b, hi_b = np.vstack([x_lo0[n0], xl]), np.vstack([x_hi0[n0], xh])
+            mid_phases.append((lo_b, hi_b, xb, ub, dur, sign * eps))
+        for lo, hi, x, u, dur, bias in mid_phases:
+            n = len(x) - 1
+            lbx.append(np.minimum(lo[:-1, :3], lo[1:, :3]).reshape(-1))
+            ubx.append(np.maximum(hi[:-1, :3], hi[1:, :3]).reshape(-1))
+            w0.append(hermite_midpoints(x, u, np.full(n, dur / n), bias)[:, :3].reshape(-1))
         if self.options.weights()[4] > 0.0:
             lbx.append(np.array([0.0]))
             ubx.append(np.array([np.inf]))

@@ -44,8 +44,12 @@ PER_FIELD = 40  # per checked point and body sphere: a call of the mapped distan
 PER_MOVING_SEGMENT = 152  # per checked point, body sphere, moving obstacle and waypoint segment
 FATROP_FACTOR = 2.1  # fatrop's multiple shooting (two RK4 steps per interval) over IPOPT's collocation
 # The contingency NLP (ocp.contingency: four phases, the branches' moving obstacles posed from a free crossing
-# time, the plane's side rows) over the same intervals and obstacles in one phase: 1.02-1.11 x with this factor.
-CONTINGENCY_FACTOR = 1.15
+# time, the plane's side rows) over the same intervals and obstacles in one phase, with this factor; its
+# midpoint positions are variables of their own (as in the structured NLP), so a static obstacle costs less per
+# checked point there (PER_STATIC_LIFTED*; the model is 1.02 - 1.32 x the measured builds).
+CONTINGENCY_FACTOR = 1.2
+PER_STATIC_LIFTED = {"sphere": 315, "box": 1470, "cylinder": 750}
+PER_STATIC_LIFTED_CENTRED = {"sphere": 65, "box": 620, "cylinder": 265}
 
 BYTES_PER_ENTRY = 120  # per assembled Jacobian nonzero (twice per Hessian nonzero); measured, see above
 # One interval's SX instructions (its functions and their derivatives) in the structured NLP, fitted on builds
@@ -129,7 +133,10 @@ class NLPShape:
 
     def static_part(self) -> float:
         s, b, c = self.statics
-        k = PER_STATIC_CENTRED if self.centred else PER_STATIC
+        if self.phases > 1:  # the contingency NLP: lifted midpoints
+            k = PER_STATIC_LIFTED_CENTRED if self.centred else PER_STATIC_LIFTED
+        else:
+            k = PER_STATIC_CENTRED if self.centred else PER_STATIC
         per = s * k["sphere"] + b * k["box"] + c * k["cylinder"]
         return self.points * self.body_spheres * per
 

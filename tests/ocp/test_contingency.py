@@ -234,3 +234,32 @@ def test_an_unweighted_epigraph_variable_is_fixed_and_a_weighted_one_free(plain)
             # At least T0's and a branch's upper bounds together: z >= T0 + T_b never binds.
             t_max_b = np.max(ubx[1 + 9 * (warm.n0 + 1) :: 1 + 9 * warm.nb][:3])
             assert lbx[-1] == ubx[-1] == w0[-1] >= ubx[0] + t_max_b - 1e-9
+
+
+def test_the_contingency_nlps_midpoints_are_lifted_onto_each_phases_interpolant(plain):
+    """Every phase's midpoint positions are variables of their own, before the epigraph variable: three
+    equality rows per interval, zero at the warm start (its midpoints on each phase's Hermite interpolant), and
+    moving the midpoints moves exactly those rows."""
+    from kinopt.ocp import contingency
+
+    pb, traj = plain
+    ocp = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions())
+    warm = ocp._warm_start(traj, Verifier(pb), {})
+    limits = ocp._limits(warm)
+    key = contingency._Key(warm.n0, warm.nb, (0, 0, 0), pb.vehicle.body, 100, 1e-6)
+    built, _ = contingency._get(key)
+    lbx, ubx, w0 = ocp._variables(warm, limits)
+    lbg, ubg = contingency._constraint_limits(built, limits)
+    p = ocp._parameters(warm, limits, contingency.moving_shape(pb.scene), None)
+    g_fn = built.solver.get_function("nlp_g")
+    rows = built.midpoint_rows
+    intervals = warm.n0 + 3 * warm.nb
+    assert len(rows) == 3 * intervals
+    assert np.all(lbg[rows] == 0.0) and np.all(ubg[rows] == 0.0)
+    g0 = np.asarray(g_fn(w0, p)).ravel()
+    assert np.max(np.abs(g0[rows])) < 1e-9
+    w = w0.copy()
+    block = slice(len(w) - 1 - 3 * intervals, len(w) - 1)  # every midpoint position, phase by phase
+    w[block] += np.tile([0.1, -0.2, 0.0], intervals)
+    g = np.asarray(g_fn(w, p)).ravel()
+    np.testing.assert_allclose(g[rows] - g0[rows], np.tile([0.1, -0.2, 0.0], intervals), atol=1e-12)
