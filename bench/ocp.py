@@ -1,12 +1,14 @@
 """OCP benchmark: convergence, verification, solve and build time, iterations, and duration against the seed
 and the lower bound, per scene and warm start.
 
-    python -m bench.ocp [--seeds 20] [--scenes open_room,pillar_forest] [--csv out.csv] [--md out.md]
+    python -m bench.ocp [--seeds 20] [--scenes open_room,pillar_forest] [--starts guide/ipopt] [--csv out.csv] [--md out.md]
 
 For each scene: the ``guide`` start (the lower bound's taut path; deterministic, so it is solved once cold and
 then ``--seeds`` times against the cached NLP for timing) with IPOPT and with fatrop, and the ``seed`` start
 (an RRT seed per random seed, refined with IPOPT; only runs whose RRT found a seed count). ``best`` is the
-faster verified of guide and seed for each random seed, as the pipeline returns it.
+faster verified of guide and seed for each random seed, as the pipeline returns it. ``--scenes`` takes any of
+the twelve scenes of ``bench.scenes`` (the six first by default); ``--starts`` runs only the starts it names
+(``guide/ipopt``, ``guide/fatrop``, ``seed``; ``best`` needs ``guide/ipopt`` and ``seed``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.scenes import SCENES
+from bench.scenes import ALL_SCENES, SCENES
 from kinopt.core.errors import KinoptError
 from kinopt.core.geometry.grid import lower_bound
 from kinopt.core.planners.rrt import RRTPlanner
@@ -75,14 +77,21 @@ def _row(
     }
 
 
-def run_scene(name: str, seeds: int, seed_budget: float) -> list[dict[str, object]]:
-    problem, _ = to_problem(PlanRequestModel.model_validate(SCENES[name]()))
+STARTS = ("guide/ipopt", "guide/fatrop", "seed")
+
+
+def run_scene(
+    name: str, seeds: int, seed_budget: float, starts: tuple[str, ...] = STARTS
+) -> list[dict[str, object]]:
+    problem, _ = to_problem(PlanRequestModel.model_validate(ALL_SCENES[name]()))
     verifier = Verifier(problem)
     lb = lower_bound(problem)
     rows: list[dict[str, object]] = []
     guide = guide_warm_start(problem, lb.path)
     guide_rows: dict[str, list[dict[str, object]]] = {}
     for solver in ("ipopt", "fatrop"):
+        if f"guide/{solver}" not in starts:
+            continue
         opts = OCPOptions(solver=solver)
         min_time.clear_cache()
         cold = refine(problem, guide, "guide", verifier, None, opts)
@@ -92,6 +101,8 @@ def run_scene(name: str, seeds: int, seed_budget: float) -> list[dict[str, objec
             row = _row(name, f"guide/{solver}", s, ref, lb.time_s, None, cold.build_time_s)
             guide_rows[solver].append(row)
             rows.append(row)
+    if "seed" not in starts:
+        return rows
     opts = OCPOptions()
     seed_cold = float("nan")
     for s in range(seeds):
@@ -109,6 +120,8 @@ def run_scene(name: str, seeds: int, seed_budget: float) -> list[dict[str, objec
             seed_dur = res.trajectory.duration
             seed_row = _row(name, "seed/ipopt", s, ref, lb.time_s, seed_dur, seed_cold)
         rows.append(seed_row)
+        if "guide/ipopt" not in guide_rows:
+            continue
         # What the pipeline returns: the faster verified of the guide and seed starts (IPOPT).
         g = guide_rows["ipopt"][s]
         cands = [r for r in (g, seed_row) if r["verified"]]
@@ -138,7 +151,7 @@ def table(rows: list[dict[str, object]]) -> str:
     order = ["guide/ipopt", "guide/fatrop", "seed/ipopt", "best"]
     keys = sorted(
         {(str(r["scene"]), str(r["start"])) for r in rows},
-        key=lambda k: (list(SCENES).index(k[0]), order.index(k[1])),
+        key=lambda k: (list(ALL_SCENES).index(k[0]), order.index(k[1])),
     )
     for scene, start in keys:
         rs = [r for r in rows if r["scene"] == scene and r["start"] == start]
@@ -166,7 +179,16 @@ def table(rows: list[dict[str, object]]) -> str:
     lines.append("")
     for start in ("guide/ipopt", "guide/fatrop", "seed/ipopt"):
         vals = [float(r["solve_s"]) for r in rows if r["start"] == start]
-        lines.append(f"median solve time over all scenes, {start}: {_med(vals):.3f} s")
+        if vals:
+            scenes = {str(r["scene"]) for r in rows if r["start"] == start}
+            total = sum(
+                _med([float(r["solve_s"]) for r in rows if r["start"] == start and r["scene"] == sc])
+                for sc in scenes
+            )
+            lines.append(
+                f"median solve time over all scenes, {start}: {_med(vals):.3f} s; "
+                f"sum of the scenes' medians {total:.3f} s"
+            )
     return "\n".join(lines)
 
 
@@ -175,12 +197,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--scenes", default=",".join(SCENES))
     ap.add_argument("--seed-budget", type=float, default=10.0, help="RRT budget per seed [s]")
+    ap.add_argument("--starts", default=",".join(STARTS), help="comma-separated, of " + ", ".join(STARTS))
     ap.add_argument("--csv", type=Path, default=None)
     ap.add_argument("--md", type=Path, default=None)
     args = ap.parse_args(argv)
+    starts = tuple(args.starts.split(","))
+    unknown = [s for s in starts if s not in STARTS] + [
+        n for n in args.scenes.split(",") if n not in ALL_SCENES
+    ]
+    if unknown:
+        ap.error(f"unknown start or scene: {', '.join(unknown)}")
     rows: list[dict[str, object]] = []
     for name in args.scenes.split(","):
-        rows.extend(run_scene(name, args.seeds, args.seed_budget))
+        rows.extend(run_scene(name, args.seeds, args.seed_budget, starts))
         sys.stderr.write(f"{name} done\n")
     if args.csv:
         with args.csv.open("w", newline="") as fh:

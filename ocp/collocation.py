@@ -27,6 +27,13 @@ from kinopt.ocp.obstacles import MovingShape, clearance_constraints, moving_cons
 MIDPOINT_ROWS = 3  # a lifted midpoint's rows (and variables): its position
 
 
+def lifts_midpoints(counts: tuple[int, int, int], field: bool) -> bool:
+    """Whether an NLP lifts its midpoint positions (``p_mid``): when it has rows at the midpoints that read
+    them, against static obstacles (``counts``: spheres, boxes, cylinders) or a distance field. Without those
+    the lifted variables and rows only enlarge the NLP (moving obstacles' rows use the knots' chord)."""
+    return sum(counts) > 0 or field
+
+
 @dataclass
 class PhaseExpr:
     defects: Any  # (6N, 1), = 0

@@ -57,7 +57,7 @@ from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import Verifier, gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, _body_speed, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
-from kinopt.ocp.collocation import hermite_midpoints, hermite_simpson_phase
+from kinopt.ocp.collocation import hermite_midpoints, hermite_simpson_phase, lifts_midpoints
 from kinopt.ocp.field import field_parameters, field_symbols, scene_field
 from kinopt.ocp.min_time import IterationCallback, ipopt_solver
 from kinopt.ocp.nlp_size import NLPShape
@@ -150,6 +150,11 @@ class _Key:
     moving: MovingShape = MovingShape()  # padded; empty without moving obstacles (static keys unchanged)
     field: str = ""  # digest of the meshes' and clouds' distance field (ocp.field), "" without
 
+    @property
+    def lifted(self) -> bool:
+        """Whether the NLP lifts its midpoint positions (``ocp.collocation.lifts_midpoints``)."""
+        return lifts_midpoints(self.counts, bool(self.field))
+
 
 @dataclass
 class _Built:
@@ -193,7 +198,8 @@ class _Rows:
         """A phase's defects and lifted midpoints' rows, midpoint pitch and speed rows (tagged), and clearance
         blocks."""
         self.add(ph.defects, 0.0, 0.0)
-        self.add(ph.mid_defects, 0.0, 0.0, "midpoint")
+        if ph.mid_defects is not None:
+            self.add(ph.mid_defects, 0.0, 0.0, "midpoint")
         n = int(ph.x_mid.shape[1])
         self.add(ph.g_mid[: 2 * n], 0.0, 0.0, theta_tag)
         self.add(ph.g_mid[2 * n :], 0.0, 0.0, speed_tag)
@@ -268,9 +274,10 @@ def _build(key: _Key) -> _Built:
         field_extra=field_extra,
     )
     # Each phase's midpoint positions are variables of their own (as in ocp.min_time: the midpoints'
-    # clearance and plane rows then read three variables, not both knots and the duration), before z in w.
-    mids = [ca.SX.sym("Pm0", 3, N0)]
-    ph0 = phase(X0, U0, T0, tau0, 0.0, moving_params=mov0, t_offset=0.0, p_mid=mids[0])
+    # clearance and plane rows then read three variables, not both knots and the duration), before z in w;
+    # not without static obstacles or a field (key.lifted).
+    mids = [ca.SX.sym("Pm0", 3, N0)] if key.lifted else []
+    ph0 = phase(X0, U0, T0, tau0, 0.0, moving_params=mov0, t_offset=0.0, p_mid=mids[0] if mids else None)
     rows.add_phase(ph0, "speed_0", "theta_0")
     # Phase 0 stays on the start's side and ends on the plane.
     rows.add(side0 * _side(plane_a, plane_n, ca.horzcat(X0[:, 1:N0], ph0.x_mid)), 0.0, np.inf)
@@ -287,8 +294,10 @@ def _build(key: _Key) -> _Built:
         w.extend([Tb, ca.vec(Xr), ca.vec(Ur)])
         # The branch starts at the crossing, scene time T0 (free): its moving obstacles are posed from there.
         mov = mov0 if sign == 0 else movb
-        mids.append(ca.SX.sym(f"Pm_{name}", 3, Nb))
-        ph = phase(Xb, Ub, Tb, taub, sign * eps, moving_params=mov, t_offset=T0, p_mid=mids[-1])
+        if key.lifted:
+            mids.append(ca.SX.sym(f"Pm_{name}", 3, Nb))
+        p_mid = mids[-1] if key.lifted else None
+        ph = phase(Xb, Ub, Tb, taub, sign * eps, moving_params=mov, t_offset=T0, p_mid=p_mid)
         rows.add_phase(ph, "speed_intact" if sign == 0 else "speed_broken", "theta_b")
         rows.add(-side0 * _side(plane_a, plane_n, ca.horzcat(Xr, ph.x_mid)), 0.0, np.inf)
         dg = Xb[0:3, Nb] - goal_c
@@ -464,7 +473,7 @@ class ContingencyOCP:
             "" if field is None else field.digest,
         )
         built, cached = _get(key)
-        lbx, ubx, w0 = self._variables(warm, limits)
+        lbx, ubx, w0 = self._variables(warm, limits, key.lifted)
         assert lbx.shape == (built.n_w,)
         lbg, ubg = _constraint_limits(built, limits)
         p = self._parameters(warm, limits, mshape, field)
@@ -588,10 +597,10 @@ class ContingencyOCP:
         )
         return dataclasses.replace(opt, clearance_margin_m=opt.clearance_margin_m + extra)
 
-    def _variables(self, warm: _WarmStart, limits: _Limits) -> tuple[Array, Array, Array]:
+    def _variables(self, warm: _WarmStart, limits: _Limits, lifted: bool) -> tuple[Array, Array, Array]:
         """lbx, ubx and w0 for w = [T0, X0, U0, (T_b, X_b, U_b) per branch, P_mid of phase 0 and of each
-        branch, z]. The midpoints start on the warm start's Hermite interpolant, bounded as their knots'
-        positions (``ocp.min_time._hs_layout``)."""
+        branch when ``lifted``, z]. The midpoints start on the warm start's Hermite interpolant, bounded as
+        their knots' positions (``ocp.min_time._hs_layout``)."""
         intact, broken, intact_b = limits.intact, limits.broken, limits.intact_b
         n0, tc = warm.n0, warm.tc
         x_lo0, x_hi0 = intact.x_lo.copy(), intact.x_hi.copy()
@@ -620,7 +629,7 @@ class ContingencyOCP:
             xb, ub = np.vstack([warm.x0[n0], xw]), np.vstack([u0w[n0], np.clip(uw, ul, uh)])
             lo_b, hi_b = np.vstack([x_lo0[n0], xl]), np.vstack([x_hi0[n0], xh])
             mid_phases.append((lo_b, hi_b, xb, ub, dur, sign * eps))
-        for lo, hi, x, u, dur, bias in mid_phases:
+        for lo, hi, x, u, dur, bias in mid_phases if lifted else []:
             n = len(x) - 1
             lbx.append(np.minimum(lo[:-1, :3], lo[1:, :3]).reshape(-1))
             ubx.append(np.maximum(hi[:-1, :3], hi[1:, :3]).reshape(-1))

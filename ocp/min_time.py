@@ -55,7 +55,7 @@ from kinopt.core.vehicle import Array, Body, IndexArray
 from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
-from kinopt.ocp.collocation import MIDPOINT_ROWS, hermite_midpoints, hermite_simpson_phase
+from kinopt.ocp.collocation import MIDPOINT_ROWS, hermite_midpoints, hermite_simpson_phase, lifts_midpoints
 from kinopt.ocp.field import field_symbols, scene_field
 from kinopt.ocp.interval_nlp import Stage, interval_nlp
 from kinopt.ocp.nlp_size import NLPShape
@@ -96,6 +96,11 @@ class _ShapeKey:
     solver: OCPSolver = OCPSolver.IPOPT
     moving: MovingShape = MovingShape()  # padded, so that replans with new predictions share the NLP
     field: str = ""  # digest of the meshes' and clouds' distance field (core.geometry.sdf), "" without
+
+    @property
+    def lifted(self) -> bool:
+        """Whether the collocation NLP lifts its midpoint positions (``ocp.collocation.lifts_midpoints``)."""
+        return lifts_midpoints(self.counts, bool(self.field))
 
 
 class IterationCallback(ca.Callback):
@@ -183,6 +188,7 @@ class _Built:
     build_time_s: float
     lock: threading.Lock
     layout: ShootingLayout | None = None
+    lifted: bool = False  # w ends with the midpoint positions (``_hs_layout``)
 
 
 # This module's entries of the process's bounded NLP cache (``ocp.cache``: least recently used first out).
@@ -230,23 +236,21 @@ def ipopt_solver(
     )
 
 
-def _interval_index(N: int) -> IndexArray:
+def _interval_index(N: int, lifted: bool) -> IndexArray:
     """Global indices (22, N) of interval k's local variables [T, x_k, x_k+1, u_k, u_k+1, p_mid_k] in
     w = [T, vec(X), vec(U), vec(P_mid)] (knot-major, then interval-major; ``P_mid`` (N, 3) the lifted
-    midpoint positions)."""
+    midpoint positions); (19, N) without ``p_mid_k`` when not ``lifted``."""
     k = np.arange(N, dtype=np.intp)
     x0, u0, m0 = 1, 1 + 6 * (N + 1), 1 + 9 * (N + 1)
     six, three = np.arange(6, dtype=np.intp)[:, None], np.arange(3, dtype=np.intp)[:, None]
-    return np.vstack(
-        [
-            np.zeros((1, N), dtype=np.intp),
-            x0 + 6 * k + six,
-            x0 + 6 * (k + 1) + six,
-            u0 + 3 * k + three,
-            u0 + 3 * (k + 1) + three,
-            m0 + 3 * k + three,
-        ]
-    )
+    blocks = [
+        np.zeros((1, N), dtype=np.intp),
+        x0 + 6 * k + six,
+        x0 + 6 * (k + 1) + six,
+        u0 + 3 * k + three,
+        u0 + 3 * (k + 1) + three,
+    ]
+    return np.vstack([*blocks, m0 + 3 * k + three] if lifted else blocks)
 
 
 def _build(key: _ShapeKey) -> _Built:
@@ -275,8 +279,9 @@ def _build(key: _ShapeKey) -> _Built:
     # rows (``MIDPOINT_ROWS``): a midpoint clearance row then depends on those three variables (and a body
     # sphere off the centre on the attitude), not on both knots and T, so its Hessian is a 3 x 3 block instead
     # of a dense one over 13 variables per obstacle. Measured on the twelve bench scenes' guide OCPs: 30 %
-    # less solve time in all (lifting the whole midpoint state: 18 %).
-    v, q = ca.SX.sym("v", 22), ca.SX.sym("q", 3)
+    # less solve time in all (lifting the whole midpoint state: 18 %). Not without such rows (key.lifted).
+    lifted = key.lifted
+    v, q = ca.SX.sym("v", 22 if lifted else 19), ca.SX.sym("q", 3)
     T = v[0]
     X = ca.horzcat(v[1:7], v[7:13])
     U = ca.horzcat(v[13:16], v[16:19])
@@ -297,7 +302,7 @@ def _build(key: _ShapeKey) -> _Built:
         field=field_fn,
         field_extra=field_extra,
         tau_next=q[2],
-        p_mid=v[19:22],
+        p_mid=v[19:22] if lifted else None,
     )
     term = weights[0] * phase.reg
     if key.objective is Objective.TIME_ENERGY:
@@ -305,7 +310,8 @@ def _build(key: _ShapeKey) -> _Built:
         # Smoothed |u| (a kink at u = 0 stalls IPOPT); the offset keeps it 0 at rest.
         mag = ca.sqrt(ca.sum1(un * un) + 1e-3) - math.sqrt(1e-3) + weights[1]  # (1, 2)
         term += phase.h * 0.5 * (mag[0] + mag[1])  # trapezoid over the interval
-    g_interval = ca.vertcat(phase.defects, phase.mid_defects, phase.g_mid, *phase.g_obs)
+    mid_rows = [phase.mid_defects] if lifted else []
+    g_interval = ca.vertcat(phase.defects, *mid_rows, phase.g_mid, *phase.g_obs)
     interval = ca.Function("interval", [v, q, P], [g_interval, term])
 
     def interval_parameters(p: Any) -> Any:
@@ -324,11 +330,11 @@ def _build(key: _ShapeKey) -> _Built:
     final = ca.Function("final", [vf, ca.SX.sym("qf", 0), P], [ca.vertcat(*g_final), final_term])
     final_index = np.concatenate([[0], 1 + 6 * N + np.arange(6)]).astype(np.intp)[:, None]
 
-    n_w = 1 + 12 * N + 9
+    n_w = 1 + 9 * (N + 1) + (MIDPOINT_ROWS * N if lifted else 0)
     assembled = interval_nlp(
         n_w,
         int(P.shape[0]),
-        [Stage(interval, _interval_index(N), interval_parameters), Stage(final, final_index)],
+        [Stage(interval, _interval_index(N, lifted), interval_parameters), Stage(final, final_index)],
     )
     callback = IterationCallback(n_w, assembled.n_g, int(P.shape[0]))
     solver = ipopt_solver(
@@ -341,6 +347,7 @@ def _build(key: _ShapeKey) -> _Built:
         int(P.shape[0]),
         time.perf_counter() - t0,
         threading.Lock(),
+        lifted=lifted,
     )
     log.info(
         "built min-time NLP: N=%d, %d vars, %d constraints in %.3f s",
@@ -417,22 +424,25 @@ def _learn_build_rate(build_time_s: float, shape: NLPShape) -> None:
     _BUILD_RATE[shape.field] = rate if rate > old else 0.8 * old + 0.2 * rate
 
 
-def _hs_layout(data: ProblemData) -> tuple[Array, Array, Array]:
+def _hs_layout(data: ProblemData, lifted: bool) -> tuple[Array, Array, Array]:
     """Variable bounds and warm start for w = [T, vec(X), vec(U), vec(P_mid)] (knot-major, then
-    interval-major). A midpoint position takes the looser of its two knots' bounds (the room shrunk by the
-    body; the fixed start is no bound on the first midpoint), and starts on the warm start's Hermite
-    interpolant (its rows hold there, as they did when the midpoint was eliminated)."""
+    interval-major; ``P_mid`` only when ``lifted``). A midpoint position takes the looser of its two knots'
+    bounds (the room shrunk by the body; the fixed start is no bound on the first midpoint), and starts on the
+    warm start's Hermite interpolant (its rows hold there, as they did when the midpoint was eliminated)."""
     N = data.intervals
-    m_lo = np.minimum(data.x_lo[:-1], data.x_lo[1:])[:, :3]
-    m_hi = np.maximum(data.x_hi[:-1], data.x_hi[1:])[:, :3]
-    m0 = hermite_midpoints(data.warm_x, data.warm_u, data.warm_duration * data.tau, data.yaw_bias)[:, :3]
-    lbx = np.concatenate([[1e-3], data.x_lo.reshape(-1), data.u_lo.reshape(-1), m_lo.reshape(-1)])
-    ubx = np.concatenate([[data.t_max], data.x_hi.reshape(-1), data.u_hi.reshape(-1), m_hi.reshape(-1)])
-    w0 = np.concatenate(
-        [[data.warm_duration], data.warm_x.reshape(-1), data.warm_u.reshape(-1), m0.reshape(-1)]
-    )
-    assert lbx.shape == (1 + 12 * N + 9,)
-    return lbx, ubx, w0
+    lo = [np.array([1e-3]), data.x_lo.reshape(-1), data.u_lo.reshape(-1)]
+    hi = [np.array([data.t_max]), data.x_hi.reshape(-1), data.u_hi.reshape(-1)]
+    w0 = [np.array([data.warm_duration]), data.warm_x.reshape(-1), data.warm_u.reshape(-1)]
+    if lifted:
+        h = data.warm_duration * data.tau
+        lo.append(np.minimum(data.x_lo[:-1], data.x_lo[1:])[:, :MIDPOINT_ROWS].reshape(-1))
+        hi.append(np.maximum(data.x_hi[:-1], data.x_hi[1:])[:, :MIDPOINT_ROWS].reshape(-1))
+        w0.append(
+            hermite_midpoints(data.warm_x, data.warm_u, h, data.yaw_bias)[:, :MIDPOINT_ROWS].reshape(-1)
+        )
+    lbx, ubx, w = np.concatenate(lo), np.concatenate(hi), np.concatenate(w0)
+    assert lbx.shape == (1 + 9 * (N + 1) + (MIDPOINT_ROWS * N if lifted else 0),)
+    return lbx, ubx, w
 
 
 _Arrays = tuple[Array, Array, Array, Array, Array, Array]  # lbx, ubx, w0, lbg, ubg, p
@@ -456,12 +466,13 @@ def _arrays(built: _Built, data: ProblemData, final_yaw: bool) -> _Arrays:
     if built.layout is not None:
         return shooting_arrays(data, built.layout)
     N = data.intervals
-    lbx, ubx, w0 = _hs_layout(data)
-    # Rows interval by interval (``_build``): defects, midpoint rows, pitch +- bulge, speed +- bulge,
-    # clearances; then the goal ball and the final yaw.
+    lbx, ubx, w0 = _hs_layout(data, built.lifted)
+    # Rows interval by interval (``_build``): defects, the lifted midpoint's rows, pitch +- bulge, speed +-
+    # bulge, clearances; then the goal ball and the final yaw.
     th, sp, n_obs = data.theta_max, data.speed_max, built.obs_rows
-    lo = np.concatenate([np.zeros(6 + MIDPOINT_ROWS), [-th, -th, -sp, -sp], np.zeros(n_obs)])
-    hi = np.concatenate([np.zeros(6 + MIDPOINT_ROWS), [th, th, sp, sp], np.full(n_obs, np.inf)])
+    eq = np.zeros(6 + (MIDPOINT_ROWS if built.lifted else 0))
+    lo = np.concatenate([eq, [-th, -th, -sp, -sp], np.zeros(n_obs)])
+    hi = np.concatenate([eq, [th, th, sp, sp], np.full(n_obs, np.inf)])
     lbg = np.concatenate([np.tile(lo, N), [-np.inf], [0.0] if final_yaw else []])
     ubg = np.concatenate([np.tile(hi, N), [0.0], [np.inf] if final_yaw else []])
     return lbx, ubx, w0, lbg, ubg, data.parameters

@@ -67,7 +67,11 @@ STRUCTURED_MARGIN = 1.1
 PER_INTERVAL_ASSEMBLY = 300  # instruction-equivalents of assembly per interval (build time)
 LOCAL_VARIABLES = 22  # one interval's: T, two knots' states and controls, the midpoint's position
 DYNAMICS_ROWS = 13  # one interval's defects (6), the midpoint's position (3), pitch and speed (4)
-DYNAMICS_ENTRIES = 110  # Jacobian nonzeros of one interval's defects, midpoint, pitch and speed rows
+DYNAMICS_ENTRIES = 110
+# Without a lifted midpoint (``NLPShape.lifted``) an interval has its position's variables and rows fewer, and
+# their Jacobian entries.
+MIDPOINT_VARIABLES = 3
+MIDPOINT_ENTRIES = 30  # Jacobian nonzeros of one interval's defects, midpoint, pitch and speed rows
 CLEARANCE_ENTRIES = 12  # per clearance row: a knot's or midpoint's position and the attitude they depend on
 CLEARANCE_ENTRIES_CENTRED = 4  # per clearance row of a body of one sphere at its centre: the position
 
@@ -122,6 +126,12 @@ class NLPShape:
             field=field,
             structured=structured,
         )
+
+    @property
+    def lifted(self) -> bool:
+        """Whether the NLP lifts its midpoint positions: as ``ocp.collocation.lifts_midpoints`` (a test keeps
+        them equal), with static obstacles or a distance field."""
+        return sum(self.statics) > 0 or self.field
 
     @property
     def points(self) -> int:
@@ -181,17 +191,22 @@ class NLPShape:
         """Constraint rows of one interval: :data:`DYNAMICS_ROWS`, and the clearance rows of its two checked
         points (every body sphere against every obstacle and the field)."""
         obstacles = sum(self.statics) + self.moving_spheres + self.moving_boxes + (1 if self.field else 0)
-        return DYNAMICS_ROWS + 2 * self.body_spheres * obstacles
+        return self._dynamics_rows + 2 * self.body_spheres * obstacles
+
+    @property
+    def _dynamics_rows(self) -> int:
+        return DYNAMICS_ROWS if self.lifted else DYNAMICS_ROWS - MIDPOINT_VARIABLES
 
     @property
     def entries(self) -> int:
         """A structured NLP's assembled entries (Jacobian nonzeros plus twice the Hessian's), at most: per
         interval :data:`DYNAMICS_ENTRIES` for its :data:`DYNAMICS_ROWS`, :data:`CLEARANCE_ENTRIES`
         (:data:`CLEARANCE_ENTRIES_CENTRED`) per clearance row, and a dense Hessian block."""
-        v = LOCAL_VARIABLES
-        clearance_rows = self.rows_per_interval - DYNAMICS_ROWS
+        v = LOCAL_VARIABLES if self.lifted else LOCAL_VARIABLES - MIDPOINT_VARIABLES
+        dynamics = DYNAMICS_ENTRIES if self.lifted else DYNAMICS_ENTRIES - MIDPOINT_ENTRIES
+        clearance_rows = self.rows_per_interval - self._dynamics_rows
         per_row = CLEARANCE_ENTRIES_CENTRED if self.centred else CLEARANCE_ENTRIES
-        return self.intervals * (DYNAMICS_ENTRIES + per_row * clearance_rows + v * (v + 1))
+        return self.intervals * (dynamics + per_row * clearance_rows + v * (v + 1))
 
     @property
     def instructions(self) -> int:

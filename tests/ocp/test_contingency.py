@@ -226,7 +226,7 @@ def test_an_unweighted_epigraph_variable_is_fixed_and_a_weighted_one_free(plain)
         ocp = ContingencyOCP(pb, ContingencyOptions(mode, 0.2), OCPOptions())
         warm = ocp._warm_start(traj, verifier, {})
         limits = ocp._limits(warm)
-        lbx, ubx, w0 = ocp._variables(warm, limits)
+        lbx, ubx, w0 = ocp._variables(warm, limits, False)
         latest = warm.tc + max(warm.intact_s, *(w[2] for w in warm.broken.values()))
         if mode is ContingencyMode.WORST_CASE:
             assert (lbx[-1], ubx[-1]) == (0.0, np.inf) and w0[-1] == pytest.approx(latest)
@@ -236,19 +236,27 @@ def test_an_unweighted_epigraph_variable_is_fixed_and_a_weighted_one_free(plain)
             assert lbx[-1] == ubx[-1] == w0[-1] >= ubx[0] + t_max_b - 1e-9
 
 
-def test_the_contingency_nlps_midpoints_are_lifted_onto_each_phases_interpolant(plain):
-    """Every phase's midpoint positions are variables of their own, before the epigraph variable: three
-    equality rows per interval, zero at the warm start (its midpoints on each phase's Hermite interpolant), and
-    moving the midpoints moves exactly those rows."""
+def test_the_contingency_nlps_midpoints_are_lifted_onto_each_phases_interpolant():
+    """With static obstacles every phase's midpoint positions are variables of their own, before the epigraph
+    variable: three equality rows per interval, zero at the warm start (its midpoints on each phase's Hermite
+    interpolant), and moving the midpoints moves exactly those rows. Without obstacles nothing is lifted."""
+    from kinopt.core.geometry.scene import Cylinder
     from kinopt.ocp import contingency
 
-    pb, traj = plain
+    base = rope_problem()
+    pb = dataclasses.replace(
+        base, scene=dataclasses.replace(base.scene, obstacles=(Cylinder((7.0, 1.0), 0.3, 0.0, 3.0),))
+    )
+    res = plan(pb, PlanOptions(seed=0, budget_s=30, starts=("guide",), seed_budget_after_ocp_s=0.0))
+    assert res.status is PlanStatus.OPTIMAL and res.trajectory is not None, res.reason
     ocp = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions())
-    warm = ocp._warm_start(traj, Verifier(pb), {})
+    warm = ocp._warm_start(res.trajectory, Verifier(pb), {})
     limits = ocp._limits(warm)
-    key = contingency._Key(warm.n0, warm.nb, (0, 0, 0), pb.vehicle.body, 100, 1e-6)
+    key = contingency._Key(warm.n0, warm.nb, (0, 0, 1), pb.vehicle.body, 100, 1e-6)
+    assert key.lifted and not dataclasses.replace(key, counts=(0, 0, 0)).lifted
     built, _ = contingency._get(key)
-    lbx, ubx, w0 = ocp._variables(warm, limits)
+    lbx, ubx, w0 = ocp._variables(warm, limits, True)
+    assert len(w0) == built.n_w
     lbg, ubg = contingency._constraint_limits(built, limits)
     p = ocp._parameters(warm, limits, contingency.moving_shape(pb.scene), None)
     g_fn = built.solver.get_function("nlp_g")
@@ -263,3 +271,5 @@ def test_the_contingency_nlps_midpoints_are_lifted_onto_each_phases_interpolant(
     w[block] += np.tile([0.1, -0.2, 0.0], intervals)
     g = np.asarray(g_fn(w, p)).ravel()
     np.testing.assert_allclose(g[rows] - g0[rows], np.tile([0.1, -0.2, 0.0], intervals), atol=1e-12)
+    unlifted, _ = contingency._get(dataclasses.replace(key, counts=(0, 0, 0)))
+    assert len(unlifted.midpoint_rows) == 0 and unlifted.n_w == built.n_w - 3 * intervals

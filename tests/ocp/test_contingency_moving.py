@@ -34,20 +34,18 @@ BALL = MovingObstacle((8.4, 10.4), ((7.5, 1.0, 1.5), (7.5, 5.0, 1.5)), radius=0.
 # their distance, not their slower time: the NLP 27 % smaller; arrivals within 0.4 %), and the nominal mode's
 # once more when its broken branches' weight went from 1 % to 10 % (the broken branches 3 ms shorter, the
 # nominal arrival 4e-7 s later), and the worst case's when its tie-break weight went from 1 % to 10 % (the latest
-# arrival 6.6 ms later, 11.3958 s, the intact one 0.10 s sooner, 15 IPOPT iterations instead of 20). Both
-# re-recorded when the midpoint positions became variables of their own (ocp.collocation): the same optimum,
-# every figure within 5e-8 s of the values before.
+# arrival 6.6 ms later, 11.3958 s, the intact one 0.10 s sooner, 15 IPOPT iterations instead of 20).
 STATIC_PLAIN_S = 8.72344955038464
 STATIC = {  # mode: crossing time, branch durations (intact, plus, minus), nominal duration [s]
     ContingencyMode.NOMINAL: (  # re-recorded when the nominal broken weight went from 1 % to 10 %
-        5.211460227115133,
-        (3.919470849407267, 6.193678426451795, 6.19367842645179),
-        9.1309310765224,
+        5.211460227153439,
+        (3.9194708494047283, 6.193678426645119, 6.193678426645115),
+        9.130931076558166,
     ),
     ContingencyMode.WORST_CASE: (  # re-recorded when the worst case's tie-break weight went from 1 % to 10 %
-        5.189431037043914,
-        (3.9418134644349494, 6.206376868588304, 6.206376868588304),
-        9.131244501478863,
+        5.189431061701183,
+        (3.9418134819517654, 6.206376853879537, 6.206376853879537),
+        9.131244543652947,
     ),
 }
 

@@ -250,6 +250,8 @@ def test_the_lifted_midpoint_is_the_interpolants_and_its_clearance_row_reads_it(
     interval tie each to the Hermite interpolant of its knots, and the midpoint's clearance row reads it. At
     the warm start (midpoints on the interpolant) those rows are zero; moving one midpoint by d moves exactly
     its interval's three rows by d, and moving it into the pillar makes its clearance row negative."""
+    from dataclasses import replace
+
     from kinopt.core.geometry.grid import lower_bound
     from kinopt.ocp.bounds import problem_data
     from kinopt.ocp.collocation import MIDPOINT_ROWS
@@ -260,6 +262,7 @@ def test_the_lifted_midpoint_is_the_interpolants_and_its_clearance_row_reads_it(
     warm = guide_warm_start(pb, lower_bound(pb).path)
     ocp, n = MinTimeOCP(pb), 20
     key = ocp._key(ocp.options.solver, n)
+    assert key.lifted and not replace(key, counts=(0, 0, 0)).lifted  # nothing to lift without obstacles
     built, _ = min_time._get(key)
     data = problem_data(pb, ocp.options, 0, warm, n, None)
     lbx, ubx, w0, lbg, ubg, p = min_time._arrays(built, data, key.final_yaw)

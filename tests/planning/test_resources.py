@@ -327,6 +327,16 @@ def test_the_escape_constants_are_the_escape_planners() -> None:
     assert opt.candidates + 1 == ESCAPE_CANDIDATES and opt.step_s == ESCAPE_STEP_S
 
 
+def test_the_size_models_lifted_midpoints_are_the_ocps() -> None:
+    from kinopt.ocp.collocation import lifts_midpoints
+
+    for counts in [(0, 0, 0), (1, 0, 0), (0, 2, 0), (0, 0, 3)]:
+        for field in (False, True):
+            shape = nlp_size.NLPShape(40, statics=counts, field=field)
+            assert shape.lifted == lifts_midpoints(counts, field)
+    assert not nlp_size.NLPShape(40, moving_spheres=4, waypoints=8).lifted  # moving rows use the chord
+
+
 def test_the_nlp_padding_is_the_ocps() -> None:
     assert nlp_size.WAYPOINT_PADS == obstacles.WAYPOINT_PADS
     assert nlp_size.MOVING_COUNT_PAD == obstacles.MOVING_COUNT_PAD
