@@ -113,10 +113,10 @@ def test_concurrent_use_keeps_both_bounds() -> None:
 # --- the process's NLP cache ------------------------------------------------------------------------------------
 @pytest.fixture
 def bounded() -> Iterator[None]:
-    """The NLP cache emptied, and its bounds restored afterwards."""
+    """The NLP cache emptied (every kind of NLP: whichever tests ran before), and its bounds restored
+    afterwards."""
     st = NLP_CACHE.stats()
-    min_time.clear_cache()
-    contingency.NLP_CACHE.discard(lambda k: isinstance(k, contingency._Key))
+    NLP_CACHE.discard(lambda _k: True)
     yield
     configure_nlp_cache(st.max_entries, st.max_bytes)
     min_time.clear_cache()
