@@ -39,7 +39,7 @@ from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import _body_speed, problem_data
 from kinopt.ocp.cache import cached_nlp
-from kinopt.ocp.collocation import hermite_midpoints, hermite_simpson_phase, lifts_midpoints
+from kinopt.ocp.collocation import hermite_simpson_phase
 from kinopt.ocp.field import field_parameters, field_symbols, scene_field
 from kinopt.ocp.min_time import IterationCallback, ipopt_solver
 from kinopt.ocp.nlp_size import NLPShape
@@ -69,11 +69,6 @@ class _Key:
     tol: float
     moving: MovingShape = MovingShape()
     field: str = ""  # digest of the meshes' and clouds' distance field (ocp.field), "" without
-
-    @property
-    def lifted(self) -> bool:
-        """Whether the NLP lifts its midpoint positions (``ocp.collocation.lifts_midpoints``)."""
-        return lifts_midpoints(self.counts, bool(self.field))
 
 
 @dataclass
@@ -141,12 +136,7 @@ def _build(key: _Key) -> _Built:
     XD, UD = ca.SX.sym("XD", 6, nd + 1), ca.SX.sym("UD", 3, nd + 1)
     XRr, URr = ca.SX.sym("XR", 6, nr), ca.SX.sym("UR", 3, nr)
     XR, UR = ca.horzcat(XD[:, nd], XRr), ca.horzcat(UD[:, nd], URr)
-    # Each phase's midpoint positions as variables of their own, last in w (as in ocp.min_time), when rows
-    # at the midpoints read them (key.lifted).
-    PD: Any = ca.SX.sym("PD", 3, nd) if key.lifted else None
-    PR: Any = ca.SX.sym("PR", 3, nr) if key.lifted else None
-    mids = [ca.vec(PD), ca.vec(PR)] if key.lifted else []
-    w = ca.vertcat(Td, ca.vec(XD), ca.vec(UD), Tr, ca.vec(XRr), ca.vec(URr), *mids)
+    w = ca.vertcat(Td, ca.vec(XD), ca.vec(UD), Tr, ca.vec(XRr), ca.vec(URr))
 
     g: list[Any] = []
     lo: list[float] = []
@@ -161,9 +151,9 @@ def _build(key: _Key) -> _Built:
         tags.extend([tag] * m)
 
     reg = 0
-    for name, X, U, T, tau, mov, t_off, p_mid in (
-        ("d", XD, UD, Td, tau_d, mov_d, 0.0, PD),
-        ("r", XR, UR, Tr, tau_r, mov_r, Td, PR),
+    for name, X, U, T, tau, mov, t_off in (
+        ("d", XD, UD, Td, tau_d, mov_d, 0.0),
+        ("r", XR, UR, Tr, tau_r, mov_r, Td),
     ):
         ph = hermite_simpson_phase(
             X,
@@ -181,12 +171,9 @@ def _build(key: _Key) -> _Built:
             t_off,
             field_fn,
             field_extra,
-            p_mid=p_mid,
         )
         n = int(ph.x_mid.shape[1])
         add(ph.defects, 0.0, 0.0)
-        if ph.mid_defects is not None:
-            add(ph.mid_defects, 0.0, 0.0)
         add(ph.g_mid[: 2 * n], 0.0, 0.0, "theta")
         add(ph.g_mid[2 * n :], 0.0, 0.0, f"speed_{name}")
         for blk in ph.g_obs:
@@ -328,22 +315,6 @@ class RecoveryOCP:
                 r_data.warm_u[1:].ravel(),
             ]
         )
-        if key.lifted:
-            # The midpoints on each phase's warm Hermite interpolant, bounded as their knots' positions.
-            xr_lo = np.vstack([xd_lo[nd], r_data.x_lo[1:]])
-            xr_hi = np.vstack([xd_hi[nd], r_data.x_hi[1:]])
-            xr_w = np.vstack([d_data.warm_x[nd], r_data.warm_x[1:]])
-            ur_w = np.vstack([d_data.warm_u[nd], r_data.warm_u[1:]])
-            phases = (
-                (xd_lo, xd_hi, d_data.warm_x, d_data.warm_u, brake.duration),
-                (xr_lo, xr_hi, xr_w, ur_w, rest.duration),
-            )
-            bias = vehicle.yaw_bias(s)
-            for x_lo, x_hi, xw, uw, dur in phases:
-                n = len(xw) - 1
-                lbx = np.concatenate([lbx, np.minimum(x_lo[:-1, :3], x_lo[1:, :3]).ravel()])
-                ubx = np.concatenate([ubx, np.maximum(x_hi[:-1, :3], x_hi[1:, :3]).ravel()])
-                w0 = np.concatenate([w0, hermite_midpoints(xw, uw, np.full(n, dur / n), bias)[:, :3].ravel()])
         w0 = np.clip(w0, lbx, ubx)
         assert lbx.shape == (built.n_w,)
         lbg, ubg = built.lbg.copy(), built.ubg.copy()
