@@ -607,13 +607,9 @@ class ContingencyOCP:
         x_lo0[n0, 5], x_hi0[n0, 5] = -broken.speed_max, broken.speed_max  # the crossing: broken bound
         lbx: list[Array] = [np.array([1e-3]), x_lo0.reshape(-1), intact.u_lo.reshape(-1)]
         ubx: list[Array] = [np.array([intact.t_max]), x_hi0.reshape(-1), intact.u_hi.reshape(-1)]
-        w0: list[Array] = [
-            np.array([tc]),
-            warm.x0.reshape(-1),
-            np.clip(warm.u0, intact.u_lo, intact.u_hi).reshape(-1),
-        ]
-        t_max_b = max(10.0 * max(warm.guide.duration, *(w[2] for w in warm.broken.values())), 1.0)
         u0w = np.clip(warm.u0, intact.u_lo, intact.u_hi)
+        w0: list[Array] = [np.array([tc]), warm.x0.reshape(-1), u0w.reshape(-1)]
+        t_max_b = max(10.0 * max(warm.guide.duration, *(w[2] for w in warm.broken.values())), 1.0)
         mid_phases = [(x_lo0, x_hi0, warm.x0, u0w, tc, 0.0)]
         eps = self.problem.vehicle.broken.eps_psi
         for _name, sign in BRANCHES:

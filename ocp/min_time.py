@@ -278,8 +278,9 @@ def _build(key: _ShapeKey) -> _Built:
     # tau_k+1]. The midpoint's position is a variable of its own, tied to the Hermite interpolant by three
     # rows (``MIDPOINT_ROWS``): a midpoint clearance row then depends on those three variables (and a body
     # sphere off the centre on the attitude), not on both knots and T, so its Hessian is a 3 x 3 block instead
-    # of a dense one over 13 variables per obstacle. Measured on the twelve bench scenes' guide OCPs: 30 %
-    # less solve time in all (lifting the whole midpoint state: 18 %). Not without such rows (key.lifted).
+    # of a dense one over 13 variables per obstacle. Measured (bench.ocp, the twelve scenes' guide OCPs): 18 %
+    # less solve time in sum, the maze 37 %; lifting the whole midpoint state was slower. Not without such
+    # rows (key.lifted).
     lifted = key.lifted
     v, q = ca.SX.sym("v", 22 if lifted else 19), ca.SX.sym("q", 3)
     T = v[0]
