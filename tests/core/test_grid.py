@@ -109,3 +109,68 @@ def test_a_grid_keeps_each_shortest_path_and_hands_out_copies():
     sealed = Scene(Room((0, 0, 0), (10, 5, 3)), (Box((5.0, 2.5, 1.5), (0.4, 5.0, 3.0)),))
     cut = OccupancyGrid(sealed, 0.2)
     assert cut.shortest_path(a, b) is None and cut.shortest_path(a, b) is None
+
+
+def _every_sample_free(g: OccupancyGrid, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The free test by its definition: every sample a quarter cell apart keeps the threshold."""
+    n = max(2, int(np.ceil(np.linalg.norm(b - a, axis=1).max() / (0.25 * g.resolution))) + 1)
+    s = np.linspace(0.0, 1.0, n)[None, :, None]
+    pts = a[:, None, :] + s * (b - a)[:, None, :]
+    return np.all(g._clearance(pts, g.threshold) >= g.threshold, axis=1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_free_segment_test_answers_as_evaluating_every_sample(seed):
+    """segment_free evaluates every 8th sample first and proves the rest by the clearance's Lipschitz bound
+    where it can: the answers are those of evaluating every sample, for long and short segments, across walls,
+    between near and far obstacles, and for segments that graze an obstacle at the threshold."""
+    from kinopt.core.geometry.scene import Cylinder, Sphere
+
+    rng = np.random.default_rng(seed)
+    scene = Scene(
+        Room((0, 0, 0), (12, 6, 3)),
+        (
+            Box((4.0, 2.0, 1.5), (0.2, 4.0, 3.0)),
+            Box((8.0, 4.0, 1.5), (0.2, 4.0, 3.0)),
+            Cylinder((6.0, 1.0), 0.3, 0.0, 3.0),
+            Sphere((10.0, 3.0, 1.5), 0.5),
+        ),
+    )
+    g = OccupancyGrid(scene, 0.2)
+    a = rng.uniform((0, 0, 0), (12, 6, 3), size=(300, 3))
+    b = a + rng.normal(size=(300, 3)) * rng.choice([0.2, 1.0, 5.0], size=(300, 1))
+    # Segments that graze the sphere's inflated surface, from just inside to just outside it, from starts
+    # that put the samples at every phase: where the coarse samples all pass and a fine one fails, only the
+    # fine test can answer.
+    r = 0.5 + g.threshold
+    off = rng.uniform(-0.02, 0.002, size=200)
+    x0 = 8.6 + rng.uniform(0.0, 0.3, size=200)
+    a = np.vstack([a, np.column_stack([x0, 3.0 + r + off, np.full(200, 1.5)])])
+    b = np.vstack([b, np.column_stack([x0 + 2.8, 3.0 + r + off, np.full(200, 1.5)])])
+    fast = g.segment_free(a, b)
+    brute = _every_sample_free(g, a, b)
+    assert np.array_equal(fast, brute)
+    assert fast.any() and not fast.all()
+    assert fast[-200:].any() and not fast[-200:].all()
+
+
+def test_the_free_segment_tests_lipschitz_proof_is_exact_at_slope_one():
+    """A clearance with slope exactly 1 and a dip just below the threshold between two coarse samples (a V,
+    as far from the coarse samples as a distance allows): the proof must not cover the dip. Any looser proof
+    (a larger margin than the clearance's excess) calls the segment free."""
+    g = OccupancyGrid(Scene(Room((0, 0, 0), (10, 4, 3)), ()), 0.2)
+    thr = g.threshold
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        x0, delta = rng.uniform(1.0, 9.0), rng.uniform(1e-4, 0.01)
+
+        def v_shape(pts: np.ndarray, cap: float, x0: float = x0, delta: float = delta) -> np.ndarray:
+            return thr + np.abs(pts[..., 0] - x0) - delta
+
+        g._clearance = v_shape  # type: ignore[method-assign]
+        a, b = np.array([[0.5, 2.0, 1.5]]), np.array([[9.5, 2.0, 1.5]])
+        assert np.array_equal(g.segment_free(a, b), _every_sample_free(g, a, b))
+        # Lifted clear of the threshold, the same segment is free without a fine sample: the V's excess
+        # proves it all.
+        g._clearance = lambda pts, cap, f=v_shape: f(pts, cap) + 0.02  # type: ignore[method-assign]
+        assert g.segment_free(a, b)[0]
