@@ -31,6 +31,7 @@ from kinopt.core.vehicle import Array, IndexArray
 _OFFSETS = np.array([o for o in product((-1, 0, 1), repeat=3) if o > (0, 0, 0)])  # 13 of the 26 neighbours
 _SEGMENT_POINTS = 1 << 18  # most points one free test samples at once (6 MB per coordinate)
 _COARSE = 8  # every 8th sample of a free test first (segment_free)
+_DIRECT_POINTS = 4096  # a free test of at most this many samples evaluates them all at once
 _LIPSCHITZ_SLACK_M = 1e-9  # what a proof by the clearance's Lipschitz bound leaves for round-off [m]
 # Grids of the static scenes planned in lately (OccupancyGrid.shared): a known lab is planned in many times.
 SHARED_GRIDS = 8
@@ -183,36 +184,45 @@ class OccupancyGrid:
 
         The answer is that of evaluating every sample, for less: the clearance is 1-Lipschitz (a signed
         distance, or a lower bound of one), so every :data:`_COARSE`-th sample decides first. One below the
-        threshold rejects its segment; one above it by ``c`` proves every sample within ``c`` of it, and only
-        the samples no coarse one proves are evaluated (on a long segment in open space, none)."""
+        threshold rejects its segment; between two that keep it, with excesses ``c1`` and ``c2``, every sample
+        is proven when the two reach across the gap (``c1 + c2 >= gap``), and only the gaps they do not span
+        are sampled finely (on a long segment in open space, none)."""
         a, b = np.atleast_2d(a), np.atleast_2d(b)
         lengths = np.linalg.norm(b - a, axis=1)
         length = lengths.max(initial=0.0)
         n = max(2, int(math.ceil(length / (0.25 * self.resolution))) + 1)
         s = np.linspace(0.0, 1.0, n)
+        thr = self.threshold
+        if (
+            len(a) * n <= _DIRECT_POINTS
+        ):  # a small test: every sample at once costs less than the proof's steps
+            pts = a[:, None, :] + s[None, :, None] * (b - a)[:, None, :]
+            direct: Array = np.all(self._clearance(pts, thr) >= thr, axis=1)
+            return direct
         coarse = np.unique(np.concatenate([np.arange(0, n, _COARSE), [n - 1]]))
-        # Each sample's coarse neighbours (left and right) and its distance to them, in samples.
-        right = np.minimum(np.searchsorted(coarse, np.arange(n)), len(coarse) - 1)
-        left = np.maximum(right - (coarse[right] > np.arange(n)), 0)
-        to_left, to_right = np.arange(n) - coarse[left], coarse[right] - np.arange(n)
+        gaps = np.diff(coarse)  # samples from one coarse sample to the next
+        inner = np.arange(1, _COARSE)  # a gap's interior samples, as offsets from its left end
         # In chunks of segments: m long segments at a fine step would otherwise sample m * n points at once
         # (gigabytes in a long room), while the answer needs only one row at a time.
         rows = max(1, _SEGMENT_POINTS // len(coarse))
         out = np.empty(len(a), dtype=bool)
-        thr = self.threshold
         for i in range(0, len(a), rows):
             aa, bb = a[i : i + rows], b[i : i + rows]
             d = bb - aa
             c = self._clearance(aa[:, None, :] + s[coarse][None, :, None] * d[:, None, :], thr)
             ok = np.all(c >= thr, axis=1)
-            step = lengths[i : i + rows, None] / (n - 1)  # [m] between samples
-            margin = c - thr - _LIPSCHITZ_SLACK_M
-            proven = (to_left * step <= margin[:, left]) | (to_right * step <= margin[:, right])
-            rest_r, rest_k = np.nonzero(~proven & ok[:, None])
-            for j in range(0, len(rest_r), _SEGMENT_POINTS):
-                rr, kk = rest_r[j : j + _SEGMENT_POINTS], rest_k[j : j + _SEGMENT_POINTS]
-                pts = aa[rr] + s[kk, None] * d[rr]
-                ok[rr[self._clearance(pts, thr) < thr]] = False
+            if len(gaps):
+                step = lengths[i : i + rows, None] / (n - 1)  # [m] between samples
+                excess = c - thr - _LIPSCHITZ_SLACK_M
+                spanned = excess[:, :-1] + excess[:, 1:] >= gaps * step
+                r, j = np.nonzero(~spanned & ok[:, None])
+                if len(r):
+                    k = coarse[j][:, None] + inner  # (gaps, _COARSE - 1) sample indices
+                    keep = inner < gaps[j][:, None]
+                    rr, kk = np.broadcast_to(r[:, None], k.shape)[keep], k[keep]
+                    for lo in range(0, len(rr), _SEGMENT_POINTS):
+                        r1, k1 = rr[lo : lo + _SEGMENT_POINTS], kk[lo : lo + _SEGMENT_POINTS]
+                        ok[r1[self._clearance(aa[r1] + s[k1, None] * d[r1], thr) < thr]] = False
             out[i : i + rows] = ok
         return out
 

@@ -119,13 +119,17 @@ def _every_sample_free(g: OccupancyGrid, a: np.ndarray, b: np.ndarray) -> np.nda
     return np.all(g._clearance(pts, g.threshold) >= g.threshold, axis=1)
 
 
+@pytest.mark.parametrize("direct", [0, 4096])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_the_free_segment_test_answers_as_evaluating_every_sample(seed):
+def test_the_free_segment_test_answers_as_evaluating_every_sample(seed, direct, monkeypatch):
     """segment_free evaluates every 8th sample first and proves the rest by the clearance's Lipschitz bound
-    where it can: the answers are those of evaluating every sample, for long and short segments, across walls,
-    between near and far obstacles, and for segments that graze an obstacle at the threshold."""
+    where it can (small tests, up to ``_DIRECT_POINTS`` samples, evaluate them all): the answers are those of
+    evaluating every sample, for long and short segments, across walls, between near and far obstacles, and for
+    segments that graze an obstacle at the threshold."""
+    from kinopt.core.geometry import grid as grid_module
     from kinopt.core.geometry.scene import Cylinder, Sphere
 
+    monkeypatch.setattr(grid_module, "_DIRECT_POINTS", direct)
     rng = np.random.default_rng(seed)
     scene = Scene(
         Room((0, 0, 0), (12, 6, 3)),
@@ -154,10 +158,13 @@ def test_the_free_segment_test_answers_as_evaluating_every_sample(seed):
     assert fast[-200:].any() and not fast[-200:].all()
 
 
-def test_the_free_segment_tests_lipschitz_proof_is_exact_at_slope_one():
+def test_the_free_segment_tests_lipschitz_proof_is_exact_at_slope_one(monkeypatch):
     """A clearance with slope exactly 1 and a dip just below the threshold between two coarse samples (a V,
     as far from the coarse samples as a distance allows): the proof must not cover the dip. Any looser proof
     (a larger margin than the clearance's excess) calls the segment free."""
+    from kinopt.core.geometry import grid as grid_module
+
+    monkeypatch.setattr(grid_module, "_DIRECT_POINTS", 0)  # the proof, not the direct test
     g = OccupancyGrid(Scene(Room((0, 0, 0), (10, 4, 3)), ()), 0.2)
     thr = g.threshold
     rng = np.random.default_rng(5)
