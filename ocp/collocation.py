@@ -22,16 +22,20 @@ import numpy as np
 from kinopt.core.vehicle import Array, Body, dynamics
 from kinopt.ocp.field import field_rows
 from kinopt.ocp.model import body_sphere_centers, f_casadi
+from kinopt.ocp.nlp_size import lifts_midpoints
 from kinopt.ocp.obstacles import MovingShape, clearance_constraints, moving_constraints
 
 MIDPOINT_ROWS = 3  # a lifted midpoint's rows (and variables): its position
 
-
-def lifts_midpoints(counts: tuple[int, int, int], field: bool) -> bool:
-    """Whether an NLP lifts its midpoint positions (``p_mid``): when it has rows at the midpoints that read
-    them, against static obstacles (``counts``: spheres, boxes, cylinders) or a distance field. Without those
-    the lifted variables and rows only enlarge the NLP (moving obstacles' rows use the knots' chord)."""
-    return sum(counts) > 0 or field
+__all__ = [
+    "MIDPOINT_ROWS",
+    "PhaseExpr",
+    "hermite_midpoints",
+    "hermite_simpson_phase",
+    "lifted_midpoints",
+    "lifts_midpoints",
+    "midpoint_slack",
+]
 
 
 @dataclass
@@ -163,3 +167,16 @@ def hermite_midpoints(X: Array, U: Array, h: Array, yaw_bias: float) -> Array:
     over intervals of lengths ``h`` (N,) [s], the lifted midpoints' warm start (their rows then hold)."""
     F = dynamics(X, U, 1.0, yaw_bias)
     return np.asarray(0.5 * (X[:-1] + X[1:]) + (h[:, None] / 8) * (F[:-1] - F[1:]), dtype=float)
+
+
+def lifted_midpoints(
+    x_lo: Array, x_hi: Array, X: Array, U: Array, h: Array, yaw_bias: float
+) -> tuple[Array, Array, Array]:
+    """One phase's lifted midpoint positions, flat (3N,) as in ``vec(P_mid)``: their bounds, the looser of
+    their two knots' position bounds ``x_lo``, ``x_hi`` (N + 1, 6) (a fixed start is no bound on the first),
+    and their warm start on the Hermite interpolant of knots ``X`` (N + 1, 6), controls ``U`` (N + 1, 3) and
+    interval lengths ``h`` (N,) [s] (their rows hold there)."""
+    k = MIDPOINT_ROWS
+    lo = np.minimum(x_lo[:-1, :k], x_lo[1:, :k]).reshape(-1)
+    hi = np.maximum(x_hi[:-1, :k], x_hi[1:, :k]).reshape(-1)
+    return lo, hi, hermite_midpoints(X, U, h, yaw_bias)[:, :k].reshape(-1)

@@ -57,7 +57,7 @@ from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import Verifier, gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, _body_speed, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
-from kinopt.ocp.collocation import hermite_midpoints, hermite_simpson_phase, lifts_midpoints
+from kinopt.ocp.collocation import hermite_simpson_phase, lifted_midpoints, lifts_midpoints
 from kinopt.ocp.field import field_parameters, field_symbols, scene_field
 from kinopt.ocp.min_time import IterationCallback, ipopt_solver
 from kinopt.ocp.nlp_size import NLPShape
@@ -626,10 +626,10 @@ class ContingencyOCP:
             lo_b, hi_b = np.vstack([x_lo0[n0], xl]), np.vstack([x_hi0[n0], xh])
             mid_phases.append((lo_b, hi_b, xb, ub, dur, sign * eps))
         for lo, hi, x, u, dur, bias in mid_phases if lifted else []:
-            n = len(x) - 1
-            lbx.append(np.minimum(lo[:-1, :3], lo[1:, :3]).reshape(-1))
-            ubx.append(np.maximum(hi[:-1, :3], hi[1:, :3]).reshape(-1))
-            w0.append(hermite_midpoints(x, u, np.full(n, dur / n), bias)[:, :3].reshape(-1))
+            m_lo, m_hi, m0 = lifted_midpoints(lo, hi, x, u, np.full(len(x) - 1, dur / (len(x) - 1)), bias)
+            lbx.append(m_lo)
+            ubx.append(m_hi)
+            w0.append(m0)
         if self.options.weights()[4] > 0.0:
             lbx.append(np.array([0.0]))
             ubx.append(np.array([np.inf]))

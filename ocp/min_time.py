@@ -55,7 +55,7 @@ from kinopt.core.vehicle import Array, Body, IndexArray
 from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
-from kinopt.ocp.collocation import MIDPOINT_ROWS, hermite_midpoints, hermite_simpson_phase, lifts_midpoints
+from kinopt.ocp.collocation import MIDPOINT_ROWS, hermite_simpson_phase, lifted_midpoints, lifts_midpoints
 from kinopt.ocp.field import field_symbols, scene_field
 from kinopt.ocp.interval_nlp import Stage, interval_nlp
 from kinopt.ocp.nlp_size import NLPShape
@@ -436,11 +436,10 @@ def _hs_layout(data: ProblemData, lifted: bool) -> tuple[Array, Array, Array]:
     w0 = [np.array([data.warm_duration]), data.warm_x.reshape(-1), data.warm_u.reshape(-1)]
     if lifted:
         h = data.warm_duration * data.tau
-        lo.append(np.minimum(data.x_lo[:-1], data.x_lo[1:])[:, :MIDPOINT_ROWS].reshape(-1))
-        hi.append(np.maximum(data.x_hi[:-1], data.x_hi[1:])[:, :MIDPOINT_ROWS].reshape(-1))
-        w0.append(
-            hermite_midpoints(data.warm_x, data.warm_u, h, data.yaw_bias)[:, :MIDPOINT_ROWS].reshape(-1)
-        )
+        m_lo, m_hi, m0 = lifted_midpoints(data.x_lo, data.x_hi, data.warm_x, data.warm_u, h, data.yaw_bias)
+        lo.append(m_lo)
+        hi.append(m_hi)
+        w0.append(m0)
     lbx, ubx, w = np.concatenate(lo), np.concatenate(hi), np.concatenate(w0)
     assert lbx.shape == (1 + 9 * (N + 1) + (MIDPOINT_ROWS * N if lifted else 0),)
     return lbx, ubx, w

@@ -67,11 +67,11 @@ STRUCTURED_MARGIN = 1.1
 PER_INTERVAL_ASSEMBLY = 300  # instruction-equivalents of assembly per interval (build time)
 LOCAL_VARIABLES = 22  # one interval's: T, two knots' states and controls, the midpoint's position
 DYNAMICS_ROWS = 13  # one interval's defects (6), the midpoint's position (3), pitch and speed (4)
-DYNAMICS_ENTRIES = 110
+DYNAMICS_ENTRIES = 110  # Jacobian nonzeros of one interval's defects, midpoint, pitch and speed rows
 # Without a lifted midpoint (``NLPShape.lifted``) an interval has its position's variables and rows fewer, and
 # their Jacobian entries.
 MIDPOINT_VARIABLES = 3
-MIDPOINT_ENTRIES = 30  # Jacobian nonzeros of one interval's defects, midpoint, pitch and speed rows
+MIDPOINT_ENTRIES = 30
 CLEARANCE_ENTRIES = 12  # per clearance row: a knot's or midpoint's position and the attitude they depend on
 CLEARANCE_ENTRIES_CENTRED = 4  # per clearance row of a body of one sphere at its centre: the position
 
@@ -129,9 +129,8 @@ class NLPShape:
 
     @property
     def lifted(self) -> bool:
-        """Whether the NLP lifts its midpoint positions: as ``ocp.collocation.lifts_midpoints`` (a test keeps
-        them equal), with static obstacles or a distance field."""
-        return sum(self.statics) > 0 or self.field
+        """Whether the NLP lifts its midpoint positions (:func:`lifts_midpoints`)."""
+        return lifts_midpoints(self.statics, self.field)
 
     @property
     def points(self) -> int:
@@ -221,6 +220,14 @@ class NLPShape:
         if self.structured:
             return self.interval_instructions * BYTES_PER_INSTRUCTION + self.entries * BYTES_PER_ENTRY
         return self.instructions * BYTES_PER_INSTRUCTION
+
+
+def lifts_midpoints(counts: tuple[int, int, int], field: bool) -> bool:
+    """Whether a collocation NLP lifts its midpoint positions (``ocp.collocation``: ``p_mid``): when it has
+    rows at the midpoints that read them, against static obstacles (``counts``: spheres, boxes, cylinders) or a
+    distance field. Without those the lifted variables and rows only enlarge the NLP (moving obstacles' rows use
+    the knots' chord)."""
+    return sum(counts) > 0 or field
 
 
 def pad_moving_count(n: int) -> int:

@@ -193,9 +193,8 @@ class OccupancyGrid:
         n = max(2, int(math.ceil(length / (0.25 * self.resolution))) + 1)
         s = np.linspace(0.0, 1.0, n)
         thr = self.threshold
-        if (
-            len(a) * n <= _DIRECT_POINTS
-        ):  # a small test: every sample at once costs less than the proof's steps
+        # A small test: every sample at once costs less than the proof's steps.
+        if len(a) * n <= _DIRECT_POINTS:
             pts = a[:, None, :] + s[None, :, None] * (b - a)[:, None, :]
             direct: Array = np.all(self._clearance(pts, thr) >= thr, axis=1)
             return direct
