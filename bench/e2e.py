@@ -40,10 +40,13 @@ def _plan(scene: str, seed: int, budget: float) -> dict[str, Any]:
     problem, options = to_problem(PlanRequestModel.model_validate(raw))
     res = plan(problem, options)
     stages = dict.fromkeys(STAGES, 0.0)
+    classes = 0.0  # the other classes' guide paths: their search and their OCPs (guide2, guide3, ...)
     for t in res.timeline:
         name = f"{t.stage}/{t.start}" if t.start else t.stage
         if name in stages:
             stages[name] += t.finished_s - t.started_s
+        elif t.stage == "guide_classes" or (t.stage == "ocp" and t.start.startswith("guide")):
+            classes += t.finished_s - t.started_s
     ocp = res.ocp_stage
     build = sum(s.build_time_s for s in ocp.starts) if ocp is not None else 0.0
     return {
@@ -56,6 +59,7 @@ def _plan(scene: str, seed: int, budget: float) -> dict[str, Any]:
         "total_s": res.total_time_s,
         "build_s": build,
         **{f"{k}_s": v for k, v in stages.items()},
+        "classes_s": classes,
         "seed_skipped": bool(res.seed_stage.skipped),
         "seed_not_refined": bool(res.seed_stage.not_refined),
     }
@@ -91,11 +95,12 @@ def _p(values: list[float], q: float) -> float:
 def table(rows: list[dict[str, Any]]) -> str:
     ref = json.loads(REFERENCE.read_text()) if REFERENCE.exists() else {}
     head = (
-        "| scene | mode | runs | optimal | total p50 / p95 s | lower bound s | OCP guide s | seed s | OCP seed s "
+        "| scene | mode | runs | optimal | total p50 / p95 s | lower bound s | OCP guide s | other classes s "
+        "| seed s | OCP seed s "
         "| builds s | seed skipped / not refined | duration s (median) | / lower bound | worst vs reference "
         "| within 2 % |"
     )
-    lines = [head, "|" + "---|" * 15]
+    lines = [head, "|" + "---|" * 16]
     for scene in dict.fromkeys(r["scene"] for r in rows):
         for mode in ("cold", "warm"):
             rs = [r for r in rows if r["scene"] == scene and r["mode"] == mode]
@@ -104,7 +109,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             tot = [r["total_s"] for r in rs]
 
             def med(k: str, rs: list[dict[str, Any]] = rs) -> float:
-                return statistics.median(r[k] for r in rs)
+                return statistics.median(r.get(k, 0.0) for r in rs)  # rows of earlier runs lack new keys
 
             ok = sum(r["status"] == "optimal" for r in rs)
             durs = [r["duration_s"] for r in rs if not math.isnan(r["duration_s"])]
@@ -117,7 +122,7 @@ def table(rows: list[dict[str, Any]]) -> str:
                 worst = within = "n/a"
             lines.append(
                 f"| {scene} | {mode} | {len(rs)} | {ok} | {_p(tot, 0.5):.2f} / {_p(tot, 0.95):.2f} "
-                f"| {med('lower_bound_s'):.2f} | {med('ocp/guide_s'):.2f} | {med('seed_s'):.2f} "
+                f"| {med('lower_bound_s'):.2f} | {med('ocp/guide_s'):.2f} | {med('classes_s'):.2f} | {med('seed_s'):.2f} "
                 f"| {med('ocp/seed_s'):.2f} | {med('build_s'):.2f} | {sum(r['seed_skipped'] for r in rs)} / "
                 f"{sum(r.get('seed_not_refined', False) for r in rs)} "
                 f"| {dur:.3f} | {dur / rs[0]['bound_s']:.3f} | {worst} | {within} |"

@@ -74,6 +74,8 @@ def timeline(records: Records) -> tuple[StageTiming, ...]:
     if records.escape is not None:
         out.append(StageTiming("escape", records.escape.started_s, records.escape.finished_s))
     out += [StageTiming("ocp", r.started_s, r.finished_s, r.start) for r in records.ocp.refinements]
+    if records.ocp.classes is not None:
+        out.append(StageTiming("guide_classes", *records.ocp.classes))
     stage = records.seed.stage
     if stage.attempts:
         out.append(StageTiming("seed", stage.started_s, stage.finished_s))

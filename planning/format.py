@@ -53,6 +53,9 @@ State6 = tuple[float, float, float, float, float, float]
 MAX_OBSTACLES = 500
 MAX_MOVING = 32
 MAX_WAYPOINTS = 64
+# Most homotopy classes the guide starts may cover: each is one more OCP start (0.1 - 1 s on the bench scenes),
+# and the grid's search for them tests at most OccupancyGrid's OTHER_CLASS_TESTS candidates in all.
+GUIDE_CLASSES_MAX = 4
 NAME_MAX_LENGTH = 64
 """Longest obstacle name: a name is a label a person gives an obstacle so that replans and simulation events
 can address it, and errors and logs quote it; 64 characters hold any such label (``cart``, ``drone-2``,
@@ -508,6 +511,13 @@ class OptionsModel(_Model):
         "verified refinement's (false: such a seed is not refined, since the OCP would end in the same class of "
         "paths, and where the free space has one class only no seed is searched for)",
     )
+    guide_classes: Annotated[int, Field(ge=1, le=GUIDE_CLASSES_MAX), NO_TEXT_OR_BOOL] = Field(
+        default=2,
+        description="how many homotopy classes of paths the guide starts cover in a static scene whose free space "
+        "has a loop around an obstacle, when the guide's answer is not near the bound: the shortest grid paths "
+        "of other classes are refined too (starts guide2, guide3, ...); with one loop and no floating obstacle, "
+        "once both classes' answers verify, no seed is searched for. 1: the shortest path only",
+    )
     moving_first_answer: Bool = Field(
         default=True,
         description="among moving obstacles, answer with the first verified refinement, without a second warm "
@@ -859,6 +869,7 @@ def to_options(model: OptionsModel) -> PlanOptions:
         escape_hold_s=o.escape_hold_s,
         seed_skip_gap=o.seed_skip_gap,
         refine_homotopic_seed=o.refine_homotopic_seed,
+        guide_classes=o.guide_classes,
         moving_first_answer=o.moving_first_answer,
     )
 
@@ -882,6 +893,7 @@ def options_model(options: PlanOptions) -> OptionsModel:
         escape_hold_s=options.escape_hold_s,
         seed_skip_gap=options.seed_skip_gap,
         refine_homotopic_seed=options.refine_homotopic_seed,
+        guide_classes=options.guide_classes,
         moving_first_answer=options.moving_first_answer,
     )
 

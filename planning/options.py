@@ -66,6 +66,12 @@ class PlanOptions:
         the OCP from such a seed is skipped, since it refines the same class of paths (its answers were within
         0.4 % of the refinement's on the bench scenes, for 0.2 - 7.5 s), and the seed stays the fallback; and where
         the grid's free space has one class only (no loop, no floating obstacle) the search is skipped too
+    guide_classes: in a static scene with the grid bound, how many homotopy classes of paths the guide starts
+        cover: where the grid's free space has a loop around an obstacle and the guide's answer is not within
+        ``seed_skip_gap`` of the bound, the shortest grid paths of up to ``guide_classes - 1`` other classes are
+        refined after it (starts ``guide2``, ``guide3``, ...; ``OccupancyGrid.other_class_paths``). Where the free
+        space has one loop and no floating obstacle and both classes' answers verify, no seed is searched for
+        (any other path winds once more around the loop). 1: the shortest path only
     moving_first_answer: among moving obstacles, answer with the first verified refinement (no second start):
         the predictions age while a second start shaves a few per cent, and every replan refines again
     contingency: the contingency plan for a rope plane (mode ``none``: none)
@@ -92,6 +98,7 @@ class PlanOptions:
     seed_skip_gap: float | None = 0.02
     seed_retry_factor: float | None = 2.0
     refine_homotopic_seed: bool = False
+    guide_classes: int = 2
     moving_first_answer: bool = True
     contingency: ContingencyOptions = field(default_factory=ContingencyOptions)
     lower_bound: LowerBoundKind = LowerBoundKind.GRID
@@ -107,6 +114,8 @@ class PlanOptions:
         object.__setattr__(self, "lower_bound", LowerBoundKind(self.lower_bound))
         if self.starts is not None:
             object.__setattr__(self, "starts", tuple(WarmStart(s) for s in self.starts))
+        if self.guide_classes < 1:
+            raise ValueError(f"guide_classes must be at least 1, got {self.guide_classes}")
 
     def starts_for(self, problem: PlanningProblem, guide_held_up: bool = False) -> tuple[WarmStart, ...]:
         """The warm starts for ``problem``, in order: ``starts`` when given; otherwise the guide first (the taut

@@ -19,13 +19,14 @@ import time
 import numpy as np
 
 from kinopt.core.errors import ErrorCode, InvalidRequestError
-from kinopt.core.geometry.grid import OccupancyGrid, straight_lower_bound
+from kinopt.core.geometry.grid import OccupancyGrid, min_time_1d, path_length, straight_lower_bound
 from kinopt.core.geometry.homotopy import homotopic
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import CancelFlag, Termination
 from kinopt.core.trajectory import Trajectory
+from kinopt.core.vehicle import Array
 from kinopt.core.verify import DEFAULT_COST_PER_SAMPLE_S, Verifier
 from kinopt.ocp.options import ContingencyMode
 from kinopt.ocp.refine import Refinement
@@ -183,6 +184,7 @@ def plain_records(
     )
     seed: SeedRecord | None = None
     from_seed = False
+    classes: tuple[float, float] | None = None
     # The guide needs a free grid path; without one (the grid separates start and goal) it would only lead the
     # OCP through walls.
     connected = options.refine and bound.bound.connected
@@ -202,6 +204,8 @@ def plain_records(
             last_resort = held_up and any(r.verified for r in refinements)
             if guide is not None and not last_resort and not _answer_now(problem, options, refinements):
                 refinements += stages.guide(guide, refinements)
+                others, classes = stages.other_classes(refinements)
+                refinements += others
             continue
         if _answer_now(problem, options, refinements) and not stages.near_the_bound(refinements):
             why = "among moving obstacles the first verified refinement answers (options.moving_first_answer)"
@@ -221,7 +225,7 @@ def plain_records(
             refinements += ocp_stage(problem, (("seed", warm),), options, verifier, work, progress, clock)
             from_seed = True
     assert seed is not None  # the loop always searches for a seed
-    ocp = OCPRecord(refinements, options.refine, from_seed, termination.cancelled)
+    ocp = OCPRecord(refinements, options.refine, from_seed, termination.cancelled, classes)
     records = Records(bound, escape, seed, ocp)
     if escape_wanted(seed, ocp, escape):
         assert escape is not None
@@ -331,17 +335,51 @@ class _Stages:
             self.problem, starts, self.options, self.verifier, self.work, self.progress, self.clock
         )
 
+    def other_classes(
+        self, before: tuple[Refinement, ...]
+    ) -> tuple[tuple[Refinement, ...], tuple[float, float] | None]:
+        """The OCP from the shortest grid path of each other homotopy class (``options.guide_classes``; starts
+        ``guide2``, ``guide3``, ...): in a static scene with the grid bound whose free space has a loop around
+        an obstacle, while no verified refinement is near the bound. A class whose path, flown at full speed,
+        cannot beat the verified answer in hand is not refined. The paths' search (two shortest-path trees and
+        a few homotopy tests on the grid) cannot be stopped: it starts only when the grid's estimated cost
+        fits, as the bound's did. Also returns when the search ran (start, end) [s, plan clock], or None."""
+        o, problem, grid = self.options, self.problem, self.bound.occupancy
+        if o.guide_classes < 2 or not o.refine or grid is None or problem.scene.moving:
+            return (), None
+        if not self.bound.bound.connected or self.work.should_stop() or self.near_the_bound(before):
+            return (), None
+        start = problem.start_array[:3]
+        if (
+            grid.betti_numbers(start)[0] < 1
+            or grid_bound_cost_s(problem) > GRID_SHARE * self.work.remaining()
+        ):
+            return (), None
+        began = self.clock.now()
+        paths = grid.other_class_paths(start, problem.goal.center_array, o.guide_classes - 1)
+        searched = (began, self.clock.now())
+        out: tuple[Refinement, ...] = ()
+        for k, path in enumerate(paths, start=2):
+            best = min(
+                (r.result.trajectory.duration for r in (*before, *out) if r.verified), default=math.inf
+            )
+            if _path_time_bound(problem, path) >= best or self.work.should_stop():
+                continue
+            starts = ((f"guide{k}", guide_warm_start(problem, path)),)
+            out += ocp_stage(
+                problem, starts, self.options, self.verifier, self.work, self.progress, self.clock
+            )
+        return out, searched
+
     def seed(self, before: tuple[Refinement, ...]) -> SeedRecord:
         """The seed search, skipped when a verified refinement is already near the bound (``seed_skip_gap``)
-        and given ``seed_budget_after_ocp_s`` when a verified one exists at all."""
+        or every class of paths that could answer is refined (:meth:`_classes_refined`), and given
+        ``seed_budget_after_ocp_s`` when a verified one exists at all."""
         if self.near_the_bound(before):
             within = f"a verified refinement is within {self.options.seed_skip_gap:.1%} of the lower bound"
             return skipped_seed(self.options, self.clock, within)
-        if self._one_class(before):
-            why = (
-                "the free space has no loop around an obstacle and none floating in it: every seed would be "
-                "homotopic to the verified refinement (options.refine_homotopic_seed)"
-            )
+        why = self._classes_refined(before)
+        if why:
             return skipped_seed(self.options, self.clock, why)
         return seed_stage(
             self.problem,
@@ -354,18 +392,39 @@ class _Stages:
             expected_s=self.bound.bound.time_s,
         )
 
-    def _one_class(self, before: tuple[Refinement, ...]) -> bool:
-        """Whether a verified refinement exists and every path to the goal is homotopic to it: the lower bound's
-        grid, around the start, has no loop (b1 = 0, ``core.geometry.homotopy``) and no cavity (b2 = 0: over or
-        under a floating obstacle are one class but two optima for the OCP), and it has lost no obstacle
-        (:func:`_every_obstacle_in`). Static scenes with the grid bound only, and never when the options ask for
-        a seed (``seed_skip_gap`` None) or for homotopic seeds."""
+    def _classes_refined(self, before: tuple[Refinement, ...]) -> str:
+        """Why every seed would be in a class already refined, or "": the lower bound's grid, around the start,
+        has no cavity (b2 = 0: over or under a floating obstacle are one class but two optima for the OCP) and
+        has lost no obstacle (:func:`_every_obstacle_in`), and either it has no loop (b1 = 0: one class of
+        paths) and a refinement is verified, or one loop (b1 = 1) and two verified refinements of the guide
+        starts are not homotopic (``core.geometry.homotopy``): the two ways around the loop, and any other path
+        winds once more around it. Static scenes with the grid bound only, and never when the options ask for a
+        seed (``seed_skip_gap`` None) or for homotopic seeds."""
         o, problem, grid = self.options, self.problem, self.bound.occupancy
         if o.seed_skip_gap is None or o.refine_homotopic_seed or problem.scene.moving or grid is None:
-            return False
-        if not any(r.verified for r in before):
-            return False
-        return grid.betti_numbers(problem.start_array[:3]) == (0, 0) and _every_obstacle_in(problem, grid)
+            return ""
+        verified = [r for r in before if r.verified]
+        if not verified:
+            return ""
+        loops, cavities = grid.betti_numbers(problem.start_array[:3])
+        if cavities != 0 or loops > 1 or not _every_obstacle_in(problem, grid):
+            return ""
+        if loops == 0:
+            return (
+                "the free space has no loop around an obstacle and none floating in it: every seed would be "
+                "homotopic to the verified refinement (options.refine_homotopic_seed)"
+            )
+        guides = [r for r in verified if r.start.startswith(WarmStart.GUIDE.value)]
+        for i, a in enumerate(guides):
+            for b in guides[i + 1 :]:
+                pa, pb = a.result.trajectory.states[:, :3], b.result.trajectory.states[:, :3]
+                if not homotopic(pa, pb, grid.free_at, grid.resolution):
+                    return (
+                        "the free space has one loop around an obstacle and none floating in it, and the verified "
+                        f"{a.start} and {b.start} refinements go either way around it: every other seed would wind "
+                        "once more around the loop (options.refine_homotopic_seed, options.guide_classes)"
+                    )
+        return ""
 
 
 def _every_obstacle_in(problem: PlanningProblem, grid: OccupancyGrid) -> bool:
@@ -382,6 +441,14 @@ def _every_obstacle_in(problem: PlanningProblem, grid: OccupancyGrid) -> bool:
         else:
             return False
     return not bool(grid.free_at(np.asarray(centres, dtype=float).reshape(-1, 3)).any())
+
+
+def _path_time_bound(problem: PlanningProblem, path: Array) -> float:
+    """The least time [s] to fly ``path`` (k, 3) [m] to the goal ball's edge at full speed from the start's
+    speed, as the lower bound flies its own path (``core.geometry.grid.min_time_1d``)."""
+    b, goal = problem.vehicle.bounds, problem.goal
+    length = max(0.0, path_length(path) - goal.radius)
+    return min_time_1d(length, float(problem.start_array[5]), goal.speed_max, b.speed_max, b.accel_max)
 
 
 def _near_the_bound(refinements: tuple[Refinement, ...], bound_s: float, gap: float | None) -> bool:

@@ -103,12 +103,14 @@ class SeedRecord:
 class OCPRecord:
     """The OCP stages: every refinement in the order tried (the given warm starts, the guide, then the seed;
     each with when it ran, ``Refinement.started_s`` ...); enabled: refinement was asked for; from_seed: the OCP
-    from the seed ran; cancelled: the cancel flag once the OCP from the seed was over (or skipped)."""
+    from the seed ran; cancelled: the cancel flag once the OCP from the seed was over (or skipped); classes:
+    when the search for the other classes' guide paths ran (start, end) [s, plan clock], None: it did not."""
 
     refinements: tuple[Refinement, ...]
     enabled: bool = True
     from_seed: bool = False
     cancelled: bool = False
+    classes: tuple[float, float] | None = None
 
 
 class ContingencyCase(StrEnum):

@@ -82,8 +82,8 @@ class StartReport:
 
 @dataclass(frozen=True)
 class StageTiming:
-    """One stage as it ran: its name (``at_goal``, ``lower_bound``, ``escape``, ``ocp``, ``seed``,
-    ``escape_check``, ``contingency``), the warm start for an OCP stage, start and end [s, plan clock]."""
+    """One stage as it ran: its name (``at_goal``, ``lower_bound``, ``escape``, ``ocp``, ``guide_classes``,
+    ``seed``, ``escape_check``, ``contingency``), the warm start for an OCP stage, start and end [s, plan clock]."""
 
     stage: str
     started_s: float

@@ -21,7 +21,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from kinopt.core.errors import InvalidSceneError, ResourceLimitError
 from kinopt.core.geometry.clearance import BatchedClearance
-from kinopt.core.geometry.homotopy import betti_numbers
+from kinopt.core.geometry.homotopy import betti_numbers, homotopic, resample_by_arc_length
 from kinopt.core.geometry.lattice import HARD_CELL_LIMIT, LOWER_BOUND_CELLS, auto_resolution, lattice_shape
 from kinopt.core.geometry.scene import Scene
 from kinopt.core.memo import Memo
@@ -37,6 +37,10 @@ _LIPSCHITZ_SLACK_M = 1e-9  # what a proof by the clearance's Lipschitz bound lea
 SHARED_GRIDS = 8
 _SHARED: Memo[tuple[Any, ...], OccupancyGrid] = Memo(SHARED_GRIDS)
 PATHS_PER_GRID = 64  # shortest paths kept per grid (a few KB each)
+# The other classes' paths (OccupancyGrid.other_class_paths): cuts across the shortest path every CUT_SPACING_M
+# of it, and at most OTHER_CLASS_SEARCHES shortest-path searches (30 - 40 ms each at 60 000 cells) per call.
+CUT_SPACING_M = 0.5
+OTHER_CLASS_SEARCHES = 6
 
 
 def _checked_shape(size: list[float], resolution_m: float) -> tuple[int, int, int]:
@@ -123,6 +127,7 @@ class OccupancyGrid:
         self._clearance = BatchedClearance(scene)
         self.free = self._clearance(centers, self.threshold) >= self.threshold
         self._paths: Memo[tuple[bytes, bytes], tuple[Array | None]] = Memo(PATHS_PER_GRID)
+        self._other_paths: Memo[tuple[bytes, bytes, int], tuple[Array, ...]] = Memo(PATHS_PER_GRID)
 
     @classmethod
     def shared(
@@ -273,11 +278,107 @@ class OccupancyGrid:
         while chain[-1] != s_id:
             chain.append(int(pred[chain[-1]]))
         flat_centers = self.centers.reshape(-1, 3)
-        pts = np.vstack([start, flat_centers[chain[::-1]], goal])
+        return self._taut(np.vstack([start, flat_centers[chain[::-1]], goal]))
+
+    def _taut(self, pts: Array) -> Array:
+        """The grid path ``pts`` (k, 3) [m] shortcut and relaxed against the conservative segment test."""
         pts = self._pull_taut(pts)
         for _ in range(4):
             pts = self._pull_taut(self._relax(self._subdivide(pts, 2.0 * self.resolution)))
         return pts
+
+    def other_class_paths(self, start: Array, goal: Array, count: int) -> tuple[Array, ...]:
+        """Up to ``count`` paths (k, 3) [m] from start to goal, each in a homotopy class of the free cells other
+        than the shortest path's (:meth:`shortest_path`) and than each other's, in the order found, shortcut
+        against the conservative segment test; () when there is none within reach. Kept per (start, goal,
+        count) like :meth:`shortest_path`.
+
+        A cut across the shortest path: at a point of it, the free cells of a plane slab normal to the path
+        that are connected to the point within the slab (the passage's cross-section, up to the obstacles and
+        walls around it; the slab is as thick as a plane that no 26-connected path crosses without a cell of
+        it). The shortest grid path that avoids the cut is in another class: the loop it closes with the
+        shortest path crosses the cut once, and a disc whose rim lies on obstacles is crossed an even number of
+        times by every loop that contracts. Cuts are made every :data:`CUT_SPACING_M` along the path (not
+        within a cell of its ends), tried narrowest first (a cut that fills a room's whole cross-section
+        separates start and goal), skipped where the shortest path crosses them more than once or not at all,
+        at most :data:`OTHER_CLASS_SEARCHES` searches. A path found is kept unless it is homotopic (``core.
+        geometry.homotopy``, in the union of the free cells' cubes, in which grid paths lie) to one kept before
+        it. A path is shortcut only across stretches its vertices' fans of free segments sweep, so as not to
+        jump past an obstacle into another class; its vertices lie in free cells, and a step of it can still
+        pass diagonally between two blocked cells, as a grid path does (a warm start, not a proof of clearance)."""
+        start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
+        key = (start.tobytes(), goal.tobytes(), int(count))
+        paths = self._other_paths.get_or_build(key, lambda: self._other_class_paths(start, goal, count))
+        return tuple(p.copy() for p in paths)
+
+    def _other_class_paths(self, start: Array, goal: Array, count: int) -> tuple[Array, ...]:
+        shortest = self.shortest_path(start, goal)
+        if count < 1 or shortest is None:
+            return ()
+        g, ids = self._graph()
+        s_id, g_id = int(ids[self.index_of(start)]), int(ids[self.index_of(goal)])
+        points, spacing = resample_by_arc_length(shortest, 0.5 * self.resolution, 1 << 16)
+        along = np.flatnonzero(~np.all(np.isclose(np.diff(points, axis=0), 0.0), axis=1))
+        cell_of = ids[tuple(np.clip(self._nearest(points), 0, np.array(self.shape) - 1).T)]
+        stride = max(1, round(CUT_SPACING_M / max(spacing, 1e-9)))
+        cuts: list[np.ndarray] = []
+        for k in range(stride, len(points) - 1 - stride // 2, stride):
+            if k not in along:
+                continue
+            cut = self._cut(points[k], points[k + 1] - points[k - 1])
+            if cut is None or cut[s_id] or cut[g_id]:
+                continue
+            hits = np.flatnonzero(cut[cell_of])
+            if len(hits) == 0 or hits[-1] - hits[0] + 1 != len(hits):
+                continue  # the shortest path misses the cut or crosses it twice: no proof either way
+            cuts.append(cut)
+        cuts.sort(key=lambda c: int(c.sum()))
+        centers = self.centers.reshape(-1, 3)
+        kept: list[Array] = []
+        for cut in cuts[:OTHER_CLASS_SEARCHES]:
+            keep = ~cut[g.row] & ~cut[g.col]
+            sub = coo_matrix((g.data[keep], (g.row[keep], g.col[keep])), shape=g.shape)
+            dist, pred = dijkstra(sub, directed=False, indices=s_id, return_predecessors=True)
+            if not np.isfinite(dist[g_id]):
+                continue
+            chain = [g_id]
+            while chain[-1] != s_id:
+                chain.append(int(pred[chain[-1]]))
+            path = np.vstack([start, centers[chain[::-1]], goal])
+            if any(homotopic(path, other, self._free_cubes, self.resolution) for other in kept):
+                continue
+            kept.append(path)
+            if len(kept) == count:
+                break
+        return tuple(self._pull_taut(p, in_class=True) for p in kept)
+
+    def _cut(self, point: Array, direction: Array) -> np.ndarray | None:
+        """The flat (cells,) bool mask of the cut at ``point`` [m] across ``direction`` (3,): the free cells of
+        the slab |(c - point) . n| <= (|n_x| + |n_y| + |n_z|) * resolution / 2 (n the unit direction) connected
+        within it to the cell at ``point``; None when that cell is blocked."""
+        n = np.asarray(direction, dtype=float)
+        n = n / max(float(np.linalg.norm(n)), 1e-12)
+        half = 0.5 * self.resolution * float(np.abs(n).sum()) * (1.0 + 1e-9)
+        slab = self.free & (np.abs((self.centers - point) @ n) <= half)
+        cell = self.index_of(point)
+        if not slab[cell]:
+            return None
+        labels, _ = ndimage.label(slab, structure=np.ones((3, 3, 3), dtype=bool))
+        out: np.ndarray = (labels == labels[cell]).reshape(-1)
+        return out
+
+    def _free_cubes(self, points: Array) -> Array:
+        """Whether each point (n, 3) [m] lies within a quarter cell of a free cell's cube: (n,) bool (False
+        outside the room). The cubes' union holds every grid path, diagonal steps past blocked corners included."""
+        x = (np.asarray(points, dtype=float) - self.origin) / self.resolution
+        hi = np.array(self.shape) - 1
+        out = np.zeros(len(x), dtype=bool)
+        for corner in product((-0.25, 0.25), repeat=3):
+            ijk = np.rint(x + np.asarray(corner)).astype(np.intp)
+            inside = np.all((ijk >= 0) & (ijk <= hi), axis=1)
+            ijk = np.clip(ijk, 0, hi)
+            out |= inside & self.free[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        return out
 
     @staticmethod
     def _subdivide(pts: Array, max_len: float) -> Array:
@@ -309,13 +410,17 @@ class OccupancyGrid:
                 break
         return pts
 
-    def _pull_taut(self, pts: Array) -> Array:
-        """Greedy shortcutting: from each vertex jump to the farthest later vertex in sight."""
+    def _pull_taut(self, pts: Array, in_class: bool = False) -> Array:
+        """Greedy shortcutting: from each vertex jump to the farthest later vertex in sight; ``in_class``: to the
+        last of the run of later vertices all in sight, so that the fan of free segments from the vertex sweeps
+        the stretch it cuts off (a jump to a farther vertex seen past an obstacle could change the class)."""
         out = [pts[0]]
         i, n = 0, len(pts)
         while i < n - 1:
             later = pts[i + 1 :]
             ok = self.segment_free(np.repeat(pts[i][None], len(later), axis=0), later)
+            if in_class:
+                ok = np.logical_and.accumulate(ok)
             # The next grid vertex is always reachable on the grid; fall back to it.
             j = i + 1 + (int(np.flatnonzero(ok)[-1]) if ok.any() else 0)
             out.append(pts[j])

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from kinopt.core.geometry.grid import OccupancyGrid, lower_bound, min_time_1d, path_length
-from kinopt.core.geometry.scene import Box, Room, Scene
+from kinopt.core.geometry.scene import Box, Cylinder, Room, Scene
 from kinopt.core.problem import GoalRegion, PlanningProblem
 from tests.conftest import open_room_problem
 
@@ -181,3 +181,122 @@ def test_the_free_segment_tests_lipschitz_proof_is_exact_at_slope_one(monkeypatc
         # proves it all.
         g._clearance = lambda pts, cap, f=v_shape: f(pts, cap) + 0.02  # type: ignore[method-assign]
         assert g.segment_free(a, b)[0]
+
+
+# --- other classes of paths (OccupancyGrid.other_class_paths) ---------------------------------------------------
+TRAP_ROOM = Room((0, 0, 0), (10, 6, 3))
+# A U of full-height walls around the start, open away from the goal (the bench's trap): one loop, around the U.
+TRAP = (
+    Box((2.9, 3.0, 1.5), (0.2, 2.6, 3.0)),
+    Box((1.95, 1.8, 1.5), (2.1, 0.2, 3.0)),
+    Box((1.95, 4.2, 1.5), (2.1, 0.2, 3.0)),
+)
+TRAP_START, TRAP_GOAL = np.array([2.2, 3.0, 1.5]), np.array([9.0, 3.0, 1.5])
+
+
+def _side_at(path: np.ndarray, x: float) -> float:
+    """The path's y where it last crosses x [m]."""
+    i = int(np.flatnonzero(np.diff(np.sign(path[:, 0] - x)) != 0)[-1])
+    a, b = path[i], path[i + 1]
+    return float(a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1]))
+
+
+def _free_path(grid: OccupancyGrid, path: np.ndarray, start: np.ndarray, goal: np.ndarray) -> None:
+    """From start to goal, its vertices in free cells, each segment free for the conservative test or one step
+    of the grid (to a neighbouring cell: past a blocked corner, a grid path's step need not be)."""
+    np.testing.assert_allclose(path[[0, -1]], [start, goal])
+    assert grid.free_at(path[1:-1]).all()
+    step = np.linalg.norm(np.diff(path, axis=0), axis=1) <= np.sqrt(3.0) * grid.resolution * (1 + 1e-9)
+    assert (grid.segment_free(path[:-1], path[1:]) | step).all()
+
+
+def test_the_other_class_out_of_a_trap_goes_round_the_other_side():
+    """Out of the U the shortest path passes one side wall and the other class the other: the only other
+    locally shortest way (one loop), free for the body, and asked twice the same copy."""
+    grid = OccupancyGrid(Scene(TRAP_ROOM, TRAP), 0.2)
+    assert grid.betti_numbers(TRAP_START) == (1, 0)
+    shortest = grid.shortest_path(TRAP_START, TRAP_GOAL)
+    assert shortest is not None
+    paths = grid.other_class_paths(TRAP_START, TRAP_GOAL, 3)
+    assert len(paths) == 1  # the U has two sides; a path winding round it again is not locally shortest
+    (other,) = paths
+    _free_path(grid, other, TRAP_START, TRAP_GOAL)
+    # Past the U (x = 2) on the other side of the centre line y = 3 than the shortest path.
+    assert (_side_at(shortest, 2.0) - 3.0) * (_side_at(other, 2.0) - 3.0) < 0
+    assert abs(_side_at(other, 2.0) - 3.0) > 1.2  # outside the U's side walls (at 1.8 and 4.2)
+    assert path_length(other) == pytest.approx(path_length(shortest), rel=0.05)  # the U is symmetric
+    kept = other.copy()
+    other[:] = 0.0  # the grid keeps its own copy
+    np.testing.assert_array_equal(grid.other_class_paths(TRAP_START, TRAP_GOAL, 3)[0], kept)
+
+
+def test_past_two_pillars_the_other_class_goes_round_one_of_them():
+    """Two floor-to-ceiling pillars across the way, the straight line between them: a cut across that gap
+    leaves the ways round the outside of either pillar (one of the two, by symmetry), and every other cut
+    across the straight line fills the room's cross-section. Asked for more, there is no other class that
+    differs from the shortest path at one passage."""
+    pillars = (Cylinder((5.0, 1.9), 0.5, 0.0, 3.0), Cylinder((5.0, 4.1), 0.5, 0.0, 3.0))
+    grid = OccupancyGrid(Scene(TRAP_ROOM, pillars), 0.2)
+    a, b = np.array([1.0, 3.0, 1.5]), np.array([9.0, 3.0, 1.5])
+    shortest = grid.shortest_path(a, b)
+    assert shortest is not None and len(shortest) == 2  # straight through the gap
+    paths = grid.other_class_paths(a, b, 3)
+    assert len(paths) == 1
+    (other,) = paths
+    _free_path(grid, other, a, b)
+    assert abs(_side_at(other, 5.0) - 3.0) > 1.6  # outside a pillar (their far sides at 1.4 and 4.6, grown)
+    assert path_length(other) < 1.2 * path_length(shortest)  # round the pillar, not the room
+
+
+@pytest.mark.parametrize(
+    "walls",
+    [
+        # Three walls with their gaps at alternate ends: one corridor, whose grid path steps diagonally past
+        # the walls' corners (the nearest cell of a point on such a step can be blocked).
+        (
+            Box((2.5, 2.25, 1.5), (0.2, 4.5, 3.0)),
+            Box((5.0, 3.75, 1.5), (0.2, 4.5, 3.0)),
+            Box((7.5, 2.25, 1.5), (0.2, 4.5, 3.0)),
+        ),
+        # A wall with one window.
+        (
+            Box((5.0, 1.0, 1.5), (0.2, 2.0, 3.0)),
+            Box((5.0, 4.5, 1.5), (0.2, 3.0, 3.0)),
+            Box((5.0, 2.5, 0.5), (0.2, 1.0, 1.0)),
+            Box((5.0, 2.5, 2.5), (0.2, 1.0, 1.0)),
+        ),
+    ],
+)
+def test_a_free_space_of_one_class_has_no_other(walls):
+    grid = OccupancyGrid(Scene(TRAP_ROOM, walls), 0.2)
+    a, b = np.array([1.0, 1.0, 1.5]), np.array([9.0, 1.0, 1.5])
+    assert grid.betti_numbers(a) == (0, 0) and grid.shortest_path(a, b) is not None
+    assert grid.other_class_paths(a, b, 2) == ()
+
+
+def test_no_other_class_where_the_grid_disconnects_the_ends():
+    sealed = Scene(TRAP_ROOM, (Box((5.0, 3.0, 1.5), (0.4, 6.0, 3.0)),))
+    grid = OccupancyGrid(sealed, 0.2)
+    assert grid.other_class_paths(np.array([1.0, 3.0, 1.5]), np.array([9.0, 3.0, 1.5]), 2) == ()
+
+
+@pytest.mark.parametrize("normal", [(1, 0, 0), (1, 1, 0), (1, 1, 1), (0.3, -0.8, 0.5), (0.9, 0.1, -0.2)])
+def test_a_cut_across_the_room_leaves_no_grid_path_through_it(normal):
+    """A cut is as thick as a digital plane that separates 26-connected paths (|n_x| + |n_y| + |n_z| cells
+    along its normal): across an empty room, no grid path gets from one side to the other."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    grid = OccupancyGrid(Scene(TRAP_ROOM, ()), 0.2)
+    centre, n = np.array([5.0, 3.0, 1.5]), np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+    cut = grid._cut(centre, n)
+    assert cut is not None
+    g, ids = grid._graph()
+    keep = ~cut[g.row] & ~cut[g.col]
+    sub = coo_matrix((g.data[keep], (g.row[keep], g.col[keep])), shape=g.shape)
+    side = (grid.centers.reshape(-1, 3) - centre) @ n
+    a = int(np.flatnonzero(grid.free.reshape(-1) & ~cut & (side < 0))[0])
+    dist = dijkstra(sub, directed=False, indices=a)
+    behind = grid.free.reshape(-1) & ~cut & (side > 0)
+    assert behind.any() and not np.isfinite(dist[behind]).any()
+    assert np.isfinite(dist[grid.free.reshape(-1) & ~cut & (side < 0)]).all()  # and it cuts nothing else

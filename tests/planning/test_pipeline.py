@@ -120,10 +120,27 @@ def test_no_seed_search_where_every_path_is_in_the_answers_class(refine_homotopi
     assert_verified(problem, res.trajectory)
 
 
+def test_out_of_a_trap_both_ways_round_are_refined_and_no_seed_is_searched_for() -> None:
+    """Out of the U (bench scene ``trap``: one loop, around the U, and the guide's answer 24 % above the bound)
+    the grid's path of the other class is refined after the guide's; the two answers go either way round the
+    U (the scene is symmetric: the same duration to 0.1 %), so every other seed would wind round it once more,
+    and none is searched for."""
+    problem, options = _bench_scene("trap", seed=0)
+    res = plan(problem, options)
+    assert res.status is PlanStatus.OPTIMAL and res.ocp_stage is not None and res.seed is None
+    starts = res.ocp_stage.starts
+    assert [s.start for s in starts] == ["guide", "guide2"] and all(s.verified for s in starts)
+    assert starts[1].duration_s == pytest.approx(starts[0].duration_s, rel=1e-3)
+    assert "one loop around an obstacle" in res.seed_stage.skipped and "guide2" in res.seed_stage.skipped
+    assert "guide_classes" in [t.stage for t in res.timeline]
+    assert_verified(problem, res.trajectory)
+
+
 def test_a_seed_in_the_guide_answers_class_is_not_refined() -> None:
-    """Out of the U (bench scene ``trap``: one loop, around the U) the seed search runs; this seed leaves by the
-    U's opening as the guide's answer does, so its OCP is skipped and the seed stays the fallback."""
-    problem, options = _bench_scene("trap", seed=1)
+    """Out of the U (bench scene ``trap``), with the guide's path alone (``guide_classes`` 1), the seed search
+    runs; this seed leaves by the U's opening as the guide's answer does, so its OCP is skipped and the seed stays
+    the fallback."""
+    problem, options = _bench_scene("trap", seed=1, guide_classes=1)
     res = plan(problem, options)
     assert res.status is PlanStatus.OPTIMAL and res.ocp_stage is not None and res.seed is not None
     assert [s.start for s in res.ocp_stage.starts] == ["guide"]
@@ -186,9 +203,46 @@ def test_the_seed_search_is_skipped_only_in_a_one_class_free_space(obstacles, ch
         clock,
         bound_stage(problem, options, None),
     )
-    verified = (SimpleNamespace(verified=True),)
-    assert stages._one_class(verified) is one_class  # type: ignore[arg-type]
-    assert stages._one_class(()) is False  # no verified refinement: the seed is the fallback
+    verified = (SimpleNamespace(verified=True, start="guide"),)
+    assert bool(stages._classes_refined(verified)) is one_class  # type: ignore[arg-type]
+    assert stages._classes_refined(()) == ""  # no verified refinement: the seed is the fallback
+
+
+def test_with_one_loop_the_seed_search_is_skipped_only_when_both_ways_round_it_are_refined() -> None:
+    """One floor-to-ceiling pillar (one loop): the search is skipped when two verified guide refinements pass
+    it on either side, not when they pass it on the same side, nor when one of them is not verified, nor with
+    a second loop."""
+    from types import SimpleNamespace
+
+    from kinopt.core.geometry.scene import Room, Scene
+    from kinopt.core.problem import GoalRegion
+    from kinopt.core.termination import Termination
+    from kinopt.core.verify import Verifier
+    from kinopt.planning.pipeline import _Stages
+    from kinopt.planning.records import Clock
+    from kinopt.planning.stages import bound_stage
+
+    def stages_for(*obstacles: Any) -> Any:
+        problem = PlanningProblem(
+            Scene(Room((0, 0, 0), (10, 6, 3)), obstacles), (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((9, 3, 1.5), 0.3)
+        )
+        options = PlanOptions()
+        bound = bound_stage(problem, options, None)
+        return _Stages(problem, options, Verifier(problem), Termination.after(10.0), None, Clock.start(), bound)
+
+    def rec(start: str, traj: Any, verified: bool = True) -> Any:
+        return SimpleNamespace(verified=verified, start=start, result=SimpleNamespace(trajectory=traj))
+
+    left = _line([(1, 3, 1.5), (5, 4.4, 1.5), (9, 3, 1.5)], 10.0)
+    left2 = _line([(1, 3, 1.5), (3, 3.9, 1.5), (5, 4.3, 1.5), (9, 3, 1.5)], 10.2)
+    right = _line([(1, 3, 1.5), (5, 1.6, 1.5), (9, 3, 1.5)], 10.0)
+    one = stages_for(Cylinder((5.0, 3.0), 0.6, 0.0, 3.0))
+    assert "either way around it" in one._classes_refined((rec("guide", left), rec("guide2", right)))
+    assert one._classes_refined((rec("guide", left), rec("guide2", left2))) == ""  # one side twice
+    assert one._classes_refined((rec("guide", left), rec("guide2", right, verified=False))) == ""
+    assert one._classes_refined((rec("guide", left),)) == ""
+    two = stages_for(Cylinder((5.0, 3.0), 0.6, 0.0, 3.0), Cylinder((7.5, 1.5), 0.4, 0.0, 3.0))
+    assert two._classes_refined((rec("guide", left), rec("guide2", right))) == ""  # a third way: between them
 
 
 def _line(points: list[tuple[float, float, float]], duration: float) -> Any:
@@ -256,3 +310,18 @@ def test_a_grid_that_lost_an_obstacle_is_not_trusted_with_the_classes() -> None:
     assert OccupancyGrid(thin.scene, 0.2).betti_numbers(np.array([1.0, 3.0, 1.5])) == (1, 0)
     boxes = problem(Box((5.0, 3.0, 0.5), (1.0, 1.0, 1.0)), Sphere((3.0, 3.0, 2.0), 0.3))
     assert _every_obstacle_in(boxes, OccupancyGrid(boxes.scene, 0.2))
+
+
+def test_the_guide_covers_at_least_its_own_class() -> None:
+    with pytest.raises(ValueError, match="guide_classes"):
+        PlanOptions(guide_classes=0)
+    assert PlanOptions(guide_classes=1).guide_classes == 1
+
+
+def test_with_guide_classes_one_no_other_class_is_searched_for() -> None:
+    """The same trap with the shortest path's class only: no ``guide_classes`` stage and no ``guide2`` start."""
+    problem, options = _bench_scene("trap", seed=0, guide_classes=1)
+    res = plan(problem, options)
+    assert res.ocp_stage is not None and "guide2" not in [s.start for s in res.ocp_stage.starts]
+    assert "guide_classes" not in [t.stage for t in res.timeline]
+    assert not res.seed_stage.skipped  # the seed search covers the other class

@@ -228,8 +228,8 @@ def test_every_stage_reports_when_it_ran_on_the_plans_clock_and_the_first_feasib
     from tests.conftest import cluttered_problem
 
     pb = cluttered_problem()
-    # The seed search always (no skip near the bound) and its seed refined even in the guide's class: the
-    # timeline has every stage.
+    # The seed search always (no skip near the bound) and its seed refined even in the guide's class, and the
+    # other class's guide (the clutter has loops): the timeline has every stage.
     options = PlanOptions(
         seed=0,
         budget_s=30,
@@ -240,7 +240,8 @@ def test_every_stage_reports_when_it_ran_on_the_plans_clock_and_the_first_feasib
     res = plan(pb, options)
     assert res.status is PlanStatus.OPTIMAL, res.reason
     names = [t.stage for t in res.timeline]
-    assert names[0] == "lower_bound" and "seed" in names and names.count("ocp") == 2
+    assert names[0] == "lower_bound" and "seed" in names and names.count("ocp") == 3
+    assert names.index("guide_classes") < names.index("seed")  # the other class's guide before the seed
     previous_end = 0.0
     for t in res.timeline:  # in order, one after the other, within the call
         assert previous_end - 1e-9 <= t.started_s <= t.finished_s <= res.total_time_s

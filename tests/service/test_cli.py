@@ -173,7 +173,7 @@ def test_plan_summary_says_why_a_seed_was_not_refined(
     from bench.scenes import trap  # out of a U: this seed leaves by its opening, as the guide's answer does
 
     request = trap()
-    request["options"] = {"seed": 1}
+    request["options"] = {"seed": 1, "guide_classes": 1}  # the guide's class alone: the seed search runs
     code = main(["plan", str(_write(tmp_path / "t.json", request)), "--out", str(tmp_path / "t_plan.json")])
     captured = capsys.readouterr()
     assert code == 0, captured.err

@@ -303,11 +303,23 @@ def test_strings_and_booleans_are_no_numbers(path: str, value: Any) -> None:
     assert loc == path and err["type"] == "float_type", err
 
 
-@pytest.mark.parametrize("path", ["options.seed", "options.ocp_intervals"])
+@pytest.mark.parametrize("path", ["options.seed", "options.ocp_intervals", "options.guide_classes"])
 @pytest.mark.parametrize("value", ["8", True])
 def test_strings_and_booleans_are_no_integers(path: str, value: Any) -> None:
     err = _first_error(PlanRequestModel, _set(lab_request(), path, value))
     assert err["loc"] == tuple(path.split(".")) and err["type"] == "int_type", err
+
+
+@pytest.mark.parametrize(("value", "ok"), [(0, False), (1, True), (4, True), (5, False), (2.5, False)])
+def test_guide_classes_are_bounded(value: Any, ok: bool) -> None:
+    """At least the shortest path's class; at most GUIDE_CLASSES_MAX (each class is one more OCP start)."""
+    body = _set(lab_request(), "options.guide_classes", value)
+    if ok:
+        _, options = to_problem(PlanRequestModel.model_validate(body))
+        assert options.guide_classes == value
+    else:
+        err = _first_error(PlanRequestModel, body)
+        assert err["loc"] == ("options", "guide_classes"), err
 
 
 def test_ints_serve_where_floats_belong_and_integral_floats_where_ints_do() -> None:
