@@ -224,11 +224,15 @@ def test_with_one_loop_the_seed_search_is_skipped_only_when_both_ways_round_it_a
 
     def stages_for(*obstacles: Any) -> Any:
         problem = PlanningProblem(
-            Scene(Room((0, 0, 0), (10, 6, 3)), obstacles), (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((9, 3, 1.5), 0.3)
+            Scene(Room((0, 0, 0), (10, 6, 3)), obstacles),
+            (1.0, 3.0, 1.5, 0, 0, 0),
+            GoalRegion((9, 3, 1.5), 0.3),
         )
         options = PlanOptions()
         bound = bound_stage(problem, options, None)
-        return _Stages(problem, options, Verifier(problem), Termination.after(10.0), None, Clock.start(), bound)
+        return _Stages(
+            problem, options, Verifier(problem), Termination.after(10.0), None, Clock.start(), bound
+        )
 
     def rec(start: str, traj: Any, verified: bool = True) -> Any:
         return SimpleNamespace(verified=verified, start=start, result=SimpleNamespace(trajectory=traj))
