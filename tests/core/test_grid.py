@@ -300,3 +300,24 @@ def test_a_cut_across_the_room_leaves_no_grid_path_through_it(normal):
     behind = grid.free.reshape(-1) & ~cut & (side > 0)
     assert behind.any() and not np.isfinite(dist[behind]).any()
     assert np.isfinite(dist[grid.free.reshape(-1) & ~cut & (side < 0)]).all()  # and it cuts nothing else
+
+
+def test_a_cut_the_shortest_path_crosses_twice_or_misses_proves_nothing(monkeypatch):
+    """A path that crosses a cut twice (there and back) can be homotopic to one that avoids it, and one that
+    misses it says nothing: such cuts are skipped, here every cut, so no other class is claimed."""
+    grid = OccupancyGrid(Scene(TRAP_ROOM, TRAP), 0.2)
+    real = grid._cut
+    shortest = grid.shortest_path(TRAP_START, TRAP_GOAL)
+    assert shortest is not None
+    far = shortest[len(shortest) // 2]  # a second crossing, somewhere else along the path
+
+    def doubled(point, direction):
+        a, b = real(point, direction), real(far, direction)
+        if a is None or b is None or np.linalg.norm(point - far) < 1.0:
+            return None  # only cuts well apart along the path: two separate crossings
+        return a | b
+
+    monkeypatch.setattr(grid, "_cut", doubled)
+    assert grid.other_class_paths(TRAP_START, TRAP_GOAL, 1) == ()
+    monkeypatch.setattr(grid, "_cut", lambda point, direction: np.zeros(grid.free.size, dtype=bool))
+    assert grid.other_class_paths(TRAP_START, TRAP_GOAL, 2) == ()  # missed: nothing blocked, nothing claimed
