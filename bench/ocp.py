@@ -33,6 +33,7 @@ from kinopt.ocp.options import OCPOptions
 from kinopt.ocp.refine import Refinement, refine
 from kinopt.ocp.warm_start import guide_warm_start
 from kinopt.planning.format import PlanRequestModel, to_problem
+from kinopt.planning.stages import start_ocp_options
 
 
 def _row(
@@ -92,7 +93,7 @@ def run_scene(
     for solver in ("ipopt", "fatrop"):
         if f"guide/{solver}" not in starts:
             continue
-        opts = OCPOptions(solver=solver)
+        opts = start_ocp_options("guide", OCPOptions(solver=solver))  # as the pipeline refines a guide
         min_time.clear_cache()
         cold = refine(problem, guide, "guide", verifier, None, opts)
         guide_rows[solver] = []

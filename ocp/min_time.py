@@ -96,6 +96,7 @@ class _ShapeKey:
     solver: OCPSolver = OCPSolver.IPOPT
     moving: MovingShape = MovingShape()  # padded, so that replans with new predictions share the NLP
     field: str = ""  # digest of the meshes' and clouds' distance field (core.geometry.sdf), "" without
+    zero_multipliers: bool = False  # IPOPT's initial constraint multipliers at zero (OCPOptions)
 
     @property
     def lifted(self) -> bool:
@@ -208,6 +209,7 @@ def ipopt_solver(
     tol: float,
     derivatives: dict[str, Any] | None = None,
     mu_init: float = 1e-2,
+    zero_multipliers: bool = False,
 ) -> Any:
     """IPOPT on ``nlp`` as every OCP of this package runs it: exact Hessian, MUMPS, quiet, the iteration
     callback (progress, deadline and cancel), and a monotone barrier from a small mu (``mu_init``): the warm
@@ -231,6 +233,8 @@ def ipopt_solver(
                 "linear_solver": "mumps",
                 "max_iter": max_iter,
                 "tol": tol,
+                # 0: every least-squares estimate is discarded, the multipliers start at zero (OCPOptions).
+                **({"constr_mult_init_max": 0.0} if zero_multipliers else {}),
             },
         },
     )
@@ -339,7 +343,13 @@ def _build(key: _ShapeKey) -> _Built:
     )
     callback = IterationCallback(n_w, assembled.n_g, int(P.shape[0]))
     solver = ipopt_solver(
-        "min_time", assembled.nlp, callback, key.max_iter, key.tol, derivatives=assembled.options
+        "min_time",
+        assembled.nlp,
+        callback,
+        key.max_iter,
+        key.tol,
+        derivatives=assembled.options,
+        zero_multipliers=key.zero_multipliers,
     )
     built = _Built(
         solver,
@@ -617,6 +627,7 @@ class MinTimeOCP:
             solver_name,
             moving_shape(problem.scene),
             "" if field is None else field.digest,
+            self.options.zero_multipliers,
         )
 
     def build_cost_s(self, warm: Trajectory, intervals: int | None = None) -> float:

@@ -36,6 +36,11 @@ class OCPOptions:
     solver: ``ipopt`` (Hermite-Simpson collocation) or ``fatrop`` (multiple shooting, IPOPT fallback)
     field_step_m: grid step of the meshes' and clouds' distance field (``core.geometry.sdf``) [m]: its error
         bound, added to the required clearance, shrinks with it; its build time and memory grow as 1/step^3
+    zero_multipliers: IPOPT starts the constraint multipliers at zero (``constr_mult_init_max = 0``) instead of
+        its least-squares estimate at the warm start. For a warm start far from feasible (the grid's path at
+        full speed, with corners no turn rate can fly) the estimate is large and wrong: the Lagrangian's Hessian
+        is then indefinite, IPOPT regularises it by up to 100 x I and crawls to feasibility in steps of a few per
+        cent. The pipeline sets it for the guide starts (``planning.stages.ocp_stage``)
     """
 
     intervals: int | None = None
@@ -52,6 +57,7 @@ class OCPOptions:
     tol: float = 1e-6
     solver: OCPSolver = OCPSolver.IPOPT
     field_step_m: float = 0.05
+    zero_multipliers: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "solver", OCPSolver(self.solver))  # raises ValueError for an unknown name

@@ -29,6 +29,7 @@ from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import FlownTrajectory, Verifier, gap_allowance_m
 from kinopt.ocp.min_time import MinTimeOCP
+from kinopt.ocp.options import OCPOptions
 from kinopt.ocp.refine import Refinement, affordable, refine
 from kinopt.planning.options import LowerBoundKind, PlannerKind, PlanOptions
 from kinopt.planning.records import BoundRecord, Clock, EscapeCheck, EscapeRecord, GoalRecord, SeedRecord
@@ -199,7 +200,8 @@ def ocp_stage(
     for name, warm in starts:
         if termination.should_stop():
             break
-        if not affordable(problem, warm, verifier, termination, options.ocp, options.refine_options):
+        ocp_options = start_ocp_options(name, options.ocp)
+        if not affordable(problem, warm, verifier, termination, ocp_options, options.refine_options):
             log.info("OCP from %s: not started, too little time left (%.3f s)", name, termination.remaining())
             continue
         emit(progress, EventKind.STAGE_STARTED, "ocp", start=name)
@@ -209,7 +211,7 @@ def ocp_stage(
             name,
             verifier,
             termination,
-            options.ocp,
+            ocp_options,
             options.refine_options,
             on_iteration,
             clock.now,
@@ -226,6 +228,18 @@ def ocp_stage(
             duration_s=ref.result.trajectory.duration,
         )
     return tuple(tried)
+
+
+def start_ocp_options(start: str, ocp: OCPOptions) -> OCPOptions:
+    """The OCP options for the warm start named ``start``: the guide starts (the grid's paths, ``guide``,
+    ``guide2`` ...) begin IPOPT's constraint multipliers at zero (``OCPOptions.zero_multipliers``): flown at full
+    speed round corners no turn rate allows, they are far from feasible, and the least-squares estimate there
+    made IPOPT crawl (the two windows 76 iterations against 31, the slalom 143 against 118; the dense clutter 35
+    against 58 the other way, all twelve bench scenes 531 against 487). A seed, a replan's current plan or a
+    given warm start flies its own dynamics, and keeps the estimate."""
+    if start.startswith("guide"):
+        return replace(ocp, zero_multipliers=True)
+    return ocp
 
 
 def skipped_seed(options: PlanOptions, clock: Clock, reason: str) -> SeedRecord:

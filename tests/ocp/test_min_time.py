@@ -290,3 +290,27 @@ def test_the_lifted_midpoint_is_the_interpolants_and_its_clearance_row_reads_it(
     knot_row, mid_row = k * rows + 13, k * rows + 14
     assert g[mid_row] < min(g0[mid_row], 0.0) - 0.03  # inside, the row is -(required)^2
     assert g[knot_row] == pytest.approx(g0[knot_row], abs=1e-12)
+
+
+@pytest.mark.slow
+def test_zero_initial_multipliers_let_a_guide_far_from_feasible_converge_in_fewer_iterations():
+    """The two windows' guide (the grid's path at full speed through two windows at different heights: corners
+    no turn rate flies): from IPOPT's least-squares multipliers it crawls to feasibility, from zero it does not.
+    Iteration counts, not times: the same NLP and IPOPT build give the same counts."""
+    from bench.scenes import two_windows
+    from kinopt.core.geometry.grid import lower_bound
+    from kinopt.ocp.min_time import MinTimeOCP
+    from kinopt.ocp.options import OCPOptions
+    from kinopt.ocp.warm_start import guide_warm_start
+    from kinopt.planning.format import PlanRequestModel, to_problem
+    from kinopt.planning.stages import start_ocp_options
+
+    problem, _ = to_problem(PlanRequestModel.model_validate(two_windows()))
+    guide = guide_warm_start(problem, lower_bound(problem).path)
+    least_squares = MinTimeOCP(problem, OCPOptions()).solve(guide)
+    zero = MinTimeOCP(problem, start_ocp_options("guide", OCPOptions())).solve(guide)
+    assert least_squares.success and zero.success
+    assert zero.iterations <= 0.6 * least_squares.iterations
+    assert zero.trajectory.duration == pytest.approx(least_squares.trajectory.duration, rel=2e-3)
+    assert not start_ocp_options("seed", OCPOptions()).zero_multipliers  # a seed flies its own dynamics
+    assert start_ocp_options("guide2", OCPOptions()).zero_multipliers
