@@ -54,7 +54,8 @@ MAX_OBSTACLES = 500
 MAX_MOVING = 32
 MAX_WAYPOINTS = 64
 # Most homotopy classes the guide starts may cover: each is one more OCP start (0.1 - 1 s on the bench scenes),
-# and the grid's search for them tests at most OccupancyGrid's OTHER_CLASS_TESTS candidates in all.
+# and the grid's search for them makes at most OTHER_CLASS_SEARCHES shortest-path searches in all
+# (kinopt.core.geometry.grid).
 GUIDE_CLASSES_MAX = 4
 NAME_MAX_LENGTH = 64
 """Longest obstacle name: a name is a label a person gives an obstacle so that replans and simulation events

@@ -114,8 +114,12 @@ class PlanOptions:
         object.__setattr__(self, "lower_bound", LowerBoundKind(self.lower_bound))
         if self.starts is not None:
             object.__setattr__(self, "starts", tuple(WarmStart(s) for s in self.starts))
-        if self.guide_classes < 1:
-            raise ValueError(f"guide_classes must be at least 1, got {self.guide_classes}")
+        if (
+            isinstance(self.guide_classes, bool)
+            or not isinstance(self.guide_classes, int)
+            or self.guide_classes < 1
+        ):
+            raise ValueError(f"guide_classes must be an integer of at least 1, got {self.guide_classes!r}")
 
     def starts_for(self, problem: PlanningProblem, guide_held_up: bool = False) -> tuple[WarmStart, ...]:
         """The warm starts for ``problem``, in order: ``starts`` when given; otherwise the guide first (the taut

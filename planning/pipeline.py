@@ -19,14 +19,19 @@ import time
 import numpy as np
 
 from kinopt.core.errors import ErrorCode, InvalidRequestError
-from kinopt.core.geometry.grid import OccupancyGrid, min_time_1d, path_length, straight_lower_bound
+from kinopt.core.geometry.grid import (
+    GRID_STRETCH,
+    ClassCut,
+    OccupancyGrid,
+    min_time_1d,
+    straight_lower_bound,
+)
 from kinopt.core.geometry.homotopy import homotopic
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
 from kinopt.core.termination import CancelFlag, Termination
 from kinopt.core.trajectory import Trajectory
-from kinopt.core.vehicle import Array
 from kinopt.core.verify import DEFAULT_COST_PER_SAMPLE_S, Verifier
 from kinopt.ocp.options import ContingencyMode
 from kinopt.ocp.refine import Refinement
@@ -185,6 +190,7 @@ def plain_records(
     seed: SeedRecord | None = None
     from_seed = False
     classes: tuple[float, float] | None = None
+    cuts: tuple[tuple[str, ClassCut], ...] = ()  # the other classes' starts, each with the cut it avoids
     # The guide needs a free grid path; without one (the grid separates start and goal) it would only lead the
     # OCP through walls.
     connected = options.refine and bound.bound.connected
@@ -204,14 +210,14 @@ def plain_records(
             last_resort = held_up and any(r.verified for r in refinements)
             if guide is not None and not last_resort and not _answer_now(problem, options, refinements):
                 refinements += stages.guide(guide, refinements)
-                others, classes = stages.other_classes(refinements)
+                others, classes, cuts = stages.other_classes(refinements)
                 refinements += others
             continue
         if _answer_now(problem, options, refinements) and not stages.near_the_bound(refinements):
             why = "among moving obstacles the first verified refinement answers (options.moving_first_answer)"
             seed = skipped_seed(options, clock, why)
             continue
-        seed = stages.seed(refinements)
+        seed = stages.seed(refinements, cuts)
         warm = seed_warm_start(seed)
         if not seed.cancelled and options.refine and WarmStart.SEED in order and warm is not None:
             same = (
@@ -337,48 +343,58 @@ class _Stages:
 
     def other_classes(
         self, before: tuple[Refinement, ...]
-    ) -> tuple[tuple[Refinement, ...], tuple[float, float] | None]:
+    ) -> tuple[tuple[Refinement, ...], tuple[float, float] | None, tuple[tuple[str, ClassCut], ...]]:
         """The OCP from the shortest grid path of each other homotopy class (``options.guide_classes``; starts
         ``guide2``, ``guide3``, ...): in a static scene with the grid bound whose free space has a loop around
-        an obstacle, while no verified refinement is near the bound. A class whose path, flown at full speed,
-        cannot beat the verified answer in hand is not refined. The paths' search (two shortest-path trees and
-        a few homotopy tests on the grid) cannot be stopped: it starts only when the grid's estimated cost
-        fits, as the bound's did. Also returns when the search ran (start, end) [s, plan clock], or None."""
+        an obstacle, once a refinement is verified (before that, the time is the fallback seed search's) and
+        while none is near the bound. A class that cannot beat the verified answer in hand is not refined: its
+        grid path over :data:`~kinopt.core.geometry.grid.GRID_STRETCH` (no shorter than the class's shortest
+        path, up to the cells), flown at full speed, takes longer. The paths' search stops with ``work``
+        between its steps (each at most one shortest-path search on the grid). Also returns when the search
+        ran (start, end) [s, plan clock], or None, and each start with the cut its path avoids."""
         o, problem, grid = self.options, self.problem, self.bound.occupancy
         if o.guide_classes < 2 or not o.refine or grid is None or problem.scene.moving:
-            return (), None
+            return (), None, ()
         if not self.bound.bound.connected or self.work.should_stop() or self.near_the_bound(before):
-            return (), None
+            return (), None, ()
         start = problem.start_array[:3]
-        if (
-            grid.betti_numbers(start)[0] < 1
-            or grid_bound_cost_s(problem) > GRID_SHARE * self.work.remaining()
-        ):
-            return (), None
+        if not any(r.verified for r in before) or grid.betti_numbers(start)[0] < 1:
+            return (), None, ()
         began = self.clock.now()
-        paths = grid.other_class_paths(start, problem.goal.center_array, o.guide_classes - 1)
+        found = grid.other_class_paths(start, problem.goal.center_array, o.guide_classes - 1, self.work)
         searched = (began, self.clock.now())
         out: tuple[Refinement, ...] = ()
-        for k, path in enumerate(paths, start=2):
+        cuts: tuple[tuple[str, ClassCut], ...] = ()
+        for k, other in enumerate(found, start=2):
             best = min(
                 (r.result.trajectory.duration for r in (*before, *out) if r.verified), default=math.inf
             )
-            if _path_time_bound(problem, path) >= best or self.work.should_stop():
+            if (
+                _length_time_bound(problem, other.grid_length_m / GRID_STRETCH) >= best
+                or self.work.should_stop()
+            ):
                 continue
-            starts = ((f"guide{k}", guide_warm_start(problem, path)),)
+            name = f"guide{k}"
             out += ocp_stage(
-                problem, starts, self.options, self.verifier, self.work, self.progress, self.clock
+                problem,
+                ((name, guide_warm_start(problem, other.path)),),
+                self.options,
+                self.verifier,
+                self.work,
+                self.progress,
+                self.clock,
             )
-        return out, searched
+            cuts += ((name, other.cut),)
+        return out, searched, cuts
 
-    def seed(self, before: tuple[Refinement, ...]) -> SeedRecord:
+    def seed(self, before: tuple[Refinement, ...], cuts: tuple[tuple[str, ClassCut], ...] = ()) -> SeedRecord:
         """The seed search, skipped when a verified refinement is already near the bound (``seed_skip_gap``)
         or every class of paths that could answer is refined (:meth:`_classes_refined`), and given
         ``seed_budget_after_ocp_s`` when a verified one exists at all."""
         if self.near_the_bound(before):
             within = f"a verified refinement is within {self.options.seed_skip_gap:.1%} of the lower bound"
             return skipped_seed(self.options, self.clock, within)
-        why = self._classes_refined(before)
+        why = self._classes_refined(before, cuts)
         if why:
             return skipped_seed(self.options, self.clock, why)
         return seed_stage(
@@ -392,18 +408,23 @@ class _Stages:
             expected_s=self.bound.bound.time_s,
         )
 
-    def _classes_refined(self, before: tuple[Refinement, ...]) -> str:
+    def _classes_refined(
+        self, before: tuple[Refinement, ...], cuts: tuple[tuple[str, ClassCut], ...] = ()
+    ) -> str:
         """Why every seed would be in a class already refined, or "": the lower bound's grid, around the start,
         has no cavity (b2 = 0: over or under a floating obstacle are one class but two optima for the OCP) and
         has lost no obstacle (:func:`_every_obstacle_in`), and either it has no loop (b1 = 0: one class of
         paths) and a refinement is verified, or one loop (b1 = 1) and two verified refinements of the guide
-        starts are not homotopic (``core.geometry.homotopy``): the two ways around the loop, and any other path
-        winds once more around it. Static scenes with the grid bound only, and never when the options ask for a
-        seed (``seed_skip_gap`` None) or for homotopic seeds."""
+        starts go either way round it: one crosses an odd number of times, the other an even number, the cut
+        that another class's path avoids (``cuts``: each other class's start with its cut; a disc with its rim on
+        obstacles, which every contracting loop crosses an even number of times: a proof that the two differ,
+        as far as the grid's cells and the quarter-cell sampling see). Any other path winds once more round the
+        loop. Static scenes with the grid bound only, and never when the options ask for a seed
+        (``seed_skip_gap`` None) or for homotopic seeds."""
         o, problem, grid = self.options, self.problem, self.bound.occupancy
         if o.seed_skip_gap is None or o.refine_homotopic_seed or problem.scene.moving or grid is None:
             return ""
-        verified = [r for r in before if r.verified]
+        verified = {r.start: r for r in before if r.verified}
         if not verified:
             return ""
         loops, cavities = grid.betti_numbers(problem.start_array[:3])
@@ -414,15 +435,19 @@ class _Stages:
                 "the free space has no loop around an obstacle and none floating in it: every seed would be "
                 "homotopic to the verified refinement (options.refine_homotopic_seed)"
             )
-        guides = [r for r in verified if r.start.startswith(WarmStart.GUIDE.value)]
-        for i, a in enumerate(guides):
-            for b in guides[i + 1 :]:
-                pa, pb = a.result.trajectory.states[:, :3], b.result.trajectory.states[:, :3]
-                if not homotopic(pa, pb, grid.free_at, grid.resolution):
+        guides = [r for name, r in verified.items() if name.startswith(WarmStart.GUIDE.value)]
+        for name, cut in cuts:
+            other = verified.get(name)
+            if other is None:
+                continue
+            parity = grid.crossings(cut, other.result.trajectory.states[:, :3]) % 2
+            for r in guides:
+                if r is not other and grid.crossings(cut, r.result.trajectory.states[:, :3]) % 2 != parity:
                     return (
-                        "the free space has one loop around an obstacle and none floating in it, and the verified "
-                        f"{a.start} and {b.start} refinements go either way around it: every other seed would wind "
-                        "once more around the loop (options.refine_homotopic_seed, options.guide_classes)"
+                        "the free space has one loop around an obstacle and none floating in it, and the "
+                        f"verified {r.start} and {name} refinements go either way around it: every other seed "
+                        "would wind once more around the loop (options.refine_homotopic_seed, "
+                        "options.guide_classes)"
                     )
         return ""
 
@@ -443,11 +468,11 @@ def _every_obstacle_in(problem: PlanningProblem, grid: OccupancyGrid) -> bool:
     return not bool(grid.free_at(np.asarray(centres, dtype=float).reshape(-1, 3)).any())
 
 
-def _path_time_bound(problem: PlanningProblem, path: Array) -> float:
-    """The least time [s] to fly ``path`` (k, 3) [m] to the goal ball's edge at full speed from the start's
+def _length_time_bound(problem: PlanningProblem, length_m: float) -> float:
+    """The least time [s] to fly ``length_m`` [m] less the goal ball's radius at full speed from the start's
     speed, as the lower bound flies its own path (``core.geometry.grid.min_time_1d``)."""
     b, goal = problem.vehicle.bounds, problem.goal
-    length = max(0.0, path_length(path) - goal.radius)
+    length = max(0.0, length_m - goal.radius)
     return min_time_1d(length, float(problem.start_array[5]), goal.speed_max, b.speed_max, b.accel_max)
 
 

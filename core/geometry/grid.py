@@ -9,7 +9,9 @@ the speed bound and adding the time lost accelerating (and braking) gives :func:
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import time
 from dataclasses import dataclass
 from itertools import product
 from typing import Any
@@ -26,6 +28,7 @@ from kinopt.core.geometry.lattice import HARD_CELL_LIMIT, LOWER_BOUND_CELLS, aut
 from kinopt.core.geometry.scene import Scene
 from kinopt.core.memo import Memo
 from kinopt.core.problem import PlanningProblem
+from kinopt.core.termination import Termination
 from kinopt.core.vehicle import Array, IndexArray
 
 _OFFSETS = np.array([o for o in product((-1, 0, 1), repeat=3) if o > (0, 0, 0)])  # 13 of the 26 neighbours
@@ -37,10 +40,17 @@ _LIPSCHITZ_SLACK_M = 1e-9  # what a proof by the clearance's Lipschitz bound lea
 SHARED_GRIDS = 8
 _SHARED: Memo[tuple[Any, ...], OccupancyGrid] = Memo(SHARED_GRIDS)
 PATHS_PER_GRID = 64  # shortest paths kept per grid (a few KB each)
-# The other classes' paths (OccupancyGrid.other_class_paths): cuts across the shortest path every CUT_SPACING_M
-# of it, and at most OTHER_CLASS_SEARCHES shortest-path searches (30 - 40 ms each at 60 000 cells) per call.
+# The other classes' paths (OccupancyGrid.other_class_paths): cuts across the shortest grid path every
+# CUT_SPACING_M of it, at most MAX_CUTS of them (2 - 4 ms each at 60 000 cells), and at most OTHER_CLASS_SEARCHES
+# shortest-path searches (30 - 40 ms each) per call.
 CUT_SPACING_M = 0.5
+MAX_CUTS = 24
 OTHER_CLASS_SEARCHES = 6
+# The 26-connected grid metric's largest stretch of a Euclidean length: (a - b) + sqrt(2) (b - c) + sqrt(3) c
+# over |(a, b, c)| for a >= b >= c >= 0, at most 1.1281 (a grid path is at most this much longer than the
+# straight path it follows).
+GRID_STRETCH = 1.1281
+_SEARCH_S_PER_CELL = 1e-6  # a shortest-path search's time per cell before one is measured [s] (0.6 us here)
 
 
 def _checked_shape(size: list[float], resolution_m: float) -> tuple[int, int, int]:
@@ -82,6 +92,28 @@ def min_time_1d(length_m: float, v0: float, v_final_max: float | None, v_max: fl
         cruise = L - (2 * v_max * v_max - v0 * v0 - vf * vf) / (2 * a)
         return (v_max - v0) / a + (v_max - vf) / a + cruise / v_max
     return (vp - v0) / a + (vp - vf) / a
+
+
+@dataclass(frozen=True)
+class ClassCut:
+    """A cut across a grid path (:meth:`OccupancyGrid.other_class_paths`): ``cells`` (k,) the flat ids of its
+    free cells, ``point`` (3,) [m] and unit ``normal`` (3,) the plane of its slab."""
+
+    cells: IndexArray
+    point: Array
+    normal: Array
+
+
+@dataclass(frozen=True)
+class OtherClass:
+    """A path (k, 3) [m] in another homotopy class than the shortest (:meth:`OccupancyGrid.other_class_paths`):
+    shortcut in its class; ``grid_length_m`` the length of the grid path it came from [m] (at most
+    :data:`GRID_STRETCH` times the class's shortest length, up to the cells); ``cut`` the cut it avoids, which the
+    shortest path crosses once."""
+
+    path: Array
+    grid_length_m: float
+    cut: ClassCut
 
 
 @dataclass(frozen=True)
@@ -127,7 +159,7 @@ class OccupancyGrid:
         self._clearance = BatchedClearance(scene)
         self.free = self._clearance(centers, self.threshold) >= self.threshold
         self._paths: Memo[tuple[bytes, bytes], tuple[Array | None]] = Memo(PATHS_PER_GRID)
-        self._other_paths: Memo[tuple[bytes, bytes, int], tuple[Array, ...]] = Memo(PATHS_PER_GRID)
+        self._other_paths: Memo[tuple[bytes, bytes, int], tuple[OtherClass, ...]] = Memo(PATHS_PER_GRID)
 
     @classmethod
     def shared(
@@ -287,77 +319,158 @@ class OccupancyGrid:
             pts = self._pull_taut(self._relax(self._subdivide(pts, 2.0 * self.resolution)))
         return pts
 
-    def other_class_paths(self, start: Array, goal: Array, count: int) -> tuple[Array, ...]:
-        """Up to ``count`` paths (k, 3) [m] from start to goal, each in a homotopy class of the free cells other
-        than the shortest path's (:meth:`shortest_path`) and than each other's, in the order found, shortcut
-        against the conservative segment test; () when there is none within reach. Kept per (start, goal,
-        count) like :meth:`shortest_path`.
+    def other_class_paths(
+        self, start: Array, goal: Array, count: int, termination: Termination | None = None
+    ) -> tuple[OtherClass, ...]:
+        """Up to ``count`` paths from start to goal, each in a homotopy class of the free cells other than the
+        shortest grid path's and than each other's, in the order found; () when there is none within reach or
+        ``termination`` stopped the search (checked between its steps, each at most one shortest-path search).
+        A complete answer is kept per (start, goal, count) like :meth:`shortest_path`.
 
-        A cut across the shortest path: at a point of it, the free cells of a plane slab normal to the path
-        that are connected to the point within the slab (the passage's cross-section, up to the obstacles and
-        walls around it; the slab is as thick as a plane that no 26-connected path crosses without a cell of
-        it). The shortest grid path that avoids the cut is in another class: the loop it closes with the
-        shortest path crosses the cut once, and a disc whose rim lies on obstacles is crossed an even number of
-        times by every loop that contracts. Cuts are made every :data:`CUT_SPACING_M` along the path (not
-        within a cell of its ends), tried narrowest first (a cut that fills a room's whole cross-section
-        separates start and goal), skipped where the shortest path crosses them more than once or not at all,
-        at most :data:`OTHER_CLASS_SEARCHES` searches. A path found is kept unless it is homotopic (``core.
-        geometry.homotopy``, in the union of the free cells' cubes, in which grid paths lie) to one kept before
-        it. A path is shortcut only across stretches its vertices' fans of free segments sweep, so as not to
-        jump past an obstacle into another class; its vertices lie in free cells, and a step of it can still
-        pass diagonally between two blocked cells, as a grid path does (a warm start, not a proof of clearance)."""
+        A cut across the shortest grid path, at one of its cells: the free cells of a plane slab normal to the
+        path that are connected to that cell within the slab (the passage's cross-section, up to the obstacles
+        and walls around it). The slab is the standard digital plane (|(c - p) . n| <= (|n_x| + |n_y| + |n_z|)
+        * resolution / 2: the cells whose cubes the plane meets), which no 26-connected path crosses without a
+        cell of it. The shortest grid path that avoids the cut is in another class: the loop it closes with the
+        shortest path, which crosses the cut once (one run of its cells, entered from one side of the plane and
+        left on the other), crosses a disc with its rim on obstacles once, and a loop that contracts crosses such
+        a disc an even number of times. Cuts every :data:`CUT_SPACING_M` along the path (at most
+        :data:`MAX_CUTS`, none at its ends), a cut whose rim touches no obstacle cell (it spans the room between
+        walls and separates start and goal) skipped, are tried smallest first for their thickness, at most
+        :data:`OTHER_CLASS_SEARCHES` searches. A path found is kept unless the coupling test (``core.geometry.
+        homotopy``, on the union of the free cells' cubes, in which grid paths lie) finds it homotopic to one kept
+        before. It is then shortcut only across stretches its vertices' fans of free segments sweep, so as not to
+        jump past an obstacle into another class; its vertices lie in free cells, and a step of it can still pass
+        diagonally between two blocked cells, as a grid path does (a warm start, not a proof of clearance)."""
         start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
         key = (start.tobytes(), goal.tobytes(), int(count))
-        paths = self._other_paths.get_or_build(key, lambda: self._other_class_paths(start, goal, count))
-        return tuple(p.copy() for p in paths)
+        kept = self._other_paths.get(key)
+        if kept is None:
+            found = self._other_class_paths(start, goal, int(count), termination)
+            if found is None:
+                return ()  # stopped: not kept
+            kept = self._other_paths.get_or_build(key, lambda: found)
+        return tuple(dataclasses.replace(o, path=o.path.copy()) for o in kept)
 
-    def _other_class_paths(self, start: Array, goal: Array, count: int) -> tuple[Array, ...]:
-        shortest = self.shortest_path(start, goal)
-        if count < 1 or shortest is None:
-            return ()
+    def _chain(self, graph: coo_matrix, s_id: int, g_id: int) -> tuple[list[int], float] | None:
+        """The shortest grid path's cells (flat ids, start to goal) in ``graph`` and its length [m]; None when
+        the graph disconnects them."""
+        dist, pred = dijkstra(graph, directed=False, indices=s_id, return_predecessors=True)
+        if not np.isfinite(dist[g_id]):
+            return None
+        chain = [g_id]
+        while chain[-1] != s_id:
+            chain.append(int(pred[chain[-1]]))
+        return chain[::-1], float(dist[g_id])
+
+    def _other_class_paths(
+        self, start: Array, goal: Array, count: int, termination: Termination | None
+    ) -> tuple[OtherClass, ...] | None:
+        took: list[float] = []  # each shortest-path search's time [s]
+
+        def stopped() -> bool:  # before a step that cannot be stopped: when it would not end in time
+            step = max(took) if took else _SEARCH_S_PER_CELL * self.free.size
+            return termination is not None and (termination.should_stop() or termination.remaining() < step)
+
+        def search(graph: coo_matrix) -> tuple[list[int], float] | None:
+            t0 = time.perf_counter()
+            found = self._chain(graph, s_id, g_id)
+            took.append(time.perf_counter() - t0)
+            return found
+
         g, ids = self._graph()
         s_id, g_id = int(ids[self.index_of(start)]), int(ids[self.index_of(goal)])
-        points, spacing = resample_by_arc_length(shortest, 0.5 * self.resolution, 1 << 16)
-        along = np.flatnonzero(~np.all(np.isclose(np.diff(points, axis=0), 0.0), axis=1))
-        cell_of = ids[tuple(np.clip(self._nearest(points), 0, np.array(self.shape) - 1).T)]
-        stride = max(1, round(CUT_SPACING_M / max(spacing, 1e-9)))
-        cuts: list[np.ndarray] = []
-        for k in range(stride, len(points) - 1 - stride // 2, stride):
-            if k not in along:
-                continue
-            cut = self._cut(points[k], points[k + 1] - points[k - 1])
-            if cut is None or cut[s_id] or cut[g_id]:
-                continue
-            hits = np.flatnonzero(cut[cell_of])
-            if len(hits) == 0 or hits[-1] - hits[0] + 1 != len(hits):
-                continue  # the shortest path misses the cut or crosses it twice: no proof either way
-            cuts.append(cut)
-        cuts.sort(key=lambda c: int(c.sum()))
+        flat_free = self.free.reshape(-1)
+        if count < 1 or s_id == g_id or not (flat_free[s_id] and flat_free[g_id]):
+            return ()
+        if stopped():
+            return None
+        shortest = search(g)
+        if shortest is None:
+            return ()
+        chain = np.asarray(shortest[0], dtype=np.intp)
         centers = self.centers.reshape(-1, 3)
-        kept: list[Array] = []
-        for cut in cuts[:OTHER_CLASS_SEARCHES]:
-            keep = ~cut[g.row] & ~cut[g.col]
+        stride = max(1, round(CUT_SPACING_M / self.resolution))
+        at = np.arange(stride, len(chain) - stride, stride)
+        if len(at) > MAX_CUTS:
+            at = np.unique(np.linspace(stride, len(chain) - 1 - stride, MAX_CUTS).round().astype(np.intp))
+        # The cells an obstacle blocks (not only the room's walls): a cut whose rim touches none spans the room.
+        room = self.scene.room
+        wall = np.minimum(self.centers - room.lo_array, room.hi_array - self.centers).min(axis=-1)
+        blocked = ~self.free & (wall >= self.threshold)
+        cuts: list[tuple[float, ClassCut]] = []
+        for k in at.tolist():
+            if stopped():
+                return None
+            point = centers[chain[k]]
+            w = max(1, stride // 2)
+            n = centers[chain[min(k + w, len(chain) - 1)]] - centers[chain[max(k - w, 0)]]
+            n = n / max(float(np.linalg.norm(n)), 1e-12)
+            mask = self._cut(point, n)
+            if mask is None or mask[s_id] or mask[g_id]:
+                continue
+            hits = np.flatnonzero(mask[chain])
+            if (
+                len(hits) == 0
+                or hits[-1] - hits[0] + 1 != len(hits)
+                or hits[0] == 0
+                or hits[-1] == len(chain) - 1
+            ):
+                continue  # the path must cross the cut in one run, with cells before and after it
+            before = float((centers[chain[hits[0] - 1]] - point) @ n)
+            after = float((centers[chain[hits[-1] + 1]] - point) @ n)
+            if not before < 0.0 < after:
+                continue  # entered and left on one side: no crossing
+            cuts.append(
+                (float(mask.sum()) / float(np.abs(n).sum()), ClassCut(np.flatnonzero(mask), point, n))
+            )
+        cuts.sort(key=lambda c: c[0])
+        kept: list[tuple[Array, OtherClass]] = []
+        searches = 0
+        for _, cut in cuts:
+            if searches == OTHER_CLASS_SEARCHES:
+                break
+            if stopped():
+                return None
+            out = np.zeros(flat_free.size, dtype=bool)
+            out[cut.cells] = True
+            grown = ndimage.binary_dilation(out.reshape(self.shape), structure=np.ones((3, 3, 3), dtype=bool))
+            if not (grown & blocked).any():
+                continue  # from wall to wall: it separates start and goal
+            searches += 1
+            keep = ~out[g.row] & ~out[g.col]
             sub = coo_matrix((g.data[keep], (g.row[keep], g.col[keep])), shape=g.shape)
-            dist, pred = dijkstra(sub, directed=False, indices=s_id, return_predecessors=True)
-            if not np.isfinite(dist[g_id]):
+            found = search(sub)
+            if found is None:
                 continue
-            chain = [g_id]
-            while chain[-1] != s_id:
-                chain.append(int(pred[chain[-1]]))
-            path = np.vstack([start, centers[chain[::-1]], goal])
-            if any(homotopic(path, other, self._free_cubes, self.resolution) for other in kept):
+            path = np.vstack([start, centers[found[0]], goal])
+            if any(homotopic(path, other, self._free_cubes, self.resolution) for other, _ in kept):
                 continue
-            kept.append(path)
+            kept.append((path, OtherClass(self._pull_taut(path, in_class=True), found[1], cut)))
             if len(kept) == count:
                 break
-        return tuple(self._pull_taut(p, in_class=True) for p in kept)
+        return tuple(o for _, o in kept)
 
-    def _cut(self, point: Array, direction: Array) -> np.ndarray | None:
-        """The flat (cells,) bool mask of the cut at ``point`` [m] across ``direction`` (3,): the free cells of
-        the slab |(c - point) . n| <= (|n_x| + |n_y| + |n_z|) * resolution / 2 (n the unit direction) connected
-        within it to the cell at ``point``; None when that cell is blocked."""
-        n = np.asarray(direction, dtype=float)
-        n = n / max(float(np.linalg.norm(n)), 1e-12)
+    def crossings(self, cut: ClassCut, path: Array) -> int:
+        """How many times ``path`` (k, 3) [m], through free space, crosses ``cut``: where it passes from one side
+        of the cut's plane to the other in a cell of the cut (the cell whose cube holds the crossing point; the
+        cut's slab holds every cell whose cube the plane meets). Sampled every quarter cell."""
+        points, _ = resample_by_arc_length(path, 0.25 * self.resolution, 1 << 20)
+        side = (points - cut.point) @ cut.normal
+        i = np.flatnonzero(np.sign(side[:-1]) * np.sign(side[1:]) < 0)
+        if len(i) == 0:
+            return 0
+        f = side[i] / (side[i] - side[i + 1])
+        x = points[i] + f[:, None] * (points[i + 1] - points[i])
+        ijk = np.clip(self._nearest(x), 0, np.array(self.shape) - 1)
+        cells = np.ravel_multi_index(tuple(ijk.T), self.shape)
+        return int(np.isin(cells, cut.cells).sum())
+
+    def _cut(self, point: Array, normal: Array) -> np.ndarray | None:
+        """The flat (cells,) bool mask of the cut at ``point`` [m] across the unit ``normal`` (3,): the free cells
+        of the slab |(c - point) . n| <= (|n_x| + |n_y| + |n_z|) * resolution / 2 connected within it to the cell
+        at ``point``; None when that cell is blocked."""
+        n = np.asarray(normal, dtype=float)
         half = 0.5 * self.resolution * float(np.abs(n).sum()) * (1.0 + 1e-9)
         slab = self.free & (np.abs((self.centers - point) @ n) <= half)
         cell = self.index_of(point)

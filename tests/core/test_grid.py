@@ -217,7 +217,7 @@ def test_the_other_class_out_of_a_trap_goes_round_the_other_side():
     assert grid.betti_numbers(TRAP_START) == (1, 0)
     shortest = grid.shortest_path(TRAP_START, TRAP_GOAL)
     assert shortest is not None
-    paths = grid.other_class_paths(TRAP_START, TRAP_GOAL, 3)
+    paths = [o.path for o in grid.other_class_paths(TRAP_START, TRAP_GOAL, 3)]
     assert len(paths) == 1  # the U has two sides; a path winding round it again is not locally shortest
     (other,) = paths
     _free_path(grid, other, TRAP_START, TRAP_GOAL)
@@ -227,7 +227,7 @@ def test_the_other_class_out_of_a_trap_goes_round_the_other_side():
     assert path_length(other) == pytest.approx(path_length(shortest), rel=0.05)  # the U is symmetric
     kept = other.copy()
     other[:] = 0.0  # the grid keeps its own copy
-    np.testing.assert_array_equal(grid.other_class_paths(TRAP_START, TRAP_GOAL, 3)[0], kept)
+    np.testing.assert_array_equal(grid.other_class_paths(TRAP_START, TRAP_GOAL, 3)[0].path, kept)
 
 
 def test_past_two_pillars_the_other_class_goes_round_one_of_them():
@@ -240,7 +240,7 @@ def test_past_two_pillars_the_other_class_goes_round_one_of_them():
     a, b = np.array([1.0, 3.0, 1.5]), np.array([9.0, 3.0, 1.5])
     shortest = grid.shortest_path(a, b)
     assert shortest is not None and len(shortest) == 2  # straight through the gap
-    paths = grid.other_class_paths(a, b, 3)
+    paths = [o.path for o in grid.other_class_paths(a, b, 3)]
     assert len(paths) == 1
     (other,) = paths
     _free_path(grid, other, a, b)
@@ -321,3 +321,41 @@ def test_a_cut_the_shortest_path_crosses_twice_or_misses_proves_nothing(monkeypa
     assert grid.other_class_paths(TRAP_START, TRAP_GOAL, 1) == ()
     monkeypatch.setattr(grid, "_cut", lambda point, direction: np.zeros(grid.free.size, dtype=bool))
     assert grid.other_class_paths(TRAP_START, TRAP_GOAL, 2) == ()  # missed: nothing blocked, nothing claimed
+
+
+def test_in_a_corridor_the_other_side_of_a_pillar_is_found():
+    """A corridor with one floor-to-ceiling pillar in the middle (one loop): the other class passes the pillar's
+    other side, and the shortest grid path crosses its cut once while the other class's path does not."""
+    room = Room((0, 0, 0), (20, 3, 3))
+    grid = OccupancyGrid(Scene(room, (Cylinder((10.0, 1.5), 0.4, 0.0, 3.0),)), 0.2)
+    a, b = np.array([1.0, 1.5, 1.5]), np.array([19.0, 1.5, 1.5])
+    shortest = grid.shortest_path(a, b)
+    assert shortest is not None and grid.betti_numbers(a) == (1, 0)
+    (other,) = grid.other_class_paths(a, b, 2)
+    _free_path(grid, other.path, a, b)
+    assert (_side_at(shortest, 10.0) - 1.5) * (_side_at(other.path, 10.0) - 1.5) < 0
+    assert grid.crossings(other.cut, shortest) % 2 == 1 and grid.crossings(other.cut, other.path) == 0
+    assert path_length(other.path) <= other.grid_length_m <= 1.1281 * path_length(other.path) * 1.05
+
+
+def test_crossings_count_passes_through_the_cut_only():
+    """A path there and back through a cut crosses it twice; one that passes beside its slab's plane (not
+    through its cells, round the pillar's other side) crosses it no times."""
+    room = Room((0, 0, 0), (20, 3, 3))
+    grid = OccupancyGrid(Scene(room, (Cylinder((10.0, 1.5), 0.4, 0.0, 3.0),)), 0.2)
+    a, b = np.array([1.0, 1.5, 1.5]), np.array([19.0, 1.5, 1.5])
+    (other,) = grid.other_class_paths(a, b, 1)
+    side = 1.0 if other.cut.point[1] > 1.5 else -1.0  # the cut is on the shortest path's side
+    through = np.array([[9.0, 1.5 + side * 1.0, 1.5], [11.0, 1.5 + side * 1.0, 1.5]])
+    assert grid.crossings(other.cut, through) == 1
+    assert grid.crossings(other.cut, np.vstack([through, through[::-1][1:]])) == 2
+    beside = np.array([[9.0, 1.5 - side * 1.0, 1.5], [11.0, 1.5 - side * 1.0, 1.5]])
+    assert grid.crossings(other.cut, beside) == 0
+
+
+def test_a_stopped_search_answers_nothing_and_is_not_kept():
+    from kinopt.core.termination import Termination
+
+    grid = OccupancyGrid(Scene(TRAP_ROOM, TRAP), 0.2)
+    assert grid.other_class_paths(TRAP_START, TRAP_GOAL, 1, Termination.after(0.0)) == ()
+    assert len(grid.other_class_paths(TRAP_START, TRAP_GOAL, 1)) == 1  # asked again with time: searched

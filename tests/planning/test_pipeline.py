@@ -150,7 +150,7 @@ def test_a_seed_in_the_guide_answers_class_is_not_refined() -> None:
 def test_a_seed_in_another_class_is_refined() -> None:
     """The pillar forest (bench scene ``pillar_forest``), the seed search forced: the seed threads other pillars
     than the guide's answer, so its OCP runs."""
-    problem, options = _bench_scene("pillar_forest", seed=0, seed_skip_gap=None)
+    problem, options = _bench_scene("pillar_forest", seed=0, seed_skip_gap=None, guide_classes=1)
     res = plan(problem, options)
     assert res.ocp_stage is not None and res.seed is not None
     assert [s.start for s in res.ocp_stage.starts] == ["guide", "seed"]
@@ -209,9 +209,9 @@ def test_the_seed_search_is_skipped_only_in_a_one_class_free_space(obstacles, ch
 
 
 def test_with_one_loop_the_seed_search_is_skipped_only_when_both_ways_round_it_are_refined() -> None:
-    """One floor-to-ceiling pillar (one loop): the search is skipped when two verified guide refinements pass
-    it on either side, not when they pass it on the same side, nor when one of them is not verified, nor with
-    a second loop."""
+    """One floor-to-ceiling pillar (one loop): the search is skipped when two verified guide refinements cross
+    the other class's cut an odd and an even number of times (either side of the pillar), not when both pass
+    on one side, nor when one is not verified or has no cut, nor with a second loop."""
     from types import SimpleNamespace
 
     from kinopt.core.geometry.scene import Room, Scene
@@ -241,12 +241,27 @@ def test_with_one_loop_the_seed_search_is_skipped_only_when_both_ways_round_it_a
     left2 = _line([(1, 3, 1.5), (3, 3.9, 1.5), (5, 4.3, 1.5), (9, 3, 1.5)], 10.2)
     right = _line([(1, 3, 1.5), (5, 1.6, 1.5), (9, 3, 1.5)], 10.0)
     one = stages_for(Cylinder((5.0, 3.0), 0.6, 0.0, 3.0))
-    assert "either way around it" in one._classes_refined((rec("guide", left), rec("guide2", right)))
-    assert one._classes_refined((rec("guide", left), rec("guide2", left2))) == ""  # one side twice
-    assert one._classes_refined((rec("guide", left), rec("guide2", right, verified=False))) == ""
-    assert one._classes_refined((rec("guide", left),)) == ""
+    grid = one.bound.occupancy
+    (other,) = grid.other_class_paths(np.array([1.0, 3.0, 1.5]), np.array([9.0, 3.0, 1.5]), 1)
+    cuts = (("guide2", other.cut),)
+    shortest_left = _side_at_5(grid.shortest_path(np.array([1.0, 3.0, 1.5]), np.array([9.0, 3.0, 1.5]))) > 3.0
+    mine, theirs = (left, right) if shortest_left else (right, left)
+    mine2 = left2 if shortest_left else _line([(1, 3, 1.5), (3, 2.1, 1.5), (5, 1.7, 1.5), (9, 3, 1.5)], 10.2)
+    refined = (rec("guide", mine), rec("guide2", theirs))
+    assert "either way around it" in one._classes_refined(refined, cuts)
+    assert one._classes_refined(refined, ()) == ""  # no cut: no proof
+    assert one._classes_refined((rec("guide", mine), rec("guide2", mine2)), cuts) == ""  # one side twice
+    assert one._classes_refined((rec("guide", mine), rec("guide2", theirs, verified=False)), cuts) == ""
+    assert one._classes_refined((rec("guide", mine),), cuts) == ""
     two = stages_for(Cylinder((5.0, 3.0), 0.6, 0.0, 3.0), Cylinder((7.5, 1.5), 0.4, 0.0, 3.0))
-    assert two._classes_refined((rec("guide", left), rec("guide2", right))) == ""  # a third way: between them
+    assert two._classes_refined(refined, cuts) == ""  # a third way: between the pillars
+
+
+def _side_at_5(path: Any) -> float:
+    """The path's y where it crosses x = 5 [m]."""
+    i = int(np.flatnonzero(np.diff(np.sign(path[:, 0] - 5.0)) != 0)[0])
+    a, b = path[i], path[i + 1]
+    return float(a[1] + (5.0 - a[0]) / (b[0] - a[0]) * (b[1] - a[1]))
 
 
 def _line(points: list[tuple[float, float, float]], duration: float) -> Any:
@@ -329,3 +344,31 @@ def test_with_guide_classes_one_no_other_class_is_searched_for() -> None:
     assert res.ocp_stage is not None and "guide2" not in [s.start for s in res.ocp_stage.starts]
     assert "guide_classes" not in [t.stage for t in res.timeline]
     assert not res.seed_stage.skipped  # the seed search covers the other class
+
+
+def test_no_other_class_is_searched_for_before_a_verified_answer_or_when_time_is_up() -> None:
+    """Without a verified refinement the time is the fallback seed search's; with none left, nothing runs."""
+    from types import SimpleNamespace
+
+    from kinopt.core.termination import Termination
+    from kinopt.core.verify import Verifier
+    from kinopt.planning.pipeline import _Stages
+    from kinopt.planning.records import Clock
+    from kinopt.planning.stages import bound_stage
+
+    problem, options = _bench_scene("trap", seed=0)
+    bound = bound_stage(problem, options, None)
+
+    def stages(seconds: float) -> Any:
+        return _Stages(
+            problem, options, Verifier(problem), Termination.after(seconds), None, Clock.start(), bound
+        )
+
+    far = SimpleNamespace(
+        verified=True, start="guide", result=SimpleNamespace(trajectory=_line([(0, 0, 0)] * 2, 99.0))
+    )
+    failed = SimpleNamespace(
+        verified=False, start="guide", result=SimpleNamespace(trajectory=_line([(0, 0, 0)] * 2, 99.0))
+    )
+    assert stages(10.0).other_classes((failed,)) == ((), None, ())
+    assert stages(0.0).other_classes((far,)) == ((), None, ())
