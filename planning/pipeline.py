@@ -156,7 +156,8 @@ def plain_records(
     """Run the plain pipeline's stages and return their records.
 
     Stages: lower bound (its taut path is also the ``guide`` warm start); the escape motion when enabled; OCP
-    from each given warm start (a replan passes the rest of the current plan), then from the guide; seed
+    from each given warm start (a replan passes the rest of the current plan), then from the guide and from the
+    grid's paths of other homotopy classes (``guide2`` ..., :meth:`_Stages.other_classes`); seed
     search (given a shorter budget once a verified OCP answer exists); OCP from the seed; the escape check
     when the decision will need it.
 
