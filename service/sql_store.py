@@ -16,6 +16,7 @@ Both drivers' connections and rows fit here: ``execute(sql, args)`` returns a cu
 from __future__ import annotations
 
 import abc
+import contextlib
 import functools
 import json
 import logging
@@ -23,7 +24,7 @@ import math
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
 from typing import Any, ClassVar, Concatenate, Generic, ParamSpec, Protocol, TypeVar
 
@@ -31,6 +32,9 @@ from kinopt.core.errors import ErrorDetail
 from kinopt.service.errors import ServiceErrorCode
 from kinopt.service.job import STATE_EVENT, BatchEntry, BatchRecord, EventRecord, JobRecord, JobState
 
+CLOSE_WAIT_S = (
+    5.0  # how long close() waits for the operations under way [s] (a busy store's lock wait is shorter)
+)
 PURGE_BATCH = 500  # jobs deleted per transaction: a large purge never holds the write lock for long
 SUMMARY_COLUMNS = (
     "seq, id, state, request, budget_s, created_at, started_at, finished_at, attempts, plan_status, error"
@@ -87,7 +91,8 @@ def faults(fn: Callable[Concatenate[_S, _P], _R]) -> Callable[Concatenate[_S, _P
     @functools.wraps(fn)
     def wrapper(self: _S, /, *args: _P.args, **kwargs: _P.kwargs) -> _R:
         try:
-            return fn(self, *args, **kwargs)
+            with self._in_use():
+                return fn(self, *args, **kwargs)
         except Exception as exc:
             fault = self._fault(exc)
             if fault is None:
@@ -113,6 +118,10 @@ class SqlJobStore(abc.ABC, Generic[_C]):
         self._connections: list[Any] = []
         self._connections_lock = threading.Lock()
         self._closed = False
+        # The operations under way (every @faults method): close() waits for them, since closing a connection
+        # while another thread runs a statement on it crashed the sqlite3 module (a segfault in a COMMIT).
+        self._active = 0
+        self._idle = threading.Condition()
 
     # --- what a subclass supplies --------------------------------------------------------------------------
     @abc.abstractmethod
@@ -427,8 +436,32 @@ class SqlJobStore(abc.ABC, Generic[_C]):
             [self._record(r, with_result=with_results) for r in rows],
         )
 
+    @contextlib.contextmanager
+    def _in_use(self) -> Iterator[None]:
+        """One operation under way (nested ones count once each); :meth:`close` waits until none is."""
+        with self._idle:
+            self._active += 1
+        try:
+            yield
+        finally:
+            with self._idle:
+                self._active -= 1
+                if self._active == 0:
+                    self._idle.notify_all()
+
     def close(self) -> None:
+        """Refuse new operations, wait up to :data:`CLOSE_WAIT_S` for those under way, then close every
+        connection; connections still in use after the wait are left to their threads (and the collector):
+        closing one under a running statement can crash the process."""
         self._closed = True
+        with self._idle:
+            idle = self._idle.wait_for(lambda: self._active == 0, timeout=CLOSE_WAIT_S)
+        if not idle:
+            logging.getLogger(type(self).__module__).warning(
+                "job store closed with %d operations still under way: their connections stay open",
+                self._active,
+            )
+            return
         with self._connections_lock:
             connections, self._connections = self._connections, []
         log = logging.getLogger(type(self).__module__)  # the store's own module names it in the log

@@ -286,3 +286,36 @@ def test_writer_logs_what_it_could_not_write(caplog: pytest.LogCaptureFixture) -
     errors = [(r.job_id, r.getMessage()) for r in caplog.records if r.levelno == logging.ERROR]  # type: ignore[attr-defined]
     assert ("job-1", "the job's outcome not written: the server stopped first") in errors
     assert ("job-2", "3 events not written: the server stopped first") in errors
+
+
+def test_close_waits_for_a_transaction_under_way(
+    store: SqliteJobStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A worker's claim in the middle of its transaction when the server shuts the store: close() waits for it
+    to commit before closing the connections (closing one under a running statement crashed the process), and
+    refuses what comes after."""
+    job = store.create(REQ, 3.0)
+    inside, release = threading.Event(), threading.Event()
+    real = store._state_event
+
+    def held(db, job_id, state, **data):  # type: ignore[no-untyped-def]
+        inside.set()
+        release.wait(10.0)
+        return real(db, job_id, state, **data)
+
+    monkeypatch.setattr(store, "_state_event", held)
+    claimed: list[object] = []
+    worker = threading.Thread(target=lambda: claimed.append(store.claim_next()))
+    worker.start()
+    assert inside.wait(10.0)
+    closer = threading.Thread(target=store.close)
+    closer.start()
+    closer.join(1.0)  # with the claim under way it cannot finish: it waits, whatever the machine's speed
+    assert closer.is_alive()
+    release.set()
+    worker.join(10.0)
+    closer.join(10.0)
+    assert not closer.is_alive() and len(claimed) == 1
+    assert getattr(claimed[0], "id", None) == job.id  # committed, not cut off
+    with pytest.raises(StoreUnavailable):
+        store.get(job.id)
