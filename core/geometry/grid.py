@@ -160,6 +160,8 @@ class OccupancyGrid:
         self.free = self._clearance(centers, self.threshold) >= self.threshold
         self._paths: Memo[tuple[bytes, bytes], tuple[Array | None]] = Memo(PATHS_PER_GRID)
         self._other_paths: Memo[tuple[bytes, bytes, int], tuple[OtherClass, ...]] = Memo(PATHS_PER_GRID)
+        # The shortest grid paths' cells and lengths by (start cell, goal cell) (a few KB each).
+        self._chains: Memo[tuple[int, int], tuple[list[int], float]] = Memo(PATHS_PER_GRID)
 
     @classmethod
     def shared(
@@ -303,14 +305,12 @@ class OccupancyGrid:
         flat_free = self.free.reshape(-1)
         if not (flat_free[s_id] and flat_free[g_id]):
             return None
-        dist, pred = dijkstra(g, directed=False, indices=int(s_id), return_predecessors=True)
-        if not np.isfinite(dist[g_id]):
+        found = self._chain(g, int(s_id), int(g_id))
+        if found is None:
             return None
-        chain = [int(g_id)]
-        while chain[-1] != s_id:
-            chain.append(int(pred[chain[-1]]))
+        self._chains.get_or_build((int(s_id), int(g_id)), lambda: found)  # for other_class_paths
         flat_centers = self.centers.reshape(-1, 3)
-        return self._taut(np.vstack([start, flat_centers[chain[::-1]], goal]))
+        return self._taut(np.vstack([start, flat_centers[found[0]], goal]))
 
     def _taut(self, pts: Array) -> Array:
         """The grid path ``pts`` (k, 3) [m] shortcut and relaxed against the conservative segment test."""
@@ -383,11 +383,13 @@ class OccupancyGrid:
         flat_free = self.free.reshape(-1)
         if count < 1 or s_id == g_id or not (flat_free[s_id] and flat_free[g_id]):
             return ()
-        if stopped():
-            return None
-        shortest = search(g)
+        shortest = self._chains.get((s_id, g_id))  # the bound's own search, when it ran one
         if shortest is None:
-            return ()
+            if stopped():
+                return None
+            shortest = search(g)
+            if shortest is None:
+                return ()
         chain = np.asarray(shortest[0], dtype=np.intp)
         centers = self.centers.reshape(-1, 3)
         stride = max(1, round(CUT_SPACING_M / self.resolution))
