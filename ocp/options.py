@@ -40,7 +40,7 @@ class OCPOptions:
         its least-squares estimate at the warm start. For a warm start far from feasible (the grid's path at
         full speed, with corners no turn rate can fly) the estimate is large and wrong: the Lagrangian's Hessian
         is then indefinite, IPOPT regularises it by up to 100 x I and crawls to feasibility in steps of a few per
-        cent. The pipeline sets it for the guide starts (``planning.stages.ocp_stage``)
+        cent. The pipeline sets it for the guide starts (``planning.stages.start_ocp_options``)
     """
 
     intervals: int | None = None

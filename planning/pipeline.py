@@ -51,6 +51,7 @@ from kinopt.planning.stages import (
     escape_stage,
     goal_stage,
     grid_bound_cost_s,
+    is_guide_start,
     make_planner,
     ocp_stage,
     seed_stage,
@@ -436,7 +437,7 @@ class _Stages:
                 "the free space has no loop around an obstacle and none floating in it: every seed would be "
                 "homotopic to the verified refinement (options.refine_homotopic_seed)"
             )
-        guides = [r for name, r in verified.items() if name.startswith(WarmStart.GUIDE.value)]
+        guides = [r for name, r in verified.items() if is_guide_start(name)]
         for name, cut in cuts:
             other = verified.get(name)
             if other is None:

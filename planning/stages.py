@@ -237,9 +237,14 @@ def start_ocp_options(start: str, ocp: OCPOptions) -> OCPOptions:
     made IPOPT crawl (the two windows 76 iterations against 31, the slalom 143 against 118; the dense clutter 35
     against 58 the other way, all twelve bench scenes 531 against 487). A seed, a replan's current plan or a
     given warm start flies its own dynamics, and keeps the estimate."""
-    if start.startswith("guide"):
+    if is_guide_start(start):
         return replace(ocp, zero_multipliers=True)
     return ocp
+
+
+def is_guide_start(start: str) -> bool:
+    """Whether the warm start named ``start`` is one of the grid's paths (``guide``, ``guide2``, ...)."""
+    return start.startswith("guide")
 
 
 def skipped_seed(options: PlanOptions, clock: Clock, reason: str) -> SeedRecord:

@@ -32,9 +32,8 @@ from kinopt.core.errors import ErrorDetail
 from kinopt.service.errors import ServiceErrorCode
 from kinopt.service.job import STATE_EVENT, BatchEntry, BatchRecord, EventRecord, JobRecord, JobState
 
-CLOSE_WAIT_S = (
-    5.0  # how long close() waits for the operations under way [s] (a busy store's lock wait is shorter)
-)
+# How long close() waits for the operations under way [s] (a busy store's lock wait is shorter).
+CLOSE_WAIT_S = 5.0
 PURGE_BATCH = 500  # jobs deleted per transaction: a large purge never holds the write lock for long
 SUMMARY_COLUMNS = (
     "seq, id, state, request, budget_s, created_at, started_at, finished_at, attempts, plan_status, error"

@@ -400,12 +400,12 @@ class OccupancyGrid:
         room = self.scene.room
         wall = np.minimum(self.centers - room.lo_array, room.hi_array - self.centers).min(axis=-1)
         blocked = ~self.free & (wall >= self.threshold)
-        cuts: list[tuple[float, ClassCut]] = []
+        cuts: list[tuple[float, np.ndarray, Array, Array]] = []  # (thickness-normalised size, mask, point, n)
+        w = max(1, stride // 2)
         for k in at.tolist():
             if stopped():
                 return None
             point = centers[chain[k]]
-            w = max(1, stride // 2)
             n = centers[chain[min(k + w, len(chain) - 1)]] - centers[chain[max(k - w, 0)]]
             n = n / max(float(np.linalg.norm(n)), 1e-12)
             mask = self._cut(point, n)
@@ -423,19 +423,15 @@ class OccupancyGrid:
             after = float((centers[chain[hits[-1] + 1]] - point) @ n)
             if not before < 0.0 < after:
                 continue  # entered and left on one side: no crossing
-            cuts.append(
-                (float(mask.sum()) / float(np.abs(n).sum()), ClassCut(np.flatnonzero(mask), point, n))
-            )
+            cuts.append((float(mask.sum()) / float(np.abs(n).sum()), mask, point, n))
         cuts.sort(key=lambda c: c[0])
         kept: list[tuple[Array, OtherClass]] = []
         searches = 0
-        for _, cut in cuts:
+        for _, out, point, n in cuts:
             if searches == OTHER_CLASS_SEARCHES:
                 break
             if stopped():
                 return None
-            out = np.zeros(flat_free.size, dtype=bool)
-            out[cut.cells] = True
             grown = ndimage.binary_dilation(out.reshape(self.shape), structure=np.ones((3, 3, 3), dtype=bool))
             if not (grown & blocked).any():
                 continue  # from wall to wall: it separates start and goal
@@ -448,6 +444,7 @@ class OccupancyGrid:
             path = np.vstack([start, centers[found[0]], goal])
             if any(homotopic(path, other, self._free_cubes, self.resolution) for other, _ in kept):
                 continue
+            cut = ClassCut(np.flatnonzero(out), point, n)
             kept.append((path, OtherClass(self._pull_taut(path, in_class=True), found[1], cut)))
             if len(kept) == count:
                 break
