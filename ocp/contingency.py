@@ -344,8 +344,9 @@ def _resample(traj: Trajectory, n: int) -> tuple[Array, Array]:
 class _WarmStart:
     """The NLP's warm start: the plain plan split at its crossing (time ``tc`` [s], state ``xc`` (6,)) into
     phase 0 (``x0``, ``u0`` at the ``n0 + 1`` knots ``t0``) and the intact branch (``xi``, ``ui``, ``nb + 1``
-    knots); the broken branches' (states, controls, duration [s]) by sign; ``guide``: the taut path from the
-    crossing at kappa * v_max (also the broken branches' bounds template)."""
+    knots); the broken branches' (states, controls, duration [s]) by sign; ``template``: the broken branches'
+    bounds template (a trajectory from the crossing: the guide when a branch starts from it, else the longest
+    broken warm start)."""
 
     tc: float
     xc: Array
@@ -356,7 +357,7 @@ class _WarmStart:
     u0: Array
     xi: Array
     ui: Array
-    guide: Trajectory
+    template: Trajectory
     broken: dict[int, tuple[Array, Array, float]]
     intact_s: float
 
@@ -502,20 +503,22 @@ class ContingencyOCP:
         crossing_problem = dataclasses.replace(
             problem, start=tuple(np.clip(xc, -1e9, 1e9)), vehicle=broken_vehicle
         )
-        grid = OccupancyGrid.shared(problem.scene, vehicle.body.inner_radius)
-        path = grid.shortest_path(xc[:3], problem.goal.center_array)
-        if path is None:
-            path = np.stack([xc[:3], problem.goal.center_array])
         start_b = self._broken_start(xc)
-        guide = guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
+        guide: Trajectory | None = None
         broken: dict[int, tuple[Array, Array, float]] = {}
+        sources: list[Trajectory] = []
         for s in (1, -1):
             src = branch_warm_starts.get(s)
-            if src is None:
-                plain_path = self.options.branch_warm_start is BranchWarmStart.PLAIN
-                src = self._slowed_remainder(nominal, tc, s) if plain_path else guide
+            if src is None and self.options.branch_warm_start is BranchWarmStart.PLAIN:
+                src = self._slowed_remainder(nominal, tc, s)
+            elif src is None:
+                # The grid's taut path from the crossing (a Dijkstra and its smoothing: 50 - 80 ms in clutter),
+                # only for a branch that starts from it.
+                guide = guide or self._guide(crossing_problem, xc, start_b)
+                src = guide
             xw_s, uw_s = _resample(src, nb)
             broken[s] = (xw_s, uw_s, src.duration)
+            sources.append(src)
         return _WarmStart(
             tc,
             xc,
@@ -526,10 +529,21 @@ class ContingencyOCP:
             nominal.control_at(t0s),
             nominal.state_at(tis),
             nominal.control_at(tis),
-            guide,
+            guide or max(sources, key=lambda t: t.duration),
             broken,
             nominal.duration - tc,
         )
+
+    def _guide(self, crossing_problem: PlanningProblem, xc: Array, start_b: Array) -> Trajectory:
+        """The guide warm start from the crossing (position of ``xc`` (6,), state ``start_b``) at the broken
+        bound (``crossing_problem``'s vehicle): the grid's taut path to the goal, flown as ``ocp.warm_start``
+        flies it."""
+        problem = self.problem
+        grid = OccupancyGrid.shared(problem.scene, problem.vehicle.body.inner_radius)
+        path = grid.shortest_path(xc[:3], problem.goal.center_array)
+        if path is None:
+            path = np.stack([xc[:3], problem.goal.center_array])
+        return guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
 
     def _slowed_to_cross(self, plain: Trajectory, tc: float) -> tuple[Trajectory, float]:
         """``plain`` along its own path, no faster than the broken bound at its crossing (time ``tc`` [s]) and
@@ -574,8 +588,8 @@ class ContingencyOCP:
         phase0 = Trajectory(warm.t0, warm.x0, warm.u0, ControlHold.LINEAR)
         return _Limits(
             intact=problem_data(problem, opt, 0, phase0, warm.n0, None),
-            intact_b=problem_data(problem, opt, 0, warm.guide, warm.nb, None),
-            broken=problem_data(problem, opt, 1, warm.guide, warm.nb, None),
+            intact_b=problem_data(problem, opt, 0, warm.template, warm.nb, None),
+            broken=problem_data(problem, opt, 1, warm.template, warm.nb, None),
             posed=opt,
         )
 
@@ -609,7 +623,7 @@ class ContingencyOCP:
         ubx: list[Array] = [np.array([intact.t_max]), x_hi0.reshape(-1), intact.u_hi.reshape(-1)]
         u0w = np.clip(warm.u0, intact.u_lo, intact.u_hi)
         w0: list[Array] = [np.array([tc]), warm.x0.reshape(-1), u0w.reshape(-1)]
-        t_max_b = max(10.0 * max(warm.guide.duration, *(w[2] for w in warm.broken.values())), 1.0)
+        t_max_b = max(10.0 * max(warm.template.duration, *(w[2] for w in warm.broken.values())), 1.0)
         mid_phases = [(x_lo0, x_hi0, warm.x0, u0w, tc, 0.0)]
         eps = self.problem.vehicle.broken.eps_psi
         for _name, sign in BRANCHES:

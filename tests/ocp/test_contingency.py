@@ -216,6 +216,36 @@ def test_the_broken_warm_start_flies_its_path_under_the_broken_dynamics(plain, s
     assert np.linalg.norm(rest.states[-1, :3] - pb.goal.center_array) <= pb.goal.radius
 
 
+def test_the_crossings_guide_is_built_only_for_a_branch_that_starts_from_it(plain, monkeypatch):
+    """The guide from the crossing costs a grid search and its smoothing (50 - 80 ms in clutter, the largest part
+    of the contingency stage's own work there): with the default ``plain`` branch warm start it is not built,
+    and the broken branches' bounds template is the longer of their warm starts."""
+    pb, traj = plain
+    verifier = Verifier(pb)
+    built: list[float] = []
+    real = ContingencyOCP._guide
+
+    def counted(self, *args):
+        guide = real(self, *args)
+        built.append(guide.duration)
+        return guide
+
+    monkeypatch.setattr(ContingencyOCP, "_guide", counted)
+    ocp = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions())
+    warm = ocp._warm_start(traj, verifier, {})
+    assert built == []
+    assert warm.template.duration == max(w[2] for w in warm.broken.values())
+    np.testing.assert_allclose(warm.template.states[0, :3], warm.xc[:3], atol=1e-9)
+    guided = ContingencyOCP(
+        pb, ContingencyOptions(ContingencyMode.NOMINAL, branch_warm_start="guide"), OCPOptions()
+    )
+    warm = guided._warm_start(traj, verifier, {})
+    assert len(built) == 1  # one guide serves both signs
+    assert warm.template.duration == built[0] == warm.broken[1][2] == warm.broken[-1][2]
+    c = guided.solve(traj)
+    assert c.verified, c.reason
+
+
 def test_an_unweighted_epigraph_variable_is_fixed_and_a_weighted_one_free(plain):
     """With no weight on the latest arrival (nominal, expected) the epigraph variable is free above and the
     barrier chases it to infinity; it is fixed where its rows cannot bind. The worst case keeps it free,
