@@ -276,6 +276,10 @@ def seed_stage(
     seed_term = termination.sub(options.seed_budget_after_ocp_s) if after_ocp else termination
     reserve = verifier.cost_s(SEED_LENGTH_FACTOR * max(expected_s, 1.0))
     seed_term = Termination(seed_term.deadline - reserve, seed_term.cancel)
+    # With a verified refinement the seed is wanted for another class of paths than the guide's, which the
+    # guide's own flight (``TreeOptions.guide_flight_after``) is not: only the search then.
+    if after_ocp:
+        options = replace(options, rrt=replace(options.rrt, guide_flight_after=-1))
     planner = make_planner(options.planner, options, problem)
     rng = np.random.default_rng(options.seed)
     found: tuple[SeedResult, Certificate, FlownTrajectory] | None = None

@@ -63,6 +63,10 @@ class TreeOptions:
 
     goal_bias: probability of a goal sample
     guide_bias: probability of a sample near the guide path (0 disables the guide)
+    guide_flight_after: iterations after which an RRT search that has found nothing flies the guide path
+        stop-turn-go (``core.planners.flight``) and returns that flight when every piece of it is valid (0: at
+        once; -1: never; static scenes only, not in ``improve``'s restarts). A count, not a time, so that the
+        same request and seed give the same seed
     greedy_bias: probability of a guided extension (cost-to-go-weighted node, headed down the guide)
     greedy_lambda_m: length scale of the guided extension's node weight [m]
     k_controls: candidate controls per extension (best of k)
@@ -91,6 +95,7 @@ class TreeOptions:
 
     goal_bias: float = 0.1
     guide_bias: float = 0.3
+    guide_flight_after: int = 400
     greedy_bias: float = 0.7
     greedy_lambda_m: float = 0.5
     k_controls: int = 16

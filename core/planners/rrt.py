@@ -31,6 +31,7 @@ import numpy as np
 
 from kinopt.core.errors import NoSolutionFound
 from kinopt.core.integrate import rollout_constant
+from kinopt.core.planners.flight import GuideFlight
 from kinopt.core.planners.options import RRTOptions, Steering
 from kinopt.core.planners.tree import (
     Edge,
@@ -61,10 +62,17 @@ class RRTPlanner(TreePlanner):
         ctx.trees, ctx.iterations = (tree,), 0
         iterations = 0
         self._best_ctg = math.inf
+        fly_at = (
+            opt.guide_flight_after if ctx.guide is not None and not timed and math.isinf(self._bound) else -1
+        )
         self._ctgs = NodeValues(self.cost_to_go(ctx, problem.start_array))
         self._visits = NodeValues(0.0)
         while len(tree) < opt.max_nodes:
             self.check_stop(ctx.termination)
+            if iterations == fly_at:
+                edge = self._guide_flight(ctx)
+                if edge is not None:
+                    return _Found(edge, len(tree), iterations)
             iterations += 1
             ctx.iterations = iterations
             if timed and rng.random() < opt.wait_bias:
@@ -86,6 +94,22 @@ class RRTPlanner(TreePlanner):
                 if e is not None:
                     return _Found(join(path_edge(tree, j), e), len(tree), iterations)
         raise NoSolutionFound(f"no trajectory found with {len(tree)} nodes")
+
+    def _guide_flight(self, ctx: _Context) -> Edge | None:
+        """The guide path flown stop-turn-go from the start (``core.planners.flight``), or None where a piece
+        of it is invalid: exact, and valid wherever the guide's cells keep the body clear, so that a search
+        which finds nothing in a slot or a slalom still returns a seed. Its stops make it slower than what the
+        search finds where the search finds something, hence only after ``guide_flight_after`` iterations."""
+        problem, opt = ctx.problem, self.options
+        assert ctx.guide is not None
+        flight = GuideFlight(
+            problem,
+            lambda traj: self.valid_prefix(problem, traj),
+            self.clearance_of(problem),
+            opt.step_s,
+            opt.clearance_margin_m,
+        )
+        return flight.along(ctx.guide.path)
 
     def _closer_to_goal(self, ctg_m: float) -> bool:
         """Whether a new node at cost-to-go ctg_m is worth an exact connection into the goal: within
