@@ -76,15 +76,14 @@ class GuideFlight:
     def along(self, path: Array) -> Edge | None:
         """The flight from the start state through the vertices ``path[1:]`` (k, 3) [m] (``path[0]`` is taken
         as the start's position) into the goal region, or None where a piece is invalid (after
-        :data:`MAX_PUSHES` pushes per segment), a segment is steeper than the pitch bound, or the end is not in
-        the goal region."""
+        :data:`MAX_PUSHES` pushes between two of the path's own vertices), a segment is steeper than the pitch
+        bound, or the end is not in the goal region."""
         problem = self.problem
         pieces: list[Edge] = []
-        x: Array | None = problem.start_array.copy()
-        if x is not None and abs(x[5]) > 0.0:  # a moving start brakes to rest along its heading first
-            x = self._piece(
-                pieces, x, np.array([0.0, 0.0, -math.copysign(self.accel, x[5])]), abs(x[5]) / self.accel
-            )
+        start = problem.start_array.copy()
+        # A moving start brakes to rest along its heading first.
+        brake = np.array([0.0, 0.0, -math.copysign(self.accel, start[5])])
+        x = self._piece(pieces, start, brake, abs(start[5]) / self.accel)
         # The vertices still to reach, last first, each with whether it is the path's own (not a pushed point).
         todo = [(np.asarray(v, dtype=float), True) for v in _corners(np.asarray(path, dtype=float))[1:]][::-1]
         pushes = 0  # since the last of the path's own vertices
@@ -113,11 +112,11 @@ class GuideFlight:
         return join(*pieces)
 
     def _pushed(self, a: Array, b: Array) -> Array | None:
-        """A point off the segment ``a`` -> ``b`` (3,) [m] where it comes closest to the scene, moved away from
-        it (down the clearance's gradient) until its clearance is the body's bounding radius plus
-        :data:`PUSH_CLEARANCE_M` over the margin; None when the segment has no such point inside it or the
-        gradient is flat. The guide's cells test their segments at samples, and between two samples a segment
-        can pass a few millimetres closer than the samples do."""
+        """The point of the segment ``a`` -> ``b`` (3,) [m] closest to the scene (of 63 inside it), moved along
+        the clearance's gradient until its clearance is the body's bounding radius plus the margin plus
+        :data:`PUSH_CLEARANCE_M` (by at least that much); None where the gradient is flat. The guide's cells
+        test their segments at samples, and between two samples a segment can pass a few millimetres closer
+        than the samples do."""
         s = np.linspace(0.0, 1.0, 65)[1:-1]
         pts = a + s[:, None] * (b - a)
         c = self.clearance(pts)
