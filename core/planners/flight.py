@@ -6,7 +6,8 @@ steeper than the pitch bound is flown exactly by: braking to rest (a moving star
 segment's heading, pitch to its slope (both at rest, at their rate bounds), accelerate, cruise and brake along
 the segment (bang-cruise-bang over its length), and at the goal's centre the yaw and pitch the goal demands.
 A broken vehicle (``Vehicle.mode_sign``) commands its yaw rate less its drift throughout, so that it turns and
-holds its heading the same way (its turns at the rate bound less the drift).
+holds its heading the same way (its turns at the rate bound less the drift); a drift that leaves less than
+:data:`MIN_TURN_SHARE` of the bound to turn with gets no flight. A stop at rest ends with the speed exactly 0.
 Each piece holds one control: a yaw or pitch turn at rest moves nothing, and along a segment the position is
 quadratic in time, which RK4 integrates exactly; the verifier's re-flight at any step lands on the same
 states.
@@ -39,6 +40,7 @@ BOUND_FRACTION = 0.999  # of each rate, acceleration and speed bound flown
 # Pushes between two of the path's own vertices (see GuideFlight._pushed), and the clearance a pushed point gets over the margin [m].
 MAX_PUSHES = 3
 STRAIGHT_RAD = 1e-3  # a vertex turning less than this is flown through (no stop) [rad]
+MIN_TURN_SHARE = 0.5  # of the yaw rate bound a broken vehicle's drift must leave for a flight
 PUSH_CLEARANCE_M = 0.01
 
 # A piece shorter than this is not flown [s] (a segment of zero length, a turn already done).
@@ -68,6 +70,9 @@ class GuideFlight:
         # A broken vehicle's yaw drifts by ``bias``: every yaw command cancels it, so turns get what is left.
         self.bias = problem.vehicle.yaw_bias()
         self.omega = BOUND_FRACTION * b.omega_max - abs(self.bias)
+        # Holding a heading commands -bias, turning +-omega - bias: both within the bound only while the drift
+        # leaves MIN_TURN_SHARE of it to turn with (below that the turns take minutes: no flight).
+        self.available = self.omega >= MIN_TURN_SHARE * b.omega_max
         self.alpha = BOUND_FRACTION * b.alpha_max
         self.accel = BOUND_FRACTION * b.accel_max
         self.speed = BOUND_FRACTION * problem.vehicle.speed_max()
@@ -79,11 +84,13 @@ class GuideFlight:
         :data:`MAX_PUSHES` pushes between two of the path's own vertices), a segment is steeper than the pitch
         bound, or the end is not in the goal region."""
         problem = self.problem
+        if not self.available:
+            return None
         pieces: list[Edge] = []
         start = problem.start_array.copy()
         # A moving start brakes to rest along its heading first.
         brake = np.array([0.0, 0.0, -math.copysign(self.accel, start[5])])
-        x = self._piece(pieces, start, brake, abs(start[5]) / self.accel)
+        x = self._piece(pieces, start, brake, abs(start[5]) / self.accel, rest=True)
         # The vertices still to reach, last first, each with whether it is the path's own (not a pushed point).
         todo = [(np.asarray(v, dtype=float), True) for v in _corners(np.asarray(path, dtype=float))[1:]][::-1]
         pushes = 0  # since the last of the path's own vertices
@@ -160,8 +167,12 @@ class GuideFlight:
             t_acc, t_cruise = v / a, (length - v * v / a) / v
         else:
             t_acc, t_cruise = math.sqrt(length / a), 0.0
-        for u, dt in (((0.0, 0.0, a), t_acc), ((0.0, 0.0, 0.0), t_cruise), ((0.0, 0.0, -a), t_acc)):
-            out = self._piece(pieces, out, np.array(u), dt)
+        for u, dt, rest in (
+            ((0.0, 0.0, a), t_acc, False),
+            ((0.0, 0.0, 0.0), t_cruise, False),
+            ((0.0, 0.0, -a), t_acc, True),
+        ):
+            out = self._piece(pieces, out, np.array(u), dt, rest)
             if out is None:
                 return None
         return out
@@ -169,15 +180,17 @@ class GuideFlight:
     def _turn(self, pieces: list[Edge], x: Array, axis: int, angle: float) -> Array | None:
         """Yaw (``axis`` 0) or pitch (1) by ``angle`` [rad] at rest at its rate bound: the end state, or None."""
         rate = self.omega if axis == 0 else self.alpha
-        if rate <= 0.0:  # a drift as large as the yaw rate bound: no turn at rest
-            return x if abs(angle) < _MIN_PIECE_S else None
         u = np.zeros(3)
         u[axis] = math.copysign(rate, angle)
         return self._piece(pieces, x, u, abs(angle) / rate)
 
-    def _piece(self, pieces: list[Edge], x: Array, u: Array, duration: float) -> Array | None:
+    def _piece(
+        self, pieces: list[Edge], x: Array, u: Array, duration: float, rest: bool = False
+    ) -> Array | None:
         """Fly ``u`` (3,) for ``duration`` [s] from ``x`` (6,), checked at RK4 steps of at most ``step_s``:
-        append the piece and return its end state, or None when a step is invalid."""
+        append the piece and return its end state, or None when a step is invalid. ``rest``: the piece brakes to
+        rest, and its end speed's round-off (1e-17 m/s) is removed, so that a goal that bounds the final speed to
+        zero holds it exactly (as ``TreePlanner.brake`` does)."""
         if duration < _MIN_PIECE_S:
             return x
         u = u.copy()
@@ -187,8 +200,10 @@ class GuideFlight:
         if int(self.valid(traj)[0]) < steps:
             return None
         end = traj[-1, 0].copy()
+        if rest:
+            end[5] = 0.0
         pieces.append(Edge.constant(u, duration, end))
-        return end
+        return end.copy()
 
 
 def _corners(path: Array) -> Array:

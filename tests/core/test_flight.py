@@ -180,3 +180,31 @@ def test_the_pipelines_seed_for_another_class_never_flies_the_guide(monkeypatch)
     )
     seed_stage(pb, capped, verifier, Termination.after(30.0), None, after_ocp=True)
     assert calls == []
+
+
+def test_a_hover_goal_is_reached_at_rest_exactly():
+    """A goal that bounds the final speed to zero: the braking's round-off (1e-17 m/s) would miss it."""
+    pb = _problem(Scene(ROOM), goal=(8.0, 5.0, 1.5), speed_max=0.0)
+    edge = _flight(pb).along(np.array([[1.0, 1.0, 1.5], [6.0, 1.0, 1.5], [8.0, 5.0, 1.5]]))
+    assert edge is not None and edge.states[-1, 5] == 0.0
+    assert_verified(pb, _trajectory(pb, edge))
+
+
+@pytest.mark.parametrize("eps, flies", [(0.2, True), (0.3, False), (0.6, False)])
+def test_a_drift_that_leaves_too_little_of_the_yaw_rate_bound_gets_no_flight(eps, flies):
+    """Holding a heading commands minus the drift: at eps above omega_max (0.524) that alone breaks the control
+    bound, and below half the bound left to turn with the turns take minutes."""
+    vehicle = dataclasses.replace(Vehicle(), mode_sign=1)
+    vehicle = dataclasses.replace(vehicle, broken=dataclasses.replace(vehicle.broken, eps_psi=eps))
+    pb = _problem(Scene(ROOM), goal=(8.0, 1.0, 1.5), vehicle=vehicle)
+    edge = _flight(pb).along(np.array([[1.0, 1.0, 1.5], [8.0, 1.0, 1.5]]))
+    assert (edge is not None) is flies
+    if edge is not None:
+        assert np.max(np.abs(edge.controls[:, 0])) <= vehicle.bounds.omega_max
+        assert_verified(pb, dataclasses.replace(_trajectory(pb, edge), sign=1))
+
+
+def test_a_moving_start_that_would_brake_into_a_wall_gets_no_flight():
+    box = Box((2.1, 1.0, 1.5), (0.2, 2.0, 3.0))
+    pb = _problem(Scene(ROOM, (box,)), start=(1.0, 1.0, 1.5, 0.0, 0.0, 1.0), goal=(1.0, 5.0, 1.5))
+    assert _flight(pb).along(np.array([[1.0, 1.0, 1.5], [1.0, 5.0, 1.5]])) is None
