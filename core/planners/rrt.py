@@ -8,6 +8,9 @@ candidate ending closest to the sample. One candidate is a steering heuristic to
 are uniform in the control box. A candidate passing through the goal region ends the search (with an exact
 braking segment when the goal bounds the final speed); so does an exact state-based connection into the goal
 ball, tried from every node that comes closer to the goal (by the guide's cost-to-go) than any before it.
+A search that has found nothing after ``guide_flight_after`` iterations (400) flies the guide path
+stop-turn-go (``core.planners.flight``) and returns that flight when it is valid: the seed of a slot or a slalom
+the sampling does not thread in time.
 
 With ``steering = state`` the extension is an exact steered connection towards the sample (clipped to 2 m)
 where one is admissible, and every new node is rewired RRT*-style: its parent, and its neighbours' parents, are
