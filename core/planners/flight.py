@@ -130,12 +130,9 @@ class GuideFlight:
         k = int(np.argmin(c))
         p = pts[k]
         h = 1e-4
-        grad = np.array(
-            [
-                (self.clearance((p + h * e)[None])[0] - self.clearance((p - h * e)[None])[0]) / (2 * h)
-                for e in np.eye(3)
-            ]
-        )
+        # Central differences along the three axes, in one query: (p + h e_i) then (p - h e_i).
+        around = self.clearance(np.vstack([p + h * np.eye(3), p - h * np.eye(3)]))
+        grad = (around[:3] - around[3:]) / (2 * h)
         norm = float(np.linalg.norm(grad))
         if norm < 1e-6:
             return None
