@@ -33,6 +33,10 @@ from kinopt.planning.records import ContingencyCase, ContingencyRecord
 
 log = logging.getLogger(__name__)
 
+# A start this close to the rope plane [m] is on it: a strike may come at once, and the contingency plan's
+# first phase (start to crossing) would have no length.
+ON_PLANE_M = 1e-3
+
 State6 = tuple[float, float, float, float, float, float]
 
 
@@ -96,11 +100,18 @@ def contingency_stage(
     plane = problem.scene.rope_plane
     if plane is None:
         raise ValueError("the scene has no rope plane")
-    if np.sign(plane.side(problem.start_array)) == np.sign(plane.side(problem.goal.center_array)):
+    side_start = float(plane.side(problem.start_array))
+    side_goal = float(plane.side(problem.goal.center_array))
+    if abs(side_start) <= ON_PLANE_M:
+        return ContingencyRecord(ContingencyCase.START_ON_PLANE)
+    same_side = np.sign(side_start) == np.sign(side_goal)
+    # A goal ball that reaches over the plane may be entered without crossing it: then nothing to guard either.
+    if same_side or abs(side_goal) <= problem.goal.radius:
         flown = Verifier(problem).fly(plain)
         if crossing_count(plane, flown.states) == 0:
             return ContingencyRecord(ContingencyCase.NOT_NEEDED)
-        return ContingencyRecord(ContingencyCase.SAME_SIDE_CROSSING)
+        if same_side:
+            return ContingencyRecord(ContingencyCase.SAME_SIDE_CROSSING)
     remaining = options.budget_s - (time.perf_counter() - t_start)
     termination = Termination.after(max(remaining, 0.0), cancel)
     if termination.should_stop():

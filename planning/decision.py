@@ -42,6 +42,11 @@ SAME_SIDE_CROSSING = (
     "contingency plans handle one crossing from the start's side to the goal's"
 )
 
+START_ON_PLANE = (
+    "the start lies on the rope plane: a strike may come at once, so there is no flight before it to plan; "
+    "plan from a start off the plane, or without contingency"
+)
+
 
 def decide(records: Records) -> Outcome:
     """The outcome of a plan from its stage records (see the module docstring)."""
@@ -237,6 +242,8 @@ def _guarded(plain: Outcome, record: ContingencyRecord) -> Outcome:
         return plain
     if case is ContingencyCase.SAME_SIDE_CROSSING:
         return Outcome(PlanStatus.NO_SOLUTION, SAME_SIDE_CROSSING, None, None, plain.ocp_stage)
+    if case is ContingencyCase.START_ON_PLANE:
+        return Outcome(PlanStatus.NO_SOLUTION, START_ON_PLANE, None, None, plain.ocp_stage)
     if case is ContingencyCase.NO_BUDGET:
         return Outcome(
             PlanStatus.NO_SOLUTION,

@@ -115,11 +115,14 @@ class OCPRecord:
 
 class ContingencyCase(StrEnum):
     """What the contingency stage did: ``not_needed``, start and goal on the same side of the rope plane and the
-    plain plan never crosses it; ``same_side_crossing``, same side but the plain plan crosses; ``no_budget``,
-    the budget ran out before it; ``solved``, the contingency OCP ran (see its plan)."""
+    plain plan never crosses it (or the goal's ball reaches over the plane and the plain plan stops short of it);
+    ``same_side_crossing``, same side but the plain plan crosses; ``start_on_plane``, the start lies on the rope
+    plane (within ``ON_PLANE_M``), so there is no flight before a strike to plan; ``no_budget``, the budget ran
+    out before it; ``solved``, the contingency OCP ran (see its plan)."""
 
     NOT_NEEDED = "not_needed"
     SAME_SIDE_CROSSING = "same_side_crossing"
+    START_ON_PLANE = "start_on_plane"
     NO_BUDGET = "no_budget"
     SOLVED = "solved"
 

@@ -322,20 +322,30 @@ def _plan_from(
     cancel: CancelFlag | None,
     warm: Trajectory | None,
     t_start: float,
+    moving_given: bool,
 ) -> PlanResult:
-    """The plain plan of the shifted problem, from the rest of the current plan (``warm``) first; a start in
-    collision is reported as the committed prefix running into the updated predictions."""
+    """The plain plan of the shifted problem, from the rest of the current plan (``warm``) first. Its start is
+    the state predicted at the end of the committed prefix, so the request's faults are the replan's fields:
+    a start in collision is the prefix running into the updated predictions (``moving_obstacles``, when the
+    request gives them) or into the scene (``state``), and ``start.*`` is ``state.*``."""
     try:
         return plan_plain(
             problem, options, cancel, warm_starts=(("previous", warm),) if warm is not None else ()
         )
     except InvalidRequestError as exc:
         if exc.code is ErrorCode.START_IN_COLLISION:
+            into = "the updated predictions" if moving_given else "the scene"
             raise InvalidRequestError(
-                f"the state predicted at t = {t_start:.3f} s (end of the committed prefix) collides with the "
-                f"updated predictions: {exc.message}",
-                field="moving_obstacles",
+                f"the state predicted at t = {t_start:.3f} s (end of the committed prefix) collides with "
+                f"{into}: {exc.message}",
+                field="moving_obstacles" if moving_given else "state",
                 code=ErrorCode.START_IN_COLLISION,
+            ) from exc
+        if exc.field is not None and (exc.field == "start" or exc.field.startswith("start.")):
+            raise InvalidRequestError(
+                f"the state predicted at t = {t_start:.3f} s (end of the committed prefix): {exc.message}",
+                field="state" + exc.field[len("start") :],
+                code=exc.code,
             ) from exc
         raise
 
@@ -367,7 +377,7 @@ def replan(
     problem = dataclasses.replace(base, scene=scene.shifted(t_start), start=_state6(x_start))
     warm = remainder(current, t_start, x_start) if current.reaches_goal else None
     plan_options = replan_options(current, request, options, time.perf_counter() - t_wall)
-    result = _plan_from(problem, plan_options, cancel, warm, t_start)
+    result = _plan_from(problem, plan_options, cancel, warm, t_start, request.moving is not None)
     deadline = time.monotonic() + request.budget_s - (time.perf_counter() - t_wall) - REPLAN_HEADROOM_S
     result = _keep_branches(current, problem, plan_options, result, deadline, cancel)
     latency = time.perf_counter() - t_wall

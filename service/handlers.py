@@ -42,7 +42,9 @@ async def validation_error(_: Request, exc: RequestValidationError) -> JSONRespo
         for e in exc.errors()
     ]
     first = errors[0] if errors else {"loc": [], "msg": "invalid request", "type": ""}
-    loc = [p for p in first["loc"] if p not in ("body", "query", "path", "header")]
+    loc = list(first["loc"])
+    if loc and loc[0] in ("body", "query", "path", "header"):  # FastAPI's prefix only: "body" is also a field
+        loc = loc[1:]
     if loc and loc[0] in BODY_UNION_TAGS:  # a body that is one of several kinds: the kind is no field
         loc = loc[1:]
     field = None if first["type"] == "json_invalid" else (field_path(loc) or None)

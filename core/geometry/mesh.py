@@ -225,6 +225,15 @@ def read_mesh(
     vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=float)
     if faces.size == 0:
         raise InvalidAssetError(f"{where} holds no triangles", field="file")
+    # trimesh passes a PLY's face indices through unchecked (OBJ and OFF readers drop or refuse them).
+    bad = (faces < 0) | (faces >= len(vertices))
+    if bad.any():
+        index = int(faces[bad][0])
+        raise InvalidAssetError(
+            f"{where}: face {int(np.flatnonzero(bad.any(axis=1))[0])} refers to vertex {index}, "
+            f"but the file has {len(vertices)} vertices (0 - {len(vertices) - 1})",
+            field="file",
+        )
     # Merge coincident vertices: STL stores every triangle's corners apart, which would make every edge look
     # open to the watertightness test.
     vertices, faces = merge_vertices(vertices, faces)

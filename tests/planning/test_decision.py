@@ -16,7 +16,13 @@ from kinopt.ocp.contingency import ContingencyPlan
 from kinopt.ocp.min_time import OCPResult
 from kinopt.ocp.options import ContingencyMode, OCPSolver
 from kinopt.ocp.refine import Refinement
-from kinopt.planning.decision import SAME_SIDE_CROSSING, decide, escape_wanted, ocp_stage_report
+from kinopt.planning.decision import (
+    SAME_SIDE_CROSSING,
+    START_ON_PLANE,
+    decide,
+    escape_wanted,
+    ocp_stage_report,
+)
 from kinopt.planning.records import (
     BoundRecord,
     ContingencyCase,
@@ -278,6 +284,14 @@ CASES: dict[str, Case] = {
         dataclasses.replace(GUARDED, contingency=ContingencyRecord(ContingencyCase.SAME_SIDE_CROSSING)),
         PlanStatus.NO_SOLUTION,
         SAME_SIDE_CROSSING,
+        None,
+        None,
+        "guide",
+    ),
+    "the start on the rope plane": Case(
+        dataclasses.replace(GUARDED, contingency=ContingencyRecord(ContingencyCase.START_ON_PLANE)),
+        PlanStatus.NO_SOLUTION,
+        START_ON_PLANE,
         None,
         None,
         "guide",

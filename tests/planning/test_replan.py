@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from kinopt.core.errors import InvalidRequestError
+from kinopt.core.errors import ErrorCode, InvalidRequestError
 from kinopt.core.geometry.moving import AfterLast, MovingObstacle
 from kinopt.core.geometry.scene import Box, Room, Scene
 from kinopt.core.planners.options import TreeOptions
@@ -236,3 +236,22 @@ def test_a_control_window_flies_a_sliver_interval_as_held(sliver: float) -> None
     # Past the plan's end the window hovers.
     knots, u = control_window(traj, 3.0, 4.5)
     assert np.allclose(u[knots >= 3.5 - 1e-9], 0.0) and np.allclose(u[0], controls[2])
+
+
+def test_a_replans_faults_name_the_replans_own_fields(first: tuple[PlanningProblem, object]) -> None:
+    # The plan starts where the committed prefix ends, so its "start" is the request's "state"; a collision
+    # is with the updated predictions only when the request gives them.
+    problem, result = first
+    cur = current_plan(problem, result)  # type: ignore[arg-type]
+    in_the_wall = (1.0, 0.05, 1.5, -1.5, 0.0, 0.0)  # 5 cm from the wall y = 0, the body's radius is larger
+    with pytest.raises(InvalidRequestError) as err:
+        replan(cur, ReplanRequest(1.0, in_the_wall, None))
+    assert (err.value.field, err.value.code) == ("state", ErrorCode.START_IN_COLLISION)
+    assert "collides with the scene" in err.value.message
+    with pytest.raises(InvalidRequestError) as err:
+        replan(cur, ReplanRequest(1.0, in_the_wall, (far_sphere(),)))
+    assert err.value.field == "moving_obstacles"
+    too_fast = (2.0, 3.0, 1.5, 0.0, 0.0, 2.0)
+    with pytest.raises(InvalidRequestError) as err:
+        replan(cur, ReplanRequest(1.0, too_fast, None))
+    assert (err.value.field, err.value.code) == ("state.speed", ErrorCode.START_VIOLATES_BOUNDS)

@@ -61,6 +61,21 @@ def test_upload_get_and_delete_by_content_hash(tmp_path):
         assert c.delete(f"/v1/assets/{info['id']}").status_code == 404
 
 
+@pytest.mark.parametrize("index", [7, -9])
+def test_a_ply_face_past_its_vertices_is_refused_by_name(tmp_path, index):
+    ply = (
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
+        f"3 0 1 {index}\n"
+    ).encode()
+    with TestClient(_app(tmp_path)) as c:
+        r = c.post("/v1/assets", params={"filename": "bad.ply"}, content=ply)
+        assert r.status_code == 422, r.text
+        error = r.json()["error"]
+        assert (error["code"], error["field"]) == ("invalid_asset", "file")
+        assert f"refers to vertex {index}" in error["message"] and "3 vertices" in error["message"]
+
+
 def test_a_cloud_upload_counts_its_points(tmp_path):
     data = (ROOT / "examples" / "mesh_lab_cloud.xyz").read_bytes()
     with TestClient(_app(tmp_path)) as c:

@@ -184,6 +184,23 @@ def test_pitch_bound_at_or_above_half_pi(client: TestClient) -> None:
     assert err["field"] == "vehicle.bounds.theta_max"
 
 
+@pytest.mark.parametrize(
+    "spheres, field",
+    [
+        ([{"offset": [0, 0, 0], "radius": 0}], "vehicle.body.0.radius"),
+        ([{"offset": [0, 0, "up"], "radius": 0.2}], "vehicle.body.0.offset.2"),
+        ([], "vehicle.body"),
+    ],
+)
+def test_a_bad_body_sphere_is_named_under_vehicle_body(client: TestClient, spheres, field) -> None:
+    # "body" is also FastAPI's prefix of every request-body error: only that prefix is dropped.
+    body = _lab()
+    body["vehicle"] = {"body": spheres}
+    err = _error(client, body)
+    assert err["code"] == "validation_error"
+    assert err["field"] == field
+
+
 def test_unknown_field_rejected(client: TestClient) -> None:
     body = _lab()
     body["colour"] = "red"
