@@ -454,12 +454,22 @@ class JobManager:
 
     async def cancel_job(self, job_id: str) -> JobRecord:
         """Cancel a queued or running job and return it once the planner has stopped (within the executor's
-        cancel grace). Cancelling a cancelled job is a no-op; a succeeded or failed one is a 409."""
+        cancel grace). Cancelling a cancelled job is a no-op; a succeeded or failed one is a 409; one deleted
+        while the planner stopped is a 404 (never the record from before the cancel)."""
         rec, waiting = await self.io(self._cancel, job_id)
         if not waiting:
             return rec
         done = await self.wait_terminal(job_id, timeout_s=self.settings.cancel_grace_s + 5.0)
-        return done or rec
+        if done is None:  # deleted meanwhile (a DELETE once the planner stopped): no job to answer with
+            raise ServiceError(
+                404,
+                ErrorDetail(
+                    ServiceErrorCode.NOT_FOUND,
+                    f"job {job_id} was deleted while it was being cancelled",
+                    "job_id",
+                ),
+            )
+        return done
 
     def _cancel(self, job_id: str) -> tuple[JobRecord, bool]:
         """(the job, whether the planner has to be waited for) (store thread)."""

@@ -99,6 +99,7 @@ async def get_job(
         Query(
             ge=0,
             le=MAX_JOB_WAIT_S,
+            allow_inf_nan=False,
             description="long poll: answer once the job is finished, or after this many seconds (or when the "
             "server begins to stop), whichever is first; the job as it is then. 0: at once",
         ),
@@ -273,7 +274,8 @@ async def view_job(job_id: str, manager: ManagerDep) -> HTMLResponse:
     return HTMLResponse(page, headers={"Content-Security-Policy": content_security_policy(page)})
 
 
-Coordinate = Annotated[float, Query(ge=-MAX_MAGNITUDE, le=MAX_MAGNITUDE)]
+# allow_inf_nan=False: a NaN fails every bound, and the bound's message would then be the reason given.
+Coordinate = Annotated[float, Query(ge=-MAX_MAGNITUDE, le=MAX_MAGNITUDE, allow_inf_nan=False)]
 
 
 @router.get(
@@ -297,7 +299,9 @@ async def job_setpoints_route(
     job_id: str,
     manager: ManagerDep,
     settings: SettingsDep,
-    rate_hz: Annotated[float, Query(gt=0, le=1000, description="samples per second [Hz]")] = 50.0,
+    rate_hz: Annotated[
+        float, Query(gt=0, le=1000, allow_inf_nan=False, description="samples per second [Hz]")
+    ] = 50.0,
     frame: Annotated[
         Frame | None,
         Query(description="lab, enu or ned (default: the format's own; px4 and mavlink are ned, ros enu)"),
@@ -308,7 +312,13 @@ async def job_setpoints_route(
     origin_y_m: Coordinate = 0.0,
     origin_z_m: Coordinate = 0.0,
     rotation_deg: Annotated[
-        float, Query(ge=-360, le=360, description="local east axis -> lab x axis, counter-clockwise [deg]")
+        float,
+        Query(
+            ge=-360,
+            le=360,
+            allow_inf_nan=False,
+            description="local east axis -> lab x axis, counter-clockwise [deg]",
+        ),
     ] = 0.0,
 ) -> StreamingResponse:
     """The job's verified trajectory sampled at ``rate_hz`` in ``frame`` (the autopilot's local origin at

@@ -270,6 +270,27 @@ def test_cancel_of_a_succeeded_job_is_a_conflict(tmp_path: Path) -> None:
         assert r.status_code == 409 and r.json()["error"]["code"] == "job_finished"
 
 
+def test_a_cancel_whose_job_is_deleted_meanwhile_is_a_404_not_the_old_record(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The planner stops, a DELETE removes the finished job, and only then does the cancel's wait read it: the
+    # wait finds no job (None). The answer must not be the record read before the cancel (state "running").
+    from kinopt.service.jobs import JobManager
+
+    app, executor, _ = _holding_app(tmp_path)
+    with TestClient(app) as client:
+        job_id = _running_job(client, executor)
+
+        async def deleted_meanwhile(self: Any, job: str, timeout_s: float, until_stop: bool = False) -> None:
+            return None
+
+        monkeypatch.setattr(JobManager, "wait_terminal", deleted_meanwhile)
+        r = client.post(f"/v1/jobs/{job_id}/cancel")
+        assert r.status_code == 404, r.text
+        assert r.json()["error"]["field"] == "job_id" and "deleted" in r.json()["error"]["message"]
+        assert executor.cancelled == [job_id]
+
+
 def test_finished_jobs_past_their_retention_are_purged_at_start_up(tmp_path: Path) -> None:
     import sqlite3
 
@@ -558,6 +579,8 @@ def test_a_long_poll_past_its_cap_is_a_422_naming_wait_s(tmp_path: Path, wait_s:
         r = client.get("/v1/jobs/x", params={"wait_s": wait_s})
         assert r.status_code == 422, r.text
         assert r.json()["error"]["field"] == "wait_s"
+        if wait_s == "nan":  # its own reason, not a bound's
+            assert "finite" in r.json()["error"]["message"], r.text
 
 
 def test_stored_events_wake_event_streams_but_not_long_polls(tmp_path: Path) -> None:

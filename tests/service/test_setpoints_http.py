@@ -107,6 +107,8 @@ def _error(r: Any, status: int) -> dict[str, Any]:
         ({"rate_hz": 0}, "rate_hz"),
         ({"rate_hz": 1001}, "rate_hz"),
         ({"rate_hz": "nan"}, "rate_hz"),
+        ({"rotation_deg": "inf"}, "rotation_deg"),
+        ({"origin_x_m": "nan"}, "origin_x_m"),
         ({"format": "bag"}, "format"),
         ({"frame": "ecef"}, "frame"),
         ({"part": "branch"}, "part"),
@@ -119,6 +121,11 @@ def test_bad_parameters_are_422_naming_the_field(
     client, job_id, _ = served
     error = _error(client.get(f"/v1/jobs/{job_id}/setpoints", params=params), 422)
     assert error["field"] == field and error["code"] == "validation_error"
+    if params.get(field) in (
+        "nan",
+        "inf",
+    ):  # the reason is the value's, not a bound it cannot be compared with
+        assert "finite" in error["message"], error["message"]
 
 
 def test_limits_frames_parts_and_states(served: tuple[TestClient, str, str, SqliteJobStore]) -> None:
