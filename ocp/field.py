@@ -22,6 +22,36 @@ from kinopt.core.termination import Termination
 
 _FUNCTIONS: dict[str, Any] = {}
 _LOCK = threading.Lock()
+# The first NLP built on a field also derives the spline (its gradient's and Hessian's coefficient grids, kept
+# in the function's cache): about 2.5 us a coefficient on this machine (4.3 s for 1.76 million), against 0.02 s
+# for every later NLP on the same function. Learned per process from the first such build.
+_DERIVE_S_PER_COEFFICIENT = [2.5e-6]
+_DERIVED: set[str] = set()
+
+
+def derive_cost_s(digest: str) -> float:
+    """The one-time cost [s] of deriving the field ``digest``'s spline in the next NLP built on it: 0 once an
+    NLP was built on its (cached) function, or without a field."""
+    if not digest:
+        return 0.0
+    with _LOCK:
+        if digest in _DERIVED and digest in _FUNCTIONS:
+            return 0.0
+    field = cached_field(digest)
+    return 0.0 if field is None else _DERIVE_S_PER_COEFFICIENT[0] * float(np.size(field.coefficients))
+
+
+def note_built(digest: str, derive_s: float) -> None:
+    """An NLP on field ``digest`` was built; ``derive_s``: the part of its build time [s] beyond the NLP's own
+    (its first on this function: the spline's derivation, from which the rate is learned)."""
+    if not digest:
+        return
+    field = cached_field(digest)
+    with _LOCK:
+        first = digest not in _DERIVED
+        _DERIVED.add(digest)
+    if first and field is not None and np.size(field.coefficients) > 0 and derive_s > 0.0:
+        _DERIVE_S_PER_COEFFICIENT[0] = derive_s / float(np.size(field.coefficients))
 
 
 def field_function(field: DistanceField) -> Any:
@@ -42,7 +72,9 @@ def field_function(field: DistanceField) -> Any:
     with _LOCK:
         _FUNCTIONS[field.digest] = fn
         while len(_FUNCTIONS) > 8:
-            _FUNCTIONS.pop(next(iter(_FUNCTIONS)))
+            oldest = next(iter(_FUNCTIONS))
+            del _FUNCTIONS[oldest]
+            _DERIVED.discard(oldest)  # a new function derives its spline again
     return fn
 
 

@@ -56,7 +56,7 @@ from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
 from kinopt.ocp.collocation import MIDPOINT_ROWS, hermite_simpson_phase, lifted_midpoints, lifts_midpoints
-from kinopt.ocp.field import field_symbols, scene_field
+from kinopt.ocp.field import derive_cost_s, field_symbols, note_built, scene_field
 from kinopt.ocp.interval_nlp import Stage, interval_nlp
 from kinopt.ocp.nlp_size import NLPShape
 from kinopt.ocp.obstacles import MovingShape, moving_shape, obstacle_counts, obstacle_parameters_size
@@ -646,6 +646,7 @@ class MinTimeOCP:
             if key not in _CACHE:
                 shape = _shape(key)
                 total += BUILD_OVERHEAD_S + _BUILD_RATE[shape.field] * shape.instructions
+                total += derive_cost_s(key.field)
         return total
 
     def _run(
@@ -657,9 +658,17 @@ class MinTimeOCP:
     ) -> OCPResult:
         """One solve with ``solver_name`` (its NLP built once per shape and cached)."""
         key = self._key(solver_name, data.intervals)
+        derive_s = 0.0 if key in _CACHE else derive_cost_s(key.field)
         built, cached = _get(key, len(data.parameters))
         if not cached:
-            _learn_build_rate(built.build_time_s, _shape(key))
+            # The spline's one-time derivation (the first NLP on a field) is not the NLP's own rate.
+            shape = _shape(key)
+            own_s = BUILD_OVERHEAD_S + _BUILD_RATE[shape.field] * shape.instructions
+            if derive_s > 0.0:
+                note_built(key.field, max(built.build_time_s - own_s, 0.0))
+            else:
+                note_built(key.field, 0.0)
+                _learn_build_rate(built.build_time_s, shape)
         arrays = _arrays(built, data, key.final_yaw)
         solved = _solve(built, arrays, termination, on_iteration)
         return self._result(solved, arrays, built, data, termination, solver_name, cached)

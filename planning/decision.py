@@ -42,6 +42,10 @@ SAME_SIDE_CROSSING = (
     "contingency plans handle one crossing from the start's side to the goal's"
 )
 
+# Also when time was left, but less than a refinement costs (ocp.refine.round_cost_s: an NLP build, a few
+# iterations, the verification; the first NLP on a mesh's distance field also derives its spline).
+NO_TIME_TO_REFINE = "the budget left did not cover a refinement (its NLP build, a solve and the verification)"
+
 START_ON_PLANE = (
     "the start lies on the rope plane: a strike may come at once, so there is no flight before it to plan; "
     "plan from a start off the plane, or without contingency"
@@ -197,7 +201,7 @@ def _plain(records: Records) -> Outcome:
     if not ocp.enabled:
         return Outcome(PlanStatus.SEED_ONLY, "refinement disabled", seed.trajectory, seed.certificate, None)
     if not tried:
-        why = "cancelled before refinement" if ocp.cancelled else "budget exhausted before refinement"
+        why = "cancelled before refinement" if ocp.cancelled else NO_TIME_TO_REFINE
         return Outcome(PlanStatus.SEED_ONLY, why, seed.trajectory, seed.certificate, None)
     last = ocp_stage_report(tried[-1], tried)
     return Outcome(PlanStatus.SEED_ONLY, _failures(tried), seed.trajectory, seed.certificate, last)

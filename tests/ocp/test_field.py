@@ -67,3 +67,33 @@ def test_the_example_labs_plan_optimal(example):
     assert result.status == "optimal", result.reason
     assert result.certificate is not None and result.certificate.passed
     assert_verified(problem, result.trajectory)
+
+
+def test_the_first_nlp_on_a_field_is_priced_with_the_splines_derivation():
+    # The first NLP built on a field's spline also derives it (seconds for a room at 5 cm; later NLPs on the
+    # same spline take milliseconds): a stage that cannot stop a build must see that cost before it starts.
+    from kinopt.core.trajectory import ControlHold, Trajectory
+    from kinopt.ocp.field import derive_cost_s, scene_field
+    from kinopt.ocp.min_time import MinTimeOCP, clear_cache
+    from kinopt.ocp.options import OCPOptions
+
+    m = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
+    room = Room((0.0, 0.0, 0.0), (3.0, 1.6, 1.2))
+    ob = posed_mesh(m.vertices, m.faces, position=(1.5, 0.3, 0.6), mode="solid")
+    problem = PlanningProblem(Scene(room, (ob,)), (0.5, 0.8, 0.6, 0, 0, 0), GoalRegion((2.5, 0.8, 0.6), 0.2))
+    options = OCPOptions(field_step_m=0.1)
+    field = scene_field(problem, options.field_step_m, options.clearance_margin_m)
+    assert field is not None
+    clear_cache()
+    t = np.linspace(0.0, 4.0, 41)
+    x = np.zeros((41, 6))
+    x[:, 0], x[:, 1], x[:, 2], x[:, 5] = 0.5 + 0.5 * t, 0.8, 0.6, 0.5
+    warm = Trajectory(t, x, np.zeros((41, 3)), ControlHold.LINEAR)
+    ocp = MinTimeOCP(problem, options)
+    derive = derive_cost_s(field.digest)
+    assert derive > 0.0
+    first = ocp.build_cost_s(warm, 20)
+    assert first > derive
+    ocp.solve(warm, intervals=20)
+    assert derive_cost_s(field.digest) == 0.0  # derived: the next shape is priced as an NLP alone
+    assert ocp.build_cost_s(warm, 30) < first - 0.5 * derive

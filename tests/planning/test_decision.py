@@ -17,6 +17,7 @@ from kinopt.ocp.min_time import OCPResult
 from kinopt.ocp.options import ContingencyMode, OCPSolver
 from kinopt.ocp.refine import Refinement
 from kinopt.planning.decision import (
+    NO_TIME_TO_REFINE,
     SAME_SIDE_CROSSING,
     START_ON_PLANE,
     decide,
@@ -260,7 +261,7 @@ CASES: dict[str, Case] = {
         None,
     ),
     "no time left for refinement": Case(
-        records(), PlanStatus.SEED_ONLY, "budget exhausted before refinement", SEED, SEED_CERT, None
+        records(), PlanStatus.SEED_ONLY, NO_TIME_TO_REFINE, SEED, SEED_CERT, None
     ),
     "every start failed": Case(
         records(tried=(DIVERGED, UNVERIFIED), from_seed=True),
