@@ -95,6 +95,12 @@ class ReplanRequest:
             math.isfinite(self.deadline_s) and 0.0 < self.deadline_s <= 60
         ):
             raise InvalidRequestError("must be in (0, 60] s", field="deadline_s")
+        if self.start_delay_s == 0.0 and self.deadline_s is None:
+            raise InvalidRequestError(
+                "0 leaves no time to plan: the deadline defaults to the start delay; give a start delay > 0 "
+                "or a deadline_s",
+                field="start_delay_s",
+            )
 
     @property
     def budget_s(self) -> float:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import logging
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -25,6 +26,8 @@ from numpy.typing import NDArray
 
 from kinopt.core.errors import InvalidAssetError
 from kinopt.core.vehicle import Array
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from kinopt.core.geometry.meshquery import MeshQuery
@@ -124,6 +127,15 @@ class MeshObstacle:
                     "give mode 'surface'",
                     field="mode",
                 )
+            # Consistently oriented but inside out (normals inward: some exporters write them so): the
+            # enclosed volume is the same, so its faces are turned round rather than the room made the inside.
+            tri = v[f]
+            signed_volume = (
+                float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0
+            )
+            if signed_volume < 0.0:
+                log.info("%s: normals point inward (volume %.4g), faces turned round", where, signed_volume)
+                f = np.ascontiguousarray(f[:, [0, 2, 1]])
         v.setflags(write=False)
         f.setflags(write=False)
         object.__setattr__(self, "vertices", v)

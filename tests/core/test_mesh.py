@@ -94,6 +94,16 @@ def test_flipped_face_is_not_a_solid():
         posed_mesh(m.vertices, faces, mode="solid")
 
 
+def test_an_inside_out_solid_encloses_the_same_volume():
+    # Every face wound the other way (normals inward): the same solid, not a room-sized inside.
+    m = trimesh.creation.box(extents=(1.0, 2.0, 0.5))
+    right = posed_mesh(m.vertices, m.faces, position=(1, 1, 1), mode="solid")
+    inside_out = posed_mesh(m.vertices, np.array(m.faces)[:, ::-1], position=(1, 1, 1), mode="solid")
+    p = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.4], [3.0, 1.0, 1.0], [1.0, 1.9, 1.0]])
+    np.testing.assert_allclose(inside_out.signed_distance(p), right.signed_distance(p), atol=1e-12)
+    assert inside_out.signed_distance(p)[0] < 0 < inside_out.signed_distance(p)[2]
+
+
 def test_bad_faces_are_typed_errors():
     with pytest.raises(InvalidSceneError) as err:
         posed_mesh(np.zeros((3, 3)) + np.eye(3), [[0, 1, 5]], mode="surface")

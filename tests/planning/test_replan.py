@@ -120,6 +120,10 @@ def test_replan_refuses_a_time_outside_the_plan(first: tuple[PlanningProblem, ob
     with pytest.raises(InvalidRequestError) as err:
         ReplanRequest(1.0, (0.0,) * 5, None)  # type: ignore[arg-type]
     assert err.value.field == "state"
+    with pytest.raises(InvalidRequestError) as err:  # the deadline would be the delay: no time to plan
+        ReplanRequest(1.0, START, None, start_delay_s=0.0)
+    assert err.value.field == "start_delay_s" and "deadline_s" in err.value.message
+    assert ReplanRequest(1.0, START, None, start_delay_s=0.0, deadline_s=0.5).budget_s == 0.5
 
 
 @pytest.mark.slow
