@@ -44,6 +44,7 @@ from kinopt.core.termination import CancelFlag, Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import Verifier
 from kinopt.ocp.contingency import ContingencyOCP
+from kinopt.ocp.min_time import MinTimeOCP
 from kinopt.ocp.options import ContingencyMode
 from kinopt.planning.options import LowerBoundKind, PlanOptions, WarmStart
 from kinopt.planning.pipeline import plan_plain
@@ -277,18 +278,29 @@ def _keep_branches(
     )
 
 
+# What a warm-up's replan may spend beyond its NLP's build [s]: the build is what is wanted, and a replan that
+# cannot find a plan from the current one (a blocked scene) would otherwise search for its whole deadline
+# while the worker's next task waits.
+WARM_UP_SOLVE_S = 1.0
+
+
 def warm_up(
     current: CurrentPlan, options: PlanOptions | None = None, delay_s: float = 0.4, deadline_s: float = 5.0
 ) -> float:
     """Build (and cache, in this process) the NLP that replans of ``current`` will use, by replanning once at its
     start; returns the time it took [s]. A flight stack calls this right after the first plan, so that the first
-    real replan meets its deadline. The NLP build itself cannot be interrupted (it is what is wanted); the solve
-    that follows stops at ``deadline_s`` [s], so a worker warming up is never held for long (an NLP that
-    diverges would otherwise iterate for its whole iteration budget)."""
+    real replan meets its deadline. The NLP build itself cannot be interrupted (it is what is wanted); the
+    replan stops at its estimated build time plus ``WARM_UP_SOLVE_S``, at most ``deadline_s`` [s], so a worker
+    warming up is never held for long (an NLP that diverges, or a search in a blocked scene, would otherwise
+    run for the whole deadline)."""
     t0 = time.perf_counter()
-    x = current.trajectory.states[0]
-    request = ReplanRequest(current.start_time_s, _state6(x), None, delay_s, deadline_s=deadline_s)
-    replan(current, request, options)
+    options = options or PlanOptions()
+    x = _state6(current.trajectory.states[0])
+    probe = ReplanRequest(current.start_time_s, x, None, delay_s, deadline_s=deadline_s)
+    ocp = replan_options(current, probe, options, 0.0).ocp
+    build_s = MinTimeOCP(current.problem, ocp).build_cost_s(current.trajectory, ocp.intervals)
+    bounded = min(deadline_s, build_s + WARM_UP_SOLVE_S)
+    replan(current, ReplanRequest(current.start_time_s, x, None, delay_s, deadline_s=bounded), options)
     return time.perf_counter() - t0
 
 

@@ -152,8 +152,12 @@ def test_warm_up_bounds_its_solve_by_a_short_deadline(monkeypatch) -> None:
     seen = []
     monkeypatch.setattr(rp, "replan", lambda current, request, options=None: seen.append(request))
     traj = Trajectory(np.array([0.0, 1.0]), np.zeros((2, 6)), np.zeros((2, 3)), ControlHold.LINEAR)
+    costs = iter([0.3, 7.0])  # the replan NLP's estimated build [s]: cheap, then dearer than the deadline
+    monkeypatch.setattr(rp.MinTimeOCP, "build_cost_s", lambda self, warm, intervals=None: next(costs))
     rp.warm_up(rp.CurrentPlan(open_room_problem(), traj), None)
-    assert len(seen) == 1 and seen[0].budget_s == 5.0 and seen[0].deadline_s == 5.0
+    assert len(seen) == 1 and seen[0].deadline_s == pytest.approx(0.3 + rp.WARM_UP_SOLVE_S)
+    rp.warm_up(rp.CurrentPlan(open_room_problem(), traj), None)
+    assert seen[1].deadline_s == 5.0  # never past its own deadline
 
 
 @pytest.fixture(scope="module")
