@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from kinopt.service.cli_io import writable, write_text
+
 if TYPE_CHECKING:  # the planner's modules load only when a batch runs (the CLI starts fast)
     from kinopt.service.batch import BatchItem
 
@@ -45,6 +47,17 @@ class _Bar:
         sys.stderr.flush()
 
 
+def _object(path: str, what: str) -> dict[str, Any]:
+    """The JSON object in ``path``; ``ValueError`` naming the file for anything else."""
+    try:
+        raw = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read {path}: {exc}") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: the {what} must be a JSON object, not a {type(raw).__name__}")
+    return raw
+
+
 def load_items(paths: list[str], sweep_path: str | None) -> list[BatchItem]:
     """The batch's requests from files (each a request; with a sweep, each a base swept in turn); each is
     checked against the request format. Raises ``ValueError`` naming the file and the field."""
@@ -53,10 +66,10 @@ def load_items(paths: list[str], sweep_path: str | None) -> list[BatchItem]:
     from kinopt.planning.format import PlanRequestModel
     from kinopt.service.batch import BatchItem, expand
 
-    sweep = json.loads(Path(sweep_path).read_text()) if sweep_path else None
+    sweep = _object(sweep_path, "sweep") if sweep_path else None
     items: list[BatchItem] = []
     for path in paths:
-        body = json.loads(Path(path).read_text())
+        body = _object(path, "request")
         swept = expand(body, sweep) if sweep is not None else [BatchItem(0, {}, body)]
         for item in swept:
             try:
@@ -76,6 +89,12 @@ def run(args: argparse.Namespace) -> int:
     from kinopt.service.executor import Executor, LocalProcessExecutor, WorkerConfig
     from kinopt.service.settings import Settings
 
+    if args.workers is not None and args.workers < 1:
+        sys.stderr.write("kinopt batch: --workers must be at least 1\n")
+        return 2
+    # The output before the work: a typo in its path must not cost the batch.
+    if not writable(args.out, "--out", (".jsonl", ".csv")):
+        return 2
     try:
         items = load_items(args.requests, args.sweep)
     except (ValueError, KinoptError, OSError) as exc:
@@ -99,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
     took = runner.run(items)
     rows.sort(key=lambda r: int(r["index"]))
     out = Path(args.out)
-    out.write_text(to_csv(rows) if out.suffix == ".csv" else to_jsonl(rows))
+    if not write_text(args.out, to_csv(rows) if out.suffix.lower() == ".csv" else to_jsonl(rows), "--out"):
+        return 2
     ok = sum(1 for r in rows if r["state"] == "succeeded")
     sys.stdout.write(f"{ok} of {len(rows)} plans answered in {took:.1f} s; wrote {out}\n")
     return 0 if ok == len(rows) else 1

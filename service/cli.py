@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from kinopt.core.errors import InvalidRequestError, KinoptError
+from kinopt.service.cli_io import PICTURE_SUFFIXES, read_object, say, writable, write_text
 
 log = logging.getLogger("kinopt")
 
@@ -85,20 +86,28 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from kinopt.planning.format import PlanRequestModel, response_model, to_problem
     from kinopt.planning.pipeline import plan
 
-    try:
-        raw = json.loads(Path(args.request).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        sys.stderr.write(f"kinopt: cannot read {args.request}: {exc}\n")
+    raw = read_object(args.request)
+    if raw is None:
+        return 2
+    # The outputs before the work: a typo in a path must not cost the plan.
+    if not (writable(args.out, "--out") and writable(args.plot, "--plot", PICTURE_SUFFIXES)):
         return 2
     base = Path(args.request).resolve().parent
-    for ob in raw.get("scene", {}).get("obstacles", []) if isinstance(raw, dict) else []:
+    scene = raw.get("scene")
+    for ob in (scene.get("obstacles") or []) if isinstance(scene, dict) else []:
         # Asset files are relative to the request; the answer file keeps them absolute (`kinopt plot`).
         if isinstance(ob, dict) and isinstance(ob.get("file"), str):
             ob["file"] = str(base / ob["file"])
-    if args.seed is not None:
-        raw.setdefault("options", {})["seed"] = args.seed
-    if args.budget is not None:
-        raw.setdefault("options", {})["budget_s"] = args.budget
+    if args.seed is not None or args.budget is not None:
+        options_raw = raw.get("options", {})
+        if not isinstance(options_raw, dict):
+            say(f"{args.request}: options must be an object")
+            return 2
+        if args.seed is not None:
+            options_raw["seed"] = args.seed
+        if args.budget is not None:
+            options_raw["budget_s"] = args.budget
+        raw["options"] = options_raw
     try:
         req = PlanRequestModel.model_validate(raw)
         problem, options = to_problem(req, str(base))
@@ -109,7 +118,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     sys.stdout.write(_summary(resp) + "\n")
     if args.out:
         # The answer, plus the request it answers (so that `kinopt plot` can draw the scene from the file alone).
-        Path(args.out).write_text(json.dumps({**resp, "request": req.model_dump(mode="json")}, indent=1))
+        answer = json.dumps({**resp, "request": req.model_dump(mode="json")}, indent=1)
+        if not write_text(args.out, answer, "--out"):
+            return 2
         sys.stdout.write(f"wrote {args.out}\n")
     if args.plot:
         from kinopt.service.plot import plot_plan
@@ -118,7 +129,11 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         if result.duration_s is not None:
             title += f", {result.duration_s:.2f} s (bound {result.lower_bound.time_s:.2f} s)"
         branches = [(b.name, b.trajectory) for b in result.contingency.branches] if result.contingency else []
-        plot_plan(problem, result.trajectory, result.seed, args.plot, title, branches)
+        try:
+            plot_plan(problem, result.trajectory, result.seed, args.plot, title, branches)
+        except OSError as exc:
+            say(f"--plot {args.plot}: cannot write: {exc}")
+            return 2
         sys.stdout.write(f"wrote {args.plot}\n")
     return 0 if result.status.has_trajectory else 1
 
@@ -128,11 +143,15 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     (``GET /v1/jobs/{id}``: request + result); ``--request`` supplies the request for a bare answer."""
     from kinopt.planning.format import PlanRequestModel, PlanResponseModel
 
-    try:
-        doc = json.loads(Path(args.plan).read_text())
-        raw_request = json.loads(Path(args.request).read_text()) if args.request else doc.get("request")
-    except (OSError, json.JSONDecodeError) as exc:
-        sys.stderr.write(f"kinopt: cannot read: {exc}\n")
+    doc = read_object(args.plan, "plan file")
+    if doc is None:
+        return 2
+    raw_request = read_object(args.request) if args.request else doc.get("request")
+    if args.request and raw_request is None:
+        return 2
+    if not (
+        writable(args.html, "--html", (".html", ".htm")) and writable(args.png, "--png", PICTURE_SUFFIXES)
+    ):
         return 2
     if raw_request is None:
         sys.stderr.write(f"kinopt: {args.plan} holds no request; pass --request REQUEST.json\n")
@@ -152,7 +171,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     if args.html:
         from kinopt.service.viewer import render_html
 
-        Path(args.html).write_text(render_html(request, response))
+        if not write_text(args.html, render_html(request, response), "--html"):
+            return 2
         sys.stdout.write(f"wrote {args.html}\n")
     if args.png:
         import numpy as np
@@ -172,13 +192,17 @@ def _cmd_plot(args: argparse.Namespace) -> int:
             )
 
         problem, _ = to_problem(request)
-        plot_plan(
-            problem,
-            traj(response.trajectory if response else None),
-            traj(response.seed if response else None),
-            args.png,
-            f"{Path(args.plan).name}: {response.status if response else 'no plan'}",
-        )
+        try:
+            plot_plan(
+                problem,
+                traj(response.trajectory if response else None),
+                traj(response.seed if response else None),
+                args.png,
+                f"{Path(args.plan).name}: {response.status if response else 'no plan'}",
+            )
+        except OSError as exc:
+            say(f"--png {args.png}: cannot write: {exc}")
+            return 2
         sys.stdout.write(f"wrote {args.png}\n")
     return 0
 
@@ -191,14 +215,18 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from kinopt.planning.simulation import SimulationOptions, simulate
     from kinopt.planning.simulation_format import EventsModel, to_deviations
 
-    try:
-        raw = json.loads(Path(args.scene).read_text())
-        events_raw = json.loads(Path(args.events).read_text()) if args.events else {}
-    except (OSError, json.JSONDecodeError) as exc:
-        sys.stderr.write(f"kinopt: cannot read the input: {exc}\n")
+    raw = read_object(args.scene)
+    events_raw = read_object(args.events, "events file") if args.events else {}
+    if raw is None or events_raw is None:
+        return 2
+    if not (writable(args.out, "--out") and writable(args.gif, "--gif", (".gif",))):
         return 2
     if args.seed is not None:
-        raw.setdefault("options", {})["seed"] = args.seed
+        options_raw = raw.get("options", {})
+        if not isinstance(options_raw, dict):
+            say(f"{args.scene}: options must be an object")
+            return 2
+        raw["options"] = {**options_raw, "seed": args.seed}
     try:
         req = PlanRequestModel.model_validate(raw)
         ev = EventsModel.model_validate(events_raw)
@@ -248,12 +276,17 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             "times": res.times.tolist(),
             "states": res.states.tolist(),
         }
-        Path(args.out).write_text(json.dumps(report, indent=1))
+        if not write_text(args.out, json.dumps(report, indent=1), "--out"):
+            return 2
         sys.stdout.write(f"wrote {args.out}\n")
     if args.gif:
         from kinopt.service.animate import animate_simulation
 
-        frames = animate_simulation(res, args.gif)
+        try:
+            frames = animate_simulation(res, args.gif)
+        except OSError as exc:
+            say(f"--gif {args.gif}: cannot write: {exc}")
+            return 2
         sys.stdout.write(f"wrote {args.gif} ({frames} frames)\n")
     return 0 if res.collisions == 0 and res.arrival_s is not None else 1
 
@@ -284,6 +317,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
     fmt = ExportFormat(args.format)
     frame = args.frame or FORMAT_FRAMES.get(fmt, ("lab",))[-1]
+    if not writable(args.out, "--out"):
+        return 2
     try:
         check_frame(fmt, frame)
         sp = setpoints(
@@ -305,7 +340,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
             return 2
         msgs = mavlink.messages(sp, waypoints=args.waypoints)
         if args.out:
-            mavlink.write_tlog(msgs, args.out)
+            try:
+                mavlink.write_tlog(msgs, args.out)
+            except OSError as exc:
+                say(f"--out {args.out}: cannot write: {exc}")
+                return 2
             sys.stderr.write(f"wrote {len(msgs)} MAVLink messages of {what} to {args.out}\n")
         if args.send:
             host, port = args.send
@@ -317,8 +356,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
         return 2
     chunks = text_chunks(sp, fmt)
     if args.out:
-        with open(args.out, "w", encoding="utf-8") as fh:
-            fh.writelines(chunks)
+        try:
+            with open(args.out, "w", encoding="utf-8") as fh:
+                fh.writelines(chunks)
+        except OSError as exc:
+            say(f"--out {args.out}: cannot write: {exc}")
+            return 2
         sys.stderr.write(f"wrote {what} to {args.out}\n")
     else:
         try:
@@ -465,6 +508,10 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("schema", help="print the JSON Schema of a scene or a plan request")
     c.add_argument("which", choices=["scene", "request"])
     c.set_defaults(func=_cmd_schema)
+    for command in sub.choices.values():  # -v after the command too (``kinopt plan lab.json -v``)
+        command.add_argument(
+            "-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log progress to stderr"
+        )
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,

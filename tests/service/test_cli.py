@@ -180,3 +180,50 @@ def test_plan_summary_says_why_a_seed_was_not_refined(
     answer = json.loads((tmp_path / "t_plan.json").read_text())
     assert "homotopic" in answer["stages"]["seed"]["not_refined"]
     assert f"seed kept     not refined: {answer['stages']['seed']['not_refined']}" in captured.out
+
+
+@pytest.mark.parametrize(
+    "content, expected",
+    [(b"\xff\xfe\x00bad", "cannot read"), (b"[1, 2]", "must be a JSON object"), (b'"hello"', "not a str")],
+)
+@pytest.mark.parametrize(
+    "command", [["plan", "--seed", "1"], ["plan", "--budget", "1"], ["simulate"], ["plot"]]
+)
+def test_a_file_that_is_no_json_object_is_a_message_not_a_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], content: bytes, expected: str, command: list[str]
+) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_bytes(content)
+    argv = [command[0], str(bad), *command[1:]] + (
+        ["--html", str(tmp_path / "x.html")] if command == ["plot"] else []
+    )
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("kinopt: ") and expected in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        (["plan", str(LAB_JSON), "--out", "{tmp}/missing/plan.json"], "does not exist"),
+        (["plan", str(LAB_JSON), "--plot", "{tmp}/plan.txt"], "give one of .png"),
+        (["plan", str(LAB_JSON), "--out", "{tmp}"], "is a folder"),
+        (["plan", str(LAB_JSON), "--plot", "/proc/kinopt-test.png"], "not writable"),
+        (["batch", str(LAB_JSON), "--out", "{tmp}/results.txt"], "give one of .jsonl, .csv"),
+        (["batch", str(LAB_JSON), "--out", "/proc/kinopt-test.csv"], "not writable"),
+    ],
+)
+def test_an_output_that_cannot_be_written_is_refused_before_the_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], expected: str
+) -> None:
+    # Before the plan: its summary is never printed, so no work is lost to a typo in a path.
+    assert main([a.replace("{tmp}", str(tmp_path)) for a in argv]) == 2
+    captured = capsys.readouterr()
+    assert expected in captured.err and "Traceback" not in captured.err
+    assert "status" not in captured.out
+    assert list(tmp_path.iterdir()) == []  # the probe leaves nothing behind
+
+
+def test_verbose_may_follow_the_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["schema", "scene", "-v"]) == 0
+    assert main(["-v", "schema", "scene"]) == 0
