@@ -205,6 +205,29 @@ def _parse_sse(lines: Iterator[str]) -> Iterator[JobEventModel]:
 
 # One long poll of ``wait`` (``GET /v1/jobs/{id}?wait_s=``; the server allows up to 50 s).
 LONG_POLL_S = 30.0
+# How long ``wait`` keeps reconnecting to a server it cannot reach [s]: a restart (SIGTERM, then a new
+# process that re-queues the running jobs) takes 4 - 6 s on the 2-core development machine; the requests'
+# own retries (``max_retries`` with back-off from ``backoff_s``) cover about 4 s.
+RECONNECT_S = 60.0
+
+
+def _batch_body(
+    requests: Sequence[Request] | None, base: Request | None, sweep: Mapping[str, Any] | None
+) -> dict[str, Any]:
+    """The body of ``POST /v1/batches``: listed requests, or a base and a sweep."""
+    body: dict[str, Any] = {}
+    if requests is not None:
+        body["requests"] = [_body(r) for r in requests]
+    if base is not None:
+        body["base"] = _body(base)
+    if sweep is not None:
+        body["sweep"] = dict(sweep)
+    return body
+
+
+def _result_lines(text: str) -> list[dict[str, Any]]:
+    """A batch's JSON-lines results, one dict per plan."""
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
 def _timed_out(job_id: str, timeout_s: float | None) -> RequestTimeoutError:
@@ -333,14 +356,7 @@ class KinoptClient(_Base):
     ) -> dict[str, Any]:
         """Submit a batch: listed ``requests``, or a ``base`` request and a ``sweep`` (seeds, starts, goals,
         grid); all its jobs are stored before this returns. Returns the batch (id, total, counts)."""
-        body: dict[str, Any] = {}
-        if requests is not None:
-            body["requests"] = [_body(r) for r in requests]
-        if base is not None:
-            body["base"] = _body(base)
-        if sweep is not None:
-            body["sweep"] = dict(sweep)
-        return dict(self._request("POST", "/v1/batches", json=body).json())
+        return dict(self._request("POST", "/v1/batches", json=_batch_body(requests, base, sweep)).json())
 
     def batch(self, batch_id: str) -> dict[str, Any]:
         """A batch's progress: ``counts`` by state, ``finished``."""
@@ -348,8 +364,7 @@ class KinoptClient(_Base):
 
     def batch_results(self, batch_id: str) -> list[dict[str, Any]]:
         """One result line per plan, in the batch's order (``GET /v1/batches/{id}/results``)."""
-        text = self._request("GET", f"/v1/batches/{batch_id}/results").text
-        return [json.loads(line) for line in text.splitlines() if line.strip()]
+        return _result_lines(self._request("GET", f"/v1/batches/{batch_id}/results").text)
 
     def wait_batch(self, batch_id: str, timeout_s: float = 3600.0, poll_s: float = 0.5) -> dict[str, Any]:
         """Poll the batch until it is finished; returns it (``TimeoutError`` past ``timeout_s``)."""
@@ -478,29 +493,46 @@ class KinoptClient(_Base):
             attempt += 1
 
     def wait(
-        self, job_id: str, progress: ProgressCallback | None = None, timeout_s: float | None = None
+        self,
+        job_id: str,
+        progress: ProgressCallback | None = None,
+        timeout_s: float | None = None,
+        reconnect_s: float = RECONNECT_S,
     ) -> JobModel:
         """The job once it is finished (:class:`RequestTimeoutError` past ``timeout_s``). Without ``progress``:
         long polls (``get(job_id, wait_s=...)``, one request per 30 s). With ``progress``, or from a server
         that answers a long poll early (an older one, or one shutting down): its events (SSE), each given to
-        ``progress``. A poll refused with 429 or 503 is retried with back-off (``max_retries``), which can take
-        it past ``timeout_s`` (the async client cancels at ``timeout_s`` itself)."""
+        ``progress`` once. A poll refused with 429 or 503 is retried with back-off (``max_retries``), which can
+        take it past ``timeout_s`` (the async client cancels at ``timeout_s`` itself). A server that cannot be
+        reached (a restart) is tried again for up to ``reconnect_s`` [s] without an answer, then
+        :class:`TransportError`."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while progress is None:
-            wait_s, asked = self._poll_s(deadline), time.monotonic()
-            job = self.get(job_id, wait_s)
-            if job.state.terminal:
-                return job
-            if deadline is not None and time.monotonic() >= deadline:
-                raise _timed_out(job_id, timeout_s)
-            if time.monotonic() - asked < wait_s / 2:
-                break
-        for ev in self.events(job_id):
-            if progress is not None:
-                progress(ev)
-            if deadline is not None and time.monotonic() > deadline:
-                raise _timed_out(job_id, timeout_s)
-        return self.get(job_id)
+        seen, polling, down_since = 0, progress is None, None
+        while True:
+            try:
+                while polling:
+                    wait_s, asked = self._poll_s(deadline), time.monotonic()
+                    job = self.get(job_id, wait_s)
+                    down_since = None
+                    if job.state.terminal:
+                        return job
+                    if deadline is not None and time.monotonic() >= deadline:
+                        raise _timed_out(job_id, timeout_s)
+                    if time.monotonic() - asked < wait_s / 2:
+                        polling = False
+                for ev in self.events(job_id, after=seen):
+                    seen, down_since = ev.seq, None
+                    if progress is not None:
+                        progress(ev)
+                    if deadline is not None and time.monotonic() > deadline:
+                        raise _timed_out(job_id, timeout_s)
+                return self.get(job_id)
+            except TransportError:
+                now = time.monotonic()
+                down_since = now if down_since is None else down_since
+                if now - down_since >= reconnect_s or (deadline is not None and now >= deadline):
+                    raise
+                time.sleep(min(self.max_backoff_s, 1.0))
 
     def view(self, job_id: str) -> str:
         """The job's self-contained 3-D viewer page (HTML)."""
@@ -571,6 +603,52 @@ class AsyncKinoptClient(_Base):
 
     async def health(self) -> bool:
         return (await self._request("GET", "/healthz")).json().get("status") == "ok"
+
+    async def version(self) -> dict[str, str]:
+        return dict((await self._request("GET", "/v1/version")).json())
+
+    async def submit_batch(
+        self,
+        requests: Sequence[Request] | None = None,
+        base: Request | None = None,
+        sweep: Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Submit a batch (see :meth:`KinoptClient.submit_batch`)."""
+        return dict(
+            (await self._request("POST", "/v1/batches", json=_batch_body(requests, base, sweep))).json()
+        )
+
+    async def batch(self, batch_id: str) -> dict[str, Any]:
+        return dict((await self._request("GET", f"/v1/batches/{batch_id}")).json())
+
+    async def batch_results(self, batch_id: str) -> list[dict[str, Any]]:
+        return _result_lines((await self._request("GET", f"/v1/batches/{batch_id}/results")).text)
+
+    async def wait_batch(
+        self, batch_id: str, timeout_s: float = 3600.0, poll_s: float = 0.5
+    ) -> dict[str, Any]:
+        """Poll the batch until it is finished (``TimeoutError`` past ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            rec = await self.batch(batch_id)
+            if rec["finished"]:
+                return rec
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"batch {batch_id} not finished after {timeout_s} s")
+            await asyncio.sleep(poll_s)
+
+    async def iter_jobs(
+        self, state: JobState | str | None = None, page_size: int = 50
+    ) -> AsyncIterator[JobSummaryModel]:
+        """Every job (summaries), newest first, following the pages (``async for``)."""
+        cursor: str | None = None
+        while True:
+            page = await self.list(page_size, cursor, state)
+            for item in page.items:
+                yield item
+            if page.next_cursor is None:
+                return
+            cursor = page.next_cursor
 
     async def plan(self, request: Request) -> PlanResponseModel:
         body = _body(request)
@@ -684,26 +762,41 @@ class AsyncKinoptClient(_Base):
             attempt += 1
 
     async def wait(
-        self, job_id: str, progress: ProgressCallback | None = None, timeout_s: float | None = None
+        self,
+        job_id: str,
+        progress: ProgressCallback | None = None,
+        timeout_s: float | None = None,
+        reconnect_s: float = RECONNECT_S,
     ) -> JobModel:
-        """The job once it is finished: long polls, or its events with ``progress`` (see
-        :meth:`KinoptClient.wait`)."""
+        """The job once it is finished: long polls, or its events with ``progress``, through a server restart
+        of up to ``reconnect_s`` (see :meth:`KinoptClient.wait`)."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
 
         async def follow() -> JobModel:
-            while progress is None:
-                wait_s, asked = self._poll_s(deadline), time.monotonic()
-                job = await self.get(job_id, wait_s)
-                if job.state.terminal:
-                    return job
-                if deadline is not None and time.monotonic() >= deadline:
-                    raise TimeoutError
-                if time.monotonic() - asked < wait_s / 2:
-                    break
-            async for ev in self.events(job_id):
-                if progress is not None:
-                    progress(ev)
-            return await self.get(job_id)
+            seen, polling, down_since = 0, progress is None, None
+            while True:
+                try:
+                    while polling:
+                        wait_s, asked = self._poll_s(deadline), time.monotonic()
+                        job = await self.get(job_id, wait_s)
+                        down_since = None
+                        if job.state.terminal:
+                            return job
+                        if deadline is not None and time.monotonic() >= deadline:
+                            raise TimeoutError
+                        if time.monotonic() - asked < wait_s / 2:
+                            polling = False
+                    async for ev in self.events(job_id, after=seen):
+                        seen, down_since = ev.seq, None
+                        if progress is not None:
+                            progress(ev)
+                    return await self.get(job_id)
+                except TransportError:
+                    now = time.monotonic()
+                    down_since = now if down_since is None else down_since
+                    if now - down_since >= reconnect_s:
+                        raise
+                    await asyncio.sleep(min(self.max_backoff_s, 1.0))
 
         try:
             return await asyncio.wait_for(follow(), timeout_s)

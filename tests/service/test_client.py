@@ -385,3 +385,28 @@ def test_async_wait_past_its_timeout_is_a_typed_error() -> None:
     with pytest.raises(ApiError) as exc:
         asyncio.run(run())
     assert exc.value.code == "wait_timeout"
+
+
+def test_the_async_client_has_every_method_of_the_sync_one() -> None:
+    def public(cls: type) -> set[str]:
+        return {n for n in dir(cls) if not n.startswith("_") and callable(getattr(cls, n))}
+
+    assert public(KinoptClient) - public(AsyncKinoptClient) == set()
+
+
+def test_async_batches_version_and_job_pages(live: LiveServer) -> None:
+    async def run() -> dict[str, Any]:
+        async with AsyncKinoptClient(live.url) as kc:
+            version = await kc.version()
+            batch = await kc.submit_batch(base=lab_request(), sweep={"seeds": [0, 1]})
+            done = await kc.wait_batch(batch["id"], timeout_s=120.0)
+            results = await kc.batch_results(batch["id"])
+            jobs = [j async for j in kc.iter_jobs(page_size=1)]
+            return {"version": version, "batch": batch, "done": done, "results": results, "jobs": jobs}
+
+    out = asyncio.run(run())
+    assert out["version"]["kinopt"] and out["version"]["casadi"]
+    assert out["batch"]["total"] == 2 and out["done"]["finished"]
+    assert [r["index"] for r in out["results"]] == [0, 1]
+    assert all(r["state"] == "succeeded" and r["plan_status"] == "optimal" for r in out["results"])
+    assert len(out["jobs"]) >= 2 and len({j.id for j in out["jobs"]}) == len(out["jobs"])  # paged, no repeats

@@ -9,6 +9,7 @@ import time
 from typing import Any
 
 import httpx
+import pytest
 
 from tests.conftest import lab_request
 from tests.service.conftest import wait_event, wait_state, walled_request
@@ -102,3 +103,35 @@ def test_a_long_poll_open_at_a_graceful_stop_answers_with_the_job_as_it_is(make_
     assert r.status_code == 200, r.text
     assert r.json()["id"] == job_id and r.json()["state"] == "running"
     assert "Exception in ASGI application" not in srv.log_path.read_text()
+
+
+def test_the_sdks_wait_rides_out_a_restart(make_server: Any) -> None:
+    # No request retries at all (max_retries=0): only wait()'s own reconnection can carry it over the gap
+    # between the old server's stop and the new one's start, which this test holds open until it has seen the
+    # client still waiting.
+    from kinopt.service.client import KinoptClient
+
+    srv = make_server(workers=1).start()
+    job_id = _submit(srv.url, walled_request(6.0))
+    wait_event(srv.url, job_id, "stage_started", "seed")
+    client = KinoptClient(srv.url, max_retries=0, timeout_s=10.0)
+    outcome: dict[str, Any] = {}
+
+    def waiter() -> None:
+        try:
+            outcome["job"] = client.wait(job_id, timeout_s=120.0)  # reconnects for RECONNECT_S (60 s)
+        except Exception as exc:  # noqa: BLE001 (the test reports it)
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=waiter, daemon=True)
+    thread.start()
+    assert srv.stop(signal.SIGTERM) in (0, -signal.SIGTERM)
+    with pytest.raises(httpx.TransportError):
+        httpx.get(f"{srv.url}/healthz", timeout=2.0)  # down, and the client is polling a closed port
+    thread.join(timeout=2.0)
+    assert thread.is_alive(), outcome  # still waiting, not failed on the first refused connection
+    srv.start()
+    thread.join(timeout=120.0)
+    assert "error" not in outcome, outcome
+    job = outcome["job"]
+    assert job.state == "succeeded" and job.id == job_id
