@@ -134,16 +134,29 @@ class PlanningProblem:
         x = np.asarray(state, dtype=float).reshape(6)
         return dataclasses.replace(self, start=(x[0], x[1], x[2], x[3], x[4], x[5]))
 
+    @property
+    def knocked_back_beyond_m(self) -> float:
+        """How far behind the rope plane [m] a struck drone's centre may be and still be in the crossing it
+        was struck in: the body's bounding radius (its front meets a rope that far before the centre does).
+        Farther back, it was knocked back across the plane."""
+        return max(PLANE_TOL_M, float(self.vehicle.body.bounding_radius))
+
     def behind_plane_m(self, states: Array, start: Array) -> Array:
-        """How far [m] each position (..., >= 2) lies back across the scene's rope plane (on the side away from
-        the goal) beyond where ``start`` (>= 2,) lies: 0 in front of it, and everywhere without a plane. After
-        a strike, a trajectory whose values stay 0 never crosses the plane again."""
+        """How far [m] each position (..., >= 2) lies across the scene's rope plane from where a drone struck at
+        ``start`` (>= 2,) must stay; 0 everywhere without a plane. From a start on the plane or on the goal's
+        side, or behind it by less than :attr:`knocked_back_beyond_m` (still in the crossing it was struck in): how
+        far back across it (on the side away from the goal), beyond where the start lies. From a start knocked
+        back farther: how far forward across it, towards the goal.
+        After a strike, a trajectory whose values stay 0 never crosses the plane again, either way."""
         plane = self.scene.rope_plane
         pts = np.asarray(states, dtype=float)
         if plane is None:
             return np.zeros(pts.shape[:-1])
         goal_side = 1.0 if float(plane.side(self.goal.center_array)) >= 0.0 else -1.0
-        floor = min(0.0, goal_side * float(plane.side(np.asarray(start, dtype=float))))
+        ahead = goal_side * float(plane.side(np.asarray(start, dtype=float)))
+        if ahead < -self.knocked_back_beyond_m:
+            return np.maximum(goal_side * plane.side(pts), 0.0)
+        floor = min(0.0, ahead)
         return np.maximum(floor - goal_side * plane.side(pts), 0.0)
 
     def validate(self) -> None:

@@ -262,7 +262,7 @@ class Verifier:
         if max_viol > self.bound_tol:
             reasons.append(f"bound violated by {max_viol:.3g}")
         if back_m > PLANE_TOL_M:
-            reasons.append(f"crosses back over the rope plane by {back_m:.4f} m")
+            reasons.append(f"crosses the rope plane again, by {back_m:.4f} m")
         if require_goal and goal_err > self.goal_tol:
             reasons.append(f"final position {goal_err:.4f} m outside the goal ball")
         if require_goal and speed_err > self.goal_tol:

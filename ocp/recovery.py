@@ -12,8 +12,9 @@ once: its speed bound starts at the measured speed and comes down at the full de
 - phase R, recovery: free duration, ``|v| <= kappa v_max``, to the goal ball.
 
 Both phases fly the broken dynamics (yaw drift ``s eps_psi``), keep clear of every obstacle and moving obstacle
-(posed on the strike's clock), and keep to the goal's side of the rope plane (every knot and midpoint at least
-as far forward as the measured state, less nothing: ``PlanningProblem.behind_plane_m``), with an allowance for
+(posed on the strike's clock), and keep to the goal's side of the rope plane (every knot and midpoint on it, or
+no further back than a measured state just behind the plane: ``PlanningProblem.behind_plane_m``; a drone knocked
+back across it is not posed here, ``planning.recovery`` escapes), with an allowance for
 the path's sag between the checked points. The result is verified as one broken-motor trajectory from the
 measured state: the speed rule, the plane, clearance and goal (``core.verify``).
 """

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from kinopt.core.geometry.scene import Box, Room, RopePlane, Scene
-from kinopt.core.problem import GoalRegion, PlanningProblem
+from kinopt.core.problem import PLANE_TOL_M, GoalRegion, PlanningProblem
 from kinopt.core.status import PlanStatus
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Vehicle
@@ -131,7 +131,7 @@ def test_the_verifier_rejects_a_recovery_that_crosses_back(planned):
     v = Verifier(pb)
     assert v.verify(back, start=x, t0=tc, require_goal=False).passed
     cert = v.verify(back, start=x, t0=tc, require_goal=False, keep_goal_side=True)
-    assert not cert.passed and "crosses back over the rope plane by 0.7" in cert.reason
+    assert not cert.passed and "crosses the rope plane again, by 0.7" in cert.reason
 
 
 def test_a_state_next_to_an_obstacle_keeps_the_clearance_it_can(planned):
@@ -173,3 +173,35 @@ def test_no_recovery_and_no_escape_is_no_solution_without_a_trajectory(planned):
     assert rec.status is PlanStatus.NO_SOLUTION and rec.source == "none"
     assert rec.trajectory is None and rec.certificate is None
     assert "no verified recovery or escape" in rec.reason
+
+
+def test_a_drone_knocked_back_across_the_plane_escapes_on_its_side(planned):
+    """50 cm behind the plane (on the start's side), flying towards it: every plan to the goal meets the plane
+    again, where another rope may hang. The answer says so, and its escape stays on the side it is on."""
+    pb, _, c, tc, _ = planned
+    x = np.array([4.5, 3.99, 1.38, 0.0, 0.0, 0.6])
+    rec = recover(pb, c, 1, measured_state=x, measured_time_s=tc)
+    assert rec.status is PlanStatus.ESCAPE and rec.source == "escape", rec.reason
+    assert "behind the rope plane" in rec.reason and "crossing the rope plane again" not in rec.reason
+    assert rec.certificate.passed
+    flown = Verifier(pb).fly(rec.trajectory, start=x)
+    plane = pb.scene.rope_plane
+    goal_side = np.sign(plane.side(pb.goal.center_array))
+    assert np.all(goal_side * plane.side(flown.states) < PLANE_TOL_M)  # never on the goal's side (x > 5)
+    assert abs(flown.states[-1, 5]) < 1e-9
+
+
+def test_the_verifier_rejects_a_knocked_back_drone_flying_on_through_the_plane(planned):
+    pb, _, _, tc, _ = planned
+    x = np.array([4.5, 4.5, 1.5, 0.0, 0.0, 0.5])  # behind the plane, flying at it, clear of the block
+    t = np.linspace(0.0, 2.0, 21)
+    states = np.tile(x, (21, 1))
+    states[:, 0] = x[0] + 0.5 * t  # 50 cm past the plane at the end
+    on = Trajectory(
+        t, states, np.tile([-0.2, 0.0, 0.0], (21, 1)), ControlHold.LINEAR, sign=1
+    )  # drift cancelled
+    v = Verifier(pb)
+    free = v.verify(on, start=x, t0=tc, require_goal=False)
+    assert free.passed, free.reason
+    cert = v.verify(on, start=x, t0=tc, require_goal=False, keep_goal_side=True)
+    assert not cert.passed and "crosses the rope plane again, by 0.5" in cert.reason
