@@ -35,7 +35,11 @@ def _no_contingency(message: str) -> ServiceError:
     response_model=StrikeResponse,
     responses={
         **JOB_ERRORS,
-        409: {"model": ErrorResponse, "description": "the plan has no verified contingency branches"},
+        409: {
+            "model": ErrorResponse,
+            "description": "the plan has no verified contingency branches (``no_contingency``), or is still "
+            "queued or running (``job_not_finished``)",
+        },
         # a re-solve (with a state) waits in the plans' queue and runs in a worker, like a synchronous plan
         429: ERRORS[429],
         503: ERRORS[503],
@@ -47,8 +51,11 @@ async def strike(plan_id: str, body: StrikeRequest, settings: SettingsDep, manag
     broken-motor plan re-solved from it (in a worker process, queued with the plans: 429 when the queue is
     full) and verified. The plan id is the job id of a contingency plan (``options.contingency``)."""
     rec = await manager.job(plan_id)
+    if not rec.state.terminal:  # as the setpoints say it: the plan is not there yet, not missing its branches
+        message = f"job {plan_id} is {rec.state}: strike once it has succeeded"
+        raise ServiceError(409, ErrorDetail(ServiceErrorCode.JOB_NOT_FINISHED, message, "plan_id"))
     if rec.result is None:
-        raise _no_contingency("the plan has no result yet")
+        raise _no_contingency("the plan has no result (it did not succeed)")
     try:
         stored = stored_answer(plan_id, rec.result, body.sign)  # also refuses early when there is no branch
     except NoContingency as exc:

@@ -291,6 +291,16 @@ def test_a_cancel_whose_job_is_deleted_meanwhile_is_a_404_not_the_old_record(
         assert executor.cancelled == [job_id]
 
 
+def test_a_strike_on_a_plan_still_running_says_so(tmp_path: Path) -> None:
+    app, executor, _ = _holding_app(tmp_path)
+    with TestClient(app) as client:
+        job_id = _running_job(client, executor)
+        r = client.post(f"/v1/plans/{job_id}/strike", json={"sign": 1})
+        assert r.status_code == 409, r.text
+        assert (r.json()["error"]["code"], r.json()["error"]["field"]) == ("job_not_finished", "plan_id")
+        assert "running" in r.json()["error"]["message"]
+
+
 def test_finished_jobs_past_their_retention_are_purged_at_start_up(tmp_path: Path) -> None:
     import sqlite3
 
