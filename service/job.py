@@ -7,7 +7,7 @@ them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
@@ -69,9 +69,11 @@ class BatchEntry:
 
 @dataclass(frozen=True)
 class BatchRecord:
-    """A stored batch: its jobs in the batch's order, each with its sweep values (``params``)."""
+    """A stored batch: its jobs in the batch's order, each with its sweep values (``params``) and its place in
+    the batch as submitted (``indices``: a deleted job leaves its index out, the others keep theirs)."""
 
     id: str
     created_at: float
     params: list[dict[str, Any]]
     jobs: list[JobRecord]
+    indices: list[int] = field(default_factory=list)

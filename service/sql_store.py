@@ -421,7 +421,8 @@ class SqlJobStore(abc.ABC, Generic[_C]):
         columns = "j.*" if with_results else ", ".join(f"j.{c.strip()}" for c in SUMMARY_COLUMNS.split(","))
         rows = self._read(
             self._sql(
-                f"SELECT b.params AS batch_params, b.created_at AS batch_created, {columns} FROM batch_jobs b "
+                f"SELECT b.idx AS batch_idx, b.params AS batch_params, b.created_at AS batch_created, {columns} "
+                "FROM batch_jobs b "
                 "JOIN jobs j ON j.id = b.job_id WHERE b.batch_id = ? ORDER BY b.idx"
             ),
             (batch_id,),
@@ -433,6 +434,7 @@ class SqlJobStore(abc.ABC, Generic[_C]):
             float(rows[0]["batch_created"]),
             [json.loads(r["batch_params"]) for r in rows],
             [self._record(r, with_result=with_results) for r in rows],
+            [int(r["batch_idx"]) for r in rows],
         )
 
     @contextlib.contextmanager

@@ -190,7 +190,7 @@ async def batch_results(
     rec = await manager.batch(batch_id, with_results=True)
     rows = [
         result_row(i, params, str(job.state), job.result, job.error, job.id)
-        for i, (params, job) in enumerate(zip(rec.params, rec.jobs, strict=True))
+        for i, params, job in zip(rec.indices, rec.params, rec.jobs, strict=True)
     ]
     if format == "csv":
         return Response(to_csv(rows), media_type="text/csv")

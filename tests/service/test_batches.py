@@ -93,6 +93,12 @@ def _batch_round_trip(client: TestClient, executor: AnsweringExecutor) -> None:
     rows = list(csv.DictReader(io.StringIO(client.get(f"/v1/batches/{batch['id']}/results?format=csv").text)))
     assert len(rows) == 12 and rows[11]["state"] == "succeeded"
     assert json.loads(rows[11]["params"]) == {"goal": 1, "seed": 2, "options.ocp_intervals": 40}
+    # A deleted job leaves its place out: the others keep their index and their sweep values.
+    for i in (3, 7):
+        assert client.delete(f"/v1/jobs/{lines[i]['job_id']}").status_code == 204
+    kept = [json.loads(x) for x in client.get(f"/v1/batches/{batch['id']}/results").text.splitlines()]
+    assert [x["index"] for x in kept] == [i for i in range(12) if i not in (3, 7)]
+    assert [x["params"] for x in kept] == [x["params"] for i, x in enumerate(lines) if i not in (3, 7)]
 
 
 def test_batch_round_trip_sqlite(tmp_path: Path) -> None:
