@@ -234,7 +234,8 @@ def plot_plan(
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-        ax.legend(loc="upper left", fontsize=8)
+        if ax.get_legend_handles_labels()[1]:  # nothing labelled without a trajectory (no_solution)
+            ax.legend(loc="upper left", fontsize=8)
     ax3.scatter(*s[:3], color="k")
     ax3.scatter(*problem.goal.center, color="g")
     for ax, bound, name in (
@@ -247,7 +248,8 @@ def plot_plan(
         ax.axhline(-bound, color="r", ls=":", lw=1)
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("t [s]")
-    panels[2].legend(fontsize=7)
+    if panels[2].get_legend_handles_labels()[1]:
+        panels[2].legend(fontsize=7)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
