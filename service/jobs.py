@@ -589,6 +589,12 @@ class JobManager:
     def on_events(self, task_id: str, events: list[dict[str, Any]]) -> None:
         if task_id.startswith(SYNC_PREFIX) or not events:
             return
+        if self._stopping and task_id not in self._cancel_requested:
+            # Stopped by the shutdown, not by a cancel: the job is re-queued (``_decide``), so the planner's
+            # "final: cancelled" is not the job's end and would read as one in its log.
+            events = [ev for ev in events if not _shutdown_final(ev)]
+            if not events:
+                return
         self._writer.put(
             task_id,
             f"{len(events)} events",
@@ -720,6 +726,12 @@ class JobManager:
         with suppress(TimeoutError):
             await asyncio.wait_for(ev.wait(), timeout_s)
         ev.clear()
+
+
+def _shutdown_final(ev: dict[str, Any]) -> bool:
+    """Whether a planner's event is its ``final`` after a cancel (what a shutdown's stop looks like)."""
+    data = ev.get("data") or {}
+    return bool(ev.get("kind") == "final" and data.get("status") == "cancelled")
 
 
 _SHUTTING_DOWN = ErrorDetail(ServiceErrorCode.SHUTTING_DOWN, "the server is shutting down")

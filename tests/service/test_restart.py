@@ -51,6 +51,9 @@ def test_restart_mid_job_loses_nothing(make_server: Any) -> None:
     srv.start()
     job = wait_state(srv.url, graceful_id, TERMINAL, timeout_s=90)
     assert job["state"] == "succeeded" and job["attempts"] == 1
+    # The stop is no end of the job: its log has one final event, the answer's, never a "cancelled" one.
+    log_text = httpx.get(f"{srv.url}/v1/jobs/{graceful_id}/events", timeout=30.0).text
+    assert log_text.count("event: final") == 1 and '"status":"cancelled"' not in log_text, log_text
 
     # every job accepted before the restarts is there and finished
     listed = httpx.get(f"{srv.url}/v1/jobs", params={"limit": 100}, timeout=10.0).json()["items"]
