@@ -155,7 +155,8 @@ async def submit_batch(
 ) -> BatchModel:
     """Accept a batch: 202 with its Location. Every request is checked first (a 422 names the one at fault)
     and all are stored before this answers."""
-    entries = await asyncio.to_thread(_validated, _items(body), settings)
+    # The sweep's expansion too (thousands of request copies): off the event loop, which answers /healthz.
+    entries = await asyncio.to_thread(lambda: _validated(_items(body), settings))
     rec = await manager.submit_batch(entries)
     response.headers["Location"] = f"/v1/batches/{rec.id}"
     return batch_model(rec)
