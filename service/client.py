@@ -366,6 +366,10 @@ class KinoptClient(_Base):
         """One result line per plan, in the batch's order (``GET /v1/batches/{id}/results``)."""
         return _result_lines(self._request("GET", f"/v1/batches/{batch_id}/results").text)
 
+    def cancel_batch(self, batch_id: str) -> dict[str, Any]:
+        """Cancel every job of the batch not yet finished (``POST /v1/batches/{id}/cancel``); the batch."""
+        return dict(self._request("POST", f"/v1/batches/{batch_id}/cancel").json())
+
     def wait_batch(self, batch_id: str, timeout_s: float = 3600.0, poll_s: float = 0.5) -> dict[str, Any]:
         """Poll the batch until it is finished; returns it (``TimeoutError`` past ``timeout_s``)."""
         deadline = time.monotonic() + timeout_s
@@ -623,6 +627,9 @@ class AsyncKinoptClient(_Base):
 
     async def batch_results(self, batch_id: str) -> list[dict[str, Any]]:
         return _result_lines((await self._request("GET", f"/v1/batches/{batch_id}/results")).text)
+
+    async def cancel_batch(self, batch_id: str) -> dict[str, Any]:
+        return dict((await self._request("POST", f"/v1/batches/{batch_id}/cancel")).json())
 
     async def wait_batch(
         self, batch_id: str, timeout_s: float = 3600.0, poll_s: float = 0.5

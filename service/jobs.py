@@ -452,6 +452,29 @@ class JobManager:
             )
         return rec
 
+    async def cancel_batch(self, batch_id: str) -> BatchRecord:
+        """Cancel every job of the batch that has not finished, and return the batch once their planners have
+        stopped (each within the cancel grace); finished jobs keep their answers. 404 for no such batch."""
+        rec = await self.batch(batch_id, with_results=False)
+        active = [job.id for job in rec.jobs if not job.state.terminal]
+        waiting = await self.io(self._cancel_many, active)
+        grace = self.settings.cancel_grace_s + 5.0
+        await asyncio.gather(*(self.wait_terminal(job_id, timeout_s=grace) for job_id in waiting))
+        log.info("batch %s cancelled: %d jobs not finished", batch_id, len(active))
+        return await self.batch(batch_id, with_results=False)
+
+    def _cancel_many(self, job_ids: list[str]) -> list[str]:
+        """Cancel each job (store thread): the ones whose planner has to be waited for."""
+        waiting = []
+        for job_id in job_ids:
+            try:
+                _, wait = self._cancel(job_id)
+            except ServiceError:  # finished or deleted since the batch was read: nothing to cancel
+                continue
+            if wait:
+                waiting.append(job_id)
+        return waiting
+
     async def cancel_job(self, job_id: str) -> JobRecord:
         """Cancel a queued or running job and return it once the planner has stopped (within the executor's
         cancel grace). Cancelling a cancelled job is a no-op; a succeeded or failed one is a 409; one deleted

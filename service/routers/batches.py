@@ -162,6 +162,18 @@ async def submit_batch(
     return batch_model(rec)
 
 
+@router.post(
+    "/v1/batches/{batch_id}/cancel",
+    operation_id="cancel_batch",
+    response_model=BatchModel,
+    responses=BATCH_ERRORS,
+)
+async def cancel_batch(batch_id: str, manager: ManagerDep) -> BatchModel:
+    """Cancel every job of the batch that has not finished (queued ones at once, running ones once their
+    planner has stopped); finished jobs keep their answers. The batch as it is then."""
+    return batch_model(await manager.cancel_batch(batch_id))
+
+
 @router.get(
     "/v1/batches/{batch_id}", operation_id="get_batch", response_model=BatchModel, responses=BATCH_ERRORS
 )

@@ -301,6 +301,30 @@ def test_a_strike_on_a_plan_still_running_says_so(tmp_path: Path) -> None:
         assert "running" in r.json()["error"]["message"]
 
 
+def test_a_batch_is_cancelled_whole_its_finished_jobs_kept(tmp_path: Path) -> None:
+    app, executor, _ = _holding_app(tmp_path, capacity=1)
+    with TestClient(app) as client:
+        done = client.post("/v1/batches", json={"base": _plan(5.0), "sweep": {"seeds": [0]}}).json()
+        first = _until(lambda: next(iter(executor.running), None), "dispatched")
+        executor.finish(first, ROPE_PLAN)
+        _until(lambda: client.get(f"/v1/batches/{done['id']}").json()["finished"], "answered")
+        r = client.post("/v1/batches", json={"base": _plan(5.0), "sweep": {"seeds": [1, 2, 3]}})
+        assert r.status_code == 202, r.text
+        batch_id = r.json()["id"]
+        running = _until(lambda: next(iter(executor.running), None), "dispatched")  # one runs, two wait
+        r = client.post(f"/v1/batches/{batch_id}/cancel")
+        assert r.status_code == 200, r.text
+        batch = r.json()
+        assert batch["finished"] and batch["counts"]["cancelled"] == 3, batch
+        assert executor.cancelled == [running]  # the queued ones never reached a planner
+        again = client.post(f"/v1/batches/{done['id']}/cancel").json()  # finished: nothing to cancel
+        assert (
+            again["counts"]["succeeded"] == 1
+            and client.get(f"/v1/jobs/{first}").json()["state"] == "succeeded"
+        )
+        assert client.post("/v1/batches/nope/cancel").status_code == 404
+
+
 def test_finished_jobs_past_their_retention_are_purged_at_start_up(tmp_path: Path) -> None:
     import sqlite3
 
