@@ -15,7 +15,7 @@ from kinopt.planning.format import NO_TEXT_OR_BOOL, GoalModel, PlanRequestModel,
 from kinopt.service.batch import MAX_BATCH, BatchItem, expand, listed, result_row, to_csv, to_jsonl
 from kinopt.service.deps import ManagerDep, SettingsDep
 from kinopt.service.errors import ServiceError, ServiceErrorCode
-from kinopt.service.job import JobState
+from kinopt.service.job import JobRecord, JobState
 from kinopt.service.limits import check_limits, validate_problem
 from kinopt.service.models import ErrorResponse
 from kinopt.service.routers.openapi import ERRORS
@@ -131,6 +131,13 @@ def _validated(items: list[BatchItem], settings: Settings) -> list[BatchEntry]:
     return entries
 
 
+def _elapsed_s(job: JobRecord) -> float | None:
+    """The job's wall time in its planner [s], from its (last) start to its end; None until it has both."""
+    if job.started_at is None or job.finished_at is None:
+        return None
+    return max(job.finished_at - job.started_at, 0.0)
+
+
 def batch_model(rec: BatchRecord) -> BatchModel:
     counts = {str(s): 0 for s in JobState}
     for job in rec.jobs:
@@ -202,7 +209,7 @@ async def batch_results(
     or CSV with its main figures."""
     rec = await manager.batch(batch_id, with_results=True)
     rows = [
-        result_row(i, params, str(job.state), job.result, job.error, job.id)
+        result_row(i, params, str(job.state), job.result, job.error, job.id, _elapsed_s(job))
         for i, params, job in zip(rec.indices, rec.params, rec.jobs, strict=True)
     ]
     if format == "csv":

@@ -85,6 +85,9 @@ def _batch_round_trip(client: TestClient, executor: AnsweringExecutor) -> None:
     assert [x["index"] for x in lines] == list(range(12))
     assert lines[5]["params"] == {"goal": 0, "seed": 2, "options.ocp_intervals": 40}
     assert all(x["state"] == "succeeded" and x["plan_status"] == "optimal" for x in lines)
+    assert all(
+        x["elapsed_s"] is not None and x["elapsed_s"] >= 0.0 for x in lines
+    )  # as kinopt batch gives it
     assert [x["result"]["seed_used"] for x in lines] == [x["params"]["seed"] for x in lines]
     assert {x["job_id"] for x in lines} == set(got["job_ids"])
     # each plan is an ordinary job too
