@@ -134,17 +134,22 @@ class PlanningProblem:
         x = np.asarray(state, dtype=float).reshape(6)
         return dataclasses.replace(self, start=(x[0], x[1], x[2], x[3], x[4], x[5]))
 
-    @property
-    def knocked_back_beyond_m(self) -> float:
-        """How far behind the rope plane [m] a struck drone's centre may be and still be in the crossing it
-        was struck in: the body's bounding radius (its front meets a rope that far before the centre does).
-        Farther back, it was knocked back across the plane."""
-        return max(PLANE_TOL_M, float(self.vehicle.body.bounding_radius))
+    def knocked_back_m(self, start: Array) -> float:
+        """How far [m] a drone struck at ``start`` (>= 2,) lies behind the rope plane (on the side away from the
+        goal) when it was knocked back across it: farther than the body's bounding radius, the depth of the
+        crossing it was struck in (its front meets a rope that far before its centre does); 0 otherwise, and
+        without a plane."""
+        plane = self.scene.rope_plane
+        if plane is None:
+            return 0.0
+        goal_side = 1.0 if float(plane.side(self.goal.center_array)) >= 0.0 else -1.0
+        behind = -goal_side * float(plane.side(np.asarray(start, dtype=float)))
+        return behind if behind > max(PLANE_TOL_M, float(self.vehicle.body.bounding_radius)) else 0.0
 
     def behind_plane_m(self, states: Array, start: Array) -> Array:
         """How far [m] each position (..., >= 2) lies across the scene's rope plane from where a drone struck at
         ``start`` (>= 2,) must stay; 0 everywhere without a plane. From a start on the plane or on the goal's
-        side, or behind it by less than :attr:`knocked_back_beyond_m` (still in the crossing it was struck in): how
+        side, or not knocked back behind it (:meth:`knocked_back_m`: still in the crossing it was struck in): how
         far back across it (on the side away from the goal), beyond where the start lies. From a start knocked
         back farther: how far forward across it, towards the goal.
         After a strike, a trajectory whose values stay 0 never crosses the plane again, either way."""
@@ -153,10 +158,9 @@ class PlanningProblem:
         if plane is None:
             return np.zeros(pts.shape[:-1])
         goal_side = 1.0 if float(plane.side(self.goal.center_array)) >= 0.0 else -1.0
-        ahead = goal_side * float(plane.side(np.asarray(start, dtype=float)))
-        if ahead < -self.knocked_back_beyond_m:
+        if self.knocked_back_m(start) > 0.0:
             return np.maximum(goal_side * plane.side(pts), 0.0)
-        floor = min(0.0, ahead)
+        floor = min(0.0, goal_side * float(plane.side(np.asarray(start, dtype=float))))
         return np.maximum(floor - goal_side * plane.side(pts), 0.0)
 
     def validate(self) -> None:

@@ -172,14 +172,13 @@ def resolve_branch(
     offset = 0.0 if measured_time_s is None else measured_time_s - crossing_time_s
     reasons: list[str] = []
     solver_status, solve_time, iterations = "not run", 0.0, 0
-    starts = _rest_warm_starts(problem, branch, offset, brake.states[-1], sign, x)
-    back = _knocked_back_m(problem, x)
+    back = problem.knocked_back_m(x)
     if back > 0.0:  # no plan to the goal keeps off the plane from here (the verifier would fail each): escape
         reasons.append(
             f"the measured state lies {back:.3f} m behind the rope plane (knocked back across it): every plan "
             "to the goal would meet the plane again"
         )
-        starts = []
+    starts = [] if back > 0.0 else _rest_warm_starts(problem, branch, offset, brake.states[-1], sign, x)
     for name, rest in starts:
         if term.should_stop():
             reasons.append("stopped before every warm start was tried")
@@ -201,17 +200,6 @@ def resolve_branch(
         sign, "none", PlanStatus.NO_SOLUTION, "no verified recovery or escape: " + "; ".join(reasons), None, None,
         solver_status, solve_time, iterations, rocp.brake_s, required,
     )  # fmt: skip
-
-
-def _knocked_back_m(problem: PlanningProblem, x: Array) -> float:
-    """How far [m] the measured state ``x`` lies behind the rope plane, on the start's side, when it was knocked
-    back across it (farther than ``PlanningProblem.knocked_back_beyond_m``); 0 otherwise or without a plane."""
-    plane = problem.scene.rope_plane
-    if plane is None:
-        return 0.0
-    goal_side = 1.0 if float(plane.side(problem.goal.center_array)) >= 0.0 else -1.0
-    behind = -goal_side * float(plane.side(x))
-    return behind if behind > problem.knocked_back_beyond_m else 0.0
 
 
 def _escape(

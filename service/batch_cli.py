@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from kinopt.service.cli_io import writable, write_text
+from kinopt.service.cli_io import load_object, writable, write_text
 
 if TYPE_CHECKING:  # the planner's modules load only when a batch runs (the CLI starts fast)
     from kinopt.service.batch import BatchItem
@@ -47,17 +46,6 @@ class _Bar:
         sys.stderr.flush()
 
 
-def _object(path: str, what: str) -> dict[str, Any]:
-    """The JSON object in ``path``; ``ValueError`` naming the file for anything else."""
-    try:
-        raw = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"cannot read {path}: {exc}") from None
-    if not isinstance(raw, dict):
-        raise ValueError(f"{path}: the {what} must be a JSON object, not a {type(raw).__name__}")
-    return raw
-
-
 def load_items(paths: list[str], sweep_path: str | None) -> list[BatchItem]:
     """The batch's requests from files (each a request; with a sweep, each a base swept in turn); each is
     checked against the request format. Raises ``ValueError`` naming the file and the field."""
@@ -66,10 +54,10 @@ def load_items(paths: list[str], sweep_path: str | None) -> list[BatchItem]:
     from kinopt.planning.format import PlanRequestModel
     from kinopt.service.batch import BatchItem, expand
 
-    sweep = _object(sweep_path, "sweep") if sweep_path else None
+    sweep = load_object(sweep_path, "sweep") if sweep_path else None
     items: list[BatchItem] = []
     for path in paths:
-        body = _object(path, "request")
+        body = load_object(path, "request")
         swept = expand(body, sweep) if sweep is not None else [BatchItem(0, {}, body)]
         for item in swept:
             try:

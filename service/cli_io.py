@@ -20,18 +20,25 @@ def say(message: str) -> None:
     sys.stderr.write(f"kinopt: {message}\n")
 
 
-def read_object(path: str, what: str = "request") -> dict[str, Any] | None:
-    """The JSON object in ``path``; None, after saying why, when the file cannot be read, is not UTF-8 JSON,
+def load_object(path: str, what: str = "request") -> dict[str, Any]:
+    """The JSON object in ``path``; ``ValueError`` saying why when the file cannot be read, is not UTF-8 JSON,
     or holds something else than an object (a list, a string)."""
     try:
         raw = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        say(f"cannot read {path}: {exc}")
-        return None
+        raise ValueError(f"cannot read {path}: {exc}") from None
     if not isinstance(raw, dict):
-        say(f"{path}: the {what} must be a JSON object, not a {type(raw).__name__}")
-        return None
+        raise ValueError(f"{path}: the {what} must be a JSON object, not a {type(raw).__name__}")
     return raw
+
+
+def read_object(path: str, what: str = "request") -> dict[str, Any] | None:
+    """:func:`load_object`, or None after saying why."""
+    try:
+        return load_object(path, what)
+    except ValueError as exc:
+        say(str(exc))
+        return None
 
 
 def writable(path: str | None, flag: str, suffixes: tuple[str, ...] | None = None) -> bool:
@@ -43,7 +50,7 @@ def writable(path: str | None, flag: str, suffixes: tuple[str, ...] | None = Non
     if suffixes is not None and p.suffix.lower() not in suffixes:
         say(f"{flag} {path}: give one of {', '.join(suffixes)}")
         return False
-    folder = p.parent if str(p.parent) else Path(".")
+    folder = p.parent
     if not folder.is_dir():
         say(f"{flag} {path}: the folder {folder} does not exist")
         return False
