@@ -153,6 +153,24 @@ class Body:
         """Radius of a sphere about the origin that contains the whole body [m]."""
         return float(np.max(np.linalg.norm(self.offsets_array, axis=1) + self.radii_array))
 
+    def extent_m(self, theta_max: float) -> Array:
+        """(3,) how far the body reaches from its reference point along the world x, y and z axes [m], over
+        every heading and every pitch ``|theta| <= theta_max`` [rad]. Horizontally a sphere reaches its offset's
+        length plus its radius (the heading is free); vertically ``max |o_x sin(theta) + o_z cos(theta)| + r``
+        (the body's left axis stays horizontal, ``sphere_centers``), at the interval's ends or where the offset
+        points straight up or down."""
+        off, r = self.offsets_array, self.radii_array
+        horizontal = float(np.max(np.linalg.norm(off, axis=1) + r))
+        # o_x sin(theta) + o_z cos(theta) = R sin(theta + phi): extreme at theta = pi/2 - phi + k pi.
+        phi = np.arctan2(off[:, 2], off[:, 0])
+        k = np.arange(-2, 3)
+        crit = np.pi / 2 - phi[:, None] + k[None, :] * np.pi
+        th = np.concatenate([np.tile([-theta_max, theta_max], (len(r), 1)), crit], axis=1)
+        inside = np.abs(th) <= theta_max
+        reach = np.abs(off[:, 0, None] * np.sin(th) + off[:, 2, None] * np.cos(th))
+        vertical = float(np.max(np.max(np.where(inside, reach, 0.0), axis=1) + r))
+        return np.array([horizontal, horizontal, vertical])
+
     @property
     def inner_radius(self) -> float:
         """Radius of the largest ball about the origin that the body always contains [m] (0 if none):

@@ -43,6 +43,20 @@ class ProblemData:
     warm_x: Array  # (N + 1, 6)
     warm_u: Array  # (N + 1, 3)
     yaw_bias: float = 0.0  # the broken motor's yaw drift in this solve's dynamics [rad/s] (0 intact)
+    unfit: str = ""  # why the walls leave the body's centre no room on some axis ("" when they do)
+
+
+def fitted_pitch_rad(body: Body, height_m: float, theta_max: float) -> float:
+    """The largest pitch bound in [0, ``theta_max``] [rad] at which the body reaches at most half of
+    ``height_m`` [m] up and down (``Body.extent_m``, non-decreasing in the bound: bisection); 0 when it does
+    not fit even level."""
+    lo, hi = 0.0, theta_max
+    if float(body.extent_m(0.0)[2]) > 0.5 * height_m:
+        return 0.0
+    for _ in range(40):
+        m = 0.5 * (lo + hi)
+        lo, hi = (m, hi) if float(body.extent_m(m)[2]) <= 0.5 * height_m else (lo, m)
+    return lo
 
 
 def _body_speed(body: Body, v_max: float, umax: Array) -> float:
@@ -74,8 +88,24 @@ def problem_data(
     thmax = b.theta_max * (1 - opt.bound_backoff)
     umax = b.control_max
     room = problem.scene.room
-    r_body = vehicle.body.bounding_radius + opt.clearance_margin_m
-    lo_p, hi_p = room.lo_array + r_body, room.hi_array - r_body
+    body, margin = vehicle.body, opt.clearance_margin_m
+    # The room's walls bound the reference point by the body's reach along each axis at the pitch bound. A room
+    # lower than the body pitched that far (an offset sphere tips up and down) is flown with a smaller pitch
+    # bound, at which the body fits; an axis too narrow even then is pinned to its middle (and the solve fails).
+    height = float(room.hi_array[2] - room.lo_array[2]) - 2.0 * margin
+    pitch_limited = float(body.extent_m(thmax)[2]) > 0.5 * height
+    if pitch_limited:
+        thmax = fitted_pitch_rad(body, height, thmax)
+    reach = body.extent_m(thmax) + margin
+    lo_p, hi_p = room.lo_array + reach, room.hi_array - reach
+    unfit = "; ".join(
+        f"the body reaches {reach[i]:.3f} m along {axis} with its clearance (margin and between-knots allowance), more than half the room's "
+        f"{room.hi_array[i] - room.lo_array[i]:.3f} m"
+        for i, axis in enumerate("xyz")
+        if lo_p[i] > hi_p[i]
+    )
+    mid = 0.5 * (lo_p + hi_p)
+    lo_p, hi_p = np.minimum(lo_p, mid), np.maximum(hi_p, mid)
 
     x_lo = np.tile(np.array([*lo_p, -np.inf, -thmax, -vmax]), (N + 1, 1))
     x_hi = np.tile(np.array([*hi_p, np.inf, thmax, vmax]), (N + 1, 1))
@@ -89,7 +119,10 @@ def problem_data(
         x_lo[N, 4] = max(x_lo[N, 4], goal.pitch - half)
         x_hi[N, 4] = min(x_hi[N, 4], goal.pitch + half)
         if x_lo[N, 4] > x_hi[N, 4]:
-            raise InvalidRequestError("the goal pitch is outside the pitch bound", field="goal.pitch")
+            if not pitch_limited:
+                raise InvalidRequestError("the goal pitch is outside the pitch bound", field="goal.pitch")
+            # Outside only the room's smaller pitch bound: the nearest pitch it allows (the verifier judges).
+            x_lo[N, 4] = x_hi[N, 4] = float(np.clip(goal.pitch, -thmax, thmax))
     u_lo = np.tile(-umax, (N + 1, 1))
     u_hi = np.tile(umax, (N + 1, 1))
 
@@ -133,4 +166,5 @@ def problem_data(
         wx,
         wu,
         sign * vehicle.eps_psi(sign),
+        unfit,
     )

@@ -586,6 +586,10 @@ class MinTimeOCP:
         posed = planning_options(problem, opt, self.sign, warm, tau)
         field = self.field()
         data = problem_data(problem, posed, self.sign, warm, N, mesh, field)
+        if data.unfit:  # nothing to solve: say why, before any build
+            return OCPResult(
+                warm, False, f"not posed: {data.unfit}", 0, math.inf, 0.0, 0.0, True, N, math.inf
+            )
         # fatrop's shooting transcription holds no distance field: scenes with meshes or clouds use IPOPT.
         fatrop = field is None
         if fatrop and opt.solver is OCPSolver.FATROP and problem.objective is Objective.MIN_TIME:

@@ -173,10 +173,12 @@ def check_resources(
     est = estimate_resources(problem, options, limits or options.resources, moving_field)
     over = est.first_over
     if over is not None:
-        raise ResourceLimitError(
-            f"{over.what}: {_fmt(over.amount)} {over.unit}, over the limit of {_fmt(over.limit)} {over.unit}",
-            field=over.field,
+        amount = (
+            f"{_fmt(over.amount)} {over.unit}, over the limit of {_fmt(over.limit)} {over.unit}"
+            if math.isfinite(over.amount)
+            else f"no finite number of {over.unit}"
         )
+        raise ResourceLimitError(f"{over.what}: {amount}", field=over.field)
     return est
 
 
@@ -412,7 +414,7 @@ def _verify_samples(options: PlanOptions, limits: ResourceLimits, flight_s: floa
         samples = math.inf  # the verifier refuses such a step: name the field here instead
     else:
         samples = math.ceil(flight_s / step) + 1 if math.isfinite(flight_s) else math.inf
-    what = "fine samples to verify the shortest possible flight (the step must be in (0, 0.01] s)"
+    what = f"fine samples to verify the shortest possible flight (the step must be in (0, 0.01] s, got {step:g} s)"
     return Usage(
         "verify_samples", float(samples), limits.max_verify_samples, "samples", "options.verify_step_s", what
     )

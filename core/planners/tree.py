@@ -395,8 +395,12 @@ class TreePlanner(abc.ABC):
         if guide is not None and r < opt.goal_bias + opt.guide_bias:
             return guide.sample(rng, b.speed_max * rng.uniform(0.6, 1.0)), "guide"
         room = problem.scene.room
-        rad = problem.vehicle.body.bounding_radius
-        p = rng.uniform(room.lo_array + rad, room.hi_array - rad)
+        # Where the body fits at the pitch drawn below; an axis on which it does not (a room lower than the
+        # body pitched) is sampled at its middle: the edges towards the sample are checked sphere by sphere.
+        reach = problem.vehicle.body.extent_m(0.5 * b.theta_max)
+        lo, hi = room.lo_array + reach, room.hi_array - reach
+        mid = 0.5 * (lo + hi)
+        p = rng.uniform(np.minimum(lo, mid), np.maximum(hi, mid))
         psi = rng.uniform(-np.pi, np.pi)
         theta = rng.uniform(-0.5, 0.5) * b.theta_max
         v = rng.uniform(0.0, b.speed_max)

@@ -32,3 +32,14 @@ def test_rrt_brakes_exactly_for_a_landing_goal():
     res = RRTPlanner().solve(pb, Termination.after(20), np.random.default_rng(0))
     assert res.trajectory.states[-1, 5] == 0.0
     assert_verified(pb, res.trajectory)
+
+
+def test_rrt_samples_a_room_lower_than_the_pitched_body():
+    """Uniform samples were drawn within the bounding radius of the walls: a 0.9 m room and a body reaching
+    0.6 m from its centre raised ``high - low < 0`` (an HTTP 500). The sampler draws where the body fits at
+    the pitch it samples, and the seed verifies."""
+    from tests.ocp.test_bounds import _low_room
+
+    pb = _low_room()
+    res = RRTPlanner().solve(pb, Termination.after(20), np.random.default_rng(0))
+    assert_verified(pb, res.trajectory)

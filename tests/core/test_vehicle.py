@@ -94,3 +94,28 @@ def test_body_sphere_centres_follow_heading_and_pitch():
     c = body.sphere_centers(x)
     assert c[0, 2] == pytest.approx(3.0 + 0.3 * math.sin(math.pi / 4))
     assert body.bounding_radius == pytest.approx(0.4)
+
+
+@pytest.mark.parametrize(
+    ("offsets", "radii"),
+    [
+        (((0.0, 0.0, 0.0),), (0.2,)),
+        (((0.5, 0.0, 0.0),), (0.1,)),
+        (((0.3, 0.0, 0.4),), (0.1,)),
+        (((0.05, 0.0, 0.5),), (0.1,)),  # pointing nearly up: the largest reach is inside the pitch interval
+        (((0.3, 0.0, 0.05), (-0.3, 0.0, 0.05), (0.0, 0.3, 0.0), (0.0, -0.3, -0.1)), (0.1, 0.1, 0.1, 0.1)),
+    ],
+)
+def test_body_extent_is_the_farthest_sphere_surface_over_every_heading_and_pitch(offsets, radii):
+    body, theta_max = Body(offsets=offsets, radii=radii), 0.7
+    psi, theta = np.meshgrid(np.linspace(-np.pi, np.pi, 361), np.linspace(-theta_max, theta_max, 1401))
+    states = np.zeros((*psi.shape, 6))
+    states[..., 3], states[..., 4] = psi, theta
+    reach = (np.abs(body.sphere_centers(states)) + body.radii_array[:, None]).max(axis=(0, 1, 2))
+    extent = body.extent_m(theta_max)
+    assert extent[2] == pytest.approx(reach[2], abs=1e-5)  # vertically exact
+    assert np.all(extent >= reach - 1e-9)  # never short
+    assert np.all(extent[:2] <= body.bounding_radius + 1e-12)
+    # Level, only the offsets' heights count.
+    level = body.extent_m(0.0)[2]
+    assert level == pytest.approx(float(np.max(np.abs(body.offsets_array[:, 2]) + body.radii_array)))

@@ -261,6 +261,9 @@ def test_a_verification_step_too_fine_or_out_of_range_names_the_step(step: float
     problem, options = load_request(lab_request())
     err = _refused(problem, dataclasses.replace(options, verify_step_s=step))
     assert err.field == "options.verify_step_s"
+    if step > 0.01 or step <= 0.0:  # out of range: said so, not "inf samples, over the limit"
+        assert f"got {step:g} s" in err.message and "no finite number of samples" in err.message
+        assert "inf" not in err.message
 
 
 def test_escape_candidates_over_the_limit_name_what_lengthens_them() -> None:
