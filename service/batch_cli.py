@@ -89,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"kinopt batch: {exc}\n")
         return 2
     settings = Settings()
-    workers = args.workers or settings.workers
+    # No more processes than requests: each loads the planner (about 0.5 GB and a second or more to start).
+    workers = max(1, min(args.workers or settings.workers, len(items)))
     # the workers' log lines would interleave with the progress bar: warnings only, unless -v
     config = dataclasses.replace(
         WorkerConfig.from_settings(settings), log_level="INFO" if args.verbose else "WARNING"

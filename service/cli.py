@@ -302,6 +302,24 @@ def _origin(text: str) -> tuple[float, float, float]:
     return x, y, z
 
 
+def _port(text: str) -> int:
+    """A TCP port, 1 - 65535 (uvicorn would take 99999 modulo 65536 and say it listens on 99999)."""
+    if not text.isdigit() or not 0 < int(text) < 65536:
+        raise argparse.ArgumentTypeError(f"must be a TCP port, 1 - 65535, got {text!r}")
+    return int(text)
+
+
+def _rotation_deg(text: str) -> float:
+    """An angle in [-360, 360] degrees, as ``GET /v1/jobs/{id}/setpoints`` takes it."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of degrees, got {text!r}") from None
+    if not -360.0 <= value <= 360.0:  # NaN fails both comparisons
+        raise argparse.ArgumentTypeError(f"must be in [-360, 360] degrees, got {text!r}")
+    return value
+
+
 def _host_port(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -482,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     e.add_argument(
         "--rotation-deg",
-        type=float,
+        type=_rotation_deg,
         default=0.0,
         help="angle from the local frame's east axis to the lab's x axis, counter-clockwise [deg]",
     )
@@ -499,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
     e.set_defaults(func=_cmd_export)
     s = sub.add_parser("serve", help="run the HTTP service")
     s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--port", type=_port, default=8000)
     s.add_argument("--workers", type=int, default=None, help="planning worker processes")
     s.set_defaults(func=_cmd_serve)
     from kinopt.service.batch_cli import add_parser as add_batch_parser

@@ -167,3 +167,27 @@ def test_cli_batch_on_the_local_pool(tmp_path: Path) -> None:
     lines = [json.loads(x) for x in out.read_text().splitlines()]
     assert [x["params"] for x in lines] == [{"seed": 0}, {"seed": 1}]
     assert all(x["plan_status"] == "optimal" and x["result"]["trajectory"] for x in lines)
+
+
+@pytest.mark.slow
+@pytest.mark.live
+def test_cli_batch_starts_no_more_workers_than_requests(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``--workers 1000`` for one request started 1000 planner processes (0.5 GB each) and never finished."""
+    from kinopt.service import executor as ex
+    from kinopt.service.cli import main
+
+    started: list[int] = []
+
+    class Counting(ex.LocalProcessExecutor):
+        def __init__(self, workers: int, *args: object, **kwargs: object) -> None:
+            started.append(workers)
+            super().__init__(workers, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ex, "LocalProcessExecutor", Counting)
+    out = tmp_path / "results.jsonl"
+    argv = ["batch", "examples/lab.json", "--workers", "1000", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    assert started == [1]
+    assert json.loads(out.read_text())["plan_status"] == "optimal"

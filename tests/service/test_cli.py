@@ -227,3 +227,22 @@ def test_an_output_that_cannot_be_written_is_refused_before_the_work(
 def test_verbose_may_follow_the_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["schema", "scene", "-v"]) == 0
     assert main(["-v", "schema", "scene"]) == 0
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["serve", "--port", "99999"], "must be a TCP port, 1 - 65535, got '99999'"),
+        (["serve", "--port", "0"], "must be a TCP port"),
+        (["export", "plan.json", "--rotation-deg", "1e308"], "must be in [-360, 360] degrees"),
+        (["export", "plan.json", "--rotation-deg", "nan"], "must be in [-360, 360] degrees"),
+    ],
+)
+def test_a_port_or_an_angle_out_of_range_is_refused(
+    capsys: pytest.CaptureFixture[str], argv: list[str], expected: str
+) -> None:
+    # uvicorn took 99999 modulo 65536 (34463) while the log said 99999; HTTP caps the rotation at 360 degrees.
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert expected in capsys.readouterr().err
