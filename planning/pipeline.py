@@ -18,7 +18,8 @@ import time
 
 import numpy as np
 
-from kinopt.core.errors import ErrorCode, InvalidRequestError
+from kinopt.core.errors import ErrorCode, InvalidRequestError, ResourceLimitError
+from kinopt.core.geometry.collision import fcl_build_cost_s
 from kinopt.core.geometry.grid import (
     GRID_STRETCH,
     ClassCut,
@@ -27,6 +28,8 @@ from kinopt.core.geometry.grid import (
     straight_lower_bound,
 )
 from kinopt.core.geometry.homotopy import homotopic
+from kinopt.core.geometry.mesh import MeshObstacle
+from kinopt.core.geometry.meshquery import build_cost_s
 from kinopt.core.geometry.scene import Box, Cylinder, Sphere
 from kinopt.core.problem import PlanningProblem
 from kinopt.core.progress import EventKind, ProgressSink, emit
@@ -118,6 +121,24 @@ def _contingency_options(problem: PlanningProblem, options: PlanOptions, plain: 
     return dataclasses.replace(options, budget_s=max(options.budget_s - verify_s - FINISH_RESERVE_S, 0.0))
 
 
+def check_mesh_preparation(problem: PlanningProblem, left_s: float) -> None:
+    """Raise ``ResourceLimitError`` (naming ``options.budget_s``) when the distance structures of the scene's
+    meshes (the exact distances' BVH and the verifier's FCL model), built on their first use in this process
+    and not stoppable once started, cannot be paid for from the ``left_s`` [s] of the budget
+    (``core.geometry.meshquery.build_cost_s``, ``core.geometry.collision.fcl_build_cost_s``): the plan would
+    overrun it."""
+    meshes = [o for o in problem.scene.obstacles if isinstance(o, MeshObstacle)]
+    cost = build_cost_s(meshes) + fcl_build_cost_s(meshes)
+    if cost > left_s:
+        triangles = sum(len(m.faces) for m in meshes)
+        raise ResourceLimitError(
+            f"the scene's meshes ({triangles} triangles) need their distance structure built first, about "
+            f"{cost:.1f} s in this process (once: it is cached), more than the {max(left_s, 0.0):.1f} s left "
+            "of the budget: give a larger budget_s, or plan once with one to build it",
+            field="options.budget_s",
+        )
+
+
 def _termination(clock: Clock, budget_s: float, cancel: CancelFlag | None) -> Termination:
     """The plan's one termination: ``budget_s`` [s] from the clock's start, and the cancel flag."""
     deadline = clock.deadline(budget_s)
@@ -169,6 +190,7 @@ def plain_records(
     duration), every verification stops at the deadline, and the escape check and :data:`FINISH_RESERVE_S`
     are kept back from the stages before them."""
     clock = clock or Clock.start()
+    check_mesh_preparation(problem, options.budget_s - clock.now())
     problem.validate()
     check_resources(problem, options)  # every allocation bounded before any work (planning.resources)
     margin = options.ocp.clearance_margin_m

@@ -6,6 +6,8 @@ other obstacle. Used by the verifier; the sampler uses the analytic distances of
 
 from __future__ import annotations
 
+import time
+
 import fcl
 import numpy as np
 
@@ -13,9 +15,34 @@ from kinopt.core.geometry.mesh import MeshObstacle
 from kinopt.core.geometry.moving import MovingObstacle
 from kinopt.core.geometry.pointcloud import PointCloudObstacle
 from kinopt.core.geometry.scene import Box, Cylinder, Obstacle, Scene, Sphere
+from kinopt.core.memo import Memo
 from kinopt.core.vehicle import Array
 
 _WALL_THICKNESS = 1.0
+# A mesh's FCL BVH, by digest: every verifier of a plan builds a CollisionWorld, and the BVH costs about 6 us a
+# triangle (2 s for 327 680), so it is built once per process. The objects of each world share it: python-fcl
+# keeps the geometry alive for each object and never frees it through one.
+_MESH_MODELS: Memo[str, fcl.BVHModel] = Memo(16)
+# Learned per process from the last build of a mesh large enough to time (planning prices it before a plan).
+_BUILD_S_PER_TRIANGLE = [6e-6]
+_TIMED_TRIANGLES = 10_000
+
+
+def _mesh_model(ob: MeshObstacle) -> fcl.BVHModel:
+    t0 = time.perf_counter()
+    bvh = fcl.BVHModel()
+    bvh.beginModel(len(ob.vertices), len(ob.faces))
+    bvh.addSubModel(np.asarray(ob.vertices), np.asarray(ob.faces, dtype=np.int32))
+    bvh.endModel()
+    if len(ob.faces) >= _TIMED_TRIANGLES:
+        _BUILD_S_PER_TRIANGLE[0] = (time.perf_counter() - t0) / len(ob.faces)
+    return bvh
+
+
+def fcl_build_cost_s(meshes: list[MeshObstacle]) -> float:
+    """Estimated time [s] to build the FCL models of ``meshes`` not yet built in this process (0 when all are)."""
+    todo = {m.digest: m for m in meshes if m.digest not in _MESH_MODELS}
+    return _BUILD_S_PER_TRIANGLE[0] * float(sum(len(m.faces) for m in todo.values()))
 
 
 def _fcl_objects(ob: Obstacle) -> list[fcl.CollisionObject]:
@@ -23,11 +50,8 @@ def _fcl_objects(ob: Obstacle) -> list[fcl.CollisionObject]:
     cannot tell a body wholly inside a solid, which the analytic distance, negative there, does), a sphere or a
     box per point of a cloud."""
     if isinstance(ob, MeshObstacle):
-        bvh = fcl.BVHModel()
-        bvh.beginModel(len(ob.vertices), len(ob.faces))
-        bvh.addSubModel(np.asarray(ob.vertices), np.asarray(ob.faces, dtype=np.int32))
-        bvh.endModel()
-        return [fcl.CollisionObject(bvh, fcl.Transform())]
+        model = _MESH_MODELS.get_or_build(ob.digest, lambda: _mesh_model(ob))
+        return [fcl.CollisionObject(model, fcl.Transform())]
     if isinstance(ob, PointCloudObstacle):
         if ob.voxel_sizes is None:
             geom = fcl.Sphere(ob.radius)

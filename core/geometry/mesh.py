@@ -68,11 +68,14 @@ def unit_scale(units: str, scale: float, fieldname: str) -> float:
 def _edge_check(faces: NDArray[Any]) -> tuple[bool, bool]:
     """(watertight, consistently oriented): every undirected edge in exactly two faces, and each directed
     edge once (the two faces traverse it in opposite directions)."""
-    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    undirected = np.sort(directed, axis=1)
-    _, counts = np.unique(undirected, axis=0, return_counts=True)
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    # One int64 key an edge (a * n + b, n vertices: below 2^63 for any mesh within MAX_TRIANGLES): a 1-D
+    # sort, where np.unique(axis=0) sorted rows as records (5 s for 327 680 triangles, 0.1 s so).
+    n = int(directed.max()) + 1
+    lo, hi = np.minimum(directed[:, 0], directed[:, 1]), np.maximum(directed[:, 0], directed[:, 1])
+    _, counts = np.unique(lo * n + hi, return_counts=True)
     watertight = bool(np.all(counts == 2))
-    _, dcounts = np.unique(directed, axis=0, return_counts=True)
+    _, dcounts = np.unique(directed[:, 0] * n + directed[:, 1], return_counts=True)
     return watertight, bool(np.all(dcounts == 1))
 
 

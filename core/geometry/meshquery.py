@@ -39,6 +39,11 @@ SIGN_CELL_M = 0.1  # inside/outside grid cell for capped points of a solid
 MAX_SIGN_CELLS = 4_000_000  # the cell grows for larger meshes (one byte a cell)
 CACHED_QUERIES = 16
 _CACHE: Memo[str, MeshQuery] = Memo(CACHED_QUERIES)
+# A query's build (the BVH and a solid's pseudo-normals) costs about 12 us a triangle on the development
+# machine (3.9 s for 327 680). It cannot be stopped, so a plan prices it first (:func:`build_cost_s`); the rate
+# is learned per process from the last build of a mesh large enough to time.
+_BUILD_S_PER_TRIANGLE = [12e-6]
+_TIMED_TRIANGLES = 10_000
 
 
 class MeshQuery:
@@ -65,6 +70,8 @@ class MeshQuery:
         if self._solid:
             self._pseudo_normals(tri)
         self.build_s = time.perf_counter() - t0
+        if len(tri) >= _TIMED_TRIANGLES and not self._parts:
+            _BUILD_S_PER_TRIANGLE[0] = self.build_s / len(tri)
         log.info(
             "mesh %s: %d triangles, BVH of depth %d in %.2f s",
             mesh.source or mesh.digest[:8],
@@ -101,7 +108,10 @@ class MeshQuery:
         self._face_n = fn
         # Edge pseudo-normals: the sum of the two faces' normals (watertight: exactly two).
         edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-        _, inv = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True)
+        # One int64 key an undirected edge (as ``mesh._edge_check``): a 1-D sort, not np.unique's rows.
+        n = int(edges.max()) + 1
+        keys = np.minimum(edges[:, 0], edges[:, 1]) * n + np.maximum(edges[:, 0], edges[:, 1])
+        _, inv = np.unique(keys, return_inverse=True)
         inv = inv.reshape(-1)
         edge_n = np.zeros((int(inv.max()) + 1, 3))
         np.add.at(edge_n, inv, np.tile(fn, (3, 1)))
@@ -229,6 +239,14 @@ def _overlapping_parts(mesh: MeshObstacle) -> list[MeshQuery]:
         part = MeshObstacle(v[used], inverse.reshape(mine.shape), MeshMode.SOLID, name, mesh.source)
         out.append(MeshQuery(part))
     return out
+
+
+def build_cost_s(meshes: list[MeshObstacle]) -> float:
+    """Estimated time [s] to build the queries of ``meshes`` not yet cached in this process (0 when all are;
+    a solid of overlapping parts also builds one per part, about as much again, not counted)."""
+    todo = {m.digest: m for m in meshes if m.digest not in _CACHE}
+    triangles = sum(len(m.faces) for m in todo.values())
+    return _BUILD_S_PER_TRIANGLE[0] * float(triangles)
 
 
 def mesh_query(mesh: MeshObstacle) -> MeshQuery:

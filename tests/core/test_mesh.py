@@ -222,3 +222,51 @@ def test_disjoint_closed_parts_share_one_query():
     ob = posed_mesh(verts, faces, mode="solid")
     assert ob.query()._parts == []
     assert ob.signed_distance(np.array([[1.0, 1.0, 1.0], [3.0, 3.0, 3.3]])) == pytest.approx([-0.25, 0.05])
+
+
+def _edge_check_by_rows(faces):
+    """The edge test as it was (np.unique over rows): the reference for the keyed one."""
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    _, counts = np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)
+    _, dcounts = np.unique(directed, axis=0, return_counts=True)
+    return bool(np.all(counts == 2)), bool(np.all(dcounts == 1))
+
+
+def test_the_keyed_edge_test_agrees_with_the_row_test():
+    from kinopt.core.geometry.mesh import _edge_check
+
+    faces = np.asarray(trimesh.creation.icosphere(subdivisions=3).faces, dtype=np.int64)
+    flipped = faces.copy()
+    flipped[7] = flipped[7, ::-1]
+    cases = {"closed": faces, "flipped": flipped, "open": faces[1:], "doubled": np.vstack([faces, faces[:1]])}
+    expected = {
+        "closed": (True, True),
+        "flipped": (True, False),
+        "open": (False, True),
+        "doubled": (False, False),
+    }
+    for name, f in cases.items():
+        assert _edge_check(f) == _edge_check_by_rows(f) == expected[name], name
+
+
+def test_the_fcl_model_of_a_mesh_is_built_once_per_process_and_priced_until_then():
+    from kinopt.core.geometry import collision
+
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.4)
+    mesh = posed_mesh(
+        m.vertices, m.faces, position=(2.0, 1.0, 1.234567), mode="solid"
+    )  # a pose no other test has
+    assert collision.fcl_build_cost_s([mesh]) == pytest.approx(
+        collision._BUILD_S_PER_TRIANGLE[0] * len(mesh.faces)
+    )
+    scene = Scene(Room((0, 0, 0), (4, 2, 3)), (mesh,))
+    first = CollisionWorld(scene)
+    assert collision.fcl_build_cost_s([mesh]) == 0.0
+    second = CollisionWorld(scene)
+    p = np.array([[2.0, 1.0, 0.3], [1.0, 1.0, 1.2], [2.0, 1.3, 1.234567]])
+    d1, hit1 = first.sphere_clearance(p, 0.1)
+    d2, hit2 = second.sphere_clearance(p, 0.1)
+    np.testing.assert_allclose(d1, d2)
+    assert list(hit1) == list(hit2) == [False, False, True]
+    # Below the sphere (an icosphere's lowest vertex is at its radius): from the floor wall too.
+    assert d2[0] == pytest.approx(min(1.234567 - 0.4 - 0.3, 0.3) - 0.1, abs=0.02)

@@ -372,3 +372,37 @@ def test_no_other_class_is_searched_for_before_a_verified_answer_or_when_time_is
     )
     assert stages(10.0).other_classes((failed,)) == ((), None, ())
     assert stages(0.0).other_classes((far,)) == ((), None, ())
+
+
+def test_a_budget_that_cannot_pay_for_the_meshes_distance_structures_is_refused_before_any_work(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A 327 680-triangle mesh's BVH and FCL model (5 - 10 s, not stoppable) were built inside a 3 s budget:
+    the answer came after 14.8 s. They are priced first; at a price over what is left, the plan is refused
+    naming the budget, with nothing started; once built (cached per process) they cost nothing."""
+    import trimesh
+
+    from kinopt.core.errors import ResourceLimitError
+    from kinopt.core.geometry import collision, meshquery
+    from kinopt.core.geometry.mesh import posed_mesh
+    from kinopt.core.geometry.scene import Room, Scene
+    from kinopt.core.problem import GoalRegion
+    from kinopt.planning.pipeline import check_mesh_preparation
+
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    mesh = posed_mesh(m.vertices, m.faces, position=(4.0, 1.0, 1.7654321), mode="solid")  # uncached pose
+    problem = PlanningProblem(
+        Scene(Room((0, 0, 0), (8, 3, 3)), (mesh,)), (1.0, 1.0, 1.0, 0, 0, 0), GoalRegion((7.0, 1.0, 1.0), 0.3)
+    )
+    # At 10 ms a triangle (its rate learned on a slow machine), 320 triangles cost 3.2 s of each kind.
+    monkeypatch.setattr(meshquery, "_BUILD_S_PER_TRIANGLE", [1e-2])
+    monkeypatch.setattr(collision, "_BUILD_S_PER_TRIANGLE", [1e-2])
+    events: list[Any] = []
+    with pytest.raises(ResourceLimitError) as info:
+        plan(problem, PlanOptions(budget_s=5.0), progress=events.append)
+    assert info.value.field == "options.budget_s" and events == []
+    assert "320 triangles" in info.value.message and "about 6.4 s" in info.value.message
+    check_mesh_preparation(problem, 6.5)  # affordable
+    meshquery.mesh_query(mesh)
+    collision.CollisionWorld(problem.scene)
+    check_mesh_preparation(problem, 0.0)  # built: free
