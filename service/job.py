@@ -31,12 +31,13 @@ STATE_EVENT = "state"  # the kind of the events the store writes itself (alongsi
 class JobRecord:
     """One job. Times are ``time.time()`` [s]; ``result`` is the plan answer (JSON), ``error`` as stored
     (``ErrorDetail.to_dict()``: read it back with ``ErrorDetail.from_dict``); ``result`` is only loaded by
-    :meth:`JobStore.get`."""
+    :meth:`JobStore.get`; ``request`` is None in a summary (``JobStore.list_jobs``, a batch without results),
+    which never reads it."""
 
     seq: int
     id: str
     state: JobState
-    request: dict[str, Any]
+    request: dict[str, Any] | None
     budget_s: float
     created_at: float
     started_at: float | None
@@ -45,6 +46,12 @@ class JobRecord:
     plan_status: str | None
     error: dict[str, Any] | None
     result: dict[str, Any] | None
+
+    def full_request(self) -> dict[str, Any]:
+        """The request of a full record (:meth:`JobStore.get`, a claimed job); a summary has none."""
+        if self.request is None:
+            raise LookupError(f"job {self.id}: a summary record carries no request")
+        return self.request
 
 
 @dataclass(frozen=True)

@@ -388,7 +388,7 @@ class JobManager:
         if running is None:
             return False
         hard = running.budget_s + self.settings.sync_timeout_grace_s
-        if not self.executor.submit(running.id, PlanTask(running.request), hard):
+        if not self.executor.submit(running.id, PlanTask(running.full_request()), hard):
             self.store.requeue(running.id, count_attempt=False)
             return False
         log.info("job started (attempt %d)", running.attempts, extra={"job_id": running.id})

@@ -35,7 +35,7 @@ import psycopg
 from psycopg.rows import dict_row, tuple_row
 
 from kinopt.service.job import JobRecord, JobState
-from kinopt.service.sql_store import SUMMARY_COLUMNS, SqlJobStore, faults
+from kinopt.service.sql_store import RUN_COLUMNS, SqlJobStore, faults
 from kinopt.service.store import Recovery, StoreUnavailable
 
 log = logging.getLogger(__name__)
@@ -246,7 +246,7 @@ class PostgresJobStore(SqlJobStore[psycopg.Connection[Any]]):
             "UPDATE jobs SET state = %s, started_at = %s, attempts = attempts + 1, owner = %s, "
             "cancel_requested = FALSE "
             f"WHERE seq = (SELECT seq FROM jobs WHERE state = %s {where} ORDER BY seq LIMIT 1 "
-            f"FOR UPDATE SKIP LOCKED) AND state = %s RETURNING {SUMMARY_COLUMNS}",
+            f"FOR UPDATE SKIP LOCKED) AND state = %s RETURNING {RUN_COLUMNS}",
             (
                 str(JobState.RUNNING),
                 time.time(),

@@ -35,9 +35,12 @@ from kinopt.service.job import STATE_EVENT, BatchEntry, BatchRecord, EventRecord
 # How long close() waits for the operations under way [s] (a busy store's lock wait is shorter).
 CLOSE_WAIT_S = 5.0
 PURGE_BATCH = 500  # jobs deleted per transaction: a large purge never holds the write lock for long
+# A job's summary (``GET /v1/jobs``, a batch's counts and ids): never its request, which may be large (an inline
+# mesh) and which no summary shows; RUN_COLUMNS add it for a job about to run.
 SUMMARY_COLUMNS = (
-    "seq, id, state, request, budget_s, created_at, started_at, finished_at, attempts, plan_status, error"
+    "seq, id, state, budget_s, created_at, started_at, finished_at, attempts, plan_status, error"
 )
+RUN_COLUMNS = SUMMARY_COLUMNS + ", request"
 _TERMINAL = tuple(str(s) for s in JobState if s.terminal)
 
 
@@ -157,12 +160,12 @@ class SqlJobStore(abc.ABC, Generic[_C]):
         return list(self._conn().execute(sql, args).fetchall())
 
     @staticmethod
-    def _record(row: Any, with_result: bool) -> JobRecord:
+    def _record(row: Any, with_result: bool, with_request: bool = True) -> JobRecord:
         return JobRecord(
             seq=int(row["seq"]),
             id=str(row["id"]),
             state=JobState(row["state"]),
-            request=json.loads(row["request"]),
+            request=json.loads(row["request"]) if with_request else None,
             budget_s=float(row["budget_s"]),
             created_at=float(row["created_at"]),
             started_at=row["started_at"],
@@ -294,7 +297,8 @@ class SqlJobStore(abc.ABC, Generic[_C]):
         if where:
             sql += " WHERE " + " AND ".join(where)
         sql += " ORDER BY seq DESC LIMIT ?"
-        return [self._record(r, with_result=False) for r in self._read(self._sql(sql), (*args, limit))]
+        rows = self._read(self._sql(sql), (*args, limit))
+        return [self._record(r, with_result=False, with_request=False) for r in rows]
 
     @faults
     def count(self, state: JobState) -> int:
@@ -305,7 +309,7 @@ class SqlJobStore(abc.ABC, Generic[_C]):
     @faults
     def oldest_queued(self) -> JobRecord | None:
         rows = self._read(
-            self._sql(f"SELECT {SUMMARY_COLUMNS} FROM jobs WHERE state = ? ORDER BY seq LIMIT 1"),
+            self._sql(f"SELECT {RUN_COLUMNS} FROM jobs WHERE state = ? ORDER BY seq LIMIT 1"),
             (str(JobState.QUEUED),),
         )
         return self._record(rows[0], with_result=False) if rows else None
@@ -433,7 +437,7 @@ class SqlJobStore(abc.ABC, Generic[_C]):
             batch_id,
             float(rows[0]["batch_created"]),
             [json.loads(r["batch_params"]) for r in rows],
-            [self._record(r, with_result=with_results) for r in rows],
+            [self._record(r, with_result=with_results, with_request=with_results) for r in rows],
             [int(r["batch_idx"]) for r in rows],
         )
 

@@ -23,7 +23,7 @@ from typing import Any, Protocol
 
 from kinopt.core.errors import ErrorDetail
 from kinopt.service.job import BatchEntry, BatchRecord, EventRecord, JobRecord, JobState
-from kinopt.service.sql_store import SUMMARY_COLUMNS, SqlJobStore, faults
+from kinopt.service.sql_store import RUN_COLUMNS, SqlJobStore, faults
 
 log = logging.getLogger(__name__)
 
@@ -253,7 +253,7 @@ class SqliteJobStore(SqlJobStore[sqlite3.Connection]):
             )
             if cur.rowcount == 0:
                 return None
-            row = db.execute(f"SELECT {SUMMARY_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            row = db.execute(f"SELECT {RUN_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
             self._state_event(db, job_id, JobState.RUNNING, attempt=int(row["attempts"]))
         return self._record(row, with_result=False)
 
@@ -271,7 +271,7 @@ class SqliteJobStore(SqlJobStore[sqlite3.Connection]):
                 "UPDATE jobs SET state = ?, started_at = ?, attempts = attempts + 1 WHERE id = ?",
                 (str(JobState.RUNNING), time.time(), job_id),
             )
-            row = db.execute(f"SELECT {SUMMARY_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            row = db.execute(f"SELECT {RUN_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
             self._state_event(db, job_id, JobState.RUNNING, attempt=int(row["attempts"]))
         return self._record(row, with_result=False)
 

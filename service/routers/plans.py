@@ -62,8 +62,8 @@ async def strike(plan_id: str, body: StrikeRequest, settings: SettingsDep, manag
         raise _no_contingency(str(exc)) from None
     if body.state is None:
         return stored
-    check_strike_limits(rec.request, body, settings)  # before it is queued (service.limits)
-    task = StrikeTask(plan_id, rec.request, rec.result, body.model_dump(mode="json"))
+    check_strike_limits(rec.full_request(), body, settings)  # before it is queued (service.limits)
+    task = StrikeTask(plan_id, rec.full_request(), rec.result, body.model_dump(mode="json"))
     # A re-solve is one OCP from a warm start: bounded like a synchronous plan.
     outcome = await manager.run_sync(task, settings.max_sync_budget_s)
     if outcome.response is None:
@@ -92,9 +92,11 @@ async def replan(plan_id: str, body: ReplanRequestModel, settings: SettingsDep, 
     if result is None or result.get("trajectory") is None:
         message = "the plan has no trajectory to replan from"
         raise ServiceError(409, ErrorDetail(ServiceErrorCode.NO_TRAJECTORY, message, "plan_id"))
-    check_replan_limits(rec.request, result, body, settings)  # before it is queued (service.limits)
+    check_replan_limits(rec.full_request(), result, body, settings)  # before it is queued (service.limits)
     budget = body.deadline_s if body.deadline_s is not None else body.start_delay_s
-    outcome = await manager.run_sync(ReplanTask(rec.request, result, body.model_dump(mode="json")), budget)
+    outcome = await manager.run_sync(
+        ReplanTask(rec.full_request(), result, body.model_dump(mode="json")), budget
+    )
     if outcome.response is None:
         return outcome_response(outcome)
     out = outcome.response

@@ -319,3 +319,28 @@ def test_close_waits_for_a_transaction_under_way(
     assert getattr(claimed[0], "id", None) == job.id  # committed, not cut off
     with pytest.raises(StoreUnavailable):
         store.get(job.id)
+
+
+def test_summaries_never_read_the_request(store: SqliteJobStore, tmp_path: Path) -> None:
+    """A job list and a batch's counts and ids do not read (nor parse) the requests: a request column that is
+    not JSON at all would break them otherwise (a 300-job batch of 388 KB requests took 9 s to sum up)."""
+    import json
+    import sqlite3
+
+    from kinopt.service.job import BatchEntry
+
+    batch = store.create_batch([BatchEntry({"options.seed": s}, REQ, 1.0) for s in range(3)])
+    claimed = store.claim_next()  # a job about to run has its request
+    assert claimed is not None and claimed.request == REQ
+    with sqlite3.connect(tmp_path / "sub" / "jobs.db") as db:
+        db.execute("UPDATE jobs SET request = 'not JSON {'")
+    page = store.list_jobs(10)
+    assert [j.id for j in page] == [j.id for j in batch.jobs][::-1]
+    assert all(j.request is None for j in page)
+    summary = store.batch(batch.id, with_results=False)
+    assert summary is not None and [j.state for j in summary.jobs].count(JobState.QUEUED) == 2
+    assert all(j.request is None for j in summary.jobs)
+    with pytest.raises(LookupError, match="summary"):
+        summary.jobs[0].full_request()
+    with pytest.raises(json.JSONDecodeError):  # the full record does read it
+        store.get(batch.jobs[0].id)
