@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from kinopt.core.errors import InvalidRequestError, KinoptError
+from kinopt.core.errors import InvalidRequestError, KinoptError, ResourceLimitError
 from kinopt.service.executor import Executor, PoolStats
 from kinopt.service.tasks import PlanTask, TaskOutcome
 
@@ -56,9 +56,25 @@ def _put(body: dict[str, Any], path: str, value: Any) -> None:
     node[keys[-1]] = copy.deepcopy(value)
 
 
-def expand(base: dict[str, Any], sweep: dict[str, Any], limit: int = MAX_BATCH) -> list[BatchItem]:
+def _json_bytes(value: Any) -> int:
+    return len(json.dumps(value, separators=(",", ":")).encode())
+
+
+def sweep_bytes(base: dict[str, Any], axes: list[tuple[str, list[Any]]], copies: int) -> int:
+    """What a sweep's expansion holds [bytes of compact JSON]: ``copies`` x (the base request + the largest
+    value of each axis, which a copy may carry on top of the base): an upper bound, from the base and the
+    sweep's values alone (their JSON is at most the request body), before any copy is made."""
+    per_copy = _json_bytes(base) + sum(max(_json_bytes(v) for v in values) for _, values in axes)
+    return copies * per_copy
+
+
+def expand(
+    base: dict[str, Any], sweep: dict[str, Any], limit: int = MAX_BATCH, max_bytes: int | None = None
+) -> list[BatchItem]:
     """The requests of a sweep over ``base`` (see the module's text). A malformed sweep or one larger than
-    ``limit`` raises :class:`KinoptError` naming the field (``sweep.<key>``)."""
+    ``limit`` raises :class:`KinoptError` naming the field (``sweep.<key>``); one whose copies would hold more
+    than ``max_bytes`` of JSON (:func:`sweep_bytes`; None: no such bound) raises :class:`ResourceLimitError`
+    naming ``sweep``, both before any copy is made."""
     unknown = set(sweep) - SWEEP_KEYS
     if unknown:
         raise _bad(
@@ -85,6 +101,14 @@ def expand(base: dict[str, Any], sweep: dict[str, Any], limit: int = MAX_BATCH) 
         total *= len(values)
     if total > limit:
         raise _bad(f"the sweep makes {total} requests; at most {limit} per batch", "sweep")
+    if max_bytes is not None:
+        cost = sweep_bytes(base, axes, total)
+        if cost > max_bytes:
+            raise ResourceLimitError(
+                f"the sweep makes {total} requests of up to {cost // total} bytes each: {cost} bytes of "
+                f"requests; at most {max_bytes} per batch (fewer values, or a smaller base request)",
+                "sweep",
+            )
     items: list[BatchItem] = []
     for index, combo in enumerate(itertools.product(*(range(len(v)) for _, v in axes))):
         body = copy.deepcopy(base)

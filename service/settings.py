@@ -128,6 +128,10 @@ class Settings(BaseSettings):
     """built NLPs each worker process keeps (least recently used dropped first; passed to the workers)"""
     nlp_cache_bytes: int = Field(default=DEFAULT_MAX_BYTES, ge=1)
     """estimated memory each worker's NLP cache may hold [bytes]; no larger NLP is built"""
+    max_batch_bytes: int = Field(default=64 * 1_048_576, ge=1024)
+    """the JSON a ``POST /v1/batches`` sweep expands to: copies x (base request + the largest swept values)
+    [bytes], checked before any copy is made (422 ``resource_limit`` naming ``sweep``); each copy costs about 15
+    times its JSON in memory while it is checked and stored"""
     max_setpoints: int = Field(default=600_000, ge=1)
     """samples one ``GET /v1/jobs/{id}/setpoints`` may produce (duration x rate: 10 min at 1 kHz; above: 422
     ``resource_limit`` naming ``rate_hz``)"""

@@ -94,12 +94,14 @@ def _invalid(message: str, field: str) -> ServiceError:
     return ServiceError(422, ErrorDetail(ErrorCode.VALIDATION_ERROR, message, field))
 
 
-def _items(body: BatchListModel | BatchSweepModel) -> list[BatchItem]:
+def _items(body: BatchListModel | BatchSweepModel, settings: Settings) -> list[BatchItem]:
     if isinstance(body, BatchListModel):
         return listed([r.model_dump(mode="json") for r in body.requests])
     try:
         return expand(
-            body.base.model_dump(mode="json"), body.sweep.model_dump(mode="json", exclude_none=True)
+            body.base.model_dump(mode="json"),
+            body.sweep.model_dump(mode="json", exclude_none=True),
+            max_bytes=settings.max_batch_bytes,
         )
     except KinoptError as exc:
         raise ServiceError(422, exc.detail) from None
@@ -163,7 +165,7 @@ async def submit_batch(
     """Accept a batch: 202 with its Location. Every request is checked first (a 422 names the one at fault)
     and all are stored before this answers."""
     # The sweep's expansion too (thousands of request copies): off the event loop, which answers /healthz.
-    entries = await asyncio.to_thread(lambda: _validated(_items(body), settings))
+    entries = await asyncio.to_thread(lambda: _validated(_items(body, settings), settings))
     rec = await manager.submit_batch(entries)
     response.headers["Location"] = f"/v1/batches/{rec.id}"
     return batch_model(rec)

@@ -15,7 +15,8 @@ from fastapi.testclient import TestClient
 
 from kinopt.core.errors import KinoptError
 from kinopt.service.app import create_app
-from kinopt.service.batch import expand
+from kinopt.service.batch import expand, sweep_bytes
+from kinopt.service.models import PlanRequestModel
 from kinopt.service.postgres_store import PostgresJobStore
 from kinopt.service.settings import Settings
 from kinopt.service.store import JobStore, SqliteJobStore
@@ -49,6 +50,37 @@ def test_expand_is_the_product_in_order() -> None:
         expand(lab_request(), {"grid": {"options.seed": []}})
 
 
+def test_expand_refuses_a_sweep_over_its_bytes_before_copying() -> None:
+    """The sweep's cost is copies x (base + the largest swept value) of JSON, checked before any copy."""
+    base = lab_request()
+    one = len(json.dumps(base, separators=(",", ":")).encode()) + len("7")
+    assert sweep_bytes(base, [("seeds", [1, 7, 3])], 3) == 3 * one
+    assert len(expand(base, {"seeds": [1, 7, 3]}, max_bytes=3 * one)) == 3  # at the budget: expanded
+    with pytest.raises(KinoptError, match=f"3 requests of up to {one} bytes each: {3 * one} bytes") as exc:
+        expand(base, {"seeds": [1, 7, 3]}, max_bytes=3 * one - 1)
+    assert exc.value.field == "sweep" and exc.value.code == "resource_limit"
+    # a large swept value counts in every copy that may carry it
+    big = {"position": [8.0, 3.0, 1.5], "radius": 0.3, "comment": "x" * 5000}
+    cost = sweep_bytes(base, [("goals", [big, base["goal"]]), ("seeds", [0, 1])], 4)
+    assert cost == 4 * (one - 1 + len(json.dumps(big, separators=(",", ":"))) + 1)
+
+
+def test_a_sweep_over_the_batch_bytes_is_422_before_anything_is_stored(tmp_path: Path) -> None:
+    base = PlanRequestModel.model_validate(lab_request()).model_dump(mode="json")
+    budget = sweep_bytes(base, [("seeds", [0, 1, 2])], 3)  # three seeds of one digit fit, four do not
+    client, executor = _client(SqliteJobStore(tmp_path / "jobs.db"), tmp_path, max_batch_bytes=budget)
+    with client:
+        r = client.post("/v1/batches", json={"base": lab_request(), "sweep": {"seeds": [0, 1, 2, 3]}})
+        assert r.status_code == 422, r.text
+        error = r.json()["error"]
+        assert (error["code"], error["field"]) == ("resource_limit", "sweep")
+        assert f"{budget // 3 * 4} bytes of requests; at most {budget} per batch" in error["message"]
+        assert client.get("/v1/jobs").json()["items"] == []
+        r = client.post("/v1/batches", json={"base": lab_request(), "sweep": {"seeds": [0, 1, 2]}})
+        assert r.status_code == 202 and r.json()["total"] == 3
+    assert Settings().max_batch_bytes == 64 * 1_048_576  # the documented default
+
+
 class PlanAnsweringExecutor(AnsweringExecutor):
     """Answers each plan at once with a plan-shaped answer carrying the request's seed."""
 
@@ -62,9 +94,9 @@ class PlanAnsweringExecutor(AnsweringExecutor):
         return True
 
 
-def _client(store: JobStore, tmp_path: Path) -> tuple[TestClient, AnsweringExecutor]:
+def _client(store: JobStore, tmp_path: Path, **settings: int) -> tuple[TestClient, AnsweringExecutor]:
     executor = PlanAnsweringExecutor()
-    app = create_app(Settings(db_path=tmp_path / "unused.db", workers=1), store, executor)
+    app = create_app(Settings(db_path=tmp_path / "unused.db", workers=1, **settings), store, executor)
     return TestClient(app), executor
 
 
