@@ -119,9 +119,16 @@ class Setpoints:
         return np.column_stack([lab.position, lab.yaw, lab.pitch, lab.speed])
 
     def to_dict(self) -> dict[str, object]:
-        """JSON-ready columns (what ``GET /v1/jobs/{id}/setpoints?format=json`` answers)."""
+        """JSON-ready columns (what ``GET /v1/jobs/{id}/setpoints?format=json`` answers): :meth:`header_dict`,
+        then the arrays (:data:`ARRAY_FIELDS`)."""
+        out = self.header_dict()
+        out.update({name: getattr(self, name).tolist() for name in ARRAY_FIELDS})
+        return out
+
+    def header_dict(self) -> dict[str, object]:
+        """The scalars of :meth:`to_dict` (frame, origin, rotation, rate, sign, control hold)."""
         t = self.transform
-        out: dict[str, object] = {
+        return {
             "frame": str(t.frame),
             "origin_m": list(t.origin_m),
             "rotation_rad": t.rotation_rad,
@@ -129,8 +136,6 @@ class Setpoints:
             "sign": self.sign,
             "control_hold": str(self.hold),
         }
-        out.update({name: getattr(self, name).tolist() for name in ARRAY_FIELDS})
-        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, object]) -> Setpoints:

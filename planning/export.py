@@ -7,17 +7,18 @@ replan answer), picks a part of it (``trajectory``, ``seed``, a contingency bran
 and samples it (:func:`kinopt.core.setpoints.sample`) on the plan clock, in a frame.
 
 Writers (each yields text chunks, so that a long stream is never held whole): :func:`csv_chunks` (a header
-naming units), :func:`px4_chunks` (JSON lines of PX4 ``TrajectorySetpoint``, NED), :func:`ros_document` (JSON
+naming units), :func:`px4_chunks` (JSON lines of PX4 ``TrajectorySetpoint``, NED), :func:`ros_chunks` (JSON
 shaped like ROS ``trajectory_msgs/MultiDOFJointTrajectory`` and ``nav_msgs/Path``, ENU), :func:`json_chunks`
 (the arrays of :meth:`Setpoints.to_dict`). MAVLink is binary: ``kinopt.planning.mavlink``.
 """
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from enum import StrEnum
 from os import PathLike
 from typing import Any
@@ -26,7 +27,7 @@ import numpy as np
 
 from kinopt.core.errors import ErrorCode, InvalidRequestError, KinoptError
 from kinopt.core.frames import Frame, FrameTransform
-from kinopt.core.setpoints import DEFAULT_MAX_SAMPLES, DEFAULT_RATE_HZ, Setpoints, sample
+from kinopt.core.setpoints import ARRAY_FIELDS, DEFAULT_MAX_SAMPLES, DEFAULT_RATE_HZ, Setpoints, sample
 from kinopt.core.trajectory import Trajectory
 from kinopt.core.vehicle import Array, Vehicle
 from kinopt.planning.format import VehicleModel, to_trajectory, to_vehicle
@@ -337,59 +338,106 @@ def quaternions(yaw: Array, pitch: Array) -> Array:
     return np.column_stack([-sz * sy, cz * sy, sz * cy, cz * cy])
 
 
-def ros_document(sp: Setpoints, frame_id: str = "map", child_frame_id: str = "base_link") -> dict[str, Any]:
-    """``{"multi_dof_joint_trajectory": ..., "path": ...}``: the fields of ROS ``MultiDOFJointTrajectory`` and
-    ``nav_msgs/Path`` (ENU). ``header.stamp`` is the first sample's time on the plan clock and each point's
-    ``time_from_start`` is relative to it; transforms carry position and orientation, velocities the linear
-    velocity and the angular velocity in the world frame (yaw rate about z, pitch rate about the heading's left
-    axis), accelerations the linear acceleration (angular: zero, not given)."""
+def _ros_parts(sp: Setpoints) -> tuple[Array, Array, float]:
+    """Per sample: the orientation quaternions, the world-frame angular velocity; the first sample's time."""
     _need(sp, ExportFormat.ROS)
     q = quaternions(sp.yaw, sp.pitch)
     pitch_rate = sp.controls[:, 1]  # theta' = alpha
     left = np.column_stack([-np.sin(sp.yaw), np.cos(sp.yaw), np.zeros(len(sp))])
     angular = -pitch_rate[:, None] * left
     angular[:, 2] += sp.yaw_rate
-    t0 = float(sp.times[0]) if len(sp) else 0.0
+    return q, angular, float(sp.times[0]) if len(sp) else 0.0
+
+
+def _vec(v: list[float]) -> dict[str, float]:
+    return {"x": v[0], "y": v[1], "z": v[2]}
+
+
+def _quat(r: list[float]) -> dict[str, float]:
+    return {"x": r[0], "y": r[1], "z": r[2], "w": r[3]}
+
+
+def _ros_points(sp: Setpoints, q: Array, angular: Array, t0: float, lo: int, hi: int) -> list[dict[str, Any]]:
+    """The MultiDOFJointTrajectory points of samples ``lo`` to ``hi``."""
+    pos, vel, acc = sp.position[lo:hi].tolist(), sp.velocity[lo:hi].tolist(), sp.acceleration[lo:hi].tolist()
+    quats, ang, times = q[lo:hi].tolist(), angular[lo:hi].tolist(), sp.times[lo:hi].tolist()
+    return [
+        {
+            "transforms": [{"translation": _vec(pos[i]), "rotation": _quat(quats[i])}],
+            "velocities": [{"linear": _vec(vel[i]), "angular": _vec(ang[i])}],
+            "accelerations": [{"linear": _vec(acc[i]), "angular": {"x": 0.0, "y": 0.0, "z": 0.0}}],
+            "time_from_start": _stamp(times[i] - t0),
+        }
+        for i in range(hi - lo)
+    ]
+
+
+def _ros_poses(sp: Setpoints, q: Array, frame_id: str, lo: int, hi: int) -> list[dict[str, Any]]:
+    """The nav_msgs/Path poses of samples ``lo`` to ``hi``."""
+    pos, quats, times = sp.position[lo:hi].tolist(), q[lo:hi].tolist(), sp.times[lo:hi].tolist()
+    return [
+        {
+            "header": {"stamp": _stamp(times[i]), "frame_id": frame_id},
+            "pose": {"position": _vec(pos[i]), "orientation": _quat(quats[i])},
+        }
+        for i in range(hi - lo)
+    ]
+
+
+def ros_document(sp: Setpoints, frame_id: str = "map", child_frame_id: str = "base_link") -> dict[str, Any]:
+    """``{"multi_dof_joint_trajectory": ..., "path": ...}``: the fields of ROS ``MultiDOFJointTrajectory`` and
+    ``nav_msgs/Path`` (ENU). ``header.stamp`` is the first sample's time on the plan clock and each point's
+    ``time_from_start`` is relative to it; transforms carry position and orientation, velocities the linear
+    velocity and the angular velocity in the world frame (yaw rate about z, pitch rate about the heading's left
+    axis), accelerations the linear acceleration (angular: zero, not given). :func:`ros_chunks` writes it as
+    JSON a chunk at a time."""
+    q, angular, t0 = _ros_parts(sp)
     header = {"stamp": _stamp(t0), "frame_id": frame_id}
-
-    def vec(v: Array) -> dict[str, float]:
-        return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
-
-    def quat(r: Array) -> dict[str, float]:
-        return {"x": float(r[0]), "y": float(r[1]), "z": float(r[2]), "w": float(r[3])}
-
-    zero = {"x": 0.0, "y": 0.0, "z": 0.0}
-    points = []
-    poses = []
-    for i in range(len(sp)):
-        pose_q = quat(q[i])
-        points.append(
-            {
-                "transforms": [{"translation": vec(sp.position[i]), "rotation": pose_q}],
-                "velocities": [{"linear": vec(sp.velocity[i]), "angular": vec(angular[i])}],
-                "accelerations": [{"linear": vec(sp.acceleration[i]), "angular": dict(zero)}],
-                "time_from_start": _stamp(float(sp.times[i]) - t0),
-            }
-        )
-        poses.append(
-            {
-                "header": {"stamp": _stamp(float(sp.times[i])), "frame_id": frame_id},
-                "pose": {"position": vec(sp.position[i]), "orientation": pose_q},
-            }
-        )
+    points = _ros_points(sp, q, angular, t0, 0, len(sp))
+    poses = _ros_poses(sp, q, frame_id, 0, len(sp))
     return {
         "multi_dof_joint_trajectory": {"header": header, "joint_names": [child_frame_id], "points": points},
         "path": {"header": header, "poses": poses},
     }
 
 
+def _list_chunks(n: int, rows: Callable[[int, int], list[Any]]) -> Iterator[str]:
+    """``json.dumps`` of a list of ``n`` items, :data:`CHUNK_ROWS` items at a time (``rows(lo, hi)``)."""
+    yield "["
+    for lo in range(0, n, CHUNK_ROWS):
+        text = json.dumps(rows(lo, min(lo + CHUNK_ROWS, n)))[1:-1]
+        yield (", " if lo else "") + text
+    yield "]"
+
+
+def ros_chunks(sp: Setpoints, frame_id: str = "map", child_frame_id: str = "base_link") -> Iterator[str]:
+    """``json.dumps(ros_document(sp))``, the same text, :data:`CHUNK_ROWS` samples at a time: no chunk (nor the
+    work of one) grows with the trajectory."""
+    q, angular, t0 = _ros_parts(sp)
+    header = json.dumps({"stamp": _stamp(t0), "frame_id": frame_id})
+    n = len(sp)
+    yield f'{{"multi_dof_joint_trajectory": {{"header": {header}, "joint_names": {json.dumps([child_frame_id])}'
+    yield ', "points": '
+    yield from _list_chunks(n, lambda lo, hi: _ros_points(sp, q, angular, t0, lo, hi))
+    yield f'}}, "path": {{"header": {header}, "poses": '
+    yield from _list_chunks(n, lambda lo, hi: _ros_poses(sp, q, frame_id, lo, hi))
+    yield "}}"
+
+
+def _rows(array: Array, lo: int, hi: int) -> list[Any]:
+    return list(array[lo:hi].tolist())
+
+
 def json_chunks(sp: Setpoints) -> Iterator[str]:
-    """:meth:`Setpoints.to_dict` as JSON text, one array at a time."""
-    data = sp.to_dict()
-    keys = list(data)
+    """:meth:`Setpoints.to_dict` as JSON text (``json.dumps`` of it without separators' spaces changed), one
+    scalar at a time and each array :data:`CHUNK_ROWS` rows at a time."""
     yield "{"
-    for n, key in enumerate(keys):
-        yield ("," if n else "") + json.dumps(key) + ":" + json.dumps(data[key])
+    for n, (key, value) in enumerate(sp.header_dict().items()):
+        yield ("," if n else "") + json.dumps(key) + ":" + json.dumps(value)
+    for key in ARRAY_FIELDS:
+        array = getattr(sp, key)
+        yield "," + json.dumps(key) + ":"
+        yield from _list_chunks(len(array), functools.partial(_rows, array))
     yield "}"
 
 
@@ -401,7 +449,7 @@ def text_chunks(sp: Setpoints, fmt: ExportFormat | str) -> Iterator[str]:
     if f is ExportFormat.PX4:
         return px4_chunks(sp)
     if f is ExportFormat.ROS:
-        return iter([json.dumps(ros_document(sp))])
+        return ros_chunks(sp)
     if f is ExportFormat.JSON:
         return json_chunks(sp)
     raise InvalidRequestError("mavlink is binary: see kinopt.planning.mavlink", field="format")

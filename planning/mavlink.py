@@ -44,6 +44,7 @@ IGNORED = (
 )
 """The bits a setpoint would set to leave out a field: :data:`TYPE_MASK` has none of them (nor FORCE_SET)."""
 WAYPOINTS_PER_MESSAGE = 5
+ROWS_PER_STEP = 2000  # samples converted at once, and telemetry-log records per chunk of tlog_chunks
 SOURCE_SYSTEM = 255  # a ground station's id, as MAVROS and QGroundControl use
 SOURCE_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 
@@ -58,16 +59,18 @@ def position_targets(
     """One ``SET_POSITION_TARGET_LOCAL_NED`` per sample (the setpoints must be NED)."""
     _ned(sp)
     ms = np.rint(sp.times * 1e3).astype(np.int64)
-    rows = np.column_stack([sp.position, sp.velocity, sp.acceleration, sp.yaw, sp.yaw_rate]).tolist()
-    for i, r in enumerate(rows):
-        yield mavlink.MAVLink_set_position_target_local_ned_message(
-            int(ms[i]),
-            target_system,
-            target_component,
-            mavlink.MAV_FRAME_LOCAL_NED,
-            TYPE_MASK,
-            *r,
-        )
+    columns = np.column_stack([sp.position, sp.velocity, sp.acceleration, sp.yaw, sp.yaw_rate])
+    for lo in range(0, len(sp), ROWS_PER_STEP):  # a slice at a time: no step grows with the trajectory
+        stamps = ms[lo : lo + ROWS_PER_STEP].tolist()
+        for t_ms, r in zip(stamps, columns[lo : lo + ROWS_PER_STEP].tolist(), strict=True):
+            yield mavlink.MAVLink_set_position_target_local_ned_message(
+                t_ms,
+                target_system,
+                target_component,
+                mavlink.MAV_FRAME_LOCAL_NED,
+                TYPE_MASK,
+                *r,
+            )
 
 
 def trajectory_waypoints(
@@ -124,6 +127,18 @@ def tlog_chunks(msgs: Iterable[Message]) -> Iterator[bytes]:
     mav = _packer()
     for msg in msgs:
         yield struct.pack(">Q", _stamp_us(msg)) + msg.pack(mav)
+
+
+def tlog_blocks(msgs: Iterable[Message], records: int = ROWS_PER_STEP) -> Iterator[bytes]:
+    """:func:`tlog_chunks` joined ``records`` at a time (what a stream writes: few, bounded chunks)."""
+    block: list[bytes] = []
+    for rec in tlog_chunks(msgs):
+        block.append(rec)
+        if len(block) == records:
+            yield b"".join(block)
+            block = []
+    if block:
+        yield b"".join(block)
 
 
 def write_tlog(msgs: Iterable[Message], out: str | PathLike[str] | BinaryIO) -> int:

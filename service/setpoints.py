@@ -2,7 +2,9 @@
 
 The numbers are :func:`kinopt.planning.export.setpoints`' (the library function behind ``kinopt export`` and the
 SDK too); sampling runs in a thread, and the text is written chunk by chunk as the response streams (Starlette
-iterates a plain iterator in its thread pool), so a long trajectory at 1 kHz never sits in memory as text."""
+iterates a plain iterator in its thread pool, one chunk per step), so a long trajectory at 1 kHz never sits in
+memory as text nor holds the event loop: every format, ROS included, is written a few thousand samples at a
+time."""
 
 from __future__ import annotations
 
@@ -81,9 +83,14 @@ def job_setpoints(
 
 
 def body_chunks(sp: Setpoints, fmt: ExportFormat) -> Iterator[bytes]:
-    """The response body in ``fmt``, a chunk at a time."""
+    """The response body in ``fmt``, a chunk of at most :data:`~kinopt.planning.export.CHUNK_ROWS` samples at a
+    time. A generator: nothing is written until the stream asks, and Starlette asks in its thread pool, so the
+    event loop never writes (it only sends), and each chunk is small enough that no single call holding the GIL
+    (``json.dumps``, ``tolist``) keeps the loop from ``/healthz`` for long."""
     if fmt is ExportFormat.MAVLINK:
         from kinopt.planning import mavlink  # pymavlink: loaded by the first MAVLink export only
 
-        return mavlink.tlog_chunks(mavlink.position_targets(sp))
-    return (chunk.encode() for chunk in text_chunks(sp, fmt))
+        yield from mavlink.tlog_blocks(mavlink.position_targets(sp))
+        return
+    for chunk in text_chunks(sp, fmt):
+        yield chunk.encode()

@@ -23,11 +23,14 @@ from kinopt.core.trajectory import Trajectory
 from kinopt.core.verify import Verifier
 from kinopt.planning import mavlink
 from kinopt.planning.export import (
+    CHUNK_ROWS,
     CSV_COLUMNS,
     MissingPartError,
     csv_chunks,
+    json_chunks,
     px4_chunks,
     quaternions,
+    ros_chunks,
     ros_document,
     setpoints,
 )
@@ -280,3 +283,26 @@ def test_a_plan_whose_seed_search_was_skipped_says_how_to_get_a_seed() -> None:
         with pytest.raises(MissingPartError) as e:
             kinopt.setpoints(plan_doc, 50.0, part="seed", vehicle=problem.vehicle)
         assert e.value.field == "part" and "seed_skip_gap = null" in e.value.message
+
+
+def test_the_ros_and_json_writers_chunk_the_whole_documents_text() -> None:
+    """Written a few thousand samples at a time, the text is the one ``json.dumps`` of the whole document
+    gives; no chunk grows with the trajectory (a 490 s plan at 1 kHz was one 468 MB string)."""
+    sp = exported(1000.0, "trajectory", "enu")
+    assert len(sp) > 2 * CHUNK_ROWS  # several chunks, and a last partial one
+    ros = list(ros_chunks(sp))
+    assert "".join(ros) == json.dumps(ros_document(sp))
+    assert max(len(c) for c in ros) < CHUNK_ROWS * 1000  # at most about 500 bytes a sample per chunk
+    data = sp.to_dict()
+    whole = "{" + ",".join(json.dumps(k) + ":" + json.dumps(v) for k, v in data.items()) + "}"
+    arrays = list(json_chunks(sp))
+    assert "".join(arrays) == whole and json.loads("".join(arrays)) == data
+    assert max(len(c) for c in arrays) < CHUNK_ROWS * 100
+    empty = Setpoints.from_dict(
+        {**data, **{k: [] for k in data if isinstance(data[k], list) and k != "origin_m"}}
+    )
+    assert "".join(ros_chunks(empty)) == json.dumps(ros_document(empty))
+    ned = sp.in_frame(FrameTransform(Frame.NED))
+    blocks = list(mavlink.tlog_blocks(mavlink.position_targets(ned)))
+    assert b"".join(blocks) == b"".join(mavlink.tlog_chunks(mavlink.position_targets(ned)))
+    assert len(blocks) == -(-len(sp) // mavlink.ROWS_PER_STEP)

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from kinopt.core.errors import InvalidRequestError
 from kinopt.core.frames import FrameTransform
 from kinopt.core.setpoints import ARRAY_FIELDS, Setpoints
 from kinopt.planning import mavlink
-from kinopt.planning.export import CSV_COLUMNS, setpoints
+from kinopt.planning.export import CSV_COLUMNS, ExportFormat, ros_document, setpoints
 from kinopt.service.app import create_app
 from kinopt.service.client import ApiError, KinoptClient
 from kinopt.service.settings import Settings
@@ -83,8 +84,12 @@ def test_every_format_streams_the_same_numbers(served: tuple[TestClient, str, Sq
     assert len(lines) == len(lib) and lines[1]["timestamp"] == 20_000
     np.testing.assert_array_equal([m["position"] for m in lines], lib.position)
 
-    ros = client.get(url, params={"format": "ros"}).json()  # ENU by default
-    assert len(ros["path"]["poses"]) == len(lib)
+    ros = client.get(url, params={"format": "ros"})  # ENU by default, streamed in chunks: the same text
+    enu = setpoints(ROPE_PLAN, 50, "enu")
+    assert ros.content == json.dumps(ros_document(enu)).encode()
+    assert len(ros.json()["path"]["poses"]) == len(lib)
+    arrays = client.get(url, params={"format": "json", "frame": "ned"})
+    assert arrays.json() == json.loads(json.dumps(lib.to_dict()))
 
     tlog = client.get(url, params={"format": "mavlink"})
     assert tlog.headers["content-type"] == "application/octet-stream"
@@ -94,6 +99,19 @@ def test_every_format_streams_the_same_numbers(served: tuple[TestClient, str, Sq
     msgs = mavlink.read_tlog(path)
     assert len(msgs) == len(lib)
     np.testing.assert_allclose([m.z for m in msgs], lib.position[:, 2], rtol=1e-6, atol=1e-6)
+
+
+def test_the_body_is_written_only_as_it_streams() -> None:
+    """``body_chunks`` does no work when called (the route calls it on the event loop); Starlette pulls each
+    chunk in its thread pool. A ROS body of NED setpoints fails only at its first chunk, not before."""
+    from kinopt.service.setpoints import body_chunks
+
+    ned = setpoints(ROPE_PLAN, 50, "ned")
+    for fmt in ExportFormat:
+        chunks = body_chunks(ned, fmt)  # no error, no work yet
+        if fmt is ExportFormat.ROS:
+            with pytest.raises(InvalidRequestError, match="ros setpoints are defined in"):
+                next(chunks)
 
 
 def _error(r: Any, status: int) -> dict[str, Any]:
