@@ -26,7 +26,7 @@ import time
 from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
 from os import PathLike
 from types import TracebackType
-from typing import Any, Self
+from typing import Any, Self, TypeVar
 
 import httpx
 
@@ -148,6 +148,25 @@ class TransportError(ApiError):
     """The server could not be reached (status 0) after the retries."""
 
 
+class OutcomeUnknownError(TransportError):
+    """A POST (not idempotent: it submits, replans, strikes...) failed after it may have reached the server (a
+    read timeout, a dropped connection): it is not sent again, and may have been applied. ``method`` and
+    ``path`` name the request; the message says how to find out (a submitted job: :meth:`KinoptClient.list`)."""
+
+    def __init__(self, method: str, path: str, reason: str):
+        super().__init__(0, "outcome_unknown", f"{method} {path} may have been applied: {reason}", None)
+        self.method, self.path = method, path
+
+
+class ProtocolError(ApiError):
+    """The server answered, but not as the API says (a proxy's page, a redirect, JSON of the wrong shape, an
+    event that is no event): ``status`` is the answer's, ``excerpt`` the start of what it sent."""
+
+    def __init__(self, status: int, what: str, excerpt: str):
+        super().__init__(status, "malformed_answer", f"{what}: {excerpt!r}", None)
+        self.excerpt = excerpt
+
+
 _BY_STATUS: dict[int, type[ApiError]] = {
     401: AuthenticationError,
     404: NotFoundError,
@@ -176,6 +195,56 @@ def error_from_response(r: httpx.Response) -> ApiError:
     return cls(r.status_code, error.code, error.message, error.field, _retry_after(r))
 
 
+# What a parser of an answer raises when it is not of the expected form (pydantic's ValidationError and
+# json's JSONDecodeError are ValueErrors).
+_MALFORMED = (ValueError, LookupError, TypeError, AttributeError)
+T = TypeVar("T")
+
+
+def _excerpt(text: str) -> str:
+    return text[:200]
+
+
+def _read(r: httpx.Response, parse: Callable[[Any], T], what: str = "not the expected JSON") -> T:
+    """``parse`` of the answer's JSON; an answer that is not JSON or not of that form is a ProtocolError."""
+    try:
+        return parse(r.json())
+    except _MALFORMED as exc:
+        raise ProtocolError(r.status_code, what, _excerpt(r.text)) from exc
+
+
+def _object(data: Any) -> dict[str, Any]:
+    if not isinstance(data, dict):
+        raise TypeError(f"a JSON object expected, got {type(data).__name__}")
+    return data
+
+
+def _batch(data: Any) -> dict[str, Any]:
+    """A batch record (``id``, ``total``, ``counts``, ``finished``...)."""
+    rec = _object(data)
+    missing = {"id", "counts", "finished"} - rec.keys()
+    if missing:
+        raise KeyError(f"no {', '.join(sorted(missing))}")
+    return dict(rec)
+
+
+def _unsent(exc: httpx.TransportError) -> bool:
+    """Whether the failure proves that nothing of the request reached the server: no connection was made
+    (refused, unresolvable, timed out connecting) or none was free in the pool."""
+    return isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout | httpx.PoolTimeout)
+
+
+def _outcome_unknown(method: str, path: str, exc: httpx.TransportError) -> OutcomeUnknownError:
+    if path == "/v1/jobs":
+        hint = "the job may be stored: look for it in list() / iter_jobs() (newest first) before submitting again"
+    elif path == "/v1/batches":
+        hint = "the batch may be stored: look for its jobs in list() / iter_jobs() before submitting again"
+    else:
+        hint = "check before sending it again"
+    reason = f"{type(exc).__name__} ({exc}) after it was sent, so it is not sent again; {hint}"
+    return OutcomeUnknownError(method, path, reason)
+
+
 def _deleted(job_id: str, r: httpx.Response) -> None:
     """A DELETE's answer: 204 deleted. A 200 is a server that still cancels active jobs on DELETE
     (deprecated): the job was not finished, so it is not deleted; say so like a server that answers 409."""
@@ -191,16 +260,45 @@ def _body(request: Request) -> dict[str, Any]:
     return PlanRequestModel.model_validate(dict(request)).model_dump(mode="json")  # fail early, locally
 
 
-def _parse_sse(lines: Iterator[str]) -> Iterator[JobEventModel]:
+def _event(data: list[str], status: int) -> JobEventModel:
+    """One SSE event's data lines as the job event they carry (a state event's state checked too)."""
+    text = "\n".join(data)
+    try:
+        ev = JobEventModel.model_validate(json.loads(text))
+        if ev.kind == "state":
+            JobState(ev.data["state"])
+    except _MALFORMED as exc:
+        raise ProtocolError(status, "not a job event", _excerpt(text)) from exc
+    return ev
+
+
+def _terminal(ev: JobEventModel) -> bool:
+    return ev.kind == "state" and JobState(ev.data["state"]).terminal
+
+
+def _parse_sse(lines: Iterator[str], status: int) -> Iterator[JobEventModel]:
     data: list[str] = []
     for line in lines:
         if line == "":
             if data:
-                yield JobEventModel.model_validate(json.loads("\n".join(data)))
+                yield _event(data, status)
             data = []
         elif line.startswith("data:"):
             data.append(line[5:].lstrip(" "))
         # id:, event: and ": keep-alive" comments carry nothing the data does not
+
+
+def _until(lines: Iterator[str], deadline: float | None) -> Iterator[str]:
+    """The stream's lines until ``deadline`` (a keep-alive comment too is a line: a stream of nothing but
+    keep-alives is left once the time is out)."""
+    for line in lines:
+        if _expired(deadline):
+            return
+        yield line
+
+
+def _expired(deadline: float | None) -> bool:
+    return deadline is not None and time.monotonic() >= deadline
 
 
 # One long poll of ``wait`` (``GET /v1/jobs/{id}?wait_s=``; the server allows up to 50 s).
@@ -225,9 +323,12 @@ def _batch_body(
     return body
 
 
-def _result_lines(text: str) -> list[dict[str, Any]]:
+def _result_lines(r: httpx.Response) -> list[dict[str, Any]]:
     """A batch's JSON-lines results, one dict per plan."""
-    return [json.loads(line) for line in text.splitlines() if line.strip()]
+    try:
+        return [_object(json.loads(line)) for line in r.text.splitlines() if line.strip()]
+    except _MALFORMED as exc:
+        raise ProtocolError(r.status_code, "not JSON lines of results", _excerpt(r.text)) from exc
 
 
 def _timed_out(job_id: str, timeout_s: float | None) -> RequestTimeoutError:
@@ -275,7 +376,25 @@ class _Base:
     def _check(r: httpx.Response) -> httpx.Response:
         if r.status_code >= 400:
             raise error_from_response(r)
+        if r.status_code >= 300:  # the API redirects nowhere (a proxy's login page, a wrong base_url)
+            where = r.headers.get("location", "")
+            raise ProtocolError(r.status_code, f"a redirect to {where!r}", _excerpt(r.text))
         return r
+
+    def _give_up(self, method: str, path: str, exc: httpx.TransportError, attempt: int) -> ApiError | None:
+        """The error to raise for a failed exchange, or None to try again: a POST is not idempotent, so it is
+        sent again only when nothing of it can have reached the server."""
+        if method == "POST" and not _unsent(exc):
+            return _outcome_unknown(method, path, exc)
+        if attempt >= self.max_retries:
+            return TransportError(0, "unreachable", str(exc), None)
+        return None
+
+    def _stream_timeout(self, deadline: float | None) -> httpx.Timeout:
+        """An event stream's timeouts: each read waits up to 60 s (keep-alives come every 15 s), or what is
+        left before ``deadline``."""
+        read = 60.0 if deadline is None else min(60.0, max(1e-3, deadline - time.monotonic()))
+        return httpx.Timeout(self.timeout_s, read=read)
 
 
 class KinoptClient(_Base):
@@ -312,8 +431,9 @@ class KinoptClient(_Base):
             try:
                 r = self._http.request(method, path, **kw)
             except httpx.TransportError as exc:
-                if attempt == self.max_retries:
-                    raise TransportError(0, "unreachable", str(exc), None) from exc
+                error = self._give_up(method, path, exc, attempt)
+                if error is not None:
+                    raise error from exc
                 time.sleep(self._delay(attempt, None))
                 continue
             if r.status_code not in RETRY_STATUSES or attempt == self.max_retries:
@@ -323,10 +443,10 @@ class KinoptClient(_Base):
 
     # --- API ---------------------------------------------------------------------------------------------
     def health(self) -> bool:
-        return self._request("GET", "/healthz").json().get("status") == "ok"
+        return _read(self._request("GET", "/healthz"), lambda d: _object(d).get("status") == "ok")
 
     def version(self) -> dict[str, str]:
-        return dict(self._request("GET", "/v1/version").json())
+        return _read(self._request("GET", "/v1/version"), _object)
 
     def plan(self, request: Request) -> PlanResponseModel:
         """Plan synchronously (``POST /v1/plan``)."""
@@ -334,17 +454,17 @@ class KinoptClient(_Base):
         r = self._request(
             "POST", "/v1/plan", json=body, timeout=self.timeout_s + float(body["options"]["budget_s"])
         )
-        return PlanResponseModel.model_validate(r.json())
+        return _read(r, PlanResponseModel.model_validate)
 
     def submit(self, request: Request) -> JobModel:
         """Submit a job (``POST /v1/jobs``); it is stored before this returns."""
-        return JobModel.model_validate(self._request("POST", "/v1/jobs", json=_body(request)).json())
+        return _read(self._request("POST", "/v1/jobs", json=_body(request)), JobModel.model_validate)
 
     def get(self, job_id: str, wait_s: float = 0.0) -> JobModel:
         """The job. With ``wait_s`` > 0 a long poll: the server answers once the job is finished, or after
         ``wait_s`` (at most 50 s), with the job as it is then."""
-        return JobModel.model_validate(
-            self._request("GET", f"/v1/jobs/{job_id}", **self._get_kw(wait_s)).json()
+        return _read(
+            self._request("GET", f"/v1/jobs/{job_id}", **self._get_kw(wait_s)), JobModel.model_validate
         )
 
     # --- batches (``POST /v1/batches``: plain JSON, see service.routers.batches) ------------------------
@@ -356,19 +476,19 @@ class KinoptClient(_Base):
     ) -> dict[str, Any]:
         """Submit a batch: listed ``requests``, or a ``base`` request and a ``sweep`` (seeds, starts, goals,
         grid); all its jobs are stored before this returns. Returns the batch (id, total, counts)."""
-        return dict(self._request("POST", "/v1/batches", json=_batch_body(requests, base, sweep)).json())
+        return _read(self._request("POST", "/v1/batches", json=_batch_body(requests, base, sweep)), _batch)
 
     def batch(self, batch_id: str) -> dict[str, Any]:
         """A batch's progress: ``counts`` by state, ``finished``."""
-        return dict(self._request("GET", f"/v1/batches/{batch_id}").json())
+        return _read(self._request("GET", f"/v1/batches/{batch_id}"), _batch)
 
     def batch_results(self, batch_id: str) -> list[dict[str, Any]]:
         """One result line per plan, in the batch's order (``GET /v1/batches/{id}/results``)."""
-        return _result_lines(self._request("GET", f"/v1/batches/{batch_id}/results").text)
+        return _result_lines(self._request("GET", f"/v1/batches/{batch_id}/results"))
 
     def cancel_batch(self, batch_id: str) -> dict[str, Any]:
         """Cancel every job of the batch not yet finished (``POST /v1/batches/{id}/cancel``); the batch."""
-        return dict(self._request("POST", f"/v1/batches/{batch_id}/cancel").json())
+        return _read(self._request("POST", f"/v1/batches/{batch_id}/cancel"), _batch)
 
     def wait_batch(self, batch_id: str, timeout_s: float = 3600.0, poll_s: float = 0.5) -> dict[str, Any]:
         """Poll the batch until it is finished; returns it (``TimeoutError`` past ``timeout_s``)."""
@@ -389,7 +509,7 @@ class KinoptClient(_Base):
             params["cursor"] = cursor
         if state:
             params["state"] = str(state)
-        return JobPageModel.model_validate(self._request("GET", "/v1/jobs", params=params).json())
+        return _read(self._request("GET", "/v1/jobs", params=params), JobPageModel.model_validate)
 
     def iter_jobs(
         self, state: JobState | str | None = None, page_size: int = 50
@@ -405,7 +525,7 @@ class KinoptClient(_Base):
 
     def cancel(self, job_id: str) -> JobModel:
         """Cancel (``POST /v1/jobs/{id}/cancel``); returns once the planner stopped."""
-        return JobModel.model_validate(self._request("POST", f"/v1/jobs/{job_id}/cancel").json())
+        return _read(self._request("POST", f"/v1/jobs/{job_id}/cancel"), JobModel.model_validate)
 
     def delete(self, job_id: str) -> None:
         """Delete a finished job and its events (``DELETE /v1/jobs/{id}``). A queued or running job raises
@@ -420,7 +540,7 @@ class KinoptClient(_Base):
         re-solve from the measured ``state``."""
         body = StrikeRequest(sign=sign, state=state, time_s=time_s)  # type: ignore[arg-type]
         resp = self._request("POST", f"/v1/plans/{plan_id}/strike", json=body.model_dump(mode="json"))
-        return StrikeResponse.model_validate(resp.json())
+        return _read(resp, StrikeResponse.model_validate)
 
     def setpoints(
         self,
@@ -436,7 +556,7 @@ class KinoptClient(_Base):
         :class:`~kinopt.core.setpoints.Setpoints`, NumPy arrays on the plan clock."""
         params = _setpoints_params(rate_hz, frame, part, origin_m, rotation_deg)
         resp = self._request("GET", f"/v1/jobs/{job_id}/setpoints", params=params)
-        return Setpoints.from_dict(resp.json())
+        return _read(resp, Setpoints.from_dict)
 
     def replan(
         self,
@@ -453,38 +573,47 @@ class KinoptClient(_Base):
         plan to replan from next. ``plan.status`` is ``escape`` when no plan to the goal was found in time."""
         body = _replan_body(time_s, state, moving_obstacles, start_delay_s, deadline_s, seed)
         resp = self._request("POST", f"/v1/plans/{plan_id}/replan", json=body)
-        return ReplanResponseModel.model_validate(resp.json())
+        return _read(resp, ReplanResponseModel.model_validate)
 
     def events(self, job_id: str, after: int = 0) -> Iterator[JobEventModel]:
         """The job's events as they come (SSE), ending after its terminal state; reconnects on a dropped
         stream, resuming after the last event seen."""
+        return self._events(job_id, after, None)
+
+    def _events(self, job_id: str, after: int, deadline: float | None) -> Iterator[JobEventModel]:
+        """:meth:`events`, also ending (without a terminal state) once ``deadline`` is past: no read waits
+        beyond it."""
         seen, attempt = after, 0
-        while True:
+        while not _expired(deadline):
             try:
                 with self._http.stream(
                     "GET",
                     f"/v1/jobs/{job_id}/events",
                     params={"after": seen},
-                    timeout=httpx.Timeout(self.timeout_s, read=60.0),
+                    timeout=self._stream_timeout(deadline),
                 ) as r:
-                    if r.status_code >= 400:
+                    if r.status_code >= 300:
                         r.read()
                         if r.status_code in RETRY_STATUSES and attempt < self.max_retries:
                             time.sleep(self._delay(attempt, r))
                             attempt += 1
                             continue
-                        raise error_from_response(r)
-                    for ev in _parse_sse(r.iter_lines()):
+                        self._check(r)
+                    for ev in _parse_sse(_until(r.iter_lines(), deadline), r.status_code):
                         seen, attempt = ev.seq, 0
                         yield ev
-                        if ev.kind == "state" and JobState(ev.data["state"]).terminal:
+                        if _terminal(ev):
                             return
             except httpx.TransportError as exc:
+                if _expired(deadline):
+                    return
                 if attempt >= self.max_retries:
                     raise TransportError(0, "unreachable", str(exc), None) from exc
                 time.sleep(self._delay(attempt, None))
                 attempt += 1
                 continue
+            if _expired(deadline):
+                return
             # The stream ended without a terminal state: the job finished at or before the cursor (nothing
             # left to send), or the server is shutting down (resume after the last event).
             if self.get(job_id).state.terminal:
@@ -503,13 +632,14 @@ class KinoptClient(_Base):
         timeout_s: float | None = None,
         reconnect_s: float = RECONNECT_S,
     ) -> JobModel:
-        """The job once it is finished (:class:`RequestTimeoutError` past ``timeout_s``). Without ``progress``:
-        long polls (``get(job_id, wait_s=...)``, one request per 30 s). With ``progress``, or from a server
-        that answers a long poll early (an older one, or one shutting down): its events (SSE), each given to
-        ``progress`` once. A poll refused with 429 or 503 is retried with back-off (``max_retries``), which can
-        take it past ``timeout_s`` (the async client cancels at ``timeout_s`` itself). A server that cannot be
-        reached (a restart) is tried again for up to ``reconnect_s`` [s] without an answer, then
-        :class:`TransportError`."""
+        """The job once it is finished (:class:`RequestTimeoutError` past ``timeout_s``; a job finished by
+        then is returned, whatever the timeout). Without ``progress``: long polls (``get(job_id, wait_s=...)``,
+        one request per 30 s). With ``progress``, or from a server that answers a long poll early (an older
+        one, or one shutting down): its events (SSE), each given to ``progress`` once, the stream's reads
+        waiting no longer than the time left. A poll refused with 429 or 503 is retried with back-off
+        (``max_retries``), which can take it past ``timeout_s`` (the async client cancels at ``timeout_s``
+        itself). A server that cannot be reached (a restart) is tried again for up to ``reconnect_s`` [s]
+        without an answer, then :class:`TransportError`."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         seen, polling, down_since = 0, progress is None, None
         while True:
@@ -520,21 +650,22 @@ class KinoptClient(_Base):
                     down_since = None
                     if job.state.terminal:
                         return job
-                    if deadline is not None and time.monotonic() >= deadline:
+                    if _expired(deadline):
                         raise _timed_out(job_id, timeout_s)
                     if time.monotonic() - asked < wait_s / 2:
                         polling = False
-                for ev in self.events(job_id, after=seen):
+                for ev in self._events(job_id, seen, deadline):
                     seen, down_since = ev.seq, None
                     if progress is not None:
                         progress(ev)
-                    if deadline is not None and time.monotonic() > deadline:
-                        raise _timed_out(job_id, timeout_s)
-                return self.get(job_id)
+                job = self.get(job_id)  # finished, or the time ran out
+                if job.state.terminal:
+                    return job
+                raise _timed_out(job_id, timeout_s)
             except TransportError:
                 now = time.monotonic()
                 down_since = now if down_since is None else down_since
-                if now - down_since >= reconnect_s or (deadline is not None and now >= deadline):
+                if now - down_since >= reconnect_s or _expired(deadline):
                     raise
                 time.sleep(min(self.max_backoff_s, 1.0))
 
@@ -553,10 +684,10 @@ class KinoptClient(_Base):
             content=data,
             headers={"Content-Type": "application/octet-stream"},
         )
-        return AssetModel.model_validate(r.json())
+        return _read(r, AssetModel.model_validate)
 
     def get_asset(self, asset_id: str) -> AssetModel:
-        return AssetModel.model_validate(self._request("GET", f"/v1/assets/{asset_id}").json())
+        return _read(self._request("GET", f"/v1/assets/{asset_id}"), AssetModel.model_validate)
 
     def delete_asset(self, asset_id: str) -> None:
         self._request("DELETE", f"/v1/assets/{asset_id}")
@@ -596,8 +727,9 @@ class AsyncKinoptClient(_Base):
             try:
                 r = await self._http.request(method, path, **kw)
             except httpx.TransportError as exc:
-                if attempt == self.max_retries:
-                    raise TransportError(0, "unreachable", str(exc), None) from exc
+                error = self._give_up(method, path, exc, attempt)
+                if error is not None:
+                    raise error from exc
                 await asyncio.sleep(self._delay(attempt, None))
                 continue
             if r.status_code not in RETRY_STATUSES or attempt == self.max_retries:
@@ -606,10 +738,10 @@ class AsyncKinoptClient(_Base):
         raise AssertionError("unreachable")
 
     async def health(self) -> bool:
-        return (await self._request("GET", "/healthz")).json().get("status") == "ok"
+        return _read(await self._request("GET", "/healthz"), lambda d: _object(d).get("status") == "ok")
 
     async def version(self) -> dict[str, str]:
-        return dict((await self._request("GET", "/v1/version")).json())
+        return _read(await self._request("GET", "/v1/version"), _object)
 
     async def submit_batch(
         self,
@@ -618,18 +750,17 @@ class AsyncKinoptClient(_Base):
         sweep: Mapping[str, Any] | None = None,
     ) -> dict[str, Any]:
         """Submit a batch (see :meth:`KinoptClient.submit_batch`)."""
-        return dict(
-            (await self._request("POST", "/v1/batches", json=_batch_body(requests, base, sweep))).json()
-        )
+        r = await self._request("POST", "/v1/batches", json=_batch_body(requests, base, sweep))
+        return _read(r, _batch)
 
     async def batch(self, batch_id: str) -> dict[str, Any]:
-        return dict((await self._request("GET", f"/v1/batches/{batch_id}")).json())
+        return _read(await self._request("GET", f"/v1/batches/{batch_id}"), _batch)
 
     async def batch_results(self, batch_id: str) -> list[dict[str, Any]]:
-        return _result_lines((await self._request("GET", f"/v1/batches/{batch_id}/results")).text)
+        return _result_lines(await self._request("GET", f"/v1/batches/{batch_id}/results"))
 
     async def cancel_batch(self, batch_id: str) -> dict[str, Any]:
-        return dict((await self._request("POST", f"/v1/batches/{batch_id}/cancel")).json())
+        return _read(await self._request("POST", f"/v1/batches/{batch_id}/cancel"), _batch)
 
     async def wait_batch(
         self, batch_id: str, timeout_s: float = 3600.0, poll_s: float = 0.5
@@ -662,15 +793,15 @@ class AsyncKinoptClient(_Base):
         r = await self._request(
             "POST", "/v1/plan", json=body, timeout=self.timeout_s + float(body["options"]["budget_s"])
         )
-        return PlanResponseModel.model_validate(r.json())
+        return _read(r, PlanResponseModel.model_validate)
 
     async def submit(self, request: Request) -> JobModel:
-        return JobModel.model_validate((await self._request("POST", "/v1/jobs", json=_body(request))).json())
+        return _read(await self._request("POST", "/v1/jobs", json=_body(request)), JobModel.model_validate)
 
     async def get(self, job_id: str, wait_s: float = 0.0) -> JobModel:
         """The job; with ``wait_s`` > 0 a long poll (see :meth:`KinoptClient.get`)."""
         r = await self._request("GET", f"/v1/jobs/{job_id}", **self._get_kw(wait_s))
-        return JobModel.model_validate(r.json())
+        return _read(r, JobModel.model_validate)
 
     async def list(
         self, limit: int = 20, cursor: str | None = None, state: JobState | str | None = None
@@ -680,10 +811,10 @@ class AsyncKinoptClient(_Base):
             params["cursor"] = cursor
         if state:
             params["state"] = str(state)
-        return JobPageModel.model_validate((await self._request("GET", "/v1/jobs", params=params)).json())
+        return _read(await self._request("GET", "/v1/jobs", params=params), JobPageModel.model_validate)
 
     async def cancel(self, job_id: str) -> JobModel:
-        return JobModel.model_validate((await self._request("POST", f"/v1/jobs/{job_id}/cancel")).json())
+        return _read(await self._request("POST", f"/v1/jobs/{job_id}/cancel"), JobModel.model_validate)
 
     async def delete(self, job_id: str) -> None:
         _deleted(job_id, await self._request("DELETE", f"/v1/jobs/{job_id}"))
@@ -693,7 +824,7 @@ class AsyncKinoptClient(_Base):
     ) -> StrikeResponse:
         body = StrikeRequest(sign=sign, state=state, time_s=time_s)  # type: ignore[arg-type]
         resp = await self._request("POST", f"/v1/plans/{plan_id}/strike", json=body.model_dump(mode="json"))
-        return StrikeResponse.model_validate(resp.json())
+        return _read(resp, StrikeResponse.model_validate)
 
     async def setpoints(
         self,
@@ -707,7 +838,7 @@ class AsyncKinoptClient(_Base):
         """As :meth:`KinoptClient.setpoints`."""
         params = _setpoints_params(rate_hz, frame, part, origin_m, rotation_deg)
         resp = await self._request("GET", f"/v1/jobs/{job_id}/setpoints", params=params)
-        return Setpoints.from_dict(resp.json())
+        return _read(resp, Setpoints.from_dict)
 
     async def replan(
         self,
@@ -721,44 +852,56 @@ class AsyncKinoptClient(_Base):
     ) -> ReplanResponseModel:
         body = _replan_body(time_s, state, moving_obstacles, start_delay_s, deadline_s, seed)
         resp = await self._request("POST", f"/v1/plans/{plan_id}/replan", json=body)
-        return ReplanResponseModel.model_validate(resp.json())
+        return _read(resp, ReplanResponseModel.model_validate)
 
     async def events(self, job_id: str, after: int = 0) -> AsyncIterator[JobEventModel]:
+        """The job's events (see :meth:`KinoptClient.events`)."""
+        async for ev in self._events(job_id, after, None):
+            yield ev
+
+    async def _events(self, job_id: str, after: int, deadline: float | None) -> AsyncIterator[JobEventModel]:
+        """:meth:`events`, also ending once ``deadline`` is past (see :meth:`KinoptClient._events`)."""
         seen, attempt = after, 0
-        while True:
+        while not _expired(deadline):
             try:
                 async with self._http.stream(
                     "GET",
                     f"/v1/jobs/{job_id}/events",
                     params={"after": seen},
-                    timeout=httpx.Timeout(self.timeout_s, read=60.0),
+                    timeout=self._stream_timeout(deadline),
                 ) as r:
-                    if r.status_code >= 400:
+                    if r.status_code >= 300:
                         await r.aread()
                         if r.status_code in RETRY_STATUSES and attempt < self.max_retries:
                             await asyncio.sleep(self._delay(attempt, r))
                             attempt += 1
                             continue
-                        raise error_from_response(r)
+                        self._check(r)
                     data: list[str] = []
                     async for line in r.aiter_lines():
+                        if _expired(deadline):
+                            return
                         if line == "":
                             if not data:
                                 continue
-                            ev = JobEventModel.model_validate(json.loads("\n".join(data)))
+                            ev = _event(data, r.status_code)
                             data = []
                             seen, attempt = ev.seq, 0
                             yield ev
-                            if ev.kind == "state" and JobState(ev.data["state"]).terminal:
+                            if _terminal(ev):
                                 return
                         elif line.startswith("data:"):
                             data.append(line[5:].lstrip(" "))
             except httpx.TransportError as exc:
+                if _expired(deadline):
+                    return
                 if attempt >= self.max_retries:
                     raise TransportError(0, "unreachable", str(exc), None) from exc
                 await asyncio.sleep(self._delay(attempt, None))
                 attempt += 1
                 continue
+            if _expired(deadline):
+                return
             if (await self.get(job_id)).state.terminal:  # finished at or before the cursor
                 return
             if attempt >= self.max_retries:
@@ -776,7 +919,8 @@ class AsyncKinoptClient(_Base):
         reconnect_s: float = RECONNECT_S,
     ) -> JobModel:
         """The job once it is finished: long polls, or its events with ``progress``, through a server restart
-        of up to ``reconnect_s`` (see :meth:`KinoptClient.wait`)."""
+        of up to ``reconnect_s`` (see :meth:`KinoptClient.wait`). Cancelled at ``timeout_s``; then one last
+        look at the job (one request, not retried) returns it if it is finished, whatever the timeout."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
 
         async def follow() -> JobModel:
@@ -789,15 +933,18 @@ class AsyncKinoptClient(_Base):
                         down_since = None
                         if job.state.terminal:
                             return job
-                        if deadline is not None and time.monotonic() >= deadline:
+                        if _expired(deadline):
                             raise TimeoutError
                         if time.monotonic() - asked < wait_s / 2:
                             polling = False
-                    async for ev in self.events(job_id, after=seen):
+                    async for ev in self._events(job_id, seen, deadline):
                         seen, down_since = ev.seq, None
                         if progress is not None:
                             progress(ev)
-                    return await self.get(job_id)
+                    job = await self.get(job_id)  # finished, or the time ran out
+                    if job.state.terminal:
+                        return job
+                    raise TimeoutError
                 except TransportError:
                     now = time.monotonic()
                     down_since = now if down_since is None else down_since
@@ -808,7 +955,19 @@ class AsyncKinoptClient(_Base):
         try:
             return await asyncio.wait_for(follow(), timeout_s)
         except TimeoutError:
-            raise _timed_out(job_id, timeout_s) from None
+            finished = await self._finished(job_id)
+            if finished is None:
+                raise _timed_out(job_id, timeout_s) from None
+            return finished
+
+    async def _finished(self, job_id: str) -> JobModel | None:
+        """The job if it is finished now (one plain GET, not retried), else None."""
+        try:
+            r = self._check(await self._http.request("GET", f"/v1/jobs/{job_id}"))
+        except (httpx.HTTPError, ApiError):
+            return None
+        job = _read(r, JobModel.model_validate)
+        return job if job.state.terminal else None
 
     async def view(self, job_id: str) -> str:
         return (await self._request("GET", f"/v1/jobs/{job_id}/view")).text
@@ -824,10 +983,10 @@ class AsyncKinoptClient(_Base):
             content=data,
             headers={"Content-Type": "application/octet-stream"},
         )
-        return AssetModel.model_validate(r.json())
+        return _read(r, AssetModel.model_validate)
 
     async def get_asset(self, asset_id: str) -> AssetModel:
-        return AssetModel.model_validate((await self._request("GET", f"/v1/assets/{asset_id}")).json())
+        return _read(await self._request("GET", f"/v1/assets/{asset_id}"), AssetModel.model_validate)
 
     async def delete_asset(self, asset_id: str) -> None:
         await self._request("DELETE", f"/v1/assets/{asset_id}")

@@ -6,6 +6,7 @@ import asyncio
 import json
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import httpx
@@ -20,7 +21,11 @@ from kinopt.service.client import (
     InvalidRequestError,
     KinoptClient,
     NotFoundError,
+    OutcomeUnknownError,
+    ProtocolError,
     QueueFullError,
+    RequestTimeoutError,
+    TransportError,
 )
 from kinopt.service.models import JobEventModel, JobModel
 from tests.conftest import lab_request
@@ -410,3 +415,301 @@ def test_async_batches_version_and_job_pages(live: LiveServer) -> None:
     assert [r["index"] for r in out["results"]] == [0, 1]
     assert all(r["state"] == "succeeded" and r["plan_status"] == "optimal" for r in out["results"])
     assert len(out["jobs"]) >= 2 and len({j.id for j in out["jobs"]}) == len(out["jobs"])  # paged, no repeats
+
+
+# --- a POST is not sent twice (D05) -------------------------------------------------------------------------
+def _batch_answer() -> dict[str, Any]:
+    return {
+        "id": "b1",
+        "total": 2,
+        "counts": {"queued": 2},
+        "finished": False,
+        "progress": 0.0,
+        "job_ids": [],
+    }
+
+
+def _posts_fail_with(error: type[httpx.TransportError], failures: int) -> tuple[list[str], Any]:
+    """A handler whose first ``failures`` requests fail with ``error``, then answer; and the calls it saw."""
+    calls: list[str] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(f"{request.method} {request.url.path}")
+        if len(calls) <= failures:
+            raise error("the wire failed", request=request)
+        if request.url.path == "/v1/batches":
+            return httpx.Response(202, json=_batch_answer())
+        return httpx.Response(200, json=_job("queued"))
+
+    return calls, handler
+
+
+POSTS: list[tuple[str, tuple[Any, ...], str]] = [
+    ("submit", (lab_request(),), "/v1/jobs"),
+    ("submit_batch", (None, lab_request(), {"seeds": [0, 1]}), "/v1/batches"),
+    ("strike", ("p1", -1), "/v1/plans/p1/strike"),
+    ("cancel", ("j1",), "/v1/jobs/j1/cancel"),
+]
+
+
+@pytest.mark.parametrize("error", [httpx.ReadTimeout, httpx.WriteTimeout, httpx.RemoteProtocolError])
+@pytest.mark.parametrize(("method", "args", "path"), POSTS, ids=[p[0] for p in POSTS])
+def test_a_post_that_may_have_reached_the_server_is_not_sent_again(
+    error: type[httpx.TransportError], method: str, args: tuple[Any, ...], path: str
+) -> None:
+    calls, handler = _posts_fail_with(error, failures=1)
+    with (
+        KinoptClient(
+            "http://kinopt.test", max_retries=3, backoff_s=0.0, transport=httpx.MockTransport(handler)
+        ) as kc,
+        pytest.raises(OutcomeUnknownError) as exc,
+    ):
+        getattr(kc, method)(*args)
+    assert calls == [f"POST {path}"]  # once: the server may have stored it
+    assert isinstance(exc.value, TransportError) and exc.value.status == 0
+    assert (exc.value.code, exc.value.method, exc.value.path) == ("outcome_unknown", "POST", path)
+    if method == "submit":
+        assert "list()" in exc.value.message
+
+    async def run() -> None:
+        async with AsyncKinoptClient(
+            "http://kinopt.test", max_retries=3, backoff_s=0.0, transport=httpx.MockTransport(handler)
+        ) as ak:
+            await getattr(ak, method)(*args)
+
+    calls.clear()
+    with pytest.raises(OutcomeUnknownError):
+        asyncio.run(run())
+    assert calls == [f"POST {path}"]
+
+
+@pytest.mark.parametrize("error", [httpx.ConnectError, httpx.ConnectTimeout])
+def test_a_post_that_never_reached_the_server_is_sent_again(error: type[httpx.TransportError]) -> None:
+    calls, handler = _posts_fail_with(error, failures=2)
+    with KinoptClient(
+        "http://kinopt.test", max_retries=3, backoff_s=0.0, transport=httpx.MockTransport(handler)
+    ) as kc:
+        assert kc.submit(lab_request()).state == "queued"
+        assert kc.submit_batch(base=lab_request(), sweep={"seeds": [0, 1]})["id"] == "b1"
+    assert calls == ["POST /v1/jobs"] * 3 + ["POST /v1/batches"]
+
+    async def run() -> str:
+        async with AsyncKinoptClient(
+            "http://kinopt.test", max_retries=3, backoff_s=0.0, transport=httpx.MockTransport(handler)
+        ) as ak:
+            return (await ak.submit(lab_request())).state
+
+    calls.clear()
+    assert asyncio.run(run()) == "queued"
+    assert calls == ["POST /v1/jobs"] * 3
+
+
+def test_gets_and_deletes_are_retried_after_a_read_timeout() -> None:
+    calls, handler = _posts_fail_with(httpx.ReadTimeout, failures=100)
+    with KinoptClient(
+        "http://kinopt.test", max_retries=2, backoff_s=0.0, transport=httpx.MockTransport(handler)
+    ) as kc:
+        with pytest.raises(TransportError) as exc:
+            kc.get("j1")
+        assert exc.value.code == "unreachable" and not isinstance(exc.value, OutcomeUnknownError)
+        with pytest.raises(TransportError):
+            kc.delete("j1")
+    assert calls == ["GET /v1/jobs/j1"] * 3 + ["DELETE /v1/jobs/j1"] * 3
+
+
+# --- wait's time limit (D06, D10) ---------------------------------------------------------------------------
+class _Silent(httpx.SyncByteStream):
+    """An event stream that sends nothing: its read waits out the read timeout asked (at most 2 s), then fails
+    as a socket's does."""
+
+    def __init__(self, read_s: float) -> None:
+        self.read_s = read_s
+
+    def __iter__(self) -> Any:
+        time.sleep(min(self.read_s, 2.0))
+        raise httpx.ReadTimeout("nothing came")
+        yield b""  # a generator
+
+
+class _AsyncSilent(httpx.AsyncByteStream):
+    def __init__(self, read_s: float) -> None:
+        self.read_s = read_s
+
+    async def __aiter__(self) -> Any:
+        await asyncio.sleep(min(self.read_s, 2.0))
+        raise httpx.ReadTimeout("nothing came")
+        yield b""
+
+
+def _queued_job_with_a_silent_stream(reads: list[float], stream: type) -> Any:
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/events"):
+            read = request.extensions["timeout"]["read"]
+            reads.append(read)
+            return httpx.Response(200, headers={"Content-Type": "text/event-stream"}, stream=stream(read))
+        return httpx.Response(200, json=_job("queued"))
+
+    return handler
+
+
+def test_wait_with_progress_reads_the_events_no_longer_than_its_timeout() -> None:
+    reads: list[float] = []
+    seen: list[JobEventModel] = []
+    handler = _queued_job_with_a_silent_stream(reads, _Silent)
+    with (
+        KinoptClient("http://kinopt.test", max_retries=0, transport=httpx.MockTransport(handler)) as kc,
+        pytest.raises(RequestTimeoutError) as exc,
+    ):
+        kc.wait("j1", progress=seen.append, timeout_s=0.3)
+    assert exc.value.code == "wait_timeout" and seen == []
+    assert len(reads) == 1 and 0.0 < reads[0] <= 0.3  # the stream's read waited what was left, not 60 s
+
+
+def test_async_wait_with_progress_reads_the_events_no_longer_than_its_timeout() -> None:
+    reads: list[float] = []
+    handler = _queued_job_with_a_silent_stream(reads, _AsyncSilent)
+
+    async def run() -> None:
+        async with AsyncKinoptClient(
+            "http://kinopt.test", max_retries=0, transport=httpx.MockTransport(handler)
+        ) as ak:
+            await ak.wait("j1", progress=lambda ev: None, timeout_s=0.3)
+
+    with pytest.raises(RequestTimeoutError) as exc:
+        asyncio.run(run())
+    assert exc.value.code == "wait_timeout"
+    assert len(reads) == 1 and 0.0 < reads[0] <= 0.3
+
+
+def test_wait_leaves_a_stream_of_keep_alives_at_its_timeout() -> None:
+    sent: list[int] = []
+
+    def keep_alives() -> Any:
+        for n in range(200):  # 2 s of them, far past the 0.2 s timeout
+            sent.append(n)
+            time.sleep(0.01)
+            yield b": keep-alive\n\n"
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/events"):
+            return httpx.Response(200, headers={"Content-Type": "text/event-stream"}, content=keep_alives())
+        return httpx.Response(200, json=_job("running"))
+
+    with (
+        KinoptClient("http://kinopt.test", max_retries=0, transport=httpx.MockTransport(handler)) as kc,
+        pytest.raises(RequestTimeoutError),
+    ):
+        kc.wait("j1", progress=lambda ev: None, timeout_s=0.2)
+    assert 0 < len(sent) < 200
+
+
+def _finished_job_handler(calls: list[str]) -> Any:
+    job = {**_job("succeeded"), "finished_at": "2026-12-15T00:00:01Z"}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request.url.path)
+        if request.url.path.endswith("/events"):
+            data = {"seq": 1, "kind": "state", "stage": "", "data": {"state": "succeeded"}, "wall_time": 0.0}
+            return httpx.Response(
+                200, text=f"data: {json.dumps(data)}\n\n", headers={"Content-Type": "text/event-stream"}
+            )
+        return httpx.Response(200, json=job)
+
+    return handler
+
+
+@pytest.mark.parametrize("timeout_s", [0.0, 0.001])
+@pytest.mark.parametrize("with_progress", [False, True])
+def test_wait_returns_a_finished_job_whatever_the_timeout(timeout_s: float, with_progress: bool) -> None:
+    calls: list[str] = []
+    transport = httpx.MockTransport(_finished_job_handler(calls))
+    progress = (lambda ev: None) if with_progress else None
+    with KinoptClient("http://kinopt.test", transport=transport) as kc:
+        assert kc.wait("j1", progress=progress, timeout_s=timeout_s).state == "succeeded"
+
+    async def run() -> str:
+        async with AsyncKinoptClient("http://kinopt.test", transport=transport) as ak:
+            return (await ak.wait("j1", progress=progress, timeout_s=timeout_s)).state
+
+    assert asyncio.run(run()) == "succeeded"
+    assert 2 <= len(calls) <= 4  # a look at the job each (and its events, if there was time)
+
+
+# --- malformed answers (D13) --------------------------------------------------------------------------------
+def _sse(data: str) -> httpx.Response:
+    return httpx.Response(200, text=f"data: {data}\n\n", headers={"Content-Type": "text/event-stream"})
+
+
+MALFORMED: dict[str, tuple[Callable[[], httpx.Response], str, tuple[Any, ...], int, str]] = {
+    # case: (the answer, the method, its arguments, the status and excerpt the error carries)
+    "200 not JSON": (lambda: httpx.Response(200, text="not json"), "get", ("j1",), 200, "not json"),
+    "200 wrong shape": (lambda: httpx.Response(200, json={"foo": 1}), "get", ("j1",), 200, '{"foo":1}'),
+    "302": (lambda: httpx.Response(302, headers={"Location": "http://elsewhere/"}), "get", ("j1",), 302, ""),
+    "204": (lambda: httpx.Response(204), "get", ("j1",), 204, ""),
+    "plan wrong shape": (
+        lambda: httpx.Response(200, json={"foo": 1}),
+        "plan",
+        (lab_request(),),
+        200,
+        '{"foo":1}',
+    ),
+    "health a list": (lambda: httpx.Response(200, json=[1, 2]), "health", (), 200, "[1,2]"),
+    "setpoints": (
+        lambda: httpx.Response(200, json={"times": [1]}),
+        "setpoints",
+        ("j1",),
+        200,
+        '{"times":[1]}',
+    ),
+    "batch results": (lambda: httpx.Response(200, text="{bad\n"), "batch_results", ("b1",), 200, "{bad\n"),
+    "batch no counts": (
+        lambda: httpx.Response(200, json={"id": "b1"}),
+        "wait_batch",
+        ("b1",),
+        200,
+        '{"id":"b1"}',
+    ),
+    "event not JSON": (lambda: _sse("{bad json}"), "events", ("j1",), 200, "{bad json}"),
+    "event unknown state": (
+        lambda: _sse('{"seq":1,"kind":"state","stage":"job","data":{"state":"weird"},"wall_time":0}'),
+        "events",
+        ("j1",),
+        200,
+        '{"seq":1,"kind":"state","stage":"job","data":{"state":"weird"},"wall_time":0}',
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(MALFORMED))
+def test_a_malformed_answer_is_a_protocol_error(case: str) -> None:
+    answer, method, args, status, excerpt = MALFORMED[case]
+    calls: list[str] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request.url.path)
+        return answer()
+
+    transport = httpx.MockTransport(handler)
+    with (
+        KinoptClient("http://kinopt.test", max_retries=2, backoff_s=0.0, transport=transport) as kc,
+        pytest.raises(ProtocolError) as exc,
+    ):
+        out = getattr(kc, method)(*args)
+        if method == "events":
+            list(out)
+    assert isinstance(exc.value, ApiError)
+    assert (exc.value.status, exc.value.code, exc.value.excerpt) == (status, "malformed_answer", excerpt)
+    assert len(calls) == 1  # not retried
+
+    async def run() -> None:
+        async with AsyncKinoptClient(
+            "http://kinopt.test", max_retries=2, backoff_s=0.0, transport=transport
+        ) as ak:
+            if method == "events":
+                [ev async for ev in ak.events(*args)]
+            else:
+                await getattr(ak, method)(*args)
+
+    with pytest.raises(ProtocolError) as aexc:
+        asyncio.run(run())
+    assert (aexc.value.status, aexc.value.excerpt) == (status, excerpt)
