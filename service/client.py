@@ -13,7 +13,8 @@ on httpx, speaking the format's and the service's own pydantic models (``plannin
 
 429 (queue full) and 503 (restarting, worker died) are retried with exponential back-off, honouring the
 server's ``Retry-After``; other error answers raise :class:`ApiError` subclasses carrying the server's
-``code``, ``message`` and ``field``.
+``code``, ``message`` and ``field``. A failed exchange is retried, except a POST that may have reached the
+server (:class:`OutcomeUnknownError`); an answer not of the API's form is a :class:`ProtocolError`.
 """
 
 from __future__ import annotations
