@@ -98,21 +98,25 @@ class MeshObstacle:
             f = np.ascontiguousarray(np.asarray(self.faces, dtype=np.int64))
         except (TypeError, ValueError):
             raise InvalidAssetError(f"{where}: faces must be integer vertex indices", field="faces") from None
-        if v.ndim != 2 or v.shape[1] != 3 or len(v) < 3 or not np.all(np.isfinite(v)):
-            raise InvalidAssetError(f"{where}: vertices must be (n >= 3, 3) finite numbers", field="vertices")
+        if v.ndim != 2 or v.shape[1] != 3 or not np.all(np.isfinite(v)):
+            raise InvalidAssetError(f"{where}: vertices must be (n, 3) finite numbers", field="vertices")
         if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
             raise InvalidAssetError(f"{where}: faces must be (k >= 1, 3) vertex indices", field="faces")
         if len(f) > MAX_TRIANGLES:
             raise InvalidAssetError(f"{where}: more than {MAX_TRIANGLES} triangles", field="faces")
         if f.min() < 0 or f.max() >= len(v):
             raise InvalidAssetError(f"{where}: a face indexes a vertex that does not exist", field="faces")
+        if len(v) < 3:  # fewer than three distinct corners (a file's coincident ones are merged)
+            raise InvalidAssetError(
+                f"{where} has no triangle of non-zero area (only {len(v)} distinct vertices)", field="faces"
+            )
         mode = MeshMode(self.mode)
         # Degenerate faces (zero area) carry no geometry; dropping them keeps the edge test meaningful.
         tri = v[f]
         area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         f = f[area2 > 1e-14]
         if len(f) == 0:
-            raise InvalidAssetError(f"{where}: every face has zero area", field="faces")
+            raise InvalidAssetError(f"{where} has no triangle of non-zero area", field="faces")
         if mode is MeshMode.SOLID:
             watertight, oriented = _edge_check(f)
             if not watertight:
@@ -246,9 +250,22 @@ def read_mesh(
             f"but the file has {len(vertices)} vertices (0 - {len(vertices) - 1})",
             field="file",
         )
+    used = np.unique(faces)
+    bad = used[~np.isfinite(vertices[used]).all(axis=1)]
+    if len(bad):
+        raise InvalidAssetError(
+            f"{where}: vertex {int(bad[0])} is {vertices[bad[0]].tolist()}: every vertex a face uses must be "
+            f"finite ({len(bad)} are not)",
+            field="file",
+        )
     # Merge coincident vertices: STL stores every triangle's corners apart, which would make every edge look
     # open to the watertightness test.
     vertices, faces = merge_vertices(vertices, faces)
+    tri = vertices[faces]
+    if not np.any(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])):
+        raise InvalidAssetError(
+            f"{where} has no triangle of non-zero area (all {len(faces)} are points or lines)", field="file"
+        )
     return vertices, faces
 
 

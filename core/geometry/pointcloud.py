@@ -167,9 +167,28 @@ def read_points(data: bytes | str, file_type: str | None = None, source: str = "
             arr = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))))
     except Exception as exc:  # the readers raise many types for a bad file
         raise InvalidAssetError(f"cannot read point cloud {where}: {exc}", field="file") from None
+    if not isinstance(arr, np.ndarray):  # np.load of a .npz (a zip of arrays) gives an archive
+        raise InvalidAssetError(
+            f"{where} is no .npy array (an .npz archive?): save one (n, 3) array with numpy.save",
+            field="file",
+        )
+    if arr.dtype.kind not in "iuf":  # complex (its imaginary part would be dropped), structured, text, bool
+        raise InvalidAssetError(
+            f"{where} holds {arr.dtype} values: points must be real numbers (an (n, 3) float array)",
+            field="file",
+        )
     arr = np.asarray(arr, dtype=float)
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise InvalidAssetError(f"{where} holds no (n, 3) points", field="file")
     if len(arr) == 0:
         raise InvalidAssetError(f"{where}: the cloud has no points", field="file")
-    return arr[:, :3]
+    arr = arr[:, :3]
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InvalidAssetError(
+            f"{where}: point {row} is {arr[row].tolist()}: every point must be finite "
+            f"({int(bad.sum())} of {len(arr)} are not)",
+            field="file",
+        )
+    return arr

@@ -4,9 +4,12 @@ mesh lab to optimal."""
 
 from __future__ import annotations
 
+import asyncio
 import copy
 import hashlib
+import io
 import json
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +19,7 @@ import trimesh
 from fastapi.testclient import TestClient
 
 from kinopt.service.app import create_app
+from kinopt.service.assets import AssetStore
 from kinopt.service.client import InvalidRequestError, KinoptClient
 from kinopt.service.settings import Settings
 from kinopt.service.store import SqliteJobStore
@@ -147,3 +151,115 @@ def test_the_sdk_uploads_and_a_live_server_plans_the_mesh_lab(make_server):
         client.delete_asset(asset.id)
         with pytest.raises(InvalidRequestError):
             client.plan(body)
+
+
+# --- header limits before parsing, the parse off the event loop, readers' refusals (probe D01, D02, D07, D15) --
+def _ply(elements: str, body: str, comment: str = "") -> bytes:
+    head = f"ply\nformat ascii 1.0\n{comment}{elements}end_header\n"
+    return (head + body).encode()
+
+
+_VERTEX = "element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+_FACE = "element face {n}\nproperty list uchar int vertex_indices\n"
+
+
+def _npy_header(shape: tuple[int, ...]) -> bytes:
+    fh = io.BytesIO()
+    np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": shape})
+    return fh.getvalue()
+
+
+@pytest.mark.parametrize(
+    ("filename", "data", "says"),
+    [
+        ("big.stl", b"\0" * 80 + struct.pack("<I", 3_000_000) + b"garbage", "3000000 triangles"),
+        ("big.off", b"OFF\n# a comment\n10 2000000 0\nnot numbers at all\n", "2000000 triangles"),
+        ("big.ply", _ply(_VERTEX.format(n=3) + _FACE.format(n=5000), "garbage"), "5000 triangles"),
+        ("big.ply", _ply(_VERTEX.format(n=9000), "garbage"), "9000 points"),
+        ("big.npy", _npy_header((9000, 3)) + b"short", "9000 points"),
+    ],
+)
+def test_counts_a_header_declares_are_refused_before_parsing(tmp_path, filename, data, says):
+    # The bodies are garbage: a parse would say "cannot read"; the header's count is refused first.
+    with TestClient(_app(tmp_path, max_triangles=1000, max_points=1000)) as c:
+        r = c.post("/v1/assets", params={"filename": filename}, content=data)
+        assert r.status_code == 422, r.text
+        error = r.json()["error"]
+        assert (error["code"], error["field"]) == ("resource_limit", "file")
+        assert says in error["message"] and filename in error["message"]
+
+
+def test_the_upload_is_parsed_off_the_event_loop(tmp_path, monkeypatch):
+    loops: list[bool] = []
+    inspect = AssetStore._inspect
+
+    def spy(self: AssetStore, *args: Any) -> tuple[int, int]:
+        try:
+            asyncio.get_running_loop()
+            loops.append(True)
+        except RuntimeError:  # no loop in this thread: a worker thread
+            loops.append(False)
+        return inspect(self, *args)
+
+    monkeypatch.setattr(AssetStore, "_inspect", spy)
+    with TestClient(_app(tmp_path)) as c:
+        assert c.post("/v1/assets", params={"filename": "lab.stl"}, content=STL).status_code == 201
+    assert loops == [False]
+
+
+def _npy(array: Any) -> bytes:
+    fh = io.BytesIO()
+    np.save(fh, array)
+    return fh.getvalue()
+
+
+def _stl(*corners: tuple[float, float, float]) -> bytes:
+    return b"\0" * 80 + struct.pack("<I", 1) + struct.pack("<12fH", 0, 0, 0, *sum(corners, ()), 0)
+
+
+def _npz() -> bytes:
+    fh = io.BytesIO()
+    np.savez(fh, a=np.zeros((5, 3)))
+    return fh.getvalue()
+
+
+@pytest.mark.parametrize(
+    ("filename", "data", "says"),
+    [
+        ("cloud.npy", _npz(), "no .npy array"),
+        ("rec.npy", _npy(np.zeros(3, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])), "real numbers"),
+        ("cplx.npy", _npy(np.ones((5, 3), dtype=complex) * (1 + 2j)), "complex128"),
+        ("nan.npy", _npy(np.array([[0.0, 0, 0], [1, np.nan, 1], [2, 2, 2]])), "point 1 is [1.0, nan, 1.0]"),
+        ("nan.stl", _stl((float("nan"), 0, 0), (1, 0, 0), (0, 1, 0)), "must be finite"),
+        ("zero.stl", _stl((0, 0, 0), (0, 0, 0), (0, 0, 0)), "no triangle of non-zero area"),
+        ("line.stl", _stl((0, 0, 0), (1, 0, 0), (2, 0, 0)), "no triangle of non-zero area"),
+    ],
+)
+def test_files_the_planner_cannot_use_are_refused_at_upload_with_the_reason(tmp_path, filename, data, says):
+    with TestClient(_app(tmp_path)) as c:
+        r = c.post("/v1/assets", params={"filename": filename}, content=data)
+        assert r.status_code == 422, r.text
+        error = r.json()["error"]
+        assert (error["code"], error["field"]) == ("invalid_asset", "file")
+        assert says in error["message"], error["message"]
+
+
+def test_a_ply_is_a_mesh_by_its_face_element_whatever_its_header_says_or_its_length(tmp_path):
+    rng = np.random.default_rng(0)
+    pts = "".join(f"{x} {y} {z}\n" for x, y, z in rng.uniform(1, 3, (50, 3)))
+    cloud = _ply(_VERTEX.format(n=50), pts, comment="comment a scan of the surface of a wall\n")
+    long = "".join(f"comment {'x' * 70} {k}\n" for k in range(80))  # a header of 6 KB
+    tetra = "0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 2 1\n3 0 1 3\n3 0 3 2\n3 1 2 3\n"
+    mesh = _ply(_VERTEX.format(n=4) + _FACE.format(n=4), tetra, comment=long)
+    assert mesh.index(b"element face") > 4096
+    with TestClient(_app(tmp_path, max_triangles=3)) as c:
+        r = c.post("/v1/assets", params={"filename": "wall.ply"}, content=cloud)
+        assert r.status_code == 201, r.text
+        assert (r.json()["triangles"], r.json()["points"]) == (0, 50)
+        r = c.post("/v1/assets", params={"filename": "tetra.ply"}, content=mesh)
+        assert r.status_code == 422 and r.json()["error"]["code"] == "resource_limit", r.text
+        assert "4 triangles" in r.json()["error"]["message"]
+    with TestClient(_app(tmp_path)) as c:
+        r = c.post("/v1/assets", params={"filename": "tetra.ply"}, content=mesh)
+        assert r.status_code == 201, r.text
+        assert (r.json()["triangles"], r.json()["points"]) == (4, 0)
