@@ -25,6 +25,7 @@ class ServiceErrorCode(StrEnum):
     JOB_NOT_FINISHED = "job_not_finished"  # 409: deleting a job that is still queued or running
     NO_CONTINGENCY = "no_contingency"  # 409: a strike on a plan without verified contingency branches
     NO_TRAJECTORY = "no_trajectory"  # 409: a replan from a plan without a trajectory
+    ASSET_IN_USE = "asset_in_use"  # 409: deleting an asset that a queued or running job references
     PAYLOAD_TOO_LARGE = "payload_too_large"  # 413
     TOO_MANY_OBSTACLES = "too_many_obstacles"  # 422
     OCP_RESOLUTION_TOO_LARGE = "ocp_resolution_too_large"  # 422

@@ -33,9 +33,9 @@ async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
     return exc.response()
 
 
-async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
     """422 naming the first offending field (dotted, without the ``body``/``query`` prefix), all of them in
-    ``detail``."""
+    ``detail``; a JSON body sent under another content type names the ``Content-Type`` header."""
     # Only loc/msg/type go back: the offending input may be NaN or huge, which JSON cannot carry.
     errors: list[dict[str, Any]] = [
         {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
@@ -48,7 +48,18 @@ async def validation_error(_: Request, exc: RequestValidationError) -> JSONRespo
     if loc and loc[0] in BODY_UNION_TAGS:  # a body that is one of several kinds: the kind is no field
         loc = loc[1:]
     field = None if first["type"] == "json_invalid" else (field_path(loc) or None)
+    content_type = request.headers.get("content-type", "")
+    if list(first["loc"]) == ["body"] and content_type and not _is_json(content_type):
+        # FastAPI reads a body as JSON only under a JSON media type; any other leaves it unparsed, and
+        # "Input should be a valid dictionary" would hide why.
+        message = f"the body must be JSON sent as Content-Type: application/json, not {content_type!r}"
+        return error_response(422, ErrorDetail(ErrorCode.VALIDATION_ERROR, message, "Content-Type"), errors)
     return error_response(422, ErrorDetail(ErrorCode.VALIDATION_ERROR, str(first["msg"]), field), errors)
+
+
+def _is_json(content_type: str) -> bool:
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
 
 
 async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:

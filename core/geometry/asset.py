@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import glob
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +29,7 @@ MESH_TYPES = ("stl", "obj", "ply", "glb", "gltf", "off")
 CLOUD_TYPES = ("ply", "xyz", "txt", "csv", "pts", "npy")
 OCTOMAP_TYPES = ("bt",)
 _CACHED = 8
+_T = TypeVar("_T")
 _CACHE: Memo[tuple[str, ...], tuple[NDArray[Any], ...]] = Memo(_CACHED)
 
 
@@ -72,9 +74,24 @@ def _resolve(source: AssetSource, base_dir: str | None, kinds: tuple[str, ...]) 
     kind = path.rsplit(".", 1)[-1].lower() if "." in os.path.basename(path) else ""
     if kind not in kinds:
         raise InvalidAssetError(
-            f"{where}: unsupported file type {kind!r} (one of {', '.join(kinds)})", field="file"
+            f"{where}: unsupported file type {kind!r} (one of {', '.join(kinds)})", field=_field(source)
         )
     return path, kind, where
+
+
+def _field(source: AssetSource) -> str:
+    """The field a request gave the source in: what errors about its content name."""
+    return "asset_id" if source.asset_id is not None else "file"
+
+
+def _read(source: AssetSource, read: Callable[[], _T]) -> _T:
+    """``read()``, its errors about the file naming the field the source was given in (``asset_id``)."""
+    try:
+        return read()
+    except InvalidAssetError as exc:
+        if exc.field == "file" and source.asset_id is not None:
+            raise InvalidAssetError(exc.message, field="asset_id") from None
+        raise
 
 
 def _cached(key: tuple[str, ...], load: object) -> tuple[NDArray[Any], ...]:
@@ -90,7 +107,7 @@ def _key(path: str, what: str) -> tuple[str, ...]:
 def load_mesh(source: AssetSource, base_dir: str | None = None) -> tuple[Array, NDArray[Any], str]:
     """(vertices (n, 3), faces (k, 3), name) of a mesh source, in the file's own frame and unit."""
     path, kind, where = _resolve(source, base_dir, MESH_TYPES)
-    v, f = _cached(_key(path, "mesh"), lambda: read_mesh(path, kind, where))
+    v, f = _read(source, lambda: _cached(_key(path, "mesh"), lambda: read_mesh(path, kind, where)))
     return v, f, where
 
 
@@ -99,8 +116,11 @@ def load_cloud(source: AssetSource, base_dir: str | None = None) -> tuple[Array,
     path, kind, where = _resolve(source, base_dir, CLOUD_TYPES)
     with open(path, "rb") as fh:
         data = fh.read() if kind != "ply" else b""
-    loaded = _cached(
-        _key(path, "cloud"), lambda: (read_points(path if kind == "ply" else data, kind, where),)
+    loaded = _read(
+        source,
+        lambda: _cached(
+            _key(path, "cloud"), lambda: (read_points(path if kind == "ply" else data, kind, where),)
+        ),
     )
     return loaded[0], where
 
@@ -129,5 +149,5 @@ def read_octomap(path: str, where: str) -> tuple[Array, Array]:
 def load_octomap(source: AssetSource, base_dir: str | None = None) -> tuple[Array, Array, str]:
     """(leaf centres (n, 3), leaf sizes (n,), name) of an OctoMap source."""
     path, _, where = _resolve(source, base_dir, OCTOMAP_TYPES)
-    c, s = _cached(_key(path, "octomap"), lambda: read_octomap(path, where))
+    c, s = _read(source, lambda: _cached(_key(path, "octomap"), lambda: read_octomap(path, where)))
     return c, s, where

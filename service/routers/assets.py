@@ -5,14 +5,21 @@ over the triangle or point limits."""
 
 from __future__ import annotations
 
+import json
+from typing import Any
+
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
 
 from kinopt.core.errors import ErrorDetail, KinoptError
 from kinopt.service.assets import AssetInfo, AssetStore
+from kinopt.service.deps import ManagerDep
 from kinopt.service.errors import ServiceError, ServiceErrorCode, error_response
+from kinopt.service.job import JobState
 from kinopt.service.models import AssetModel, ErrorResponse
 from kinopt.service.routers.openapi import ERRORS
+from kinopt.service.store import JobStore
 
 router = APIRouter(tags=["assets"])
 _NOT_FOUND = {"model": ErrorResponse, "description": "no such asset"}
@@ -59,7 +66,9 @@ async def upload_asset(
     201 with its id, or 200 when the same bytes are already stored."""
     data = await request.body()
     try:
-        info, created = _store(request).put(data, filename)
+        # Parsed in a worker thread: a large file takes seconds, which the event loop (every other request,
+        # /healthz too) must not wait for.
+        info, created = await run_in_threadpool(_store(request).put, data, filename)
     except KinoptError as exc:
         return error_response(422, exc.detail)
     return JSONResponse(_model(info).model_dump(mode="json"), status_code=201 if created else 200)
@@ -82,10 +91,44 @@ async def get_asset(asset_id: str, request: Request) -> AssetModel:
     "/v1/assets/{asset_id}",
     operation_id="delete_asset",
     status_code=204,
-    responses={401: ERRORS[401], 404: _NOT_FOUND},
+    responses={
+        401: ERRORS[401],
+        404: _NOT_FOUND,
+        409: {"model": ErrorResponse, "description": "a queued or running job references the asset"},
+    },
 )
-async def delete_asset(asset_id: str, request: Request) -> Response:
-    """Delete an asset (plans that reference it afterwards are refused: 422 naming ``asset_id``)."""
-    if not _store(request).delete(asset_id):
+async def delete_asset(asset_id: str, request: Request, manager: ManagerDep) -> Response:
+    """Delete an asset (plans that reference it afterwards are refused: 422 naming ``asset_id``); 409
+    ``asset_in_use`` while a queued or running job references it (finished jobs do not hold it)."""
+    store = _store(request)
+    if store.get(asset_id) is None:
+        raise _missing(asset_id)
+    users = await manager.io(_jobs_using, manager.store, asset_id)
+    if users:
+        shown = ", ".join(users[:5]) + (", ..." if len(users) > 5 else "")
+        raise ServiceError(
+            409,
+            ErrorDetail(
+                ServiceErrorCode.ASSET_IN_USE,
+                f"asset {asset_id} is referenced by {len(users)} queued or running job(s) ({shown}): delete it "
+                "when they have finished, or cancel them first",
+                "asset_id",
+            ),
+        )
+    if not store.delete(asset_id):
         raise _missing(asset_id)
     return Response(status_code=204)
+
+
+def _jobs_using(jobs: JobStore, asset_id: str) -> list[str]:
+    """Ids of the queued and running jobs whose request names ``asset_id`` (anywhere in it)."""
+    found: list[str] = []
+    for state in (JobState.RUNNING, JobState.QUEUED):
+        limit = jobs.count(state)
+        if limit:
+            found += [r.id for r in jobs.list_jobs(limit, state=state) if _names(r.request, asset_id)]
+    return found
+
+
+def _names(request: dict[str, Any], asset_id: str) -> bool:
+    return f'"{asset_id}"' in json.dumps(request)

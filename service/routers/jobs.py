@@ -13,7 +13,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Header, Query, Response
 from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 
-from kinopt.core.errors import ErrorCode, ErrorDetail
+from kinopt.core.errors import ErrorCode, ErrorDetail, KinoptError
 from kinopt.core.frames import Frame
 from kinopt.planning.export import ExportFormat, Part
 from kinopt.planning.format import MAX_MAGNITUDE, PlanRequestModel
@@ -270,7 +270,10 @@ async def view_job(job_id: str, manager: ManagerDep) -> HTMLResponse:
         title += f", {job.result.status}"
         if job.result.duration_s is not None:
             title += f" {job.result.duration_s:.2f} s (lower bound {job.result.lower_bound_s:.2f} s)"
-    page = await asyncio.to_thread(render_html, job.request, job.result, title)
+    try:
+        page = await asyncio.to_thread(render_html, job.request, job.result, title)
+    except KinoptError as exc:  # the scene no longer converts: an asset deleted since (as a replan answers)
+        raise ServiceError(422, exc.detail) from None
     return HTMLResponse(page, headers={"Content-Security-Policy": content_security_policy(page)})
 
 

@@ -16,6 +16,7 @@ router = APIRouter(tags=["meta"])
 
 
 @router.get("/healthz", operation_id="healthz")
+@router.head("/healthz", include_in_schema=False)  # probes that ask HEAD (RFC 9110 9.3.2): the status only
 async def healthz() -> dict[str, str]:
     """Liveness: the process answers HTTP. Touches nothing else (no store, no workers), so a broken store or
     worker never gets a healthy server restarted; for whether it can take work, see ``/readyz``."""
@@ -28,6 +29,7 @@ async def healthz() -> dict[str, str]:
     response_model=ReadinessModel,
     responses={503: {"model": ReadinessModel, "description": "not ready: the store or the workers are not"}},
 )
+@router.head("/readyz", include_in_schema=False)
 async def readyz(manager: ManagerDep) -> JSONResponse:
     """Readiness: the job store answers a read and a write (within ``KINOPT_STORE_BUSY_TIMEOUT_S``) and a
     planning worker is up; 503 says which is not. For load balancers (take the server out of rotation), not

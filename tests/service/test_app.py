@@ -439,7 +439,7 @@ def test_405_says_which_methods_are_allowed(tmp_path: Path) -> None:
     with TestClient(app) as client:
         r = client.post("/healthz")
         assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed"
-        assert r.headers["allow"] == "GET"
+        assert r.headers["allow"] == "GET, HEAD"
         r = client.put("/v1/jobs/x")
         assert r.status_code == 405 and r.headers["allow"] == "GET, DELETE"  # two routes, one resource
         assert client.get("/v1/jobs/x/cancel").headers["allow"] == "POST"

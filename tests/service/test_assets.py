@@ -263,3 +263,75 @@ def test_a_ply_is_a_mesh_by_its_face_element_whatever_its_header_says_or_its_len
         r = c.post("/v1/assets", params={"filename": "tetra.ply"}, content=mesh)
         assert r.status_code == 201, r.text
         assert (r.json()["triangles"], r.json()["points"]) == (4, 0)
+
+
+# --- an asset a job holds, a job's view without its asset, fields and headers (probe D03, D16, D15c-e) -----------
+class _BusyExecutor(AnsweringExecutor):
+    """No worker ever idle: every job stays queued."""
+
+    def idle(self) -> int:
+        return 0
+
+    def busy(self) -> int:
+        return 1
+
+
+def test_an_asset_a_queued_job_references_is_not_deleted(tmp_path):
+    s = Settings(db_path=tmp_path / "jobs.db", workers=1)
+    app = create_app(s, SqliteJobStore(tmp_path / "jobs.db"), _BusyExecutor())
+    with TestClient(app) as c:
+        asset_id = c.post("/v1/assets", params={"filename": "lab.stl"}, content=STL).json()["id"]
+        other = c.post("/v1/assets", params={"filename": "scan.xyz"}, content=b"1 1 1\n2 2 2\n").json()["id"]
+        job = c.post("/v1/jobs", json=_mesh_request(asset_id))
+        assert job.status_code == 202 and job.json()["state"] == "queued", job.text
+        r = c.delete(f"/v1/assets/{asset_id}")
+        assert r.status_code == 409, r.text
+        error = r.json()["error"]
+        assert (error["code"], error["field"]) == ("asset_in_use", "asset_id")
+        assert job.json()["id"] in error["message"] and "1 queued or running job" in error["message"]
+        assert c.get(f"/v1/assets/{asset_id}").status_code == 200
+        assert c.delete(f"/v1/assets/{other}").status_code == 204  # one no job names goes
+        assert c.post(f"/v1/jobs/{job.json()['id']}/cancel").json()["state"] == "cancelled"
+        assert c.delete(f"/v1/assets/{asset_id}").status_code == 204  # a finished job holds nothing
+
+
+def test_the_view_of_a_job_whose_asset_was_deleted_names_the_asset(tmp_path):
+    plan = json.loads((ROOT / "tests" / "service" / "data" / "rope_plan.json").read_text())
+    del plan["request"]
+    s = Settings(db_path=tmp_path / "jobs.db", workers=1)
+    store = SqliteJobStore(tmp_path / "jobs.db")
+    with TestClient(create_app(s, store, AnsweringExecutor())) as c:
+        asset_id = c.post("/v1/assets", params={"filename": "lab.stl"}, content=STL).json()["id"]
+        job = store.create_finished(_mesh_request(asset_id), 5.0, "optimal", plan)
+        assert c.delete(f"/v1/assets/{asset_id}").status_code == 204
+        r = c.get(f"/v1/jobs/{job.id}/view")
+        assert r.status_code == 422, r.text
+        error = r.json()["error"]
+        assert (error["code"], error["field"]) == ("asset_not_found", "scene.obstacles.0.asset_id")
+
+
+def test_an_asset_of_the_wrong_kind_names_asset_id(tmp_path):
+    with TestClient(_app(tmp_path)) as c:
+        asset_id = c.post("/v1/assets", params={"filename": "lab.stl"}, content=STL).json()["id"]
+        body = _mesh_request(asset_id)
+        body["scene"]["obstacles"][0] = {"type": "point_cloud", "asset_id": asset_id, "radius": 0.05}
+        r = c.post("/v1/plan", json=body)
+        assert r.status_code == 422, r.text
+        assert r.json()["error"]["field"] == "scene.obstacles.0.asset_id"
+        assert "unsupported file type 'stl'" in r.json()["error"]["message"]
+
+
+def test_json_under_another_content_type_names_the_header(tmp_path):
+    body = json.dumps(_mesh_request("0" * 64))
+    with TestClient(_app(tmp_path)) as c:
+        r = c.post("/v1/plan", content=body, headers={"Content-Type": "text/plain"})
+        assert r.status_code == 422, r.text
+        error = r.json()["error"]
+        assert (error["code"], error["field"]) == ("validation_error", "Content-Type")
+        assert "application/json" in error["message"] and "text/plain" in error["message"]
+
+
+def test_head_on_the_probes(tmp_path):
+    with TestClient(_app(tmp_path)) as c:
+        assert c.head("/healthz").status_code == 200
+        assert c.head("/readyz").status_code in (200, 503)
