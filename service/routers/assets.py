@@ -125,8 +125,11 @@ def _jobs_using(jobs: JobStore, asset_id: str) -> list[str]:
     found: list[str] = []
     for state in (JobState.RUNNING, JobState.QUEUED):
         limit = jobs.count(state)
-        if limit:
-            found += [r.id for r in jobs.list_jobs(limit, state=state) if _names(r.request, asset_id)]
+        # The listing is of summaries (no request): each job's request is read on its own.
+        for summary in jobs.list_jobs(limit, state=state) if limit else []:
+            record = jobs.get(summary.id)
+            if record is not None and _names(record.full_request(), asset_id):
+                found.append(record.id)
     return found
 
 
