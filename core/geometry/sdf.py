@@ -53,12 +53,29 @@ CAP_QUANTUM_M = 0.1  # caps are rounded up to this (a handful of fields serve ev
 COARSE_STRIDE = 2  # the first pass measures every other grid point along each axis
 FIELD_THREADS = 2
 _FIELD_CHUNK = 1 << 15  # grid points per query batch, at most
-# The deadline is asked between batches: each is sized to take about this long [s] at the dearest cost per
-# point seen so far (a probe spread over the grid first): a batch of 32 768 points near a 327 680-triangle mesh
-# took 1 - 3 s, the plan's overrun, and the cost per point varies 30-fold across a room.
+# The deadline is asked between batches, each sized to take about this long [s] at the last batch's cost per
+# point (at most twice the last batch). A point's cost varies 30-fold across a room (near a large mesh or far
+# from it), so the points are taken in a fixed random order of small blocks, every batch a sample of the whole
+# grid: batches
+# of 32 768 grid-ordered points next to a 327 680-triangle mesh took 1 - 3 s each, the plan's overrun.
 _CHUNK_S = 0.05
-_MIN_CHUNK = 1 << 8
-_PROBE = 1 << 8
+_MIN_CHUNK = 1 << 10
+
+
+_BLOCK = 128  # points kept together in the random order (neighbours share their BVH paths)
+
+
+def _shuffled(n: int, seed: int) -> NDArray[np.int64]:
+    """0 .. n - 1 in a fixed random order of blocks of :data:`_BLOCK` consecutive indices."""
+    blocks = np.random.default_rng(seed).permutation((n + _BLOCK - 1) // _BLOCK)
+    idx = (blocks[:, None] * _BLOCK + np.arange(_BLOCK)[None, :]).reshape(-1)
+    return idx[idx < n]
+
+
+def _next_batch(size: int, took_s: float) -> int:
+    return int(np.clip(_CHUNK_S * size / max(took_s, 1e-9), _MIN_CHUNK, min(2 * size, _FIELD_CHUNK)))
+
+
 PAD_CELLS = 3  # the grid reaches this far beyond the room (the spline is valid one cell inside its ends)
 SUPPORT_REACH = 1.5 * math.sqrt(3.0)  # farthest coefficient that weighs on a point, in steps
 LIPSCHITZ_SLACK = 0.5 * math.sqrt(3.0)  # the spline exceeds a 1-Lipschitz f by at most this, in steps
@@ -206,49 +223,40 @@ def _coarse_to_fine(
     )
     flat = coarse.reshape(-1, 3)
     coarse_d = np.empty(len(flat))
-    rate = [0.0]  # the dearest cost per point seen [s]
-
-    def timed(points: Array, c: float) -> Array:
-        t0 = time.perf_counter()
-        d = sdf(points, c)
-        rate[0] = max(rate[0], (time.perf_counter() - t0) / max(len(points), 1))
-        return d
-
-    def batch() -> int:
-        return int(np.clip(_CHUNK_S / max(rate[0], 1e-9), _MIN_CHUNK, _FIELD_CHUNK))
 
     def stop_if_asked() -> None:
         if should_stop is not None and should_stop():
             raise PlanningStopped("the distance field's build was stopped (deadline or cancel)")
 
-    stop_if_asked()
-    timed(flat[:: max(1, len(flat) // _PROBE)], cap + delta)  # the probe: what points cost here
-    start = 0
+    order = _shuffled(len(flat), 0)
+    start, size = 0, _MIN_CHUNK
     while start < len(flat):
         stop_if_asked()
-        size = batch()
-        coarse_d[start : start + size] = timed(flat[start : start + size], cap + delta)
-        start += size
+        idx = order[start : start + size]
+        t0 = time.perf_counter()
+        coarse_d[idx] = sdf(flat[idx], cap + delta)
+        start, size = start + size, _next_batch(size, time.perf_counter() - t0)
     y = coarse_d.reshape(coarse.shape[:-1])[np.ix_(*near_idx)]
     out = np.full(shape, cap)
     todo = np.flatnonzero(y - delta < cap)
     measured = int(todo.size)
+    todo = todo[_shuffled(len(todo), 1)]
 
     def measure(chunk: NDArray[np.int64]) -> None:
         i, j, k = np.unravel_index(chunk, shape)
         pts = np.stack([axes[0][i], axes[1][j], axes[2][k]], axis=-1)
-        out.reshape(-1)[chunk] = np.minimum(timed(pts, cap), cap)
+        out.reshape(-1)[chunk] = np.minimum(sdf(pts, cap), cap)
 
     # In rounds of one batch a thread (bounded memory), on two threads: the queries are NumPy work on large
     # arrays, which releases the GIL for most of its time, and a cold build is what a first plan waits for.
-    pos = 0
+    pos, size = 0, _MIN_CHUNK
     with ThreadPoolExecutor(max_workers=FIELD_THREADS) as pool:
         while pos < len(todo):
             stop_if_asked()
-            size = batch()
             batches = [todo[pos + t * size : pos + (t + 1) * size] for t in range(FIELD_THREADS)]
-            list(pool.map(measure, [b for b in batches if b.size]))
-            pos += FIELD_THREADS * size
+            t0 = time.perf_counter()
+            list(pool.map(measure, [c for c in batches if c.size]))
+            pos, size = pos + FIELD_THREADS * size, _next_batch(size, time.perf_counter() - t0)
     return out, measured
 
 

@@ -127,7 +127,7 @@ def test_a_stopped_build_raises_and_caches_nothing():
 def test_the_build_asks_to_stop_about_every_batch_time_whatever_a_point_costs(monkeypatch):
     """Batches of 32 768 points near a 327 680-triangle mesh took 1 - 3 s each: the plan overran its budget by
     that much. Batches are sized from the measured rate to take about ``_CHUNK_S``; on a fake clock (each
-    point costs 20 us), no two questions to stop lie more than twice that apart."""
+    point costs 20 us), no two questions to stop lie farther apart than a round of batches, one a thread."""
     import threading
 
     from kinopt.core.geometry import sdf as sdf_module
@@ -151,8 +151,7 @@ def test_the_build_asks_to_stop_about_every_batch_time_whatever_a_point_costs(mo
     out, measured = sdf_module._coarse_to_fine(slow_sdf, axes, 0.04, 0.5, should_stop)
     assert measured == 101**3 and np.all(out == 0.0)
     gaps = np.diff(asked)
-    probe = len(range(0, 51**3, 51**3 // sdf_module._PROBE))
-    assert clock[0] == pytest.approx(20e-6 * (101**3 + 51**3 + probe))
+    assert clock[0] == pytest.approx(20e-6 * (101**3 + 51**3))
     # The fake clock adds up both threads' work: a round of the fine pass is one batch a thread.
     most = sdf_module.FIELD_THREADS * sdf_module._CHUNK_S * 1.01
     assert gaps.max() <= most
