@@ -57,9 +57,10 @@ async def submit_job(
     manager: ManagerDep,
 ) -> JobModel:
     """Accept a plan as a job: 202 with its Location. The job is stored before this answers."""
-    check_limits(request, settings, settings.max_job_budget_s, "jobs")
-    # The planner's own checks now, so that a job that cannot be planned is a 422 rather than an accepted job
-    # that fails; in a thread: they build the scene's collision objects.
+    # The limits and the planner's own checks now, so that a job that cannot be planned is a 422 rather than
+    # an accepted job that fails; in a thread: they read and convert the request's assets (seconds for a large
+    # mesh) and build the scene's collision objects.
+    await asyncio.to_thread(check_limits, request, settings, settings.max_job_budget_s, "jobs")
     await asyncio.to_thread(validate_problem, request)
     rec = await manager.submit_job(request.model_dump(mode="json"), request.options.budget_s)
     response.headers["Location"] = f"/v1/jobs/{rec.id}"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body
@@ -28,6 +29,7 @@ async def plan(
     manager: ManagerDep,
 ) -> Any:
     """Plan synchronously (budget capped by ``KINOPT_MAX_SYNC_BUDGET_S``); waits in the same queue as jobs."""
-    check_limits(request, settings, settings.max_sync_budget_s, "synchronous plans")
+    # In a thread: the limits read and convert the request's assets (seconds for a large mesh).
+    await asyncio.to_thread(check_limits, request, settings, settings.max_sync_budget_s, "synchronous plans")
     task = PlanTask(request.model_dump(mode="json"))
     return outcome_response(await manager.run_sync(task, request.options.budget_s))

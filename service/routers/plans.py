@@ -3,6 +3,7 @@ replan's ``plan_id``); both go through the job manager's queue to a planning wor
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 from fastapi import APIRouter
@@ -62,7 +63,8 @@ async def strike(plan_id: str, body: StrikeRequest, settings: SettingsDep, manag
         raise _no_contingency(str(exc)) from None
     if body.state is None:
         return stored
-    check_strike_limits(rec.full_request(), body, settings)  # before it is queued (service.limits)
+    # Before it is queued (service.limits), in a thread: it converts the plan's assets.
+    await asyncio.to_thread(check_strike_limits, rec.full_request(), body, settings)
     task = StrikeTask(plan_id, rec.full_request(), rec.result, body.model_dump(mode="json"))
     # A re-solve is one OCP from a warm start: bounded like a synchronous plan.
     outcome = await manager.run_sync(task, settings.max_sync_budget_s)
@@ -92,7 +94,8 @@ async def replan(plan_id: str, body: ReplanRequestModel, settings: SettingsDep, 
     if result is None or result.get("trajectory") is None:
         message = "the plan has no trajectory to replan from"
         raise ServiceError(409, ErrorDetail(ServiceErrorCode.NO_TRAJECTORY, message, "plan_id"))
-    check_replan_limits(rec.full_request(), result, body, settings)  # before it is queued (service.limits)
+    # Before it is queued (service.limits), in a thread: it converts the plan's assets.
+    await asyncio.to_thread(check_replan_limits, rec.full_request(), result, body, settings)
     budget = body.deadline_s if body.deadline_s is not None else body.start_delay_s
     outcome = await manager.run_sync(
         ReplanTask(rec.full_request(), result, body.model_dump(mode="json")), budget

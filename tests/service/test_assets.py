@@ -335,3 +335,29 @@ def test_head_on_the_probes(tmp_path):
     with TestClient(_app(tmp_path)) as c:
         assert c.head("/healthz").status_code == 200
         assert c.head("/readyz").status_code in (200, 503)
+
+
+@pytest.mark.parametrize(("module", "path"), [("jobs", "/v1/jobs"), ("plan", "/v1/plan")])
+def test_a_submits_limits_convert_its_assets_off_the_event_loop(tmp_path, monkeypatch, module, path):
+    """The limits read and convert the request's meshes (2.5 s for a 327 680-triangle one): on the event loop
+    that held ``/healthz`` as long. They run in a worker thread, as the planner's own checks do."""
+    import importlib
+
+    route = importlib.import_module(f"kinopt.service.routers.{module}")
+    loops: list[bool] = []
+    check = route.check_limits
+
+    def spy(*args: Any) -> None:
+        try:
+            asyncio.get_running_loop()
+            loops.append(True)
+        except RuntimeError:  # no loop in this thread: a worker thread
+            loops.append(False)
+        check(*args)
+
+    monkeypatch.setattr(route, "check_limits", spy)
+    with TestClient(_app(tmp_path)) as c:
+        asset = c.post("/v1/assets", params={"filename": "lab.stl"}, content=STL).json()["id"]
+        r = c.post(path, json=_mesh_request(asset))
+        assert r.status_code in (200, 202), r.text
+    assert loops == [False]
