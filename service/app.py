@@ -13,6 +13,7 @@ already finished (or not yet, for a delete), 413 body too large, 422 bad input, 
 from __future__ import annotations
 
 import asyncio
+import importlib
 import logging
 import os
 from collections.abc import AsyncIterator, Callable
@@ -32,6 +33,10 @@ from kinopt.service.routers import assets, batches, jobs, meta, plan, plans
 from kinopt.service.routers.docs import docs_router
 from kinopt.service.settings import Settings
 from kinopt.service.store import JobStore, open_store
+
+# What reading and converting an upload or a request's mesh imports (``core.geometry.mesh.read_mesh``, the
+# mesh queries' SciPy graph routines, FCL for the planner's checks).
+ASSET_READER_MODULES = ("trimesh", "scipy.sparse.csgraph", "scipy.ndimage", "fcl")
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +72,11 @@ def create_app(
     return app
 
 
+def _import_asset_readers() -> None:
+    for name in ASSET_READER_MODULES:
+        importlib.import_module(name)
+
+
 def _lifespan(
     settings: Settings, metrics: Metrics, store: JobStore | None, executor: Executor | None
 ) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
@@ -83,6 +93,10 @@ def _lifespan(
                 settings.replica_id,
             )
         )
+        # The asset readers' libraries are imported now, not by the first upload or mesh request: importing
+        # trimesh and its SciPy modules takes about 1.5 s, much of it in C code holding the interpreter's
+        # lock, which held /healthz for 2.2 s behind an upload parsed in a worker thread.
+        await asyncio.to_thread(_import_asset_readers)
         pool = executor or _executor(settings)
         manager = JobManager(job_store, pool, settings, metrics)
         app.state.manager = manager

@@ -106,6 +106,8 @@ class JobManager:
         )  # dispatch: queue -> worker, and cancel of a running task (store threads)
         self._sync_lock = threading.Lock()  # the sync deques only; never held across a store call
         self._sync: collections.deque[_SyncTask] = collections.deque()
+        # Every synchronous task not yet answered (queued or running), by id: what an asset's delete checks.
+        self._open_sync: dict[str, Task] = {}
         self._sync_running: dict[str, _SyncTask] = {}
         self._cancel_requested: dict[str, float] = {}  # job id -> monotonic time of the request
         # job id -> its waiters, each with whether it wants every event (a stream) or only state changes
@@ -468,7 +470,7 @@ class JobManager:
         waiting = []
         for job_id in job_ids:
             try:
-                _, wait = self._cancel(job_id)
+                wait = self._cancel_only(job_id)
             except ServiceError:  # finished or deleted since the batch was read: nothing to cancel
                 continue
             if wait:
@@ -496,14 +498,23 @@ class JobManager:
 
     def _cancel(self, job_id: str) -> tuple[JobRecord, bool]:
         """(the job, whether the planner has to be waited for) (store thread)."""
+        waiting = self._cancel_only(job_id)
         rec = self.store.get(job_id)
-        if rec is None:
+        if rec is None:  # deleted since
             raise not_found(job_id)
-        if rec.state is JobState.CANCELLED:
-            return rec, False
-        if rec.state.terminal:
+        return rec, waiting
+
+    def _cancel_only(self, job_id: str) -> bool:
+        """Cancel a job; whether its planner has to be waited for (store thread). Reads the job's state only,
+        not its record (which parses its request: 0.45 s a job for a batch of 388 KB requests)."""
+        state = self.store.state(job_id)
+        if state is None:
+            raise not_found(job_id)
+        if state is JobState.CANCELLED:
+            return False
+        if state.terminal:
             raise ServiceError(
-                409, ErrorDetail(ServiceErrorCode.JOB_FINISHED, f"job {job_id} already {rec.state}")
+                409, ErrorDetail(ServiceErrorCode.JOB_FINISHED, f"job {job_id} already {state}")
             )
         t0 = time.monotonic()
         with self._lock:
@@ -512,12 +523,12 @@ class JobManager:
                 self.metrics.cancel_latency.observe(time.monotonic() - t0)
                 log.info("job cancelled while queued", extra={"job_id": job_id})
                 self._notify(job_id)
-                return self.store.get(job_id) or rec, False
+                return False
             self._cancel_requested[job_id] = t0
             if not self.executor.cancel(job_id) and self.store.request_cancel(job_id):
                 # running on another replica: it cancels with its next heartbeat; this one only waits
                 self._cancel_requested.pop(job_id, None)
-        return rec, True
+        return True
 
     async def delete_job(self, job_id: str) -> JobRecord | None:
         """Remove a finished job and its events (None). A queued or running job: the record as it is (the
@@ -576,6 +587,7 @@ class JobManager:
         )
         with self._sync_lock:
             self._sync.append(task)
+            self._open_sync[task.task_id] = work
         self.request_kick()
         timeout = budget_s + self.settings.sync_timeout_grace_s
         try:
@@ -587,8 +599,16 @@ class JobManager:
             )
             raise ServiceError(504, error) from None
         finally:
+            with self._sync_lock:
+                self._open_sync.pop(task.task_id, None)
             if not task.future.done():
                 task.future.cancel()
+
+    def open_sync_requests(self) -> list[tuple[str, dict[str, Any]]]:
+        """(task id, plan request) of every synchronous plan, replan and strike not yet answered."""
+        with self._sync_lock:
+            tasks = list(self._open_sync.items())
+        return [(tid, w.request if isinstance(w, PlanTask) else w.plan_request) for tid, w in tasks]
 
     def _abandon_sync(self, task: _SyncTask) -> None:
         """A synchronous plan's client gave up: out of the queue, or stopped (store thread: under the dispatch

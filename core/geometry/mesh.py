@@ -253,12 +253,14 @@ def read_mesh(
             f"but the file has {len(vertices)} vertices (0 - {len(vertices) - 1})",
             field="file",
         )
-    used = np.unique(faces)
-    bad = used[~np.isfinite(vertices[used]).all(axis=1)]
-    if len(bad):
+    used = np.zeros(len(vertices), dtype=bool)  # a mask, not np.unique: 0.7 s for 983 040 corners
+    used[faces.reshape(-1)] = True
+    nonfinite = np.flatnonzero(used & ~np.isfinite(vertices).all(axis=1))
+    if len(nonfinite):
+        first = int(nonfinite[0])
         raise InvalidAssetError(
-            f"{where}: vertex {int(bad[0])} is {vertices[bad[0]].tolist()}: every vertex a face uses must be "
-            f"finite ({len(bad)} are not)",
+            f"{where}: vertex {first} is {vertices[first].tolist()}: every vertex a face uses must be "
+            f"finite ({len(nonfinite)} are not)",
             field="file",
         )
     # Merge coincident vertices: STL stores every triangle's corners apart, which would make every edge look
@@ -274,9 +276,17 @@ def read_mesh(
 
 def merge_vertices(vertices: Array, faces: NDArray[Any], tol: float = 1e-9) -> tuple[Array, NDArray[Any]]:
     """Vertices closer than ``tol`` [unit of the file] merged (faces re-indexed)."""
-    key = np.round(np.asarray(vertices, dtype=float) / tol).astype(np.int64)
-    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    return np.asarray(vertices, dtype=float)[first], inverse.reshape(-1)[np.asarray(faces)]
+    v = np.asarray(vertices, dtype=float)
+    key = np.round(v / tol).astype(np.int64)
+    # Rows in lexicographic order by three stable 1-D sorts, as np.unique(axis=0) orders them; its record sort
+    # took 2 s for a 327 680-triangle STL, holding the interpreter's lock (the server's event loop with it).
+    order = np.lexsort((key[:, 2], key[:, 1], key[:, 0]))
+    ordered = key[order]
+    new = np.ones(len(ordered), dtype=bool)
+    new[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+    inverse = np.empty(len(key), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return v[order[new]], inverse[np.asarray(faces)]
 
 
 def extent_hint(extent_m: float, room_size_m: float) -> str:

@@ -99,19 +99,21 @@ async def get_asset(asset_id: str, request: Request) -> AssetModel:
 )
 async def delete_asset(asset_id: str, request: Request, manager: ManagerDep) -> Response:
     """Delete an asset (plans that reference it afterwards are refused: 422 naming ``asset_id``); 409
-    ``asset_in_use`` while a queued or running job references it (finished jobs do not hold it)."""
+    ``asset_in_use`` while a queued or running job, or a synchronous plan, replan or strike not yet answered,
+    references it (finished jobs do not hold it)."""
     store = _store(request)
     if store.get(asset_id) is None:
         raise _missing(asset_id)
     users = await manager.io(_jobs_using, manager.store, asset_id)
+    users += [tid for tid, req in manager.open_sync_requests() if _names(req, asset_id)]
     if users:
         shown = ", ".join(users[:5]) + (", ..." if len(users) > 5 else "")
         raise ServiceError(
             409,
             ErrorDetail(
                 ServiceErrorCode.ASSET_IN_USE,
-                f"asset {asset_id} is referenced by {len(users)} queued or running job(s) ({shown}): delete it "
-                "when they have finished, or cancel them first",
+                f"asset {asset_id} is referenced by {len(users)} queued or running job(s) or synchronous "
+                f"plan(s) ({shown}): delete it when they have finished, or cancel them first",
                 "asset_id",
             ),
         )

@@ -270,3 +270,19 @@ def test_the_fcl_model_of_a_mesh_is_built_once_per_process_and_priced_until_then
     assert list(hit1) == list(hit2) == [False, False, True]
     # Below the sphere (an icosphere's lowest vertex is at its radius): from the floor wall too.
     assert d2[0] == pytest.approx(min(1.234567 - 0.4 - 0.3, 0.3) - 0.1, abs=0.02)
+
+
+def test_merged_vertices_are_np_uniques_rows_in_its_order(rng):
+    """The lexsort merge gives what np.unique(axis=0) gave (same vertices in the same order, so the same
+    digests), including negative coordinates and corners within the tolerance."""
+    from kinopt.core.geometry.mesh import merge_vertices
+
+    base = rng.uniform(-2.0, 2.0, size=(200, 3))
+    corners = base[rng.integers(0, 200, size=900)] + rng.uniform(-1e-11, 1e-11, size=(900, 3))
+    faces = np.arange(900).reshape(-1, 3)
+    v, f = merge_vertices(corners, faces)
+    key = np.round(corners / 1e-9).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    np.testing.assert_array_equal(v, corners[first])
+    np.testing.assert_array_equal(f, inverse.reshape(-1)[faces])
+    assert len(v) < 300  # merged (a corner rounded across a grid line of the tolerance may stay apart)

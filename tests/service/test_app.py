@@ -325,6 +325,24 @@ def test_a_batch_is_cancelled_whole_its_finished_jobs_kept(tmp_path: Path) -> No
         assert client.post("/v1/batches/nope/cancel").status_code == 404
 
 
+def test_cancelling_a_batch_reads_no_job_request(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each job's cancel read its whole record twice, parsing its request: 0.45 s a job for a batch of 388 KB
+    requests (172 jobs: 79 s). A batch's cancel reads the jobs' states only (and the record of a job whose
+    planner it waits for)."""
+    app, executor, store = _holding_app(tmp_path, capacity=1)
+    with TestClient(app) as client:
+        r = client.post("/v1/batches", json={"base": _plan(5.0), "sweep": {"seeds": [1, 2, 3]}})
+        batch_id = r.json()["id"]
+        running = _until(lambda: next(iter(executor.running), None), "dispatched")
+        reads: list[str] = []
+        get = store.get
+        monkeypatch.setattr(store, "get", lambda job_id: reads.append(job_id) or get(job_id))
+        batch = client.post(f"/v1/batches/{batch_id}/cancel").json()
+        assert batch["finished"] and batch["counts"]["cancelled"] == 3, batch
+        assert executor.cancelled == [running]
+        assert set(reads) <= {running}  # only the job whose planner is waited for, never the queued ones
+
+
 def test_finished_jobs_past_their_retention_are_purged_at_start_up(tmp_path: Path) -> None:
     import sqlite3
 

@@ -10,6 +10,7 @@ import hashlib
 import io
 import json
 import struct
+import time
 from pathlib import Path
 from typing import Any
 
@@ -361,3 +362,51 @@ def test_a_submits_limits_convert_its_assets_off_the_event_loop(tmp_path, monkey
         r = c.post(path, json=_mesh_request(asset))
         assert r.status_code in (200, 202), r.text
     assert loops == [False]
+
+
+@pytest.mark.live
+def test_the_asset_readers_are_imported_when_the_server_starts(tmp_path):
+    """A fresh server imported trimesh on its first upload (about 1.5 s, much of it holding the interpreter's
+    lock: /healthz waited 2.2 s); it imports the readers at start-up, in a fresh interpreter as in production."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from fastapi.testclient import TestClient; from kinopt.service.app import create_app; "
+        "from kinopt.service.settings import Settings; from kinopt.service.store import SqliteJobStore; "
+        "from tests.service.fakes import AnsweringExecutor; "
+        f"db = {str(tmp_path / 'jobs.db')!r}; "
+        "before = 'trimesh' in sys.modules; "
+        "app = create_app(Settings(db_path=db, workers=1), SqliteJobStore(db), AnsweringExecutor()); "
+        "c = TestClient(app); c.__enter__(); "
+        "print(before, all(m in sys.modules for m in ('trimesh', 'fcl', 'scipy.sparse.csgraph'))); c.__exit__(None, None, None)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.stdout.split() == ["False", "True"], out.stderr[-2000:]
+
+
+def test_an_asset_a_synchronous_plan_not_yet_answered_references_is_not_deleted(tmp_path):
+    """The delete checked the stored jobs only: a ``POST /v1/plan`` waiting in the queue lost its asset (204)
+    and answered 422 ``asset_not_found`` later."""
+    import threading
+
+    s = Settings(db_path=tmp_path / "jobs.db", workers=1, sync_timeout_grace_s=0.5)
+    app = create_app(s, SqliteJobStore(tmp_path / "jobs.db"), _BusyExecutor())
+    with TestClient(app) as c:
+        asset_id = c.post("/v1/assets", params={"filename": "lab.stl"}, content=STL).json()["id"]
+        body = _mesh_request(asset_id)
+        body["options"] = {**body.get("options", {}), "budget_s": 1.0}
+        answers: list[int] = []
+        waiting = threading.Thread(target=lambda: answers.append(c.post("/v1/plan", json=body).status_code))
+        waiting.start()
+        manager = app.state.manager
+        deadline = time.monotonic() + 30.0
+        while not manager.open_sync_requests() and time.monotonic() < deadline:
+            time.sleep(0.01)  # a state to wait for: the plan in the queue
+        (task_id, _), *_ = manager.open_sync_requests()
+        r = c.delete(f"/v1/assets/{asset_id}")
+        assert r.status_code == 409 and task_id in r.json()["error"]["message"], r.text
+        waiting.join(60.0)
+        assert answers == [504]  # the busy executor never ran it; its client gave up
+        assert manager.open_sync_requests() == []
+        assert c.delete(f"/v1/assets/{asset_id}").status_code == 204
