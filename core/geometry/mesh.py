@@ -65,18 +65,24 @@ def unit_scale(units: str, scale: float, fieldname: str) -> float:
     return UNITS[units] * scale
 
 
+def edge_keys(faces: NDArray[Any]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(directed, undirected) keys (3k,) of the faces' edges ab, bc, ca (face by face within each): one int64 an
+    edge (a * n + b, n vertices: below 2^63 for any mesh within MAX_TRIANGLES), so that a 1-D sort groups them
+    (np.unique(axis=0) sorted rows as records: 5 s for 327 680 triangles, 0.1 s so)."""
+    f = np.asarray(faces, dtype=np.int64)
+    a = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    b = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    n = int(max(a.max(), b.max())) + 1
+    return a * n + b, np.minimum(a, b) * n + np.maximum(a, b)
+
+
 def _edge_check(faces: NDArray[Any]) -> tuple[bool, bool]:
     """(watertight, consistently oriented): every undirected edge in exactly two faces, and each directed
     edge once (the two faces traverse it in opposite directions)."""
-    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
-    # One int64 key an edge (a * n + b, n vertices: below 2^63 for any mesh within MAX_TRIANGLES): a 1-D
-    # sort, where np.unique(axis=0) sorted rows as records (5 s for 327 680 triangles, 0.1 s so).
-    n = int(directed.max()) + 1
-    lo, hi = np.minimum(directed[:, 0], directed[:, 1]), np.maximum(directed[:, 0], directed[:, 1])
-    _, counts = np.unique(lo * n + hi, return_counts=True)
-    watertight = bool(np.all(counts == 2))
-    _, dcounts = np.unique(directed[:, 0] * n + directed[:, 1], return_counts=True)
-    return watertight, bool(np.all(dcounts == 1))
+    directed, undirected = edge_keys(faces)
+    _, counts = np.unique(undirected, return_counts=True)
+    _, dcounts = np.unique(directed, return_counts=True)
+    return bool(np.all(counts == 2)), bool(np.all(dcounts == 1))
 
 
 @dataclass(frozen=True, eq=False)

@@ -29,7 +29,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from kinopt.core.geometry.bvh import TriangleBVH
-from kinopt.core.geometry.mesh import EXACT_BAND_M, MeshMode, MeshObstacle
+from kinopt.core.geometry.mesh import EXACT_BAND_M, MeshMode, MeshObstacle, edge_keys
 from kinopt.core.memo import Memo
 from kinopt.core.vehicle import Array
 
@@ -107,11 +107,7 @@ class MeshQuery:
         fn = cross / np.linalg.norm(cross, axis=1, keepdims=True)
         self._face_n = fn
         # Edge pseudo-normals: the sum of the two faces' normals (watertight: exactly two).
-        edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-        # One int64 key an undirected edge (as ``mesh._edge_check``): a 1-D sort, not np.unique's rows.
-        n = int(edges.max()) + 1
-        keys = np.minimum(edges[:, 0], edges[:, 1]) * n + np.maximum(edges[:, 0], edges[:, 1])
-        _, inv = np.unique(keys, return_inverse=True)
+        _, inv = np.unique(edge_keys(faces)[1], return_inverse=True)
         inv = inv.reshape(-1)
         edge_n = np.zeros((int(inv.max()) + 1, 3))
         np.add.at(edge_n, inv, np.tile(fn, (3, 1)))

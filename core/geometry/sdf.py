@@ -56,12 +56,10 @@ _FIELD_CHUNK = 1 << 15  # grid points per query batch, at most
 # The deadline is asked between batches, each sized to take about this long [s] at the last batch's cost per
 # point (at most twice the last batch). A point's cost varies 30-fold across a room (near a large mesh or far
 # from it), so the points are taken in a fixed random order of small blocks, every batch a sample of the whole
-# grid: batches
-# of 32 768 grid-ordered points next to a 327 680-triangle mesh took 1 - 3 s each, the plan's overrun.
+# grid: batches of 32 768 grid-ordered points next to a 327 680-triangle mesh took 1 - 3 s each, the plan's
+# overrun.
 _CHUNK_S = 0.05
 _MIN_CHUNK = 1 << 10
-
-
 _BLOCK = 128  # points kept together in the random order (neighbours share their BVH paths)
 
 
