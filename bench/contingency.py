@@ -5,8 +5,8 @@
 For each scene and random seed: the scene's start and goal moved by up to ``--jitter`` [m] per axis (seed 0
 as drawn; a start or goal that would come near an obstacle, a wall or the rope plane is drawn again), so that
 the seeds are different requests and the p95 sees the solver's spread; then the plain plan (mode ``none``), then the pipeline's contingency stage in the
-three modes from it (``planning.contingency``: the contingency OCP from the guide, once more from sampler seeds
-if that fails to verify). Reported per mode: success (verified: nominal and all three branches), the whole
+three modes from it (``planning.contingency``: the staged solve, then the coupled contingency OCP if that fails
+to verify, once more from sampler seeds if that fails too). Reported per mode: success (verified: nominal and all three branches), the whole
 contingency answer's time as a multiple of the plain plan's (plain + contingency stage over plain; median and
 p95 of the per-seed ratio), IPOPT iterations, arrival times per branch, the price of robustness (nominal
 arrival minus the plain duration). And a strike on the *plain* plan: the drone flies the plain plan, is struck

@@ -1,5 +1,10 @@
 """ContingencyOCP: the switched-dynamics plan for a rope plane, so that a motor lost there never strands the drone.
 
+Two ways to solve it (``ContingencyOptions.method``): staged (:meth:`ContingencyOCP.solve_staged`, the default:
+the plain plan retimed to cross at the broken bound, then each broken branch on its own from that crossing,
+kept from its warm start near its bound or solved with ``ocp.recovery``'s NLP from the crossing state), and the
+coupled NLP of all phases at once (:meth:`ContingencyOCP.solve`), described below.
+
 Phases (Hermite-Simpson collocation each, ``ocp.collocation``):
 
 - phase 0, intact dynamics, from the start to a crossing state on the rope plane (its time free);
@@ -36,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 from collections.abc import Mapping
@@ -47,7 +53,7 @@ import casadi as ca
 import numpy as np
 
 from kinopt.core.certificate import Certificate
-from kinopt.core.geometry.grid import OccupancyGrid
+from kinopt.core.geometry.grid import OccupancyGrid, straight_lower_bound
 from kinopt.core.geometry.scene import RopePlane
 from kinopt.core.geometry.sdf import DistanceField
 from kinopt.core.problem import PlanningProblem
@@ -69,7 +75,14 @@ from kinopt.ocp.obstacles import (
     obstacle_parameters,
     obstacle_parameters_size,
 )
-from kinopt.ocp.options import BranchWarmStart, ContingencyMode, ContingencyOptions, OCPOptions
+from kinopt.ocp.options import (
+    BranchWarmStart,
+    ContingencyMethod,
+    ContingencyMode,
+    ContingencyOptions,
+    OCPOptions,
+)
+from kinopt.ocp.recovery import RecoveryOCP
 from kinopt.ocp.warm_start import guide_warm_start, retimed
 
 log = logging.getLogger(__name__)
@@ -80,6 +93,13 @@ BRANCHES: tuple[tuple[str, int], ...] = (("intact", 0), ("plus", 1), ("minus", -
 # the first steps left it (the objective up 20 %) and crawled back, up to 173 iterations on the pillars past
 # the plane where 1e-3 takes 23 (docs/benchmarks.md, "Contingency benchmark").
 CONTINGENCY_MU_INIT = 1e-3
+# Retimings of the staged nominal, each aiming its crossing speed lower by what the last one's flight exceeded
+# the broken bound by (one correction is the rule: the excess is the cap's rounded corner, about a * dt).
+CROSSING_SPEED_ROUNDS = 3
+# The staged nominal's retiming step [s]: the rounded corner, and so the crossing speed given up to it, scales
+# with it (0.02 s: 8.6 mm/s, 13 ms of arrival on the open crossing; 0.005 s: 3 ms, for twice the stage's time).
+STAGED_STEP_S = 0.02
+CORNER_AIM = 0.6  # the first retiming aims this many (a * its step at the crossing) under the bound
 
 
 @dataclass(frozen=True)
@@ -116,6 +136,7 @@ class ContingencyPlan:
     build_time_s: float
     plain_duration_s: float
     price_of_robustness_s: float
+    method: ContingencyMethod = ContingencyMethod.COUPLED
 
     def branch(self, sign: int) -> Branch:
         return next(b for b in self.branches if b.sign == sign)
@@ -410,6 +431,16 @@ def _solve_nlp(
     return np.asarray(sol["x"]).reshape(-1), stats, solve_time
 
 
+def _after(traj: Trajectory, t: float, x: Array) -> Trajectory:
+    """``traj`` from time ``t`` [s] on, times from 0, its first state ``x`` (6,) (``traj``'s state there):
+    with a linear hold the controls after ``t`` are exactly ``traj``'s."""
+    later = traj.times[traj.times > t + 1e-9]
+    times = np.concatenate([[t], later])
+    states = traj.state_at(times)
+    states[0] = x
+    return Trajectory(times - t, states, traj.control_at(times), ControlHold.LINEAR, sign=traj.sign)
+
+
 class ContingencyOCP:
     """Plans the contingency for ``problem`` (which must have a rope plane with start and goal on opposite
     sides) from a plain minimum-time trajectory (verified, intact), posed by ``options`` and transcribed with
@@ -483,6 +514,149 @@ class ContingencyOCP:
             wv, stats, warm.n0, warm.nb, solve_time, 0.0 if cached else built.build_time_s, plain, verifier
         )
 
+    def solve_staged(self, plain: Trajectory, termination: Termination | None = None) -> ContingencyPlan:
+        """The staged solve (module docstring, "Staged"): the nominal is ``plain`` retimed to cross at the
+        broken bound (:meth:`_slowed_to_cross`), each broken branch is solved from that crossing on its own
+        (:meth:`_staged_branch`). Verified like the coupled plan; the caller falls back to :meth:`solve` when it
+        is not."""
+        t_begin = time.perf_counter()
+        problem, opt = self.problem, self.ocp
+        verifier = Verifier(problem, required_clearance_m=opt.clearance_margin_m)
+        # Retimed from the plain plan's own flight (10 ms steps), not from its knots: a linear interpolant of
+        # knots 0.3 s apart is off the flown yaw and pitch in turns by more than the verifier's tolerance.
+        flown_plain = verifier.fly(plain)
+        fine = Trajectory(
+            flown_plain.times, flown_plain.states, plain.control_at(flown_plain.times), ControlHold.LINEAR
+        )
+        tc0 = first_crossing_time(self.plane, flown_plain.times, flown_plain.states)
+        if tc0 is None:
+            raise ValueError("the plain trajectory does not cross the rope plane")
+        v_b, v_max, a = (
+            problem.vehicle.speed_max(1),
+            problem.vehicle.bounds.speed_max,
+            problem.vehicle.bounds.accel_max,
+        )
+        # The corner's rounding: the acceleration's central difference over a retimed step of about
+        # STAGED_STEP_S * v_max / v_b costs a flown crossing about half of that times a faster than the knots say
+        # (measured 8.6 mm/s at the defaults); aimed lower by 0.6 of it, one retiming is the rule.
+        target = v_b - CORNER_AIM * a * STAGED_STEP_S * v_max / v_b
+        for _ in range(CROSSING_SPEED_ROUNDS):
+            nominal, tc = self._slowed_to_cross(fine, tc0, target, STAGED_STEP_S)
+            nominal_cert, flown = verifier.check(nominal, t0=0.0)
+            # The crossing as flown (not the retimed knots' interpolation): the branches' re-flights then continue
+            # the nominal's own. Flown, the retimed speed dips less than the knots say (the acceleration's
+            # central difference rounds the cap's corner at the crossing by about a * dt): aim lower by that.
+            tc = first_crossing_time(self.plane, flown.times, flown.states) or tc
+            xc = np.array([np.interp(tc, flown.times, flown.states[:, i]) for i in range(6)])
+            excess = abs(float(xc[5])) - v_b
+            if excess <= 0.0:
+                break
+            target -= excess + 1e-4
+        crossings = crossing_count(self.plane, flown.states)
+        # The branches continue the nominal as flown (its 10 ms states with its controls), so that their own
+        # re-flights from the crossing state agree with their states (the retimed knots are a few mm/s off).
+        flown_nominal = Trajectory(
+            flown.times, flown.states, nominal.control_at(flown.times), ControlHold.LINEAR
+        )
+        intact = _after(flown_nominal, tc, xc)
+        intact_cert = verifier.verify(intact, start=xc, t0=tc, keep_goal_side=True)
+        branches = [Branch("intact", 0, intact, intact.duration, tc + intact.duration, intact_cert)]
+        notes, iterations, build_s = ["intact: the plain plan retimed to cross at the broken bound"], 0, 0.0
+        xb = self._broken_start(xc)
+        for name, sign in BRANCHES[1:]:
+            stop = termination is not None and termination.should_stop()
+            traj, cert, note, its, built_s = self._staged_branch(
+                flown_nominal, tc, xb, sign, verifier, termination, stop
+            )
+            branches.append(Branch(name, sign, traj, traj.duration, tc + traj.duration, cert))
+            notes.append(f"{name}: {note}")
+            iterations, build_s = iterations + its, build_s + built_s
+        reasons = []
+        if not nominal_cert.passed:
+            reasons.append(f"nominal: {nominal_cert.reason}")
+        if crossings != 1:
+            reasons.append(f"the nominal trajectory crosses the rope plane {crossings} times")
+        if excess > 0.0:
+            reasons.append(
+                f"the nominal crosses at {abs(xc[5]):.4f} m/s, above the broken bound {v_b:.4f} m/s"
+            )
+        reasons += [f"{b.name} branch: {b.certificate.reason}" for b in branches if not b.certificate.passed]
+        return ContingencyPlan(
+            mode=self.options.mode,
+            strike_probability=self.options.strike_probability,
+            crossing_time_s=tc,
+            crossing_state=tuple(float(v) for v in xc),
+            nominal=nominal,
+            nominal_certificate=nominal_cert,
+            branches=tuple(branches),
+            crossings=crossings,
+            verified=not reasons,
+            reason="; ".join(reasons),
+            solver_status="staged: " + "; ".join(notes),
+            iterations=iterations,
+            solve_time_s=time.perf_counter() - t_begin - build_s,
+            build_time_s=build_s,
+            plain_duration_s=plain.duration,
+            price_of_robustness_s=tc + intact.duration - plain.duration,
+            method=ContingencyMethod.STAGED,
+        )
+
+    def _staged_branch(
+        self,
+        nominal: Trajectory,
+        tc: float,
+        xb: Array,
+        sign: int,
+        verifier: Verifier,
+        termination: Termination | None,
+        stop: bool,
+    ) -> tuple[Trajectory, Certificate, str, int, float]:
+        """The broken branch of ``sign`` from the crossing state ``xb`` (6,) at scene time ``tc`` [s]: its warm
+        start (``nominal``'s path after the crossing at the broken bound, :meth:`_slowed_remainder`) when that
+        verifies within ``branch_skip_gap`` of the straight-line bound from ``xb``, else the broken-motor NLP
+        from ``xb`` (``ocp.recovery``, warm-started from it; the faster verified of the two). ``stop``: no NLP
+        (out of time). Returns the branch, its certificate, a note for ``solver_status``, the NLP's iterations
+        and its build time [s]."""
+        problem, opt = self.problem, self.ocp
+        vehicle = problem.vehicle
+        # Capped a hair under the bound (the NLPs' round-off back-off): reached while accelerating, the cap's
+        # corner is flown a few um/s over it.
+        warm = self._slowed_remainder(nominal, tc, sign, opt.bound_backoff)
+        states = warm.states.copy()
+        states[0] = xb
+        warm = dataclasses.replace(warm, states=states)
+        warm_cert = verifier.verify(warm, start=xb, t0=tc, keep_goal_side=True)
+        slow = dataclasses.replace(
+            vehicle, bounds=dataclasses.replace(vehicle.bounds, speed_max=vehicle.speed_max(sign))
+        )
+        bound = straight_lower_bound(dataclasses.replace(problem.starting_at(xb), vehicle=slow)).time_s
+        gap = warm.duration / bound - 1.0 if bound > 0.0 else math.inf
+        if warm_cert.passed and gap <= self.options.branch_skip_gap:
+            return warm, warm_cert, f"warm start kept ({100 * gap:.1f} % above its bound)", 0, 0.0
+        if stop:
+            return warm, warm_cert, "warm start (no time left for its NLP)", 0, 0.0
+        sub = problem.starting_at(xb)
+        if problem.scene.moving:
+            sub = dataclasses.replace(sub, scene=problem.scene.shifted(tc))
+        rocp = RecoveryOCP(sub, sign, opt, opt.clearance_margin_m)
+        brake = rocp.brake_warm_start()
+        t = np.linspace(min(brake.duration, 0.9 * warm.duration), warm.duration, max(len(warm.times), 8))
+        states = warm.state_at(t)
+        states[0] = brake.states[-1]
+        rest = Trajectory(t - t[0], states, warm.control_at(t), ControlHold.LINEAR, sign=sign)
+        res = rocp.solve(brake, rest, termination)
+        cert = verifier.verify(res.trajectory, start=xb, t0=tc, keep_goal_side=True)
+        note = f"NLP {res.solver_status}, {res.iterations} iterations"
+        if not warm_cert.passed:
+            note += f" (its warm start: {warm_cert.reason})"
+        elif gap > self.options.branch_skip_gap:
+            note += f" (its warm start {100 * gap:.1f} % above its bound)"
+        if cert.passed and (not warm_cert.passed or res.trajectory.duration < warm.duration):
+            return res.trajectory, cert, note, res.iterations, res.build_time_s
+        if warm_cert.passed:
+            return warm, warm_cert, f"warm start kept ({note}, not faster)", res.iterations, res.build_time_s
+        return res.trajectory, cert, note, res.iterations, res.build_time_s
+
     def _warm_start(
         self, plain: Trajectory, verifier: Verifier, branch_warm_starts: Mapping[int, Trajectory]
     ) -> _WarmStart:
@@ -545,35 +719,40 @@ class ContingencyOCP:
             path = np.stack([xc[:3], problem.goal.center_array])
         return guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
 
-    def _slowed_to_cross(self, plain: Trajectory, tc: float) -> tuple[Trajectory, float]:
+    def _slowed_to_cross(
+        self, plain: Trajectory, tc: float, v_cross: float | None = None, step_s: float = 0.02
+    ) -> tuple[Trajectory, float]:
         """``plain`` along its own path, no faster than the broken bound at its crossing (time ``tc`` [s]) and
         than braking to it and accelerating from it at ``accel_max`` allow (``ocp.warm_start.retimed``), and
         its crossing time [s]. The plain plan crosses at up to ``v_max``, which the NLP's crossing bound
         forbids: split as it is, its warm start starts infeasible at the crossing (by ``(1 - kappa) v_max``;
-        slowed, by the NLP's 0.1 % round-off back-off)."""
+        slowed, by the NLP's 0.1 % round-off back-off). ``v_cross``: the crossing speed aimed at [m/s] (default
+        the broken bound); ``step_s``: the retiming's sample step [s]."""
         vehicle = self.problem.vehicle
         # At the broken bound itself: the NLP's is backed off from it by 0.1 % (round-off), and a warm start a hair
         # under it was measured no better (the iterations within 2 %).
-        v_b, a = vehicle.speed_max(1), vehicle.bounds.accel_max
+        v_b, a = vehicle.speed_max(1) if v_cross is None else v_cross, vehicle.bounds.accel_max
 
         def cap(t: Array, s: Array) -> Array:
             return np.sqrt(v_b**2 + 2.0 * a * np.abs(s - float(np.interp(tc, t, s))))
 
-        nominal = retimed(plain, cap)
+        nominal = retimed(plain, cap, step_s)
         crossing = first_crossing_time(self.plane, nominal.times, nominal.states)
         if crossing is None:  # not seen on the slowed knots: the plain plan as it is, on its own clock
             return plain, tc
         return nominal, crossing
 
-    def _slowed_remainder(self, nominal: Trajectory, tc: float, sign: int) -> Trajectory:
+    def _slowed_remainder(
+        self, nominal: Trajectory, tc: float, sign: int, backoff: float = 0.0
+    ) -> Trajectory:
         """The broken branch of ``sign``'s warm start: ``nominal`` after its crossing (time ``tc`` [s]) flown at
         most at the broken bound, its turn rate less the yaw drift. A time-scaling of a flyable path: where the
         slowed turn rate leaves room for the drift it is dynamically consistent under the broken dynamics, which
         no taut path is (with the default bounds a turn flown at v_max and slowed to kappa v_max always does:
         ``kappa * omega_max <= omega_max - eps_psi``; a tight turn already slower than that may not, and its
-        turn rate is clipped to the bound)."""
+        turn rate is clipped to the bound). ``backoff``: the speed cap's fraction under the broken bound."""
         vehicle = self.problem.vehicle
-        v_b = vehicle.speed_max(1)
+        v_b = vehicle.speed_max(1) * (1.0 - backoff)
         ts = np.linspace(tc, nominal.duration, max(int(np.ceil((nominal.duration - tc) / 0.02)), 4) + 1)
         rest = Trajectory(ts - tc, nominal.state_at(ts), nominal.control_at(ts), ControlHold.LINEAR)
         slow = retimed(rest, lambda t, _s: np.full_like(t, v_b))

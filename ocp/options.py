@@ -100,6 +100,16 @@ class BranchWarmStart(StrEnum):
     SAMPLER = "sampler"
 
 
+class ContingencyMethod(StrEnum):
+    """How the contingency plan is solved (``ocp.contingency``): ``staged``, the plain plan retimed to cross at
+    the broken bound and each broken branch from that crossing on its own (its verified warm start kept when
+    within ``branch_skip_gap`` of its bound, else a broken-motor NLP from the crossing state), the coupled NLP
+    when that does not verify; ``coupled``, the one NLP of all phases at once."""
+
+    STAGED = "staged"
+    COUPLED = "coupled"
+
+
 class ContingencyMode(StrEnum):
     """The contingency plan's objective: ``none``, no contingency plan; ``nominal``, the intact arrival with the
     broken branches only required to reach the goal; ``worst_case``, the latest arrival of the three branches;
@@ -131,6 +141,9 @@ class ContingencyOptions:
     branch_warm_start: the broken branches' warm start (``plain`` and ``guide``: retried from ``sampler``
         seeds on failure)
     sampler_budget_s: budget of each broken branch's sampler seed [s]
+    method: ``staged`` (default) or ``coupled`` (:class:`ContingencyMethod`)
+    branch_skip_gap: in the staged solve, a broken branch's verified warm start within this fraction of its
+        straight-line bound is kept without an NLP (the same 2 % as the plan's ``seed_skip_gap``)
     """
 
     mode: ContingencyMode = ContingencyMode.NONE
@@ -138,9 +151,14 @@ class ContingencyOptions:
     broken_weight: float = 0.1
     branch_warm_start: BranchWarmStart = BranchWarmStart.PLAIN
     sampler_budget_s: float = 3.0
+    method: ContingencyMethod = ContingencyMethod.STAGED
+    branch_skip_gap: float = 0.02
 
     def __post_init__(self) -> None:  # raises ValueError for an unknown name
         object.__setattr__(self, "mode", ContingencyMode(self.mode))
+        object.__setattr__(self, "method", ContingencyMethod(self.method))
+        if not self.branch_skip_gap >= 0.0:
+            raise ValueError("branch_skip_gap must be at least 0")
         object.__setattr__(self, "branch_warm_start", BranchWarmStart(self.branch_warm_start))
 
     def weights(self) -> tuple[float, float, float, float, float]:

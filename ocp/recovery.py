@@ -40,7 +40,7 @@ from kinopt.core.vehicle import Array, Body
 from kinopt.core.verify import gap_allowance_m
 from kinopt.ocp.bounds import _body_speed, problem_data
 from kinopt.ocp.cache import cached_nlp
-from kinopt.ocp.collocation import hermite_simpson_phase
+from kinopt.ocp.collocation import hermite_simpson_phase, lifted_midpoints, lifts_midpoints
 from kinopt.ocp.field import field_parameters, field_symbols, scene_field
 from kinopt.ocp.min_time import IterationCallback, ipopt_solver
 from kinopt.ocp.nlp_size import NLPShape
@@ -70,6 +70,11 @@ class _Key:
     tol: float
     moving: MovingShape = MovingShape()
     field: str = ""  # digest of the meshes' and clouds' distance field (ocp.field), "" without
+
+    @property
+    def lifted(self) -> bool:
+        """Whether the NLP lifts its midpoint positions (``ocp.collocation.lifts_midpoints``)."""
+        return lifts_midpoints(self.counts, bool(self.field))
 
 
 @dataclass
@@ -137,7 +142,13 @@ def _build(key: _Key) -> _Built:
     XD, UD = ca.SX.sym("XD", 6, nd + 1), ca.SX.sym("UD", 3, nd + 1)
     XRr, URr = ca.SX.sym("XR", 6, nr), ca.SX.sym("UR", 3, nr)
     XR, UR = ca.horzcat(XD[:, nd], XRr), ca.horzcat(UD[:, nd], URr)
-    w = ca.vertcat(Td, ca.vec(XD), ca.vec(UD), Tr, ca.vec(XRr), ca.vec(URr))
+    # The midpoint positions as variables of their own after the knots (as in ocp.contingency: each midpoint's
+    # clearance and plane rows then read three variables, not both knots and the duration; the Hessian of a
+    # wall's rows was 0.67 ms an evaluation without), not without static obstacles or a field.
+    mids = (ca.SX.sym("Pm_d", 3, nd), ca.SX.sym("Pm_r", 3, nr)) if key.lifted else (None, None)
+    w = ca.vertcat(
+        Td, ca.vec(XD), ca.vec(UD), Tr, ca.vec(XRr), ca.vec(URr), *(ca.vec(m) for m in mids if m is not None)
+    )
 
     g: list[Any] = []
     lo: list[float] = []
@@ -152,9 +163,9 @@ def _build(key: _Key) -> _Built:
         tags.extend([tag] * m)
 
     reg = 0
-    for name, X, U, T, tau, mov, t_off in (
-        ("d", XD, UD, Td, tau_d, mov_d, 0.0),
-        ("r", XR, UR, Tr, tau_r, mov_r, Td),
+    for name, X, U, T, tau, mov, t_off, p_mid in (
+        ("d", XD, UD, Td, tau_d, mov_d, 0.0, mids[0]),
+        ("r", XR, UR, Tr, tau_r, mov_r, Td, mids[1]),
     ):
         ph = hermite_simpson_phase(
             X,
@@ -172,9 +183,12 @@ def _build(key: _Key) -> _Built:
             t_off,
             field_fn,
             field_extra,
+            p_mid=p_mid,
         )
         n = int(ph.x_mid.shape[1])
         add(ph.defects, 0.0, 0.0)
+        if ph.mid_defects is not None:
+            add(ph.mid_defects, 0.0, 0.0)
         add(ph.g_mid[: 2 * n], 0.0, 0.0, "theta")
         add(ph.g_mid[2 * n :], 0.0, 0.0, f"speed_{name}")
         for blk in ph.g_obs:
@@ -316,6 +330,19 @@ class RecoveryOCP:
                 r_data.warm_u[1:].ravel(),
             ]
         )
+        if key.lifted:
+            bias = vehicle.yaw_bias(s)
+            r_lo, r_hi = r_data.x_lo.copy(), r_data.x_hi.copy()
+            r_lo[0], r_hi[0] = xd_lo[nd], xd_hi[nd]
+            mid_d = lifted_midpoints(
+                xd_lo, xd_hi, d_data.warm_x, d_data.warm_u, np.full(nd, brake.duration / nd), bias
+            )
+            mid_r = lifted_midpoints(
+                r_lo, r_hi, r_data.warm_x, r_data.warm_u, np.full(nr, rest.duration / nr), bias
+            )
+            lbx = np.concatenate([lbx, mid_d[0], mid_r[0]])
+            ubx = np.concatenate([ubx, mid_d[1], mid_r[1]])
+            w0 = np.concatenate([w0, mid_d[2], mid_r[2]])
         w0 = np.clip(w0, lbx, ubx)
         assert lbx.shape == (built.n_w,)
         lbg, ubg = built.lbg.copy(), built.ubg.copy()

@@ -1,7 +1,9 @@
 """The contingency stage: the switched-dynamics plan (``ocp.contingency``) warm-started from the plain plan.
 
 Within what is left of the plan's budget: when start and goal lie on the same side of the rope plane there is
-nothing to guard (if the plain plan never crosses it; one that does is refused). Otherwise the contingency OCP
+nothing to guard (if the plain plan never crosses it; one that does is refused). Otherwise, with ``method =
+staged`` (the default), the staged solve first (``ContingencyOCP.solve_staged``: the plain plan retimed to cross
+at the broken bound, each broken branch from that crossing); when it does not verify, the coupled contingency OCP
 runs with the plan's OCP options; its broken branches start from the plain plan's path slowed to the broken
 bound (``branch_warm_start = plain``, the default) or from the guide (``guide``), and when that plan fails to
 verify, once more from sampler seeds: RRT seeds grown from the crossing state under
@@ -27,7 +29,7 @@ from kinopt.core.trajectory import Trajectory
 from kinopt.core.vehicle import Array
 from kinopt.core.verify import Verifier
 from kinopt.ocp.contingency import ContingencyOCP, ContingencyPlan, crossing_count
-from kinopt.ocp.options import BranchWarmStart
+from kinopt.ocp.options import BranchWarmStart, ContingencyMethod
 from kinopt.planning.options import PlanOptions
 from kinopt.planning.records import ContingencyCase, ContingencyRecord
 
@@ -74,17 +76,25 @@ def sampler_seeds(ocp: ContingencyOCP, plain: Trajectory, seed: int) -> dict[int
 def _solve(
     ocp: ContingencyOCP, plain: Trajectory, termination: Termination, options: PlanOptions
 ) -> tuple[ContingencyPlan, int]:
-    """The contingency plan and the number of solves: from the configured branch warm start, then (``plain``
-    or ``guide``, when that plan failed and time is left) from sampler seeds."""
+    """The contingency plan and the number of solves: the staged solve (``method = staged``), then, when that
+    does not verify and time is left, the coupled NLP from the configured branch warm start, then (``plain`` or
+    ``guide``, when that plan failed and time is left) from sampler seeds."""
+    staged = 0
+    if ocp.options.method is ContingencyMethod.STAGED:
+        cplan = ocp.solve_staged(plain, termination)
+        if cplan.verified or termination.should_stop():
+            return cplan, 1
+        log.info("staged contingency failed (%s); solving the coupled NLP", cplan.reason)
+        staged = 1
     first = ocp.options.branch_warm_start
     given = sampler_seeds(ocp, plain, options.seed) if first is BranchWarmStart.SAMPLER else None
     cplan = ocp.solve(plain, termination, branch_warm_starts=given)
     if cplan.verified or first is BranchWarmStart.SAMPLER or termination.should_stop():
-        return cplan, 1
+        return cplan, staged + 1
     # Second try: warm-start the broken branches from sampler seeds flown with the broken dynamics.
     log.info("contingency from the %s failed (%s); retrying from sampler seeds", first, cplan.reason)
     seeds = sampler_seeds(ocp, plain, options.seed)
-    return ocp.solve(plain, termination, branch_warm_starts=seeds), 2
+    return ocp.solve(plain, termination, branch_warm_starts=seeds), staged + 2
 
 
 def contingency_stage(

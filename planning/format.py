@@ -40,7 +40,7 @@ from kinopt.core.problem import GoalRegion, Objective, PlanningProblem
 from kinopt.core.status import PlanStatus
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import CONTROL_NAMES, STATE_NAMES, Body, Bounds, BrokenMotor, Vehicle
-from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions, OCPSolver
+from kinopt.ocp.options import ContingencyMethod, ContingencyMode, ContingencyOptions, OCPOptions, OCPSolver
 from kinopt.planning.options import PlannerKind, PlanOptions
 from kinopt.planning.result import OCPStage, SeedStage, StageTiming
 
@@ -492,6 +492,11 @@ class OptionsModel(_Model):
     ocp_solver: OCPSolver = OCPSolver.IPOPT
     contingency: ContingencyMode = ContingencyMode.NONE
     strike_probability: Annotated[float, Strict(), Field(ge=0, le=1)] = 0.1
+    contingency_method: ContingencyMethod = Field(
+        default=ContingencyMethod.STAGED,
+        description="staged: the plain plan retimed to cross at the broken bound and each broken branch from "
+        "there (the coupled NLP when that does not verify); coupled: one NLP of all phases",
+    )
     escape: Bool | None = Field(
         default=None,
         description="compute a safe escape motion alongside the search, returned with status escape when no "
@@ -595,6 +600,9 @@ class ContingencyModel(_Answer):
     branches: list[BranchModel]
     plain_duration_s: float
     price_of_robustness_s: float
+    method: ContingencyMethod = Field(
+        default=ContingencyMethod.COUPLED, description="how it was solved: staged or coupled"
+    )
     solver_status: str
     iterations: int
     solve_time_s: float
@@ -864,7 +872,7 @@ def to_options(model: OptionsModel) -> PlanOptions:
         refine=o.refine,
         rrt=RRTOptions(),
         ocp=ocp,
-        contingency=ContingencyOptions(o.contingency, o.strike_probability),
+        contingency=ContingencyOptions(o.contingency, o.strike_probability, method=o.contingency_method),
         escape=o.escape,
         escape_horizon_s=o.escape_horizon_s,
         escape_hold_s=o.escape_hold_s,
@@ -889,6 +897,7 @@ def options_model(options: PlanOptions) -> OptionsModel:
         ocp_solver=options.ocp.solver,
         contingency=options.contingency.mode,
         strike_probability=options.contingency.strike_probability,
+        contingency_method=options.contingency.method,
         escape=options.escape,
         escape_horizon_s=options.escape_horizon_s,
         escape_hold_s=options.escape_hold_s,
@@ -1028,6 +1037,7 @@ def contingency_model(plan: ContingencyPlan | None) -> ContingencyModel | None:
         ],
         plain_duration_s=plan.plain_duration_s,
         price_of_robustness_s=plan.price_of_robustness_s,
+        method=plan.method,
         solver_status=plan.solver_status,
         iterations=plan.iterations,
         solve_time_s=plan.solve_time_s,

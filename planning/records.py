@@ -129,8 +129,9 @@ class ContingencyCase(StrEnum):
 
 @dataclass(frozen=True, eq=False)
 class ContingencyRecord:
-    """The contingency stage: its case, the (last) contingency plan solved, how many solves (2: retried from
-    sampler seeds), and whether the cancel flag was up when it ended."""
+    """The contingency stage: its case, the (last) contingency plan solved, how many solves (the staged one, the
+    coupled NLP after it, the coupled NLP's retry from sampler seeds), and whether the cancel flag was up when it
+    ended."""
 
     case: ContingencyCase
     plan: ContingencyPlan | None = None

@@ -58,7 +58,7 @@ def _summary(resp: dict) -> str:
     if cont:
         xc = cont["crossing_state"]
         lines.append(
-            f"contingency   {cont['mode']}: {'verified' if cont['verified'] else 'NOT verified'}, crossing at "
+            f"contingency   {cont['mode']} ({cont.get('method', 'coupled')}): {'verified' if cont['verified'] else 'NOT verified'}, crossing at "
             f"t = {cont['crossing_time_s']:.2f} s, ({xc[0]:.2f}, {xc[1]:.2f}, {xc[2]:.2f}) m, {xc[5]:.2f} m/s; "
             f"price of robustness {cont['price_of_robustness_s']:+.2f} s against the plain {cont['plain_duration_s']:.2f} s"
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -12,14 +13,21 @@ from kinopt.core.problem import GoalRegion, PlanningProblem
 from kinopt.core.status import PlanStatus
 from kinopt.core.vehicle import BrokenMotor, Vehicle
 from kinopt.core.verify import Verifier
+from kinopt.ocp import contingency
 from kinopt.ocp.contingency import (
     ContingencyOCP,
     ContingencyPlan,
     crossing_count,
     first_crossing_time,
 )
-from kinopt.ocp.options import BranchWarmStart, ContingencyMode, ContingencyOptions, OCPOptions
-from kinopt.planning.contingency import sampler_seeds
+from kinopt.ocp.options import (
+    BranchWarmStart,
+    ContingencyMethod,
+    ContingencyMode,
+    ContingencyOptions,
+    OCPOptions,
+)
+from kinopt.planning.contingency import contingency_stage, sampler_seeds
 from kinopt.planning.options import PlanOptions
 from kinopt.planning.pipeline import plan
 from kinopt.planning.recovery import recover
@@ -303,3 +311,119 @@ def test_the_contingency_nlps_midpoints_are_lifted_onto_each_phases_interpolant(
     np.testing.assert_allclose(g[rows] - g0[rows], np.tile([0.1, -0.2, 0.0], intervals), atol=1e-12)
     unlifted, _ = contingency._get(dataclasses.replace(key, counts=(0, 0, 0)))
     assert len(unlifted.midpoint_rows) == 0 and unlifted.n_w == built.n_w - 3 * intervals
+
+
+# --- The staged solve (ContingencyMethod.STAGED, the default) ---------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def staged(plain) -> ContingencyPlan:
+    pb, traj = plain
+    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions()).solve_staged(traj)
+    assert c.verified, c.reason
+    return c
+
+
+def test_the_staged_nominal_pays_the_closed_form_price_of_crossing_at_the_broken_bound(plain, staged):
+    """On the straight line the plain plan cruises at v_max through the plane; braking to kappa v_max before it
+    and accelerating after it at a costs (V - v)^2 / (a V) = 0.4^2 / 0.5 = 0.32 s, and nothing else changes."""
+    pb, traj = plain
+    V, v, a = pb.vehicle.bounds.speed_max, pb.vehicle.speed_max(1), pb.vehicle.bounds.accel_max
+    assert staged.method is ContingencyMethod.STAGED
+    # Plus the retiming's rounded corner: it aims 6 mm/s under the bound so that the flight does not exceed it
+    # (about 15 ms).
+    price = (V - v) ** 2 / (a * V)
+    assert price <= staged.price_of_robustness_s <= price + 0.02
+    assert staged.nominal.duration == pytest.approx(traj.duration + staged.price_of_robustness_s, abs=1e-9)
+    # It crosses once, on the plane, at the broken bound as flown (not above it, and not needlessly below).
+    xc = np.asarray(staged.crossing_state)
+    assert staged.crossings == 1
+    assert abs(pb.scene.rope_plane.side(xc)) < 1e-6
+    assert v - 0.01 <= abs(xc[5]) <= v
+    flown = Verifier(pb).fly(staged.nominal)
+    np.testing.assert_allclose(
+        [np.interp(staged.crossing_time_s, flown.times, flown.states[:, i]) for i in range(6)], xc, atol=1e-9
+    )
+    for b in staged.branches:
+        np.testing.assert_array_equal(b.trajectory.states[0], xc)
+        assert b.certificate.passed, b.certificate.reason
+
+
+def test_the_staged_broken_branches_keep_their_warm_start_near_the_straight_bound(plain, staged):
+    """The open scene: each broken branch is the nominal's path after the crossing at 0.6 m/s, within 2 % of the
+    straight-line bound from the crossing state, so no NLP runs; both arrive at the same time (the drift is
+    cancelled by the yaw rate, on either sign)."""
+    pb, _ = plain
+    assert staged.iterations == 0
+    assert "warm start kept" in staged.solver_status
+    xc = np.asarray(staged.crossing_state)
+    length = float(np.linalg.norm(pb.goal.center_array - xc[:3])) - pb.goal.radius
+    for sign in (1, -1):
+        b = staged.branch(sign)
+        assert b.duration_s == pytest.approx(length / 0.6, rel=0.02)
+        assert b.duration_s >= length / 0.6 - 1e-9
+    assert staged.branch(1).arrival_s == pytest.approx(staged.branch(-1).arrival_s, abs=1e-9)
+
+
+def test_the_staged_plan_is_no_later_than_the_coupled_nlp(plain, staged, nominal):
+    """The staged nominal brakes exactly at the acceleration bound along the plain path; the coupled NLP's 20
+    intervals a phase cannot, and it also weighs the broken branches: it arrives later (0.09 s here)."""
+    assert nominal.method is ContingencyMethod.COUPLED
+    assert staged.nominal.duration < nominal.nominal.duration - 0.05
+    for sign in (1, -1):
+        assert staged.branch(sign).arrival_s <= nominal.branch(sign).arrival_s + 1e-3
+
+
+def test_a_staged_branch_whose_warm_start_is_not_close_enough_is_solved_from_the_crossing(plain, staged):
+    """With no gap allowed the branch NLPs run (``ocp.recovery`` from the crossing state) and keep the faster
+    verified of NLP and warm start."""
+    pb, traj = plain
+    opts = ContingencyOptions(ContingencyMode.NOMINAL, branch_skip_gap=0.0)
+    c = ContingencyOCP(pb, opts, OCPOptions()).solve_staged(traj)
+    assert c.verified, c.reason
+    assert c.iterations > 0 and c.solver_status.count("NLP") == 2
+    for sign in (1, -1):
+        assert c.branch(sign).duration_s <= staged.branch(sign).duration_s + 1e-9
+        assert c.branch(sign).duration_s == pytest.approx(staged.branch(sign).duration_s, rel=0.02)
+    np.testing.assert_array_equal(c.crossing_state, staged.crossing_state)
+
+
+def test_a_staged_nominal_flown_above_the_broken_bound_is_not_verified(plain, monkeypatch):
+    """One retiming aimed at the bound itself crosses 8.6 mm/s above it as flown (the rounded corner of the
+    speed cap): the plan says so and is not verified; corrected by what they exceeded, later ones are."""
+    pb, traj = plain
+    monkeypatch.setattr(contingency, "CORNER_AIM", 0.0)
+    monkeypatch.setattr(contingency, "CROSSING_SPEED_ROUNDS", 1)
+    ocp = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions())
+    c = ocp.solve_staged(traj)
+    assert not c.verified
+    assert "above the broken bound" in c.reason
+    assert 0.6 < c.crossing_state[5] < 0.61
+    monkeypatch.setattr(contingency, "CROSSING_SPEED_ROUNDS", 3)
+    c = ocp.solve_staged(traj)
+    assert c.verified, c.reason
+    assert 0.599 < c.crossing_state[5] <= 0.6
+
+
+def test_the_stage_falls_back_to_the_coupled_nlp_when_the_staged_plan_fails(plain, monkeypatch):
+    pb, traj = plain
+    monkeypatch.setattr(contingency, "CORNER_AIM", 0.0)  # the staged plan fails, as above
+    monkeypatch.setattr(contingency, "CROSSING_SPEED_ROUNDS", 1)
+    opts = PlanOptions(seed=0, budget_s=30, contingency=ContingencyOptions(ContingencyMode.NOMINAL))
+    rec = contingency_stage(pb, opts, traj, time.perf_counter(), None, None)
+    assert rec.plan is not None and rec.plan.verified, rec.plan
+    assert rec.plan.method is ContingencyMethod.COUPLED and rec.attempts == 2
+    # Asked for the coupled NLP, the stage solves it once.
+    coupled = dataclasses.replace(opts, contingency=ContingencyOptions("nominal", method="coupled"))
+    rec = contingency_stage(pb, coupled, traj, time.perf_counter(), None, None)
+    assert rec.plan is not None and rec.plan.method is ContingencyMethod.COUPLED and rec.attempts == 1
+
+
+def test_the_staged_plan_is_the_same_in_every_mode(plain, staged):
+    """Along the plain path, crossing at the broken bound is what every mode's objective wants (the nominal
+    brakes least, the broken branches start fastest), and each branch is minimum-time from there."""
+    pb, traj = plain
+    for mode in (ContingencyMode.WORST_CASE, ContingencyMode.EXPECTED):
+        c = ContingencyOCP(pb, ContingencyOptions(mode, 0.2), OCPOptions()).solve_staged(traj)
+        assert c.mode is mode and c.verified
+        assert [b.arrival_s for b in c.branches] == [b.arrival_s for b in staged.branches]

@@ -14,7 +14,7 @@ from kinopt.core.verify import Verifier
 from kinopt.ocp import contingency
 from kinopt.ocp.contingency import ContingencyOCP, ContingencyPlan
 from kinopt.ocp.obstacles import MovingShape, moving_shape
-from kinopt.ocp.options import ContingencyMode, ContingencyOptions, OCPOptions
+from kinopt.ocp.options import ContingencyMethod, ContingencyMode, ContingencyOptions, OCPOptions
 from kinopt.planning.options import PlanOptions
 from kinopt.planning.pipeline import plan
 from kinopt.planning.recovery import recover
@@ -55,12 +55,13 @@ def rope_problem(moving: tuple[MovingObstacle, ...] = ()) -> PlanningProblem:
     return PlanningProblem(scene, (1.0, 3.0, 1.5, 0, 0, 0), GoalRegion((9.0, 3.0, 1.5), 0.3), Vehicle())
 
 
-def _plan(pb: PlanningProblem) -> PlanResult:
+def _plan(pb: PlanningProblem, method: ContingencyMethod = ContingencyMethod.COUPLED) -> PlanResult:
+    """The plan with the coupled NLP (what the recorded numbers below are of), or ``method``."""
     opts = PlanOptions(
         seed=0,
         budget_s=30,
         seed_budget_after_ocp_s=0.5,
-        contingency=ContingencyOptions(ContingencyMode.NOMINAL),
+        contingency=ContingencyOptions(ContingencyMode.NOMINAL, method=method),
     )
     return plan(pb, opts)
 
@@ -167,3 +168,24 @@ def test_a_resolve_after_a_strike_is_posed_at_the_strike_time(moving_pb, moving_
     rec, cert = results["static"]
     assert rec.certificate.passed  # in its own (ball-free) scene
     assert not cert.collision_free and cert.min_clearance_m < -0.3
+
+
+def test_the_staged_plan_waits_for_the_ball_in_its_broken_branches(moving_pb):
+    """The staged solve among the ball: the retimed nominal passes it 2 m off; the broken branches' warm starts
+    (the nominal's path at 0.6 m/s) would meet it at t ~ 9.4 s, so each branch's NLP runs from the crossing, on
+    the scene's clock from the crossing time, and waits for it."""
+    res = _plan(moving_pb, ContingencyMethod.STAGED)
+    assert res.status is PlanStatus.OPTIMAL and res.contingency is not None, res.reason
+    c = res.contingency
+    assert c.method is ContingencyMethod.STAGED and c.verified, c.reason
+    verifier = Verifier(moving_pb)
+    xc = np.asarray(c.crossing_state)
+    assert verifier.verify(c.nominal, t0=0.0).passed
+    for sign in (1, -1):
+        b = c.branch(sign)
+        cert = verifier.verify(b.trajectory, start=xc, t0=c.crossing_time_s)
+        assert cert.passed, cert.reason
+        assert 0.01 <= cert.min_clearance_m < 0.1  # just clear of the ball, by the margin and the allowances
+        assert "NLP" in c.solver_status
+        # Later than the ball-free branch at the broken bound (about 6.2 s from the crossing), as it waits.
+        assert b.duration_s > STATIC[ContingencyMode.NOMINAL][1][1] + 0.2
