@@ -658,3 +658,14 @@ def test_stored_events_wake_event_streams_but_not_long_polls(tmp_path: Path) -> 
 
         assert client.portal is not None
         assert client.portal.call(check) == (False, True, True)
+
+
+@pytest.mark.parametrize("method", ["fast", "", 1, None])
+def test_an_unknown_contingency_method_is_a_422_naming_it(tmp_path: Path, method: object) -> None:
+    app, _ = _app(tmp_path, "method")
+    body = _plan(4.0)
+    body["options"]["contingency_method"] = method
+    with TestClient(app) as client:
+        r = client.post("/v1/plan", json=body)
+        assert r.status_code == 422, r.text
+        assert r.json()["error"]["field"] == "options.contingency_method", r.text

@@ -41,6 +41,22 @@ def _metric(url: str, name: str) -> float:
     return sum(float(line.split()[-1]) for line in lines if line.startswith(name))
 
 
+def test_the_rope_plan_says_how_its_contingency_was_solved(live: LiveServer, rope_job: JobModel) -> None:
+    """The example's request leaves ``contingency_method`` at its default: the staged solve answers, verified,
+    and the answer says so; asked for the coupled NLP, the server solves that."""
+    c = rope_job.result.contingency if rope_job.result else None
+    assert c is not None and c.verified and c.method == "staged", c
+    assert c.solver_status.startswith("staged: ")
+    raw = json.loads(ROPE.read_text())
+    raw["options"].update(budget_s=60.0, contingency_method="coupled")
+    with KinoptClient(live.url) as kc:
+        job = kc.wait(kc.submit(raw).id, timeout_s=180)
+    assert job.result is not None and job.result.contingency is not None
+    assert job.result.contingency.method == "coupled" and job.result.contingency.verified
+    # The staged plan arrives no later on the intact branch (it brakes exactly at accel_max).
+    assert c.branches[0].arrival_s <= job.result.contingency.branches[0].arrival_s + 1e-6
+
+
 def test_strike_returns_the_matching_branch_or_resolves(live: LiveServer, rope_job: JobModel) -> None:
     job = rope_job
     assert job.result is not None and job.result.contingency is not None
