@@ -141,6 +141,17 @@ class ContingencyPlan:
     def branch(self, sign: int) -> Branch:
         return next(b for b in self.branches if b.sign == sign)
 
+    def objective_s(self) -> float:
+        """The mode's objective [s] from the arrivals, without the NLP's tie-break weights: ``nominal`` the
+        intact arrival, ``worst_case`` the latest, ``expected`` ``(1 - p) T_intact + p/2 (T_plus + T_minus)``."""
+        intact, plus, minus = (self.branch(s).arrival_s for s in (0, 1, -1))
+        if self.mode is ContingencyMode.WORST_CASE:
+            return max(intact, plus, minus)
+        if self.mode is ContingencyMode.EXPECTED:
+            p = self.strike_probability
+            return (1.0 - p) * intact + 0.5 * p * (plus + minus)
+        return intact
+
 
 def crossing_count(plane: RopePlane, points: Array, tol: float = 1e-6) -> int:
     """How many times a polyline of points (m, >= 2) passes from one side of the plane to the other."""
@@ -542,7 +553,7 @@ class ContingencyOCP:
         target = v_b - CORNER_AIM * a * STAGED_STEP_S * v_max / v_b
         for _ in range(CROSSING_SPEED_ROUNDS):
             nominal, tc = self._slowed_to_cross(fine, tc0, target, STAGED_STEP_S)
-            nominal_cert, flown = verifier.check(nominal, t0=0.0)
+            flown = verifier.fly(nominal)
             # The crossing as flown (not the retimed knots' interpolation): the branches' re-flights then continue
             # the nominal's own. Flown, the retimed speed dips less than the knots say (the acceleration's
             # central difference rounds the cap's corner at the crossing by about a * dt): aim lower by that.
@@ -552,12 +563,13 @@ class ContingencyOCP:
             if excess <= 0.0:
                 break
             target -= excess + 1e-4
-        crossings = crossing_count(self.plane, flown.states)
-        # The branches continue the nominal as flown (its 10 ms states with its controls), so that their own
-        # re-flights from the crossing state agree with their states (the retimed knots are a few mm/s off).
+        # The answer is the nominal as flown (its 10 ms states with its controls): its states are what its
+        # controls fly (the retimed knots are up to 5 mm off), and the branches continue it from the crossing.
         flown_nominal = Trajectory(
             flown.times, flown.states, nominal.control_at(flown.times), ControlHold.LINEAR
         )
+        nominal_cert, flown = verifier.check(flown_nominal, t0=0.0)
+        crossings = crossing_count(self.plane, flown.states)
         intact = _after(flown_nominal, tc, xc)
         intact_cert = verifier.verify(intact, start=xc, t0=tc, keep_goal_side=True)
         branches = [Branch("intact", 0, intact, intact.duration, tc + intact.duration, intact_cert)]
@@ -586,7 +598,7 @@ class ContingencyOCP:
             strike_probability=self.options.strike_probability,
             crossing_time_s=tc,
             crossing_state=tuple(float(v) for v in xc),
-            nominal=nominal,
+            nominal=flown_nominal,
             nominal_certificate=nominal_cert,
             branches=tuple(branches),
             crossings=crossings,

@@ -79,22 +79,24 @@ def _solve(
     """The contingency plan and the number of solves: the staged solve (``method = staged``), then, when that
     does not verify and time is left, the coupled NLP from the configured branch warm start, then (``plain`` or
     ``guide``, when that plan failed and time is left) from sampler seeds."""
-    staged = 0
+    staged = ""
     if ocp.options.method is ContingencyMethod.STAGED:
         cplan = ocp.solve_staged(plain, termination)
         if cplan.verified or termination.should_stop():
             return cplan, 1
         log.info("staged contingency failed (%s); solving the coupled NLP", cplan.reason)
-        staged = 1
+        staged = f"staged not verified ({cplan.reason}); coupled: "
     first = ocp.options.branch_warm_start
     given = sampler_seeds(ocp, plain, options.seed) if first is BranchWarmStart.SAMPLER else None
     cplan = ocp.solve(plain, termination, branch_warm_starts=given)
-    if cplan.verified or first is BranchWarmStart.SAMPLER or termination.should_stop():
-        return cplan, staged + 1
-    # Second try: warm-start the broken branches from sampler seeds flown with the broken dynamics.
-    log.info("contingency from the %s failed (%s); retrying from sampler seeds", first, cplan.reason)
-    seeds = sampler_seeds(ocp, plain, options.seed)
-    return ocp.solve(plain, termination, branch_warm_starts=seeds), staged + 2
+    solves = 2 if staged else 1
+    if not (cplan.verified or first is BranchWarmStart.SAMPLER or termination.should_stop()):
+        # Second try: warm-start the broken branches from sampler seeds flown with the broken dynamics.
+        log.info("contingency from the %s failed (%s); retrying from sampler seeds", first, cplan.reason)
+        seeds = sampler_seeds(ocp, plain, options.seed)
+        cplan, solves = ocp.solve(plain, termination, branch_warm_starts=seeds), solves + 1
+    # The answer says why the staged plan was not taken (its reason lists the coupled plan's own failures only).
+    return dataclasses.replace(cplan, solver_status=staged + cplan.solver_status), solves
 
 
 def contingency_stage(

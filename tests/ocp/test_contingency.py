@@ -413,6 +413,9 @@ def test_the_stage_falls_back_to_the_coupled_nlp_when_the_staged_plan_fails(plai
     rec = contingency_stage(pb, opts, traj, time.perf_counter(), None, None)
     assert rec.plan is not None and rec.plan.verified, rec.plan
     assert rec.plan.method is ContingencyMethod.COUPLED and rec.attempts == 2
+    # The answer says why the staged plan was not taken; its reason is the coupled plan's (none: verified).
+    assert rec.plan.solver_status.startswith("staged not verified (the nominal crosses at 0.60")
+    assert "above the broken bound" in rec.plan.solver_status and rec.plan.reason == ""
     # Asked for the coupled NLP, the stage solves it once.
     coupled = dataclasses.replace(opts, contingency=ContingencyOptions("nominal", method="coupled"))
     rec = contingency_stage(pb, coupled, traj, time.perf_counter(), None, None)
