@@ -583,34 +583,17 @@ class ContingencyOCP:
             branches.append(Branch(name, sign, traj, traj.duration, tc + traj.duration, cert))
             notes.append(f"{name}: {note}")
             iterations, build_s = iterations + its, build_s + built_s
-        reasons = []
-        if not nominal_cert.passed:
-            reasons.append(f"nominal: {nominal_cert.reason}")
-        if crossings != 1:
-            reasons.append(f"the nominal trajectory crosses the rope plane {crossings} times")
-        if excess > 0.0:
-            reasons.append(
-                f"the nominal crosses at {abs(xc[5]):.4f} m/s, above the broken bound {v_b:.4f} m/s"
-            )
-        reasons += [f"{b.name} branch: {b.certificate.reason}" for b in branches if not b.certificate.passed]
-        return ContingencyPlan(
-            mode=self.options.mode,
-            strike_probability=self.options.strike_probability,
-            crossing_time_s=tc,
-            crossing_state=tuple(float(v) for v in xc),
-            nominal=flown_nominal,
-            nominal_certificate=nominal_cert,
-            branches=tuple(branches),
-            crossings=crossings,
-            verified=not reasons,
-            reason="; ".join(reasons),
-            solver_status="staged: " + "; ".join(notes),
-            iterations=iterations,
-            solve_time_s=time.perf_counter() - t_begin - build_s,
-            build_time_s=build_s,
-            plain_duration_s=plain.duration,
-            price_of_robustness_s=tc + intact.duration - plain.duration,
-            method=ContingencyMethod.STAGED,
+        above = (
+            [f"the nominal crosses at {abs(xc[5]):.4f} m/s, above the broken bound {v_b:.4f} m/s"]
+            if excess > 0.0
+            else []
+        )
+        return self._answer(
+            plain,
+            (tc, xc, flown_nominal, nominal_cert, crossings, tuple(branches)),
+            ([], above),
+            ("staged: " + "; ".join(notes), iterations, time.perf_counter() - t_begin - build_s, build_s),
+            ContingencyMethod.STAGED,
         )
 
     def _staged_branch(
@@ -932,32 +915,58 @@ class ContingencyOCP:
         assert nominal is not None
         nominal_cert, flown = verifier.check(nominal, t0=0.0)
         crossings = crossing_count(plane, flown.states)
-        reasons = []
-        if not stats.get("success", False):
-            reasons.append(f"contingency OCP did not converge: {stats.get('return_status')}")
+        unconverged = (
+            []
+            if stats.get("success", False)
+            else [f"contingency OCP did not converge: {stats.get('return_status')}"]
+        )
+        status = str(stats.get("return_status", "unknown"))
+        return self._answer(
+            plain,
+            (T0, xc, nominal, nominal_cert, crossings, tuple(branches)),
+            (unconverged, []),
+            (status, int(stats.get("iter_count", -1)), solve_time, build_time),
+            ContingencyMethod.COUPLED,
+        )
+
+    def _answer(
+        self,
+        plain: Trajectory,
+        plan: tuple[float, Array, Trajectory, Certificate, int, tuple[Branch, ...]],
+        extra_reasons: tuple[list[str], list[str]],
+        solver: tuple[str, int, float, float],
+        method: ContingencyMethod,
+    ) -> ContingencyPlan:
+        """The answer of either method from ``plan`` = (crossing time [s], crossing state (6,), nominal, its
+        certificate, its crossings, the branches intact first), verified unless a reason is found: the
+        method's own (``extra_reasons``: before the common ones, after the crossings), the nominal's, the
+        crossings', each branch's; ``solver`` = (status, iterations, solve and build time [s])."""
+        tc, xc, nominal, nominal_cert, crossings, branches = plan
+        before, after = extra_reasons
+        reasons = list(before)
         if not nominal_cert.passed:
             reasons.append(f"nominal: {nominal_cert.reason}")
         if crossings != 1:
             reasons.append(f"the nominal trajectory crosses the rope plane {crossings} times")
-        for b in branches:
-            if not b.certificate.passed:
-                reasons.append(f"{b.name} branch: {b.certificate.reason}")
-        intact = branches[0]
+        reasons += after
+        reasons += [f"{b.name} branch: {b.certificate.reason}" for b in branches if not b.certificate.passed]
+        status, iterations, solve_time, build_time = solver
         return ContingencyPlan(
             mode=self.options.mode,
             strike_probability=self.options.strike_probability,
-            crossing_time_s=T0,
+            crossing_time_s=tc,
             crossing_state=tuple(float(v) for v in xc),
             nominal=nominal,
             nominal_certificate=nominal_cert,
-            branches=tuple(branches),
+            branches=branches,
             crossings=crossings,
             verified=not reasons,
             reason="; ".join(reasons),
-            solver_status=str(stats.get("return_status", "unknown")),
-            iterations=int(stats.get("iter_count", -1)),
+            solver_status=status,
+            iterations=iterations,
             solve_time_s=solve_time,
             build_time_s=build_time,
             plain_duration_s=plain.duration,
-            price_of_robustness_s=intact.arrival_s - plain.duration,
+            price_of_robustness_s=branches[0].arrival_s - plain.duration,
+            method=method,
         )

@@ -8,7 +8,9 @@ from typing import Any
 
 from kinopt.service.tasks import Task, TaskOutcome
 
-CANNED = {"canned": True}  # what the fake executor answers: returned as is by POST /v1/plan
+# What the fake executor answers: returned as is by POST /v1/plan; a job records its status (every real answer
+# carries one; without it the job's outcome raised KeyError in the executor's thread).
+CANNED = {"canned": True, "status": "optimal"}
 
 
 class AnsweringExecutor:
