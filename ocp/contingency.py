@@ -526,7 +526,7 @@ class ContingencyOCP:
         )
 
     def solve_staged(self, plain: Trajectory, termination: Termination | None = None) -> ContingencyPlan:
-        """The staged solve (module docstring, "Staged"): the nominal is ``plain`` retimed to cross at the
+        """The staged solve (docs/design.md, "Staged solve"): the nominal is ``plain`` retimed to cross at the
         broken bound (:meth:`_slowed_to_cross`), each broken branch is solved from that crossing on its own
         (:meth:`_staged_branch`). Verified like the coupled plan; the caller falls back to :meth:`solve` when it
         is not."""
