@@ -49,12 +49,18 @@ def plain():
     return pb, res.trajectory
 
 
-@pytest.fixture(scope="module")
-def nominal(plain) -> ContingencyPlan:
+def _verified_plan(plain, staged: bool) -> ContingencyPlan:
+    """The nominal-mode plan from the plain plan, by the coupled NLP or the staged solve; verified."""
     pb, traj = plain
-    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions()).solve(traj)
+    ocp = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions())
+    c = ocp.solve_staged(traj) if staged else ocp.solve(traj)
     assert c.verified, c.reason
     return c
+
+
+@pytest.fixture(scope="module")
+def nominal(plain) -> ContingencyPlan:
+    return _verified_plan(plain, staged=False)
 
 
 def test_branches_start_exactly_at_the_crossing_state_on_the_plane(plain, nominal):
@@ -318,10 +324,7 @@ def test_the_contingency_nlps_midpoints_are_lifted_onto_each_phases_interpolant(
 
 @pytest.fixture(scope="module")
 def staged(plain) -> ContingencyPlan:
-    pb, traj = plain
-    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions()).solve_staged(traj)
-    assert c.verified, c.reason
-    return c
+    return _verified_plan(plain, staged=True)
 
 
 def test_the_staged_nominal_pays_the_closed_form_price_of_crossing_at_the_broken_bound(plain, staged):
