@@ -73,30 +73,41 @@ def sampler_seeds(ocp: ContingencyOCP, plain: Trajectory, seed: int) -> dict[int
     return seeds
 
 
+def staged_then_coupled(
+    ocp: ContingencyOCP,
+    plain: Trajectory,
+    termination: Termination,
+    branch_warm_starts: dict[int, Trajectory] | None = None,
+) -> tuple[ContingencyPlan, int]:
+    """The staged solve (``method = staged``), then, when that does not verify and time is left, the coupled NLP
+    (its broken branches from ``branch_warm_starts`` where given); the plan and the number of solves. A coupled
+    plan after a staged one says why in its ``solver_status`` (its ``reason`` lists its own failures only)."""
+    if ocp.options.method is not ContingencyMethod.STAGED:
+        return ocp.solve(plain, termination, branch_warm_starts=branch_warm_starts), 1
+    staged = ocp.solve_staged(plain, termination)
+    if staged.verified or termination.should_stop():
+        return staged, 1
+    log.info("staged contingency failed (%s); solving the coupled NLP", staged.reason)
+    cplan = ocp.solve(plain, termination, branch_warm_starts=branch_warm_starts)
+    why = f"staged not verified ({staged.reason}); coupled: "
+    return dataclasses.replace(cplan, solver_status=why + cplan.solver_status), 2
+
+
 def _solve(
     ocp: ContingencyOCP, plain: Trajectory, termination: Termination, options: PlanOptions
 ) -> tuple[ContingencyPlan, int]:
-    """The contingency plan and the number of solves: the staged solve (``method = staged``), then, when that
-    does not verify and time is left, the coupled NLP from the configured branch warm start, then (``plain`` or
-    ``guide``, when that plan failed and time is left) from sampler seeds."""
-    staged = ""
-    if ocp.options.method is ContingencyMethod.STAGED:
-        cplan = ocp.solve_staged(plain, termination)
-        if cplan.verified or termination.should_stop():
-            return cplan, 1
-        log.info("staged contingency failed (%s); solving the coupled NLP", cplan.reason)
-        staged = f"staged not verified ({cplan.reason}); coupled: "
+    """The contingency plan and the number of solves: :func:`staged_then_coupled` (the coupled NLP from the
+    configured branch warm start), then (``plain`` or ``guide``, when that plan failed and time is left) the
+    coupled NLP from sampler seeds."""
     first = ocp.options.branch_warm_start
     given = sampler_seeds(ocp, plain, options.seed) if first is BranchWarmStart.SAMPLER else None
-    cplan = ocp.solve(plain, termination, branch_warm_starts=given)
-    solves = 2 if staged else 1
-    if not (cplan.verified or first is BranchWarmStart.SAMPLER or termination.should_stop()):
-        # Second try: warm-start the broken branches from sampler seeds flown with the broken dynamics.
-        log.info("contingency from the %s failed (%s); retrying from sampler seeds", first, cplan.reason)
-        seeds = sampler_seeds(ocp, plain, options.seed)
-        cplan, solves = ocp.solve(plain, termination, branch_warm_starts=seeds), solves + 1
-    # The answer says why the staged plan was not taken (its reason lists the coupled plan's own failures only).
-    return dataclasses.replace(cplan, solver_status=staged + cplan.solver_status), solves
+    cplan, solves = staged_then_coupled(ocp, plain, termination, given)
+    if cplan.verified or first is BranchWarmStart.SAMPLER or termination.should_stop():
+        return cplan, solves
+    # Second try: warm-start the broken branches from sampler seeds flown with the broken dynamics.
+    log.info("contingency from the %s failed (%s); retrying from sampler seeds", first, cplan.reason)
+    seeds = sampler_seeds(ocp, plain, options.seed)
+    return ocp.solve(plain, termination, branch_warm_starts=seeds), solves + 1
 
 
 def contingency_stage(

@@ -45,7 +45,8 @@ from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.verify import Verifier
 from kinopt.ocp.contingency import ContingencyOCP
 from kinopt.ocp.min_time import MinTimeOCP
-from kinopt.ocp.options import ContingencyMethod, ContingencyMode
+from kinopt.ocp.options import ContingencyMode
+from kinopt.planning.contingency import staged_then_coupled
 from kinopt.planning.options import LowerBoundKind, PlanOptions, WarmStart
 from kinopt.planning.pipeline import plan_plain
 from kinopt.planning.result import PlanResult
@@ -258,11 +259,7 @@ def _keep_branches(
     if not termination.should_stop():
         ocp = ContingencyOCP(problem, options.contingency, options.ocp)
         try:
-            cplan = None
-            if ocp.options.method is ContingencyMethod.STAGED:
-                cplan = ocp.solve_staged(result.trajectory, termination)
-            if cplan is None or not (cplan.verified or termination.should_stop()):
-                cplan = ocp.solve(result.trajectory, termination, branch_warm_starts=dict(current.branches))
+            cplan = staged_then_coupled(ocp, result.trajectory, termination, dict(current.branches))[0]
         except ValueError as exc:  # the new plan does not cross the plane (it ends before it)
             why = str(exc)
         else:
