@@ -563,13 +563,17 @@ class ContingencyOCP:
             if excess <= 0.0:
                 break
             target -= excess + 1e-4
-        # The answer is the nominal as flown (its 10 ms states with its controls): its states are what its
-        # controls fly (the retimed knots are up to 5 mm off), and the branches continue it from the crossing.
-        flown_nominal = Trajectory(
-            flown.times, flown.states, nominal.control_at(flown.times), ControlHold.LINEAR
-        )
+        # The answer is the nominal as flown (its 10 ms states with its controls, and a knot at the crossing):
+        # its states are what its controls fly (the retimed knots' own are up to 5 mm off). The crossing state is
+        # the re-flight's at that knot, so that the intact branch's re-flight from it is the nominal's own to the
+        # end (from a state interpolated between samples, a landing's final speed came out 1e-4 m/s over).
+        times = np.union1d(flown.times, [tc])
+        states = np.column_stack([np.interp(times, flown.times, flown.states[:, i]) for i in range(6)])
+        flown_nominal = Trajectory(times, states, nominal.control_at(times), ControlHold.LINEAR)
         nominal_cert, flown = verifier.check(flown_nominal, t0=0.0)
         crossings = crossing_count(self.plane, flown.states)
+        xc = flown.states[flown.knot_index[int(np.searchsorted(times, tc))]].copy()
+        excess = abs(float(xc[5])) - v_b
         intact = _after(flown_nominal, tc, xc)
         intact_cert = verifier.verify(intact, start=xc, t0=tc, keep_goal_side=True)
         branches = [Branch("intact", 0, intact, intact.duration, tc + intact.duration, intact_cert)]
@@ -715,7 +719,11 @@ class ContingencyOCP:
         return guide_warm_start(dataclasses.replace(crossing_problem, start=tuple(start_b)), path)
 
     def _slowed_to_cross(
-        self, plain: Trajectory, tc: float, v_cross: float | None = None, step_s: float = 0.02
+        self,
+        plain: Trajectory,
+        tc: float,
+        v_cross: float | None = None,
+        step_s: float = 0.02,
     ) -> tuple[Trajectory, float]:
         """``plain`` along its own path, no faster than the broken bound at its crossing (time ``tc`` [s]) and
         than braking to it and accelerating from it at ``accel_max`` allow (``ocp.warm_start.retimed``), and

@@ -433,3 +433,34 @@ def test_the_staged_plan_is_the_same_in_every_mode(plain, staged):
         c = ContingencyOCP(pb, ContingencyOptions(mode, 0.2), OCPOptions()).solve_staged(traj)
         assert c.mode is mode and c.verified
         assert [b.arrival_s for b in c.branches] == [b.arrival_s for b in staged.branches]
+
+
+def test_a_staged_plan_that_lands_keeps_its_intact_branch_as_the_nominal_flies_it():
+    """Landing (final speed 0): the intact branch is the nominal after the crossing, re-flown from the crossing
+    state, which is the nominal's re-flight at a knot placed at the crossing: the two flights end in the same
+    state (interpolated between two 10 ms samples, the branch's flight ended 1e-4 m/s over the landing bound
+    where the nominal's did not). The retimed nominal itself may miss the 1e-6 m/s landing tolerance (its
+    acceleration is the new speed's central difference): then the coupled NLP answers, verified, and says why."""
+    pb = dataclasses.replace(rope_problem(), goal=GoalRegion((9.0, 3.0, 1.5), 0.3, speed_max=0.0))
+    opts = PlanOptions(seed=0, budget_s=30, seed_budget_after_ocp_s=0.5)
+    res = plan(pb, opts)
+    assert res.status is PlanStatus.OPTIMAL, res.reason
+    c = ContingencyOCP(pb, ContingencyOptions(ContingencyMode.NOMINAL), OCPOptions()).solve_staged(
+        res.trajectory
+    )
+    verifier = Verifier(pb)
+    nominal = verifier.fly(c.nominal)
+    intact = verifier.fly(c.branch(0).trajectory, start=c.branch(0).trajectory.states[0])
+    np.testing.assert_allclose(intact.states[-1], nominal.states[-1], atol=1e-9)
+    assert c.branch(0).certificate.final_speed_error == pytest.approx(
+        c.nominal_certificate.final_speed_error, abs=1e-9
+    )
+    assert abs(c.crossing_time_s + c.branch(0).duration_s - c.nominal.duration) < 1e-9
+    assert abs(pb.scene.rope_plane.side(c.crossing_state)) < 1e-6
+    landed = plan(pb, dataclasses.replace(opts, contingency=ContingencyOptions(ContingencyMode.NOMINAL)))
+    assert landed.status is PlanStatus.OPTIMAL and landed.contingency is not None, landed.reason
+    assert landed.contingency.verified
+    assert (
+        landed.contingency.method is ContingencyMethod.STAGED
+        or landed.contingency.solver_status.startswith("staged not verified (")
+    )
