@@ -60,7 +60,7 @@ from kinopt.core.problem import PlanningProblem
 from kinopt.core.termination import Termination
 from kinopt.core.trajectory import ControlHold, Trajectory
 from kinopt.core.vehicle import Array, Body
-from kinopt.core.verify import Verifier, gap_allowance_m
+from kinopt.core.verify import FlownTrajectory, Verifier, gap_allowance_m
 from kinopt.ocp.bounds import ProblemData, _body_speed, problem_data
 from kinopt.ocp.cache import NLP_CACHE, KeyView, cached_nlp
 from kinopt.ocp.collocation import hermite_simpson_phase, lifted_midpoints, lifts_midpoints
@@ -140,17 +140,6 @@ class ContingencyPlan:
 
     def branch(self, sign: int) -> Branch:
         return next(b for b in self.branches if b.sign == sign)
-
-    def objective_s(self) -> float:
-        """The mode's objective [s] from the arrivals, without the NLP's tie-break weights: ``nominal`` the
-        intact arrival, ``worst_case`` the latest, ``expected`` ``(1 - p) T_intact + p/2 (T_plus + T_minus)``."""
-        intact, plus, minus = (self.branch(s).arrival_s for s in (0, 1, -1))
-        if self.mode is ContingencyMode.WORST_CASE:
-            return max(intact, plus, minus)
-        if self.mode is ContingencyMode.EXPECTED:
-            p = self.strike_probability
-            return (1.0 - p) * intact + 0.5 * p * (plus + minus)
-        return intact
 
 
 def crossing_count(plane: RopePlane, points: Array, tol: float = 1e-6) -> int:
@@ -478,11 +467,17 @@ class ContingencyOCP:
         return nominal, tc, nominal.state_at(np.array([tc]))[0]
 
     def _crossing(self, plain: Trajectory, verifier: Verifier) -> tuple[float, Array]:
+        tc = self._flown_crossing(plain, verifier)[0]
+        return tc, plain.state_at(np.array([tc]))[0]
+
+    def _flown_crossing(self, plain: Trajectory, verifier: Verifier) -> tuple[float, FlownTrajectory]:
+        """``plain``'s first crossing time [s] on its re-flight, and the re-flight; raises ``ValueError`` when it
+        does not cross."""
         flown = verifier.fly(plain)
         tc = first_crossing_time(self.plane, flown.times, flown.states)
         if tc is None:
             raise ValueError("the plain trajectory does not cross the rope plane")
-        return tc, plain.state_at(np.array([tc]))[0]
+        return tc, flown
 
     def _broken_start(self, xc: Array) -> Array:
         v_max = self.problem.vehicle.speed_max(1)
@@ -535,13 +530,10 @@ class ContingencyOCP:
         verifier = Verifier(problem, required_clearance_m=opt.clearance_margin_m)
         # Retimed from the plain plan's own flight (10 ms steps), not from its knots: a linear interpolant of
         # knots 0.3 s apart is off the flown yaw and pitch in turns by more than the verifier's tolerance.
-        flown_plain = verifier.fly(plain)
+        tc0, flown_plain = self._flown_crossing(plain, verifier)
         fine = Trajectory(
             flown_plain.times, flown_plain.states, plain.control_at(flown_plain.times), ControlHold.LINEAR
         )
-        tc0 = first_crossing_time(self.plane, flown_plain.times, flown_plain.states)
-        if tc0 is None:
-            raise ValueError("the plain trajectory does not cross the rope plane")
         v_b, v_max, a = (
             problem.vehicle.speed_max(1),
             problem.vehicle.bounds.speed_max,
@@ -557,7 +549,8 @@ class ContingencyOCP:
             # The crossing as flown (not the retimed knots' interpolation): the branches' re-flights then continue
             # the nominal's own. Flown, the retimed speed dips less than the knots say (the acceleration's
             # central difference rounds the cap's corner at the crossing by about a * dt): aim lower by that.
-            tc = first_crossing_time(self.plane, flown.times, flown.states) or tc
+            crossing = first_crossing_time(self.plane, flown.times, flown.states)
+            tc = tc if crossing is None else crossing
             xc = np.array([np.interp(tc, flown.times, flown.states[:, i]) for i in range(6)])
             excess = abs(float(xc[5])) - v_b
             if excess <= 0.0:
